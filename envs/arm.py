@@ -8,12 +8,16 @@ At q = 0 the arm points straight up. The arm stands on a cylindrical pedestal of
 `PEDESTAL_HEIGHT` (0.30 m) whose foot is the `base` body origin (placed at `ARM_BASE_POS`, on the table
 plane z = 0, at the table's negative-x edge). Why the pedestal: with the iiwa's +-120 deg elbow, the
 shoulder-to-wrist distance is limited to [0.41, 0.82] m; with the tool held vertical the wrist sits
-0.226 m + tip height above the table. Without a pedestal the tip cannot get closer to the base than
+0.238 m (flange 0.126 + mount 0.012 + tool 0.10) above the tip. Without a pedestal the tip cannot get closer to the base than
 ~0.39 m horizontally (x > -0.05 at y = 0: a third of the workspace unreachable); with 0.30 m the
-whole central 0.4 m x 0.4 m square and ~87% of the 0.6 m x 0.6 m workspace is reachable. See
-`tip_reachable` for the exact region and `REACH` for the numbers; what is NOT reachable at tip
-height 0.01-0.05 m is the far edge (x > ~0.25, and the far corners) and the near corners
-(x < ~-0.2 at |y| > ~0.2 ... see the test for the measured map).
+whole central 0.4 m x 0.4 m square and ~89% of the 0.6 m x 0.6 m workspace is reachable
+(a higher pedestal buys the near edge at the cost of the far edge). Measured by IK on a 2.5 cm grid
+(residual < 1 mm, tool within 2 deg of vertical), what is NOT reachable:
+  tip z = 0.01-0.02: the far edge, x > 0.275 for |y| <= 0.15, x > 0.2 at the far corners (|y| = 0.3);
+  tip z = 0.05: the same far edge (one grid step less), and x = -0.3 for |y| <= 0.175.
+Fractions of the grid reached: 0.88 (z = 0.01), 0.89 (0.02), 0.91 (0.05). `tip_reachable` is a
+conservative closed-form test (3 deg elbow margin, 99.5% stretch) for samplers; the elbow stays
+above z = 0.45 over the reachable workspace.
 
 End-effectors (`EFFECTORS`): vertical prisms `EFFECTOR_LENGTH` (0.10 m) long hanging from the
 flange along the flange's +z, which points down (-z world) while pushing. rod: capsule 1 cm in
@@ -41,8 +45,11 @@ joint servos, joint armature as a stand-in for reflected rotor inertia, `gravcom
 `ArmController.set_target(model, data, p)` solves IK for the tip at `p` with the tool vertical and a
 fixed world yaw (tool x axis along world -x, y along +y, z down), seeded at the current
 command, and writes the joint targets into `data.ctrl`. Call it every control step (e.g. 10 ms)
-along the push path. Measured (test_arm.py): the tip follows a 20 cm line at 0.1 m/s with max
-error ~1 mm; pushing a 0.3-0.5 kg box the error stays at a few mm.
+along the push path. Measured (test_arm.py, timestep 2 ms, control every 10 ms): the tip follows a
+22 cm line at 0.1 m/s with max error 2.7 mm (at the start, where the commanded velocity steps from
+0; 0.6 mm mean, velocity feed-forward removes the steady lag) and holds still to 3 um over 1 s;
+pushing a 0.5 kg box (friction 0.5) the error while in contact is ~1.2 mm (4.7 mm for 1 kg at
+friction 1). Stable at timesteps 1-5 ms. set_target costs ~0.4 ms of CPU.
 """
 from __future__ import annotations
 
@@ -67,8 +74,8 @@ SHOULDER_HEIGHT = PEDESTAL_HEIGHT + _D_BASE + _D_SHOULDER  # above the base orig
 JOINT_LIMITS_DEG = np.array([170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0])
 JOINT_AXES = ('z', 'y', 'z', 'y', 'z', 'y', 'z')
 TORQUE_LIMITS = np.array([320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0])
-_KP = np.array([4000.0, 4000.0, 2000.0, 2000.0, 800.0, 600.0, 300.0])
-_ARMATURE = np.array([0.3, 0.3, 0.2, 0.2, 0.1, 0.05, 0.05])
+_KP = np.array([6000.0, 6000.0, 4000.0, 4000.0, 2500.0, 2500.0, 1500.0])
+_ARMATURE = np.array([0.5, 0.5, 0.3, 0.3, 0.2, 0.2, 0.1])
 _LINK_MASS = np.array([4.0, 4.0, 3.5, 3.0, 2.5, 1.8, 0.6])
 # Tool orientation held while pushing: columns = tool x, y, z in world.
 TOOL_ROT = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
@@ -344,8 +351,9 @@ class ArmController:
         solutions over data.time (reset after a teleport, a time jump back or a gap > 0.1 s)."""
         t = float(data.time)
         fresh = (self._q_ref is None or t <= self._t_ref or t - self._t_ref > 0.1)
-        seed = data.ctrl[self.act_ids].copy() if fresh else self._q_ref
-        q = self.solve_ik(data, tip_pos, q_init=seed, iters=30)
+        # fresh start: closed-form seed (elbow up), else continue from the last solution
+        q = self.solve_ik(data, tip_pos, q_init=None if fresh else self._q_ref,
+                          iters=100 if fresh else 30)
         if fresh:
             lead = np.zeros(7)
         else:

@@ -160,6 +160,12 @@ def test_ik_workspace(rod):
                 err, tilt = c.tip_error(q, p)
                 ok = err < 1e-3 and tilt < 2.0
                 assert np.all(q >= c.lo - 1e-9) and np.all(q <= c.hi + 1e-9)
+                if ok:   # elbow up, every link well above the table
+                    d.qpos[c.qadr] = q
+                    mujoco.mj_kinematics(m, d)
+                    for i in (2, 3, 4, 5):
+                        assert d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY,
+                                                        f'iiwa/link{i}')][2] > 0.3
                 total += 1
                 reached += ok
                 if tip_reachable(p):
@@ -171,9 +177,12 @@ def test_ik_workspace(rod):
                     # conservative by its margin only)
                     assert not tip_reachable(p, margin_deg=0.0, max_stretch=1.0) or err < 2e-2
     frac = reached / total
-    # Measured: 0.87 of the grid; the whole central 0.4 m x 0.4 m square.
+    # Measured: 0.89 of the grid. Unreachable: only the far edge (x > 0.25, x > 0.2 at the
+    # far corners) and, at z = 0.05, the near edge x = -0.3 around y = 0.
+    print(f'IK reached {reached}/{total} = {frac:.3f}; unreachable: {unreached}')
     assert frac > 0.85, frac
-    assert all(max(abs(x), abs(y)) > 0.2 + 1e-9 for x, y, _ in unreached), unreached
+    for x, y, z in unreached:
+        assert x > 0.2 - 1e-9 or (x < -0.3 + 1e-9 and z > 0.04), (x, y, z)
     # a few high points
     for p in ([0.0, 0.0, 0.15], [0.2, 0.1, 0.10], [-0.1, -0.2, 0.12], c.home_tip):
         q = c.solve_ik(d, p)
@@ -215,10 +224,10 @@ def test_tracking_line_and_hold(rod):
     assert np.linalg.norm(hold[-1] - [0.1, 0.0, 0.02]) < 1e-3
 
 
-def _push(y_offset, effector='rod'):
-    """Push a 6 cm 0.3 kg box at the origin with the tip moving 10 cm along +x at z = 0.02,
+def _push(y_offset, effector='rod', mass=0.3):
+    """Push a 6 cm box (`mass` kg) at the origin with the tip moving 10 cm along +x at z = 0.02,
     starting 4 cm behind the box face, `y_offset` off the box's centre line."""
-    m, d = make_scene(effector, box=(0.06, 0.3, [0.0, 0.0, 0.03]))
+    m, d = make_scene(effector, box=(0.06, mass, [0.0, 0.0, 0.03]))
     c = ArmController(m)
     bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, 'box')
     start = np.array([-0.03 - 0.005 - 0.04, y_offset, 0.02])
@@ -247,3 +256,14 @@ def test_push_box_and_mirror_symmetry():
     yaw_b = np.degrees(np.arctan2(Rb[1, 0], Rb[0, 0]))
     assert abs(yaw_a) > 3.0   # an off-centre push turns the box
     assert yaw_a == pytest.approx(-yaw_b, abs=2.0)
+
+
+@pytest.mark.parametrize('effector', ['rod', 'square', 'ellipse'])
+def test_push_half_kilo_firmly(effector):
+    """0.5 kg box: the tip keeps within a few mm of the commanded path while pushing (measured
+    ~1.2 mm in contact, 2.4 mm max over the path, at the velocity step at its start)."""
+    p, q, R, errs = _push(0.0, effector, mass=0.5)
+    assert np.all(np.isfinite(p))
+    assert errs.max() < 4e-3, errs.max()
+    assert 0.07 < p[0] < 0.13, p
+    assert R[2, 2] > np.cos(np.radians(5))
