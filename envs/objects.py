@@ -37,13 +37,15 @@ collide as its hull (a mug would be a solid cylinder). Each object therefore car
 decomposition *by construction*, a tuple of convex meshes (each the convex hull of a few points,
 positive volume) that together approximate the visual volume (pieces may overlap):
 
-* MIT rect/tri/ellip/hex are convex: one piece equal to the visual mesh. butter: the two discs.
+* MIT rect/tri/ellip are convex: one piece equal to the visual mesh. hex: its two 4-vertex halves
+  (MuJoCo keeps at most 4 plane contacts per geom pair; a 6-vertex base wobbles as the chosen set
+  switches). butter: the two discs.
 * camera / bed: their boxes and the lens cylinder (3-9 pieces).
 * mug: ``MUG_WALL_SEGMENTS`` = 12 convex wall segments (annulus sectors) + the bottom disc +
   ``MUG_HANDLE_SEGMENTS`` = 5 handle pieces (hulls of consecutive tube cross-sections) = 18 pieces;
   the cavity stays open, so objects and the pusher can enter it.
 * bowl: ``BOWL_SECTORS`` = 10 sectors x ``BOWL_BANDS`` = 2 bands of convex wall slabs + the foot
-  frustum = 21 pieces.
+  (a square base inscribed in the foot circle rising to the round floor) = 21 pieces.
 
 The piece counts stay <= 21 so MuJoCo's narrow phase stays cheap.
 
@@ -188,6 +190,11 @@ def _mit(name: str, height: float):
         polys = [_ellipse(a_m, a_m, 64, cx=-b_m), _ellipse(a_m, a_m, 64, cx=b_m)]
     pieces = [_convex_prism(p, 0.0, height) for p in polys]
     visual = pieces[0] if len(pieces) == 1 else _union([_prism(p, 0.0, height) for p in polys])
+    if kind == "hex":
+        # MuJoCo keeps at most 4 plane contacts per geom pair; on a 6-vertex base the chosen set keeps
+        # switching and the hexagon wobbles (~1e-4 rad, 0.015 rad/s). Two 4-vertex halves rest still.
+        p = polys[0]
+        pieces = [_convex_prism(p[[0, 1, 2, 3]], 0.0, height), _convex_prism(p[[3, 4, 5, 0]], 0.0, height)]
     return visual, pieces
 
 
@@ -300,8 +307,12 @@ def _bowl(p):
     visual = m3.Manifold.revolve(m3.CrossSection([np.array(prof)]), CIRCLE_SEGMENTS)
     pieces = []
     # foot: the solid below the floor, a frustum from radius rf at z=0 to r_out(b) at z=b
+    # (a 4-vertex base: MuJoCo keeps <= 4 plane contacts per pair, so a round base would wobble as the
+    # chosen contact set switches; the square's corners lie on the foot circle)
     ring = _ellipse(1.0, 1.0, 24)
-    pieces.append(_hull(np.concatenate([np.c_[rf * ring, np.zeros(24)], np.c_[float(r_out(b)) * ring, np.full(24, b)]])))
+    square = _ellipse(1.0, 1.0, 4)
+    pieces.append(_hull(np.concatenate([np.c_[rf * square, np.zeros(4)],
+                                        np.c_[float(r_out(b)) * ring, np.full(24, b)]])))
     zb = np.linspace(b, H, BOWL_BANDS + 1)
     for k in range(BOWL_SECTORS):
         th = 2 * np.pi * np.array([k, k + 0.5, k + 1]) / BOWL_SECTORS

@@ -165,6 +165,26 @@ def test_nonconvex_collision_is_not_the_hull(name):
         assert len(a.collision) == 2
 
 
+def test_collision_piece_counts():
+    for n in ("rect1", "rect2", "rect3", "tri1", "tri2", "tri3", "ellip1", "ellip2", "ellip3"):
+        a = O.get_object(n)
+        assert len(a.collision) == 1  # convex outline: the piece is the visual prism itself
+        np.testing.assert_allclose(a.collision[0].volume, a.visual.volume, rtol=1e-9)
+    assert len(O.get_object("hex").collision) == 2
+    for i in range(5):
+        assert len(O.get_object(f"mug{i}").collision) == O.MUG_WALL_SEGMENTS + 1 + O.MUG_HANDLE_SEGMENTS
+        assert len(O.get_object(f"bowl{i}").collision) == O.BOWL_SECTORS * O.BOWL_BANDS + 1
+
+
+def test_procedural_instances_differ():
+    for c in ("camera", "mug", "bowl", "bed"):
+        ext = np.array([2 * O.get_object(f"{c}{i}").half_extents for i in range(5)])
+        # pairwise, the bounding boxes differ by at least 5 mm on some axis
+        for i in range(5):
+            for j in range(i + 1, 5):
+                assert np.abs(ext[i] - ext[j]).max() >= 0.005, (c, i, j)
+
+
 def test_collision_matches_visual_pointwise():
     """Pieces and visual agree point by point (not only in volume), for the non-convex objects."""
     for name in ("mug0", "bowl1", "camera2", "bed2", "butter"):
@@ -345,4 +365,26 @@ def test_all_objects_rest_stably():
         assert tilt < 2.0, (a.name, tilt)
         assert lowest > -2e-3, (a.name, lowest)
         assert abs(b.xpos[2] - a.half_extents[2]) < 2e-3, (a.name, b.xpos[2])  # it rests, not hovers
-        assert np.linalg.norm(d.qvel[m.jnt_dofadr[m.joint(f"obj{i}_free").id]:][:6]) < 2e-2  # tiny contact-switching wobble allowed
+        assert np.linalg.norm(d.qvel[m.jnt_dofadr[m.joint(f"obj{i}_free").id]:][:6]) < 5e-3  # at rest (round bases keep a ~1e-3 wobble)
+
+
+@pytest.mark.parametrize("name", ["mug1", "bowl2"])
+def test_ball_falls_into_the_cavity(name):
+    """MuJoCo-level check that the collision model is hollow: a ball dropped onto the opening ends up on
+    the inner floor (a convex-hull collider would hold it at the rim)."""
+    a = O.get_object(name)
+    spec = _world()
+    O.add_object(spec, a, "obj", [0, 0, a.half_extents[2]], [1, 0, 0, 0], [1, 1, 1, 1])
+    axis_x = -a.half_extents[0] + O._MUG_PARAMS[1]["R"] if a.category == "mug" else 0.0
+    floor = O._MUG_PARAMS[1]["b"] if a.category == "mug" else O._BOWL_PARAMS[2]["b"]
+    r = 0.01
+    ball = spec.worldbody.add_body(name="ball", pos=[axis_x, 0, 2 * a.half_extents[2] + 0.02])
+    ball.add_freejoint()
+    ball.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0, 0], mass=0.01)
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    for _ in range(500):
+        mujoco.mj_step(m, d)
+    z = d.body("ball").xpos[2]
+    assert z < floor + r + 0.003, (z, floor + r)
+    assert z > floor + r - 0.002  # and does not sink through the floor
