@@ -1,0 +1,96 @@
+"""Pinhole cameras in MuJoCo/OpenGL convention (ARCHITECTURE.md, "Cameras and images").
+
+`K` f32[3, 3] is in pixels; `T_wc` f32[4, 4] maps camera coordinates to world. The camera looks
+along its -z axis with +y up and +x right, and image rows grow downwards, so a pixel (u, v) at planar
+depth D is `X_cam = [(u - cx)/fx * D, -(v - cy)/fy * D, -D]`. Pixel (row i, column j) has its centre
+at (u, v) = (j + 0.5, i + 0.5). One camera per call; vmap for several.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+__all__ = ["pixel_grid", "project", "backproject", "depth_to_points", "scale_intrinsics",
+           "intrinsics_from_fovy", "world_to_camera", "camera_to_world"]
+
+# z <= this (metres, along the view axis) is treated as behind the camera by `project` callers.
+MIN_DEPTH = 1e-6
+
+
+def pixel_grid(h: int, w: int, dtype=jnp.float32):
+    """f32[H, W, 2]: (u, v) = (column + 0.5, row + 0.5), the pixel centres."""
+    v, u = jnp.meshgrid(jnp.arange(h, dtype=dtype) + 0.5, jnp.arange(w, dtype=dtype) + 0.5, indexing="ij")
+    return jnp.stack([u, v], axis=-1)
+
+
+def intrinsics_from_fovy(h: int, w: int, fovy_deg: float, dtype=jnp.float32):
+    """f32[3, 3]: fx = fy = (H/2) / tan(fovy/2), cx = W/2, cy = H/2 (MuJoCo's pinhole)."""
+    f = (h / 2.0) / jnp.tan(jnp.deg2rad(jnp.asarray(fovy_deg, jnp.float32)) / 2.0)
+    z = jnp.zeros_like(f)
+    return jnp.stack([jnp.stack([f, z, z + w / 2.0]), jnp.stack([z, f, z + h / 2.0]),
+                      jnp.array([0.0, 0.0, 1.0])]).astype(dtype)
+
+
+def scale_intrinsics(K, from_hw: tuple[int, int], to_hw: tuple[int, int]):
+    """K for an image of size `from_hw` -> K for the same camera sampled at `to_hw` (e.g. a feature map).
+
+    Continuous pixel coordinates scale with the image edges (0 and W map to 0 and W'), so pixel
+    centres stay at +0.5 at both resolutions. f32[..., 3, 3] -> f32[..., 3, 3].
+    """
+    K = jnp.asarray(K)
+    sy, sx = to_hw[0] / from_hw[0], to_hw[1] / from_hw[1]
+    s = jnp.array([[sx], [sy], [1.0]], K.dtype)
+    return K * s
+
+
+def world_to_camera(T_wc, pts):
+    """World points -> camera coordinates (camera looks along -z). T_wc f32[4, 4], pts f32[..., 3] -> f32[..., 3]."""
+    T_wc, pts = jnp.asarray(T_wc), jnp.asarray(pts)
+    R, t = T_wc[:3, :3], T_wc[:3, 3]
+    return (pts - t) @ R  # R^T (p - t), row-vector form
+
+
+def camera_to_world(T_wc, pts_cam):
+    """Camera coordinates -> world points. T_wc f32[4, 4], pts_cam f32[..., 3] -> f32[..., 3]."""
+    T_wc, pts_cam = jnp.asarray(T_wc), jnp.asarray(pts_cam)
+    return pts_cam @ T_wc[:3, :3].T + T_wc[:3, 3]
+
+
+def project(K, T_wc, pts):
+    """Project world points into the image.
+
+    K f32[3, 3], T_wc f32[4, 4], pts f32[..., 3] -> (uv f32[..., 2], z f32[...]): continuous pixel
+    coordinates and planar depth along the view axis (positive in front of the camera). `uv` is
+    meaningless where z <= MIN_DEPTH (behind the camera); callers mask with z.
+    """
+    K = jnp.asarray(K)
+    xc = world_to_camera(T_wc, pts)
+    z = -xc[..., 2]
+    zs = jnp.where(jnp.abs(z) < MIN_DEPTH, MIN_DEPTH, z)
+    # image-plane coordinates with y flipped to rows-down: (x/z, -y/z, 1)
+    a, b = xc[..., 0] / zs, -xc[..., 1] / zs
+    u = K[0, 0] * a + K[0, 1] * b + K[0, 2]
+    v = K[1, 0] * a + K[1, 1] * b + K[1, 2]
+    return jnp.stack([u, v], axis=-1), z
+
+
+def backproject(K, T_wc, uv, depth):
+    """Pixels at planar depth -> world points (inverse of `project`).
+
+    K f32[3, 3], T_wc f32[4, 4], uv f32[..., 2], depth f32[...] -> f32[..., 3]. Depth 0 (no return)
+    gives the camera centre; mask with depth > 0.
+    """
+    K, uv, depth = jnp.asarray(K), jnp.asarray(uv), jnp.asarray(depth)
+    Ki = jnp.linalg.inv(K)
+    ab = uv @ Ki[:2, :2].T + Ki[:2, 2]
+    xc = jnp.stack([ab[..., 0] * depth, -ab[..., 1] * depth, -depth], axis=-1)
+    return camera_to_world(T_wc, xc)
+
+
+def depth_to_points(depth, K, T_wc):
+    """Depth image -> world point per pixel centre. depth f32[H, W], K f32[3, 3], T_wc f32[4, 4] -> f32[H, W, 3].
+
+    Pixels with depth 0 (no return) map to the camera centre; mask them with depth > 0.
+    """
+    depth = jnp.asarray(depth)
+    h, w = depth.shape
+    return backproject(K, T_wc, pixel_grid(h, w, depth.dtype), depth)

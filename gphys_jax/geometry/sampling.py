@@ -1,0 +1,110 @@
+"""Channels-last interpolation: trilinear volume sampling and bilinear / nearest image sampling.
+
+Each is an explicit corner gather over a flattened `[N, C]` table, so one gather fetches all
+channels of a corner (DESIGN.md: never `jax.scipy.ndimage.map_coordinates`, one channel at a time).
+Weights are computed and accumulated in float32 (at least); the result has the input's dtype.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+__all__ = ["trilinear", "bilinear_image", "nearest_image"]
+
+
+def _compute_dtype(*dts):
+    return jnp.promote_types(jnp.result_type(*dts), jnp.float32)
+
+
+def trilinear(vol, coords):
+    """Trilinear sampling in continuous voxel coordinates (centre of voxel i at i).
+
+    vol f32[X, Y, Z, C], coords f32[..., 3] -> f32[..., C]. Corners outside the volume contribute
+    zero (the volume is zero-padded), so per channel this equals
+    `scipy.ndimage.map_coordinates(vol[..., c], coords, order=1, mode='grid-constant', cval=0)`.
+    (SciPy's `mode='constant'` differs: it returns cval for any point outside [0, n-1] instead of
+    fading to zero over the last voxel.) Non-finite coordinates sample zero. Differentiable in vol
+    and coords (the gradient in coords is that of the piecewise-linear interpolant).
+    """
+    vol, coords = jnp.asarray(vol), jnp.asarray(coords)
+    X, Y, Z, C = vol.shape
+    cdt = _compute_dtype(coords.dtype, vol.dtype)
+    batch = coords.shape[:-1]
+    c = coords.reshape(-1, 3).astype(cdt)
+    finite = jnp.all(jnp.isfinite(c), axis=-1)
+    dims = jnp.array([X, Y, Z], cdt)
+    # keep far-away points far away but representable as int32; they get zero weight anyway
+    c = jnp.clip(jnp.where(finite[:, None], c, -4.0), -4.0, dims + 3.0)
+    f = jnp.floor(c)
+    w1 = c - f
+    w0 = 1.0 - w1
+    i0 = f.astype(jnp.int32)
+    flat = vol.reshape(X * Y * Z, C)
+    out = jnp.zeros((c.shape[0], C), cdt)
+    for dx in (0, 1):
+        ix = i0[:, 0] + dx
+        wx = w1[:, 0] if dx else w0[:, 0]
+        vx = (ix >= 0) & (ix < X)
+        for dy in (0, 1):
+            iy = i0[:, 1] + dy
+            wy = w1[:, 1] if dy else w0[:, 1]
+            vy = vx & (iy >= 0) & (iy < Y)
+            for dz in (0, 1):
+                iz = i0[:, 2] + dz
+                wz = w1[:, 2] if dz else w0[:, 2]
+                valid = vy & (iz >= 0) & (iz < Z) & finite
+                lin = (jnp.clip(ix, 0, X - 1) * Y + jnp.clip(iy, 0, Y - 1)) * Z + jnp.clip(iz, 0, Z - 1)
+                wgt = jnp.where(valid, wx * wy * wz, 0.0)
+                out = out + jnp.take(flat, lin, axis=0, mode="clip").astype(cdt) * wgt[:, None]
+    return out.astype(vol.dtype).reshape(batch + (C,))
+
+
+def bilinear_image(img, uv):
+    """Bilinear image sampling at continuous pixel coordinates (pixel centre of column j at u = j + 0.5).
+
+    img f32[H, W, C], uv f32[..., 2] (u = column axis, v = row axis) -> f32[..., C]. Inside the image
+    rectangle [0, W] x [0, H] the image is clamped to its edge pixels (so the half-pixel border is
+    the edge value, not a fade to zero); outside it the result is zero. Non-finite uv samples zero.
+    """
+    img, uv = jnp.asarray(img), jnp.asarray(uv)
+    H, W, C = img.shape
+    cdt = _compute_dtype(uv.dtype, img.dtype)
+    batch = uv.shape[:-1]
+    p = uv.reshape(-1, 2).astype(cdt)
+    inside = (jnp.all(jnp.isfinite(p), axis=-1) & (p[:, 0] >= 0) & (p[:, 0] <= W)
+              & (p[:, 1] >= 0) & (p[:, 1] <= H))
+    x = jnp.clip(jnp.where(inside, p[:, 0], 0.0), 0.0, W) - 0.5
+    y = jnp.clip(jnp.where(inside, p[:, 1], 0.0), 0.0, H) - 0.5
+    x0f, y0f = jnp.floor(x), jnp.floor(y)
+    wx1, wy1 = x - x0f, y - y0f
+    x0, y0 = x0f.astype(jnp.int32), y0f.astype(jnp.int32)
+    flat = img.reshape(H * W, C)
+    out = jnp.zeros((p.shape[0], C), cdt)
+    for dy in (0, 1):
+        iy = jnp.clip(y0 + dy, 0, H - 1)
+        wy = wy1 if dy else 1.0 - wy1
+        for dx in (0, 1):
+            ix = jnp.clip(x0 + dx, 0, W - 1)
+            wx = wx1 if dx else 1.0 - wx1
+            wgt = jnp.where(inside, wx * wy, 0.0)
+            out = out + jnp.take(flat, iy * W + ix, axis=0, mode="clip").astype(cdt) * wgt[:, None]
+    return out.astype(img.dtype).reshape(batch + (C,))
+
+
+def nearest_image(img, uv):
+    """Nearest-pixel lookup: the pixel whose square [j, j+1) x [i, i+1) contains (u, v).
+
+    img f32[H, W, C], uv f32[..., 2] -> (f32[..., C], inside bool[...]); zero where not inside.
+    Use this for depth, where bilinear mixing across a depth edge invents surfaces that do not exist.
+    """
+    img, uv = jnp.asarray(img), jnp.asarray(uv)
+    H, W, C = img.shape
+    batch = uv.shape[:-1]
+    p = uv.reshape(-1, 2)
+    fin = jnp.all(jnp.isfinite(p), axis=-1)
+    p = jnp.where(fin[:, None], p, -1.0)
+    j = jnp.floor(jnp.clip(p[:, 0], -1.0, W + 1.0)).astype(jnp.int32)
+    i = jnp.floor(jnp.clip(p[:, 1], -1.0, H + 1.0)).astype(jnp.int32)
+    inside = fin & (j >= 0) & (j < W) & (i >= 0) & (i < H)
+    val = jnp.take(img.reshape(H * W, C), jnp.clip(i, 0, H - 1) * W + jnp.clip(j, 0, W - 1), axis=0, mode="clip")
+    val = jnp.where(inside[:, None], val, jnp.zeros((), img.dtype))
+    return val.reshape(batch + (C,)), inside.reshape(batch)

@@ -1,0 +1,245 @@
+"""2D <-> 3D feature transforms of the GRNN (paper section 3) and the object-centric warps of eqs. 2-4.
+
+- `unproject`: multi-view feature maps -> world-aligned voxel features (ray shooting).
+- `depth_occupancy`: depth maps -> per-voxel occupied / free encoding.
+- `project_to_view`: voxel features -> features along a target camera's rays at D depth planes.
+- `transform_grid`: 3D spatial transformer (rigid resampling in voxel coordinates), `R` of eqs. 2-4.
+- `crop` / `draw` / `paste` / `draw_objects`: CROP and DRAW of eqs. 3-4.
+
+All are pure and jit/vmap compatible; a `GridSpec` and image sizes are static arguments.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from . import cameras
+from .grids import GridSpec, world_to_voxel
+from .quaternions import _maybe_check, quat_to_mat
+from .sampling import bilinear_image, nearest_image, trilinear
+
+__all__ = ["unproject", "depth_occupancy", "project_to_view", "transform_grid", "crop", "paste",
+           "draw", "draw_objects", "crop_and_transform", "OBJECT_CROP"]
+
+OBJECT_CROP = (16, 16, 16)
+
+
+def _feature_K(K, feat_hw, image_hw):
+    if image_hw is None or tuple(image_hw) == tuple(feat_hw):
+        return K
+    return cameras.scale_intrinsics(K, tuple(image_hw), tuple(feat_hw))
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "image_hw"))
+def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None = None):
+    """Unproject (ray-shoot) per-view 2D features into the world grid.
+
+    feats f32[V, h, w, C], K f32[V, 3, 3], T_wc f32[V, 4, 4] -> f32[V, X, Y, Z, C].
+    Every voxel centre is projected into each view and that view's feature map is bilinearly sampled
+    there (`bilinear_image`: edge-clamped inside the image rectangle); voxels that project outside
+    the image or lie behind the camera (z <= 1e-6 m) get zero. `K` is for an image of size
+    `image_hw` (H, W); if the feature map (h, w) is smaller (a strided 2D tower), K is rescaled with
+    `scale_intrinsics`, which keeps image edges aligned. `image_hw=None` means K is already for (h, w).
+    Differentiable in feats (and in K, T_wc almost everywhere).
+    """
+    feats = jnp.asarray(feats)
+    _, h, w, _ = feats.shape
+    pts = grid.centres(jnp.promote_types(K.dtype, jnp.float32))
+
+    def one(f, k, t):
+        k = _feature_K(k, (h, w), image_hw)
+        uv, z = cameras.project(k, t, pts)
+        out = bilinear_image(f, uv)
+        return jnp.where((z > cameras.MIN_DEPTH)[..., None], out, jnp.zeros((), out.dtype))
+
+    return jax.vmap(one)(feats, K, T_wc)
+
+
+@functools.partial(jax.jit, static_argnames=("grid",))
+def depth_occupancy(depth, K, T_wc, grid: GridSpec, band=None):
+    """Depth-derived occupancy / visibility per view and voxel.
+
+    depth f32[V, H, W] (metres, 0 = no return), K f32[V, 3, 3] (for H x W), T_wc f32[V, 4, 4]
+    -> f32[V, X, Y, Z, 2] with values in {0, 1}. For a voxel centre at planar depth z that falls in
+    pixel p with depth d = depth[p] (nearest pixel: bilinear interpolation across a depth edge would
+    invent surfaces between foreground and background, so depth is never interpolated):
+      channel 0, occupied: d > 0 and |z - d| < band        (the voxel holds the visible surface)
+      channel 1, free:     d > 0 and z <= d - band         (the ray passed through it)
+      both 0, unknown:     behind the surface (z >= d + band), outside the image, behind the
+                           camera, or no depth return (d == 0).
+    band: scalar metres, default the voxel diagonal `grid.voxel_diag`.
+    """
+    depth = jnp.asarray(depth)
+    band = grid.voxel_diag if band is None else band
+    pts = grid.centres(jnp.promote_types(depth.dtype, jnp.float32))
+
+    def one(d, k, t):
+        uv, z = cameras.project(k, t, pts)
+        dv, inside = nearest_image(d[..., None], uv)
+        dv = dv[..., 0]
+        ok = inside & (z > cameras.MIN_DEPTH) & (dv > 0)
+        occ = ok & (jnp.abs(z - dv) < band)
+        free = ok & (z <= dv - band)
+        return jnp.stack([occ, free], axis=-1).astype(depth.dtype)
+
+    return jax.vmap(one)(depth, K, T_wc)
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "out_hw", "image_hw"))
+def project_to_view(vox, K, T_wc, grid: GridSpec, out_hw: tuple[int, int], depths,
+                    image_hw: tuple[int, int] | None = None):
+    """Sample voxel features along a target camera's rays (GRNN projection for view prediction).
+
+    vox f32[X, Y, Z, C], K f32[3, 3], T_wc f32[4, 4], depths f32[D] (planar depths, metres)
+    -> f32[H', W', D, C] with (H', W') = out_hw. Output [i, j, k] is the trilinear sample
+    (zero outside the grid) at the world point of pixel centre (j + 0.5, i + 0.5) at planar depth
+    depths[k]. K is for `image_hw` (default: out_hw) and is rescaled to out_hw.
+    """
+    vox, depths = jnp.asarray(vox), jnp.asarray(depths)
+    k = _feature_K(K, out_hw, image_hw)
+    uv = cameras.pixel_grid(*out_hw, jnp.promote_types(k.dtype, jnp.float32))
+    uvd = jnp.broadcast_to(uv[:, :, None, :], out_hw + (depths.shape[0], 2))
+    d = jnp.broadcast_to(depths.astype(uv.dtype), out_hw + (depths.shape[0],))
+    pts = cameras.backproject(k, T_wc, uvd, d)
+    return trilinear(vox, world_to_voxel(grid, pts))
+
+
+def _default_center(shape, dtype):
+    return (jnp.asarray(shape[:3], dtype) - 1.0) / 2.0
+
+
+def transform_grid(vol, quat, trans, center=None):
+    """3D spatial transformer: resample a voxel grid under a rigid motion (the R(.) of eqs. 2-4).
+
+    vol f32[X, Y, Z, C], quat f32[4] (wxyz, unit), trans f32[3] (voxel units), center f32[3] | None
+    (continuous voxel coords; default the grid centre ((X-1)/2, (Y-1)/2, (Z-1)/2)) -> f32[X, Y, Z, C].
+    The content is rotated by `quat` about `center`, then translated by `trans`:
+        output(x) = input(R^T (x - c - t) + c)     (trilinear, zero outside the input).
+    Rotation acts on voxel-index axes, i.e. is the world rotation for cubic voxels. Works for masks
+    (values stay in [0, 1]). Differentiable in vol, quat, trans, center.
+    """
+    _maybe_check(quat)  # outside jit, so concrete inputs can be checked
+    return _transform_grid(vol, quat, trans, center)
+
+
+@jax.jit
+def _transform_grid(vol, quat, trans, center):
+    vol = jnp.asarray(vol)
+    cdt = jnp.promote_types(jnp.asarray(quat).dtype, jnp.float32)
+    c = _default_center(vol.shape, cdt) if center is None else jnp.asarray(center, cdt)
+    R = quat_to_mat(jnp.asarray(quat, cdt))
+    axes = [jnp.arange(n, dtype=cdt) for n in vol.shape[:3]]
+    x = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1)
+    src = (x - c - jnp.asarray(trans, cdt)) @ R + c  # row-vector form of R^T v
+    return trilinear(vol, src)
+
+
+def _crop_start(grid, center_world, size):
+    cw = jnp.asarray(center_world)
+    cw = cw.astype(jnp.promote_types(cw.dtype, jnp.float32))
+    return world_to_voxel(grid, cw) - (jnp.asarray(size, cw.dtype) - 1.0) / 2.0
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "size"))
+def crop(vol, grid: GridSpec, center_world, size: tuple[int, int, int] = OBJECT_CROP):
+    """CROP: an axis-aligned object grid centred at a world point, sub-voxel accurate.
+
+    vol f32[X, Y, Z, C], center_world f32[3] -> f32[*size, C]. The crop's voxels have the scene's
+    voxel size; crop voxel k has world centre `center_world + (k - (size - 1)/2) * voxel_size`, and
+    its value is the trilinear sample of `vol` there (zero outside the scene grid).
+    Differentiable in vol and center_world.
+    """
+    start = _crop_start(grid, center_world, size)
+    axes = [jnp.arange(n, dtype=start.dtype) for n in size]
+    k = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1)
+    return trilinear(vol, k + start)
+
+
+def crop_and_transform(vol, grid: GridSpec, center_world, quat, size: tuple[int, int, int] = OBJECT_CROP):
+    """R(CROP(vol, p), q) in one interpolation: the crop centred at `center_world`, rotated by `quat`
+    about its centre (world-frame rotation, correct for anisotropic voxels too).
+
+    vol f32[X, Y, Z, C], center_world f32[3], quat f32[4] -> f32[*size, C]. For cubic voxels this is
+    `transform_grid(crop(vol, grid, p, size), quat, 0)` without the second interpolation blur.
+    """
+    _maybe_check(quat)
+    return _crop_and_transform(vol, grid, center_world, quat, tuple(size))
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "size"))
+def _crop_and_transform(vol, grid, center_world, quat, size):
+    cw = jnp.asarray(center_world)
+    cdt = jnp.promote_types(cw.dtype, jnp.float32)
+    vs = jnp.asarray(grid.voxel_size, cdt)
+    axes = [jnp.arange(n, dtype=cdt) for n in size]
+    k = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1)
+    off = (k - (jnp.asarray(size, cdt) - 1.0) / 2.0) * vs  # world offsets of the output voxels
+    src = cw.astype(cdt) + off @ quat_to_mat(jnp.asarray(quat, cdt))  # R^T off
+    return trilinear(vol, world_to_voxel(grid, src))
+
+
+@functools.partial(jax.jit, static_argnames=("grid",))
+def paste(obj, grid: GridSpec, center_world):
+    """The scene-grid image of an object grid placed at `center_world` (zero elsewhere).
+
+    obj f32[S0, S1, S2, C], center_world f32[3] -> f32[X, Y, Z, C]. Scene voxel x gets the trilinear
+    sample of `obj` at crop coordinates `x - start` (start = scene coords of crop voxel 0), zero
+    outside the crop: the adjoint placement of `crop`, so CROP then PASTE reproduces the scene
+    inside the crop exactly when the offset is whole voxels (and for fields linear in space).
+    Only the (S+1)^3 window the object can touch is computed.
+    """
+    obj = jnp.asarray(obj)
+    S = obj.shape[:3]
+    X, Y, Z = grid.shape
+    C = obj.shape[3]
+    start = _crop_start(grid, center_world, S)
+    o = jnp.floor(start)
+    frac = start - o
+    P = max(S) + 1  # padding so the window never needs clamping
+    oi = o.astype(jnp.int32)
+    lo_ok = jnp.all(oi >= -P)
+    hi_ok = jnp.all(oi <= jnp.array(grid.shape))
+    oi = jnp.clip(oi, -P, jnp.array(grid.shape))
+    win = tuple(s + 1 for s in S)
+    axes = [jnp.arange(n, dtype=start.dtype) for n in win]
+    k = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1)
+    patch = trilinear(obj, k - frac)  # scene voxel o + k sits at crop coords k - frac
+    patch = jnp.where(lo_ok & hi_ok, patch, jnp.zeros((), patch.dtype))
+    canvas = jnp.zeros((X + 2 * P, Y + 2 * P, Z + 2 * P, C), patch.dtype)
+    canvas = jax.lax.dynamic_update_slice(canvas, patch, (oi[0] + P, oi[1] + P, oi[2] + P, 0))
+    return canvas[P:P + X, P:P + Y, P:P + Z]
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "mode"))
+def draw(scene, obj, grid: GridSpec, center_world, mode: str = "add"):
+    """DRAW: write an object grid back into the scene at `center_world` (inverse of `crop`).
+
+    scene f32[X, Y, Z, C], obj f32[S0, S1, S2, C], center_world f32[3] -> f32[X, Y, Z, C].
+    mode='add' (default): scene + paste(obj) — eq. 3 composes a scene as the sum of DRAWs of masked
+    object features, so start from zeros (or use `draw_objects`). mode='replace': the crop's
+    footprint w = paste(ones) is overwritten, scene * (1 - w) + paste(obj).
+    """
+    p = paste(obj, grid, center_world)
+    if mode == "add":
+        return scene + p
+    if mode == "replace":
+        w = paste(jnp.ones(obj.shape[:3] + (1,), obj.dtype), grid, center_world)
+        return scene * (1 - w) + p
+    raise ValueError(f"draw: mode must be 'add' or 'replace', got {mode!r}")
+
+
+@functools.partial(jax.jit, static_argnames=("grid",))
+def draw_objects(objs, grid: GridSpec, centers_world, masks=None, valid=None):
+    """Eq. 3: M = sum_o DRAW(m_o * F_o, p_o), over the objects of one scene.
+
+    objs f32[O, S0, S1, S2, C], centers_world f32[O, 3], masks f32[O, S0, S1, S2, 1] | None,
+    valid bool[O] | None (padding objects contribute nothing) -> f32[X, Y, Z, C].
+    """
+    objs = jnp.asarray(objs)
+    if masks is not None:
+        objs = objs * masks
+    if valid is not None:
+        objs = jnp.where(jnp.asarray(valid)[:, None, None, None, None], objs, jnp.zeros((), objs.dtype))
+    return jnp.sum(jax.vmap(lambda o, c: paste(o, grid, c))(objs, centers_world), axis=0)
