@@ -13,7 +13,8 @@ Conventions (``docs/ARCHITECTURE.md``):
 
 How a view is rendered (one OpenGL context, reused): ``mjv_updateScene`` once per call (the geometry
 is the same for all views), then per camera ``mjv_updateCamera``, one normal pass read as RGB, and
-one segmentation pass (``mjRND_SEGMENT | mjRND_IDCOLOR``) read as ids + depth in one go. Reading
+one segmentation pass (``mjRND_SEGMENT | mjRND_IDCOLOR``) read as ids + depth in one go. Without
+segmentation, depth is read with the RGB pass (one pass per view). Reading
 depth with the colour read is right only with ``vis.quality.offsamples == 0`` (DESIGN.md), so the
 renderer sets it to 0 on the model it is given when it is not (with a warning) before it creates
 its GL resources. Lights should have ``castshadow=False`` (``envs.scene`` does that); shadows are
@@ -188,6 +189,11 @@ class MultiViewRenderer:
                 lut[g.segid + 1] = self.seg_codes[g.objid]
         return lut
 
+    def _depth(self, raw: np.ndarray) -> np.ndarray:
+        d = depth_from_raw(raw[::-1], self.znear, self.zfar)
+        d[d >= FAR_FRACTION * self.zfar] = 0.0
+        return d.astype(np.float32)
+
     def render(self, data: mujoco.MjData, cam_ids, *, rgb: bool = True, depth: bool = True,
                seg: bool = True, geom_ids: bool = False) -> dict:
         """Render cameras ``cam_ids`` (model ids) of ``data``'s current state.
@@ -195,7 +201,8 @@ class MultiViewRenderer:
         Returns dict(rgb u8[V,H,W,3], depth f32[V,H,W], seg i16[V,H,W], K f32[V,3,3],
         T_wc f32[V,4,4]); with ``geom_ids=True`` also ``geom`` i32[V,H,W] (model geom id, -1 none).
         ``data`` must be forward-computed (``mj_forward``) for ``cam_xpos``/``xpos`` to be current.
-        Turning off rgb or (depth and seg and geom_ids) skips that pass; skipped keys are absent.
+        Passes per view: rgb+depth only -> one (depth read with the colour, exact as offsamples == 0);
+        with seg or geom_ids -> two (colour; ids + depth); keys turned off are absent.
         """
         if self._con is None:
             raise RuntimeError("MultiViewRenderer.render called after close()")
@@ -205,7 +212,8 @@ class MultiViewRenderer:
         for c in cam_ids:
             _check_cam(self.model, int(c))
         V, H, W = len(cam_ids), self.height, self.width
-        want_id = depth or seg or geom_ids
+        want_id = seg or geom_ids or (depth and not rgb)
+        depth_in_rgb = depth and rgb and not want_id   # one pass: offsamples == 0 makes this exact
         out = {}
         if rgb:
             out["rgb"] = np.empty((V, H, W, 3), np.uint8)
@@ -237,8 +245,10 @@ class MultiViewRenderer:
             if rgb:
                 np.copyto(scn.flags, self._flags_rgb)
                 mujoco.mjr_render(self._rect, scn, self._con)
-                mujoco.mjr_readPixels(self._rgb_buf, None, self._rect, self._con)
+                mujoco.mjr_readPixels(self._rgb_buf, self._z_buf if depth_in_rgb else None, self._rect, self._con)
                 out["rgb"][v] = self._rgb_buf[::-1]
+                if depth_in_rgb:
+                    out["depth"][v] = self._depth(self._z_buf)
             if want_id:
                 np.copyto(scn.flags, self._flags_seg)
                 mujoco.mjr_render(self._rect, scn, self._con)
@@ -251,9 +261,7 @@ class MultiViewRenderer:
                 if geom_ids:
                     out["geom"][v] = glut[segid]
                 if depth:
-                    d = depth_from_raw(self._z_buf[::-1], self.znear, self.zfar)
-                    d[d >= FAR_FRACTION * self.zfar] = 0.0
-                    out["depth"][v] = d.astype(np.float32)
+                    out["depth"][v] = self._depth(self._z_buf)
         np.copyto(scn.flags, self._flags_rgb)
         return out
 

@@ -249,9 +249,15 @@ def test_determinism_byte_identical_images():
     assert imgs[0]["rgb"].tobytes() != imgs[2]["rgb"].tobytes()
 
 
-def test_render_options_and_bad_input(scene, renderer):
+def test_render_options_and_bad_input(scene, renderer, views):
     out = renderer.render(scene.data, [5], rgb=False, seg=False)
     assert set(out) == {"depth", "K", "T_wc"}
+    np.testing.assert_array_equal(out["depth"][0], views["depth"][5])
+    # one-pass RGB-D (depth read with the colour pass) equals the two-pass result
+    out = renderer.render(scene.data, [0, 9, 26], seg=False)
+    assert set(out) == {"rgb", "depth", "K", "T_wc"}
+    np.testing.assert_array_equal(out["rgb"], views["rgb"][[0, 9, 26]])
+    np.testing.assert_allclose(out["depth"], views["depth"][[0, 9, 26]], rtol=1e-6, atol=0)
     with pytest.raises(ValueError, match="27"):
         renderer.render(scene.data, [0, 27])
     with pytest.raises(ValueError, match="-3"):
@@ -272,3 +278,19 @@ def test_render_options_and_bad_input(scene, renderer):
     r.close()
     with pytest.raises(RuntimeError, match="close"):
         r.render(scene.data, [0])
+
+
+def test_gl_backend_choice():
+    """envs.gl respects an explicit MUJOCO_GL, and otherwise picks one (egl where EGL loads)."""
+    import os
+    import subprocess
+    import sys
+    code = "import os, envs.gl; print(os.environ['MUJOCO_GL'], os.environ.get('PYOPENGL_PLATFORM'))"
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    from envs.gl import detect_backend
+    b = detect_backend()
+    assert out.stdout.split() == [b, b]
+    env["MUJOCO_GL"] = "osmesa"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["osmesa", "osmesa"]
