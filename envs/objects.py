@@ -49,6 +49,17 @@ positive volume) that together approximate the visual volume (pieces may overlap
 
 The piece counts stay <= 21 so MuJoCo's narrow phase stays cheap.
 
+Measured (mujoco 3.17, implicitfast, dt 0.002, all 31 dropped from 1 mm above rest onto a plane, 1 s):
+xy drift <= 0.05 mm, tilt <= 0.07 deg, lowest vertex >= -0.15 mm (contact softness), speeds <= 1.4e-3
+at the end (the 64-gon ellipse bases keep a ~1e-3 rad/s contact-switching wobble). Occupancy of one
+object on the default 64x64x16 grid: 1-4 ms (supersample 2), 4-20 ms (supersample 4).
+
+Usage::
+
+    a = get_object("mug0")                     # cached ObjectAsset
+    add_object(spec, a, "obj0", pos=(0, 0, a.half_extents[2]), quat=(1, 0, 0, 0), rgba=(1, 0, 0, 1))
+    occ = occupancy(a, pos, quat, lo=(-0.32, -0.32, -0.02), voxel_size=0.01, shape=(64, 64, 16))
+
 Split (fixed by name): ``NOVEL_OBJECTS`` = ``hex`` + instance 4 of each procedural category
 (``camera4``, ``mug4``, ``bowl4``, ``bed4``) are held out for generalisation; the other 26 are
 ``TRAIN_OBJECTS``.
@@ -69,7 +80,7 @@ import trimesh
 __all__ = [
     "OBJECT_NAMES", "MIT_PUSH_OBJECTS", "SHAPENET_LIKE_OBJECTS", "TRAIN_OBJECTS", "NOVEL_OBJECTS",
     "CATEGORIES", "DENSITY", "FRICTION", "DEFAULT_MIT_HEIGHT", "ObjectAsset", "get_object",
-    "add_object", "occupancy", "quat_to_mat",
+    "add_object", "body_inertia", "occupancy", "quat_to_mat",
 ]
 
 DENSITY = 800.0  # kg/m^3, plastic-like (see module docstring)
@@ -419,8 +430,9 @@ def quat_to_mat(quat) -> np.ndarray:
     ])
 
 
-def _inertia(asset: ObjectAsset):
-    """(com, principal inertia (3,), quaternion of the principal frame) of the visual mesh at asset.mass."""
+def body_inertia(asset: ObjectAsset):
+    """(com (3,), principal inertia (3,), quaternion wxyz of the principal frame), in the object frame:
+    the exact inertia of the (solid) visual mesh at asset.mass, as add_object sets it on the body."""
     mesh = asset.visual
     com = np.asarray(mesh.center_mass, dtype=np.float64)
     tensor = np.asarray(mesh.moment_inertia, dtype=np.float64) * (asset.mass / mesh.volume)
@@ -430,6 +442,9 @@ def _inertia(asset: ObjectAsset):
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, np.ascontiguousarray(evecs).reshape(-1))
     return com, np.maximum(evals, 1e-12), quat
+
+
+_inertia = body_inertia  # old private name, kept for callers that used it
 
 
 def add_object(spec: mujoco.MjSpec, asset: ObjectAsset, body_name: str, pos, quat, rgba) -> mujoco.MjsBody:
@@ -443,7 +458,7 @@ def add_object(spec: mujoco.MjSpec, asset: ObjectAsset, body_name: str, pos, qua
     body = spec.worldbody.add_body(name=body_name, pos=np.asarray(pos, dtype=np.float64).tolist(),
                                    quat=np.asarray(quat, dtype=np.float64).tolist())
     body.add_freejoint(name=f"{body_name}_free")
-    com, inertia, iquat = _inertia(asset)
+    com, inertia, iquat = body_inertia(asset)
     body.explicitinertial = True
     body.mass = asset.mass
     body.ipos = com
