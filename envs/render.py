@@ -27,7 +27,9 @@ from envs import gl as _gl
 
 _gl.configure_gl()
 
+import atexit  # noqa: E402
 import warnings  # noqa: E402
+import weakref  # noqa: E402
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
@@ -38,6 +40,20 @@ __all__ = [
 ]
 
 FAR_FRACTION = 0.99   # depth >= FAR_FRACTION * zfar is reported as 0 (no return)
+
+_LIVE: "weakref.WeakSet[MultiViewRenderer]" = weakref.WeakSet()
+_ATEXIT_REGISTERED = False
+
+
+def _close_all() -> None:
+    # Renderers never closed would otherwise free their EGL context during interpreter teardown,
+    # after mujoco.egl's atexit eglTerminate (MuJoCo's GLContext.__del__ then prints an EGLError).
+    # Registered after the first GLContext exists, so that it runs before that eglTerminate.
+    for r in list(_LIVE):
+        try:
+            r.close()
+        except Exception:
+            pass
 
 
 def camera_intrinsics(model: mujoco.MjModel, cam_id: int, height: int, width: int) -> np.ndarray:
@@ -124,6 +140,10 @@ class MultiViewRenderer:
         self._gl = None
         self._con = None
         self._gl = mujoco.GLContext(self.width, self.height)
+        global _ATEXIT_REGISTERED
+        if not _ATEXIT_REGISTERED:
+            atexit.register(_close_all)
+            _ATEXIT_REGISTERED = True
         self._gl.make_current()
         self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100.value)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._con)
@@ -153,6 +173,7 @@ class MultiViewRenderer:
         self._rgb_buf = np.empty((self.height, self.width, 3), np.uint8)
         self._id_buf = np.empty((self.height, self.width, 3), np.uint8)
         self._z_buf = np.empty((self.height, self.width), np.float32)
+        _LIVE.add(self)
 
     # -- lifecycle ------------------------------------------------------------------------------
     def close(self) -> None:

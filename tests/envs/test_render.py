@@ -98,7 +98,7 @@ def test_backprojected_table_is_plane_z0(scene, views):
         errs.append(np.abs(P[:, 2]))
         assert np.all(np.abs(P[:, :2]) <= 0.75 + 0.01)          # inside the table top
     e = np.concatenate(errs) * 1e3
-    print(f"table z error over {len(VIEWS)} views: median {np.median(e):.3f} mm, max {e.max():.3f} mm")
+    print(f"table z error over {len(VIEWS)} views, {len(e)} px: median {np.median(e):.2e} mm, max {e.max():.2e} mm")
     assert np.median(e) < 0.5 and e.max() < 3.0
 
 
@@ -135,13 +135,13 @@ def test_backprojected_object_tops_at_known_height(scene, views):
             errs.append(np.abs(P[:, 2] - z_top))
     e = np.concatenate(errs) * 1e3
     assert len(e) > 200
-    print(f"object-top z error: {len(e)} px, median {np.median(e):.3f} mm, max {e.max():.3f} mm")
+    print(f"object-top z error: {len(e)} px, median {np.median(e):.2e} mm, max {e.max():.2e} mm")
     assert np.median(e) < 0.5 and e.max() < 3.0
 
 
 def test_projected_top_centre_hits_object_and_matches_mj_ray(scene, views):
     pos, quat = scene.object_poses()
-    hits = 0
+    hits, ray_err = 0, []
     for i in range(scene.n_objects):
         import shapely.geometry as sg
         verts = posed_vertices(scene.object_assets[i], pos[i], quat[i])
@@ -165,8 +165,11 @@ def test_projected_top_centre_hits_object_and_matches_mj_ray(scene, views):
             dist = mujoco.mj_ray(scene.model, scene.data, p, ray, np.array([1, 1, 1, 0, 0, 0], np.uint8), 1, -1, gid)
             assert dist > 0
             X = backproject(views["depth"][c], K, T)[row, col]
-            assert np.linalg.norm(X - (p + dist * ray)) < 2e-3
+            ray_err.append(np.linalg.norm(X - (p + dist * ray)))
+            assert ray_err[-1] < 2e-3
             assert gid[0] == views["geom"][c, row, col]
+    print(f"top-centre projections on the object: {hits}/{2 * N_CAMERAS}; back-projection vs mj_ray: "
+          f"max {max(ray_err) * 1e3:.2e} mm")
     assert hits >= 2 * N_CAMERAS - 2          # occlusion by the other object in a low view at most
 
 

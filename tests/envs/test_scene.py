@@ -95,7 +95,13 @@ def test_placement_constraints(seed):
         for j in range(i + 1, len(polys)):
             assert polys[i].distance(polys[j]) >= cfg.min_separation - 1e-9
     # colours: distinct from table, arm and each other
+    m = s.model
+    arm_rgb = [m.geom_rgba[g, :3] for g in range(m.ngeom)
+               if m.body(m.body_rootid[m.geom_bodyid[g]]).name.startswith("iiwa/")]
+    assert len(arm_rgb) > 5
     for i in range(s.n_objects):
+        for c in arm_rgb:
+            assert np.linalg.norm(s.object_rgba[i, :3] - c) >= cfg.min_color_distance
         assert np.linalg.norm(s.object_rgba[i, :3] - np.array([0.62, 0.62, 0.60])) >= cfg.min_color_distance
         for j in range(i + 1, s.n_objects):
             assert np.linalg.norm(s.object_rgba[i, :3] - s.object_rgba[j, :3]) >= cfg.min_color_distance
