@@ -7,7 +7,9 @@ all cores). Aggregate views/s = total views rendered / wall time of the slowest 
 
     python benchmarks/bench_render.py --out /tmp/bench_render.json [--seconds 3] [--size 128]
 
-Prints a table and writes JSON (machine, GL backend, per mode and process count).
+Prints a table and writes JSON (machine, GL backend, load average, per mode and process count).
+``views/CPU-s`` divides by the CPU time of the rendering processes (all their threads, llvmpipe's
+included): less sensitive than wall-clock views/s to other jobs on a shared machine.
 """
 
 from __future__ import annotations
@@ -42,23 +44,24 @@ def _worker(args):
             r.render(s.data, s.camera_ids, **kw)        # warm-up
         if barrier is not None:
             barrier.wait()
-        n, t0 = 0, time.perf_counter()
+        n, t0, c0 = 0, time.perf_counter(), time.process_time()
         while time.perf_counter() - t0 < seconds:
             r.render(s.data, s.camera_ids, **kw)
             n += len(s.camera_ids)
-        return n, time.perf_counter() - t0
+        return n, time.perf_counter() - t0, time.process_time() - c0
 
 
 def run(size, seconds, mode, nproc):
     if nproc == 1:
-        n, t = _worker((size, seconds, mode, 0, None))
-        return n / t
+        n, t, c = _worker((size, seconds, mode, 0, None))
+        return n / t, n / c
     ctx = mp.get_context("spawn")
     with ctx.Manager() as mgr:
         barrier = mgr.Barrier(nproc)
         with ctx.Pool(nproc) as pool:
             res = pool.map(_worker, [(size, seconds, mode, k, barrier) for k in range(nproc)])
-    return sum(n for n, _ in res) / max(t for _, t in res)
+    n = sum(r[0] for r in res)
+    return n / max(r[1] for r in res), n / sum(r[2] for r in res)
 
 
 def main():
@@ -74,14 +77,16 @@ def main():
     rows = []
     print(f"render benchmark: {a.size}x{a.size}, 27 cameras, 2 objects + arm, MUJOCO_GL={os.environ['MUJOCO_GL']}, "
           f"{ncpu} cores")
-    print(f"{'mode':<10} {'procs':>5} {'views/s':>10} {'views/s/proc':>13} {'27-view frames/s':>17}")
+    print(f"{'mode':<10} {'procs':>5} {'views/s':>10} {'views/s/proc':>13} {'27-view frames/s':>17} "
+          f"{'views/CPU-s':>12}")
     for mode in a.modes:
         for n in procs:
-            vps = run(a.size, a.seconds, mode, n)
+            vps, vpc = run(a.size, a.seconds, mode, n)
             rows.append(dict(mode=mode, procs=n, views_per_s=vps, views_per_s_per_proc=vps / n,
-                             frames27_per_s=vps / 27))
-            print(f"{mode:<10} {n:>5} {vps:>10.1f} {vps / n:>13.1f} {vps / 27:>17.2f}", flush=True)
+                             frames27_per_s=vps / 27, views_per_cpu_s=vpc))
+            print(f"{mode:<10} {n:>5} {vps:>10.1f} {vps / n:>13.1f} {vps / 27:>17.2f} {vpc:>12.1f}", flush=True)
     result = dict(benchmark="bench_render", size=a.size, seconds=a.seconds, cores=ncpu,
+                  loadavg_after=os.getloadavg(),
                   mujoco_gl=os.environ["MUJOCO_GL"], machine=platform.platform(),
                   processor=platform.processor(), python=platform.python_version(), rows=rows)
     import mujoco
