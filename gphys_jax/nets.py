@@ -1,0 +1,421 @@
+"""Network modules of the paper (flax.linen): 2D and 3D towers, detector, dynamics, view decoder, baselines.
+
+Conventions (docs/ARCHITECTURE.md): channels-last, 3D tensors are f32[B, X, Y, Z, C] with axis order
+world x, y, z; quaternions are (w, x, y, z). Every module is pure: `params = m.init(key, ...)`,
+`m.apply(params, ...)`. Modules with normalisation take `train: bool`; with `norm='batch'` they also
+carry a `batch_stats` collection (apply with `mutable=['batch_stats']` when `train=True`).
+
+Up-sampling is sub-pixel (a 3^k conv to 2^k * C channels, then depth-to-space), never a transposed
+conv: see /work/shared/DESIGN.md "Performance rules" for the measurement.
+
+Parameter counts at the defaults (computed by tests/gphys_jax/test_nets.py::test_param_counts):
+  UNet2D(in 4 ch)                 ~   0.50 M     UNet3D(in 32 ch, out 32)   ~ 0.19 M
+  DynamicsHead(crop 32 + 4 ch)    ~   0.34 M     Detector3D(in 32 ch)       ~ 0.06 M
+  ViewDecoder2D(D=16, C=32)       ~   0.19 M     XYZMLP(A=4)                ~ 3.8 k
+  MultiView2DNet(V=3, 32^2)       ~   0.92 M
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+Array = jax.Array
+
+__all__ = [
+    "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
+    "UNet2D", "Encoder2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
+    "MultiView2DNet", "motion_from_raw", "MotionOutput",
+]
+
+
+# ----------------------------------------------------------------------------------------------
+# depth-to-space and sub-pixel up-sampling
+
+
+def depth_to_space_3d(x: Array) -> Array:
+    """Rearranges f32[..., X, Y, Z, 8C] into f32[..., 2X, 2Y, 2Z, C].
+
+    Channel `((dx * 2 + dy) * 2 + dz) * C + c` of voxel (i, j, k) goes to output voxel
+    (2i + dx, 2j + dy, 2k + dz), channel c.
+    """
+    if x.ndim < 4:
+        raise ValueError(f"depth_to_space_3d wants [..., X, Y, Z, 8C], got shape {x.shape}")
+    *lead, X, Y, Z, C8 = x.shape
+    if C8 % 8:
+        raise ValueError(f"depth_to_space_3d: channels {C8} not divisible by 8")
+    C = C8 // 8
+    L = len(lead)
+    x = x.reshape(*lead, X, Y, Z, 2, 2, 2, C)
+    x = jnp.transpose(x, tuple(range(L)) + (L, L + 3, L + 1, L + 4, L + 2, L + 5, L + 6))
+    return x.reshape(*lead, 2 * X, 2 * Y, 2 * Z, C)
+
+
+def depth_to_space_2d(x: Array) -> Array:
+    """Rearranges f32[..., H, W, 4C] into f32[..., 2H, 2W, C].
+
+    Channel `(di * 2 + dj) * C + c` of pixel (i, j) goes to output pixel (2i + di, 2j + dj), channel c.
+    """
+    if x.ndim < 3:
+        raise ValueError(f"depth_to_space_2d wants [..., H, W, 4C], got shape {x.shape}")
+    *lead, H, W, C4 = x.shape
+    if C4 % 4:
+        raise ValueError(f"depth_to_space_2d: channels {C4} not divisible by 4")
+    C = C4 // 4
+    L = len(lead)
+    x = x.reshape(*lead, H, W, 2, 2, C)
+    x = jnp.transpose(x, tuple(range(L)) + (L, L + 2, L + 1, L + 3, L + 4))
+    return x.reshape(*lead, 2 * H, 2 * W, C)
+
+
+class SubpixelUp3D(nn.Module):
+    """x2 up-sampling: Conv3D(3^3, 8 * features) then depth-to-space. f32[B,X,Y,Z,C] -> f32[B,2X,2Y,2Z,features]."""
+    features: int
+    kernel: int = 3
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        x = nn.Conv(8 * self.features, (self.kernel,) * 3, padding="SAME", name="conv")(x)
+        return depth_to_space_3d(x)
+
+
+class SubpixelUp2D(nn.Module):
+    """x2 up-sampling: Conv2D(3^2, 4 * features) then depth-to-space. f32[B,H,W,C] -> f32[B,2H,2W,features]."""
+    features: int
+    kernel: int = 3
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        x = nn.Conv(4 * self.features, (self.kernel,) * 2, padding="SAME", name="conv")(x)
+        return depth_to_space_2d(x)
+
+
+# ----------------------------------------------------------------------------------------------
+# normalisation
+
+
+def group_count(channels: int, max_groups: int = 8) -> int:
+    """The largest number of groups <= min(max_groups, channels) that divides `channels`."""
+    g = min(max_groups, channels)
+    while channels % g:
+        g -= 1
+    return g
+
+
+class Norm(nn.Module):
+    """Normalisation factory: kind 'group' (default), 'batch' or 'none'. Shape-preserving, f32[..., C].
+
+    The paper used batch norm. We default to group norm (groups = `group_count(C)`) because batch
+    statistics make the model stateful and batch-dependent, which complicates pure, vmapped rollouts
+    over MPC candidates. `kind='batch'` uses running averages unless `train=True`; then apply with
+    `mutable=['batch_stats']`.
+    """
+    kind: str = "group"
+
+    @nn.compact
+    def __call__(self, x: Array, train: bool = False) -> Array:
+        if self.kind == "group":
+            return nn.GroupNorm(num_groups=group_count(x.shape[-1]), name="gn")(x)
+        if self.kind == "batch":
+            return nn.BatchNorm(use_running_average=not train, momentum=0.9, name="bn")(x)
+        if self.kind == "none":
+            return x
+        raise ValueError(f"Norm kind must be 'group', 'batch' or 'none', got {self.kind!r}")
+
+
+class _ConvNormRelu(nn.Module):
+    features: int
+    kernel: Tuple[int, ...]
+    stride: int = 1
+    norm: str = "group"
+
+    @nn.compact
+    def __call__(self, x: Array, train: bool = False) -> Array:
+        nd = len(self.kernel)
+        x = nn.Conv(self.features, self.kernel, strides=(self.stride,) * nd, padding="SAME",
+                    use_bias=self.norm == "none", name="conv")(x)
+        return nn.relu(Norm(self.norm, name="norm")(x, train))
+
+
+def _check_divisible(name: str, sizes: Sequence[int], factor: int, what: str) -> None:
+    bad = [s for s in sizes if s % factor]
+    if bad:
+        raise ValueError(f"{name}: {what} {tuple(sizes)} must each be divisible by {factor} "
+                         f"(the tower halves them {factor.bit_length() - 1} times)")
+
+
+# ----------------------------------------------------------------------------------------------
+# 2D tower
+
+
+class UNet2D(nn.Module):
+    """Per-view 2D encoder-decoder over RGB-D or depth: f32[B, H, W, Cin] -> f32[B, H/s, W/s, out_features].
+
+    Level 0 is a 3x3 conv at full resolution (features[0]); level l > 0 is a stride-2 3x3 conv
+    (features[l]) followed by a 3x3 conv. The decoder up-samples (sub-pixel) from the bottleneck only
+    down to the output stride `s = out_stride` (a power of 2, <= 2^(len(features)-1)), concatenating
+    the matching encoder level each time, so unprojection works on a smaller map (128^2 -> 64^2 at
+    s = 2). A final 1x1 conv (no norm, no activation) gives `out_features` channels.
+    Cin is anything (4 for RGB-D, 1 for depth only). H, W must be divisible by 2^(len(features)-1).
+    """
+    features: Sequence[int] = (32, 64, 128)
+    out_features: int = 32
+    out_stride: int = 2
+    norm: str = "group"
+
+    @nn.compact
+    def __call__(self, x: Array, train: bool = False) -> Array:
+        if x.ndim != 4:
+            raise ValueError(f"UNet2D wants f32[B, H, W, C], got shape {x.shape}")
+        n = len(self.features)
+        down = 2 ** (n - 1)
+        _check_divisible("UNet2D", x.shape[1:3], down, "image size (H, W)")
+        s = self.out_stride
+        if s < 1 or s & (s - 1) or s > down:
+            raise ValueError(f"UNet2D: out_stride must be a power of 2 in [1, {down}], got {s}")
+        skips = []
+        for l, f in enumerate(self.features):
+            if l == 0:
+                x = _ConvNormRelu(f, (3, 3), 1, self.norm, name=f"down{l}")(x, train)
+            else:
+                x = _ConvNormRelu(f, (3, 3), 2, self.norm, name=f"down{l}a")(x, train)
+                x = _ConvNormRelu(f, (3, 3), 1, self.norm, name=f"down{l}b")(x, train)
+            skips.append(x)
+        out_level = s.bit_length() - 1
+        for l in range(n - 2, out_level - 1, -1):
+            x = SubpixelUp2D(self.features[l], name=f"up{l}")(x)
+            x = nn.relu(Norm(self.norm, name=f"up{l}_norm")(x, train))
+            x = jnp.concatenate([x, skips[l]], axis=-1)
+            x = _ConvNormRelu(self.features[l], (3, 3), 1, self.norm, name=f"up{l}_conv")(x, train)
+        return nn.Conv(self.out_features, (1, 1), name="out")(x)
+
+
+Encoder2D = UNet2D
+
+
+# ----------------------------------------------------------------------------------------------
+# 3D tower
+
+
+class UNet3D(nn.Module):
+    """3D encoder-decoder tower (appendix): f32[B, X, Y, Z, Cin] -> f32[B, X, Y, Z, out_features].
+
+    Encoder: len(channels) 3^3 convs of stride 2 (default 8, 16, 32, 64), each norm + ReLU.
+    Decoder: as many sub-pixel x2 up-samplings (channels mirrored: 32, 16, 8, 8), each norm + ReLU
+    and concatenated with the encoder level of matching resolution (the last one with the input
+    itself); a final 1^3 conv to `out_features`. X, Y, Z must be divisible by 2^len(channels)
+    (16 by default: 64x64x16 -> bottleneck 4x4x1; a 16^3 object crop -> 1x1x1).
+    """
+    channels: Sequence[int] = (8, 16, 32, 64)
+    out_features: int = 32
+    norm: str = "group"
+
+    @nn.compact
+    def __call__(self, x: Array, train: bool = False) -> Array:
+        if x.ndim != 5:
+            raise ValueError(f"UNet3D wants f32[B, X, Y, Z, C], got shape {x.shape}")
+        _check_divisible("UNet3D", x.shape[1:4], 2 ** len(self.channels), "grid shape (X, Y, Z)")
+        skips = [x]
+        for l, c in enumerate(self.channels):
+            x = _ConvNormRelu(c, (3, 3, 3), 2, self.norm, name=f"down{l}")(x, train)
+            skips.append(x)
+        skips.pop()  # the bottleneck is x itself
+        up_ch = tuple(self.channels[-2::-1]) + (self.channels[0],)
+        for l, c in enumerate(up_ch):
+            x = SubpixelUp3D(c, name=f"up{l}")(x)
+            x = nn.relu(Norm(self.norm, name=f"up{l}_norm")(x, train))
+            x = jnp.concatenate([x, skips[-1 - l]], axis=-1)
+        return nn.Conv(self.out_features, (1, 1, 1), name="out")(x)
+
+
+# ----------------------------------------------------------------------------------------------
+# shared motion output (DynamicsHead and baselines)
+
+# A tiny final-layer init so that an untrained head predicts (dp, dq) ~ (0, identity).
+_small_init = nn.initializers.variance_scaling(1e-4, "fan_in", "truncated_normal")
+
+
+def motion_from_raw(raw: Array, dp_scale: float) -> Tuple[Array, Array]:
+    """Maps f32[..., 7] to (dp f32[..., 3] metres, dq f32[..., 4] unit wxyz quaternion).
+
+    dp = dp_scale * raw[:3]; dq = normalise(raw[3:] + (1, 0, 0, 0)), so raw = 0 means no motion.
+    No w >= 0 canonicalisation: eq. 1 and the metrics are sign-invariant.
+    """
+    dp = dp_scale * raw[..., :3]
+    q = raw[..., 3:7] + jnp.array([1.0, 0.0, 0.0, 0.0], raw.dtype)
+    dq = q * jax.lax.rsqrt(jnp.sum(q * q, axis=-1, keepdims=True) + 1e-12)
+    return dp, dq
+
+
+class MotionOutput(nn.Module):
+    """Dense(7) with a tiny init, then `motion_from_raw`: f32[..., H] -> (dp f32[..., 3], dq f32[..., 4])."""
+    dp_scale: float = 0.05
+
+    @nn.compact
+    def __call__(self, h: Array) -> Tuple[Array, Array]:
+        raw = nn.Dense(7, kernel_init=_small_init, name="raw")(h)
+        return motion_from_raw(raw, self.dp_scale)
+
+
+# ----------------------------------------------------------------------------------------------
+# object-centric dynamics (Figure 1 D)
+
+
+class DynamicsHead(nn.Module):
+    """Object-centric single-step 3D motion predictor.
+
+    Inputs: `crop` f32[B, S, S, S, C] (object-centred crop of the scene memory, S = 16 by default)
+    and optionally `action` f32[B, S, S, S, A] (gripper occupancy 1 ch + gripper 3D flow 3 ch, in
+    the same crop); if `action` is None, `crop` must already hold those channels.
+    Four 3^3 convs without normalisation (the appendix lists "32, 32, 64" for four layers: we use
+    32, 32, 64, 64), ReLU, strides (1, 2, 2, 2): 16^3 -> 2^3 x 64 = 512 features; flatten;
+    Dense(256) + ReLU; `MotionOutput` (Dense(7)).
+    Returns dp f32[B, 3] (metres, raw scaled by `dp_scale` so init predicts ~0) and dq f32[B, 4]
+    (unit quaternion, biased to identity at init).
+    """
+    conv_channels: Sequence[int] = (32, 32, 64, 64)
+    conv_strides: Sequence[int] = (1, 2, 2, 2)
+    hidden: int = 256
+    dp_scale: float = 0.05
+
+    @nn.compact
+    def __call__(self, crop: Array, action: Optional[Array] = None) -> Tuple[Array, Array]:
+        if crop.ndim != 5:
+            raise ValueError(f"DynamicsHead wants crop f32[B, X, Y, Z, C], got shape {crop.shape}")
+        x = crop if action is None else jnp.concatenate([crop, action.astype(crop.dtype)], axis=-1)
+        if len(self.conv_channels) != len(self.conv_strides):
+            raise ValueError("DynamicsHead: conv_channels and conv_strides differ in length")
+        for l, (c, s) in enumerate(zip(self.conv_channels, self.conv_strides)):
+            x = nn.relu(nn.Conv(c, (3, 3, 3), strides=(s,) * 3, padding="SAME", name=f"conv{l}")(x))
+        x = x.reshape(x.shape[0], -1)
+        x = nn.relu(nn.Dense(self.hidden, name="fc")(x))
+        return MotionOutput(self.dp_scale, name="head")(x)
+
+
+# ----------------------------------------------------------------------------------------------
+# 3D detector
+
+
+class Detector3D(nn.Module):
+    """Single-stage, centre-based (CenterNet-style) 3D detector with a voxel mask head.
+
+    Input: scene memory f32[B, X, Y, Z, F]. A trunk of two 3^3 conv + norm + ReLU layers (`features`
+    channels), then per-voxel 1^3 heads. Returns a dict:
+      'heatmap' f32[B, X, Y, Z]     objectness logits; target: a Gaussian (sigma in voxels) around
+                                    each object's centre voxel, exactly 1 at that voxel
+                                    (`losses.detection_targets`); loss: `losses.heatmap_focal_loss`.
+      'size'    f32[B, X, Y, Z, 3]  box extent (hi - lo) in voxel units, read at the centre voxel.
+      'offset'  f32[B, X, Y, Z, 3]  sub-voxel centre offset, (continuous centre index - centre voxel
+                                    index), in voxel units, in [-0.5, 0.5]; read at the centre voxel.
+      'mask'    f32[B, X, Y, Z]     per-voxel object-occupancy logits (any object; instances are
+                                    assigned to the nearest detected centre elsewhere).
+    Size and offset losses are L1 masked at the centre voxels (`losses.masked_l1_loss`).
+    The heatmap bias starts at -2.19 (sigmoid = 0.1), the usual focal-loss prior.
+    """
+    features: int = 32
+    norm: str = "group"
+
+    @nn.compact
+    def __call__(self, m: Array, train: bool = False) -> dict:
+        if m.ndim != 5:
+            raise ValueError(f"Detector3D wants f32[B, X, Y, Z, F], got shape {m.shape}")
+        x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, name="trunk0")(m, train)
+        x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, name="trunk1")(x, train)
+        k1 = (1, 1, 1)
+        heat = nn.Conv(1, k1, bias_init=nn.initializers.constant(-2.19), name="heatmap")(x)[..., 0]
+        size = nn.Conv(3, k1, name="size")(x)
+        offset = nn.Conv(3, k1, name="offset")(x)
+        mask = nn.Conv(1, k1, name="mask")(x)[..., 0]
+        return {"heatmap": heat, "size": size, "offset": offset, "mask": mask}
+
+
+# ----------------------------------------------------------------------------------------------
+# view prediction
+
+
+class ViewDecoder2D(nn.Module):
+    """Decodes a projected feature tensor f32[B, H', W', D, C] (features sampled on D depth planes of
+    the target camera) to RGB f32[B, H, W, 3] in [0, 1], H = H' * 2^(len(features) - 1).
+
+    D is folded into channels ([B, H', W', D*C]); a 3x3 conv (features[0]) + norm + ReLU; then for
+    each further entry a sub-pixel x2 up-sampling + norm + ReLU and a 3x3 conv + norm + ReLU; a final
+    1x1 conv to 3 channels and a sigmoid.
+    """
+    features: Sequence[int] = (64, 32)
+    norm: str = "group"
+
+    @nn.compact
+    def __call__(self, feats: Array, train: bool = False) -> Array:
+        if feats.ndim != 5:
+            raise ValueError(f"ViewDecoder2D wants f32[B, H, W, D, C], got shape {feats.shape}")
+        B, H, W, D, C = feats.shape
+        x = feats.reshape(B, H, W, D * C)
+        x = _ConvNormRelu(self.features[0], (3, 3), 1, self.norm, name="in")(x, train)
+        for l, f in enumerate(self.features[1:]):
+            x = SubpixelUp2D(f, name=f"up{l}")(x)
+            x = nn.relu(Norm(self.norm, name=f"up{l}_norm")(x, train))
+            x = _ConvNormRelu(f, (3, 3), 1, self.norm, name=f"conv{l}")(x, train)
+        return nn.sigmoid(nn.Conv(3, (1, 1), name="rgb")(x))
+
+
+# ----------------------------------------------------------------------------------------------
+# baselines
+
+
+class XYZMLP(nn.Module):
+    """'XYZ' baseline (appendix): four Dense(32) + ReLU layers on the object's pose and the action,
+    then `MotionOutput` (Dense(7)).
+
+    Inputs: pos f32[B, 3], quat f32[B, 4] (wxyz), action f32[B, A], and optionally `neighbour`
+    f32[B, 7] (the other object's pos + quat in 2-object scenes). Returns dp f32[B, 3], dq f32[B, 4].
+    """
+    hidden: Sequence[int] = (32, 32, 32, 32)
+    dp_scale: float = 0.05
+
+    @nn.compact
+    def __call__(self, pos: Array, quat: Array, action: Array,
+                 neighbour: Optional[Array] = None) -> Tuple[Array, Array]:
+        parts = [pos, quat, action] + ([] if neighbour is None else [neighbour])
+        x = jnp.concatenate(parts, axis=-1)
+        for l, h in enumerate(self.hidden):
+            x = nn.relu(nn.Dense(h, name=f"fc{l}")(x))
+        return MotionOutput(self.dp_scale, name="head")(x)
+
+
+class MultiView2DNet(nn.Module):
+    """'2D multi-view' baseline (appendix): object-centred image patches per view through a 7-layer CNN.
+
+    Inputs: patches f32[B, V, h, w, Cin] (RGB-D, Cin = 4), action f32[B, A], T_wc f32[B, V, 4, 4]
+    (or [B, V, 3, 4]) camera-to-world poses. V is fixed per model (the dense layer's input size).
+    CNN (weights shared across views): channels 16, 32, 32, 64, 64, 128, 128 (the paper lists six
+    sizes for seven layers; we repeat 128 for the last), kernels 3, 5, 3, 5, 3, 5, 3, strides
+    2, 1, 2, 1, 2, 1, 2 (h / 16: 32^2 -> 2^2, 64^2 -> 4^2), each norm + ReLU. Per view: flatten,
+    concatenate the action and the flattened top 3x4 of T_wc; concatenate views; Dense(256) + ReLU;
+    `MotionOutput` (Dense(7)). Returns dp f32[B, 3], dq f32[B, 4].
+    """
+    channels: Sequence[int] = (16, 32, 32, 64, 64, 128, 128)
+    kernels: Sequence[int] = (3, 5, 3, 5, 3, 5, 3)
+    strides: Sequence[int] = (2, 1, 2, 1, 2, 1, 2)
+    hidden: int = 256
+    dp_scale: float = 0.05
+    norm: str = "group"
+
+    @nn.compact
+    def __call__(self, patches: Array, action: Array, T_wc: Array,
+                 train: bool = False) -> Tuple[Array, Array]:
+        if patches.ndim != 5:
+            raise ValueError(f"MultiView2DNet wants patches f32[B, V, h, w, C], got {patches.shape}")
+        if not len(self.channels) == len(self.kernels) == len(self.strides):
+            raise ValueError("MultiView2DNet: channels, kernels and strides differ in length")
+        B, V = patches.shape[:2]
+        x = patches.reshape(B * V, *patches.shape[2:])
+        for l, (c, k, s) in enumerate(zip(self.channels, self.kernels, self.strides)):
+            x = _ConvNormRelu(c, (k, k), s, self.norm, name=f"conv{l}")(x, train)
+        x = x.reshape(B, V, -1)
+        pose = T_wc[..., :3, :4].reshape(B, V, 12).astype(x.dtype)
+        act = jnp.broadcast_to(action[:, None, :].astype(x.dtype), (B, V, action.shape[-1]))
+        x = jnp.concatenate([x, act, pose], axis=-1).reshape(B, -1)
+        x = nn.relu(nn.Dense(self.hidden, name="fc")(x))
+        return MotionOutput(self.dp_scale, name="head")(x)

@@ -1,0 +1,305 @@
+"""Tests for gphys_jax.nets: shapes at two sizes, depth-to-space vs a loop, init behaviour, learning."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from gphys_jax import nets as N
+from gphys_jax import losses as L
+
+KEY = jax.random.PRNGKey(0)
+# XLA CPU compiles threefry slowly (tens of seconds for a small net on a busy 2-core box); init keys
+# in these tests use the RngBitGenerator PRNG, and most tests skip flax init by filling eval_shape'd
+# parameter shapes from numpy.
+FAST_KEY = jax.random.key(0, impl="unsafe_rbg")
+
+
+def n_params(tree):
+    return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(tree))
+
+
+def fake_params(m, *args, seed=0, **kw):
+    """Variables of m's init structure, filled from numpy (kernels ~ N(0, 1/fan_in), biases 0)."""
+    rng = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        name = getattr(path[-1], "key", str(path[-1]))
+        if name == "kernel":
+            fan_in = int(np.prod(leaf.shape[:-1]))
+            return jnp.asarray(rng.normal(size=leaf.shape) / np.sqrt(fan_in), leaf.dtype)
+        if name in ("scale", "var"):
+            return jnp.ones(leaf.shape, leaf.dtype)
+        return jnp.zeros(leaf.shape, leaf.dtype)
+
+    shapes = jax.eval_shape(functools.partial(m.init, **kw), KEY, *args)
+    return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
+def init_apply(m, *args, **kw):
+    """(variables, m.apply(variables, *args)) with numpy-filled variables and a jitted apply."""
+    p = fake_params(m, *args, **kw)
+    return p, jax.jit(functools.partial(m.apply, **kw))(p, *args)
+
+
+def shapes_of(m, *args, **kw):
+    """(parameter count, output shape pytree) without compiling anything."""
+    p = jax.eval_shape(functools.partial(m.init, **kw), KEY, *args)
+    out = jax.eval_shape(functools.partial(m.apply, **kw), p, *args)
+    return n_params(p["params"]), jax.tree_util.tree_map(lambda a: a.shape, out)
+
+
+# ---------------------------------------------------------------------------- depth-to-space
+
+def test_depth_to_space_3d_matches_loop():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(2, 3, 2, 4, 2, 8 * 3)).astype(np.float32)  # two leading dims
+    C = 3
+    ref = np.zeros((2, 3, 4, 8, 4, C), np.float32)
+    for i in range(2):
+        for j in range(4):
+            for k in range(2):
+                for dx in range(2):
+                    for dy in range(2):
+                        for dz in range(2):
+                            for c in range(C):
+                                ref[:, :, 2 * i + dx, 2 * j + dy, 2 * k + dz, c] = \
+                                    x[:, :, i, j, k, ((dx * 2 + dy) * 2 + dz) * C + c]
+    np.testing.assert_array_equal(np.asarray(N.depth_to_space_3d(jnp.asarray(x))), ref)
+
+
+def test_depth_to_space_2d_matches_loop():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(2, 3, 5, 4 * 2)).astype(np.float32)
+    C = 2
+    ref = np.zeros((2, 6, 10, C), np.float32)
+    for i in range(3):
+        for j in range(5):
+            for di in range(2):
+                for dj in range(2):
+                    for c in range(C):
+                        ref[:, 2 * i + di, 2 * j + dj, c] = x[:, i, j, (di * 2 + dj) * C + c]
+    np.testing.assert_array_equal(np.asarray(N.depth_to_space_2d(jnp.asarray(x))), ref)
+
+
+def test_depth_to_space_bad_channels():
+    with pytest.raises(ValueError, match="divisible by 8"):
+        N.depth_to_space_3d(jnp.zeros((1, 2, 2, 2, 12)))
+    with pytest.raises(ValueError, match="divisible by 4"):
+        N.depth_to_space_2d(jnp.zeros((1, 2, 2, 6)))
+
+
+def test_subpixel_up3d_shape():
+    p, y = init_apply(N.SubpixelUp3D(5), jnp.zeros((2, 4, 3, 2, 7)))
+    assert y.shape == (2, 8, 6, 4, 5)
+    assert p["params"]["conv"]["kernel"].shape == (3, 3, 3, 7, 40)
+
+
+# ---------------------------------------------------------------------------- norm
+
+def test_group_count():
+    assert [N.group_count(c) for c in (1, 3, 4, 6, 8, 12, 32, 36)] == [1, 3, 4, 6, 8, 6, 8, 6]
+
+
+def test_norm_kinds():
+    x = jax.random.normal(KEY, (4, 5, 12)) * 3 + 2
+    _, y = init_apply(N.Norm("group"), x)
+    assert y.shape == x.shape and abs(float(y.mean())) < 1e-3
+    _, y = init_apply(N.Norm("none"), x)
+    np.testing.assert_array_equal(y, x)
+    m = N.Norm("batch")
+    v = fake_params(m, x)
+    y, upd = m.apply(v, x, train=True, mutable=["batch_stats"])
+    assert abs(float(y.mean())) < 1e-3
+    assert not np.allclose(upd["batch_stats"]["bn"]["mean"], v["batch_stats"]["bn"]["mean"])
+    with pytest.raises(ValueError, match="Norm kind"):
+        jax.eval_shape(N.Norm("layer").init, KEY, x)
+
+
+# ---------------------------------------------------------------------------- shapes at two sizes
+
+S = jax.ShapeDtypeStruct
+F32 = jnp.float32
+
+# (id, module, args, expected output shape, compute): compute=False cases are checked with
+# eval_shape only (XLA CPU 3D convs are slow; one numeric run per module is enough).
+SHAPE_CASES = [
+    ("UNet2D_32", N.UNet2D(features=(8, 16, 32), out_features=6), (jnp.ones((2, 32, 32, 4)),), (2, 16, 16, 6), True),
+    ("UNet2D_default_128", N.UNet2D(), (S((1, 128, 128, 4), F32),), (1, 64, 64, 32), False),
+    ("UNet2D_depth_s4", N.UNet2D(out_stride=4), (S((1, 16, 24, 1), F32),), (1, 4, 6, 32), False),
+    ("UNet2D_s1", N.UNet2D(features=(8, 16), out_features=3, out_stride=1), (jnp.ones((1, 8, 8, 4)),), (1, 8, 8, 3), True),
+    ("UNet3D_32x32x16", N.UNet3D(out_features=8), (jnp.ones((1, 32, 32, 16, 4)),), (1, 32, 32, 16, 8), True),
+    ("UNet3D_default_64x64x16", N.UNet3D(), (S((2, 64, 64, 16, 32), F32),), (2, 64, 64, 16, 32), False),
+    ("UNet3D_crop16", N.UNet3D(out_features=8), (S((2, 16, 16, 16, 4), F32),), (2, 16, 16, 16, 8), False),
+    ("Detector3D_16x8x4", N.Detector3D(features=8), (jnp.ones((2, 16, 8, 4, 3)),), (2, 16, 8, 4), True),
+    ("Detector3D_default_64x64x16", N.Detector3D(), (S((1, 64, 64, 16, 32), F32),), (1, 64, 64, 16), False),
+    ("ViewDecoder2D_16", N.ViewDecoder2D(features=(16, 8)), (jnp.ones((2, 16, 16, 4, 8)),), (2, 32, 32, 3), True),
+    ("ViewDecoder2D_default_64", N.ViewDecoder2D(), (S((1, 64, 64, 16, 32), F32),), (1, 128, 128, 3), False),
+    ("ViewDecoder2D_8x4_x4", N.ViewDecoder2D(features=(16, 8, 8)), (S((1, 8, 4, 2, 3), F32),), (1, 32, 16, 3), False),
+]
+
+
+@pytest.mark.parametrize("name,m,args,want,compute", SHAPE_CASES, ids=[c[0] for c in SHAPE_CASES])
+def test_dense_output_shapes(name, m, args, want, compute):
+    count, shape = shapes_of(m, *args)
+    print(f"{name}: {count} params")
+    if isinstance(shape, dict):
+        assert shape == {"heatmap": want, "mask": want, "size": want + (3,), "offset": want + (3,)}
+    else:
+        assert shape == want
+    if compute:
+        _, y = init_apply(m, *args)
+        assert all(np.isfinite(np.asarray(v)).all() for v in jax.tree_util.tree_leaves(y))
+        if name.startswith("ViewDecoder"):
+            assert float(y.min()) >= 0.0 and float(y.max()) <= 1.0
+
+
+MOTION_CASES = [
+    ("DynamicsHead_default_crop16", N.DynamicsHead(), (S((2, 16, 16, 16, 32), F32), S((2, 16, 16, 16, 4), F32)), False),
+    ("DynamicsHead_crop8_concat", N.DynamicsHead(conv_channels=(8, 8, 16, 16), hidden=32),
+     (jnp.ones((3, 8, 8, 8, 9)),), True),
+    ("XYZMLP", N.XYZMLP(), (jnp.ones((2, 3)), jnp.ones((2, 4)), jnp.ones((2, 4))), True),
+    ("XYZMLP_neighbour", N.XYZMLP(), (jnp.ones((3, 3)), jnp.ones((3, 4)), jnp.ones((3, 4)), jnp.ones((3, 7))), True),
+    ("MultiView2DNet_default_V3_32", N.MultiView2DNet(),
+     (S((2, 3, 32, 32, 4), F32), S((2, 4), F32), S((2, 3, 4, 4), F32)), False),
+    ("MultiView2DNet_V2_64_3x4", N.MultiView2DNet(channels=(8, 8, 8, 8, 16, 16, 16), hidden=32),
+     (jnp.ones((1, 2, 64, 64, 4)), jnp.ones((1, 4)), jnp.ones((1, 2, 3, 4))), True),
+]
+
+
+@pytest.mark.parametrize("name,m,args,compute", MOTION_CASES, ids=[c[0] for c in MOTION_CASES])
+def test_motion_output_shapes(name, m, args, compute):
+    count, (dp, dq) = shapes_of(m, *args)
+    print(f"{name}: {count} params")
+    B = args[0].shape[0]
+    assert dp == (B, 3) and dq == (B, 4)
+    if compute:
+        _, (dp, dq) = init_apply(m, *args)
+        assert np.isfinite(np.asarray(dp)).all()
+        np.testing.assert_allclose(np.linalg.norm(dq, axis=-1), 1.0, atol=1e-5)
+
+
+def test_param_counts():
+    """Parameter counts at the defaults (via eval_shape: no compile). Quoted in nets.py's docstring."""
+    def count(m, *shapes):
+        args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+        return n_params(jax.eval_shape(m.init, KEY, *args)["params"])
+    got = {
+        "UNet2D(128^2 RGB-D)": count(N.UNet2D(), (1, 128, 128, 4)),
+        "UNet3D(32 -> 32)": count(N.UNet3D(), (1, 64, 64, 16, 32)),
+        "DynamicsHead(16^3, 32 + 4 ch)": count(N.DynamicsHead(), (1, 16, 16, 16, 32), (1, 16, 16, 16, 4)),
+        "Detector3D(32 ch)": count(N.Detector3D(), (1, 64, 64, 16, 32)),
+        "ViewDecoder2D(D=16, C=32)": count(N.ViewDecoder2D(), (1, 64, 64, 16, 32)),
+        "XYZMLP(A=4)": count(N.XYZMLP(), (1, 3), (1, 4), (1, 4)),
+        "MultiView2DNet(V=3, 32^2)": count(N.MultiView2DNet(), (1, 3, 32, 32, 4), (1, 4), (1, 3, 4, 4)),
+    }
+    for k, v in got.items():
+        print(f"{k}: {v}")
+    assert got == {
+        "UNet2D(128^2 RGB-D)": 649696, "UNet3D(32 -> 32)": 828176, "DynamicsHead(16^3, 32 + 4 ch)": 357959,
+        "Detector3D(32 ch)": 55688, "ViewDecoder2D(D=16, C=32)": 378339, "XYZMLP(A=4)": 3783,
+        "MultiView2DNet(V=3, 32^2)": 871399,
+    }
+
+
+# ---------------------------------------------------------------------------- errors
+
+@pytest.mark.parametrize("shape", [(1, 32, 32, 8, 4), (1, 24, 32, 16, 4), (1, 32, 32, 16)])
+def test_unet3d_bad_shape_raises(shape):
+    with pytest.raises(ValueError, match="UNet3D"):
+        shapes_of(N.UNet3D(), jax.ShapeDtypeStruct(shape, jnp.float32))
+
+
+def test_unet2d_bad_input_raises():
+    with pytest.raises(ValueError, match="divisible by 4"):
+        shapes_of(N.UNet2D(), jnp.zeros((1, 30, 32, 4)))
+    with pytest.raises(ValueError, match="out_stride"):
+        shapes_of(N.UNet2D(out_stride=8), jnp.zeros((1, 32, 32, 4)))
+
+
+def test_unet3d_batchnorm_train():
+    m = N.UNet3D(channels=(4, 8), out_features=3, norm="batch")
+    x = jax.random.normal(KEY, (2, 8, 8, 4, 2))
+    v = fake_params(m, x)
+    y, upd = jax.jit(functools.partial(m.apply, train=True, mutable=["batch_stats"]))(v, x)
+    assert y.shape == (2, 8, 8, 4, 3) and "batch_stats" in upd
+    assert jax.eval_shape(m.apply, v, x).shape == y.shape  # eval mode: running averages, no mutation
+
+
+# ---------------------------------------------------------------------------- behaviour
+
+def test_dynamics_head_init_predicts_no_motion():
+    rng = np.random.default_rng(0)
+    crop = jnp.asarray(rng.normal(size=(4, 16, 16, 16, 4)), jnp.float32)
+    action = jnp.asarray(np.concatenate([np.ones((4, 16, 16, 16, 1)),
+                                         0.05 * rng.normal(size=(4, 16, 16, 16, 3))], -1), jnp.float32)
+    m = N.DynamicsHead()
+    (dp, dq), _ = jax.jit(m.init_with_output)(FAST_KEY, crop, action)  # the real initialisers
+    assert float(jnp.max(jnp.abs(dp))) < 2e-3  # metres
+    np.testing.assert_allclose(np.linalg.norm(dq, axis=-1), 1.0, atol=1e-5)
+    assert float(L.rotation_error_deg(dq, jnp.array([1.0, 0, 0, 0]), reduce=False).max()) < 3.0
+
+
+def test_motion_from_raw():
+    dp, dq = N.motion_from_raw(jnp.array([[1.0, -2.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                                          [0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0]]), 0.05)
+    np.testing.assert_allclose(dp, [[0.05, -0.1, 0.0], [0.0, 0.0, 0.0]], atol=1e-7)
+    np.testing.assert_allclose(dq, [[1, 0, 0, 0], [0, 0, 0, 1]], atol=1e-6)
+
+
+def _yaw_quat(a):
+    return jnp.stack([jnp.cos(a / 2), jnp.zeros_like(a), jnp.zeros_like(a), jnp.sin(a / 2)], -1)
+
+
+def test_xyzmlp_overfits_linear_dynamics():
+    rng = np.random.default_rng(0)
+    n = 256
+    pos = rng.uniform(-0.2, 0.2, (n, 3)).astype(np.float32)
+    quat = np.tile(np.array([1.0, 0, 0, 0], np.float32), (n, 1))
+    action = rng.uniform(-0.2, 0.2, (n, 4)).astype(np.float32)
+    W = rng.normal(size=(4, 3)).astype(np.float32) * 0.2
+    dp_t = jnp.asarray(action @ W)                         # a few cm
+    dq_t = _yaw_quat(jnp.asarray(action[:, 0] - action[:, 2]) * 3.0)  # up to ~70 degrees
+    m = N.XYZMLP()
+    params = jax.jit(m.init)(FAST_KEY, pos[:2], quat[:2], action[:2])
+    opt = optax.adam(1e-3)
+
+    def loss_fn(p):
+        dp, dq = m.apply(p, pos, quat, action)
+        return L.motion_loss(dp, dq, dp_t, dq_t)
+
+    @jax.jit
+    def step(p, s):
+        l, g = jax.value_and_grad(loss_fn)(p)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, l
+
+    state = opt.init(params)
+    for _ in range(300):
+        params, state, _ = step(params, state)
+    final = float(loss_fn(params))
+    zero = float(L.motion_loss(jnp.zeros_like(dp_t), jnp.tile(jnp.array([1.0, 0, 0, 0]), (n, 1)), dp_t, dq_t))
+    print(f"zero-motion loss {zero:.4f}, trained {final:.4f}")
+    assert final < 0.3 * zero
+
+
+def test_grads_finite_unet3d_dynamics():
+    unet = N.UNet3D(channels=(4, 8, 8, 8), out_features=4)
+    head = N.DynamicsHead(conv_channels=(4, 8, 8, 8), hidden=16)
+    x = jax.random.normal(KEY, (2, 16, 16, 16, 2))
+    act = jnp.ones((2, 16, 16, 16, 4))
+    pu = fake_params(unet, x)
+    ph = fake_params(head, jnp.zeros((2, 16, 16, 16, 4)), act)
+    dp_t = jnp.array([[0.01, 0.0, 0.0], [0.0, -0.02, 0.0]])
+    dq_t = _yaw_quat(jnp.array([0.1, -0.2]))
+
+    def loss(pu, ph):
+        dp, dq = head.apply(ph, unet.apply(pu, x), act)
+        return L.motion_loss(dp, dq, dp_t, dq_t)
+
+    gu, gh = jax.jit(jax.grad(loss, argnums=(0, 1)))(pu, ph)
+    leaves = jax.tree_util.tree_leaves((gu, gh))
+    assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
+    assert sum(float(jnp.abs(g).sum()) for g in jax.tree_util.tree_leaves(gu)) > 0
