@@ -1,0 +1,178 @@
+"""Training library: `TrainState`, the one donated jitted train step, the eval step, device prefetch.
+
+    state = create_train_state(model_cfg, train_cfg, seed)
+    step = make_train_step(train_cfg)          # jitted, state donated (donate_argnums=0)
+    state, metrics = step(state, batch)        # batch: the loader's numpy dict (ARCHITECTURE.md)
+    evaluate = make_eval_step(train_cfg)       # jitted: per-example errors, model and zero motion
+
+Loss = w_motion * eq. 1 + w_detection * detector losses + w_view * view prediction. The update is
+skipped (parameters and optimiser state kept) when any loss part or the gradient is non-finite;
+`metrics['isfinite']` says so and the caller decides (`nan_policy` 'stop' or 'skip').
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+from typing import Any, Iterable, Iterator, Mapping
+
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import losses as L
+from . import model as model_lib
+from .model import ModelConfig, Params
+
+Array = jax.Array
+
+__all__ = ["TrainConfig", "TrainState", "make_optimizer", "create_train_state", "make_train_step",
+           "make_eval_step", "device_prefetch", "LOSS_PARTS"]
+
+# Loss parts that enter the total (others, e.g. det_heatmap, are logged only).
+LOSS_PARTS = ("motion", "detection", "view")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    learning_rate: float = 1e-3
+    grad_clip: float = 0.0            # global-norm clip; 0 = off
+    w_motion: float = 1.0
+    w_detection: float = 0.1
+    w_view: float = 0.1
+    batch_keys: tuple = ()            # unused; reserved
+
+
+@struct.dataclass
+class TrainState:
+    step: Array          # i32[]
+    params: Params       # variables + static model config
+    opt_state: Any
+    rng: Array           # u32[2] (raw PRNGKey, checkpoint-friendly)
+
+
+def make_optimizer(tcfg: TrainConfig) -> optax.GradientTransformation:
+    opt = optax.adam(tcfg.learning_rate)
+    if tcfg.grad_clip and tcfg.grad_clip > 0:
+        opt = optax.chain(optax.clip_by_global_norm(tcfg.grad_clip), opt)
+    return opt
+
+
+def create_train_state(model_cfg: ModelConfig, tcfg: TrainConfig, seed: int = 0) -> TrainState:
+    key = jax.random.PRNGKey(seed)
+    init_key, rng = jax.random.split(key)
+    params = model_lib.init_params(model_cfg, init_key)
+    opt_state = make_optimizer(tcfg).init(params.variables["params"])
+    return TrainState(jnp.zeros((), jnp.int32), params, opt_state, rng)
+
+
+_MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ",
+               "action", "dp", "dq", "view_rgb", "view_K", "view_T_wc")
+
+
+def model_batch(batch: Mapping[str, Any]) -> dict:
+    """The subset of a loader batch the model reads (drops bookkeeping keys such as traj, tip_path)."""
+    return {k: batch[k] for k in _MODEL_KEYS if k in batch}
+
+
+def _weights(tcfg):
+    return {"motion": tcfg.w_motion, "detection": tcfg.w_detection, "view": tcfg.w_view}
+
+
+def _total(parts, tcfg):
+    w = _weights(tcfg)
+    return sum(w[k] * parts[k] for k in LOSS_PARTS if k in parts and w[k] != 0)
+
+
+def make_train_step(tcfg: TrainConfig):
+    """-> jitted `step(state, batch) -> (state, metrics)`, the state donated.
+
+    metrics: loss, every loss part, grad_norm, param_norm, update_norm, isfinite (f32 0/1) and
+    finite_<part> flags so a NaN guard can name the offending part.
+    """
+    opt = make_optimizer(tcfg)
+
+    def loss_fn(p, variables, cfg, batch, rng):
+        params = Params({**variables, "params": p}, cfg)
+        parts, out = model_lib.model_losses(params, batch, train=True)
+        return _total(parts, tcfg), (parts, out["batch_stats"])
+
+    @functools.partial(jax.jit, donate_argnums=0)
+    def step(state: TrainState, batch):
+        rng = jax.random.fold_in(state.rng, state.step)
+        variables, cfg = state.params.variables, state.params.config
+        (loss, (parts, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            variables["params"], variables, cfg, batch, rng)
+        updates, opt_state = opt.update(grads, state.opt_state, variables["params"])
+        new_p = optax.apply_updates(variables["params"], updates)
+        gnorm = optax.global_norm(grads)
+        finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+        new_vars = dict(variables, params=keep(new_p, variables["params"]))
+        if new_bs is not None:
+            new_vars["batch_stats"] = keep(new_bs, variables["batch_stats"])
+        new_state = TrainState(state.step + 1, Params(new_vars, cfg), keep(opt_state, state.opt_state),
+                               state.rng)
+        metrics = {"loss": loss, "grad_norm": gnorm, "param_norm": optax.global_norm(variables["params"]),
+                   "update_norm": optax.global_norm(updates), "isfinite": finite.astype(jnp.float32)}
+        metrics.update({f"loss_{k}": v for k, v in parts.items()})
+        metrics.update({f"finite_{k}": jnp.isfinite(v).astype(jnp.float32) for k, v in parts.items()})
+        return new_state, metrics
+
+    return step
+
+
+def make_eval_step(tcfg: TrainConfig | None = None, detection: bool = False):
+    """-> jitted `evaluate(params, batch) -> dict` of per-object arrays (numpy-friendly):
+
+    trans_mm f32[B, O], rot_deg f32[B, O] (the model), zero_trans_mm, zero_rot_deg (zero motion:
+    dp = 0, dq = identity), valid bool[B, O], and the loss parts (means over the batch).
+    Boxes follow `params.config.boxes` ('detected' crops at the nearest detection to each gt object).
+    With `detection=True` also det_boxes, det_scores, det_valid, det_masks (instance voxel masks).
+    """
+    @jax.jit
+    def evaluate(params: Params, batch):
+        cfg = params.config
+        kind = model_lib.MODEL_KINDS[cfg.kind]
+        state, aux, _ = kind.perceive(params.variables, cfg, batch, False, None)
+        dp, dq = kind.predict(params.variables, cfg, state, jnp.asarray(batch["action"], jnp.float32))
+        valid = jnp.asarray(batch["obj_valid"], bool)
+        ident = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0]), dq.shape)
+        out = {
+            "trans_mm": L.translation_error_mm(dp, batch["dp"], reduce=False),
+            "rot_deg": L.rotation_error_deg(dq, batch["dq"], reduce=False),
+            "zero_trans_mm": L.translation_error_mm(jnp.zeros_like(dp), batch["dp"], reduce=False),
+            "zero_rot_deg": L.rotation_error_deg(ident, batch["dq"], reduce=False),
+            "valid": valid,
+            "loss_motion": L.motion_loss(dp, dq, batch["dp"], batch["dq"], valid),
+        }
+        if tcfg is not None:
+            for k, v in kind.aux_losses(cfg, aux, batch).items():
+                out[f"loss_{k}"] = v
+        if detection and "det" in aux:
+            out.update(det_boxes=aux["det_boxes"], det_scores=aux["det_scores"], det_valid=aux["det_valid"],
+                       det_masks=model_lib.instance_masks(aux["det"]["mask"], aux["det_boxes"],
+                                                          aux["det_valid"], cfg.grid))
+        return out
+
+    return evaluate
+
+
+def device_prefetch(batches: Iterable[Mapping[str, Any]], size: int = 2) -> Iterator[dict]:
+    """Keep `size` batches in flight on the device (jax.device_put is asynchronous) while the step runs."""
+    q: collections.deque = collections.deque()
+    it = iter(batches)
+
+    def put():
+        b = next(it, None)
+        if b is not None:
+            q.append(jax.device_put(model_batch(b)))
+
+    for _ in range(size):
+        put()
+    while q:
+        b = q.popleft()
+        put()
+        yield b
