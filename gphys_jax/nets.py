@@ -8,15 +8,15 @@ carry a `batch_stats` collection (apply with `mutable=['batch_stats']` when `tra
 Up-sampling is sub-pixel (a 3^k conv to 2^k * C channels, then depth-to-space), never a transposed
 conv: see /work/shared/DESIGN.md "Performance rules" for the measurement.
 
-Parameter counts at the defaults (computed by tests/gphys_jax/test_nets.py::test_param_counts):
-  UNet2D(in 4 ch)                 ~   0.50 M     UNet3D(in 32 ch, out 32)   ~ 0.19 M
-  DynamicsHead(crop 32 + 4 ch)    ~   0.34 M     Detector3D(in 32 ch)       ~ 0.06 M
-  ViewDecoder2D(D=16, C=32)       ~   0.19 M     XYZMLP(A=4)                ~ 3.8 k
-  MultiView2DNet(V=3, 32^2)       ~   0.92 M
+Parameter counts at the defaults (asserted by tests/gphys_jax/test_nets.py::test_param_counts):
+  UNet2D (128^2 RGB-D in)          649,696    UNet3D (32 ch in, 32 out)   828,176 (sub-pixel convs
+  DynamicsHead (16^3, 32 + 4 ch)   357,959                                 to 8C hold ~90% of it)
+  Detector3D (32 ch in)             55,688    ViewDecoder2D (D=16, C=32)  378,339
+  XYZMLP (A = 4)                     3,783    MultiView2DNet (V=3, 32^2)  871,399
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Optional, Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp

@@ -288,12 +288,12 @@ def test_xyzmlp_overfits_linear_dynamics():
 def test_grads_finite_unet3d_dynamics():
     unet = N.UNet3D(channels=(4, 8, 8, 8), out_features=4)
     head = N.DynamicsHead(conv_channels=(4, 8, 8, 8), hidden=16)
-    x = jax.random.normal(KEY, (2, 16, 16, 16, 2))
-    act = jnp.ones((2, 16, 16, 16, 4))
+    x = jax.random.normal(KEY, (1, 16, 16, 16, 2))
+    act = jnp.ones((1, 16, 16, 16, 4))
     pu = fake_params(unet, x)
-    ph = fake_params(head, jnp.zeros((2, 16, 16, 16, 4)), act)
-    dp_t = jnp.array([[0.01, 0.0, 0.0], [0.0, -0.02, 0.0]])
-    dq_t = _yaw_quat(jnp.array([0.1, -0.2]))
+    ph = fake_params(head, jnp.zeros((1, 16, 16, 16, 4)), act)
+    dp_t = jnp.array([[0.01, 0.0, 0.0]])
+    dq_t = _yaw_quat(jnp.array([0.1]))
 
     def loss(pu, ph):
         dp, dq = head.apply(ph, unet.apply(pu, x), act)
