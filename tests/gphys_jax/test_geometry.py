@@ -376,9 +376,10 @@ def test_grads():
     t = jnp.array([0.31, -0.22, 0.17])
     check_grads(jax.jit(lambda v, q, t: g.transform_grid(v, q, t)), (vol, q, t), **GRAD)
     scene = jnp.asarray(rng.normal(size=(32, 32, 16, 2)), jnp.float32)
-    cw = jnp.asarray(g.voxel_to_world(GRID, jnp.array([12.3, 17.6, 7.4])))
-    check_grads(jax.jit(lambda s, c: g.crop(s, GRID, c, (4, 4, 4))), (scene, cw),
-                order=1, modes=("fwd", "rev"), atol=5e-2, rtol=5e-2, eps=1e-4)
+    # centre in voxel coords so that the 4^3 crop's sample points sit mid-cell (start = c - 1.5)
+    c_vox = jnp.array([12.0, 17.0, 7.0])
+    check_grads(jax.jit(lambda s, c: g.crop(s, GRID, g.voxel_to_world(GRID, c), (4, 4, 4))), (scene, c_vox),
+                order=1, modes=("fwd", "rev"), atol=2e-2, rtol=2e-2, eps=1e-2)
 
 
 # ----------------------------------------------------------------------------- vmap
