@@ -479,7 +479,12 @@ def simulate_trajectory(cfg, seed) -> dict:
         for t in range(T):
             tgt = target if interact else int(rng.integers(O))
             toward = other if interact else None
-            a = sample_action(scene, rng, tgt, pcfg, toward=toward)
+            try:
+                a = sample_action(scene, rng, tgt, pcfg, toward=toward)
+            except Rejected:
+                if toward is None:
+                    raise
+                a = sample_action(scene, rng, tgt, pcfg)   # no reachable aimed push: a free one
             results.append(execute_push(scene, a, pcfg, target=tgt))
             observe()
     finally:

@@ -111,7 +111,7 @@ def test_kill_and_resume_is_byte_identical(tiny, tmp_path):
     assert not m["complete"]
     with pytest.raises(DatasetError, match="incomplete"):
         Dataset(out)
-    p = _cli(out)
+    p = _cli(out, "--workers", "2")   # another worker count: the set must not depend on scheduling
     so, se = p.communicate(timeout=300)
     assert p.returncode == 0, se
     assert "resume" in so or "resume" in se
