@@ -1,0 +1,95 @@
+"""Orbax checkpoints of a `gphys_jax.train.TrainState`: save every N steps, keep the last k, resume.
+
+Saves are Orbax's own atomic writes (a temporary directory renamed when complete), so a run killed
+mid-save leaves the previous checkpoint intact. A checkpoint is the pytree
+`{'step', 'params' (flax variables), 'opt_state', 'rng'}`; the static model config lives in the
+workdir's config.json. Restoring into a state of another config raises `CheckpointMismatch` naming
+the parameters whose shapes differ.
+"""
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from gphys_jax.train import TrainState
+
+__all__ = ["Checkpointer", "CheckpointMismatch"]
+
+
+class CheckpointMismatch(ValueError):
+    """The checkpoint on disk does not fit the configured model."""
+
+
+def _tree(state: TrainState) -> dict:
+    return {"step": state.step, "params": state.params.variables, "opt_state": state.opt_state,
+            "rng": state.rng}
+
+
+def _path_str(path) -> str:
+    return "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
+
+
+def _shapes(tree) -> dict:
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {_path_str(p): tuple(getattr(v, "shape", np.shape(v))) for p, v in flat}
+
+
+class Checkpointer:
+    """Thin wrapper over `ocp.CheckpointManager` (synchronous saves: simple and kill-safe)."""
+
+    def __init__(self, directory: str, save_every: int = 100, keep: int = 3):
+        self.directory = os.path.abspath(directory)
+        self.save_every = int(save_every)
+        self.manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(max_to_keep=keep, save_interval_steps=max(1, self.save_every),
+                                                 create=True, enable_async_checkpointing=False))
+
+    def latest_step(self) -> Optional[int]:
+        return self.manager.latest_step()
+
+    def maybe_save(self, state: TrainState, force: bool = False) -> bool:
+        step = int(state.step)
+        if not force and (self.save_every <= 0 or step % self.save_every):
+            return False
+        if step in self.manager.all_steps():
+            return False
+        self.manager.save(step, args=ocp.args.StandardSave(_tree(state)), force=True)
+        self.manager.wait_until_finished()
+        return True
+
+    def check_compatible(self, template: TrainState, step: int) -> None:
+        """Raise CheckpointMismatch listing parameter paths whose shapes differ (or are missing)."""
+        meta = self.manager.item_metadata(step)
+        meta = getattr(meta, "tree", meta)
+        have = _shapes(meta["params"]) if meta is not None and "params" in meta else {}
+        want = _shapes(template.params.variables)
+        diffs = []
+        for k in sorted(set(have) | set(want)):
+            a, b = have.get(k), want.get(k)
+            if a != b:
+                diffs.append(f"{k}: checkpoint {a if a is not None else 'missing'} vs config "
+                             f"{b if b is not None else 'missing'}")
+        if diffs:
+            more = f" (and {len(diffs) - 8} more)" if len(diffs) > 8 else ""
+            raise CheckpointMismatch(
+                f"checkpoint {self.directory}/{step} was written by another model config; "
+                f"{len(diffs)} parameter shapes differ: " + "; ".join(diffs[:8]) + more)
+
+    def restore(self, template: TrainState, step: Optional[int] = None) -> Optional[TrainState]:
+        """Restore the latest (or given) step into `template`'s structure; None if there is none."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            return None
+        self.check_compatible(template, step)
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _tree(template))
+        tree = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        return TrainState(tree["step"], template.params.replace(variables=tree["params"]), tree["opt_state"],
+                          tree["rng"])
+
+    def close(self) -> None:
+        self.manager.close()

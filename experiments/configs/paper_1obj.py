@@ -1,0 +1,29 @@
+"""paper_1obj: the paper's single-object setting (Table 1, Table 3 with boxes='detected'); GPU.
+
+    python -m experiments.train --config experiments/configs/paper_1obj.py --workdir runs/paper_1obj
+    python -m experiments.train --config experiments/configs/paper_1obj.py --config.model.boxes=detected
+
+Data: envs/configs/paper_1obj.py (make it first: python -m envs.generate --config
+envs/configs/paper_1obj.py --out data/paper_1obj --workers 16). 3 random views of 128x128 in
+training, 3 and 1 at test; a 64x64x16 grid of 1 cm voxels; appendix A.3 towers (8, 16, 32, 64);
+16^3 object crops at 1.5 cm (objects reach ~20 cm); Adam 1e-3.
+"""
+from experiments.train import default_config, validate_config
+
+
+def get_config():
+    c = default_config()
+    c.name = "paper_1obj"
+    c.data.path = "data/paper_1obj"
+    c.data.generator_config = "envs/configs/paper_1obj.py"
+    c.data.n_objects = 1
+    c.model.crop_scale = 1.5
+    c.train.steps = 20000
+    c.train.batch_size = 8
+    c.train.num_views = 3
+    c.eval.num_views = (3, 1)
+    return c
+
+
+def validate(c):
+    validate_config(c)

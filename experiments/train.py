@@ -1,0 +1,367 @@
+"""Train one model (ours, ours-depth, xyz, ...) on a push dataset.
+
+    python -m experiments.train --config experiments/configs/quickstart.py [--config.key=value ...] [--workdir DIR]
+
+Loads (or, where `config.data.auto_generate`, first generates) the dataset, checks it matches the
+config, trains with one donated jitted step per batch (device prefetch, tqdm bar), writes
+`config.json`, `metrics.jsonl` and TensorBoard events in the workdir, evaluates on the held-out split
+every `eval.every` steps (translation mm / rotation deg, and the zero-motion baseline on the same
+examples), checkpoints with Orbax (resumes from the latest on restart), stops on a non-finite loss
+(`nan_policy='stop'`, naming the step and loss part; the last good checkpoint stays) or skips such
+updates (`'skip'`), and writes `final_metrics.json`. The logic lives in functions tests import.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from typing import Any, Optional
+
+import jax
+import numpy as np
+
+from envs import cli
+from envs.cli import ConfigError
+
+__all__ = ["build_model_config", "build_train_config", "ensure_dataset", "open_datasets", "evaluate",
+           "train", "main", "TrainingDiverged"]
+
+
+def default_config():
+    """Defaults every experiments/configs/*.py starts from (paper-scale model, 1-object data)."""
+    import ml_collections
+    c = ml_collections.ConfigDict()
+    c.name = "default"
+    c.seed = 0
+    c.nan_policy = "stop"                 # 'stop' | 'skip'
+    c.workdir = ""                        # default runs/<name>; --workdir overrides
+    d = c.data = ml_collections.ConfigDict()
+    d.path = "data/paper_1obj"
+    d.generator_config = "envs/configs/paper_1obj.py"
+    d.auto_generate = False
+    d.workers = 2
+    d.image_size = (128, 128)             # must match the dataset (checked)
+    d.n_objects = 1
+    d.grid_lo = (-0.32, -0.32, -0.02)
+    d.voxel_size = 0.01
+    d.grid_shape = (64, 64, 16)
+    m = c.model = ml_collections.ConfigDict()
+    m.kind = "ours"                       # 'ours' | 'ours-depth' | 'xyz'
+    m.norm = "group"                      # 'group' | 'batch' | 'none'
+    m.unet2d_features = (32, 64, 128)
+    m.feat2d = 32
+    m.unet3d_channels = (8, 16, 32, 64)
+    m.feat_view = 32
+    m.feat = 32
+    m.crop_size = 16
+    m.crop_scale = 1.0
+    m.boxes = "gt"                        # 'gt' | 'detected'
+    m.det_features = 32
+    m.dyn_channels = (32, 32, 64, 64)
+    m.dyn_strides = (1, 2, 2, 2)
+    m.dyn_hidden = 256
+    m.view_prediction = True
+    m.view_hw = (32, 32)
+    m.view_planes = 16
+    m.view_features = (64, 32)
+    m.compute_dtype = "float32"           # 'float32' | 'bfloat16'
+    t = c.train = ml_collections.ConfigDict()
+    t.steps = 20000
+    t.batch_size = 8
+    t.num_views = 3
+    t.learning_rate = 1e-3
+    t.grad_clip = 0.0
+    t.w_motion = 1.0
+    t.w_detection = 0.1
+    t.w_view = 0.1
+    t.log_every = 50
+    t.loader_workers = 2
+    e = c.eval = ml_collections.ConfigDict()
+    e.every = 1000
+    e.num_views = (3, 1)
+    e.batch_size = 8
+    e.max_batches = 0                      # 0 = the whole test split
+    k = c.checkpoint = ml_collections.ConfigDict()
+    k.every = 1000
+    k.keep = 3
+    return c
+
+
+def validate_config(c) -> None:
+    """Range and choice checks shared by the configs (ConfigError, one line)."""
+    from gphys_jax.model import MODEL_KINDS
+    cli.check_range("seed", c.seed, 0)
+    if c.nan_policy not in ("stop", "skip"):
+        raise ConfigError(f"config.nan_policy = {c.nan_policy!r}: choose 'stop' or 'skip'")
+    if c.model.kind not in MODEL_KINDS:
+        raise ConfigError(f"config.model.kind = {c.model.kind!r}: choose one of {sorted(MODEL_KINDS)}")
+    if c.model.boxes not in ("gt", "detected"):
+        raise ConfigError(f"config.model.boxes = {c.model.boxes!r}: choose 'gt' or 'detected'")
+    if c.model.norm not in ("group", "batch", "none"):
+        raise ConfigError(f"config.model.norm = {c.model.norm!r}: choose 'group', 'batch' or 'none'")
+    if c.model.compute_dtype not in ("float32", "bfloat16"):
+        raise ConfigError(f"config.model.compute_dtype = {c.model.compute_dtype!r}: 'float32' or 'bfloat16'")
+    cli.check_range("model.crop_size", c.model.crop_size, 2, 64)
+    cli.check_range("model.crop_scale", c.model.crop_scale, 0.1, 8.0)
+    cli.check_range("train.steps", c.train.steps, 1)
+    cli.check_range("train.batch_size", c.train.batch_size, 1)
+    cli.check_range("train.num_views", c.train.num_views, 1, 27)
+    cli.check_range("train.learning_rate", c.train.learning_rate, 0.0, 1.0)
+    cli.check_range("train.grad_clip", c.train.grad_clip, 0.0)
+    cli.check_range("train.log_every", c.train.log_every, 1)
+    cli.check_range("checkpoint.keep", c.checkpoint.keep, 1)
+    cli.check_range("checkpoint.every", c.checkpoint.every, 0)
+    cli.check_range("eval.every", c.eval.every, 0)
+    for v in c.eval.num_views:
+        cli.check_range("eval.num_views", v, 1, 27)
+    n_down = len(c.model.unet3d_channels)
+    for s in c.data.grid_shape:
+        if s % (2 ** n_down):
+            raise ConfigError(f"config.data.grid_shape {tuple(c.data.grid_shape)} must be divisible by "
+                              f"{2 ** n_down} (model.unet3d_channels has {n_down} levels)")
+    n2 = 2 ** (len(c.model.unet2d_features) - 1)
+    for s in c.data.image_size:
+        if s % n2:
+            raise ConfigError(f"config.data.image_size {tuple(c.data.image_size)} must be divisible by {n2}")
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss part or the gradient became NaN/Inf (nan_policy='stop')."""
+
+
+def build_model_config(config):
+    """ml_collections config -> gphys_jax.model.ModelConfig (grid and sizes from config.data)."""
+    from gphys_jax import geometry as geo
+    from gphys_jax.model import ModelConfig
+    d, m = config.data, config.model
+    lo = tuple(float(x) for x in d.grid_lo)
+    shape = tuple(int(s) for s in d.grid_shape)
+    hi = tuple(l + s * float(d.voxel_size) for l, s in zip(lo, shape))
+    kw = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in m.items()}
+    try:
+        return ModelConfig(grid=geo.GridSpec(lo, hi, shape), image_hw=tuple(d.image_size),
+                           num_objects=int(d.n_objects), **kw)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"config.model: {e}") from None
+
+
+def build_train_config(config):
+    from gphys_jax.train import TrainConfig
+    t = config.train
+    return TrainConfig(learning_rate=float(t.learning_rate), grad_clip=float(t.grad_clip),
+                       w_motion=float(t.w_motion), w_detection=float(t.w_detection), w_view=float(t.w_view))
+
+
+def _expect(config) -> dict:
+    d = config.data
+    return {"image_size": tuple(d.image_size), "n_objects": int(d.n_objects), "grid_shape": tuple(d.grid_shape),
+            "voxel_size": float(d.voxel_size), "grid_lo": tuple(d.grid_lo)}
+
+
+def _gen_command(config) -> str:
+    return (f"python -m envs.generate --config {config.data.generator_config} --out {config.data.path} "
+            f"--workers {config.data.workers}")
+
+
+def ensure_dataset(config, log=print) -> str:
+    """The dataset directory; generated first (envs.generate's Python entry point) if it is missing
+    and `config.data.auto_generate`, else a ConfigError with the command that makes it."""
+    path = config.data.path
+    if os.path.isfile(os.path.join(path, "manifest.json")):
+        with open(os.path.join(path, "manifest.json")) as f:
+            if json.load(f).get("complete"):
+                return path
+    if not config.data.auto_generate:
+        raise ConfigError(f"no dataset at {path}; make it with: {_gen_command(config)}")
+    from envs import generate as gen
+    gcfg, validate = cli.load_config_file(config.data.generator_config)
+    (validate or gen.validate_config)(gcfg)
+    log(f"dataset {path} missing: generating it ({_gen_command(config)})")
+    gen.generate(gcfg, path, workers=int(config.data.workers), progress=True)
+    return path
+
+
+def open_datasets(config):
+    from envs.dataset import Dataset, DatasetError
+    path = ensure_dataset(config)
+    try:
+        return Dataset(path, "train", expect=_expect(config)), Dataset(path, "test", expect=_expect(config))
+    except DatasetError as e:
+        raise ConfigError(f"dataset does not match the config: {e}") from None
+
+
+def evaluate(params, ds, eval_step, num_views: int, batch_size: int, seed: int = 0,
+             max_batches: int = 0, detection: bool = False) -> dict:
+    """Held-out single-step errors of the model and the zero-motion baseline, mean over valid objects."""
+    from gphys_jax import model as model_lib
+    from gphys_jax.train import model_batch
+    bs = min(batch_size, len(ds))
+    acc = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg")}
+    losses: dict = {}
+    det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "det_masks", "obj_box", "obj_valid", "obj_occ")}
+    n = 0
+    for i, b in enumerate(ds.batches(bs, num_views, rng_seed=seed, shuffle=False, epochs=1, with_view=False,
+                                     drop_last=False)):
+        if max_batches and i >= max_batches:
+            break
+        out = jax.device_get(eval_step(params, model_batch(b)))
+        v = np.asarray(out["valid"], bool)
+        for k in acc:
+            acc[k].append(np.asarray(out[k])[v])
+        for k, val in out.items():
+            if k.startswith("loss_"):
+                losses.setdefault(k, []).append(float(val))
+        if detection and "det_boxes" in out:
+            for k in ("det_boxes", "det_scores", "det_valid", "det_masks"):
+                det[k].append(np.asarray(out[k]))
+            for k in ("obj_box", "obj_valid", "obj_occ"):
+                det[k].append(np.asarray(b[k]))
+        n += len(b["action"])
+    res = {k: float(np.mean(np.concatenate(v))) if v else float("nan") for k, v in acc.items()}
+    res.update({k: float(np.mean(v)) for k, v in losses.items()})
+    res["num_examples"] = n
+    res["num_objects"] = int(sum(len(x) for x in acc["trans_mm"]))
+    if detection and det["det_boxes"]:
+        cat = {k: np.concatenate(v) for k, v in det.items()}
+        dm = model_lib.detection_metrics(cat["det_boxes"], cat["det_scores"], cat["det_valid"], cat["obj_box"],
+                                         cat["obj_valid"], cat["det_masks"], cat["obj_occ"] >= 128)
+        res.update({f"det_{k}": v for k, v in dm.items()})
+    return res
+
+
+def _scalars(d: dict) -> dict:
+    return {k: float(v) for k, v in d.items() if np.ndim(v) == 0}
+
+
+def _eval_all(params, test_ds, eval_step, config, detection):
+    out = {}
+    for v in config.eval.num_views:
+        out[str(v)] = evaluate(params, test_ds, eval_step, int(v), int(config.eval.batch_size),
+                               seed=int(config.seed) + 1, max_batches=int(config.eval.max_batches),
+                               detection=detection)
+    return out
+
+
+def train(config, workdir: str, log=print, progress: bool = True, max_steps: Optional[int] = None) -> dict:
+    """Train per `config` in `workdir` (resuming from its latest checkpoint). Returns final metrics.
+
+    `max_steps` stops early (without final evaluation) after that global step: used by tests.
+    """
+    from tensorboardX import SummaryWriter
+    from tqdm import tqdm
+
+    from experiments.checkpoint import Checkpointer
+    from gphys_jax import model as model_lib
+    from gphys_jax import train as train_lib
+
+    model_cfg = build_model_config(config)
+    tcfg = build_train_config(config)
+    train_ds, test_ds = open_datasets(config)
+    os.makedirs(workdir, exist_ok=True)
+    cfg_path = os.path.join(workdir, "config.json")
+    with open(cfg_path + ".tmp", "w") as f:
+        f.write(config.to_json(indent=2))
+    os.replace(cfg_path + ".tmp", cfg_path)
+
+    state = train_lib.create_train_state(model_cfg, tcfg, int(config.seed))
+    ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), int(config.checkpoint.every), int(config.checkpoint.keep))
+    restored = ckpt.restore(state)   # raises CheckpointMismatch for another config
+    if restored is not None:
+        state = restored
+        log(f"resumed from {ckpt.directory} at step {int(state.step)}")
+    else:
+        log(f"model {model_cfg.kind}: {model_lib.param_count(state.params.variables):,} parameters")
+    step_fn = train_lib.make_train_step(tcfg)
+    detection = model_cfg.kind in ("ours", "ours-depth")
+    eval_step = train_lib.make_eval_step(tcfg, detection=detection)
+
+    start = int(state.step)
+    total = int(config.train.steps)
+    stop_at = total if max_steps is None else min(total, int(max_steps))
+    B, V = int(config.train.batch_size), int(config.train.num_views)
+    with_view = model_cfg.view_prediction and tcfg.w_view > 0 and model_cfg.kind in ("ours", "ours-depth")
+    batches = train_ds.batches(B, V, rng_seed=int(config.seed), shuffle=True, with_view=with_view,
+                               start_step=start, workers=int(config.train.loader_workers))
+    writer = SummaryWriter(os.path.join(workdir, "tb"))
+    mfile = open(os.path.join(workdir, "metrics.jsonl"), "a")
+
+    def write(rec: dict) -> None:
+        mfile.write(json.dumps(rec) + "\n")
+        mfile.flush()
+        for k, v in rec.items():
+            if k != "step" and isinstance(v, (int, float)):
+                writer.add_scalar(k, v, rec["step"])
+
+    bar = tqdm(total=stop_at, initial=start, disable=not progress, dynamic_ncols=True, desc="train")
+    t_last, n_last = time.time(), 0
+    last_good = start
+    try:
+        it = train_lib.device_prefetch(batches, 2)
+        while int(state.step) < stop_at:
+            batch = next(it)
+            state, m = step_fn(state, batch)
+            step = int(state.step)
+            m = jax.device_get(m)
+            if not m["isfinite"]:
+                bad = sorted(k[len("finite_"):] for k, v in m.items() if k.startswith("finite_") and not v)
+                bad = bad or ["gradient"]
+                msg = (f"non-finite loss at step {step}: {', '.join(bad)} "
+                       f"(loss={m['loss']}, grad_norm={m['grad_norm']}); update skipped")
+                write({"step": step, "event": "nonfinite", "parts": bad})
+                if config.nan_policy == "stop":
+                    raise TrainingDiverged(msg + f"; stopping, last good checkpoint is step "
+                                           f"{ckpt.latest_step()} in {ckpt.directory}")
+                log(msg)
+            else:
+                last_good = step
+            n_last += B
+            bar.update(1)
+            if step % int(config.train.log_every) == 0 or step == stop_at:
+                dt = time.time() - t_last
+                rec = {"step": step, **_scalars(m), "examples_per_s": n_last / max(dt, 1e-9)}
+                write(rec)
+                bar.set_postfix(loss=f"{m['loss']:.4f}", ex_s=f"{rec['examples_per_s']:.1f}")
+                t_last, n_last = time.time(), 0
+            if config.eval.every and step % int(config.eval.every) == 0 and step < total:
+                ev = _eval_all(state.params, test_ds, eval_step, config, detection)
+                for v, r in ev.items():
+                    write({"step": step, **{f"eval_{v}v/{k}": x for k, x in _scalars(r).items()}})
+            if step == last_good:
+                ckpt.maybe_save(state)
+        if int(state.step) == last_good:
+            ckpt.maybe_save(state, force=True)
+    finally:
+        bar.close()
+        mfile.close()
+        writer.close()
+        ckpt.close()
+    if int(state.step) < total:
+        return {"step": int(state.step)}
+    ev = _eval_all(state.params, test_ds, eval_step, config, detection)
+    first = ev[str(config.eval.num_views[0])]
+    final = {"step": int(state.step), "kind": model_cfg.kind, "boxes": model_cfg.boxes,
+             "trans_mm": first["trans_mm"], "rot_deg": first["rot_deg"],
+             "zero_motion_trans_mm": first["zero_trans_mm"], "zero_motion_rot_deg": first["zero_rot_deg"],
+             "by_views": ev}
+    with open(os.path.join(workdir, "final_metrics.json"), "w") as f:
+        json.dump(final, f, indent=2)
+    log(f"held-out (views={config.eval.num_views[0]}): translation {final['trans_mm']:.2f} mm "
+        f"(zero motion {final['zero_motion_trans_mm']:.2f}), rotation {final['rot_deg']:.2f} deg "
+        f"(zero motion {final['zero_motion_rot_deg']:.2f})")
+    return final
+
+
+def main(argv) -> None:
+    config, extra = cli.parse_args(argv, extra={"workdir": None})
+    workdir = extra["workdir"] or config.get("workdir") or os.path.join("runs", config.name)
+    from experiments.checkpoint import CheckpointMismatch
+    try:
+        train(config, workdir)
+    except (TrainingDiverged, CheckpointMismatch) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    cli.run_main(main)
