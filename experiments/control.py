@@ -1,0 +1,537 @@
+"""Closed-loop pushing to goals in MuJoCo with a learned or reference model (paper 4.3, Table 4).
+
+    python -m experiments.control --config experiments/configs/control_1obj.py --config.model=analytic --out /tmp/ctl1
+    python -m experiments.control --config experiments/configs/control_2obj.py --config.model=analytic,mjx --out /tmp/ctl2
+    python -m experiments.control --config experiments/configs/control_1obj.py --config.model=ours --checkpoint WORKDIR
+    python -m experiments.control --config experiments/configs/control_2obj.py --out /tmp/ctl2 --merge /tmp/ctl1
+
+Per episode (seed (config.seed, episode)): a fresh scene (envs.scene.build_scene), random goals 10-25 cm
+from the objects (inside the workspace and reachable), 1 or 3 random cameras of the 27. Each step renders
+the live scene, perceives, plans (gphys_jax.mpc.plan, receding horizon: only the first push is executed
+with the arm, envs.push.execute_push) and re-plans, until the objects are within `success_dist` (5 cm)
+of their goals on average (success) or `max_steps` pushes were made. A push the arm or physics rejects
+(envs.push.Rejected) ends the episode as a failure.
+
+Models (`config.model`, comma-separated to run several on the same episodes):
+  'analytic'  gphys_jax.mpc.analytic_rollout on the true poses (disc objects): a sanity baseline;
+  'mjx'       envs.mjx_push physics on the true poses (simulator in the loop: the upper bound);
+  'ours', 'xyz', ...: a trained gphys_jax model from --checkpoint (load_model): perceive on the
+              rendered views (gt boxes: the model config's `boxes`), its rollout.
+Writes OUT/results.json (per episode + per model aggregate), OUT/table4.md (Table 4's layout; --merge
+adds other runs' results.json), and for the first `num_videos` episodes OUT/videos/*.gif (one camera,
+goals marked) and OUT/videos/*_paths.png (overhead object paths).
+"""
+from __future__ import annotations
+
+from envs import gl as _gl
+
+_gl.configure_gl()
+
+import json  # noqa: E402
+import math  # noqa: E402
+import os  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from envs import arm as _arm  # noqa: E402
+from envs import cli  # noqa: E402
+from envs import push as _push  # noqa: E402
+from envs import scene as _scene  # noqa: E402
+from gphys_jax import mpc  # noqa: E402
+
+__all__ = ["wilson_interval", "validate_config", "sample_goals", "project_points", "draw_marker", "planner_config_from",
+           "load_model", "make_model", "run_episode", "run", "write_table4", "main", "REFERENCE_MODELS"]
+
+REFERENCE_MODELS = ("analytic", "mjx")
+
+
+# ----------------------------------------------------------------------------------------------
+# small helpers
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate k / n (n = 0 -> (0, 1))."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    den = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / den
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def _reachable_xy(xy, h):
+    xy = np.atleast_2d(np.asarray(xy, float))
+    return _arm.tip_reachable(np.concatenate([xy, np.full((len(xy), 1), h)], 1))
+
+
+def sample_goals(rng: np.random.Generator, obj_xy: np.ndarray, radius: np.ndarray, cfg) -> np.ndarray:
+    """Goals f64[O, 2]: each `goal_dist` (range) from its object, inside WORKSPACE - goal_margin, the goal
+    and the start of a straight push toward it reachable by the tip, goals `goal_separation` apart."""
+    O = len(obj_xy)
+    lim = _scene.WORKSPACE - float(cfg.goal_margin)
+    h = float(cfg.push.push_height)
+    for _ in range(1000):
+        goals = []
+        for i in range(O):
+            for _ in range(200):
+                d = rng.uniform(*cfg.goal_dist)
+                a = rng.uniform(-math.pi, math.pi)
+                u = np.array([math.cos(a), math.sin(a)])
+                g = obj_xy[i] + d * u
+                start = obj_xy[i] - u * (radius[i] + 0.03)
+                if np.all(np.abs(g) <= lim) and np.all(_reachable_xy(np.stack([g, start]), h)):
+                    goals.append(g)
+                    break
+            else:
+                break
+        if len(goals) == O and all(np.linalg.norm(goals[i] - goals[j]) >= float(cfg.goal_separation)
+                                   for i in range(O) for j in range(i)):
+            return np.asarray(goals)
+    raise RuntimeError("no reachable goals found; loosen goal_dist / goal_margin")
+
+
+def project_points(K: np.ndarray, T_wc: np.ndarray, pts: np.ndarray):
+    """World points f[N, 3] -> (uv f64[N, 2] pixel coordinates, in_front bool[N]) (ARCHITECTURE.md)."""
+    pts = np.asarray(pts, float)
+    Tcw = np.linalg.inv(np.asarray(T_wc, float))
+    Xc = pts @ Tcw[:3, :3].T + Tcw[:3, 3]
+    D = -Xc[:, 2]
+    Ds = np.where(D > 1e-6, D, 1e-6)
+    u = K[0, 0] * Xc[:, 0] / Ds + K[0, 2]
+    v = -K[1, 1] * Xc[:, 1] / Ds + K[1, 2]
+    return np.stack([u, v], 1), D > 1e-6
+
+
+def draw_marker(img: np.ndarray, uv, color, size: int = 4) -> np.ndarray:
+    """Draw an X with a ring of `size` pixels at continuous pixel position uv on a copy of u8[H, W, 3]."""
+    out = img.copy()
+    H, W = out.shape[:2]
+    u, v = float(uv[0]), float(uv[1])
+    col = np.asarray(color, np.uint8)
+    for t in np.linspace(-size, size, 4 * size + 1):
+        for (du, dv) in ((t, t), (t, -t)):
+            j, i = int(math.floor(u + du)), int(math.floor(v + dv))
+            if 0 <= i < H and 0 <= j < W:
+                out[i, j] = col
+    for a in np.linspace(0, 2 * math.pi, 8 * size, endpoint=False):
+        j, i = int(math.floor(u + size * 1.5 * math.cos(a))), int(math.floor(v + size * 1.5 * math.sin(a)))
+        if 0 <= i < H and 0 <= j < W:
+            out[i, j] = col
+    return out
+
+
+def validate_config(c) -> None:
+    """Raise ConfigError on out-of-range control settings (called by the config files' validate)."""
+    cli.check_range("episodes", c.episodes, 1)
+    cli.check_range("max_steps", c.max_steps, 1)
+    cli.check_range("n_objects", c.n_objects, 1, 4)
+    cli.check_range("num_views", c.num_views, 1, _scene.N_CAMERAS)
+    cli.check_range("success_dist", c.success_dist, 0.0)
+    cli.check_range("planner.num_candidates", c.planner.num_candidates, 1)
+    cli.check_range("planner.horizon", c.planner.horizon, 1)
+    if c.planner.method not in ("random", "cem", "grad"):
+        raise cli.ConfigError(f"config.planner.method must be random, cem or grad, got {c.planner.method!r}")
+    if len(c.goal_dist) != 2 or not 0 < c.goal_dist[0] <= c.goal_dist[1]:
+        raise cli.ConfigError(f"config.goal_dist must be (lo, hi) with 0 < lo <= hi, got {c.goal_dist!r}")
+    if not [m for m in str(c.model).split(",") if m.strip()]:
+        raise cli.ConfigError("config.model is empty")
+
+
+def planner_config_from(cfg, model: str) -> mpc.PlannerConfig:
+    p = cfg.planner
+    n = int(cfg.mjx.num_candidates) if model == "mjx" and int(cfg.mjx.num_candidates) > 0 else int(p.num_candidates)
+    method = p.method if not (model == "mjx" and p.method == "grad") else "random"   # MJX: no gradients
+    return mpc.PlannerConfig(
+        num_candidates=n, horizon=int(p.horizon), method=method, cem_iters=int(p.cem_iters),
+        cem_elites=min(int(p.cem_elites), n), grad_topk=int(p.grad_topk), grad_steps=int(p.grad_steps),
+        grad_lr=float(p.grad_lr), travel_range=tuple(p.travel_range), ring_margin=float(p.ring_margin),
+        lateral_fraction=float(p.lateral_fraction), goal_dir_prob=float(p.goal_dir_prob),
+        goal_dir_std=float(p.goal_dir_std), rollout_chunk=int(p.rollout_chunk),
+        reach_center=tuple(float(x) for x in _arm.ARM_BASE_POS[:2]), reach_radius=tuple(p.reach_radius))
+
+
+# ----------------------------------------------------------------------------------------------
+# models
+
+
+def load_model(checkpoint: str):
+    """A trained model from a training workdir/checkpoint -> (params, perceive_fn, rollout_fn).
+
+    Uses experiments/checkpoint.py: a `load_params(dir)` / `load_model(dir)` there if it has one,
+    else the workdir's config.json (its 'model' group -> gphys_jax.model.ModelConfig) and the latest
+    Orbax checkpoint's 'params'. rollout_fn is gphys_jax.model.rollout when it exists, else
+    gphys_jax.mpc.rollout_from_predict(gphys_jax.model.predict).
+    """
+    from gphys_jax import model as M
+    try:
+        from experiments import checkpoint as ck
+    except ImportError as e:
+        raise cli.ConfigError(f"learned models need experiments/checkpoint.py ({e}); use model=analytic or mjx")
+    if checkpoint is None or not os.path.exists(checkpoint):
+        raise cli.ConfigError(f"--checkpoint DIR is required for a learned model (got {checkpoint!r})")
+    params = None
+    for name in ("load_params", "load_model", "restore_params"):
+        fn = getattr(ck, name, None)
+        if fn is not None:
+            params = fn(checkpoint)
+            if isinstance(params, tuple):
+                params = params[0]
+            break
+    if params is None:
+        params = _load_from_workdir(ck, M, checkpoint)
+    if not isinstance(params, M.Params):
+        raise cli.ConfigError(f"checkpoint {checkpoint} did not give gphys_jax.model.Params")
+    rollout = getattr(M, "rollout", None)
+    rollout_fn = rollout if rollout is not None else mpc.rollout_from_predict(M.predict)
+    return params, M.perceive, rollout_fn
+
+
+def _load_from_workdir(ck, M, workdir):
+    import dataclasses
+    from gphys_jax import geometry as geo
+    path = os.path.join(workdir, "config.json")
+    if not os.path.isfile(path):
+        raise cli.ConfigError(f"{workdir} has no config.json (the model config)")
+    with open(path) as f:
+        conf = json.load(f)
+    mc = conf.get("model", conf)
+    fields = {f.name for f in dataclasses.fields(M.ModelConfig)}
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in mc.items() if k in fields and k != "grid"}
+    if "grid" in mc and isinstance(mc["grid"], dict):
+        g = mc["grid"]
+        kw["grid"] = geo.GridSpec(lo=tuple(g["lo"]), hi=tuple(g["hi"]), shape=tuple(g["shape"]))
+    cfg = M.ModelConfig(**kw)
+    params = M.init_params(cfg, jax.random.PRNGKey(0))
+    mgr = ck.Checkpointer(workdir).manager if hasattr(ck, "Checkpointer") else None
+    if mgr is None or mgr.latest_step() is None:
+        raise cli.ConfigError(f"no checkpoint found under {workdir}")
+    restored = mgr.restore(mgr.latest_step())
+    return M.Params(restored["params"], cfg)
+
+
+class Model:
+    """What the loop needs of a model: perceive(scene, obs) -> state, and (params, rollout_fn)."""
+
+    def __init__(self, name, params, rollout_fn, perceive, per_episode=None):
+        self.name, self.params, self.rollout_fn, self._perceive = name, params, rollout_fn, perceive
+        self._per_episode = per_episode
+
+    def start_episode(self, scene):
+        if self._per_episode is not None:
+            self.params, self.rollout_fn = self._per_episode(scene)
+
+    def perceive(self, scene, obs):
+        return self._perceive(scene, obs)
+
+
+def _radii(scene):
+    """(ring radius = circumscribed xy radius, contact radius = mean support of the footprint) f32[O]."""
+    half = np.array([a.half_extents[:2] for a in scene.object_assets], float)
+    return (np.linalg.norm(half, axis=1).astype(np.float32),
+            (2 * (half[:, 0] + half[:, 1]) / math.pi).astype(np.float32))
+
+
+def _gt_state(scene):
+    pos, quat = scene.object_poses()
+    ring, _ = _radii(scene)
+    return {"obj_pos": jnp.asarray(pos, jnp.float32), "obj_quat": jnp.asarray(quat, jnp.float32),
+            "obj_valid": jnp.ones(len(pos), bool), "obj_radius": jnp.asarray(ring)}
+
+
+def make_model(name: str, cfg, checkpoint=None) -> Model:
+    if name == "analytic":
+        def per_episode(scene):
+            _, contact = _radii(scene)
+            eff = _push.EFFECTOR_RADIUS.get(scene.config.effector, 0.005)
+            return mpc.analytic_params(contact, eff), mpc.analytic_rollout
+        return Model(name, None, mpc.analytic_rollout, lambda scene, obs: _gt_state(scene), per_episode)
+    if name == "mjx":
+        from envs import mjx_push
+
+        def per_episode(scene):
+            m = mjx_push.build_push_model(scene.object_names, scene.config.effector,
+                                          timestep=float(cfg.mjx.timestep), collision=str(cfg.mjx.collision))
+            sim = mjx_push.MJXPusher(m, push_speed=float(cfg.push.speed), push_height=float(cfg.push.push_height),
+                                     settle_time=float(cfg.mjx.settle_time),
+                                     max_push_length=float(cfg.mjx.max_push_length))
+            return None, mpc.mjx_rollout(sim)
+        return Model(name, None, None, lambda scene, obs: _gt_state(scene), per_episode)
+    params, perceive_fn, rollout_fn = load_model(checkpoint)
+    O = params.config.num_objects
+
+    def perceive(scene, obs):
+        pos, quat = scene.object_poses()
+        n = len(pos)
+        if n > O:
+            raise cli.ConfigError(f"the model handles {O} objects, the scene has {n}")
+        pad = lambda x, fill: np.concatenate([x, np.tile(fill, (O - n, 1))]) if O > n else x
+        ob = {"rgb": obs["rgb"], "depth": obs["depth"], "K": obs["K"], "T_wc": obs["T_wc"],
+              "obj_pos": pad(pos, [0, 0, 0]).astype(np.float32),
+              "obj_quat": pad(quat, [1, 0, 0, 0]).astype(np.float32),
+              "obj_valid": np.arange(O) < n}
+        return perceive_fn(params, ob)
+    return Model(name, params, rollout_fn, perceive)
+
+
+# ----------------------------------------------------------------------------------------------
+# episodes
+
+
+def _scene_for(cfg, ep):
+    rng = np.random.default_rng([int(cfg.seed), int(ep)])
+    cams = tuple(int(c) for c in sorted(rng.choice(_scene.N_CAMERAS, size=int(cfg.num_views), replace=False)))
+    pool = cfg.object_pool
+    from envs import objects as _objects
+    pool = {"train": _objects.TRAIN_OBJECTS, "novel": _objects.NOVEL_OBJECTS, "all": _objects.OBJECT_NAMES}.get(
+        pool, tuple(s.strip() for s in str(pool).split(",") if s.strip()))
+    scfg = _scene.SceneConfig(n_objects=int(cfg.n_objects), object_pool=tuple(pool), effector=str(cfg.effector),
+                              image_size=tuple(int(x) for x in cfg.image_size), camera_ids=cams,
+                              max_objects=max(4, int(cfg.n_objects)))
+    scene = _scene.build_scene(scfg, rng)
+    scene.settle(float(cfg.settle_s))
+    pos, _ = scene.object_poses()
+    ring, _ = _radii(scene)
+    goals = sample_goals(rng, pos[:, :2], ring, cfg)
+    return scene, goals, cams
+
+
+def _overhead_png(path, paths, goals, thresh, colors, title):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(4, 4))
+    W = _scene.WORKSPACE
+    ax.plot([-W, W, W, -W, -W], [-W, -W, W, W, -W], "k-", lw=0.8)
+    for i in range(paths.shape[1]):
+        c = colors[i][:3]
+        ax.plot(paths[:, i, 0], paths[:, i, 1], "-o", color=c, ms=3, label=f"obj{i}")
+        ax.plot(*goals[i], "x", color=c, ms=10, mew=2)
+        ax.add_patch(plt.Circle(goals[i], thresh, color=c, fill=False, ls="--"))
+    ax.plot(*_arm.ARM_BASE_POS[:2], "ks", ms=8)
+    ax.set_aspect("equal")
+    ax.set_xlim(-0.5, 0.35)
+    ax.set_ylim(-0.35, 0.35)
+    ax.set_title(title, fontsize=8)
+    ax.legend(fontsize=6, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dict:
+    """One closed-loop episode -> a JSON-able record (see the module docstring)."""
+    from envs import render as _render
+    import mujoco
+
+    scene, goals, cams = _scene_for(cfg, ep)
+    model.start_episode(scene)
+    pcfg_plan = planner_config_from(cfg, model.name)
+    pcfg = _push.push_config_from(cfg)
+    thresh = float(cfg.success_dist)
+    H, W = (int(x) for x in cfg.image_size)
+    rend = _render.MultiViewRenderer(scene.model, H, W)
+    goal_j = jnp.asarray(goals, jnp.float32)
+    key = jax.random.PRNGKey(int(cfg.seed) * 100003 + ep)
+    pos0, _ = scene.object_poses()
+    path = [pos0[:, :2].copy()]
+    frames, steps, t_plan, t_perc, t_render = [], [], [], [], []
+    failure = None
+
+    def dist():
+        p, _ = scene.object_poses()
+        return float(np.mean(np.linalg.norm(p[:, :2] - goals, axis=1)))
+
+    def frame(obs):
+        img = obs["rgb"][0]
+        uv, ok = project_points(obs["K"][0], obs["T_wc"][0], np.concatenate([goals, np.zeros((len(goals), 1))], 1))
+        for i in range(len(goals)):
+            if ok[i]:
+                img = draw_marker(img, uv[i], (scene.object_rgba[i][:3] * 255).astype(np.uint8), max(2, H // 32))
+        return img
+
+    try:
+        # warm-up (compile) on the initial state: excluded from the planning times
+        mujoco.mj_forward(scene.model, scene.data)
+        obs = rend.render(scene.data, scene.camera_ids, seg=False)
+        t0 = time.perf_counter()
+        state = model.perceive(scene, obs)
+        jax.block_until_ready(mpc.plan(model.rollout_fn, model.params, state, goal_j, key, pcfg_plan))
+        compile_s = time.perf_counter() - t0
+        d0 = dist()
+        for step in range(int(cfg.max_steps)):
+            if dist() <= thresh:
+                break
+            mujoco.mj_forward(scene.model, scene.data)
+            t0 = time.perf_counter()
+            obs = rend.render(scene.data, scene.camera_ids, seg=False)
+            t_render.append(time.perf_counter() - t0)
+            if video_dir is not None:
+                frames.append(frame(obs))
+            t0 = time.perf_counter()
+            state = jax.block_until_ready(model.perceive(scene, obs))
+            t_perc.append(time.perf_counter() - t0)
+            key, k = jax.random.split(key)
+            t0 = time.perf_counter()
+            action, info = jax.block_until_ready(mpc.plan(model.rollout_fn, model.params, state, goal_j, k, pcfg_plan))
+            t_plan.append(time.perf_counter() - t0)
+            action = np.asarray(action, np.float32)
+            pred = np.asarray(info["best_final_pos"])
+            p_now, _ = scene.object_poses()
+            target = int(np.argmin(np.linalg.norm(p_now[:, :2] - action[:2], axis=1)))
+            rec = dict(action=action.round(4).tolist(), predicted_cost=float(info["best_cost"]),
+                       predicted_pos=pred[:, :2].round(4).tolist())
+            try:
+                _push.execute_push(scene, action, pcfg, target=target)
+            except _push.Rejected as e:
+                failure = e.reason
+                rec["rejected"] = str(e)
+                steps.append(rec)
+                break
+            p, _ = scene.object_poses()
+            path.append(p[:, :2].copy())
+            rec["dist"] = dist()
+            steps.append(rec)
+        final = dist()
+        if video_dir is not None:
+            mujoco.mj_forward(scene.model, scene.data)
+            frames.append(frame(rend.render(scene.data, scene.camera_ids, seg=False)))
+    finally:
+        rend.close()
+    success = failure is None and final <= thresh
+    out = dict(episode=ep, objects=list(scene.object_names), cameras=list(cams), goals=goals.round(4).tolist(),
+               start=pos0[:, :2].round(4).tolist(), initial_dist=d0, final_dist=final, success=bool(success),
+               steps=len(steps), failure=failure, plan_s=t_plan, perceive_s=t_perc, render_s=t_render,
+               compile_s=compile_s, trace=steps)
+    if video_dir is not None:
+        import imageio
+        os.makedirs(video_dir, exist_ok=True)
+        base = os.path.join(video_dir, f"{model.name}_ep{ep:03d}")
+        imageio.mimsave(base + ".gif", frames, duration=0.6, loop=0)
+        _overhead_png(base + "_paths.png", np.stack(path), goals, thresh, scene.object_rgba,
+                      f"{model.name} ep {ep}: {'success' if success else 'failure'} "
+                      f"({final * 100:.1f} cm, {len(steps)} pushes)")
+        out["video"] = os.path.relpath(base + ".gif", os.path.dirname(video_dir))
+        out["paths_png"] = os.path.relpath(base + "_paths.png", os.path.dirname(video_dir))
+    return out
+
+
+def _aggregate(eps: list[dict]) -> dict:
+    n = len(eps)
+    k = sum(e["success"] for e in eps)
+    lo, hi = wilson_interval(k, n)
+    plan = [t for e in eps for t in e["plan_s"]]
+    perc = [t for e in eps for t in e["perceive_s"]]
+    med = lambda x: float(np.median(x)) if x else float("nan")
+    fails = {}
+    for e in eps:
+        if e["failure"]:
+            fails[e["failure"]] = fails.get(e["failure"], 0) + 1
+    return dict(episodes=n, successes=int(k), success_rate=k / n if n else float("nan"), wilson95=[lo, hi],
+                mean_final_dist=float(np.mean([e["final_dist"] for e in eps])) if n else float("nan"),
+                mean_steps=float(np.mean([e["steps"] for e in eps])) if n else float("nan"),
+                mean_steps_success=float(np.mean([e["steps"] for e in eps if e["success"]])) if k else float("nan"),
+                plan_s_median=med(plan), plan_s_mean=float(np.mean(plan)) if plan else float("nan"),
+                perceive_s_median=med(perc), rejections=fails)
+
+
+def write_table4(path: str, results: list[dict]) -> str:
+    """Table 4's layout from results.json dicts: rows 'success rate 1 object / 2 objects', columns the
+    models (each cell: rate [95% Wilson] (n), median plan time), then videos."""
+    cells, models, rows, videos = {}, [], [], []
+    for r in results:
+        row = f"{r['n_objects']} object" + ("s" if r["n_objects"] > 1 else "")
+        if row not in rows:
+            rows.append(row)
+        for m, agg in r["aggregate"].items():
+            if m not in models:
+                models.append(m)
+            cells[(row, m)] = agg
+        for m, eps in r["episodes"].items():
+            for e in eps:
+                if "video" in e:
+                    videos.append((row, m, e, r.get("out", ".")))
+    rows.sort()
+    lines = ["# Table 4: success rate for pushing objects to target locations", "",
+             "Success: objects within 5 cm of their goals on average (section 4.3). Cell: rate "
+             "[95% Wilson interval] (episodes); plan = median planning time per step (jitted).", "",
+             "| Setting | " + " | ".join(models) + " |", "|---|" + "---|" * len(models)]
+    for row in rows:
+        cs = []
+        for m in models:
+            a = cells.get((row, m))
+            cs.append("-" if a is None else f"{a['success_rate']:.2f} [{a['wilson95'][0]:.2f}, {a['wilson95'][1]:.2f}]"
+                      f" ({a['episodes']})")
+        lines.append(f"| success rate, {row} | " + " | ".join(cs) + " |")
+    lines += ["", "| Setting | model | mean final dist (cm) | mean pushes | plan s/step | perceive s/step |",
+              "|---|---|---|---|---|---|"]
+    for row in rows:
+        for m in models:
+            a = cells.get((row, m))
+            if a is not None:
+                lines.append(f"| {row} | {m} | {a['mean_final_dist'] * 100:.1f} | {a['mean_steps']:.1f} | "
+                             f"{a['plan_s_median']:.3f} | {a['perceive_s_median']:.4f} |")
+    if videos:
+        lines += ["", "## Videos", ""]
+        base = os.path.dirname(os.path.abspath(path))
+        for row, m, e, out in videos:
+            rel = os.path.relpath(os.path.join(out, e["video"]), base)
+            relp = os.path.relpath(os.path.join(out, e["paths_png"]), base)
+            lines.append(f"- {row}, {m}, episode {e['episode']} ({'success' if e['success'] else 'failure'}, "
+                         f"{e['final_dist'] * 100:.1f} cm): [gif]({rel}) ![paths]({relp})")
+    text = "\n".join(lines) + "\n"
+    with open(path, "w") as f:
+        f.write(text)
+    return text
+
+
+def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
+    """All episodes for every model of `cfg.model`; writes results.json and table4.md under `out`."""
+    from tqdm import tqdm
+    os.makedirs(out, exist_ok=True)
+    names = [m.strip() for m in str(cfg.model).split(",") if m.strip()]
+    res = dict(n_objects=int(cfg.n_objects), config=json.loads(cfg.to_json()), out=os.path.abspath(out),
+               checkpoint=checkpoint, device=str(jax.devices()[0]), episodes={}, aggregate={})
+    for name in names:
+        model = make_model(name, cfg, checkpoint)
+        eps = []
+        for ep in tqdm(range(int(cfg.episodes)), desc=f"control {name} {cfg.n_objects}obj", disable=not progress):
+            vd = os.path.join(out, "videos") if ep < int(cfg.num_videos) else None
+            eps.append(run_episode(cfg, ep, model, vd))
+        res["episodes"][name] = eps
+        res["aggregate"][name] = _aggregate(eps)
+    with open(os.path.join(out, "results.json"), "w") as f:
+        json.dump(res, f, indent=1)
+    return res
+
+
+def main(argv=None):
+    cfg, extra = cli.parse_args(argv if argv is not None else [], {"out": None, "checkpoint": None, "merge": None,
+                                                                   "no_progress": False})
+    for m in str(cfg.model).split(","):
+        m = m.strip()
+        if m not in REFERENCE_MODELS and extra["checkpoint"] is None:
+            raise cli.ConfigError(f"model {m!r} needs --checkpoint DIR (reference models: {', '.join(REFERENCE_MODELS)})")
+    out = extra["out"] or os.path.join("runs", f"control_{cfg.n_objects}obj")
+    res = run(cfg, out, extra["checkpoint"], progress=not extra["no_progress"])
+    results = [res]
+    for d in (extra["merge"] or "").split(","):
+        if d.strip():
+            p = os.path.join(d.strip(), "results.json")
+            if not os.path.isfile(p):
+                raise cli.ConfigError(f"--merge: {p} not found")
+            with open(p) as f:
+                results.append(json.load(f))
+    print(write_table4(os.path.join(out, "table4.md"), results))
+    for name, a in res["aggregate"].items():
+        print(f"{name}: success {a['successes']}/{a['episodes']} = {a['success_rate']:.2f} "
+              f"[{a['wilson95'][0]:.2f}, {a['wilson95'][1]:.2f}], final dist {a['mean_final_dist'] * 100:.1f} cm, "
+              f"plan {a['plan_s_median'] * 1e3:.1f} ms/step")
+
+
+if __name__ == "__main__":
+    import sys
+    cli.run_main(main, sys.argv[1:])

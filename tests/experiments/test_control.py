@@ -1,0 +1,50 @@
+"""experiments.control: Wilson interval, goal projection, and a 1-episode MuJoCo closed loop end to end."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from experiments import control
+
+
+def test_wilson_interval():
+    lo, hi = control.wilson_interval(43, 50)
+    assert 0.73 < lo < 0.76 and 0.92 < hi < 0.95
+    assert control.wilson_interval(0, 10)[0] == 0.0
+    assert control.wilson_interval(10, 10)[1] == 1.0
+
+
+def test_project_points_centre():
+    K = np.array([[100.0, 0, 32], [0, 100.0, 32], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = [0, 0, 1]                         # camera at z = 1 looking down -z
+    uv, ok = control.project_points(K, T, np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]]))
+    np.testing.assert_allclose(uv, [[32, 32], [42, 32]], atol=1e-6)
+    assert ok.all()
+
+
+def test_one_episode_closed_loop_writes_results(tmp_path):
+    out = str(tmp_path / "ctl")
+    argv = ["--config", "experiments/configs/control_1obj.py", "--config.model=analytic", "--config.episodes=1",
+            "--config.image_size=(64,64)", "--config.num_views=1", "--config.max_steps=3",
+            "--config.num_videos=1", "--config.planner.num_candidates=128", "--config.settle_s=0.2",
+            "--out", out, "--no_progress"]
+    control.main(argv)
+    res = json.load(open(os.path.join(out, "results.json")))
+    agg = res["aggregate"]["analytic"]
+    assert agg["episodes"] == 1 and 0.0 <= agg["success_rate"] <= 1.0
+    ep = res["episodes"]["analytic"][0]
+    assert ep["final_dist"] < ep["initial_dist"]          # the pushes made progress
+    assert len(ep["plan_s"]) == ep["steps"] >= 1
+    table = open(os.path.join(out, "table4.md")).read()
+    assert "success rate, 1 object" in table and "analytic" in table
+    assert os.path.isfile(os.path.join(out, ep["video"])) and os.path.isfile(os.path.join(out, ep["paths_png"]))
+
+
+def test_config_errors():
+    from envs.cli import ConfigError
+    with pytest.raises(ConfigError):
+        control.main(["--config", "experiments/configs/control_1obj.py", "--config.model=ours"])   # no checkpoint
+    with pytest.raises(ConfigError):
+        control.main(["--config", "experiments/configs/control_2obj.py", "--config.planner.method=foo"])

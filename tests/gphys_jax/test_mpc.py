@@ -1,0 +1,157 @@
+"""gphys_jax.mpc: sampler geometry, planner methods, one jit per config, success metric, closed loop."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gphys_jax import mpc
+
+R = 0.04
+
+
+def _state(pos, radius=R):
+    pos = jnp.asarray(pos, jnp.float32)
+    O = pos.shape[0]
+    return {"obj_pos": pos, "obj_quat": jnp.tile(jnp.array([1.0, 0, 0, 0]), (O, 1)),
+            "obj_valid": jnp.ones(O, bool), "obj_radius": jnp.full(O, radius)}
+
+
+def test_success_metric_on_hand_made_states():
+    goal = jnp.zeros((2, 2))
+    valid = jnp.ones(2, bool)
+    fin = jnp.array([[0.03, 0.0, 0.02], [0.0, 0.06, 0.02]])     # 3 cm and 6 cm -> mean 4.5 cm
+    assert float(mpc.goal_distance(fin, goal, valid)) == pytest.approx(0.045, abs=1e-6)
+    assert bool(mpc.is_success(fin, goal, valid))
+    fin2 = jnp.array([[0.06, 0.0, 0.02], [0.0, -0.06, 0.02]])   # 6 and 6 -> failure
+    assert not bool(mpc.is_success(fin2, goal, valid))
+    # an invalid (padding) object does not count
+    assert bool(mpc.is_success(fin2, goal, jnp.array([False, False]) | jnp.array([True, False]), 0.06))
+
+
+def test_sampler_starts_on_far_side_for_goal_behind():
+    obj = jnp.array([[0.0, 0.0, 0.025]])
+    goal = jnp.array([[-0.15, 0.0]])           # goal at -x: pushes must start at +x of the object
+    cfg = mpc.PlannerConfig()
+    acts = np.asarray(mpc.sample_candidates(jax.random.PRNGKey(0), obj, jnp.ones(1, bool), jnp.array([R]),
+                                            goal, 2000, 1, cfg))
+    assert acts.shape == (2000, 1, 4)
+    start, end = acts[:, 0, :2], acts[:, 0, 2:]
+    far = start[:, 0] > 0
+    assert far.mean() > 0.75, far.mean()
+    # every start is on the ring outside the footprint, every push moves toward the object first
+    d = np.linalg.norm(start, axis=1)
+    assert np.all(d >= R + 0.5 * cfg.ring_margin - 1e-6)
+    L = np.linalg.norm(end - start, axis=1)
+    assert np.all((L >= cfg.ring_margin + cfg.travel_range[0] - 1e-5) & (L <= cfg.ring_margin + cfg.travel_range[1] + 1e-5))
+
+
+def test_sampler_prefers_object_far_from_goal():
+    obj = jnp.array([[0.0, 0.15, 0.025], [0.0, -0.15, 0.025]])
+    goal = jnp.array([[0.0, 0.16], [0.2, -0.15]])    # object 0 is 1 cm from its goal, object 1 20 cm
+    acts = np.asarray(mpc.sample_candidates(jax.random.PRNGKey(1), obj, jnp.ones(2, bool), jnp.array([R, R]),
+                                            goal, 1000, 1, mpc.PlannerConfig()))
+    near1 = np.linalg.norm(acts[:, 0, :2] - np.array([0.0, -0.15]), axis=1) < 0.1
+    assert near1.mean() > 0.8
+
+
+def test_analytic_rollout_contact_and_transfer():
+    st = _state([[0.0, 0.0, 0.025]])
+    p = mpc.analytic_params(jnp.array([R]), 0.005)
+    out = mpc.analytic_rollout(p, st, jnp.array([[-0.1, 0.0, 0.0, 0.0]]))   # contact after 5.5 cm of 10
+    np.testing.assert_allclose(np.asarray(out["pos"][0, 0, :2]), [0.045, 0.0], atol=1e-5)
+    miss = mpc.analytic_rollout(p, st, jnp.array([[-0.1, 0.1, 0.1, 0.1]]))
+    np.testing.assert_allclose(np.asarray(miss["pos"][0, 0]), [0.0, 0.0, 0.025], atol=1e-6)
+    # two discs in a row: the first stops on contact, the second takes the rest
+    st2 = _state([[0.0, 0.0, 0.025], [0.1, 0.0, 0.025]])
+    p2 = mpc.analytic_params(jnp.array([R, R]), 0.005)
+    out2 = np.asarray(mpc.analytic_rollout(p2, st2, jnp.array([[-0.1, 0.0, 0.1, 0.0]]))["pos"][0])
+    np.testing.assert_allclose(out2[:, 0], [0.02, 0.1 + 0.125], atol=1e-5)
+
+
+def _closed_loop(method, seed, steps=6, n=256):
+    cfg = mpc.PlannerConfig(num_candidates=n, method=method, cem_iters=2, cem_elites=32, grad_steps=5)
+    state = _state([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]])
+    goal = jnp.array([[-0.1, -0.1], [0.05, 0.2]])
+    params = mpc.analytic_params(state["obj_radius"])
+    key = jax.random.PRNGKey(seed)
+    first = None
+    for s in range(steps):
+        key, k = jax.random.split(key)
+        a, info = mpc.plan(mpc.analytic_rollout, params, state, goal, k, cfg)
+        if first is None:
+            first = (float(info["best_cost"]), float(info["init_best_cost"]))
+        state = {**state, "obj_pos": mpc.analytic_rollout(params, state, a[None])["pos"][-1]}   # the 'world'
+        d = float(mpc.goal_distance(state["obj_pos"], goal, state["obj_valid"]))
+        if d < 0.02:
+            return s + 1, d, first
+    return steps, d, first
+
+
+def test_closed_loop_reaches_goal_with_analytic_world():
+    used, d, _ = _closed_loop("random", 0)
+    assert d < 0.05 and used <= 4, (used, d)
+
+
+def test_cem_and_grad_no_worse_than_random_same_seeds():
+    for seed in (0, 1):
+        _, _, (rand_best, rand_init) = _closed_loop("random", seed, steps=1)
+        for m in ("cem", "grad"):
+            _, _, (best, init) = _closed_loop(m, seed, steps=1)
+            assert init == pytest.approx(rand_init)        # same first population
+            assert best <= rand_best + 1e-6, (m, seed, best, rand_best)
+
+
+def test_plan_is_one_jit_without_retrace():
+    traces = []
+
+    def counting_rollout(params, state, actions):
+        traces.append(1)
+        return mpc.analytic_rollout(params, state, actions)
+
+    cfg = mpc.PlannerConfig(num_candidates=64)
+    params = mpc.analytic_params(jnp.full(1, R))
+    for i in range(3):
+        st = _state([[0.01 * i, 0.0, 0.025]])
+        a, info = mpc.plan(counting_rollout, params, st, jnp.array([[0.1, 0.1]]), jax.random.PRNGKey(i), cfg)
+        assert a.shape == (4,) and info["costs"].shape == (64,)
+    n = len(traces)
+    assert n >= 1
+    st = _state([[0.05, 0.02, 0.025]])
+    mpc.plan(counting_rollout, params, st, jnp.array([[0.1, 0.1]]), jax.random.PRNGKey(9), cfg)
+    assert len(traces) == n      # no retrace for new state values / keys
+
+
+def test_horizon_and_scene_state_fields():
+    # attribute-style state with pos/quat/valid (gphys_jax.model.SceneState's names), H = 3
+    from flax import struct
+
+    @struct.dataclass
+    class S:
+        pos: jax.Array
+        quat: jax.Array
+        valid: jax.Array
+
+    st = S(jnp.array([[0.0, 0.0, 0.025]]), jnp.array([[1.0, 0, 0, 0]]), jnp.array([True]))
+    cfg = mpc.PlannerConfig(num_candidates=128, horizon=3)
+    a, info = mpc.plan(mpc.analytic_rollout, mpc.analytic_params(jnp.array([R])), st, jnp.array([[0.2, 0.0]]),
+                       jax.random.PRNGKey(0), cfg)
+    assert info["best_actions"].shape == (3, 4)
+    assert float(info["best_cost"]) < 0.05
+
+
+def test_rollout_from_predict_chains_and_is_cached():
+    def predict(params, state, action):
+        O = state["obj_pos"].shape[0]
+        return jnp.tile(jnp.array([0.01, 0.0, 0.0]), (O, 1)), jnp.tile(jnp.array([1.0, 0, 0, 0]), (O, 1))
+
+    f = mpc.rollout_from_predict(predict)
+    assert f is mpc.rollout_from_predict(predict)
+    out = f(None, _state([[0.0, 0.0, 0.025]]), jnp.zeros((3, 4)))
+    np.testing.assert_allclose(np.asarray(out["pos"][:, 0, 0]), [0.01, 0.02, 0.03], atol=1e-6)
+
+
+def test_footprint_radius():
+    m = jnp.zeros((16, 16, 4)).at[6:10, 6:10, 1].set(1.0)    # 4 x 4 voxels of 1 cm around the centre
+    r = float(mpc.footprint_radius(m, 0.01))
+    assert 0.02 <= r <= 0.035
+    assert float(mpc.footprint_radius(jnp.zeros((8, 8, 2)), 0.01)) == 0.0
