@@ -7,7 +7,9 @@ Cases (vmapped over the batch, jitted, median of --n runs after warm-up, block_u
   unproject : B x V views of h x w x C features into the X x Y x Z grid (paper: 8 x 3 x 128^2 x 32 -> 64x64x16)
   transform : rotate+translate N object crops 16^3 x C (paper: 1024 x 16^3 x 32)
 Bytes moved = output bytes + gathered input bytes (4 corners per sample for bilinear, 8 for
-trilinear, no cache reuse assumed), so GB/s is comparable with HBM bandwidth (~3.35 TB/s on an H100).
+trilinear, no cache reuse assumed), so GB/s is comparable with HBM bandwidth (~3.35 TB/s on an H100);
+a figure above HBM bandwidth means the corner gathers hit in cache. `min MB` / `min GB/s` count only
+compulsory traffic (output + each input byte once), a lower bound on what HBM must move.
 """
 from __future__ import annotations
 
@@ -60,7 +62,8 @@ def bench_unproject(B, V, h, w, C, grid, dtype, n):
     out_bytes = B * V * grid.num_voxels * C * item
     moved = out_bytes + 4 * out_bytes
     return dict(case="unproject", shape=f"{B}x{V}x{h}x{w}x{C} -> {grid.shape}", dtype=jnp.dtype(dtype).name,
-                ms=sec * 1e3, bytes=moved, gbps=moved / sec / 1e9)
+                ms=sec * 1e3, bytes=moved, gbps=moved / sec / 1e9,
+                min_bytes=out_bytes + feats.size * item, min_gbps=(out_bytes + feats.size * item) / sec / 1e9)
 
 
 def bench_transform(N, S, C, dtype, n):
@@ -75,7 +78,8 @@ def bench_transform(N, S, C, dtype, n):
     out_bytes = N * S ** 3 * C * item
     moved = out_bytes + 8 * out_bytes
     return dict(case="transform_grid", shape=f"{N}x{S}^3x{C}", dtype=jnp.dtype(dtype).name,
-                ms=sec * 1e3, bytes=moved, gbps=moved / sec / 1e9)
+                ms=sec * 1e3, bytes=moved, gbps=moved / sec / 1e9,
+                min_bytes=2 * out_bytes, min_gbps=2 * out_bytes / sec / 1e9)
 
 
 def main():
@@ -98,9 +102,10 @@ def main():
         rows.append(bench_transform(**cfg_t, dtype=dt, n=n))
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}, median of {n}")
-    print(f"{'case':<16}{'shape':<36}{'dtype':<10}{'ms':>10}{'MB moved':>12}{'GB/s':>10}")
+    print(f"{'case':<16}{'shape':<36}{'dtype':<10}{'ms':>10}{'MB moved':>12}{'GB/s':>10}{'min MB':>10}{'min GB/s':>10}")
     for r in rows:
-        print(f"{r['case']:<16}{r['shape']:<36}{r['dtype']:<10}{r['ms']:>10.3f}{r['bytes'] / 1e6:>12.1f}{r['gbps']:>10.1f}")
+        print(f"{r['case']:<16}{r['shape']:<36}{r['dtype']:<10}{r['ms']:>10.3f}{r['bytes'] / 1e6:>12.1f}{r['gbps']:>10.1f}"
+              f"{r['min_bytes'] / 1e6:>10.1f}{r['min_gbps']:>10.1f}")
     if args.out:
         with open(args.out, "w") as f:
             json.dump(dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__, n=n,

@@ -16,6 +16,26 @@ __all__ = ["pixel_grid", "project", "backproject", "depth_to_points", "scale_int
 MIN_DEPTH = 1e-6
 
 
+def vecmat(v, M):
+    """Row vectors times a small matrix, v @ M, as an exact-f32 elementwise sum. f32[..., n], f32[n, m] -> f32[..., m].
+
+    A GPU matmul of f32 inputs may run in TF32 (10-bit mantissa): millimetre errors in camera
+    geometry. The broadcast-sum also fuses with the gather that follows.
+    """
+    return jnp.sum(v[..., :, None] * M, axis=-2)
+
+
+def _inv3(M):
+    """Inverse of a 3x3 matrix by the adjugate (elementwise; no solver / TF32 on GPU). f32[3, 3] -> f32[3, 3]."""
+    a, b, c = M[0, 0], M[0, 1], M[0, 2]
+    d, e, f = M[1, 0], M[1, 1], M[1, 2]
+    g, h, i = M[2, 0], M[2, 1], M[2, 2]
+    adj = jnp.stack([jnp.stack([e * i - f * h, c * h - b * i, b * f - c * e]),
+                     jnp.stack([f * g - d * i, a * i - c * g, c * d - a * f]),
+                     jnp.stack([d * h - e * g, b * g - a * h, a * e - b * d])])
+    return adj / (a * adj[0, 0] + b * adj[1, 0] + c * adj[2, 0])
+
+
 def pixel_grid(h: int, w: int, dtype=jnp.float32):
     """f32[H, W, 2]: (u, v) = (column + 0.5, row + 0.5), the pixel centres."""
     v, u = jnp.meshgrid(jnp.arange(h, dtype=dtype) + 0.5, jnp.arange(w, dtype=dtype) + 0.5, indexing="ij")
@@ -46,13 +66,13 @@ def world_to_camera(T_wc, pts):
     """World points -> camera coordinates (camera looks along -z). T_wc f32[4, 4], pts f32[..., 3] -> f32[..., 3]."""
     T_wc, pts = jnp.asarray(T_wc), jnp.asarray(pts)
     R, t = T_wc[:3, :3], T_wc[:3, 3]
-    return (pts - t) @ R  # R^T (p - t), row-vector form
+    return vecmat(pts - t, R)  # R^T (p - t), row-vector form
 
 
 def camera_to_world(T_wc, pts_cam):
     """Camera coordinates -> world points. T_wc f32[4, 4], pts_cam f32[..., 3] -> f32[..., 3]."""
     T_wc, pts_cam = jnp.asarray(T_wc), jnp.asarray(pts_cam)
-    return pts_cam @ T_wc[:3, :3].T + T_wc[:3, 3]
+    return vecmat(pts_cam, T_wc[:3, :3].T) + T_wc[:3, 3]
 
 
 def project(K, T_wc, pts):
@@ -80,8 +100,8 @@ def backproject(K, T_wc, uv, depth):
     gives the camera centre; mask with depth > 0.
     """
     K, uv, depth = jnp.asarray(K), jnp.asarray(uv), jnp.asarray(depth)
-    Ki = jnp.linalg.inv(K)
-    ab = uv @ Ki[:2, :2].T + Ki[:2, 2]
+    Ki = _inv3(K)
+    ab = vecmat(uv, Ki[:2, :2].T) + Ki[:2, 2]
     xc = jnp.stack([ab[..., 0] * depth, -ab[..., 1] * depth, -depth], axis=-1)
     return camera_to_world(T_wc, xc)
 

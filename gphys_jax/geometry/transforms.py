@@ -132,7 +132,7 @@ def _transform_grid(vol, quat, trans, center):
     R = quat_to_mat(jnp.asarray(quat, cdt))
     axes = [jnp.arange(n, dtype=cdt) for n in vol.shape[:3]]
     x = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1)
-    src = (x - c - jnp.asarray(trans, cdt)) @ R + c  # row-vector form of R^T v
+    src = cameras.vecmat(x - c - jnp.asarray(trans, cdt), R) + c  # row-vector form of R^T v
     return trilinear(vol, src)
 
 
@@ -176,7 +176,7 @@ def _crop_and_transform(vol, grid, center_world, quat, size):
     axes = [jnp.arange(n, dtype=cdt) for n in size]
     k = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1)
     off = (k - (jnp.asarray(size, cdt) - 1.0) / 2.0) * vs  # world offsets of the output voxels
-    src = cw.astype(cdt) + off @ quat_to_mat(jnp.asarray(quat, cdt))  # R^T off
+    src = cw.astype(cdt) + cameras.vecmat(off, quat_to_mat(jnp.asarray(quat, cdt)))  # R^T off
     return trilinear(vol, world_to_voxel(grid, src))
 
 
