@@ -176,7 +176,8 @@ def quat_angle_deg(q0, q1):
     """Geodesic angle between two rotations in degrees, in [0, 180], sign-invariant. f32[..., 4] x2 -> f32[...]."""
     _maybe_check(q0, q1)
     d = quat_mul(q1, quat_conj(q0))
-    s = jnp.linalg.norm(d[..., 1:], axis=-1)
+    # sqrt with a floor keeps the gradient finite at zero angle (used in losses)
+    s = jnp.sqrt(jnp.maximum(jnp.sum(d[..., 1:] ** 2, axis=-1), 1e-30))
     return jnp.degrees(2.0 * jnp.arctan2(s, jnp.abs(d[..., 0])))
 
 

@@ -26,6 +26,8 @@ def trilinear(vol, coords):
     and coords (the gradient in coords is that of the piecewise-linear interpolant).
     """
     vol, coords = jnp.asarray(vol), jnp.asarray(coords)
+    if vol.ndim != 4 or coords.shape[-1:] != (3,):
+        raise ValueError(f"trilinear: expected vol [X, Y, Z, C] and coords [..., 3], got {vol.shape} and {coords.shape}")
     X, Y, Z, C = vol.shape
     cdt = _compute_dtype(coords.dtype, vol.dtype)
     batch = coords.shape[:-1]

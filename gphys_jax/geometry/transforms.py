@@ -26,6 +26,14 @@ __all__ = ["unproject", "depth_occupancy", "project_to_view", "transform_grid", 
 OBJECT_CROP = (16, 16, 16)
 
 
+def _expect(name, x, shape):
+    """Raise a one-line ValueError unless x.shape matches `shape` (None = any size)."""
+    xs = tuple(jnp.shape(x))
+    if len(xs) != len(shape) or any(e is not None and e != a for e, a in zip(shape, xs)):
+        want = "[" + ", ".join("*" if e is None else str(e) for e in shape) + "]"
+        raise ValueError(f"{name}: expected shape {want}, got {list(xs)}")
+
+
 def _feature_K(K, feat_hw, image_hw):
     if image_hw is None or tuple(image_hw) == tuple(feat_hw):
         return K
@@ -45,7 +53,10 @@ def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None =
     Differentiable in feats (and in K, T_wc almost everywhere).
     """
     feats = jnp.asarray(feats)
-    _, h, w, _ = feats.shape
+    _expect("unproject feats", feats, (None, None, None, None))
+    V, h, w, _ = feats.shape
+    _expect("unproject K", K, (V, 3, 3))
+    _expect("unproject T_wc", T_wc, (V, 4, 4))
     pts = grid.centres(jnp.promote_types(K.dtype, jnp.float32))
 
     def one(f, k, t):
@@ -72,6 +83,9 @@ def depth_occupancy(depth, K, T_wc, grid: GridSpec, band=None):
     band: scalar metres, default the voxel diagonal `grid.voxel_diag`.
     """
     depth = jnp.asarray(depth)
+    _expect("depth_occupancy depth", depth, (None, None, None))
+    _expect("depth_occupancy K", K, (depth.shape[0], 3, 3))
+    _expect("depth_occupancy T_wc", T_wc, (depth.shape[0], 4, 4))
     band = grid.voxel_diag if band is None else band
     pts = grid.centres(jnp.promote_types(depth.dtype, jnp.float32))
 
@@ -98,6 +112,10 @@ def project_to_view(vox, K, T_wc, grid: GridSpec, out_hw: tuple[int, int], depth
     depths[k]. K is for `image_hw` (default: out_hw) and is rescaled to out_hw.
     """
     vox, depths = jnp.asarray(vox), jnp.asarray(depths)
+    _expect("project_to_view vox", vox, tuple(grid.shape) + (None,))
+    _expect("project_to_view K", K, (3, 3))
+    _expect("project_to_view T_wc", T_wc, (4, 4))
+    _expect("project_to_view depths", depths, (None,))
     k = _feature_K(K, out_hw, image_hw)
     uv = cameras.pixel_grid(*out_hw, jnp.promote_types(k.dtype, jnp.float32))
     uvd = jnp.broadcast_to(uv[:, :, None, :], out_hw + (depths.shape[0], 2))
@@ -121,6 +139,9 @@ def transform_grid(vol, quat, trans, center=None):
     (values stay in [0, 1]). Differentiable in vol, quat, trans, center.
     """
     _maybe_check(quat)  # outside jit, so concrete inputs can be checked
+    _expect("transform_grid vol", vol, (None, None, None, None))
+    _expect("transform_grid quat", quat, (4,))
+    _expect("transform_grid trans", trans, (3,))
     return _transform_grid(vol, quat, trans, center)
 
 
@@ -151,6 +172,8 @@ def crop(vol, grid: GridSpec, center_world, size: tuple[int, int, int] = OBJECT_
     its value is the trilinear sample of `vol` there (zero outside the scene grid).
     Differentiable in vol and center_world.
     """
+    _expect("crop vol", vol, tuple(grid.shape) + (None,))
+    _expect("crop center_world", center_world, (3,))
     start = _crop_start(grid, center_world, size)
     axes = [jnp.arange(n, dtype=start.dtype) for n in size]
     k = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), axis=-1)
@@ -191,6 +214,8 @@ def paste(obj, grid: GridSpec, center_world):
     Only the (S+1)^3 window the object can touch is computed.
     """
     obj = jnp.asarray(obj)
+    _expect("paste obj", obj, (None, None, None, None))
+    _expect("paste center_world", center_world, (3,))
     S = obj.shape[:3]
     X, Y, Z = grid.shape
     C = obj.shape[3]
@@ -221,6 +246,7 @@ def draw(scene, obj, grid: GridSpec, center_world, mode: str = "add"):
     object features, so start from zeros (or use `draw_objects`). mode='replace': the crop's
     footprint w = paste(ones) is overwritten, scene * (1 - w) + paste(obj).
     """
+    _expect("draw scene", scene, tuple(grid.shape) + (jnp.shape(obj)[-1],))
     p = paste(obj, grid, center_world)
     if mode == "add":
         return scene + p

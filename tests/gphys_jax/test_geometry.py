@@ -53,6 +53,7 @@ def test_quaternions_match_scipy():
     ang_ref = np.degrees((rb * ra.inv()).magnitude())
     np.testing.assert_allclose(g.quat_angle_deg(a, b), ang_ref, atol=5e-3)
     np.testing.assert_allclose(g.quat_angle_deg(a, -b), ang_ref, atol=5e-3)  # sign-invariant
+    assert np.all(np.isfinite(jax.grad(lambda q: g.quat_angle_deg(q, a[0]))(jnp.asarray(a[0]))))
     c = np.asarray(g.quat_canonical(-a))
     assert (c[:, 0] >= 0).all() and np.allclose(np.abs(np.sum(c * a, -1)), 1, atol=1e-6)
     np.testing.assert_allclose(g.quat_normalize(3.0 * a), a, atol=1e-6)
@@ -180,6 +181,23 @@ def test_unproject_matches_numpy_loop():
     Kf[:, :2] *= 2.0
     out2 = g.unproject(feats, Kf, T, TINY, image_hw=(12, 10))
     np.testing.assert_allclose(out2, out, atol=1e-4)
+    # a camera looking away from the grid sees nothing (no wrap-around from behind the camera)
+    away = np.stack([look_at([0.6, 0.2, 0.4], [1.2, 0.4, 0.7])] * 2).astype(np.float32)
+    assert np.all(np.asarray(g.unproject(feats, K, away, TINY)) == 0)
+
+
+def test_bad_shapes_raise_clear_errors():
+    K, T = tiny_views()
+    with pytest.raises(ValueError, match="unproject K"):
+        g.unproject(np.zeros((2, 6, 5, 3), np.float32), K[:1], T, TINY)
+    with pytest.raises(ValueError, match="crop vol"):
+        g.crop(np.zeros((4, 3, 3, 1), np.float32), TINY, np.zeros(3), (2, 2, 2))
+    with pytest.raises(ValueError, match="trilinear"):
+        g.trilinear(np.zeros((4, 3, 2)), np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="GridSpec"):
+        g.GridSpec((0, 0, 0), (1, -1, 1), (2, 2, 2))
+    with pytest.raises(ValueError, match="mode"):
+        g.draw(np.zeros((4, 3, 2, 1), np.float32), np.zeros((2, 2, 2, 1), np.float32), TINY, np.zeros(3), mode="max")
 
 
 def test_depth_occupancy_numpy_loop():
