@@ -159,58 +159,39 @@ def planner_config_from(cfg, model: str) -> mpc.PlannerConfig:
 
 
 def load_model(checkpoint: str):
-    """A trained model from a training workdir/checkpoint -> (params, perceive_fn, rollout_fn).
+    """A trained model from an experiments.train workdir -> (params, perceive_fn, rollout_fn).
 
-    Uses experiments/checkpoint.py: a `load_params(dir)` / `load_model(dir)` there if it has one,
-    else the workdir's config.json (its 'model' group -> gphys_jax.model.ModelConfig) and the latest
-    Orbax checkpoint's 'params'. rollout_fn is gphys_jax.model.rollout when it exists, else
-    gphys_jax.mpc.rollout_from_predict(gphys_jax.model.predict).
+    `checkpoint`: the workdir (config.json + checkpoints/) or its checkpoints/ folder. The model config is
+    rebuilt from config.json (experiments.train.build_model_config), a fresh TrainState is the template,
+    experiments.checkpoint.Checkpointer restores the latest step. rollout_fn is gphys_jax.model.rollout
+    when it exists, else gphys_jax.mpc.rollout_from_predict(gphys_jax.model.predict) (exact for H = 1).
     """
+    import ml_collections
+    from experiments import checkpoint as ck
+    from experiments import train as T
     from gphys_jax import model as M
-    try:
-        from experiments import checkpoint as ck
-    except ImportError as e:
-        raise cli.ConfigError(f"learned models need experiments/checkpoint.py ({e}); use model=analytic or mjx")
-    if checkpoint is None or not os.path.exists(checkpoint):
-        raise cli.ConfigError(f"--checkpoint DIR is required for a learned model (got {checkpoint!r})")
-    params = None
-    for name in ("load_params", "load_model", "restore_params"):
-        fn = getattr(ck, name, None)
-        if fn is not None:
-            params = fn(checkpoint)
-            if isinstance(params, tuple):
-                params = params[0]
-            break
-    if params is None:
-        params = _load_from_workdir(ck, M, checkpoint)
-    if not isinstance(params, M.Params):
-        raise cli.ConfigError(f"checkpoint {checkpoint} did not give gphys_jax.model.Params")
+    from gphys_jax.train import create_train_state
+
+    if checkpoint is None or not os.path.isdir(checkpoint):
+        raise cli.ConfigError(f"--checkpoint must be a training workdir, got {checkpoint!r}")
+    work = checkpoint
+    if not os.path.isfile(os.path.join(work, "config.json")) and os.path.isfile(
+            os.path.join(os.path.dirname(os.path.abspath(work)), "config.json")):
+        work = os.path.dirname(os.path.abspath(work))
+    cpath = os.path.join(work, "config.json")
+    if not os.path.isfile(cpath):
+        raise cli.ConfigError(f"{work} has no config.json (not an experiments.train workdir)")
+    with open(cpath) as f:
+        tconf = ml_collections.ConfigDict(json.load(f))
+    mcfg, tcfg = T.build_model_config(tconf), T.build_train_config(tconf)
+    template = create_train_state(mcfg, tcfg, 0)
+    ckdir = os.path.join(work, "checkpoints")
+    state = ck.Checkpointer(ckdir if os.path.isdir(ckdir) else work).restore(template)
+    if state is None:
+        raise cli.ConfigError(f"no checkpoint under {ckdir}")
     rollout = getattr(M, "rollout", None)
     rollout_fn = rollout if rollout is not None else mpc.rollout_from_predict(M.predict)
-    return params, M.perceive, rollout_fn
-
-
-def _load_from_workdir(ck, M, workdir):
-    import dataclasses
-    from gphys_jax import geometry as geo
-    path = os.path.join(workdir, "config.json")
-    if not os.path.isfile(path):
-        raise cli.ConfigError(f"{workdir} has no config.json (the model config)")
-    with open(path) as f:
-        conf = json.load(f)
-    mc = conf.get("model", conf)
-    fields = {f.name for f in dataclasses.fields(M.ModelConfig)}
-    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in mc.items() if k in fields and k != "grid"}
-    if "grid" in mc and isinstance(mc["grid"], dict):
-        g = mc["grid"]
-        kw["grid"] = geo.GridSpec(lo=tuple(g["lo"]), hi=tuple(g["hi"]), shape=tuple(g["shape"]))
-    cfg = M.ModelConfig(**kw)
-    params = M.init_params(cfg, jax.random.PRNGKey(0))
-    mgr = ck.Checkpointer(workdir).manager if hasattr(ck, "Checkpointer") else None
-    if mgr is None or mgr.latest_step() is None:
-        raise cli.ConfigError(f"no checkpoint found under {workdir}")
-    restored = mgr.restore(mgr.latest_step())
-    return M.Params(restored["params"], cfg)
+    return state.params, M.perceive, rollout_fn
 
 
 class Model:

@@ -1,0 +1,111 @@
+"""Latency of one MPC planning step (gphys_jax.mpc.plan, jitted, after warm-up, median of repeats).
+
+    python benchmarks/bench_mpc.py --out /tmp/bench_mpc.json            # N in 256/1024/4096, H in 1/5
+    python benchmarks/bench_mpc.py --small --out /tmp/bench_mpc.json    # quick CPU run
+
+Rollouts: gphys_jax.mpc.analytic_rollout (2 objects) and, when gphys_jax.model imports, a freshly
+initialised learned model ('xyz' and 'ours'; gphys_jax.model.rollout if it exists, else
+mpc.rollout_from_predict(model.predict)) on the state `perceive` gives for random views; perception
+is timed separately. `--small`: N in 64/256, the learned 'ours' model at a small config, H = 1 only
+for it. Prints a table and writes JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gphys_jax import mpc
+
+
+def _time(fn, repeats):
+    jax.block_until_ready(fn(0))          # compile
+    ts = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(i + 1))
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), ts
+
+
+def _learned(kind, small):
+    from gphys_jax import geometry as geo
+    from gphys_jax import model as M
+    kw = dict(kind=kind, num_objects=2, view_prediction=False)
+    if small or kind == "ours":
+        kw.update(image_hw=(64, 64), grid=geo.GridSpec((-0.32, -0.32, -0.02), (0.32, 0.32, 0.14), (32, 32, 8)),
+                  unet2d_features=(16, 32, 64), feat2d=16, unet3d_channels=(8, 16, 32), feat_view=16, feat=16)
+        if small:
+            kw.update(crop_size=8, dyn_channels=(16, 16, 32, 32), dyn_hidden=64)
+    cfg = M.ModelConfig(**kw)
+    params = M.init_params(cfg, jax.random.PRNGKey(0))
+    H, W = cfg.image_hw
+    rng = np.random.default_rng(0)
+    K = np.array([[H / 2 / np.tan(np.deg2rad(22.5)), 0, W / 2], [0, H / 2 / np.tan(np.deg2rad(22.5)), H / 2], [0, 0, 1]],
+                 np.float32)
+    T = np.eye(4, dtype=np.float32)
+    T[:3, 3] = [0.0, -0.7, 0.8]
+    c, s = np.cos(np.deg2rad(40)), np.sin(np.deg2rad(40))
+    T[:3, :3] = np.array([[1, 0, 0], [0, s, c], [0, -c, s]], np.float32)   # looking down at the table from -y
+    obs = dict(rgb=rng.integers(0, 255, (1, H, W, 3), dtype=np.uint8),
+               depth=rng.uniform(0.6, 1.2, (1, H, W)).astype(np.float32), K=K[None], T_wc=T[None],
+               obj_pos=np.array([[0.05, 0.0, 0.025], [-0.1, 0.1, 0.025]], np.float32),
+               obj_quat=np.tile(np.array([1, 0, 0, 0], np.float32), (2, 1)), obj_valid=np.ones(2, bool))
+    perc = lambda i: M.perceive(params, obs)
+    t_perc, _ = _time(perc, 3)
+    state = M.perceive(params, obs)
+    rollout = getattr(M, "rollout", None) or mpc.rollout_from_predict(M.predict)
+    return params, state, rollout, t_perc
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--small", action="store_true")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-learned", action="store_true")
+    args = ap.parse_args()
+    Ns = (64, 256) if args.small else (256, 1024, 4096)
+    Hs = (1, 5)
+    goal = jnp.array([[-0.1, -0.1], [0.05, 0.2]])
+    an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
+                "obj_radius": jnp.full(2, 0.04)}
+    models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs)]
+    if not args.no_learned:
+        for kind in ("xyz", "ours"):
+            try:
+                p, st, ro, tp = _learned(kind, args.small)
+                hs = (1,) if (args.small and kind == "ours") else Hs
+                models.append((kind, p, st, ro, tp, hs))
+            except Exception as e:   # the learned model is optional here
+                print(f"learned model {kind!r} skipped: {type(e).__name__}: {e}")
+    rows = []
+    dev = str(jax.devices()[0])
+    for name, params, state, rollout, t_perc, hs in models:
+        for H in hs:
+            for N in Ns:
+                for method in ("random", "cem") if name == "analytic" else ("random",):
+                    cfg = mpc.PlannerConfig(num_candidates=N, horizon=H, method=method, cem_elites=min(64, N),
+                                            rollout_chunk=256 if name == "ours" else 0)
+                    fn = lambda i: mpc.plan(rollout, params, state, goal, jax.random.PRNGKey(i), cfg)
+                    med, ts = _time(fn, args.repeats)
+                    rows.append(dict(model=name, method=method, N=N, H=H, plan_ms=med * 1e3,
+                                     perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
+                    print(f"{name:9s} {method:6s} N={N:5d} H={H}  plan {med * 1e3:9.2f} ms"
+                          + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)
+    print("\n| model | method | N | H | plan ms (median) | perceive ms |\n|---|---|---|---|---|---|")
+    for r in rows:
+        pm = "-" if r["perceive_ms"] is None else f"{r['perceive_ms']:.1f}"
+        print(f"| {r['model']} | {r['method']} | {r['N']} | {r['H']} | {r['plan_ms']:.2f} | {pm} |")
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(dict(device=dev, small=args.small, rows=rows), f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
