@@ -1,0 +1,367 @@
+"""Evaluate one trained checkpoint: the paper's single-step tables, multi-step unrolling, detection, figures.
+
+    python -m experiments.evaluate --config experiments/configs/paper_1obj.py --checkpoint runs/paper_1obj \\
+        [--data DIR] [--out DIR] [--views 3,1] [--boxes gt|detected] [--extra novel=data/novel,...]
+        [--detector WORKDIR --detector-config CFG.py] [--max-examples N] [--batch-size B] [--figures 3]
+
+Over the WHOLE test split of `--data` (default `config.data.path`; `--max-examples` subsamples only
+when asked), jitted per batch:
+  * single-step error per example (one valid object in one push step): translation (mm, Euclidean)
+    and rotation (deg, geodesic) of the predicted (dp, dq), and of zero motion on the same examples;
+    mean, std, 95% CI, n -- for each number of views in `--views` (default config.eval.num_views);
+  * multi-step: from the t = 0 observation of each test trajectory, `gphys_jax.rollout` over its T
+    actions, with temporal skip connections and without (3D kinds); error of the poses after each
+    push vs the dataset's poses at t = 1..T;
+  * detection ('ours', 'ours-depth'): box AP@0.25 / AP@0.5 and mask IoU (`model.detection_metrics`);
+  * figures: Figure 2 style overhead footprints of the first `--figures` trajectories and error vs
+    unroll step (PNG next to the JSON).
+`--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
+'2d-multiview') take the object centres from a detector checkpoint (`--detector` workdir of an
+'ours' run, its config file `--detector-config`). `--extra label=DIR,...` evaluates further test
+sets (novel objects/viewpoints: `novel`; other effectors: `varfinger`) the same way.
+Writes `eval.json` and `eval.md` (tables in the paper's layout beside the paper's numbers) in `--out`
+(default <checkpoint workdir>/eval_<boxes>). `python -m experiments.report` combines several.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import cli
+from envs.cli import ConfigError
+
+__all__ = ["load_checkpoint", "single_step", "multi_step", "evaluate_checkpoint", "main"]
+
+_IDENT = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def _ckpt_dirs(path: str) -> tuple[str, str]:
+    """(workdir, orbax directory) of `--checkpoint` (a train workdir or its checkpoints/ folder)."""
+    path = os.path.abspath(path)
+    if os.path.isdir(os.path.join(path, "checkpoints")):
+        return path, os.path.join(path, "checkpoints")
+    if os.path.isdir(path):
+        return os.path.dirname(path), path
+    raise ConfigError(f"no checkpoint directory at {path}")
+
+
+def load_checkpoint(config, checkpoint: str, boxes: str | None = None):
+    """Params of the latest checkpoint in `checkpoint` for `config` -> (Params, step)."""
+    import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview')
+    import orbax.checkpoint as ocp
+
+    from experiments.checkpoint import Checkpointer
+    from experiments.train import build_model_config, build_train_config
+    from gphys_jax import train as train_lib
+    if boxes is not None:
+        config.model.boxes = boxes
+    mcfg = build_model_config(config)
+    tcfg = build_train_config(config)
+    # shapes only: a real init runs op by op (hundreds of small compiles, ~30 s on the CPU)
+    template = jax.eval_shape(lambda: train_lib.create_train_state(mcfg, tcfg, int(config.seed)))
+    _, d = _ckpt_dirs(checkpoint)
+    ck = Checkpointer(d, 0, 1)
+    try:
+        step = ck.latest_step()
+        if step is None:
+            raise ConfigError(f"no checkpoint in {d}")
+        # Restore straight through the manager: Checkpointer.check_compatible reads item_metadata,
+        # which a fresh manager (new process, nothing saved yet) returns without the tree.
+        tree = {"step": template.step, "params": template.params.variables, "opt_state": template.opt_state,
+                "rng": template.rng}
+        try:
+            got = ck.manager.restore(step, args=ocp.args.StandardRestore(tree))
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"checkpoint {d}/{step} does not fit config {config.name!r} "
+                              f"(model kind {mcfg.kind!r}): {str(e).splitlines()[0][:300]}") from None
+    finally:
+        ck.close()
+    want = jax.tree.map(lambda x: x.shape, template.params.variables)
+    have = jax.tree.map(lambda x: x.shape, got["params"])
+    if want != have:
+        raise ConfigError(f"checkpoint {d}/{step} has other parameter shapes than config {config.name!r}")
+    return template.params.replace(variables=got["params"]), int(got["step"])
+
+
+# ----------------------------------------------------------------------------------------------
+# jitted model calls
+
+
+def _detected_pos(det_params, obs):
+    from gphys_jax import model as M
+    st, _, _ = M.perceive_batch(det_params, obs, False, "detected")
+    return st.pos
+
+
+@jax.jit
+def _single_fn(params, det_params, batch):
+    from gphys_jax import model as M
+    cfg = params.config
+    kind = M.MODEL_KINDS[cfg.kind]
+    if det_params is not None:
+        batch = dict(batch, obj_pos=_detected_pos(det_params, batch))
+    state, aux, _ = kind.perceive(params.variables, cfg, batch, False, None)
+    dp, dq = kind.predict(params.variables, cfg, state, jnp.asarray(batch["action"], jnp.float32))
+    out = {"dp": dp, "dq": dq}
+    if "det_boxes" in aux:
+        out.update(det_boxes=aux["det_boxes"], det_scores=aux["det_scores"], det_valid=aux["det_valid"],
+                   det_masks=M.instance_masks(aux["det"]["mask"], aux["det_boxes"], aux["det_valid"], cfg.grid))
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("skips",))
+def _multi_fn(params, det_params, obs, actions, skips):
+    from gphys_jax import model as M
+    from gphys_jax.rollout import rollout_batch
+    if det_params is not None:
+        obs = dict(obs, obj_pos=_detected_pos(det_params, obs))
+    state, _, _ = M.perceive_batch(params, obs, False, None)
+    return tuple(rollout_batch(params, state, actions, skip=s) for s in skips)
+
+
+_MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ", "action",
+               "dp", "dq")
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluations
+
+
+def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_examples: int = 0,
+                det_params=None) -> dict:
+    """Per-example single-step errors over the test split -> summaries (+ detection metrics)."""
+    from gphys_jax import metrics as mx
+    from gphys_jax import model as M
+    n_all = len(ds)
+    ids = np.arange(n_all)
+    if max_examples and max_examples < n_all:
+        ids = np.sort(np.random.default_rng([seed, 3]).choice(n_all, max_examples, replace=False))
+    errs = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg")}
+    det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "obj_box", "obj_valid")}
+    mask_iou, n_gt_mask = 0.0, 0
+    for bi, s in enumerate(range(0, len(ids), batch_size)):
+        b = ds.make_batch(ids[s:s + batch_size], num_views, np.random.default_rng([seed, 1, bi]), with_view=False)
+        out = jax.device_get(_single_fn(params, det_params, {k: b[k] for k in _MODEL_KEYS}))
+        v = np.asarray(b["obj_valid"], bool)
+        errs["trans_mm"].append(mx.translation_error_mm(out["dp"], b["dp"])[v])
+        errs["rot_deg"].append(mx.rotation_error_deg(out["dq"], b["dq"])[v])
+        errs["zero_trans_mm"].append(mx.translation_error_mm(np.zeros_like(b["dp"]), b["dp"])[v])
+        errs["zero_rot_deg"].append(mx.rotation_error_deg(np.broadcast_to(_IDENT, b["dq"].shape), b["dq"])[v])
+        if "det_boxes" in out:
+            for k in ("det_boxes", "det_scores", "det_valid"):
+                det[k].append(np.asarray(out[k]))
+            det["obj_box"].append(b["obj_box"])
+            det["obj_valid"].append(v)
+            dm = M.detection_metrics(out["det_boxes"], out["det_scores"], out["det_valid"], b["obj_box"], v,
+                                     out["det_masks"], b["obj_occ"] >= 128, thresholds=())
+            if dm["num_gt"]:
+                mask_iou += dm["mask_iou"] * dm["num_gt"]
+                n_gt_mask += dm["num_gt"]
+    res = {k: mx.summarize(np.concatenate(v)) for k, v in errs.items()}
+    res["num_examples"] = int(len(ids))
+    res["num_test_examples"] = int(n_all)
+    res["num_views"] = int(num_views)
+    if det["det_boxes"]:
+        cat = {k: np.concatenate(v) for k, v in det.items()}
+        dm = M.detection_metrics(cat["det_boxes"], cat["det_scores"], cat["det_valid"], cat["obj_box"], cat["obj_valid"])
+        dm["mask_iou"] = mask_iou / n_gt_mask if n_gt_mask else float("nan")
+        res["detection"] = dm
+    return res
+
+
+def _points_local(occ, grid, p0, q0, max_points=1500):
+    """Occupied voxel centres (occupancy >= 0.5) of one object at t = 0 in its object frame: f64[n, 3]."""
+    from experiments.report import _rot
+    idx = np.argwhere(np.asarray(occ) >= 128)
+    if len(idx) > max_points:
+        idx = idx[np.linspace(0, len(idx) - 1, max_points).astype(int)]
+    lo, vs = np.asarray(grid["lo"], np.float64), float(grid["voxel_size"])
+    world = lo + (idx + 0.5) * vs
+    return (world - np.asarray(p0, np.float64)) @ _rot(q0)
+
+
+def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_trajectories: int = 0,
+               det_params=None, n_figure: int = 3) -> dict:
+    """Unroll from each test trajectory's t = 0 observation -> per-step summaries and figure examples."""
+    from gphys_jax import metrics as mx
+    from gphys_jax.rollout import rollout_mode
+    cfg = params.config
+    pose_model = rollout_mode(cfg.kind) == "poses"
+    skips = (True,) if pose_model else (True, False)
+    n = ds.n_trajectories if not max_trajectories else min(max_trajectories, ds.n_trajectories)
+    preds = {s: {"pos": [], "quat": []} for s in skips}
+    gts = {"pos": [], "quat": [], "valid": []}
+    figs = []
+    grid = ds.manifest["grid"]
+    for s in range(0, n, batch_size):
+        ids = range(s, min(n, s + batch_size))
+        cols = {k: [] for k in ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ")}
+        acts, gp, gq = [], [], []
+        trajs = []
+        for i in ids:
+            a = ds.trajectory(i)
+            trajs.append(a)
+            v = np.sort(np.random.default_rng([seed, 2, i]).choice(ds.n_cameras, num_views, replace=False))
+            cols["rgb"].append(a["rgb"][0, v])
+            cols["depth"].append(a["depth"][0, v].astype(np.float32) * np.float32(0.001))
+            cols["K"].append(a["K"][v])
+            cols["T_wc"].append(a["T_wc"][v])
+            for k in ("obj_pos", "obj_quat", "obj_box", "obj_occ"):
+                cols[k].append(a[k][0])
+            cols["obj_valid"].append(a["obj_valid"])
+            acts.append(a["action"])
+            gp.append(a["obj_pos"][1:])
+            gq.append(a["obj_quat"][1:])
+        obs = {k: np.stack(v) for k, v in cols.items()}
+        outs = jax.device_get(_multi_fn(params, det_params, obs, np.stack(acts).astype(np.float32), skips))
+        for sk, o in zip(skips, outs):
+            preds[sk]["pos"].append(np.asarray(o["pos"]))
+            preds[sk]["quat"].append(np.asarray(o["quat"]))
+        gts["pos"].append(np.stack(gp))
+        gts["quat"].append(np.stack(gq))
+        gts["valid"].append(obs["obj_valid"])
+        for j, (i, a) in enumerate(zip(ids, trajs)):
+            if len(figs) >= n_figure:
+                break
+            O = a["obj_pos"].shape[1]
+            figs.append({
+                "traj": int(i), "voxel": float(grid["voxel_size"]), "valid": a["obj_valid"].tolist(),
+                "pose_model": pose_model,
+                "points_local": [_points_local(a["obj_occ"][0, o], grid, a["obj_pos"][0, o], a["obj_quat"][0, o]).tolist()
+                                 if a["obj_valid"][o] else [] for o in range(O)],
+                "gt_pos": np.asarray(a["obj_pos"]).tolist(), "gt_quat": np.asarray(a["obj_quat"]).tolist(),
+                "pred": {("skip" if sk else "noskip"): {"pos": np.asarray(o["pos"][j]).tolist(),
+                                                         "quat": np.asarray(o["quat"][j]).tolist()}
+                         for sk, o in zip(skips, outs)}})
+    valid = np.concatenate(gts["valid"])
+    gP, gQ = np.concatenate(gts["pos"]), np.concatenate(gts["quat"])
+    res = {"pose_model": pose_model, "num_trajectories": int(n), "num_views": int(num_views)}
+    for sk in (True, False):
+        src = preds[sk] if sk in preds else preds[True]      # pose models: one variant, reported twice
+        e = mx.multistep_errors(np.concatenate(src["pos"]), np.concatenate(src["quat"]), gP, gQ, valid)
+        res["skip" if sk else "noskip"] = {"trans_mm": e["trans_mm"], "rot_deg": e["rot_deg"]}
+    return res, figs
+
+
+def _dataset_label(ds) -> str:
+    c = ds.config
+    if c.get("object_pool") == "novel" or not c.get("camera_ids", (0,)):
+        return "novel"
+    if len(c.get("effectors", ()) or ()) > 1:
+        return "varfinger"
+    return "test"
+
+
+def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = None, views=None,
+                        boxes: str | None = None, extra: dict | None = None, batch_size: int = 0,
+                        max_examples: int = 0, n_figure: int = 3, detector=None, multistep: bool = True,
+                        log=print) -> dict:
+    """The library behind the CLI: evaluate, write eval.json + eval.md + PNGs in `out`, return the results."""
+    from envs.dataset import Dataset, DatasetError
+    from experiments import report
+    from experiments.train import _expect
+    params, step = load_checkpoint(config, checkpoint, boxes)
+    cfg = params.config
+    det_params = None
+    if cfg.boxes == "detected" and cfg.kind not in ("ours", "ours-depth"):
+        if detector is None:
+            raise ConfigError(f"--boxes detected for model kind {cfg.kind!r} needs a detector: "
+                              f"--detector WORKDIR --detector-config CONFIG.py (an 'ours' run)")
+        det_params, _ = detector
+        det_params = det_params.replace(config=__import__("dataclasses").replace(det_params.config, boxes="detected"))
+    views = tuple(int(v) for v in (views or config.eval.num_views))
+    bs = int(batch_size or config.eval.batch_size)
+    sets = {}
+    main_path = data or config.data.path
+    for label, path in [(None, main_path)] + list((extra or {}).items()):
+        try:
+            ds = Dataset(path, "test", expect=_expect(config))
+        except DatasetError as e:
+            raise ConfigError(f"test set {path}: {e}") from None
+        sets[label or _dataset_label(ds)] = ds
+    os.makedirs(out, exist_ok=True)
+    res = {"meta": {"kind": cfg.kind, "boxes": cfg.boxes, "n_objects": cfg.num_objects, "config_name": config.name,
+                    "checkpoint": os.path.abspath(checkpoint), "step": step, "seed": int(config.seed),
+                    "views": list(views), "time": time.strftime("%Y-%m-%d %H:%M:%S")},
+           "datasets": {}}
+    seed = int(config.seed) + 1
+    for label, ds in sets.items():
+        d = res["datasets"][label] = {"path": os.path.abspath(ds.path), "n_trajectories": ds.n_trajectories,
+                                      "n_examples": len(ds), "single_step": {}, "multistep": {}, "detection": {}}
+        for v in views:
+            if v > ds.n_cameras:
+                log(f"{label}: skipping {v} views (the set has {ds.n_cameras} cameras)")
+                continue
+            t0 = time.time()
+            s = single_step(params, ds, v, bs, seed, max_examples, det_params)
+            if "detection" in s:
+                d["detection"][str(v)] = s.pop("detection")
+            d["single_step"][str(v)] = s
+            log(f"{label} {v} views: translation {s['trans_mm']['mean']:.2f} ± {s['trans_mm']['std']:.2f} mm, "
+                f"rotation {s['rot_deg']['mean']:.2f} ± {s['rot_deg']['std']:.2f} deg over {s['trans_mm']['n']} "
+                f"examples ({time.time() - t0:.1f} s)")
+            if multistep:
+                m, figs = multi_step(params, ds, v, bs, seed, max_examples and max(1, max_examples // ds.n_steps),
+                                     det_params, n_figure if v == views[0] else 0)
+                d["multistep"][str(v)] = m
+                if figs:
+                    d["figure_examples"] = figs
+    with open(os.path.join(out, "eval.json"), "w") as f:
+        json.dump(res, f, indent=1)
+    rep = report.build_report([res], out, figures=True, stem="eval")
+    res["figures"] = rep["figures"]
+    with open(os.path.join(out, "eval.json"), "w") as f:
+        json.dump(res, f, indent=1)
+    log(f"wrote {os.path.join(out, 'eval.json')} and eval.md ({len(rep['figures'])} figures)")
+    return res
+
+
+def main(argv) -> None:
+    config, ex = cli.parse_args(argv, extra={"checkpoint": None, "data": None, "out": None, "views": None,
+                                             "boxes": None, "extra": None, "batch-size": 0, "max-examples": 0,
+                                             "figures": 3, "detector": None, "detector-config": None,
+                                             "multistep": True})
+    if not ex["checkpoint"]:
+        raise ConfigError("missing --checkpoint DIR (a training workdir or its checkpoints/ folder)")
+    if ex["boxes"] not in (None, "gt", "detected"):
+        raise ConfigError(f"--boxes must be 'gt' or 'detected', got {ex['boxes']!r}")
+    views = None
+    if ex["views"]:
+        try:
+            views = [int(v) for v in str(ex["views"]).split(",") if v.strip()]
+        except ValueError:
+            raise ConfigError(f"--views expects numbers like 3 or 3,1; got {ex['views']!r}") from None
+        for v in views:
+            cli.check_range("--views", v, 1, 27)
+    extra = {}
+    for item in (ex["extra"] or "").split(","):
+        if item.strip():
+            if "=" not in item:
+                raise ConfigError(f"--extra expects label=DIR[,label=DIR], got {item!r}")
+            k, v = item.split("=", 1)
+            extra[k.strip()] = v.strip()
+    detector = None
+    if ex["detector"]:
+        if not ex["detector-config"]:
+            raise ConfigError("--detector needs --detector-config CONFIG.py (the detector run's config)")
+        dcfg, dval = cli.load_config_file(ex["detector-config"])
+        if dval:
+            dval(dcfg)
+        detector = load_checkpoint(dcfg, ex["detector"], "detected")
+    workdir, _ = _ckpt_dirs(ex["checkpoint"])
+    boxes = ex["boxes"] or config.model.boxes
+    out = ex["out"] or os.path.join(workdir, f"eval_{boxes}")
+    evaluate_checkpoint(config, ex["checkpoint"], out, data=ex["data"], views=views, boxes=ex["boxes"],
+                        extra=extra, batch_size=int(ex["batch-size"]), max_examples=int(ex["max-examples"]),
+                        n_figure=int(ex["figures"]), detector=detector, multistep=bool(ex["multistep"]))
+
+
+if __name__ == "__main__":
+    cli.run_main(main)

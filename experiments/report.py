@@ -1,0 +1,370 @@
+"""Collect `experiments.evaluate` results into the paper's tables and figures.
+
+    python -m experiments.report --results runs/eval/xyz runs/eval/ours ... --out docs/results
+
+Each `--results` entry is a directory holding an `eval.json` (or the file itself). Writes
+`results.md` and `results.json` in `--out`: Table 1 (1 object, gt boxes, per number of views),
+Table 2 (2 objects; the training effector, and the varfinger set), Table 3 (1 object, detected
+boxes), the novel-object / novel-viewpoint set where evaluated, multi-step error per unroll step
+(with and without temporal skip connections) and detection AP / mask IoU; each cell is
+mean ± std over the test examples (n given per column) beside the paper's number. Figures
+(matplotlib, Agg): `fig2_<set>.png` (Figure 2 style overhead footprints, a row per model: ground
+truth red, prediction green, overlap black) and `multistep_<set>.png` (error vs unroll step).
+
+The drawing functions here are also what `experiments.evaluate` uses for one checkpoint's figures.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from typing import Sequence
+
+import numpy as np
+
+from envs import cli
+from envs.cli import ConfigError
+
+__all__ = ["PAPER", "KIND_LABEL", "MODEL_ORDER", "footprint_image", "figure2", "plot_multistep",
+           "load_results", "build_report", "main"]
+
+MODEL_ORDER = ("xyz", "2d-multiview", "ours-depth", "ours")
+KIND_LABEL = {"xyz": "XYZ", "2d-multiview": "2D-multiview", "ours-depth": "ours-depth", "ours": "ours"}
+
+# The paper's single-step errors (paper.txt Tables 1-3): PAPER[table][row] = {kind: (mm, deg)}.
+PAPER = {
+    "table1": {"3views + gt-bbox": {"xyz": (17.68, 6.13), "2d-multiview": (17.72, 7.68), "ours-depth": (12.38, 5.79),
+                                    "ours": (9.02, 5.62)},
+               "1view + gt-bbox": {"xyz": (17.68, 6.13), "2d-multiview": (17.60, 7.85), "ours-depth": (12.26, 5.96),
+                                   "ours": (9.80, 5.84)}},
+    "table2": {"3views + gt-bbox": {"xyz": (13.9, 10.3), "2d-multiview": (13.9, 11.7), "ours-depth": (8.30, 3.90),
+                                    "ours": (7.12, 3.94)},
+               "3views + gt-bbox + varfinger": {"xyz": (19.4, 11.4), "2d-multiview": (23.2, 12.8),
+                                                "ours-depth": (13.6, 4.06), "ours": (12.5, 4.07)}},
+    "table3": {"3views + est-bbox": {"xyz": (18.24, 10.03), "2d-multiview": (17.88, 7.62), "ours-depth": (17.60, 6.94),
+                                     "ours": (14.56, 6.76)}},
+}
+TABLE_TITLE = {
+    "table1": "Table 1: single-step prediction error, 1 object, ground-truth boxes",
+    "table2": "Table 2: single-step prediction error, multiple objects",
+    "table3": "Table 3: single-step prediction error, 1 object, detected boxes",
+    "novel": "Novel objects / novel viewpoints (not in the paper)",
+    "other": "Other settings",
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# figures
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _rot(q):
+    """wxyz -> rotation matrices (numpy): f[..., 4] -> f[..., 3, 3]."""
+    q = np.asarray(q, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def _splat(points_local, pos, quat, lo, px, shape, sub):
+    """Occupancy image of object points (object frame, metres, voxel centres) at a pose, seen from above."""
+    img = np.zeros(shape, bool)
+    for pts, p, q in zip(points_local, pos, quat):
+        if len(pts) == 0:
+            continue
+        w = np.asarray(pts, np.float64)
+        world = w @ _rot(q).T + np.asarray(p)
+        if sub is not None and len(sub):
+            world = (world[:, None, :] + (sub @ _rot(q).T)[None]).reshape(-1, 3)
+        ij = np.floor((world[:, :2] - lo) / px).astype(int)
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < shape[1])
+        img[ij[ok, 0], ij[ok, 1]] = True
+    return img
+
+
+def footprint_image(points_local, voxel, gt_pos, gt_quat, pred_pos, pred_quat, extent, px=None):
+    """RGB overhead image: gt footprint red, predicted green, overlap black, background white.
+
+    points_local: per object f[n, 3] voxel centres in the object frame; voxel: voxel size (m);
+    gt_/pred_ pos f[O, 3], quat f[O, 4]; extent (xlo, xhi, ylo, yhi) metres. Returns u8[H, W, 3]
+    with +x to the right and +y up (an overhead camera)."""
+    px = px or voxel / 3.0
+    lo = np.array([extent[0], extent[2]])
+    shape = (max(1, int(np.ceil((extent[1] - extent[0]) / px))), max(1, int(np.ceil((extent[3] - extent[2]) / px))))
+    n = max(2, int(np.ceil(voxel / px)) + 1)
+    k = (np.arange(n) + 0.5) / n - 0.5
+    sub = np.stack(np.meshgrid(k, k, k, indexing="ij"), -1).reshape(-1, 3) * voxel
+    g = _splat(points_local, gt_pos, gt_quat, lo, px, shape, sub)
+    p = _splat(points_local, pred_pos, pred_quat, lo, px, shape, sub)
+    img = np.full(shape + (3,), 255, np.uint8)
+    img[g & ~p] = (220, 30, 30)
+    img[p & ~g] = (30, 170, 30)
+    img[g & p] = (0, 0, 0)
+    return np.transpose(img, (1, 0, 2))[::-1]          # rows = -y, columns = +x
+
+
+def _extent(ex, preds, margin=0.04):
+    pts = [np.asarray(ex["gt_pos"])[..., :2].reshape(-1, 2)]
+    for pr in preds:
+        pts.append(np.asarray(pr["pos"])[..., :2].reshape(-1, 2))
+    r = max((np.max(np.abs(np.asarray(p))) for p in ex["points_local"] if len(p)), default=0.05)
+    allp = np.concatenate(pts)
+    lo, hi = allp.min(0) - r - margin, allp.max(0) + r + margin
+    c, h = (lo + hi) / 2, max(hi - lo) / 2
+    return (c[0] - h, c[0] + h, c[1] - h, c[1] + h)
+
+
+def figure2(rows: Sequence[tuple], path: str, title: str = "") -> str:
+    """Figure 2 style grid: one row per (label, example, prediction), one column per unroll step.
+
+    example: dict(points_local, voxel, gt_pos f[T+1, O, 3], gt_quat f[T+1, O, 4], valid bool[O]);
+    prediction: dict(pos f[T, O, 3], quat f[T, O, 4]). Writes a PNG at `path` and returns it."""
+    plt = _plt()
+    T = max(len(np.asarray(pr["pos"])) for _, _, pr in rows)
+    fig, axes = plt.subplots(len(rows), T, figsize=(1.8 * T + 1.2, 1.8 * len(rows) + 0.4), squeeze=False)
+    for r, (label, ex, pr) in enumerate(rows):
+        v = np.asarray(ex["valid"], bool)
+        pts = [np.asarray(p) for p, ok in zip(ex["points_local"], v) if ok]
+        ext = _extent(ex, [pr])
+        gp, gq = np.asarray(ex["gt_pos"]), np.asarray(ex["gt_quat"])
+        pp, pq = np.asarray(pr["pos"]), np.asarray(pr["quat"])
+        for t in range(T):
+            ax = axes[r, t]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if t < len(pp):
+                img = footprint_image(pts, ex["voxel"], gp[t + 1][v], gq[t + 1][v], pp[t][v], pq[t][v], ext)
+                ax.imshow(img, extent=ext, interpolation="nearest")
+            if r == 0:
+                ax.set_title(f"step {t + 1}", fontsize=9)
+            if t == 0:
+                ax.set_ylabel(label, fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_multistep(curves: Sequence[dict], path: str, title: str = "") -> str:
+    """Error vs unroll step: curves = [dict(label, trans (list of summaries), rot (list), dashed bool)]."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    for c in curves:
+        for ax, key in zip(axes, ("trans", "rot")):
+            s = c[key]
+            x = np.arange(1, len(s) + 1)
+            m = np.array([d["mean"] for d in s])
+            ci = np.array([d["ci95"] for d in s])
+            line, = ax.plot(x, m, "--" if c.get("dashed") else "-", marker="o", ms=3, label=c["label"])
+            ax.fill_between(x, m - ci, m + ci, alpha=0.15, color=line.get_color())
+    axes[0].set_ylabel("position error (mm)")
+    axes[1].set_ylabel("orientation error (deg)")
+    for ax in axes:
+        ax.set_xlabel("unroll step")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# tables
+
+
+def _cell(s, paper=None, digits=2):
+    from gphys_jax.metrics import format_cell
+    txt = format_cell(s, digits)
+    if paper is not None:
+        txt += f" (paper {paper:g})"
+    return txt
+
+
+def _setting(meta, label, views):
+    """(table key, row name) of one evaluated setting."""
+    boxes = "gt-bbox" if meta["boxes"] == "gt" else "est-bbox"
+    vname = f"{views}view{'s' if int(views) != 1 else ''}"
+    row = f"{vname} + {boxes}"
+    if label == "novel":
+        return "novel", row
+    if label == "varfinger":
+        return ("table2" if meta["n_objects"] > 1 else "other"), row + " + varfinger"
+    if meta["boxes"] == "detected":
+        return ("table3" if meta["n_objects"] == 1 else "other"), row
+    return ("table1" if meta["n_objects"] == 1 else "table2"), row
+
+
+def load_results(paths: Sequence[str]) -> list[dict]:
+    out = []
+    for p in paths:
+        f = os.path.join(p, "eval.json") if os.path.isdir(p) else p
+        if not os.path.isfile(f):
+            raise ConfigError(f"no eval.json at {p}")
+        with open(f) as fh:
+            r = json.load(fh)
+        r["_dir"] = os.path.dirname(os.path.abspath(f))
+        out.append(r)
+    return out
+
+
+def _kinds(results):
+    ks = {r["meta"]["kind"] for r in results}
+    return [k for k in MODEL_ORDER if k in ks] + sorted(ks - set(MODEL_ORDER))
+
+
+def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, stem: str = "results") -> dict:
+    """Tables (Markdown + JSON) and figures from several evaluations; returns the JSON written."""
+    os.makedirs(out_dir, exist_ok=True)
+    kinds = _kinds(results)
+    cells: dict = {}         # table -> row -> kind -> dict(trans, rot, n)
+    for r in results:
+        meta = r["meta"]
+        for label, d in r["datasets"].items():
+            for views, s in d["single_step"].items():
+                tab, row = _setting(meta, label, views)
+                cells.setdefault(tab, {}).setdefault(row, {})[meta["kind"]] = {
+                    "trans_mm": s["trans_mm"], "rot_deg": s["rot_deg"], "n": s["trans_mm"]["n"],
+                    "zero_trans_mm": s.get("zero_trans_mm"), "zero_rot_deg": s.get("zero_rot_deg"),
+                    "checkpoint": meta.get("checkpoint"), "step": meta.get("step")}
+    md = ["# Evaluation results", "",
+          "Cells: mean ± std over the test examples (one example = one valid object in one push step), "
+          "with the paper's number in brackets; n = number of test examples. Produced by "
+          "`python -m experiments.report`.", ""]
+    for tab in ("table1", "table2", "table3", "novel", "other"):
+        if tab not in cells:
+            continue
+        md += [f"## {TABLE_TITLE[tab]}", "", "| Setting | Metric | " + " | ".join(KIND_LABEL.get(k, k) for k in kinds) + " |",
+               "|---|---|" + "---|" * len(kinds)]
+        for row, per in sorted(cells[tab].items(), key=lambda kv: (-int(kv[0].split("view")[0]), kv[0])):
+            paper = PAPER.get(tab, {}).get(row, {})
+            for mi, (metric, key) in enumerate((("position (mm)", "trans_mm"), ("orientation (deg)", "rot_deg"))):
+                vals = [(_cell(per[k][key], paper[k][mi] if k in paper else None) if k in per else
+                         (f"— (paper {paper[k][mi]:g})" if k in paper else "—")) for k in kinds]
+                md.append(f"| {row if mi == 0 else ''} | {metric} | " + " | ".join(vals) + " |")
+            md.append("| | n examples | " + " | ".join(str(per[k]["n"]) if k in per else "—" for k in kinds) + " |")
+            zero = next((per[k] for k in kinds if k in per and per[k].get("zero_trans_mm")), None)
+            if zero:
+                md.append(f"| | zero motion (mm / deg) | {_cell(zero['zero_trans_mm'])} / {_cell(zero['zero_rot_deg'])}"
+                          + " |" * len(kinds))
+        md.append("")
+    # multi-step
+    ms_json: dict = {}
+    figs = []
+    for r in results:
+        meta = r["meta"]
+        for label, d in r["datasets"].items():
+            for views, m in d.get("multistep", {}).items():
+                ms_json.setdefault(f"{label}/{views}", {})[meta["kind"]] = m
+    if ms_json:
+        md += ["## Multi-step prediction error per unroll step (section 4.2)", "",
+               "From the initial observation of each test trajectory; poses after each push vs ground truth. "
+               "'skip' = temporal skip connections (eqs. 2-4), 'no skip' = re-crop the last prediction; the "
+               "pose models (XYZ, 2D-multiview) feed poses back and have one variant.", ""]
+        for key, per in sorted(ms_json.items()):
+            T = max(len(v["skip"]["trans_mm"]) for v in per.values())
+            md += [f"### {key} views", "", "| Model | Metric | " + " | ".join(f"step {t + 1}" for t in range(T)) + " |",
+                   "|---|---|" + "---|" * T]
+            curves = []
+            for k in [k for k in kinds if k in per]:
+                for var in ("skip", "noskip"):
+                    if var not in per[k]:
+                        continue
+                    name = KIND_LABEL.get(k, k) + ("" if per[k].get("pose_model") else
+                                                   (" (skip)" if var == "skip" else " (no skip)"))
+                    for metric, mk in (("mm", "trans_mm"), ("deg", "rot_deg")):
+                        md.append(f"| {name} | {metric} | " + " | ".join(_cell(s) for s in per[k][var][mk]) + " |")
+                    curves.append({"label": name, "trans": per[k][var]["trans_mm"], "rot": per[k][var]["rot_deg"],
+                                   "dashed": var == "noskip"})
+            md.append("")
+            if figures and curves:
+                fn = f"multistep_{key.replace('/', '_')}v.png"
+                plot_multistep(curves, os.path.join(out_dir, fn), f"multi-step error, {key} views")
+                md += [f"![multi-step error]({fn})", ""]
+                figs.append(fn)
+    # Figure 2: one row per model on the first example every model has
+    if figures:
+        by_set: dict = {}
+        for r in results:
+            for label, d in r["datasets"].items():
+                for ex in d.get("figure_examples", []):
+                    by_set.setdefault(label, {}).setdefault(ex["traj"], []).append((r["meta"]["kind"], ex))
+        for label, per_traj in sorted(by_set.items()):
+            # several models: the trajectory most of them have; one model: its first few trajectories
+            order = sorted(per_traj, key=lambda t: (-len(per_traj[t]), t))
+            trajs = order[:1] if len(results) > 1 else order[:3]
+            rows = []
+            for traj in trajs:
+                for kind, ex in sorted(per_traj[traj], key=lambda ke: MODEL_ORDER.index(ke[0]) if ke[0] in MODEL_ORDER else 9):
+                    for var in ("skip", "noskip"):
+                        if var in ex["pred"] and not (var == "noskip" and ex.get("pose_model")):
+                            name = KIND_LABEL.get(kind, kind) + ("" if ex.get("pose_model") else f" ({var})")
+                            rows.append((name if len(trajs) == 1 else f"#{traj} {name}", ex, ex["pred"][var]))
+            if rows:
+                fn = f"fig2_{label}.png"
+                tl = ", ".join(str(t) for t in trajs)
+                figure2(rows, os.path.join(out_dir, fn), f"{label}: trajectory {tl} (red gt, green predicted, black overlap)")
+                md += [f"## Figure 2 style unrolling ({label}, trajectory {tl})", "", f"![unrolling]({fn})", ""]
+                figs.append(fn)
+    # detection
+    det = [(r["meta"], label, v, s) for r in results for label, d in r["datasets"].items()
+           for v, s in d.get("detection", {}).items()]
+    if det:
+        md += ["## 3D detection", "", "| Model | Set | Views | AP@0.25 | AP@0.5 | mask IoU | n gt objects |",
+               "|---|---|---|---|---|---|---|"]
+        for meta, label, v, s in det:
+            md.append(f"| {KIND_LABEL.get(meta['kind'], meta['kind'])} | {label} | {v} | {s.get('ap@0.25', float('nan')):.3f} | "
+                      f"{s.get('ap@0.5', float('nan')):.3f} | {s.get('mask_iou', float('nan')):.3f} | {s.get('num_gt', 0)} |")
+        md.append("")
+    md += ["## Evaluations", "", "| Model | boxes | objects | checkpoint | step |", "|---|---|---|---|---|"]
+    for r in results:
+        m = r["meta"]
+        md.append(f"| {KIND_LABEL.get(m['kind'], m['kind'])} | {m['boxes']} | {m['n_objects']} | {m.get('checkpoint')} | "
+                  f"{m.get('step')} |")
+    out = {"tables": cells, "multistep": ms_json, "figures": figs, "paper": PAPER}
+    if stem != "eval":   # evaluate writes its own eval.json (the raw results)
+        with open(os.path.join(out_dir, f"{stem}.json"), "w") as f:
+            json.dump(out, f, indent=2)
+    with open(os.path.join(out_dir, f"{stem}.md"), "w") as f:
+        f.write("\n".join(md) + "\n")
+    return out
+
+
+def main(argv) -> None:
+    args = list(argv)
+    if "--results" not in args or "--out" not in args:
+        raise ConfigError("usage: python -m experiments.report --results DIR [DIR ...] --out DIR")
+    res, out, cur = [], None, None
+    for a in args:
+        if a in ("--results", "--out", "--no-figures"):
+            cur = a
+            if a == "--no-figures":
+                cur = None
+            continue
+        if cur == "--results":
+            res.append(a)
+        elif cur == "--out":
+            out = a
+            cur = None
+        else:
+            raise ConfigError(f"unexpected argument {a!r}")
+    if not res or out is None:
+        raise ConfigError("need --results DIR [DIR ...] and --out DIR")
+    build_report(load_results(res), out, figures="--no-figures" not in args)
+    print(f"wrote {os.path.join(out, 'results.md')}")
+
+
+if __name__ == "__main__":
+    cli.run_main(main)

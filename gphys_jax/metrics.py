@@ -1,0 +1,84 @@
+"""Evaluation metrics (numpy, float64): per-example pose errors, summaries with 95% CIs, multi-step errors.
+
+    e_mm  = translation_error_mm(p_pred, p_true)        # Euclidean, millimetres, per example
+    e_deg = rotation_error_deg(q_pred, q_true)          # geodesic angle, degrees, sign-invariant
+    s     = summarize(e_mm[valid])                      # {'mean', 'std', 'ci95', 'median', 'n'}
+    per_step = multistep_errors(pos_pred, quat_pred, pos_true, quat_true, valid)
+
+These run on host arrays after a jitted evaluation step (the errors are cheap; float64 keeps a
+5-degree rotation at 5.000 degrees where float32 acos near 1 would not).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["translation_error_mm", "rotation_error_deg", "summarize", "mean_std_ci", "multistep_errors",
+           "format_cell"]
+
+
+def translation_error_mm(p_pred, p_true) -> np.ndarray:
+    """Euclidean distance in millimetres: f[..., 3] (metres) x2 -> f64[...]."""
+    d = np.asarray(p_pred, np.float64) - np.asarray(p_true, np.float64)
+    return 1000.0 * np.sqrt(np.sum(d * d, axis=-1))
+
+
+def rotation_error_deg(q_pred, q_true) -> np.ndarray:
+    """Geodesic angle between rotations in degrees, in [0, 180]; q and -q are the same rotation.
+
+    f[..., 4] (wxyz, normalised here) x2 -> f64[...]. Angle of r = q_true^-1 q_pred as
+    2 atan2(|r_xyz|, |r_w|), accurate for small angles.
+    """
+    a = np.asarray(q_pred, np.float64)
+    b = np.asarray(q_true, np.float64)
+    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-300)
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-300)
+    # r = conj(b) * a
+    bw, bv = b[..., :1], -b[..., 1:]
+    aw, av = a[..., :1], a[..., 1:]
+    rw = bw * aw - np.sum(bv * av, axis=-1, keepdims=True)
+    rv = bw * av + aw * bv + np.cross(bv, av)
+    return np.degrees(2.0 * np.arctan2(np.linalg.norm(rv, axis=-1), np.abs(rw[..., 0])))
+
+
+def mean_std_ci(x) -> tuple[float, float, float]:
+    """(mean, sample std (ddof=1; 0 for n = 1), half-width of the normal 95% CI of the mean 1.96 std / sqrt n)."""
+    x = np.asarray(x, np.float64).ravel()
+    n = x.size
+    if n == 0:
+        return float("nan"), float("nan"), float("nan")
+    m = float(np.mean(x))
+    s = float(np.std(x, ddof=1)) if n > 1 else 0.0
+    return m, s, 1.96 * s / math.sqrt(n)
+
+
+def summarize(x) -> dict:
+    """{'mean', 'std', 'ci95', 'median', 'n'} of a 1-D set of per-example errors (NaN-free input)."""
+    x = np.asarray(x, np.float64).ravel()
+    m, s, ci = mean_std_ci(x)
+    return {"mean": m, "std": s, "ci95": ci, "median": float(np.median(x)) if x.size else float("nan"),
+            "n": int(x.size)}
+
+
+def multistep_errors(pos_pred, quat_pred, pos_true, quat_true, valid) -> dict:
+    """Per unroll step errors of absolute poses.
+
+    pos_pred/pos_true f[N, T, O, 3], quat_pred/quat_true f[N, T, O, 4] (poses after step 1..T),
+    valid bool[N, O] -> {'trans_mm': [summary of step 1, ..., step T], 'rot_deg': [...],
+    'trans_mm_all': f64[N, T, O], 'rot_deg_all': f64[N, T, O]} (summaries over valid objects).
+    """
+    et = translation_error_mm(pos_pred, pos_true)
+    er = rotation_error_deg(quat_pred, quat_true)
+    v = np.asarray(valid, bool)
+    T = et.shape[1]
+    return {"trans_mm": [summarize(et[:, t][v]) for t in range(T)],
+            "rot_deg": [summarize(er[:, t][v]) for t in range(T)],
+            "trans_mm_all": et, "rot_deg_all": er}
+
+
+def format_cell(s: dict | None, digits: int = 2, spread: str = "std") -> str:
+    """'9.02 ± 4.10' (mean ± std, or ± ci95 with spread='ci95'); '—' for a missing summary."""
+    if not s or s.get("n", 0) == 0 or not np.isfinite(s.get("mean", float("nan"))):
+        return "—"
+    return f"{s['mean']:.{digits}f} ± {s[spread]:.{digits}f}"

@@ -1,0 +1,179 @@
+"""Multi-step model unrolling with temporal skip connections (paper section 3, eqs. 2-4).
+
+    out = rollout(params, state, actions)            # actions f32[T, 4]; one scene's SceneState
+    out['pos'] f32[T, O, 3], out['quat'] f32[T, O, 4]   poses AFTER each push
+    out['dp'] f32[T, O, 3], out['dq'] f32[T, O, 4]      the per-step predicted motions
+
+Pure and jit-able (a `lax.scan` over T), vmap-able over candidate action sequences:
+`jax.vmap(rollout, in_axes=(None, None, 0))(params, state, actions f32[N, T, 4])`.
+`rollout_batch` is the same over a leading batch of scenes.
+
+3D feature kinds ('ours', 'ours-depth'; `ROLLOUT_MODES[kind] == 'features'`), per step t:
+  1. predict (dp_t, dq_t) per object from its current crop C_t at p_t (the model's own `predict`);
+  2. p_{t+1} = p_t + dp_t, q_{t+1} = dq_t q_t; the cumulative rotation relative to the first step
+     Q_{t+1} = dq_t Q_t (`geometry.compose_motion`);
+  3. skip=True (temporal skip connections): warp the INITIAL object features M_0^o and mask m^o by
+     Q_{t+1} about the crop centre (3D spatial transformer, `rotate_crop`): W^o = R(M_0^o, Q),
+     w^o = R(m^o, Q) (eq. 2); the scene is the sum of the masked, warped objects drawn at their
+     new positions, M_{t+1} = sum_o DRAW(w^o W^o, p^o_{t+1}) (eq. 3, `compose_scene`), and object i's
+     next input is C^i_{t+1} = w^i W^i + (1 - w^i) CROP(M_{t+1} without object i, p^i_{t+1}) (eq. 4);
+     skip=False (the naive ablation): the same with the previous step's crop C_t, mask m_t and the
+     last step's rotation dq_t instead of M_0, m^o and Q_{t+1}, so interpolation blur and context
+     errors accumulate step after step.
+  Eqs. 3 and 4 are fused: CROP(DRAW(x, p_j), p_i) is evaluated as one trilinear sample of x at
+  crop coordinates shifted by (p_i - p_j) / crop voxel (`_shifted`), which is what DRAW then CROP
+  compute, minus the clipping at the scene grid's border and one interpolation, and it holds for
+  `crop_scale != 1` where DRAW into the scene grid (crop voxel = scene voxel) does not.
+  Invalid (padding) objects neither move nor contribute features.
+Pose kinds ('xyz', '2d-multiview'; mode 'poses'): the predicted poses are fed back as the next
+state's poses (for '2d-multiview' that re-projects the patches at the predicted position from the
+initial images, see gphys_jax.baselines); `skip` is ignored.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from . import geometry as geo
+from . import model as M
+
+Array = jax.Array
+
+__all__ = ["rollout", "rollout_batch", "rotate_crop", "next_crops", "compose_scene", "ROLLOUT_MODES",
+           "register_rollout_mode", "rollout_mode"]
+
+ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "xyz": "poses",
+                                 "2d-multiview": "poses"}
+
+
+def register_rollout_mode(kind: str, mode: str) -> None:
+    """Declare how a model kind unrolls: 'features' (eqs. 2-4 on its crops) or 'poses' (feed poses back)."""
+    if mode not in ("features", "poses"):
+        raise ValueError(f"rollout mode must be 'features' or 'poses', got {mode!r}")
+    ROLLOUT_MODES[kind] = mode
+
+
+def rollout_mode(kind: str) -> str:
+    if kind not in ROLLOUT_MODES:
+        raise ValueError(f"no rollout mode for model kind {kind!r}; call register_rollout_mode "
+                         f"(known: {sorted(ROLLOUT_MODES)})")
+    return ROLLOUT_MODES[kind]
+
+
+def _crop_voxel(state: M.SceneState) -> Array:
+    return jnp.asarray(state.grid.voxel_size, jnp.float32) * state.crop_scale
+
+
+def rotate_crop(vol: Array, quat: Array, voxel: Array) -> Array:
+    """R(vol, q): rotate an object crop by world rotation `quat` about its centre (trilinear, zero outside).
+
+    vol f32[S, S, S, C], quat f32[4], voxel f32[3] (the crop's voxel size, metres) -> f32[S, S, S, C].
+    output(x) = input(c + R^T (x - c)) in metric offsets from the centre c = (S - 1) / 2, so it is the
+    world rotation for anisotropic voxels too; for cubic voxels it equals
+    `geometry.transform_grid(vol, quat, 0)`.
+    """
+    S = vol.shape[:3]
+    c = (jnp.asarray(S, jnp.float32) - 1.0) / 2.0
+    axes = [jnp.arange(n, dtype=jnp.float32) for n in S]
+    k = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), -1)
+    off = (k - c) * voxel
+    src = (off @ geo.quat_to_mat(quat)) / voxel + c                   # row form of R^T off
+    return geo.trilinear(vol, src)
+
+
+def _shifted(vol: Array, shift: Array) -> Array:
+    """vol sampled at crop coords k + shift (voxels): f32[S, S, S, C], f32[3] -> f32[S, S, S, C]."""
+    S = vol.shape[:3]
+    axes = [jnp.arange(n, dtype=jnp.float32) for n in S]
+    k = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), -1)
+    return geo.trilinear(vol, k + shift)
+
+
+def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, voxel: Array):
+    """Eqs. 2-4 for one scene: warped objects composed and re-cropped at their positions.
+
+    base f32[O, S, S, S, F] (M_0^o, or the last crops for skip=False), masks f32[O, S, S, S] (m^o),
+    rot f32[O, 4] (rotation applied to base: cumulative Q, or the last dq), pos f32[O, 3] (p_{t+1}),
+    valid bool[O], voxel f32[3] -> (crops f32[O, S, S, S, F], warped masks f32[O, S, S, S]).
+    """
+    vm = valid.astype(base.dtype)
+    warp = jax.vmap(lambda v, q: rotate_crop(v, q, voxel))
+    W = warp(base, rot)                                                  # R(M_0^o, Q)
+    w = warp(masks[..., None], rot)[..., 0] * vm[:, None, None, None]   # eq. 2
+    own = w[..., None] * W                                               # m ⊙ R(M_0^o)
+    O = base.shape[0]
+    # crop at p_i of DRAW(own_j, p_j): own_j sampled at k + (p_i - p_j) / voxel (eqs. 3-4 fused)
+    shift = (pos[:, None, :] - pos[None, :, :]) / voxel                 # [i, j, 3]
+    others = jax.vmap(lambda sh: jax.vmap(_shifted)(own, sh))(shift)    # [i, j, S, S, S, F]
+    notself = (1.0 - jnp.eye(O, dtype=base.dtype)) * vm[None, :]
+    ctx = jnp.einsum("ij,ij...->i...", notself, others)
+    crops = own + (1.0 - w[..., None]) * ctx                             # eq. 4
+    return crops, w
+
+
+def compose_scene(crops0: Array, masks0: Array, rot: Array, pos: Array, valid: Array, grid: geo.GridSpec) -> Array:
+    """Eq. 3 literally: M = sum_o DRAW(R(m^o, Q^o) ⊙ R(M_0^o, Q^o), p^o) on the scene grid (crop voxel =
+    scene voxel, i.e. crop_scale 1). f32[O, S, S, S, F], f32[O, S, S, S], f32[O, 4], f32[O, 3], bool[O]
+    -> f32[X, Y, Z, F]. For visualisation and tests; `rollout` uses the fused form in `next_crops`."""
+    voxel = jnp.asarray(grid.voxel_size, jnp.float32)
+    warp = jax.vmap(lambda v, q: rotate_crop(v, q, voxel))
+    W = warp(crops0, rot)
+    w = warp(masks0[..., None], rot)
+    return geo.draw_objects(W, grid, pos, w, valid)
+
+
+def _identity_like(q):
+    return jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0], q.dtype), q.shape)
+
+
+def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: bool = True) -> dict:
+    """`rollout` over a leading batch: SceneState[B], actions f32[B, T, 4] -> dict of f32[B, T, O, ...]."""
+    cfg = params.config
+    mode = rollout_mode(cfg.kind)
+    actions = jnp.asarray(actions, jnp.float32)
+    if actions.ndim != 3 or actions.shape[-1] != 4:
+        raise ValueError(f"rollout_batch: actions must be f32[B, T, 4], got shape {actions.shape}")
+    valid = state.valid
+    if mode == "poses":
+        def step(carry, a):
+            pos, quat = carry
+            dp, dq = M.predict_batch(params, state.replace(pos=pos, quat=quat), a)
+            pos, quat = geo.compose_motion(pos, quat, dp, dq)
+            return (pos, quat), (pos, quat, dp, dq)
+
+        _, (P, Q, DP, DQ) = jax.lax.scan(step, (state.pos, state.quat), jnp.swapaxes(actions, 0, 1))
+    else:
+        voxel = _crop_voxel(state)
+        nxt = jax.vmap(functools.partial(next_crops, voxel=voxel))
+
+        def step(carry, a):
+            pos, quat, cum, crops, masks = carry
+            dp, dq = M.predict_batch(params, state.replace(pos=pos, quat=quat, crops=crops, masks=masks), a)
+            pos, quat = geo.compose_motion(pos, quat, dp, dq)
+            cum = geo.quat_mul(dq, cum)                                  # rotation since t = 0
+            if skip:
+                crops, masks = nxt(state.crops, state.masks, cum, pos, valid)
+            else:
+                crops, masks = nxt(crops, masks, dq, pos, valid)
+            return (pos, quat, cum, crops, masks), (pos, quat, dp, dq)
+
+        init = (state.pos, state.quat, _identity_like(state.quat), state.crops, state.masks)
+        _, (P, Q, DP, DQ) = jax.lax.scan(step, init, jnp.swapaxes(actions, 0, 1))
+    sw = lambda x: jnp.swapaxes(x, 0, 1)
+    return {"pos": sw(P), "quat": sw(Q), "dp": sw(DP), "dq": sw(DQ)}
+
+
+def rollout(params: M.Params, state: M.SceneState, actions: Array, skip: bool = True) -> dict:
+    """Unroll the model over an action sequence from one scene's perceived state.
+
+    params: `gphys_jax.model.Params`; state: `SceneState` of one scene (no batch axis, from
+    `gphys_jax.perceive`); actions f32[T, 4] (x0, y0, x1, y1 per push); skip: temporal skip
+    connections (default) or the naive re-crop ablation (3D kinds only).
+    Returns dict(pos f32[T, O, 3], quat f32[T, O, 4], dp f32[T, O, 3], dq f32[T, O, 4]): the poses
+    after each push and the motions predicted for it.
+    """
+    st = jax.tree.map(lambda x: x[None], state)
+    out = rollout_batch(params, st, jnp.asarray(actions)[None], skip)
+    return jax.tree.map(lambda x: x[0], out)
