@@ -1,0 +1,212 @@
+"""Training throughput of the full model: gphys_jax.train's jitted, donated step on paper_1obj-shaped batches.
+
+    python benchmarks/bench_train.py --out train.json                          # GPU: ours,xyz x bs 8,32 x f32,bf16
+    python benchmarks/bench_train.py --out train.json --data data/paper_1obj   # + GPU-busy fraction from the loader
+    python benchmarks/bench_train.py --small --out /tmp/train_small.json       # CPU smoke run (tiny config)
+
+Model and loss are exactly what `python -m experiments.train --config experiments/configs/paper_1obj.py`
+trains (experiments.train.build_model_config / build_train_config; config.model.kind and
+compute_dtype overridden per row): 'ours' = towers + detector + dynamics + view decoder, eq. 1 +
+detection + view losses, Adam; gt boxes (config.model.boxes='gt'). Kinds not in
+gphys_jax.model.MODEL_KINDS (e.g. '2d-multiview' until it is registered) are reported as skipped.
+
+Per row (kind, compute dtype, batch size), on synthetic batches of the loader's layout (3 views of
+128x128 RGB-D, cameras 1 m from the table, one object with its box, occupancy, action, motion):
+  step_ms        median of --steps steps, each blocked (block_until_ready) on a pre-staged device batch
+  pipelined_ms   mean step time of --steps steps dispatched back to back, one block at the end: the
+                 pure device step time (what the GPU needs per step)
+  examples_per_s batch / pipelined_ms
+With --data DIR (an envs.generate dataset of the config's shape), also the loop experiments.train runs:
+Dataset.batches (--loader-workers threads) -> train.device_prefetch(2) -> step -> device_get(metrics),
+  loader_wall_ms wall time per step, and busy_frac = pipelined_ms / loader_wall_ms (1 = the loader
+  keeps up; below 1 the GPU waits for data or for the host).
+Prints a table; writes JSON to --out.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="")
+    p.add_argument("--small", action="store_true", help="CPU smoke run: experiments/configs/tiny.py, batch 2")
+    p.add_argument("--config", default=None, help="experiments config file (default paper_1obj; --small: tiny)")
+    p.add_argument("--kinds", default="ours,xyz,2d-multiview")
+    p.add_argument("--batch-sizes", default=None, help="comma list (default 8,32; --small: 2)")
+    p.add_argument("--dtypes", default=None, help="comma list of f32 | bf16 (default both; --small: f32)")
+    p.add_argument("--steps", type=int, default=None, help="timed steps (default 20; --small: 3)")
+    p.add_argument("--warmup", type=int, default=None, help="untimed steps after compiling (default 3; --small: 1)")
+    p.add_argument("--data", default="", help="dataset dir: also time the real loader loop")
+    p.add_argument("--loader-workers", type=int, default=None, help="default: config.train.loader_workers")
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
+
+
+def synthetic_batch(config, B: int, with_view: bool, seed: int) -> dict:
+    """A numpy batch of the loader's layout (docs/ARCHITECTURE.md) at the config's shapes."""
+    from benchmarks.bench_encoder import look_at
+    rng = np.random.default_rng(seed)
+    d = config.data
+    V, (H, W), O = int(config.train.num_views), tuple(d.image_size), int(d.n_objects)
+    X, Y, Z = (int(s) for s in d.grid_shape)
+    f = (H / 2) / np.tan(np.deg2rad(45.0) / 2)
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]], np.float32)
+
+    def cam():
+        az, el = np.deg2rad(rng.uniform(-90, 90)), np.deg2rad(rng.choice([20.0, 40.0, 60.0]))
+        return look_at(np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]) + [0, 0, 0.1])
+
+    pos = np.concatenate([rng.uniform(-0.2, 0.2, (B, O, 2)), np.full((B, O, 1), 0.04)], -1).astype(np.float32)
+    yaw = rng.uniform(-np.pi, np.pi, (B, O))
+    quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1).astype(np.float32)
+    box = np.stack([pos - 0.04, pos + 0.04], 2).astype(np.float32)
+    lo, vs = np.asarray(d.grid_lo, np.float32), float(d.voxel_size)
+    ctr = lo + (np.stack(np.meshgrid(np.arange(X), np.arange(Y), np.arange(Z), indexing="ij"), -1) + 0.5) * vs
+    occ = np.all((ctr[None, None] >= box[:, :, None, None, None, 0]) & (ctr[None, None] <= box[:, :, None, None, None, 1]),
+                 -1).astype(np.uint8) * 255
+    start = pos[:, 0, :2] + rng.uniform(-0.15, 0.15, (B, 2))
+    action = np.concatenate([start, pos[:, 0, :2] + rng.uniform(-0.05, 0.05, (B, 2))], -1).astype(np.float32)
+    dq = np.concatenate([np.ones((B, O, 1)), rng.normal(0, 0.02, (B, O, 3))], -1)
+    depth = rng.uniform(0.7, 1.3, (B, V, H, W)).astype(np.float32)
+    depth[rng.uniform(size=depth.shape) < 0.1] = 0.0
+    b = dict(rgb=rng.integers(0, 256, (B, V, H, W, 3), dtype=np.uint8), depth=depth,
+             K=np.broadcast_to(K, (B, V, 3, 3)).copy(), T_wc=np.stack([np.stack([cam() for _ in range(V)]) for _ in range(B)]),
+             obj_pos=pos, obj_quat=quat, obj_valid=np.ones((B, O), bool), obj_box=box, obj_occ=occ, action=action,
+             dp=rng.normal(0, 0.01, (B, O, 3)).astype(np.float32),
+             dq=(dq / np.linalg.norm(dq, axis=-1, keepdims=True)).astype(np.float32))
+    if with_view:
+        b.update(view_rgb=rng.integers(0, 256, (B, H, W, 3), dtype=np.uint8), view_K=b["K"][:, 0].copy(),
+                 view_T_wc=np.stack([cam() for _ in range(B)]))
+    return b
+
+
+def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed):
+    import jax
+    from experiments.train import _expect, build_model_config, build_train_config
+    from gphys_jax import model as model_lib
+    from gphys_jax import train as train_lib
+
+    config = config.copy_and_resolve_references()
+    config.model.kind = kind
+    config.model.compute_dtype = "bfloat16" if dtype == "bf16" else "float32"
+    config.train.batch_size = B
+    mcfg, tcfg = build_model_config(config), build_train_config(config)
+    with_view = mcfg.view_prediction and tcfg.w_view > 0 and kind in ("ours", "ours-depth")
+    state = train_lib.create_train_state(mcfg, tcfg, seed)
+    n_params = model_lib.param_count(state.params.variables)
+    step = train_lib.make_train_step(tcfg)
+    staged = [jax.device_put(train_lib.model_batch(synthetic_batch(config, B, with_view, seed + i))) for i in range(2)]
+    t0 = time.perf_counter()
+    state, m = step(state, staged[0])
+    jax.block_until_ready((state, m))
+    compile_s = time.perf_counter() - t0
+    for i in range(warmup):
+        state, m = step(state, staged[i % 2])
+    jax.block_until_ready((state, m))
+    ts = []
+    for i in range(steps):
+        t0 = time.perf_counter()
+        state, m = step(state, staged[i % 2])
+        jax.block_until_ready((state, m))
+        ts.append((time.perf_counter() - t0) * 1e3)
+    t0 = time.perf_counter()
+    for i in range(steps):
+        state, m = step(state, staged[i % 2])
+    jax.block_until_ready((state, m))
+    pipe_ms = (time.perf_counter() - t0) * 1e3 / steps
+    row = dict(kind=kind, precision=dtype, batch=B, params=n_params, compile_s=compile_s,
+               step_ms=statistics.median(ts), pipelined_ms=pipe_ms, examples_per_s=B / pipe_ms * 1e3,
+               loss=float(m["loss"]), isfinite=float(m["isfinite"]), step_all=ts)
+    if data:
+        from envs.dataset import Dataset
+        ds = Dataset(data, "train", expect=_expect(config))
+        it = train_lib.device_prefetch(ds.batches(B, int(config.train.num_views), rng_seed=seed, shuffle=True,
+                                                  with_view=with_view, workers=workers), 2)
+        for _ in range(max(warmup, 1)):          # fill the loader's and the prefetch queues
+            state, m = step(state, next(it))
+            jax.device_get(m)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            state, m = step(state, next(it))
+            jax.device_get(m)                    # as experiments.train does every step
+        wall = (time.perf_counter() - t0) * 1e3 / steps
+        row.update(loader_wall_ms=wall, busy_frac=pipe_ms / wall, loader_examples_per_s=B / wall * 1e3,
+                   loader_workers=workers)
+    del state, staged
+    return row
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    if args.small:
+        os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import jax
+    from envs.cli import load_config_file
+    from gphys_jax.model import MODEL_KINDS
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")
+    config, _ = load_config_file(cfg_path)
+    bss = [int(b) for b in (args.batch_sizes or ("2" if args.small else "8,32")).split(",") if b]
+    dtypes = [d for d in (args.dtypes or ("f32" if args.small else "f32,bf16")).split(",") if d]
+    steps = args.steps or (3 if args.small else 20)
+    warmup = args.warmup if args.warmup is not None else (1 if args.small else 3)
+    workers = args.loader_workers if args.loader_workers is not None else int(config.train.loader_workers)
+    res = {"config": cfg_path, "jax": jax.__version__, "device": str(jax.devices()[0]), "steps": steps,
+           "warmup": warmup, "data": args.data or None, "rows": [], "skipped": {}}
+    print(f"config {os.path.basename(cfg_path)}: {config.train.num_views} views of {tuple(config.data.image_size)}, "
+          f"grid {tuple(config.data.grid_shape)}, {config.data.n_objects} object(s); JAX {jax.__version__} on "
+          f"{jax.devices()[0]}")
+    for kind in [k for k in args.kinds.split(",") if k]:
+        if kind not in MODEL_KINDS:
+            res["skipped"][kind] = f"not registered (MODEL_KINDS has {sorted(MODEL_KINDS)})"
+            print(f"  {kind}: skipped, not registered")
+            continue
+        for dt in dtypes:
+            for B in bss:
+                try:
+                    r = bench_row(config, kind, dt, B, steps, warmup, args.data, workers, args.seed)
+                except Exception as e:  # noqa: BLE001  (e.g. out of memory at a large batch: record, go on)
+                    r = dict(kind=kind, precision=dt, batch=B, error=repr(e)[:500])
+                    print(f"  {kind} {dt} bs {B}: failed: {e!r}"[:300])
+                else:
+                    print(f"  {kind} {dt} bs {B}: step {r['step_ms']:.1f} ms, pipelined {r['pipelined_ms']:.1f} ms, "
+                          f"{r['examples_per_s']:.1f} ex/s (compile {r['compile_s']:.1f} s)"
+                          + (f", loader {r['loader_wall_ms']:.1f} ms/step, busy {r['busy_frac']:.2f}" if args.data else ""))
+                res["rows"].append(r)
+    print()
+    hdr = f"{'kind':<14} {'prec':<5} {'batch':>5} {'params':>10} {'step ms':>9} {'pipe ms':>9} {'ex/s':>9}"
+    if args.data:
+        hdr += f" {'loader ms':>10} {'busy':>6}"
+    print(hdr)
+    for r in res["rows"]:
+        if "error" in r:
+            print(f"{r['kind']:<14} {r['precision']:<5} {r['batch']:>5} error: {r['error'][:70]}")
+            continue
+        line = (f"{r['kind']:<14} {r['precision']:<5} {r['batch']:>5} {r['params']:>10,} {r['step_ms']:>9.2f} "
+                f"{r['pipelined_ms']:>9.2f} {r['examples_per_s']:>9.1f}")
+        if args.data:
+            line += f" {r['loader_wall_ms']:>10.2f} {r['busy_frac']:>6.2f}"
+        print(line)
+    for k, why in res["skipped"].items():
+        print(f"{k:<14} skipped: {why}")
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=2)
+        print(f"wrote {args.out}")
+    return res
+
+
+if __name__ == "__main__":
+    main()
