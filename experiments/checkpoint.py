@@ -47,7 +47,8 @@ class Checkpointer:
         self.manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=keep, save_interval_steps=max(1, self.save_every),
-                                                 create=True, enable_async_checkpointing=False))
+                                                 create=True, enable_async_checkpointing=False),
+            item_handlers=ocp.StandardCheckpointHandler())
 
     def latest_step(self) -> Optional[int]:
         return self.manager.latest_step()
@@ -66,7 +67,10 @@ class Checkpointer:
         """Raise CheckpointMismatch listing parameter paths whose shapes differ (or are missing)."""
         meta = self.manager.item_metadata(step)
         meta = getattr(meta, "tree", meta)
-        have = _shapes(meta["params"]) if meta is not None and "params" in meta else {}
+        try:
+            have = _shapes(meta["params"])
+        except (KeyError, TypeError):
+            have = {}
         want = _shapes(template.params.variables)
         diffs = []
         for k in sorted(set(have) | set(want)):

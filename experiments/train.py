@@ -82,6 +82,7 @@ def default_config():
     e.num_views = (3, 1)
     e.batch_size = 8
     e.max_batches = 0                      # 0 = the whole test split
+    e.final = True                         # evaluate at the end and write final_metrics.json
     k = c.checkpoint = ml_collections.ConfigDict()
     k.every = 1000
     k.keep = 3
@@ -336,7 +337,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
         mfile.close()
         writer.close()
         ckpt.close()
-    if int(state.step) < total:
+    if int(state.step) < total or not config.eval.final:
         return {"step": int(state.step)}
     ev = _eval_all(state.params, test_ds, eval_step, config, detection)
     first = ev[str(config.eval.num_views[0])]

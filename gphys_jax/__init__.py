@@ -1,0 +1,29 @@
+"""gphys-jax: geometry-aware visual predictive models of intuitive physics, in JAX.
+
+    import gphys_jax
+    params = gphys_jax.init_params(gphys_jax.ModelConfig(...), jax.random.PRNGKey(0))
+    state = gphys_jax.perceive(params, observation)     # SceneState
+    dp, dq = gphys_jax.predict(params, state, action)   # per-object relative motion
+
+Names resolve lazily (importing the package does not import flax or build anything).
+"""
+import importlib
+
+_EXPORTS = {
+    "perceive": "model", "predict": "model", "init_params": "model", "ModelConfig": "model",
+    "Params": "model", "SceneState": "model", "MODEL_KINDS": "model", "register_kind": "model",
+    "TrainState": "train", "make_train_step": "train", "make_eval_step": "train",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    mod = _EXPORTS.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'gphys_jax' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{mod}"), name)
+
+
+def __dir__():
+    return sorted(list(globals()) + __all__)

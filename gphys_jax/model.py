@@ -32,6 +32,7 @@ remove it. Shapes: grid (X, Y, Z) = `config.grid.shape`, S = `config.crop_size`,
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable, Mapping, Optional
 
 import flax.linen as nn
@@ -498,8 +499,15 @@ register_kind("xyz", ModelKind(_xyz_init, _xyz_perceive, _xyz_predict, lambda cf
 
 
 def init_params(cfg: ModelConfig, key: Array) -> Params:
-    """Fresh parameters for `cfg` (shapes depend on the config only, not on the number of views)."""
-    return Params(MODEL_KINDS[cfg.kind].init(cfg, key), cfg)
+    """Fresh parameters for `cfg` (shapes depend on the config only, not on the number of views).
+
+    Jitted: one compile instead of hundreds of eager op compiles (slow on a busy CPU)."""
+    return Params(_init_jit(cfg, key), cfg)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _init_jit(cfg, key):
+    return MODEL_KINDS[cfg.kind].init(cfg, key)
 
 
 _GT_KEYS = {"obj_pos": (3,), "obj_quat": (4,), "obj_valid": ()}

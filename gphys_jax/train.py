@@ -61,9 +61,15 @@ def make_optimizer(tcfg: TrainConfig) -> optax.GradientTransformation:
 
 
 def create_train_state(model_cfg: ModelConfig, tcfg: TrainConfig, seed: int = 0) -> TrainState:
+    """Fresh state (one jitted init: parameters, optimiser state, rng)."""
+    return _create(model_cfg, tcfg, jnp.asarray(seed, jnp.uint32))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _create(model_cfg, tcfg, seed):
     key = jax.random.PRNGKey(seed)
     init_key, rng = jax.random.split(key)
-    params = model_lib.init_params(model_cfg, init_key)
+    params = Params(model_lib.MODEL_KINDS[model_cfg.kind].init(model_cfg, init_key), model_cfg)
     opt_state = make_optimizer(tcfg).init(params.variables["params"])
     return TrainState(jnp.zeros((), jnp.int32), params, opt_state, rng)
 
@@ -107,7 +113,7 @@ def make_train_step(tcfg: TrainConfig):
             variables["params"], variables, cfg, batch, rng)
         updates, opt_state = opt.update(grads, state.opt_state, variables["params"])
         new_p = optax.apply_updates(variables["params"], updates)
-        gnorm = optax.global_norm(grads)
+        gnorm = optax.tree.norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
         new_vars = dict(variables, params=keep(new_p, variables["params"]))
@@ -115,8 +121,8 @@ def make_train_step(tcfg: TrainConfig):
             new_vars["batch_stats"] = keep(new_bs, variables["batch_stats"])
         new_state = TrainState(state.step + 1, Params(new_vars, cfg), keep(opt_state, state.opt_state),
                                state.rng)
-        metrics = {"loss": loss, "grad_norm": gnorm, "param_norm": optax.global_norm(variables["params"]),
-                   "update_norm": optax.global_norm(updates), "isfinite": finite.astype(jnp.float32)}
+        metrics = {"loss": loss, "grad_norm": gnorm, "param_norm": optax.tree.norm(variables["params"]),
+                   "update_norm": optax.tree.norm(updates), "isfinite": finite.astype(jnp.float32)}
         metrics.update({f"loss_{k}": v for k, v in parts.items()})
         metrics.update({f"finite_{k}": jnp.isfinite(v).astype(jnp.float32) for k, v in parts.items()})
         return new_state, metrics

@@ -34,7 +34,7 @@ def get_config():
     m.dyn_hidden = 128
     m.view_prediction = False
     t = c.train
-    t.steps = 600
+    t.steps = 400
     t.batch_size = 4
     t.num_views = 2
     t.log_every = 20

@@ -1,0 +1,197 @@
+"""Tests for the training library and CLI on the real `tiny` dataset: one jitted step end to end,
+the loss falls, the model learns (translation error well under zero motion), kill -9 + resume gives
+identical losses, checkpoint/config mismatch and missing-data errors are clear."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from envs import cli
+from envs.cli import ConfigError
+from envs.dataset import Dataset
+from experiments import train as T
+from experiments.checkpoint import Checkpointer, CheckpointMismatch
+from gphys_jax import train as TL
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def tiny_data(tmp_path_factory):
+    """The `tiny` dataset, generated once per session with the CLI (shared with tests/gphys_jax)."""
+    out = tmp_path_factory.getbasetemp() / "tiny_model_data"
+    m = out / "manifest.json"
+    if not (m.exists() and json.loads(m.read_text()).get("complete")):
+        p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py",
+                            "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300, cwd=REPO)
+        assert p.returncode == 0, p.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return tiny_data(tmp_path_factory)
+
+
+def tiny_config(data, **over):
+    cfg, validate = cli.load_config_file(os.path.join(REPO, "experiments/configs/tiny.py"))
+    cfg.data.path = str(data)
+    cfg.eval.num_views = (2,)
+    for k, v in over.items():
+        cli.apply_override(cfg, k, str(v))
+    validate(cfg)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def trained(data):
+    """One compiled step, trained on tiny's training split; records every loss."""
+    cfg = tiny_config(data)
+    mcfg, tcfg = T.build_model_config(cfg), T.build_train_config(cfg)
+    state = TL.create_train_state(mcfg, tcfg, 0)
+    step = TL.make_train_step(tcfg)
+    ds = Dataset(data, "train")
+    it = TL.device_prefetch(ds.batches(2, 2, rng_seed=0, with_view=True), 2)
+    first = next(it)
+    t0 = time.time()
+    state, m = step(state, first)
+    m = jax.device_get(m)
+    compile_s = time.time() - t0
+    return {"cfg": cfg, "state": state, "step": step, "it": it, "m0": m, "losses": [float(m["loss"])],
+            "motion": [float(m["loss_motion"])], "compile_s": compile_s, "ds": ds}
+
+
+def test_one_train_step_end_to_end(trained):
+    m, state = trained["m0"], trained["state"]
+    assert int(state.step) == 1
+    assert m["isfinite"] == 1.0 and np.isfinite(m["loss"]) and np.isfinite(m["grad_norm"]) and m["grad_norm"] > 0
+    for k in ("loss_motion", "loss_detection", "loss_view", "update_norm", "param_norm"):
+        assert k in m and np.isfinite(m[k]), k
+    assert state.params.config == T.build_model_config(trained["cfg"])
+    print(f"tiny train step compile+run {trained['compile_s']:.1f} s")
+
+
+def _run(trained, n):
+    state, step = trained["state"], trained["step"]
+    t0 = time.time()
+    for _ in range(n):
+        state, m = step(state, next(trained["it"]))
+        m = jax.device_get(m)
+        trained["losses"].append(float(m["loss"]))
+        trained["motion"].append(float(m["loss_motion"]))
+    trained["state"] = state
+    return (time.time() - t0) / n
+
+
+def test_loss_decreases_over_50_steps(trained):
+    dt = _run(trained, 50)
+    L = np.asarray(trained["losses"])
+    print(f"tiny step {dt * 1e3:.0f} ms; loss first 6 {L[:6].mean():.3f} -> last 6 {L[-6:].mean():.3f}")
+    assert np.all(np.isfinite(L))
+    assert L[-6:].mean() < 0.7 * L[:6].mean()
+
+
+def test_model_learns_translation_below_zero_motion(trained):
+    """tiny has 6 training examples: after ~200 steps the 3D model must fit their motion far better
+    than predicting no motion (a learned outcome, measured on the training split)."""
+    _run(trained, 150)
+    ev = TL.make_eval_step()
+    res = T.evaluate(trained["state"].params, trained["ds"], ev, num_views=2, batch_size=2)
+    ratio = res["trans_mm"] / res["zero_trans_mm"]
+    print(f"tiny train split: model {res['trans_mm']:.2f} mm vs zero motion {res['zero_trans_mm']:.2f} mm "
+          f"(ratio {ratio:.2f}); rotation {res['rot_deg']:.2f} vs {res['zero_rot_deg']:.2f} deg")
+    assert ratio < 0.6
+
+
+def _cli(workdir, data, *extra):
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(workdir.parent / "jax_cache"),
+               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    cmd = [sys.executable, "-m", "experiments.train", "--config", "experiments/configs/tiny.py",
+           f"--config.data.path={data}", "--workdir", str(workdir), "--config.train.steps=16",
+           "--config.train.log_every=1", "--config.checkpoint.every=4", "--config.checkpoint.keep=2",
+           "--config.eval.num_views=(2,)", *extra]
+    return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _losses(workdir):
+    out = {}
+    for line in open(workdir / "metrics.jsonl"):
+        r = json.loads(line)
+        if "loss" in r:
+            out[r["step"]] = r["loss"]
+    return out
+
+
+def test_kill_and_resume_gives_identical_losses(data, tmp_path):
+    ref = tmp_path / "ref"
+    p = _cli(ref, data)
+    so, se = p.communicate(timeout=400)
+    assert p.returncode == 0, se
+    fm = json.loads((ref / "final_metrics.json").read_text())
+    assert {"trans_mm", "zero_motion_trans_mm", "rot_deg", "zero_motion_rot_deg"} <= set(fm)
+    assert (ref / "config.json").exists() and any(f.startswith("events") for f in os.listdir(ref / "tb"))
+
+    run = tmp_path / "run"
+    p = _cli(run, data, "--config.eval.final=false")
+    ck = run / "checkpoints"
+    deadline = time.time() + 400
+    while time.time() < deadline and p.poll() is None:
+        if ck.exists() and any(d.isdigit() and int(d) >= 8 for d in os.listdir(ck)):
+            break
+        time.sleep(0.05)
+    assert p.poll() is None, "run ended before it could be killed: " + p.communicate()[1][-2000:]
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    killed_at = max(_losses(run))
+    assert killed_at < 16
+    p = _cli(run, data, "--config.eval.final=false")
+    so, se = p.communicate(timeout=400)
+    assert p.returncode == 0, se
+    assert "resumed from" in so + se
+    a, b = _losses(ref), _losses(run)
+    resumed = [s for s in range(9, 17)]
+    np.testing.assert_array_equal([b[s] for s in resumed], [a[s] for s in resumed])
+    kept = sorted(int(d) for d in os.listdir(ck) if d.isdigit())
+    assert kept == [12, 16]
+
+
+def test_checkpoint_from_another_config_names_shapes(data, tmp_path):
+    cfg = tiny_config(data)
+    state = TL.create_train_state(T.build_model_config(cfg), T.build_train_config(cfg), 0)
+    ck = Checkpointer(str(tmp_path / "ck"), save_every=1, keep=1)
+    ck.maybe_save(state, force=True)
+    other = tiny_config(data, **{"model.feat": 16})
+    tmpl = TL.create_train_state(T.build_model_config(other), T.build_train_config(other), 0)
+    with pytest.raises(CheckpointMismatch, match=r"parameter shapes differ: .*\(.*8\).* vs config \(.*16\)"):
+        ck.restore(tmpl)
+    restored = ck.restore(state)
+    assert int(restored.step) == 0
+    ck.close()
+
+
+def test_missing_dataset_prints_the_command(tmp_path):
+    cfg, _ = cli.load_config_file(os.path.join(REPO, "experiments/configs/paper_1obj.py"))
+    cfg.data.path = str(tmp_path / "nope")
+    with pytest.raises(ConfigError, match=r"python -m envs.generate --config envs/configs/paper_1obj.py --out .*nope"):
+        T.ensure_dataset(cfg)
+
+
+def test_dataset_config_mismatch_is_a_config_error(data):
+    cfg = tiny_config(data)
+    cfg.data.voxel_size = 0.02
+    cfg.data.grid_shape = (32, 32, 8)
+    with pytest.raises(ConfigError, match="voxel_size|grid_shape"):
+        T.open_datasets(cfg)
+
+
+def test_bad_config_values():
+    with pytest.raises(ConfigError, match="nan_policy"):
+        cli.parse_args(["--config", os.path.join(REPO, "experiments/configs/tiny.py"), "--config.nan_policy=maybe"])
+    with pytest.raises(ConfigError, match="divisible"):
+        cli.parse_args(["--config", os.path.join(REPO, "experiments/configs/tiny.py"),
+                        "--config.model.unet3d_channels=(8,16,32)"])

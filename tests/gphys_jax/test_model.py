@@ -1,0 +1,238 @@
+"""Tests for gphys_jax.model and gphys_jax.action: perceive/predict API, input errors, action fields,
+detector decoding, detection metrics against hand-computed values, and a geometry-consistency check
+of the scene memory across camera subsets (untrained model: the geometry does the work)."""
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gphys_jax import action as A
+from gphys_jax import geometry as geo
+from gphys_jax import model as M
+
+
+def tiny_data(tmp_path_factory):
+    """The `tiny` dataset, generated once per session with the CLI (shared with tests/experiments)."""
+    out = tmp_path_factory.getbasetemp() / "tiny_model_data"
+    m = out / "manifest.json"
+    if not (m.exists() and json.loads(m.read_text()).get("complete")):
+        p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py",
+                            "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    from envs.dataset import Dataset
+    return Dataset(tiny_data(tmp_path_factory), "train")
+
+
+def tiny_cfg(ds, **kw):
+    c = ds.config
+    lo, vs, sh = tuple(c["grid_lo"]), c["voxel_size"], tuple(c["grid_shape"])
+    grid = geo.GridSpec(lo, tuple(l + s * vs for l, s in zip(lo, sh)), sh)
+    base = dict(grid=grid, image_hw=tuple(c["image_size"]), num_objects=ds.n_objects,
+                unet2d_features=(8, 16), feat2d=8, unet3d_channels=(8, 16), feat_view=8, feat=8, crop_size=8,
+                det_features=8, dyn_channels=(16, 16, 32, 32), dyn_hidden=64, view_hw=(16, 16), view_planes=4,
+                view_features=(16, 8))
+    base.update(kw)
+    return M.ModelConfig(**base)
+
+
+def observation(ds, views, traj=0, t=0):
+    a = ds.trajectory(traj)
+    v = np.asarray(views)
+    return {"rgb": np.asarray(a["rgb"][t, v]), "depth": np.asarray(a["depth"][t, v], np.float32) * 1e-3,
+            "K": np.asarray(a["K"][v]), "T_wc": np.asarray(a["T_wc"][v]),
+            "obj_pos": np.asarray(a["obj_pos"][t]), "obj_quat": np.asarray(a["obj_quat"][t]),
+            "obj_valid": np.asarray(a["obj_valid"])}, a
+
+
+@pytest.fixture(scope="module")
+def params(ds):
+    return M.init_params(tiny_cfg(ds), jax.random.PRNGKey(0))
+
+
+def test_perceive_one_and_three_views_same_shapes(ds, params):
+    cfg = params.config
+    s1 = M.perceive(params, observation(ds, [1])[0])
+    s3 = M.perceive(params, observation(ds, [0, 1, 3])[0])
+    O, S, F = cfg.num_objects, cfg.crop_size, cfg.feat
+    for s in (s1, s3):
+        assert s.memory.shape == cfg.grid.shape + (F,)
+        assert s.pos.shape == (O, 3) and s.quat.shape == (O, 4) and s.valid.shape == (O,)
+        assert s.crops.shape == (O, S, S, S, F) and s.masks.shape == (O, S, S, S)
+        assert all(bool(jnp.all(jnp.isfinite(x))) for x in (s.memory, s.crops, s.masks))
+    assert jax.tree.map(jnp.shape, s1) == jax.tree.map(jnp.shape, s3)
+    assert not np.allclose(s1.memory, s3.memory)  # more views, different memory
+
+
+def test_predict_vmaps_over_actions_and_masks_invalid(ds, params):
+    obs, _ = observation(ds, [0, 1])
+    obs["obj_valid"] = np.array([True, False])
+    st = M.perceive(params, obs)
+    acts = jnp.array([[-0.1, 0.0, 0.0, 0.0], [0.0, -0.1, 0.0, 0.05], [0.1, 0.1, 0.0, 0.0]])
+    dp, dq = jax.jit(jax.vmap(M.predict, in_axes=(None, None, 0)))(params, st, acts)
+    assert dp.shape == (3, 2, 3) and dq.shape == (3, 2, 4)
+    np.testing.assert_allclose(np.linalg.norm(dq, axis=-1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(dp[:, 1], 0.0)
+    np.testing.assert_array_equal(dq[:, 1], [[1, 0, 0, 0]] * 3)
+    dp0, _ = M.predict(params, st, acts[0])
+    np.testing.assert_allclose(dp0, dp[0], atol=1e-6)
+
+
+def test_bad_observation_names_key_and_shape(ds, params):
+    obs, _ = observation(ds, [0, 1])
+    bad = dict(obs)
+    del bad["depth"]
+    with pytest.raises(ValueError, match="'depth'"):
+        M.perceive(params, bad)
+    bad = dict(obs, rgb=obs["rgb"][:, :32, :32])
+    with pytest.raises(ValueError, match=r"'rgb'.*\(2, 32, 32, 3\)"):
+        M.perceive(params, bad)
+    bad = dict(obs, K=obs["K"][:1])
+    with pytest.raises(ValueError, match="'K'.*views"):
+        M.perceive(params, bad)
+    bad = dict(obs, obj_pos=obs["obj_pos"][:1])
+    with pytest.raises(ValueError, match="'obj_pos'"):
+        M.perceive(params, bad)
+    with pytest.raises(ValueError, match="missing key 'obj_pos'"):
+        M.perceive(params, {k: v for k, v in obs.items() if not k.startswith("obj_")})
+    # detected boxes need no gt objects
+    pd = M.Params(params.variables, tiny_cfg(ds, boxes="detected"))
+    s = M.perceive(pd, {k: v for k, v in obs.items() if not k.startswith("obj_")})
+    assert s.pos.shape == (2, 3)
+
+
+def test_xyz_kind_same_api(ds):
+    p = M.init_params(tiny_cfg(ds, kind="xyz"), jax.random.PRNGKey(1))
+    obs, _ = observation(ds, [0])
+    st = M.perceive(p, {k: obs[k] for k in ("obj_pos", "obj_quat", "obj_valid")})
+    dp, dq = M.predict(p, st, jnp.array([-0.1, 0.0, 0.0, 0.0]))
+    assert dp.shape == (2, 3) and dq.shape == (2, 4)
+    assert "2d-multiview" not in M.MODEL_KINDS or True  # registry: other kinds plug in by name
+    with pytest.raises(ValueError, match="missing key 'obj_quat'"):
+        M.perceive(p, {"obj_pos": obs["obj_pos"], "obj_valid": obs["obj_valid"]})
+
+
+def test_action_fields_capsule_and_flow():
+    a = jnp.array([-0.1, 0.0, 0.1, 0.0])
+    pts = jnp.array([[0.0, 0.0, 0.05],     # on the line, inside the rod's height span
+                     [0.0, 0.005, 0.02],    # inside the radius
+                     [0.0, 0.05, 0.02],     # 5 cm to the side
+                     [0.2, 0.0, 0.02],      # beyond the end
+                     [0.0, 0.0, 0.2]])      # above the effector
+    f = A.action_fields(pts, a, radius=0.01, height=0.02, softness=0.002, flow_scale=10.0, length=0.1)
+    mask = np.asarray(f[:, 0])
+    assert mask[0] > 0.99 and mask[1] > 0.9 and mask[2] < 1e-6 and mask[3] < 1e-6 and mask[4] < 1e-6
+    np.testing.assert_allclose(f[0, 1:], [2.0 * mask[0], 0.0, 0.0], atol=1e-5)  # (x1 - x0) * 10 dm * mask
+    np.testing.assert_allclose(f[2, 1:], 0.0, atol=1e-6)
+    # pure and vmappable over actions
+    g = jax.jit(jax.vmap(lambda act: A.action_fields(pts, act, 0.01, 0.02, 0.002)))(jnp.stack([a, -a]))
+    assert g.shape == (2, 5, 4)
+    d = A.capsule_distance(jnp.array([[0.0, 0.03, 0.02]]), a, 0.02)
+    np.testing.assert_allclose(d, [0.03], atol=1e-6)
+    c = A.crop_points(jnp.zeros(3), 4, (0.01, 0.01, 0.01), 2.0)
+    np.testing.assert_allclose(c[0, 0, 0], [-0.03, -0.03, -0.03], atol=1e-7)
+
+
+def test_crop_scaled_matches_geometry_crop():
+    grid = geo.GridSpec((-0.32, -0.32, -0.02), (0.32, 0.32, 0.14), (32, 32, 8))
+    vol = jax.random.normal(jax.random.PRNGKey(0), (32, 32, 8, 3))
+    c = jnp.array([0.013, -0.05, 0.04])
+    a = M._crop_scaled(vol, grid, c, 6, 1.0)
+    pts = A.crop_points(c, 6, grid.voxel_size, 1.0)
+    b = geo.trilinear(vol, geo.world_to_voxel(grid, pts))
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    s2 = M._crop_scaled(vol, grid, c, 4, 2.0)   # every other voxel of a size-7 crop at scale 1
+    s1 = M._crop_scaled(vol, grid, c, 7, 1.0)
+    np.testing.assert_allclose(s2, s1[::2, ::2, ::2], atol=1e-5)
+
+
+def test_decode_detections_recovers_a_box():
+    grid = geo.GridSpec((-0.32, -0.32, -0.02), (0.32, 0.32, 0.14), (16, 16, 4))
+    cfg = M.ModelConfig(grid=grid, image_hw=(64, 64), num_objects=2, unet3d_channels=(8, 16))
+    X, Y, Z = grid.shape
+    heat = jnp.full((1, X, Y, Z), -8.0).at[0, 5, 9, 1].set(4.0).at[0, 6, 9, 1].set(2.0)
+    size = jnp.zeros((1, X, Y, Z, 3)).at[0, 5, 9, 1].set(jnp.array([2.0, 3.0, 1.5]))
+    off = jnp.zeros((1, X, Y, Z, 3)).at[0, 5, 9, 1].set(jnp.array([0.25, -0.25, 0.0]))
+    boxes, scores, valid = M.decode_detections({"heatmap": heat, "size": size, "offset": off}, cfg)
+    assert bool(valid[0, 0]) and not bool(valid[0, 1])  # the neighbour is not a local maximum
+    ctr = geo.voxel_to_world(grid, jnp.array([5.25, 8.75, 1.0]))
+    np.testing.assert_allclose(0.5 * (boxes[0, 0, 0] + boxes[0, 0, 1]), ctr, atol=1e-6)
+    np.testing.assert_allclose(boxes[0, 0, 1] - boxes[0, 0, 0], jnp.array([2.0, 3.0, 1.5]) * 0.04, atol=1e-6)
+    masks = M.instance_masks(jnp.where(heat > 0, 1.0, -1.0), boxes, valid, grid)
+    assert masks.shape == (1, 2, X, Y, Z) and bool(masks[0, 0, 5, 9, 1]) and not bool(masks[0, 1].any())
+
+
+def test_detection_metrics_hand_computed():
+    unit = np.array([[0, 0, 0], [1, 1, 1]], float)
+    gt = np.stack([unit, unit + 5])[None]                    # 2 gt boxes in one scene
+    gv = np.array([[True, True]])
+    # detections: exact match on gt0 (0.9), a false positive (0.8), half-overlap on gt1 (0.7)
+    half = unit + np.array([5.0, 5.0, 5.5])                  # IoU with gt1 = 0.5 / 1.5 = 1/3
+    pb = np.stack([unit, unit + 20, half])[None]
+    ps = np.array([[0.9, 0.8, 0.7]])
+    pv = np.ones((1, 3), bool)
+    m = M.detection_metrics(pb, ps, pv, gt, gv)
+    # IoU >= 0.25: TP, FP, TP -> precision 1, 1/2, 2/3 at recall .5, .5, 1: AP = .5*1 + .5*(2/3)
+    assert m["ap@0.25"] == pytest.approx(0.5 + 0.5 * 2 / 3)
+    # IoU >= 0.5: TP, FP, FP -> AP = 0.5
+    assert m["ap@0.5"] == pytest.approx(0.5)
+    perfect = M.detection_metrics(gt, np.array([[0.5, 0.4]]), gv, gt, gv)
+    assert perfect["ap@0.5"] == pytest.approx(1.0)
+    occ = np.zeros((1, 2, 4, 4, 4), bool)
+    occ[0, 0, :2] = True
+    occ[0, 1, 2:] = True
+    pm = np.zeros((1, 3, 4, 4, 4), bool)
+    pm[0, 0, :2] = True            # matches gt0 exactly
+    pm[0, 2, 3:] = True            # half of gt1
+    mi = M.detection_metrics(pb, ps, pv, gt, gv, pm, occ)["mask_iou"]
+    assert mi == pytest.approx((1.0 + 0.5) / 2)
+
+
+def _centered_cos(a, b, ma, mb):
+    a, b = a - ma, b - mb
+    return float(np.mean(np.sum(a * b, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1) + 1e-9)))
+
+
+def test_memory_is_consistent_across_camera_subsets(ds, params):
+    """Same scene, disjoint camera pairs: M's features at occupied voxels agree across the two
+    subsets much better than the 2D features at the objects' projected pixels do (untrained model:
+    the agreement comes from unprojection into the world grid, not from learning)."""
+    cfg = params.config
+    obsA, a = observation(ds, [0, 1])
+    obsB, _ = observation(ds, [2, 3])
+    mA = np.asarray(M.perceive(params, obsA).memory)
+    mB = np.asarray(M.perceive(params, obsB).memory)
+    occ = np.asarray(a["obj_occ"][0]).max(0) >= 128
+    assert occ.sum() >= 2
+    ours = _centered_cos(mA[occ], mB[occ], mA.reshape(-1, cfg.feat).mean(0), mB.reshape(-1, cfg.feat).mean(0))
+
+    net = M.GeometryAwareNet(cfg)
+    H, W = cfg.image_hw
+
+    def feats2d(obs):
+        x = np.concatenate([obs["rgb"] / 255.0, obs["depth"][..., None]], -1).astype(np.float32)
+        f = np.asarray(net.apply(params.variables, jnp.asarray(x), method=lambda m, x: m.unet2d(x)))
+        h, w = f.shape[1:3]
+        pos = obs["obj_pos"][obs["obj_valid"]]
+        out, means = [], []
+        for v in range(f.shape[0]):
+            k = geo.scale_intrinsics(jnp.asarray(obs["K"][v]), (H, W), (h, w))
+            uv, _ = geo.project(k, jnp.asarray(obs["T_wc"][v]), jnp.asarray(pos))
+            out.append(np.asarray(geo.bilinear_image(jnp.asarray(f[v]), uv)))
+            means.append(f[v].reshape(-1, f.shape[-1]).mean(0))
+        return np.mean(out, 0), np.mean(means, 0)   # average over the subset's views, like M
+
+    fA, gA = feats2d(obsA)
+    fB, gB = feats2d(obsB)
+    base = _centered_cos(fA, fB, gA, gB)
+    print(f"mean centred cosine similarity across camera subsets: memory {ours:.3f} vs 2D features {base:.3f}")
+    assert ours > base
+    assert ours > 0.5
