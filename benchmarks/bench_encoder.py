@@ -225,7 +225,12 @@ def agreement(sc, args, device):
     B = min(args.check_batch, sc["B"])
     rgb, depth, K, T = make_inputs(B, sc["V"], sc["H"], sc["W"], args.seed + 100)
     enc, fwd, _, n_jax = jax_encoder(sc, "f32", args.seed)
-    with jax.default_matmul_precision("highest"):
+    import contextlib
+    try:
+        prec = jax.default_matmul_precision("highest")     # no TF32 in the reference run
+    except Exception:  # noqa: BLE001
+        prec = contextlib.nullcontext()
+    with prec:
         m_jax = np.asarray(fwd(enc, rgb, depth, K, T))
     tm = torch_model(sc, "exact", device)
     n_t = te.param_count(tm)
@@ -322,8 +327,11 @@ def main(argv=None):
             compile_s = time.time() - t0
             f_ms, f_all = time_jax(fwd, dev_sets, sc["iters"], sc["warmup"])
             b_ms, b_all = time_jax(fwdbwd, dev_sets, sc["iters"], sc["warmup"])
+            loss, grads = fwdbwd(*dev_sets[0])
+            finite = bool(np.isfinite(float(loss)) and all(bool(jnp.all(jnp.isfinite(g)))
+                                                           for g in jax.tree.leaves(grads)))
             rows.append(dict(framework="jax", variant="jit", precision=dt, fwd_ms=f_ms, fwdbwd_ms=b_ms,
-                             examples_per_s=B / b_ms * 1e3, params=n, compile_s=compile_s,
+                             examples_per_s=B / b_ms * 1e3, params=n, compile_s=compile_s, finite=finite,
                              fwd_all=f_all, fwdbwd_all=b_all))
             print(f"  jax {dt}: fwd {f_ms:.2f} ms, fwd+bwd {b_ms:.2f} ms (compile {compile_s:.1f} s)")
     if have_torch:
@@ -356,8 +364,11 @@ def main(argv=None):
                     rows.append(dict(framework="torch", variant=variant, precision=dt, error=repr(e)[:500]))
                     print(f"  torch {variant} {dt}: failed: {e!r}"[:300])
                     continue
+                loss = fwdbwd(0)
+                finite = bool(torch.isfinite(loss)) and all(bool(torch.isfinite(p.grad).all())
+                                                            for p in model.parameters() if p.grad is not None)
                 rows.append(dict(framework="torch", variant=variant, precision=dt, fwd_ms=f_ms, fwdbwd_ms=b_ms,
-                                 examples_per_s=B / b_ms * 1e3, params=n, compile_s=setup_s,
+                                 examples_per_s=B / b_ms * 1e3, params=n, compile_s=setup_s, finite=finite,
                                  fwd_all=f_all, fwdbwd_all=b_all))
                 print(f"  torch {variant} {dt}: fwd {f_ms:.2f} ms, fwd+bwd {b_ms:.2f} ms")
                 del model, run_model, tin
@@ -375,7 +386,7 @@ def main(argv=None):
                                                         "fwdbwd": j[0]["fwdbwd_ms"] / r["fwdbwd_ms"]}
     print()
     print(f"{'framework':<10} {'variant':<14} {'prec':<5} {'fwd ms':>9} {'fwd+bwd ms':>11} {'ex/s':>9} "
-          f"{'JAX/this fwd':>13} {'JAX/this f+b':>13}")
+          f"{'JAX/this fwd':>13} {'JAX/this f+b':>13} {'finite':>7}")
     for r in rows:
         if "error" in r:
             print(f"{r['framework']:<10} {r['variant']:<14} {r['precision']:<5} error: {r['error'][:60]}")
@@ -383,7 +394,7 @@ def main(argv=None):
         rt = res["ratios"].get(f"{r['precision']}/{r['variant']}") if r["framework"] == "torch" else None
         rs = f"{rt['fwd']:>13.2f} {rt['fwdbwd']:>13.2f}" if rt else f"{'':>13} {'':>13}"
         print(f"{r['framework']:<10} {r['variant']:<14} {r['precision']:<5} {r['fwd_ms']:>9.2f} "
-              f"{r['fwdbwd_ms']:>11.2f} {r['examples_per_s']:>9.1f} {rs}")
+              f"{r['fwdbwd_ms']:>11.2f} {r['examples_per_s']:>9.1f} {rs} {str(r['finite']):>7}")
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:

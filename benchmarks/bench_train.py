@@ -153,6 +153,11 @@ def main(argv=None):
     import jax
     from envs.cli import load_config_file
     from gphys_jax.model import MODEL_KINDS
+    for mod in ("gphys_jax.baselines",):      # registers further kinds ('2d-multiview') on import
+        try:
+            __import__(mod)
+        except ImportError as e:
+            print(f"({mod} not importable: {e})")
 
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")

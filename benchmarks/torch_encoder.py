@@ -229,8 +229,11 @@ class SceneEncoderTorch(nn.Module):
         u, v = uv[..., 0], uv[..., 1]
         inside = (u >= 0) & (u <= w) & (v >= 0) & (v <= h) & (z > MIN_DEPTH)
         g = torch.stack([2.0 * u / w - 1.0, 2.0 * v / h - 1.0], -1)                    # align_corners=False
-        g = torch.where(inside[..., None], g, torch.zeros_like(g)).to(f2.dtype)
-        out = F.grid_sample(f2, g[:, None], mode="bilinear", padding_mode=self.padding, align_corners=False)
+        g = torch.where(inside[..., None], g, torch.zeros_like(g))
+        # coordinates and weights in f32 even under autocast (as the JAX sampler), result in f2's dtype
+        with torch.autocast(K.device.type, enabled=False):
+            out = F.grid_sample(f2.float(), g[:, None], mode="bilinear", padding_mode=self.padding,
+                                align_corners=False).to(f2.dtype)
         vis = inside.to(out.dtype)[:, None, None]                                       # [N, 1, 1, P]
         out = out * vis
         return out.reshape(N, C, *self.grid_shape), vis.reshape(N, 1, *self.grid_shape)
