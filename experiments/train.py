@@ -68,6 +68,7 @@ def default_config():
     m.compute_dtype = "float32"           # 'float32' | 'bfloat16'
     t = c.train = ml_collections.ConfigDict()
     t.steps = 20000
+    t.max_seconds = 0.0                   # >0: stop after this much training wall time, then evaluate
     t.batch_size = 8
     t.num_views = 3
     t.learning_rate = 1e-3
@@ -106,6 +107,7 @@ def validate_config(c) -> None:
     cli.check_range("model.crop_size", c.model.crop_size, 2, 64)
     cli.check_range("model.crop_scale", c.model.crop_scale, 0.1, 8.0)
     cli.check_range("train.steps", c.train.steps, 1)
+    cli.check_range("train.max_seconds", c.train.max_seconds, 0.0)
     cli.check_range("train.batch_size", c.train.batch_size, 1)
     cli.check_range("train.num_views", c.train.num_views, 1, 27)
     cli.check_range("train.learning_rate", c.train.learning_rate, 0.0, 1.0)
@@ -297,9 +299,17 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     bar = tqdm(total=stop_at, initial=start, disable=not progress, dynamic_ncols=True, desc="train")
     t_last, n_last = time.time(), 0
     last_good = start
+    max_s = float(config.train.get("max_seconds", 0.0))
+    t_start = time.time()
     try:
         it = train_lib.device_prefetch(batches, 2)
         while int(state.step) < stop_at:
+            if max_s and time.time() - t_start > max_s:
+                # A wall-clock budget (experiments.reproduce gives every model the same one): the run
+                # counts as finished at this step, so the final evaluation below still happens.
+                log(f"train.max_seconds={max_s:g} reached at step {int(state.step)}")
+                total = stop_at = int(state.step)
+                break
             batch = next(it)
             state, m = step_fn(state, batch)
             step = int(state.step)
