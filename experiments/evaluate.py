@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview' before configs are validated)
 from envs import cli
 from envs.cli import ConfigError
 

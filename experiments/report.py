@@ -166,6 +166,7 @@ def plot_multistep(curves: Sequence[dict], path: str, title: str = "") -> str:
             m = np.array([d["mean"] for d in s])
             ci = np.array([d["ci95"] for d in s])
             line, = ax.plot(x, m, "--" if c.get("dashed") else "-", marker="o", ms=3, label=c["label"])
+            ax.set_xticks(x)
             ax.fill_between(x, m - ci, m + ci, alpha=0.15, color=line.get_color())
     axes[0].set_ylabel("position error (mm)")
     axes[1].set_ylabel("orientation error (deg)")

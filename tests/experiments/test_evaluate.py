@@ -1,0 +1,153 @@
+"""Tests for gphys_jax.metrics (hand-made predictions with known errors), experiments.evaluate end to
+end on the tiny dataset with a checkpoint trained for two steps, and experiments.report."""
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gphys_jax import geometry as geo
+from gphys_jax import metrics as mx
+
+
+# ----------------------------------------------------------------------------------------------
+# metrics
+
+
+def test_translation_error_reads_known_offsets():
+    p = np.array([[0.1, -0.2, 0.03], [0.0, 0.0, 0.05]])
+    np.testing.assert_allclose(mx.translation_error_mm(p + [0.010, 0, 0], p), [10.0, 10.0], atol=1e-9)
+    np.testing.assert_allclose(mx.translation_error_mm(p + [0.006, 0.008, 0], p), [10.0, 10.0], atol=1e-9)
+    np.testing.assert_allclose(mx.translation_error_mm(np.float32(p) + np.float32([0.003, 0, -0.004]), np.float32(p)),
+                               [5.0, 5.0], atol=1e-4)
+
+
+def test_rotation_error_reads_known_angles_sign_invariant():
+    q0 = np.asarray(geo.quat_from_axis_angle(jnp.array([0.2, 0.5, 1.0]), jnp.asarray(1.1)), np.float64)
+    dq = np.asarray(geo.quat_from_yaw(jnp.asarray(np.radians(5.0))), np.float64)
+    w1, v1 = dq[0], dq[1:]
+    w2, v2 = q0[0], q0[1:]
+    q1 = np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])   # dq * q0
+    np.testing.assert_allclose(mx.rotation_error_deg(q1, q0), 5.0, atol=1e-4)
+    np.testing.assert_allclose(mx.rotation_error_deg(-q1, q0), 5.0, atol=1e-4)
+    np.testing.assert_allclose(mx.rotation_error_deg(q0, q0), 0.0, atol=1e-6)
+    big = np.asarray(geo.quat_from_yaw(jnp.asarray(np.radians(170.0))))
+    np.testing.assert_allclose(mx.rotation_error_deg(big, [1.0, 0, 0, 0]), 170.0, atol=1e-3)
+
+
+def test_summaries_and_multistep():
+    s = mx.summarize([1.0, 2.0, 3.0, 4.0])
+    assert s["n"] == 4 and s["mean"] == 2.5 and s["median"] == 2.5
+    np.testing.assert_allclose(s["std"], np.std([1, 2, 3, 4], ddof=1))
+    np.testing.assert_allclose(s["ci95"], 1.96 * s["std"] / 2.0)
+    assert mx.summarize([7.0])["std"] == 0.0
+    assert mx.format_cell(s) == "2.50 ± 1.29" and mx.format_cell(None) == "—"
+    N, T, O = 3, 4, 2
+    gt = np.zeros((N, T, O, 3))
+    pred = gt.copy()
+    pred[..., 0] = 0.001 * np.arange(1, T + 1)[None, :, None]        # error grows 1 mm per step
+    q = np.broadcast_to([1.0, 0, 0, 0], (N, T, O, 4))
+    valid = np.array([[True, False]] * N)
+    pred[:, :, 1] = 5.0                                                   # invalid object: ignored
+    e = mx.multistep_errors(pred, q, gt, q, valid)
+    np.testing.assert_allclose([d["mean"] for d in e["trans_mm"]], [1, 2, 3, 4], atol=1e-9)
+    assert [d["n"] for d in e["trans_mm"]] == [N] * T
+    np.testing.assert_allclose([d["mean"] for d in e["rot_deg"]], 0.0, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluate CLI end to end
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """The tiny dataset and an 'xyz' model trained two steps with experiments.train's library function."""
+    from envs import cli
+    from experiments import train as T
+    base = tmp_path_factory.mktemp("eval")
+    data = base / "data"
+    p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py", "--out", str(data),
+                        "--quiet"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    cfg, _ = cli.load_config_file("experiments/configs/tiny.py")
+    cfg.data.path = str(data)
+    cfg.model.kind = "xyz"
+    cfg.train.steps = 1000
+    wd = base / "wd_xyz"
+    T.train(cfg, str(wd), log=lambda *a: None, progress=False, max_steps=2)
+    return data, wd
+
+
+def test_evaluate_cli_end_to_end(tiny_run, tmp_path):
+    data, wd = tiny_run
+    out = tmp_path / "eval"
+    cmd = [sys.executable, "-m", "experiments.evaluate", "--config", "experiments/configs/tiny.py",
+           f"--config.data.path={data}", "--config.model.kind=xyz", "--checkpoint", str(wd), "--out", str(out),
+           "--views", "1", "--figures", "1"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads((out / "eval.json").read_text())
+    assert res["meta"]["kind"] == "xyz" and res["meta"]["step"] == 2
+    d = res["datasets"]["test"]
+    from envs.dataset import Dataset
+    ds = Dataset(str(data), "test")
+    n_obj = int(sum(ds.trajectory(i)["obj_valid"].sum() for i in range(ds.n_trajectories))) * ds.n_steps
+    s = d["single_step"]["1"]
+    assert s["num_examples"] == len(ds) and s["trans_mm"]["n"] == n_obj        # the whole test split
+    assert np.isfinite(s["trans_mm"]["mean"]) and s["rot_deg"]["mean"] >= 0
+    ms = d["multistep"]["1"]
+    assert len(ms["skip"]["trans_mm"]) == ds.n_steps and ms["pose_model"]
+    md = (out / "eval.md").read_text()
+    assert "Table 2" in md and "position (mm)" in md and "n examples" in md
+    pngs = sorted(f for f in os.listdir(out) if f.endswith(".png"))
+    assert "fig2_test.png" in pngs and "multistep_test_1v.png" in pngs
+    for f in pngs:
+        assert f"]({f})" in md and (out / f).stat().st_size > 1000
+
+    # report: two evaluations (pretend the second is another model) -> combined tables and figures
+    from experiments import report
+    other = json.loads((out / "eval.json").read_text())
+    other["meta"]["kind"] = "2d-multiview"
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "eval.json").write_text(json.dumps(other))
+    report.main(["--results", str(out), str(tmp_path / "b"), "--out", str(tmp_path / "rep")])
+    rmd = (tmp_path / "rep" / "results.md").read_text()
+    assert "| XYZ | 2D-multiview |" in rmd.replace("Setting | Metric | ", "")
+    assert (tmp_path / "rep" / "fig2_test.png").exists()
+
+
+def test_evaluate_cli_bad_input_is_one_line(tiny_run):
+    data, wd = tiny_run
+    base = [sys.executable, "-m", "experiments.evaluate", "--config", "experiments/configs/tiny.py"]
+    p = subprocess.run(base + ["--checkpoint", str(wd), "--boxes", "magic"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "--boxes" in p.stderr and "Traceback" not in p.stderr
+    p = subprocess.run(base, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "--checkpoint" in p.stderr
+
+
+def test_paper_numbers_and_settings():
+    from experiments import report
+    assert report.PAPER["table1"]["3views + gt-bbox"]["ours"] == (9.02, 5.62)
+    assert report.PAPER["table3"]["3views + est-bbox"]["xyz"] == (18.24, 10.03)
+    meta = {"boxes": "gt", "n_objects": 1}
+    assert report._setting(meta, "test", "3") == ("table1", "3views + gt-bbox")
+    assert report._setting(meta, "test", "1") == ("table1", "1view + gt-bbox")
+    assert report._setting({"boxes": "detected", "n_objects": 1}, "test", "3") == ("table3", "3views + est-bbox")
+    assert report._setting({"boxes": "gt", "n_objects": 2}, "varfinger", "3") == ("table2", "3views + gt-bbox + varfinger")
+
+
+def test_footprint_image_colours():
+    from experiments import report
+    pts = [np.stack(np.meshgrid(*[np.arange(-2, 3) * 0.01] * 2, [0.0], indexing="ij"), -1).reshape(-1, 3)]
+    ident = np.array([[1.0, 0, 0, 0]])
+    img = report.footprint_image(pts, 0.01, np.zeros((1, 3)), ident, np.array([[0.02, 0, 0]]), ident,
+                                 (-0.06, 0.06, -0.06, 0.06))
+    cols = {tuple(c) for c in img.reshape(-1, 3)}
+    assert {(220, 30, 30), (30, 170, 30), (0, 0, 0), (255, 255, 255)} <= cols
+    # the predicted footprint is shifted +x: green on the right, red on the left (x to the right)
+    red = np.argwhere(np.all(img == (220, 30, 30), -1))[:, 1].mean()
+    green = np.argwhere(np.all(img == (30, 170, 30), -1))[:, 1].mean()
+    assert green > red

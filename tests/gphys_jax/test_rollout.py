@@ -1,0 +1,203 @@
+"""Tests for gphys_jax.rollout: zero motion keeps poses exactly, a known motion accumulates exactly,
+vmap == loop, the skip-connection warp (90-degree yaw == numpy.rot90 of the initial crop), the fused
+eqs. 3-4 against a literal DRAW-then-CROP, and skip vs no-skip blur."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gphys_jax import geometry as geo
+from gphys_jax import model as M
+from gphys_jax import rollout as R
+
+_next_crops = jax.jit(R.next_crops)
+
+GRID = geo.GridSpec((-0.32, -0.32, -0.02), (0.32, 0.32, 0.14), (16, 16, 4))   # 4 cm voxels
+S, F, O = 6, 2, 2
+
+
+# A test-only model kind: dp, dq from the action, the crop's features and two parameters, so the
+# rollout's bookkeeping can be checked against a closed form.
+def _fake_init(cfg, key):
+    return {"params": {"gain": jnp.asarray(0.5), "yaw": jnp.asarray(0.3)}}
+
+
+def _fake_predict(variables, cfg, state, action):
+    p = variables["params"]
+    B, Ob = state.pos.shape[:2]
+    d = action[:, 2:] - action[:, :2]                                       # [B, 2]
+    feat = jnp.mean(state.crops, axis=(2, 3, 4, 5))                           # [B, O]
+    dp = jnp.concatenate([p["gain"] * d[:, None, :] + 0.01 * feat[..., None], jnp.zeros((B, Ob, 1))], -1)
+    dq = geo.quat_from_yaw(p["yaw"] * action[:, None, 0] + 0.0 * feat)
+    return M._mask_invalid(dp, dq, state.valid)
+
+
+def _const_predict(variables, cfg, state, action):
+    p = variables["params"]
+    B, Ob = state.pos.shape[:2]
+    return (jnp.broadcast_to(p["dp"], (B, Ob, 3)), jnp.broadcast_to(p["dq"], (B, Ob, 4)))
+
+
+_none = lambda *a, **k: (_ for _ in ()).throw(NotImplementedError)
+M.register_kind("_test_fake", M.ModelKind(_fake_init, _none, _fake_predict, lambda *a: {}, ()))
+M.register_kind("_test_const", M.ModelKind(_fake_init, _none, _const_predict, lambda *a: {}, ()))
+M.register_kind("_test_const_pose", M.ModelKind(_fake_init, _none, _const_predict, lambda *a: {}, ()))
+R.register_rollout_mode("_test_fake", "features")
+R.register_rollout_mode("_test_const", "features")
+R.register_rollout_mode("_test_const_pose", "poses")
+
+
+def _state(seed=0, valid=(True, True)):
+    rng = np.random.default_rng(seed)
+    pos = np.array([[-0.1, 0.05, 0.04], [0.12, -0.08, 0.03]], np.float32)
+    quat = np.asarray(geo.quat_from_yaw(jnp.array([0.2, -1.0])), np.float32)
+    crops = rng.random((O, S, S, S, F), np.float32)
+    masks = np.zeros((O, S, S, S), np.float32)
+    masks[:, 1:-1, 1:-1, 1:-1] = 1.0
+    return M.SceneState(jnp.zeros((1, 1, 1, 1)), jnp.asarray(pos), jnp.asarray(quat), jnp.asarray(valid),
+                        jnp.asarray(crops), jnp.asarray(masks), GRID, 1.0)
+
+
+def _params(kind, **p):
+    cfg = M.ModelConfig(kind=kind, grid=GRID, image_hw=(64, 64), num_objects=O, crop_size=S)
+    return M.Params({"params": {k: jnp.asarray(v, jnp.float32) for k, v in p.items()}}, cfg)
+
+
+ACTIONS = jnp.asarray([[0.0, 0.0, 0.05, 0.02], [0.1, -0.1, 0.05, -0.02], [-0.2, 0.1, -0.1, 0.1],
+                       [0.05, 0.05, 0.0, 0.0]], jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def ours_zero():
+    """A real 'ours' kind (tiny) whose dynamics head's final dense layer is zeroed: (dp, dq) = (0, 1).
+    Only the dynamics head's parameters are built: `predict` uses nothing else."""
+    from gphys_jax import nets
+    cfg = M.ModelConfig(kind="ours", grid=GRID, image_hw=(32, 32), num_objects=O, crop_size=S, feat=F,
+                        dyn_channels=(4, 4, 8, 8), dyn_hidden=16, view_prediction=False)
+    head = nets.DynamicsHead(cfg.dyn_channels, cfg.dyn_strides, cfg.dyn_hidden, cfg.dp_scale)
+    v = jax.jit(head.init)(jax.random.PRNGKey(0), jnp.zeros((1, S, S, S, F)), jnp.zeros((1, S, S, S, 4)))
+    v = jax.tree_util.tree_map_with_path(
+        lambda path, x: jnp.zeros_like(x) if "raw" in jax.tree_util.keystr(path) else x, v)
+    return M.Params({"params": {"dynamics": v["params"]}}, cfg)
+
+
+def test_zero_motion_returns_initial_poses_exactly(ours_zero):
+    st = _state()
+    for skip in (True, False):
+        out = jax.jit(functools.partial(R.rollout, skip=skip))(ours_zero, st, ACTIONS)
+        T = ACTIONS.shape[0]
+        assert out["pos"].shape == (T, O, 3) and out["quat"].shape == (T, O, 4)
+        np.testing.assert_array_equal(np.asarray(out["pos"]), np.broadcast_to(np.asarray(st.pos), (T, O, 3)))
+        np.testing.assert_array_equal(np.asarray(out["quat"]), np.broadcast_to(np.asarray(st.quat), (T, O, 4)))
+        np.testing.assert_array_equal(np.asarray(out["dp"]), 0.0)
+
+
+@pytest.mark.parametrize("kind", ["_test_const", "_test_const_pose"])
+def test_constant_motion_accumulates_exactly(kind):
+    dq = np.asarray(geo.quat_from_axis_angle(jnp.array([0.3, -0.2, 1.0]), jnp.asarray(0.4)))
+    dp = np.array([0.011, -0.007, 0.001], np.float32)
+    params = _params(kind, dp=dp, dq=dq)
+    st = _state()
+    out = jax.jit(R.rollout)(params, st, ACTIONS)
+    p, q = st.pos, st.quat
+    for t in range(ACTIONS.shape[0]):
+        p, q = geo.compose_motion(p, q, jnp.broadcast_to(dp, (O, 3)), jnp.broadcast_to(dq, (O, 4)))
+        np.testing.assert_allclose(out["pos"][t], p, rtol=0, atol=1e-7)
+        np.testing.assert_allclose(out["quat"][t], q, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(out["dq"], np.broadcast_to(dq, (ACTIONS.shape[0], O, 4)), atol=1e-7)
+
+
+@pytest.mark.parametrize("skip", [True, False])
+def test_vmap_over_candidates_equals_loop(skip):
+    params = _params("_test_fake", gain=0.5, yaw=0.3)
+    st = _state(1)
+    cands = jnp.stack([ACTIONS, ACTIONS[::-1], 0.5 * ACTIONS])
+    f = jax.jit(jax.vmap(functools.partial(R.rollout, skip=skip), in_axes=(None, None, 0)))
+    vm = f(params, st, cands)
+    single = jax.jit(R.rollout, static_argnames="skip")
+    for i in range(cands.shape[0]):
+        one = single(params, st, cands[i], skip=skip)
+        for k in ("pos", "quat", "dp", "dq"):
+            np.testing.assert_allclose(vm[k][i], one[k], rtol=1e-5, atol=1e-6)
+    # the features feed back: the crops seen at later steps differ between skip modes
+    other = single(params, st, cands[0], skip=not skip)
+    assert not np.allclose(other["dp"][1:], vm["dp"][0, 1:], atol=1e-7)
+
+
+def test_invalid_objects_stay_put():
+    params = _params("_test_fake", gain=0.5, yaw=0.3)
+    st = _state(2, valid=(True, False))
+    out = jax.jit(R.rollout)(params, st, ACTIONS)
+    np.testing.assert_array_equal(np.asarray(out["pos"][:, 1]), np.broadcast_to(np.asarray(st.pos[1]), (4, 3)))
+    assert np.all(np.abs(np.asarray(out["pos"][-1, 0, :2] - st.pos[0, :2])) > 0)
+
+
+def test_skip_warp_90_degree_yaw_is_rot90_of_initial_crop():
+    rng = np.random.default_rng(3)
+    base = rng.random((1, S, S, S, F), np.float32)
+    mask = np.ones((1, S, S, S), np.float32)
+    q90 = geo.quat_from_yaw(jnp.asarray([np.pi / 2]))
+    vox = jnp.asarray(GRID.voxel_size, jnp.float32)
+    crops, w = _next_crops(jnp.asarray(base), jnp.asarray(mask), q90, jnp.zeros((1, 3)), jnp.ones((1,), bool), vox)
+    np.testing.assert_allclose(np.asarray(crops[0]), np.rot90(base[0], 1, axes=(0, 1)), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(w[0]), 1.0, atol=1e-5)
+    # the same warp is the geometry package's 3D spatial transformer for cubic voxels
+    np.testing.assert_allclose(R.rotate_crop(jnp.asarray(base[0]), q90[0], vox),
+                               geo.transform_grid(jnp.asarray(base[0]), q90[0], jnp.zeros(3)), atol=1e-5)
+
+
+def test_skip_connections_avoid_accumulated_blur():
+    """Three 30-degree steps: warping the initial crop by the cumulative 90 degrees stays rot90-exact,
+    warping the last crop by each step's 30 degrees blurs it (the naive ablation)."""
+    rng = np.random.default_rng(4)
+    base = jnp.asarray(rng.random((1, S, S, S, F), np.float32))
+    mask = jnp.ones((1, S, S, S), jnp.float32)
+    q30 = geo.quat_from_yaw(jnp.asarray([np.pi / 6]))
+    vox = jnp.asarray(GRID.voxel_size, jnp.float32)
+    one = jnp.ones((1,), bool)
+    cum = geo.quat_identity()[None]
+    c_naive, m_naive = base, mask
+    for _ in range(3):
+        cum = geo.quat_mul(q30, cum)
+        c_skip, _ = _next_crops(base, mask, cum, jnp.zeros((1, 3)), one, vox)
+        c_naive, m_naive = _next_crops(c_naive, m_naive, q30, jnp.zeros((1, 3)), one, vox)
+    want = np.rot90(np.asarray(base[0]), 1, axes=(0, 1))
+    inner = (slice(1, -1),) * 2
+    e_skip = np.abs(np.asarray(c_skip[0]) - want)[inner].mean()
+    e_naive = np.abs(np.asarray(c_naive[0]) - want)[inner].mean()
+    assert e_skip < 1e-4 < 0.05 < e_naive
+
+
+def test_fused_eq4_equals_literal_draw_then_crop():
+    """Eq. 4's context term via the fused shift equals CROP(DRAW(other object)) on the scene grid
+    (crop_scale 1, whole-voxel offsets, away from the grid border)."""
+    grid = geo.GridSpec((-0.32, -0.32, -0.32), (0.32, 0.32, 0.32), (16, 16, 16))
+    rng = np.random.default_rng(5)
+    base = jnp.asarray(rng.random((2, S, S, S, F), np.float32))
+    masks = jnp.asarray((rng.random((2, S, S, S)) > 0.4).astype(np.float32))
+    rot = geo.quat_from_yaw(jnp.asarray([0.7, -0.4]))
+    vs = np.asarray(grid.voxel_size)
+    c0 = np.asarray(grid.lo) + np.array([7, 7, 8]) * vs      # S even: crop starts on whole voxels
+    pos = jnp.asarray(np.stack([c0, c0 + np.array([2, 1, 0]) * vs]), jnp.float32)
+    crops, w = _next_crops(base, masks, rot, pos, jnp.ones((2,), bool), jnp.asarray(vs, jnp.float32))
+    W = jax.vmap(lambda v, q: R.rotate_crop(v, q, jnp.asarray(vs, jnp.float32)))(base, rot)
+    for i in range(2):
+        j = 1 - i
+        scene_j = geo.draw(jnp.zeros(grid.shape + (F,)), w[j][..., None] * W[j], grid, pos[j])
+        ctx = geo.crop(scene_j, grid, pos[i], (S, S, S))
+        want = w[i][..., None] * W[i] + (1 - w[i][..., None]) * ctx
+        np.testing.assert_allclose(crops[i], want, atol=1e-5)
+    # eq. 3 composes the same objects into one scene memory
+    M3 = R.compose_scene(base, masks, rot, pos, jnp.ones((2,), bool), grid)
+    np.testing.assert_allclose(geo.crop(M3, grid, pos[0], (S, S, S)),
+                               w[0][..., None] * W[0] + geo.crop(
+                                   geo.draw(jnp.zeros(grid.shape + (F,)), w[1][..., None] * W[1], grid, pos[1]),
+                                   grid, pos[0], (S, S, S)), atol=1e-5)
+
+
+def test_bad_actions_shape_is_a_clear_error():
+    params = _params("_test_fake", gain=0.5, yaw=0.3)
+    with pytest.raises(ValueError, match="actions"):
+        R.rollout(params, _state(), jnp.zeros((4, 3)))
