@@ -3,6 +3,7 @@
     python -m experiments.evaluate --config experiments/configs/paper_1obj.py --checkpoint runs/paper_1obj \\
         [--data DIR] [--out DIR] [--views 3,1] [--boxes gt|detected] [--extra novel=data/novel,...]
         [--detector WORKDIR --detector-config CFG.py] [--max-examples N] [--batch-size B] [--figures 3]
+        [--multistep=false]
 
 Over the WHOLE test split of `--data` (default `config.data.path`; `--max-examples` subsamples only
 when asked), jitted per batch:
@@ -15,7 +16,8 @@ when asked), jitted per batch:
   * detection ('ours', 'ours-depth'): box AP@0.25 / AP@0.5 and mask IoU (`model.detection_metrics`);
   * figures: Figure 2 style overhead footprints of the first `--figures` trajectories and error vs
     unroll step (PNG next to the JSON).
-`--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
+Multi-step errors are of absolute poses, so with `--boxes detected` they include the detector's
+error in the starting position. `--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
 '2d-multiview') take the object centres from a detector checkpoint (`--detector` workdir of an
 'ours' run, its config file `--detector-config`). `--extra label=DIR,...` evaluates further test
 sets (novel objects/viewpoints: `novel`; other effectors: `varfinger`) the same way.
@@ -339,8 +341,8 @@ def main(argv) -> None:
             views = [int(v) for v in str(ex["views"]).split(",") if v.strip()]
         except ValueError:
             raise ConfigError(f"--views expects numbers like 3 or 3,1; got {ex['views']!r}") from None
-        for v in views:
-            cli.check_range("--views", v, 1, 27)
+        if any(v < 1 or v > 27 for v in views):
+            raise ConfigError(f"--views {ex['views']!r}: each number of views must be in [1, 27]")
     extra = {}
     for item in (ex["extra"] or "").split(","):
         if item.strip():

@@ -258,8 +258,8 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
             md.append("| | n examples | " + " | ".join(str(per[k]["n"]) if k in per else "—" for k in kinds) + " |")
             zero = next((per[k] for k in kinds if k in per and per[k].get("zero_trans_mm")), None)
             if zero:
-                md.append(f"| | zero motion (mm / deg) | {_cell(zero['zero_trans_mm'])} / {_cell(zero['zero_rot_deg'])}"
-                          + " |" * len(kinds))
+                md.append(f"| | zero motion (mm / deg) | {_cell(zero['zero_trans_mm'])} / {_cell(zero['zero_rot_deg'])} |"
+                          + " |" * (len(kinds) - 1))
         md.append("")
     # multi-step
     ms_json: dict = {}
@@ -268,7 +268,7 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
         meta = r["meta"]
         for label, d in r["datasets"].items():
             for views, m in d.get("multistep", {}).items():
-                ms_json.setdefault(f"{label}/{views}", {})[meta["kind"]] = m
+                ms_json.setdefault(f"{label}/{views}/{meta['boxes']}", {})[meta["kind"]] = m
     if ms_json:
         md += ["## Multi-step prediction error per unroll step (section 4.2)", "",
                "From the initial observation of each test trajectory; poses after each push vs ground truth. "
@@ -276,12 +276,13 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                "pose models (XYZ, 2D-multiview) feed poses back and have one variant.", ""]
         for key, per in sorted(ms_json.items()):
             T = max(len(v["skip"]["trans_mm"]) for v in per.values())
-            md += [f"### {key} views", "", "| Model | Metric | " + " | ".join(f"step {t + 1}" for t in range(T)) + " |",
+            lab, nv, bx = key.split("/")
+            md += [f"### {lab}: {nv} view{'s' if nv != '1' else ''}, {bx} boxes", "", "| Model | Metric | " + " | ".join(f"step {t + 1}" for t in range(T)) + " |",
                    "|---|---|" + "---|" * T]
             curves = []
             for k in [k for k in kinds if k in per]:
                 for var in ("skip", "noskip"):
-                    if var not in per[k]:
+                    if var not in per[k] or (var == "noskip" and per[k].get("pose_model")):
                         continue
                     name = KIND_LABEL.get(k, k) + ("" if per[k].get("pose_model") else
                                                    (" (skip)" if var == "skip" else " (no skip)"))
@@ -291,8 +292,8 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                                    "dashed": var == "noskip"})
             md.append("")
             if figures and curves:
-                fn = f"multistep_{key.replace('/', '_')}v.png"
-                plot_multistep(curves, os.path.join(out_dir, fn), f"multi-step error, {key} views")
+                fn = f"multistep_{lab}_{nv}v{'' if bx == 'gt' else '_' + bx}.png"
+                plot_multistep(curves, os.path.join(out_dir, fn), f"multi-step error, {lab}, {nv} views, {bx} boxes")
                 md += [f"![multi-step error]({fn})", ""]
                 figs.append(fn)
     # Figure 2: one row per model on the first example every model has
@@ -301,17 +302,19 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
         for r in results:
             for label, d in r["datasets"].items():
                 for ex in d.get("figure_examples", []):
-                    by_set.setdefault(label, {}).setdefault(ex["traj"], []).append((r["meta"]["kind"], ex))
+                    by_set.setdefault(label, {}).setdefault(ex["traj"], []).append((r["meta"]["kind"], r["meta"]["boxes"], ex))
         for label, per_traj in sorted(by_set.items()):
             # several models: the trajectory most of them have; one model: its first few trajectories
             order = sorted(per_traj, key=lambda t: (-len(per_traj[t]), t))
             trajs = order[:1] if len(results) > 1 else order[:3]
             rows = []
             for traj in trajs:
-                for kind, ex in sorted(per_traj[traj], key=lambda ke: MODEL_ORDER.index(ke[0]) if ke[0] in MODEL_ORDER else 9):
+                order_key = lambda ke: (MODEL_ORDER.index(ke[0]) if ke[0] in MODEL_ORDER else 9, ke[1])
+                for kind, boxes, ex in sorted(per_traj[traj], key=order_key):
                     for var in ("skip", "noskip"):
                         if var in ex["pred"] and not (var == "noskip" and ex.get("pose_model")):
                             name = KIND_LABEL.get(kind, kind) + ("" if ex.get("pose_model") else f" ({var})")
+                            name += "" if boxes == "gt" else " est-bbox"
                             rows.append((name if len(trajs) == 1 else f"#{traj} {name}", ex, ex["pred"][var]))
             if rows:
                 fn = f"fig2_{label}.png"
