@@ -47,6 +47,14 @@ M.register_kind("_test_const_pose", M.ModelKind(_fake_init, _none, _const_predic
 R.register_rollout_mode("_test_fake", "features")
 R.register_rollout_mode("_test_const", "features")
 R.register_rollout_mode("_test_const_pose", "poses")
+_TEST_KINDS = ("_test_fake", "_test_const", "_test_const_pose")
+
+
+def teardown_module():
+    """Leave the registries as other test modules expect them."""
+    for k in _TEST_KINDS:
+        M.MODEL_KINDS.pop(k, None)
+        R.ROLLOUT_MODES.pop(k, None)
 
 
 def _state(seed=0, valid=(True, True)):
