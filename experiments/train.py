@@ -68,7 +68,7 @@ def default_config():
     m.compute_dtype = "float32"           # 'float32' | 'bfloat16'
     t = c.train = ml_collections.ConfigDict()
     t.steps = 20000
-    t.max_seconds = 0.0                   # >0: stop after this much training wall time, then evaluate
+    t.max_seconds = 0.0                   # >0: stop after this much training wall time (after compile), then evaluate
     t.batch_size = 8
     t.num_views = 3
     t.learning_rate = 1e-3
@@ -300,11 +300,12 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     t_last, n_last = time.time(), 0
     last_good = start
     max_s = float(config.train.get("max_seconds", 0.0))
-    t_start = time.time()
+    t_start = None   # the budget starts after the first (compiling) step
+
     try:
         it = train_lib.device_prefetch(batches, 2)
         while int(state.step) < stop_at:
-            if max_s and time.time() - t_start > max_s:
+            if max_s and t_start is not None and time.time() - t_start > max_s:
                 # A wall-clock budget (experiments.reproduce gives every model the same one): the run
                 # counts as finished at this step, so the final evaluation below still happens.
                 log(f"train.max_seconds={max_s:g} reached at step {int(state.step)}")
@@ -313,6 +314,9 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
             batch = next(it)
             state, m = step_fn(state, batch)
             step = int(state.step)
+            if t_start is None:
+                jax.block_until_ready(state.step)
+                t_start = time.time()
             m = jax.device_get(m)
             if not m["isfinite"]:
                 bad = sorted(k[len("finite_"):] for k, v in m.items() if k.startswith("finite_") and not v)

@@ -1,0 +1,316 @@
+"""Paper-scale reproduction on one GPU machine, in resumable stages (issue 8).
+
+    python -m experiments.reproduce --out runs/repro --stages data1,bench,train1 [--scale paper|smoke]
+
+Stages (each skips what an earlier run already left complete on disk, so a stage killed at its time
+limit picks up where it stopped; run them in the order listed, several per call):
+
+  data1   generate paper_1obj                         (envs.generate, all cores)
+  data2   generate paper_2obj, varfinger, novel       (test sets: other effectors, novel objects + views)
+  bench   GPU benchmarks: geometry, encoder JAX vs PyTorch, train-step throughput, MPC latency, MJX
+  train1  train ours, ours-depth, xyz, 2d-multiview on paper_1obj  (same data, same wall-clock budget)
+  train2  the same four on paper_2obj
+  eval1   Table 1 (3 and 1 views, gt boxes), Table 3 (detected boxes), multi-step, novel split
+  eval2   Table 2 (2 objects; rod and varfinger), multi-step
+  control Table 4: closed-loop MPC in MuJoCo for ours and xyz (1 and 2 objects) and the MJX upper bound
+  report  combine everything into OUT/report/results.md (+ figures) and OUT/report/table4.md
+
+On the device machine (16 cores, one H100), two 10-minute calls cover it (`--stages` accepts a list;
+`&` runs the CPU-bound generation beside GPU work):
+
+  call 1: reproduce --stages data1 ; (reproduce --stages data2 &) ; reproduce --stages bench,train1
+  call 2: reproduce --stages train2,eval1,eval2,control,report
+
+`--scale smoke` runs the same stages at toy sizes on a CPU (minutes) to check the wiring.
+Every model gets the same number of training trajectories and the same wall-clock training budget
+(`train.max_seconds`, compile included); a longer run (more trajectories, more seconds) would lower
+every model's error — the paper trained far longer than our 25-minute device budget allows.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+
+from envs import cli
+from envs.cli import ConfigError
+
+PY = sys.executable
+MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
+
+# Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
+SCALES = {
+    "paper": dict(n1=400, n2=400, n_var=60, n_novel=60, train_s=150, batch=8, steps=100000, episodes=20,
+                  workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
+                  extra_control=()),
+    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=2,
+                  workers=2, eval_batch=4, control_views=1, mjx=False,
+                  extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
+                  extra_gen=("--config.camera_ids=(2,6,13,22)", "--config.image_size=(64,64)",
+                             "--config.grid_shape=(32,32,16)", "--config.voxel_size=0.02", "--config.n_steps=3"),
+                  extra_train=("--config.data.image_size=(64,64)", "--config.data.grid_shape=(32,32,16)",
+                               "--config.data.voxel_size=0.02", "--config.train.num_views=2",
+                               "--config.eval.num_views=(2,1)", "--config.model.unet2d_features=(8,16)",
+                               "--config.model.feat2d=8", "--config.model.feat_view=8", "--config.model.feat=8",
+                               "--config.model.dyn_hidden=32", "--config.model.view_features=(16,8)")),
+}
+
+DATASETS = {  # name -> (generator config, size key)
+    "paper_1obj": ("envs/configs/paper_1obj.py", "n1"),
+    "paper_2obj": ("envs/configs/paper_2obj.py", "n2"),
+    "varfinger": ("envs/configs/varfinger.py", "n_var"),
+    "novel": ("envs/configs/novel.py", "n_novel"),
+}
+
+
+def _run(cmd: list[str], log_path: str, env=None) -> None:
+    """Run one command, teeing to a log; raise with the log's tail on failure."""
+    os.makedirs(os.path.dirname(log_path), exist_ok=True)
+    print("$ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
+    t = time.time()
+    with open(log_path, "a") as f:
+        f.write("$ " + " ".join(cmd) + "\n")
+        f.flush()
+        p = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+    dt = time.time() - t
+    if p.returncode != 0:
+        tail = open(log_path).read()[-3000:]
+        raise RuntimeError(f"command failed ({p.returncode}) after {dt:.0f}s: {' '.join(cmd)}\n{tail}")
+    print(f"  done in {dt:.0f}s (log {log_path})", flush=True)
+
+
+def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True) -> None:
+    """Run several commands at once (e.g. four models sharing the one GPU); raise after all end if any failed.
+
+    Each process lets XLA allocate GPU memory on demand (no 75% preallocation), so they fit together.
+    """
+    if len(jobs) <= 1:
+        for cmd, log in jobs:
+            _run(cmd, log)
+        return
+    env = dict(os.environ)
+    if gpu_share:
+        env.update(XLA_PYTHON_CLIENT_PREALLOCATE="false")
+    procs = []
+    t = time.time()
+    for cmd, log in jobs:
+        os.makedirs(os.path.dirname(log), exist_ok=True)
+        print("$ (parallel) " + " ".join(shlex.quote(c) for c in cmd), flush=True)
+        f = open(log, "a")
+        f.write("$ " + " ".join(cmd) + "\n")
+        f.flush()
+        procs.append((subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env), f, cmd, log))
+    failed = []
+    for p, f, cmd, log in procs:
+        rc = p.wait()
+        f.close()
+        print(f"  [{rc}] {os.path.basename(log)} after {time.time() - t:.0f}s", flush=True)
+        if rc != 0:
+            failed.append(f"{' '.join(cmd)}\n{open(log).read()[-2000:]}")
+    if failed:
+        raise RuntimeError(f"{len(failed)} of {len(procs)} parallel commands failed:\n" + "\n".join(failed))
+
+
+def _complete_dataset(path: str) -> bool:
+    m = os.path.join(path, "manifest.json")
+    if not os.path.isfile(m):
+        return False
+    try:
+        with open(m) as f:
+            return bool(json.load(f).get("complete", False))
+    except (OSError, ValueError):
+        return False
+
+
+def stage_data(out: str, sc: dict, names) -> None:
+    for name in names:
+        gen_cfg, key = DATASETS[name]
+        path = os.path.join(out, "data", name)
+        if _complete_dataset(path):
+            print(f"data {name}: complete, skipped")
+            continue
+        _run([PY, "-m", "envs.generate", "--config", gen_cfg, "--out", path, "--workers", str(sc["workers"]),
+              f"--config.n_trajectories={sc[key]}", *sc["extra_gen"]],
+             os.path.join(out, "logs", f"gen_{name}.log"))
+
+
+def _train_cfg(n_obj: int) -> str:
+    return f"experiments/configs/paper_{n_obj}obj.py"
+
+
+def _model_overrides(out: str, sc: dict, n_obj: int, kind: str) -> list[str]:
+    return [f"--config.model.kind={kind}", f"--config.data.path={os.path.join(out, 'data', f'paper_{n_obj}obj')}",
+            f"--config.name=paper_{n_obj}obj_{kind}", *sc["extra_train"]]
+
+
+def _workdir(out: str, n_obj: int, kind: str) -> str:
+    return os.path.join(out, "runs", f"{n_obj}obj_{kind}")
+
+
+def stage_train(out: str, sc: dict, n_obj: int, models=MODELS) -> None:
+    """All pending models of one setting train at once on the GPU, each for the same wall-clock budget."""
+    jobs = []
+    for kind in models:
+        wd = _workdir(out, n_obj, kind)
+        if os.path.isfile(os.path.join(wd, "final_metrics.json")):
+            print(f"train {n_obj}obj {kind}: done, skipped")
+            continue
+        jobs.append(([PY, "-m", "experiments.train", "--config", _train_cfg(n_obj), "--workdir", wd,
+                      *_model_overrides(out, sc, n_obj, kind), f"--config.train.max_seconds={sc['train_s']}",
+                      f"--config.train.steps={sc['steps']}", f"--config.train.batch_size={sc['batch']}",
+                      "--config.eval.every=0", "--config.checkpoint.every=500", "--config.train.loader_workers=2"],
+                     os.path.join(out, "logs", f"train_{n_obj}obj_{kind}.log")))
+    _run_many(jobs)
+
+
+def _evaluate(out: str, sc: dict, n_obj: int, kind: str, tag: str, args: list[str]) -> None:
+    dest = os.path.join(out, "eval", f"{n_obj}obj_{kind}_{tag}")
+    if os.path.isfile(os.path.join(dest, "eval.json")):
+        print(f"eval {dest}: done, skipped")
+        return
+    _run([PY, "-m", "experiments.evaluate", "--config", _train_cfg(n_obj), *_model_overrides(out, sc, n_obj, kind),
+          "--checkpoint", _workdir(out, n_obj, kind), "--out", dest, "--batch-size", str(sc["eval_batch"]), *args],
+         os.path.join(out, "logs", f"eval_{n_obj}obj_{kind}_{tag}.log"))
+
+
+def stage_eval(out: str, sc: dict, n_obj: int) -> None:
+    views = "2,1" if sc is SCALES["smoke"] else "3,1"
+    for kind in MODELS:
+        if not os.path.isfile(os.path.join(_workdir(out, n_obj, kind), "final_metrics.json")):
+            print(f"eval {n_obj}obj {kind}: not trained, skipped")
+            continue
+        extra = []
+        if n_obj == 1 and _complete_dataset(os.path.join(out, "data", "novel")):
+            extra = ["--extra", f"novel={os.path.join(out, 'data', 'novel')}"]
+        if n_obj == 2 and _complete_dataset(os.path.join(out, "data", "varfinger")):
+            extra = ["--extra", f"varfinger={os.path.join(out, 'data', 'varfinger')}"]
+        _evaluate(out, sc, n_obj, kind, "gt", ["--views", views, "--boxes", "gt", *extra])
+        if n_obj == 1:  # Table 3: detected boxes (the pose baselines take centres from ours' detector)
+            det = [] if kind in ("ours", "ours-depth") else [
+                "--detector", _workdir(out, 1, "ours"), "--detector-config", _train_cfg(1)]
+            if det and not os.path.isfile(os.path.join(_workdir(out, 1, "ours"), "final_metrics.json")):
+                continue
+            _evaluate(out, sc, n_obj, kind, "detected",
+                      ["--views", views.split(",")[0], "--boxes", "detected", "--multistep", "false", *det])
+
+
+def stage_control(out: str, sc: dict, n_objs=(1, 2)) -> None:
+    for n_obj in n_objs:
+        dest = os.path.join(out, "control", f"{n_obj}obj")
+        if os.path.isfile(os.path.join(dest, "results.json")):
+            print(f"control {n_obj}obj: done, skipped")
+            continue
+        runs = []
+        for kind in ("ours", "xyz"):
+            wd = _workdir(out, n_obj, kind)
+            if os.path.isfile(os.path.join(wd, "final_metrics.json")):
+                runs.append((kind, wd))
+        parts, jobs = [], []
+        for kind, wd in runs + ([("mjx", None)] if sc["mjx"] else []):
+            d = os.path.join(out, "control", f"{n_obj}obj_{kind}")
+            parts.append(d)
+            if os.path.isfile(os.path.join(d, "results.json")):
+                continue
+            ck = ["--checkpoint", wd] if wd else []
+            jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
+                          f"--config.model={kind}", *ck, "--out", d, "--no_progress",
+                          f"--config.episodes={sc['episodes']}", f"--config.num_views={sc['control_views']}",
+                          *sc["extra_control"]], os.path.join(out, "logs", f"control_{n_obj}obj_{kind}.log")))
+        _run_many(jobs)
+        from experiments.control import write_table4
+        results = []
+        for d in parts:
+            with open(os.path.join(d, "results.json")) as f:
+                results.append(json.load(f))
+        os.makedirs(dest, exist_ok=True)
+        print(write_table4(os.path.join(dest, "table4.md"), results))
+        with open(os.path.join(dest, "results.json"), "w") as f:
+            json.dump(results, f, indent=2)
+
+
+def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "mpc", "mjx")) -> None:
+    b = os.path.join(out, "bench")
+    small = ["--small"] if sc is SCALES["smoke"] else []
+    jobs = [
+        ("geometry", [PY, "benchmarks/bench_geometry.py", *small, "--out", f"{b}/geometry.json"]),
+        ("encoder", [PY, "benchmarks/bench_encoder.py", *small, "--out", f"{b}/encoder.json"]),
+        ("train", [PY, "benchmarks/bench_train.py", *small,
+                   *([] if small else ["--kinds", "ours,xyz,2d-multiview", "--batch-sizes", "32"]),
+                   "--out", f"{b}/train.json"]),
+        ("mpc", [PY, "benchmarks/bench_mpc.py", *small, "--out", f"{b}/mpc.json"]),
+        ("mjx", [PY, "benchmarks/bench_mjx.py", *(small or ["--batch", "256", "1024", "4096"]),
+                 "--out", f"{b}/mjx.json"]),
+    ]
+    for name, cmd in jobs:
+        if name not in names or os.path.isfile(f"{b}/{name}.json"):
+            continue
+        try:
+            _run(cmd, os.path.join(out, "logs", f"bench_{name}.log"))
+        except RuntimeError as e:  # one failed benchmark must not cost the others
+            print(f"bench {name} FAILED: {str(e).splitlines()[0]}", flush=True)
+
+
+def stage_report(out: str, sc: dict) -> None:
+    evals = sorted(os.path.join(out, "eval", d) for d in os.listdir(os.path.join(out, "eval"))
+                   if os.path.isfile(os.path.join(out, "eval", d, "eval.json"))) if os.path.isdir(
+        os.path.join(out, "eval")) else []
+    if evals:
+        _run([PY, "-m", "experiments.report", "--results", *evals, "--out", os.path.join(out, "report")],
+             os.path.join(out, "logs", "report.log"))
+    finals = {}
+    for d in sorted(os.listdir(os.path.join(out, "runs"))) if os.path.isdir(os.path.join(out, "runs")) else []:
+        f = os.path.join(out, "runs", d, "final_metrics.json")
+        if os.path.isfile(f):
+            with open(f) as fh:
+                finals[d] = json.load(fh)
+    os.makedirs(os.path.join(out, "report"), exist_ok=True)
+    with open(os.path.join(out, "report", "final_metrics.json"), "w") as f:
+        json.dump(finals, f, indent=2)
+
+
+STAGES = {
+    "data1": lambda o, s: stage_data(o, s, ["paper_1obj"]),
+    "data2": lambda o, s: stage_data(o, s, ["paper_2obj", "varfinger", "novel"]),
+    "bench": stage_bench,
+    "bench_gpu": lambda o, s: stage_bench(o, s, ("geometry", "encoder", "train")),
+    "bench_sim": lambda o, s: stage_bench(o, s, ("mpc", "mjx")),
+    "train1": lambda o, s: stage_train(o, s, 1),
+    "train2": lambda o, s: stage_train(o, s, 2),
+    "eval1": lambda o, s: stage_eval(o, s, 1),
+    "eval2": lambda o, s: stage_eval(o, s, 2),
+    "control": stage_control,
+    "control1": lambda o, s: stage_control(o, s, (1,)),
+    "control2": lambda o, s: stage_control(o, s, (2,)),
+    "report": stage_report,
+}
+
+
+def main(argv) -> None:
+    args = {"out": "runs/repro", "stages": ",".join(STAGES), "scale": "paper"}
+    it = iter(argv)
+    for a in it:
+        if not a.startswith("--") or a[2:].split("=")[0] not in args:
+            raise ConfigError(f"unknown argument {a!r}; use --out DIR --stages a,b --scale paper|smoke")
+        k, _, v = a[2:].partition("=")
+        args[k] = v or next(it, "")
+    if args["scale"] not in SCALES:
+        raise ConfigError(f"--scale must be one of {sorted(SCALES)}, got {args['scale']!r}")
+    stages = [s for s in args["stages"].split(",") if s]
+    for s in stages:
+        if s not in STAGES:
+            raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(STAGES)}")
+    sc = SCALES[args["scale"]]
+    out = args["out"]
+    os.makedirs(out, exist_ok=True)
+    for s in stages:
+        t = time.time()
+        print(f"=== stage {s} ({args['scale']}) ===", flush=True)
+        STAGES[s](out, sc)
+        print(f"=== stage {s} done in {time.time() - t:.0f}s ===", flush=True)
+
+
+if __name__ == "__main__":
+    cli.run_main(main)
