@@ -501,7 +501,11 @@ register_kind("xyz", ModelKind(_xyz_init, _xyz_perceive, _xyz_predict, lambda cf
 def init_params(cfg: ModelConfig, key: Array) -> Params:
     """Fresh parameters for `cfg` (shapes depend on the config only, not on the number of views).
 
-    Jitted: one compile instead of hundreds of eager op compiles (slow on a busy CPU)."""
+    Jitted: one compile instead of hundreds of eager op compiles (slow on a busy CPU). `key` may be
+    any PRNG key; an int seed uses the RngBitGenerator PRNG (XLA CPU compiles threefry over a whole
+    network's initialisers slowly)."""
+    if isinstance(key, int):
+        key = jax.random.key(key, impl="unsafe_rbg")
     return Params(_init_jit(cfg, key), cfg)
 
 

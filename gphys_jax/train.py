@@ -67,9 +67,11 @@ def create_train_state(model_cfg: ModelConfig, tcfg: TrainConfig, seed: int = 0)
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _create(model_cfg, tcfg, seed):
-    key = jax.random.PRNGKey(seed)
-    init_key, rng = jax.random.split(key)
-    params = Params(model_lib.MODEL_KINDS[model_cfg.kind].init(model_cfg, init_key), model_cfg)
+    rng = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    # init draws from the RngBitGenerator PRNG: XLA CPU compiles threefry over a whole network's
+    # initialisers very slowly (minutes on a busy 2-core machine)
+    params = Params(model_lib.MODEL_KINDS[model_cfg.kind].init(model_cfg, jax.random.key(seed, impl="unsafe_rbg")),
+                    model_cfg)
     opt_state = make_optimizer(tcfg).init(params.variables["params"])
     return TrainState(jnp.zeros((), jnp.int32), params, opt_state, rng)
 
