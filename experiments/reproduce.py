@@ -194,7 +194,7 @@ def stage_eval(out: str, sc: dict, n_obj: int) -> None:
             if det and not os.path.isfile(os.path.join(_workdir(out, 1, "ours"), "final_metrics.json")):
                 continue
             _evaluate(out, sc, n_obj, kind, "detected",
-                      ["--views", views.split(",")[0], "--boxes", "detected", "--multistep", "false", *det])
+                      ["--views", views.split(",")[0], "--boxes", "detected", "--multistep=false", *det])
 
 
 def stage_control(out: str, sc: dict, n_objs=(1, 2)) -> None:

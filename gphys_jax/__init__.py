@@ -4,6 +4,8 @@
     params = gphys_jax.init_params(gphys_jax.ModelConfig(...), jax.random.PRNGKey(0))
     state = gphys_jax.perceive(params, observation)     # SceneState
     dp, dq = gphys_jax.predict(params, state, action)   # per-object relative motion
+    out = gphys_jax.rollout(params, state, actions)     # actions f32[T, 4] -> out['pos'] f32[T, O, 3], ...
+    action, info = gphys_jax.plan(gphys_jax.rollout, params, state, goal, key, gphys_jax.PlannerConfig())
 
 Names resolve lazily (importing the package does not import flax or build anything).
 """
@@ -12,6 +14,8 @@ import importlib
 _EXPORTS = {
     "perceive": "model", "predict": "model", "init_params": "model", "ModelConfig": "model",
     "Params": "model", "SceneState": "model", "MODEL_KINDS": "model", "register_kind": "model",
+    "rollout": "rollout", "rollout_batch": "rollout",
+    "plan": "mpc", "PlannerConfig": "mpc",
     "TrainState": "train", "make_train_step": "train", "make_eval_step": "train",
 }
 

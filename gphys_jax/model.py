@@ -709,3 +709,5 @@ def detection_metrics(pred_boxes, pred_scores, pred_valid, gt_boxes, gt_valid, p
                 ious.append(inter / union if union else 0.0)
         out["mask_iou"] = float(np.mean(ious)) if ious else float("nan")
     return out
+
+from . import baselines as _baselines  # noqa: E402,F401  (registers the 2d-multiview kind)
