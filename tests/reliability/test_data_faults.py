@@ -1,7 +1,7 @@
 """Data generation killed (SIGKILL) at random and at chosen points, then resumed.
 
 tests/envs/test_generate.py kills once, after the first shard is complete. Here the generator is
-killed four times in a row on the same out dir: at a seeded random delay, inside a shard's write
+killed five times in a row on the same out dir: twice at a seeded random delay, inside a shard's write
 (after its k-th .npy file), between a complete temporary shard and its rename, and between the
 manifest's temporary file and its replace; after each kill everything a reader could take for data
 is checked, and the final resumed dataset must equal an uninterrupted run trajectory by trajectory.
@@ -132,7 +132,7 @@ def _wait_for(path, p, timeout=120):
     return True
 
 
-def test_four_kills_then_resume_is_identical_per_trajectory(tiny_ref, tmp_path):
+def test_repeated_kills_then_resume_is_identical_per_trajectory(tiny_ref, tmp_path):
     out = tmp_path / "killed"
     rng = np.random.default_rng(20261214)
     delays = rng.uniform(0.0, 1.5, size=2)   # seconds after the run's first manifest write
