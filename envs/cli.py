@@ -70,9 +70,16 @@ def _coerce(key: str, old: Any, text: str) -> Any:
         try:
             val = ast.literal_eval(text)
         except (ValueError, SyntaxError):
-            val = tuple(t.strip() for t in text.split(",") if t.strip())
+            val = tuple(t.strip() for t in text.strip("()[] ").split(",") if t.strip())
         if not isinstance(val, (tuple, list)):
             val = (val,)
+        if old:  # keep the element type of the default (ints stay ints, floats floats)
+            kinds = {type(x) for x in old}
+            if len(kinds) == 1:
+                kind = kinds.pop()
+                if kind in (int, float, bool, str):
+                    val = tuple(_coerce(key, kind(), str(x)) if not isinstance(x, kind) or
+                                (kind is int and isinstance(x, bool)) else x for x in val)
         return type(old)(val)
     raise ConfigError(f"--config.{key}: cannot override a value of type {type(old).__name__}")
 
@@ -160,6 +167,8 @@ def parse_args(argv: Sequence[str], extra: dict[str, Any] | None = None,
 
 def check_range(name: str, value, lo=None, hi=None) -> None:
     """Raise ConfigError unless lo <= value <= hi (bounds optional)."""
+    if isinstance(value, float) and value != value:
+        raise ConfigError(f"config.{name} is NaN")
     if (lo is not None and value < lo) or (hi is not None and value > hi):
         rng = f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
         raise ConfigError(f"config.{name} = {value!r} is out of range {rng}")

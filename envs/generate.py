@@ -212,7 +212,7 @@ def run_trajectory(cfg, index: int):
             return index, attempt, arr, rejects
         except _push.Rejected as e:
             rejects[e.reason] += 1
-    raise RuntimeError(f"trajectory {index}: all {cfg.max_attempts} attempts rejected ({dict(rejects)}); "
+    raise ConfigError(f"trajectory {index}: all {cfg.max_attempts} attempts rejected ({dict(rejects)}); "
                        f"loosen the push.* sanity thresholds or raise max_attempts")
 
 

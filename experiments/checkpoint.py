@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 from typing import Optional
 
+import warnings
+
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
@@ -86,14 +88,28 @@ class Checkpointer:
 
     def restore(self, template: TrainState, step: Optional[int] = None) -> Optional[TrainState]:
         """Restore the latest (or given) step into `template`'s structure; None if there is none."""
-        step = self.latest_step() if step is None else step
-        if step is None:
+        if step is not None:
+            candidates = [step]
+        else:  # newest first; an unreadable (corrupted) step falls back to the one before it
+            candidates = sorted(self.manager.all_steps(), reverse=True)
+        if not candidates:
             return None
-        self.check_compatible(template, step)
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _tree(template))
-        tree = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
-        return TrainState(tree["step"], template.params.replace(variables=tree["params"]), tree["opt_state"],
-                          tree["rng"])
+        for i, s in enumerate(candidates):
+            try:
+                self.check_compatible(template, s)
+                tree = self.manager.restore(s, args=ocp.args.StandardRestore(abstract))
+            except CheckpointMismatch:
+                raise
+            except Exception as e:  # noqa: BLE001 (tensorstore/orbax raise many types for bad files)
+                if i + 1 >= len(candidates):
+                    raise CheckpointMismatch(f"checkpoint {self.directory}/{s} is unreadable and no earlier "
+                                             f"one exists: {str(e).splitlines()[0][:200]}") from None
+                warnings.warn(f"checkpoint {self.directory}/{s} is unreadable ({str(e).splitlines()[0][:120]}); "
+                              f"falling back to step {candidates[i + 1]}")
+                continue
+            return TrainState(tree["step"], template.params.replace(variables=tree["params"]), tree["opt_state"],
+                              tree["rng"])
 
     def close(self) -> None:
         self.manager.close()

@@ -2,7 +2,7 @@
 
     python -m experiments.evaluate --config experiments/configs/paper_1obj.py --checkpoint runs/paper_1obj \\
         [--data DIR] [--out DIR] [--views 3,1] [--boxes gt|detected] [--extra novel=data/novel,...]
-        [--detector WORKDIR --detector-config CFG.py] [--max-examples N] [--batch-size B] [--figures 3]
+        [--detector WORKDIR [--detector-config CFG.py]] [--max-examples N] [--batch-size B] [--figures 3]
         [--multistep=false]
 
 Over the WHOLE test split of `--data` (default `config.data.path`; `--max-examples` subsamples only
@@ -326,6 +326,21 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
     return res
 
 
+def config_from_workdir(workdir: str):
+    """The ConfigDict a training run saved as WORKDIR/config.json (lists back to tuples)."""
+    import ml_collections
+    path = os.path.join(_ckpt_dirs(workdir)[0], "config.json")
+    if not os.path.isfile(path):
+        raise ConfigError(f"no config.json in {workdir}: pass --detector-config CONFIG.py")
+
+    def tup(x):
+        if isinstance(x, dict):
+            return {k: tup(v) for k, v in x.items()}
+        return tuple(tup(v) for v in x) if isinstance(x, list) else x
+    with open(path) as f:
+        return ml_collections.ConfigDict(tup(json.load(f)))
+
+
 def main(argv) -> None:
     config, ex = cli.parse_args(argv, extra={"checkpoint": None, "data": None, "out": None, "views": None,
                                              "boxes": None, "extra": None, "batch-size": 0, "max-examples": 0,
@@ -352,11 +367,12 @@ def main(argv) -> None:
             extra[k.strip()] = v.strip()
     detector = None
     if ex["detector"]:
-        if not ex["detector-config"]:
-            raise ConfigError("--detector needs --detector-config CONFIG.py (the detector run's config)")
-        dcfg, dval = cli.load_config_file(ex["detector-config"])
-        if dval:
-            dval(dcfg)
+        if ex["detector-config"]:
+            dcfg, dval = cli.load_config_file(ex["detector-config"])
+            if dval:
+                dval(dcfg)
+        else:  # the detector run's own config.json (written by experiments.train), overrides included
+            dcfg = config_from_workdir(ex["detector"])
         detector = load_checkpoint(dcfg, ex["detector"], "detected")
     workdir, _ = _ckpt_dirs(ex["checkpoint"])
     boxes = ex["boxes"] or config.model.boxes

@@ -166,18 +166,20 @@ def stage_train(out: str, sc: dict, n_obj: int, models=MODELS) -> None:
     _run_many(jobs)
 
 
-def _evaluate(out: str, sc: dict, n_obj: int, kind: str, tag: str, args: list[str]) -> None:
+def _eval_job(out: str, sc: dict, n_obj: int, kind: str, tag: str, args: list[str]):
     dest = os.path.join(out, "eval", f"{n_obj}obj_{kind}_{tag}")
     if os.path.isfile(os.path.join(dest, "eval.json")):
         print(f"eval {dest}: done, skipped")
-        return
-    _run([PY, "-m", "experiments.evaluate", "--config", _train_cfg(n_obj), *_model_overrides(out, sc, n_obj, kind),
-          "--checkpoint", _workdir(out, n_obj, kind), "--out", dest, "--batch-size", str(sc["eval_batch"]), *args],
-         os.path.join(out, "logs", f"eval_{n_obj}obj_{kind}_{tag}.log"))
+        return None
+    return ([PY, "-m", "experiments.evaluate", "--config", _train_cfg(n_obj), *_model_overrides(out, sc, n_obj, kind),
+             "--checkpoint", _workdir(out, n_obj, kind), "--out", dest, "--batch-size", str(sc["eval_batch"]), *args],
+            os.path.join(out, "logs", f"eval_{n_obj}obj_{kind}_{tag}.log"))
 
 
 def stage_eval(out: str, sc: dict, n_obj: int) -> None:
+    """Every evaluation of one setting at once (they share the GPU; each is one jitted pass)."""
     views = "2,1" if sc is SCALES["smoke"] else "3,1"
+    jobs = []
     for kind in MODELS:
         if not os.path.isfile(os.path.join(_workdir(out, n_obj, kind), "final_metrics.json")):
             print(f"eval {n_obj}obj {kind}: not trained, skipped")
@@ -187,14 +189,14 @@ def stage_eval(out: str, sc: dict, n_obj: int) -> None:
             extra = ["--extra", f"novel={os.path.join(out, 'data', 'novel')}"]
         if n_obj == 2 and _complete_dataset(os.path.join(out, "data", "varfinger")):
             extra = ["--extra", f"varfinger={os.path.join(out, 'data', 'varfinger')}"]
-        _evaluate(out, sc, n_obj, kind, "gt", ["--views", views, "--boxes", "gt", *extra])
+        jobs.append(_eval_job(out, sc, n_obj, kind, "gt", ["--views", views, "--boxes", "gt", *extra]))
         if n_obj == 1:  # Table 3: detected boxes (the pose baselines take centres from ours' detector)
-            det = [] if kind in ("ours", "ours-depth") else [
-                "--detector", _workdir(out, 1, "ours"), "--detector-config", _train_cfg(1)]
+            det = [] if kind in ("ours", "ours-depth") else ["--detector", _workdir(out, 1, "ours")]
             if det and not os.path.isfile(os.path.join(_workdir(out, 1, "ours"), "final_metrics.json")):
                 continue
-            _evaluate(out, sc, n_obj, kind, "detected",
-                      ["--views", views.split(",")[0], "--boxes", "detected", "--multistep=false", *det])
+            jobs.append(_eval_job(out, sc, n_obj, kind, "detected",
+                                  ["--views", views.split(",")[0], "--boxes", "detected", "--multistep=false", *det]))
+    _run_many([j for j in jobs if j is not None])
 
 
 def stage_control(out: str, sc: dict, n_objs=(1, 2)) -> None:

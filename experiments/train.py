@@ -94,6 +94,7 @@ def validate_config(c) -> None:
     """Range and choice checks shared by the configs (ConfigError, one line)."""
     from gphys_jax.model import MODEL_KINDS
     cli.check_range("seed", c.seed, 0)
+    cli.check_range("data.n_objects", c.data.n_objects, 1, 4)
     if c.nan_policy not in ("stop", "skip"):
         raise ConfigError(f"config.nan_policy = {c.nan_policy!r}: choose 'stop' or 'skip'")
     if c.model.kind not in MODEL_KINDS:

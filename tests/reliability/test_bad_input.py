@@ -45,10 +45,7 @@ CASES = {
     "train_tuple_elements": (TRAIN + ["--workdir", "{tmp}/t7", "--config.model.unet2d_features=(8,x)"],
                              ["unet2d_features"]),
 }
-XFAIL = {
-    "train_tuple_elements": "envs.cli: a tuple override with a non-number element ((8,x)) is accepted as strings and "
-                            "experiments.train dies inside flax/JAX with a traceback (exit 1)",
-}
+XFAIL: dict = {}   # all bugs these cases found are fixed
 
 
 @pytest.fixture(scope="module")
@@ -80,15 +77,11 @@ def test_unknown_train_key_lists_close_matches_in_process():
         cli.parse_args(["--config", TINY_TRAIN, "--config.train=3"])
 
 
-@pytest.mark.xfail(strict=True, reason="envs.cli.check_range lets NaN through (NaN comparisons are False): "
-                                       "--config.train.learning_rate=nan validates and training diverges at step 2")
 def test_nan_learning_rate_is_rejected():
     with pytest.raises(cli.ConfigError, match="learning_rate"):
         cli.parse_args(["--config", TINY_TRAIN, "--config.train.learning_rate=nan"])
 
 
-@pytest.mark.xfail(strict=True, reason="experiments.train.validate_config has no range check on data.n_objects: "
-                                       "0 validates, and the CLI generates a whole dataset before failing on it")
 def test_zero_objects_is_rejected():
     with pytest.raises(cli.ConfigError, match="n_objects"):
         cli.parse_args(["--config", TINY_TRAIN, "--config.data.n_objects=0"])

@@ -129,8 +129,6 @@ def test_execute_push_detects_object_inside_table():
     assert e.value.reason in ALLOWED["into_table"]
 
 
-@pytest.mark.xfail(strict=True, reason="envs.generate: push.speed=50 passes validation, every attempt is "
-                                       "rejected (arm_tracking) and the CLI dies with a RuntimeError traceback")
 def test_cli_all_attempts_rejected_is_one_line(tmp_path):
     p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", TINY, "--out", str(tmp_path / "x"),
                         "--quiet", "--config.push.speed=50", "--config.max_attempts=2",

@@ -225,8 +225,6 @@ def _finite(tree):
                if np.issubdtype(np.asarray(x).dtype, np.floating))
 
 
-@pytest.mark.xfail(strict=True, reason="experiments.checkpoint.Checkpointer.restore has no fallback: a corrupted "
-                                       "newest checkpoint raises instead of restoring the previous one with a warning")
 def test_corrupted_latest_checkpoint_falls_back_to_previous(chain, tmp_path):
     from experiments.checkpoint import Checkpointer
     wd = tmp_path / "w"
