@@ -18,8 +18,13 @@ limit picks up where it stopped; run them in the order listed, several per call)
 On the device machine (16 cores, one H100), two 10-minute calls cover it (`--stages` accepts a list;
 `&` runs the CPU-bound generation beside GPU work):
 
-  call 1: reproduce --stages data1 ; (reproduce --stages data2 &) ; reproduce --stages bench,train1
-  call 2: reproduce --stages train2,eval1,eval2,control,report
+  call 1: (reproduce --stages bench_enc &) ; reproduce --stages data1 ; wait ;
+          (reproduce --stages data2 &) ; reproduce --stages train1 ; wait ; reproduce --stages bench_train
+  call 2: (reproduce --stages control1 &) ; reproduce --stages train2 ; wait ;
+          (reproduce --stages control2 &) ; reproduce --stages eval1,eval2 ; wait ;
+          reproduce --stages bench_sim,report
+Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
+share the 16 CPU cores with those jobs.
 
 `--scale smoke` runs the same stages at toy sizes on a CPU (minutes) to check the wiring.
 Every model gets the same number of training trajectories and the same wall-clock training budget
@@ -43,10 +48,12 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=400, n2=400, n_var=60, n_novel=60, train_s=150, batch=8, steps=100000, episodes=20,
+    "paper": dict(n1=400, n2=320, n_var=48, n_novel=48, train_s=100, batch=8, steps=100000, episodes=16,
+                  mjx_episodes=4, bench_timeout=150,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=2,
+                  mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
                   extra_gen=("--config.camera_ids=(2,6,13,22)", "--config.image_size=(64,64)",
@@ -66,15 +73,18 @@ DATASETS = {  # name -> (generator config, size key)
 }
 
 
-def _run(cmd: list[str], log_path: str, env=None) -> None:
-    """Run one command, teeing to a log; raise with the log's tail on failure."""
+def _run(cmd: list[str], log_path: str, env=None, timeout: float | None = None) -> None:
+    """Run one command, teeing to a log; raise with the log's tail on failure (or after `timeout` s)."""
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
     print("$ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
     t = time.time()
     with open(log_path, "a") as f:
         f.write("$ " + " ".join(cmd) + "\n")
         f.flush()
-        p = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
+        try:
+            p = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"command timed out after {timeout:.0f}s: {' '.join(cmd)}") from None
     dt = time.time() - t
     if p.returncode != 0:
         tail = open(log_path).read()[-3000:]
@@ -125,14 +135,14 @@ def _complete_dataset(path: str) -> bool:
         return False
 
 
-def stage_data(out: str, sc: dict, names) -> None:
+def stage_data(out: str, sc: dict, names, workers: int | None = None) -> None:
     for name in names:
         gen_cfg, key = DATASETS[name]
         path = os.path.join(out, "data", name)
         if _complete_dataset(path):
             print(f"data {name}: complete, skipped")
             continue
-        _run([PY, "-m", "envs.generate", "--config", gen_cfg, "--out", path, "--workers", str(sc["workers"]),
+        _run([PY, "-m", "envs.generate", "--config", gen_cfg, "--out", path, "--workers", str(workers or sc["workers"]),
               f"--config.n_trajectories={sc[key]}", *sc["extra_gen"]],
              os.path.join(out, "logs", f"gen_{name}.log"))
 
@@ -217,9 +227,11 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2)) -> None:
             if os.path.isfile(os.path.join(d, "results.json")):
                 continue
             ck = ["--checkpoint", wd] if wd else []
+            # MJX compiles a model per episode's object set (~1 min each): fewer episodes for it
+            eps = sc["mjx_episodes"] if kind == "mjx" else sc["episodes"]
             jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
                           f"--config.model={kind}", *ck, "--out", d, "--no_progress",
-                          f"--config.episodes={sc['episodes']}", f"--config.num_views={sc['control_views']}",
+                          f"--config.episodes={eps}", f"--config.num_views={sc['control_views']}",
                           *sc["extra_control"]], os.path.join(out, "logs", f"control_{n_obj}obj_{kind}.log")))
         _run_many(jobs)
         from experiments.control import write_table4
@@ -250,7 +262,7 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "mpc"
         if name not in names or os.path.isfile(f"{b}/{name}.json"):
             continue
         try:
-            _run(cmd, os.path.join(out, "logs", f"bench_{name}.log"))
+            _run(cmd, os.path.join(out, "logs", f"bench_{name}.log"), timeout=sc["bench_timeout"])
         except RuntimeError as e:  # one failed benchmark must not cost the others
             print(f"bench {name} FAILED: {str(e).splitlines()[0]}", flush=True)
 
@@ -275,9 +287,11 @@ def stage_report(out: str, sc: dict) -> None:
 
 STAGES = {
     "data1": lambda o, s: stage_data(o, s, ["paper_1obj"]),
-    "data2": lambda o, s: stage_data(o, s, ["paper_2obj", "varfinger", "novel"]),
+    # beside GPU training: leave cores for the four trainers' loaders
+    "data2": lambda o, s: stage_data(o, s, ["paper_2obj", "varfinger", "novel"], max(1, s["workers"] - 4)),
     "bench": stage_bench,
-    "bench_gpu": lambda o, s: stage_bench(o, s, ("geometry", "encoder", "train")),
+    "bench_enc": lambda o, s: stage_bench(o, s, ("geometry", "encoder")),
+    "bench_train": lambda o, s: stage_bench(o, s, ("train",)),
     "bench_sim": lambda o, s: stage_bench(o, s, ("mpc", "mjx")),
     "train1": lambda o, s: stage_train(o, s, 1),
     "train2": lambda o, s: stage_train(o, s, 2),
