@@ -6,6 +6,10 @@ Generates data/quickstart first if missing (envs/configs/quickstart.py: 1 object
 64x64, a 32x32x8 grid of 2 cm voxels; ~5 minutes with 2 workers). Model: 2 input views, a 3-level
 2D tower (16, 32, 64), 3-level 3D towers (8, 16, 32), 16 memory channels, 16^3 crops (32 cm at
 2 cm voxels); view prediction off (it costs ~30% of a CPU step for little at this budget).
+
+Measured on the shared 2-core CPU under load average 5-12 (other jobs running): 22.5 min end to
+end (generation 4.4 min, 400 steps at 1.0-1.8 s/step); held-out translation 45.9 mm vs 60.2 mm
+for zero motion (0.76x), rotation 13.2 vs 14.9 deg. The ~10 min target assumes an idle machine.
 """
 from experiments.train import default_config, validate_config
 
