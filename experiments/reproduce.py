@@ -48,7 +48,7 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=400, n2=320, n_var=48, n_novel=48, train_s=100, batch=8, steps=100000, episodes=16,
+    "paper": dict(n1=320, n2=256, n_var=40, n_novel=40, train_s=80, batch=8, steps=100000, episodes=16,
                   mjx_episodes=4, bench_timeout=150,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
@@ -252,7 +252,7 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "mpc"
         ("geometry", [PY, "benchmarks/bench_geometry.py", *small, "--out", f"{b}/geometry.json"]),
         ("encoder", [PY, "benchmarks/bench_encoder.py", *small, "--out", f"{b}/encoder.json"]),
         ("train", [PY, "benchmarks/bench_train.py", *small,
-                   *([] if small else ["--kinds", "ours,xyz,2d-multiview", "--batch-sizes", "32"]),
+                   *([] if small else ["--kinds", "ours", "--batch-sizes", "8,32"]),
                    "--out", f"{b}/train.json"]),
         ("mpc", [PY, "benchmarks/bench_mpc.py", *small, "--out", f"{b}/mpc.json"]),
         ("mjx", [PY, "benchmarks/bench_mjx.py", *(small or ["--batch", "256", "1024", "4096"]),
