@@ -84,6 +84,7 @@ def main():
                 models.append((kind, p, st, ro, tp, hs))
             except Exception as e:   # the learned model is optional here
                 print(f"learned model {kind!r} skipped: {type(e).__name__}: {e}")
+    models = models[::-1]   # learned models first: under a time limit their rows matter most
     rows = []
     dev = str(jax.devices()[0])
     for name, params, state, rollout, t_perc, hs in models:

@@ -48,8 +48,8 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=320, n2=256, n_var=40, n_novel=40, train_s=80, batch=8, steps=100000, episodes=16,
-                  mjx_episodes=4, bench_timeout=150,
+    "paper": dict(n1=320, n2=256, n_var=40, n_novel=40, train_s=60, batch=8, steps=100000, episodes=12,
+                  mjx_episodes=3, bench_timeout=150,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=2,
@@ -252,9 +252,9 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "mpc"
         ("geometry", [PY, "benchmarks/bench_geometry.py", *small, "--out", f"{b}/geometry.json"]),
         ("encoder", [PY, "benchmarks/bench_encoder.py", *small, "--out", f"{b}/encoder.json"]),
         ("train", [PY, "benchmarks/bench_train.py", *small,
-                   *([] if small else ["--kinds", "ours", "--batch-sizes", "8,32"]),
+                   *([] if small else ["--kinds", "ours", "--batch-sizes", "32"]),
                    "--out", f"{b}/train.json"]),
-        ("mpc", [PY, "benchmarks/bench_mpc.py", *small, "--out", f"{b}/mpc.json"]),
+        ("mpc", [PY, "benchmarks/bench_mpc.py", *small, "--repeats", "3", "--out", f"{b}/mpc.json"]),
         ("mjx", [PY, "benchmarks/bench_mjx.py", *(small or ["--batch", "256", "1024", "4096"]),
                  "--out", f"{b}/mjx.json"]),
     ]
