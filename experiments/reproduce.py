@@ -18,11 +18,11 @@ limit picks up where it stopped; run them in the order listed, several per call)
 On the device machine (16 cores, one H100), two 10-minute calls cover it (`--stages` accepts a list;
 `&` runs the CPU-bound generation beside GPU work):
 
-  call 1: (reproduce --stages bench_enc &) ; reproduce --stages data1 ; wait ;
-          (reproduce --stages data2 &) ; reproduce --stages train1 ; wait ; reproduce --stages bench_train
-  call 2: (reproduce --stages control1 &) ; reproduce --stages train2 ; wait ;
-          (reproduce --stages control2 &) ; reproduce --stages eval1,eval2 ; wait ;
-          reproduce --stages bench_sim,report
+  call 1: (reproduce --stages bench_enc &) ; reproduce --stages data1,data2 ; wait ;
+          reproduce --stages train ;            # all 8 models at once, sharing the GPU
+          (reproduce --stages control1 &) ; reproduce --stages eval ; wait ; reproduce --stages report
+  call 2: (reproduce --stages control2 &) ; reproduce --stages bench_train,bench_sim ; wait ;
+          reproduce --stages control_mjx,report
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
 share the 16 CPU cores with those jobs.
 
@@ -48,7 +48,7 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=320, n2=256, n_var=40, n_novel=40, train_s=60, batch=8, steps=100000, episodes=12,
+    "paper": dict(n1=320, n2=200, n_var=32, n_novel=32, train_s=100, batch=8, steps=100000, episodes=12,
                   mjx_episodes=3, bench_timeout=150,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
@@ -160,10 +160,11 @@ def _workdir(out: str, n_obj: int, kind: str) -> str:
     return os.path.join(out, "runs", f"{n_obj}obj_{kind}")
 
 
-def stage_train(out: str, sc: dict, n_obj: int, models=MODELS) -> None:
-    """All pending models of one setting train at once on the GPU, each for the same wall-clock budget."""
+def stage_train(out: str, sc: dict, n_objs=(1,), models=MODELS) -> None:
+    """All pending models (of the given settings) train at once on the GPU, each for the same wall-clock
+    budget; they share the GPU, so each gets a fraction of it (the same for every model of a setting)."""
     jobs = []
-    for kind in models:
+    for n_obj, kind in [(n, k) for n in n_objs for k in models]:
         wd = _workdir(out, n_obj, kind)
         if os.path.isfile(os.path.join(wd, "final_metrics.json")):
             print(f"train {n_obj}obj {kind}: done, skipped")
@@ -186,11 +187,11 @@ def _eval_job(out: str, sc: dict, n_obj: int, kind: str, tag: str, args: list[st
             os.path.join(out, "logs", f"eval_{n_obj}obj_{kind}_{tag}.log"))
 
 
-def stage_eval(out: str, sc: dict, n_obj: int) -> None:
-    """Every evaluation of one setting at once (they share the GPU; each is one jitted pass)."""
+def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
+    """Every evaluation (of the given settings) at once (they share the GPU; each is one jitted pass)."""
     views = "2,1" if sc is SCALES["smoke"] else "3,1"
     jobs = []
-    for kind in MODELS:
+    for n_obj, kind in [(n, k) for n in n_objs for k in MODELS]:
         if not os.path.isfile(os.path.join(_workdir(out, n_obj, kind), "final_metrics.json")):
             print(f"eval {n_obj}obj {kind}: not trained, skipped")
             continue
@@ -209,7 +210,8 @@ def stage_eval(out: str, sc: dict, n_obj: int) -> None:
     _run_many([j for j in jobs if j is not None])
 
 
-def stage_control(out: str, sc: dict, n_objs=(1, 2)) -> None:
+def stage_control(out: str, sc: dict, n_objs=(1, 2), mjx: bool | None = None) -> None:
+    mjx = sc["mjx"] if mjx is None else mjx
     for n_obj in n_objs:
         dest = os.path.join(out, "control", f"{n_obj}obj")
         if os.path.isfile(os.path.join(dest, "results.json")):
@@ -221,7 +223,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2)) -> None:
             if os.path.isfile(os.path.join(wd, "final_metrics.json")):
                 runs.append((kind, wd))
         parts, jobs = [], []
-        for kind, wd in runs + ([("mjx", None)] if sc["mjx"] else []):
+        for kind, wd in runs + ([("mjx", None)] if mjx else []):
             d = os.path.join(out, "control", f"{n_obj}obj_{kind}")
             parts.append(d)
             if os.path.isfile(os.path.join(d, "results.json")):
@@ -287,19 +289,21 @@ def stage_report(out: str, sc: dict) -> None:
 
 STAGES = {
     "data1": lambda o, s: stage_data(o, s, ["paper_1obj"]),
-    # beside GPU training: leave cores for the four trainers' loaders
-    "data2": lambda o, s: stage_data(o, s, ["paper_2obj", "varfinger", "novel"], max(1, s["workers"] - 4)),
+    "data2": lambda o, s: stage_data(o, s, ["paper_2obj", "varfinger", "novel"]),
     "bench": stage_bench,
     "bench_enc": lambda o, s: stage_bench(o, s, ("geometry", "encoder")),
     "bench_train": lambda o, s: stage_bench(o, s, ("train",)),
     "bench_sim": lambda o, s: stage_bench(o, s, ("mpc", "mjx")),
-    "train1": lambda o, s: stage_train(o, s, 1),
-    "train2": lambda o, s: stage_train(o, s, 2),
-    "eval1": lambda o, s: stage_eval(o, s, 1),
-    "eval2": lambda o, s: stage_eval(o, s, 2),
+    "train1": lambda o, s: stage_train(o, s, (1,)),
+    "train2": lambda o, s: stage_train(o, s, (2,)),
+    "train": lambda o, s: stage_train(o, s, (1, 2)),
+    "eval1": lambda o, s: stage_eval(o, s, (1,)),
+    "eval2": lambda o, s: stage_eval(o, s, (2,)),
+    "eval": lambda o, s: stage_eval(o, s, (1, 2)),
     "control": stage_control,
-    "control1": lambda o, s: stage_control(o, s, (1,)),
-    "control2": lambda o, s: stage_control(o, s, (2,)),
+    "control1": lambda o, s: stage_control(o, s, (1,), mjx=False),
+    "control2": lambda o, s: stage_control(o, s, (2,), mjx=False),
+    "control_mjx": lambda o, s: stage_control(o, s, (1, 2), mjx=True),
     "report": stage_report,
 }
 
