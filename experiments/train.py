@@ -3,7 +3,8 @@
     python -m experiments.train --config experiments/configs/quickstart.py [--config.key=value ...] [--workdir DIR]
 
 Loads (or, where `config.data.auto_generate`, first generates) the dataset, checks it matches the
-config, trains with one donated jitted step per batch (device prefetch, tqdm bar), writes
+config, trains with one donated jitted step per batch (device prefetch, tqdm bar; each batch split
+over all devices, every host's once `jax.distributed.initialize()` ran: docs/PARALLEL.md), writes
 `config.json`, `metrics.jsonl` and TensorBoard events in the workdir, evaluates on the held-out split
 every `eval.every` steps (translation mm / rotation deg, and the zero-motion baseline on the same
 examples), checkpoints with Orbax (resumes from the latest on restart), stops on a non-finite loss
@@ -195,8 +196,19 @@ def open_datasets(config):
         raise ConfigError(f"dataset does not match the config: {e}") from None
 
 
+def _eval_put(batch, mesh):
+    """An eval batch on the mesh: split over 'data' where it divides (one host), else whole on every
+    device (every host loads the same eval batches, so replicated outputs are readable everywhere)."""
+    from gphys_jax import parallel
+    if mesh is None:
+        return batch
+    if jax.process_count() == 1 and len(batch["action"]) % mesh.size == 0:
+        return parallel.shard_batch(batch, mesh)
+    return parallel.replicate(batch, mesh)
+
+
 def evaluate(params, ds, eval_step, num_views: int, batch_size: int, seed: int = 0,
-             max_batches: int = 0, detection: bool = False) -> dict:
+             max_batches: int = 0, detection: bool = False, mesh=None) -> dict:
     """Held-out single-step errors of the model and the zero-motion baseline, mean over valid objects."""
     from gphys_jax import model as model_lib
     from gphys_jax.train import model_batch
@@ -209,7 +221,7 @@ def evaluate(params, ds, eval_step, num_views: int, batch_size: int, seed: int =
                                      drop_last=False)):
         if max_batches and i >= max_batches:
             break
-        out = jax.device_get(eval_step(params, model_batch(b)))
+        out = jax.device_get(eval_step(params, _eval_put(model_batch(b), mesh)))
         v = np.asarray(out["valid"], bool)
         for k in acc:
             acc[k].append(np.asarray(out[k])[v])
@@ -238,29 +250,43 @@ def _scalars(d: dict) -> dict:
     return {k: float(v) for k, v in d.items() if np.ndim(v) == 0}
 
 
-def _eval_all(params, test_ds, eval_step, config, detection):
+def _eval_all(params, test_ds, eval_step, config, detection, mesh=None):
     out = {}
     for v in config.eval.num_views:
         out[str(v)] = evaluate(params, test_ds, eval_step, int(v), int(config.eval.batch_size),
                                seed=int(config.seed) + 1, max_batches=int(config.eval.max_batches),
-                               detection=detection)
+                               detection=detection, mesh=mesh)
     return out
+
+
+def make_mesh(config):
+    """The data-parallel mesh over every device; ConfigError unless train.batch_size divides over it."""
+    from gphys_jax import parallel
+    mesh = parallel.make_mesh()
+    try:
+        parallel.check_batch_size(int(config.train.batch_size), mesh)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return mesh
 
 
 def train(config, workdir: str, log=print, progress: bool = True, max_steps: Optional[int] = None) -> dict:
     """Train per `config` in `workdir` (resuming from its latest checkpoint). Returns final metrics.
 
     `max_steps` stops early (without final evaluation) after that global step: used by tests.
+    Batches are split over all devices (`make_mesh`); `train.batch_size` is the global batch.
     """
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
     from experiments.checkpoint import Checkpointer
     from gphys_jax import model as model_lib
+    from gphys_jax import parallel
     from gphys_jax import train as train_lib
 
     model_cfg = build_model_config(config)
     tcfg = build_train_config(config)
+    mesh = make_mesh(config)
     train_ds, test_ds = open_datasets(config)
     os.makedirs(workdir, exist_ok=True)
     cfg_path = os.path.join(workdir, "config.json")
@@ -268,7 +294,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
         f.write(config.to_json(indent=2))
     os.replace(cfg_path + ".tmp", cfg_path)
 
-    state = train_lib.create_train_state(model_cfg, tcfg, int(config.seed))
+    state = train_lib.create_train_state(model_cfg, tcfg, int(config.seed), mesh=mesh)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), int(config.checkpoint.every), int(config.checkpoint.keep))
     restored = ckpt.restore(state)   # raises CheckpointMismatch for another config
     if restored is not None:
@@ -276,7 +302,10 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
         log(f"resumed from {ckpt.directory} at step {int(state.step)}")
     else:
         log(f"model {model_cfg.kind}: {model_lib.param_count(state.params.variables):,} parameters")
-    step_fn = train_lib.make_train_step(tcfg)
+    if mesh.size > 1:
+        log(f"data parallel: batch {int(config.train.batch_size)} split over {mesh.size} devices "
+            f"({jax.process_count()} process(es))")
+    step_fn = train_lib.make_train_step(tcfg, mesh)
     detection = model_cfg.kind in ("ours", "ours-depth")
     eval_step = train_lib.make_eval_step(tcfg, detection=detection)
 
@@ -287,6 +316,10 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     with_view = model_cfg.view_prediction and tcfg.w_view > 0 and model_cfg.kind in ("ours", "ours-depth")
     batches = train_ds.batches(B, V, rng_seed=int(config.seed), shuffle=True, with_view=with_view,
                                start_step=start, workers=int(config.train.loader_workers))
+    if jax.process_count() > 1:
+        # every host draws the same seeded global batch and keeps the rows its devices hold
+        rows = parallel.process_rows(mesh, B)
+        batches = ({k: v[rows] for k, v in b.items()} for b in batches)
     writer = SummaryWriter(os.path.join(workdir, "tb"))
     mfile = open(os.path.join(workdir, "metrics.jsonl"), "a")
 
@@ -304,7 +337,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     t_start = None   # the budget starts after the first (compiling) step
 
     try:
-        it = train_lib.device_prefetch(batches, 2)
+        it = train_lib.device_prefetch(batches, 2, mesh=mesh)
         while int(state.step) < stop_at:
             if max_s and t_start is not None and time.time() - t_start > max_s:
                 # A wall-clock budget (experiments.reproduce gives every model the same one): the run
@@ -340,7 +373,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
                 bar.set_postfix(loss=f"{m['loss']:.4f}", ex_s=f"{rec['examples_per_s']:.1f}")
                 t_last, n_last = time.time(), 0
             if config.eval.every and step % int(config.eval.every) == 0 and step < total:
-                ev = _eval_all(state.params, test_ds, eval_step, config, detection)
+                ev = _eval_all(state.params, test_ds, eval_step, config, detection, mesh)
                 for v, r in ev.items():
                     write({"step": step, **{f"eval_{v}v/{k}": x for k, x in _scalars(r).items()}})
             if step == last_good:
@@ -354,7 +387,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
         ckpt.close()
     if int(state.step) < total or not config.eval.final:
         return {"step": int(state.step)}
-    ev = _eval_all(state.params, test_ds, eval_step, config, detection)
+    ev = _eval_all(state.params, test_ds, eval_step, config, detection, mesh)
     first = ev[str(config.eval.num_views[0])]
     final = {"step": int(state.step), "kind": model_cfg.kind, "boxes": model_cfg.boxes,
              "trans_mm": first["trans_mm"], "rot_deg": first["rot_deg"],

@@ -5,6 +5,9 @@
     state, metrics = step(state, batch)        # batch: the loader's numpy dict (ARCHITECTURE.md)
     evaluate = make_eval_step(train_cfg)       # jitted: per-example errors, model and zero motion
 
+Data parallel (docs/PARALLEL.md): pass one `mesh = parallel.make_mesh()` to `create_train_state`,
+`make_train_step` and `device_prefetch`; the state is replicated, each batch split over 'data'.
+
 Loss = w_motion * eq. 1 + w_detection * detector losses + w_view * view prediction. The update is
 skipped (parameters and optimiser state kept) when any loss part or the gradient is non-finite;
 `metrics['isfinite']` says so and the caller decides (`nan_policy` 'stop' or 'skip').
@@ -24,6 +27,7 @@ import optax
 
 from . import losses as L
 from . import model as model_lib
+from . import parallel
 from .model import ModelConfig, Params
 
 Array = jax.Array
@@ -60,13 +64,18 @@ def make_optimizer(tcfg: TrainConfig) -> optax.GradientTransformation:
     return opt
 
 
-def create_train_state(model_cfg: ModelConfig, tcfg: TrainConfig, seed: int = 0) -> TrainState:
-    """Fresh state (one jitted init: parameters, optimiser state, rng)."""
-    return _create(model_cfg, tcfg, jnp.asarray(seed, jnp.uint32))
+def create_train_state(model_cfg: ModelConfig, tcfg: TrainConfig, seed: int = 0,
+                       mesh: jax.sharding.Mesh | None = None) -> TrainState:
+    """Fresh state (one jitted init: parameters, optimiser state, rng); replicated over `mesh` if given
+    (built on every device, so it also works across hosts)."""
+    seed = jnp.asarray(seed, jnp.uint32)
+    if mesh is None:
+        return _create(model_cfg, tcfg, seed)
+    return jax.jit(_create_impl, static_argnums=(0, 1), out_shardings=parallel.replicated(mesh))(
+        model_cfg, tcfg, seed)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1))
-def _create(model_cfg, tcfg, seed):
+def _create_impl(model_cfg, tcfg, seed):
     rng = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
     # init draws from the RngBitGenerator PRNG: XLA CPU compiles threefry over a whole network's
     # initialisers very slowly (minutes on a busy 2-core machine)
@@ -74,6 +83,9 @@ def _create(model_cfg, tcfg, seed):
                     model_cfg)
     opt_state = make_optimizer(tcfg).init(params.variables["params"])
     return TrainState(jnp.zeros((), jnp.int32), params, opt_state, rng)
+
+
+_create = jax.jit(_create_impl, static_argnums=(0, 1))
 
 
 _MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ",
@@ -94,8 +106,12 @@ def _total(parts, tcfg):
     return sum(w[k] * parts[k] for k in LOSS_PARTS if k in parts and w[k] != 0)
 
 
-def make_train_step(tcfg: TrainConfig):
+def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
     """-> jitted `step(state, batch) -> (state, metrics)`, the state donated.
+
+    With `mesh`: state and metrics replicated, batch split along its leading axis over 'data'
+    (`device_prefetch(..., mesh=mesh)` puts it so); XLA all-reduces the gradients. The math is the
+    1-device math on the global batch. Without: a plain jit on the default device.
 
     metrics: loss, every loss part, grad_norm, param_norm, update_norm, isfinite (f32 0/1) and
     finite_<part> flags so a NaN guard can name the offending part.
@@ -107,7 +123,6 @@ def make_train_step(tcfg: TrainConfig):
         parts, out = model_lib.model_losses(params, batch, train=True)
         return _total(parts, tcfg), (parts, out["batch_stats"])
 
-    @functools.partial(jax.jit, donate_argnums=0)
     def step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
         variables, cfg = state.params.variables, state.params.config
@@ -129,7 +144,11 @@ def make_train_step(tcfg: TrainConfig):
         metrics.update({f"finite_{k}": jnp.isfinite(v).astype(jnp.float32) for k, v in parts.items()})
         return new_state, metrics
 
-    return step
+    if mesh is None:
+        return jax.jit(step, donate_argnums=0)
+    rep = parallel.replicated(mesh)
+    return jax.jit(step, donate_argnums=0, in_shardings=(rep, parallel.data_sharding(mesh)),
+                   out_shardings=(rep, rep))
 
 
 def make_eval_step(tcfg: TrainConfig | None = None, detection: bool = False):
@@ -168,15 +187,21 @@ def make_eval_step(tcfg: TrainConfig | None = None, detection: bool = False):
     return evaluate
 
 
-def device_prefetch(batches: Iterable[Mapping[str, Any]], size: int = 2) -> Iterator[dict]:
-    """Keep `size` batches in flight on the device (jax.device_put is asynchronous) while the step runs."""
+def device_prefetch(batches: Iterable[Mapping[str, Any]], size: int = 2,
+                    mesh: jax.sharding.Mesh | None = None) -> Iterator[dict]:
+    """Keep `size` batches in flight on the device (jax.device_put is asynchronous) while the step runs.
+
+    With `mesh`, each batch (this process's rows of the global batch) is split over 'data'
+    (`parallel.shard_batch`); without, it goes whole to the default device.
+    """
     q: collections.deque = collections.deque()
     it = iter(batches)
+    put_fn = jax.device_put if mesh is None else functools.partial(parallel.shard_batch, mesh=mesh)
 
     def put():
         b = next(it, None)
         if b is not None:
-            q.append(jax.device_put(model_batch(b)))
+            q.append(put_fn(model_batch(b)))
 
     for _ in range(size):
         put()
