@@ -48,7 +48,7 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=320, n2=200, n_var=32, n_novel=32, train_s=100, batch=8, steps=100000, episodes=12,
+    "paper": dict(n1=320, n2=200, n_var=32, n_novel=32, train_s=80, batch=8, steps=100000, episodes=12,
                   mjx_episodes=3, bench_timeout=150,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
