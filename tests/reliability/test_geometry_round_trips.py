@@ -16,7 +16,8 @@ from scipy.spatial.transform import Rotation
 import gphys_jax.geometry as g
 
 SETTINGS = settings(max_examples=25, deadline=None, derandomize=True)
-floats = lambda lo, hi: st.floats(lo, hi, allow_nan=False, allow_infinity=False)  # noqa: E731
+# no subnormals: XLA on the CPU flushes them to zero, so 1e-42 > 0 in numpy but not inside nms_3d
+floats = lambda lo, hi: st.floats(lo, hi, allow_nan=False, allow_infinity=False, allow_subnormal=False)  # noqa: E731
 vec3 = lambda lo, hi: st.tuples(floats(lo, hi), floats(lo, hi), floats(lo, hi))  # noqa: E731
 
 
@@ -144,6 +145,7 @@ def box_sets(draw):
     sz = np.array(draw(st.lists(vec3(0.05, 0.6), min_size=NB, max_size=NB)))
     perm = np.array(draw(st.permutations(list(range(NB)))))
     scores = (perm + np.array(draw(st.lists(floats(0.0, 0.5), min_size=NB, max_size=NB)))).astype(np.float32)
+    scores[np.abs(scores) < np.finfo(np.float32).tiny] = 0.0   # float32 subnormals (see `floats`)
     return np.stack([lo, lo + sz], 1).astype(np.float32), scores
 
 
