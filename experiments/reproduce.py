@@ -48,7 +48,7 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=320, n2=200, n_var=32, n_novel=32, train_s=80, batch=8, steps=100000, episodes=12,
+    "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=70, batch=8, steps=100000, episodes=12,
                   mjx_episodes=3, bench_timeout=150,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
@@ -252,7 +252,8 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "mpc"
     small = ["--small"] if sc is SCALES["smoke"] else []
     jobs = [
         ("geometry", [PY, "benchmarks/bench_geometry.py", *small, "--out", f"{b}/geometry.json"]),
-        ("encoder", [PY, "benchmarks/bench_encoder.py", *small, "--out", f"{b}/encoder.json"]),
+        ("encoder", [PY, "benchmarks/bench_encoder.py", *small, *([] if small else ["--torch-variants", "default"]),
+                     "--out", f"{b}/encoder.json"]),
         ("train", [PY, "benchmarks/bench_train.py", *small,
                    *([] if small else ["--kinds", "ours", "--batch-sizes", "32"]),
                    "--out", f"{b}/train.json"]),
