@@ -48,7 +48,7 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=70, batch=8, steps=100000, episodes=12,
+    "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=60, batch=8, steps=100000, episodes=12,
                   mjx_episodes=3, bench_timeout=150,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
@@ -291,6 +291,7 @@ def stage_report(out: str, sc: dict) -> None:
 STAGES = {
     "data1": lambda o, s: stage_data(o, s, ["paper_1obj"]),
     "data2": lambda o, s: stage_data(o, s, ["paper_2obj", "varfinger", "novel"]),
+    "data1n": lambda o, s: stage_data(o, s, ["paper_1obj", "novel"]),
     "bench": stage_bench,
     "bench_enc": lambda o, s: stage_bench(o, s, ("geometry", "encoder")),
     "bench_train": lambda o, s: stage_bench(o, s, ("train",)),
