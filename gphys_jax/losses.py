@@ -117,9 +117,13 @@ def masked_l1_loss(pred: Array, target: Array, mask: Array) -> Array:
     return _masked_mean(jnp.sum(jnp.abs(pred - target), axis=-1), mask)
 
 
-def mask_bce_loss(logits: Array, target: Array, valid: Optional[Array] = None) -> Array:
-    """Per-voxel occupancy BCE on logits, f32[B, X, Y, Z] vs {0, 1} target, mean over valid voxels."""
-    return heatmap_bce_loss(logits, target.astype(logits.dtype), valid)
+def mask_bce_loss(logits: Array, target: Array, valid: Optional[Array] = None,
+                  pos_weight: float = 1.0) -> Array:
+    """Per-voxel occupancy BCE on logits, f32[B, X, Y, Z] vs {0, 1} target, mean over valid voxels.
+
+    `pos_weight` > 1 up-weights occupied voxels (objects fill ~1% of a scene grid: unweighted, the
+    BCE optimum is an all-empty mask)."""
+    return heatmap_bce_loss(logits, target.astype(logits.dtype), valid, pos_weight)
 
 
 def mask_dice_loss(logits: Array, target: Array, valid: Optional[Array] = None,
@@ -184,11 +188,17 @@ def detection_targets(obj_box: Array, obj_valid: Array, lo: Sequence[float], vox
 
 
 def detection_loss(pred: dict, target: dict, w_heatmap: float = 1.0, w_size: float = 0.1,
-                   w_offset: float = 1.0, w_mask: float = 1.0) -> tuple[Array, dict]:
+                   w_offset: float = 1.0, w_mask: float = 1.0,
+                   mask_pos_weight: Optional[float] = None) -> tuple[Array, dict]:
     """Weighted sum of the detector losses. pred: `Detector3D` output; target: `detection_targets`.
 
-    Returns (total f32[], {'heatmap', 'size', 'offset', 'mask'} f32[] each). The mask term (BCE +
-    Dice) is included only when target has 'mask'.
+    Returns (total f32[], {'heatmap', 'size', 'offset', 'mask'} f32[] each). The mask term (BCE with
+    occupied voxels weighted `mask_pos_weight`, + Dice) is included only when target has 'mask'.
+    `mask_pos_weight=None` (default) balances the classes per batch: n_empty / n_occupied voxels
+    (no gradient), so an uninformative head sits at logit 0 and any evidence crosses the 0.5 mask
+    threshold. Unweighted (1.0) the quickstart's mask head predicted no voxel at all after 400 steps
+    (logits -3.1..-0.4, mask IoU 0): ~0.6% of its grid is occupied, so plain BCE's optimum is empty;
+    with a fixed weight 10 still none after 300 steps (logits -1.9..-0.5).
     """
     parts = {
         "heatmap": heatmap_focal_loss(pred["heatmap"], target["heatmap"]),
@@ -197,7 +207,13 @@ def detection_loss(pred: dict, target: dict, w_heatmap: float = 1.0, w_size: flo
     }
     total = w_heatmap * parts["heatmap"] + w_size * parts["size"] + w_offset * parts["offset"]
     if "mask" in target:
-        parts["mask"] = mask_bce_loss(pred["mask"], target["mask"]) + mask_dice_loss(pred["mask"], target["mask"])
+        pw = mask_pos_weight
+        if pw is None:
+            t = target["mask"].astype(jnp.float32)
+            n_pos = jnp.sum(t)
+            pw = jax.lax.stop_gradient(jnp.clip((t.size - n_pos) / jnp.maximum(n_pos, 1.0), 1.0, 1e4))
+        parts["mask"] = (mask_bce_loss(pred["mask"], target["mask"], pos_weight=pw)
+                         + mask_dice_loss(pred["mask"], target["mask"]))
         total = total + w_mask * parts["mask"]
     return total, parts
 

@@ -88,6 +88,8 @@ class ModelConfig:
     push_height: float = 0.02                  # tip height above the table (envs/push.py)
     action_softness: float = 0.0               # metres; 0 = half the scene voxel
     flow_scale: float = 10.0                   # flow channels in decimetres
+    action_gain: float = 1.0                   # the 4 action channels x this at the dynamics head's input
+                                               # (1.0: runs saved before it existed; quickstart uses 4.0)
     view_prediction: bool = True               # build the view decoder (eq.-free auxiliary loss)
     view_hw: tuple = (32, 32)                  # view-prediction output size (target RGB pooled to it)
     view_planes: int = 16                      # D depth planes of project_to_view
@@ -400,12 +402,20 @@ def _ours_perceive(variables, cfg, obs, train=False, boxes=None):
 
 
 def _action_fields(cfg, state, action):
-    """Gripper mask + flow in every object's crop: -> f32[B, O, S, S, S, 4]."""
+    """Gripper mask + flow in every object's crop, times `cfg.action_gain`: -> f32[B, O, S, S, S, 4].
+
+    Why the gain: the head sees F memory channels (std ~0.4-0.6 each, GroupNorm'd) beside these 4
+    channels (mask <= 0.73 at 2 cm voxels, flow ~1). Measured on the quickstart data (dynamics head
+    alone, 400 Adam steps, batch 8): action channels only -> held-out 28.8 mm vs 60.2 mm zero motion;
+    plus 16 fixed N(0, 0.5^2) channels the head stalled near zero motion for ~200 steps (49.5 mm at
+    step 200 with std 0.25, 57.2 mm with std 1); gain 4 with std 0.5: 25.8 mm at step 200.
+    """
     vs = state.grid.voxel_size
     pts = jax.vmap(jax.vmap(lambda p: action_lib.crop_points(p, cfg.crop_size, vs, state.crop_scale)))(state.pos)
     f = lambda pt, a: action_lib.action_fields(pt, a, cfg.effector_radius, cfg.push_height, cfg.softness,
                                                cfg.flow_scale, cfg.effector_length)
-    return jax.vmap(f)(pts, action.astype(jnp.float32))
+    fields = jax.vmap(f)(pts, action.astype(jnp.float32))
+    return fields if cfg.action_gain == 1.0 else cfg.action_gain * fields
 
 
 def _mask_invalid(dp, dq, valid):
@@ -661,12 +671,25 @@ def _iou_np(a, b):
     return np.where(u > 0, inter / np.where(u > 0, u, 1), 0.0)
 
 
+def _binary_occ(x) -> np.ndarray:
+    """bool, u8 occupancy (fraction x 255, the dataset's encoding) or float fraction -> bool at >= 0.5.
+
+    (`astype(bool)` would count any voxel an object grazes, u8 value 1, as occupied.)"""
+    x = np.asarray(x)
+    if x.dtype == bool:
+        return x
+    if x.dtype == np.uint8:
+        return x >= 128
+    return x >= 0.5
+
+
 def detection_metrics(pred_boxes, pred_scores, pred_valid, gt_boxes, gt_valid, pred_masks=None,
                       gt_occ=None, thresholds=(0.25, 0.5)) -> dict:
     """Box AP at IoU thresholds and mean mask IoU over a set of scenes (numpy).
 
     pred_boxes f32[N, D, 2, 3], pred_scores f32[N, D], pred_valid bool[N, D]; gt_boxes f32[N, O, 2, 3],
-    gt_valid bool[N, O]; optional pred_masks bool[N, D, X, Y, Z], gt_occ u8/bool[N, O, X, Y, Z].
+    gt_valid bool[N, O]; optional pred_masks bool[N, D, X, Y, Z], gt_occ u8/bool/f32[N, O, X, Y, Z] on the
+    same grid (u8 = fraction x 255 and float fractions are occupied at >= 0.5, as in training).
     AP: detections of all scenes sorted by score; each is a true positive if it has IoU >= t with a
     not-yet-matched gt box of its scene (greedy, highest IoU first), else a false positive; AP is
     the area under the interpolated precision-recall curve. Mask IoU: for every valid gt object, the
@@ -695,7 +718,10 @@ def detection_metrics(pred_boxes, pred_scores, pred_valid, gt_boxes, gt_valid, p
                 scs.append(ps[i, d[r]])
         out[f"ap@{t:g}"] = _ap(np.asarray(tps), np.asarray(scs), n_gt)
     if pred_masks is not None and gt_occ is not None:
-        pm, go = np.asarray(pred_masks, bool), np.asarray(gt_occ).astype(bool)
+        pm, go = _binary_occ(pred_masks), _binary_occ(gt_occ)
+        if pm.shape[0] != go.shape[0] or pm.shape[2:] != go.shape[2:]:
+            raise ValueError(f"detection_metrics: pred_masks {pm.shape} and gt_occ {go.shape} are not on the "
+                             "same scenes / grid ([N, D, X, Y, Z] vs [N, O, X, Y, Z])")
         ious = []
         for i in range(pb.shape[0]):
             d = np.where(pv[i])[0]

@@ -3,13 +3,20 @@
     python -m experiments.train --config experiments/configs/quickstart.py --workdir runs/quickstart
 
 Generates data/quickstart first if missing (envs/configs/quickstart.py: 1 object, 8 cameras at
-64x64, a 32x32x8 grid of 2 cm voxels; ~5 minutes with 2 workers). Model: 2 input views, a 3-level
-2D tower (16, 32, 64), 3-level 3D towers (8, 16, 32), 16 memory channels, 16^3 crops (32 cm at
-2 cm voxels); view prediction off (it costs ~30% of a CPU step for little at this budget).
+64x64, a 32x32x8 grid of 2 cm voxels; 265 s with 2 workers, measured under load). Model: 2 input
+views, a 3-level 2D tower (16, 32, 64), 3-level 3D towers (8, 16, 32), 16 memory channels, 16^3
+crops (32 cm at 2 cm voxels), a detector trunk of 8 channels, a dynamics head whose first conv has
+stride 2, action fields x4 (`action_gain`); view prediction off (~30% of a CPU step for little here).
 
-Measured on the shared 2-core CPU under load average 5-12 (other jobs running): 22.5 min end to
-end (generation 4.4 min, 400 steps at 1.0-1.8 s/step); held-out translation 45.9 mm vs 60.2 mm
-for zero motion (0.76x), rotation 13.2 vs 14.9 deg. The ~10 min target assumes an idle machine.
+Measured (shared 2-core CPU, load average 2-4, data already generated), 450 steps of batch 4:
+5 min 50 s wall for training + compile + final evaluation (0.75 s/step), i.e. ~10 min with data
+generation. Held-out (40 examples, 2 views): translation 30.0 mm vs 60.2 mm for zero motion (0.50x),
+rotation 9.2 vs 14.9 deg; 1 view: 29.8 mm, 9.3 deg. Training set (40 examples): 22.8 mm vs 48.9 mm.
+Detector (2 views): box AP@0.25 1.00, AP@0.5 0.35, mask IoU 0.42 (1 view: 1.00, 0.27, 0.43).
+Before (commit 1e1421b: stride-1 head, 16-channel detector, gain 1, unweighted mask BCE): 400 steps
+in 15.7 min under load 5-12, held-out 45.9 mm (0.76x) / 13.2 deg, training set 40.6 mm vs 48.9 mm,
+AP@0.5 0.47, mask IoU 0.0 (the mask head predicted no voxel: see losses.detection_loss).
+`train.max_seconds` caps training at 6 min on a busier machine (fewer steps, worse numbers).
 """
 from experiments.train import default_config, validate_config
 
@@ -33,12 +40,15 @@ def get_config():
     m.feat_view = 16
     m.feat = 16
     m.crop_size = 16
-    m.det_features = 16
+    m.det_features = 8
     m.dyn_channels = (16, 32, 32, 64)
+    m.dyn_strides = (2, 2, 2, 1)      # 16^3 -> 8^3 -> 4^3 -> 2^3 -> 2^3: first conv at stride 1 cost 330 of ~1300 ms/step
     m.dyn_hidden = 128
+    m.action_gain = 4.0
     m.view_prediction = False
     t = c.train
-    t.steps = 400
+    t.steps = 450
+    t.max_seconds = 360.0               # ~450 steps on an idle 2-core CPU (0.8 s/step); caps a loaded one
     t.batch_size = 4
     t.num_views = 2
     t.log_every = 20

@@ -196,6 +196,50 @@ def test_detection_metrics_hand_computed():
     assert mi == pytest.approx((1.0 + 0.5) / 2)
 
 
+
+def test_mask_iou_two_overlapping_voxel_boxes_one_third():
+    """Hand-made masks on a 6x6x4 grid: gt = voxels x in [0, 4), pred = x in [2, 6) (same y, z):
+    intersection 2/6 of the union -> IoU 1/3, whatever encoding the gt occupancy comes in. The pred
+    mask goes through `instance_masks` (logits + detected box), as in the evaluator."""
+    grid = geo.GridSpec((0.0, 0.0, 0.0), (0.06, 0.06, 0.04), (6, 6, 4))     # 1 cm voxels
+    occ = np.zeros((1, 1, 6, 6, 4), np.uint8)
+    occ[0, 0, 0:4, 1:3, 0:2] = 255
+    occ[0, 0, 4, 1:3, 0:2] = 1          # grazed (1/255 occupied): not occupied at the 0.5 threshold
+    logits = np.full((1, 6, 6, 4), -5.0, np.float32)
+    logits[0, 2:6, 1:3, 0:2] = 5.0
+    box = jnp.asarray([[[[0.02, 0.01, 0.0], [0.06, 0.03, 0.02]]]], jnp.float32)   # pred's own box
+    valid = jnp.ones((1, 1), bool)
+    pm = np.asarray(M.instance_masks(jnp.asarray(logits), box, valid, grid))
+    assert pm.sum() == 16                                                      # 4 x 2 x 2 voxels
+    gtb = np.array([[[[0.0, 0.01, 0.0], [0.04, 0.03, 0.02]]]])
+    for gt in (occ, occ >= 128, occ.astype(np.float32) / 255.0):
+        m = M.detection_metrics(np.asarray(box), np.ones((1, 1)), np.ones((1, 1), bool), gtb,
+                                np.ones((1, 1), bool), pm, gt)
+        assert m["mask_iou"] == pytest.approx(1.0 / 3.0), gt.dtype
+    with pytest.raises(ValueError, match="same scenes / grid"):
+        M.detection_metrics(np.asarray(box), np.ones((1, 1)), np.ones((1, 1), bool), gtb,
+                            np.ones((1, 1), bool), pm[:, :, :3], occ)
+
+
+def test_mask_loss_pos_weight_known_value():
+    """BCE with occupied voxels weighted `pos_weight`: known value; detection_loss passes it on, and by
+    default balances occupied against empty voxels (plain BCE's optimum on a ~1%-occupied grid is the
+    empty mask the quickstart's head predicted: mask IoU 0)."""
+    from gphys_jax import losses as L
+    v = L.mask_bce_loss(jnp.zeros((1, 2)), jnp.array([[1, 0]]), pos_weight=3.0)
+    np.testing.assert_allclose(float(v), (3.0 + 1.0) / 2 * np.log(2.0), rtol=1e-5)
+    z = jnp.zeros((1, 2))
+    pred = {"heatmap": z, "size": jnp.zeros((1, 2, 3)), "offset": jnp.zeros((1, 2, 3)), "mask": z}
+    tgt = {"heatmap": z, "center": z, "size": jnp.zeros((1, 2, 3)), "offset": jnp.zeros((1, 2, 3)),
+           "mask": jnp.array([[1.0, 0.0]])}
+    dice = float(L.mask_dice_loss(z, tgt["mask"]))
+    got = float(L.detection_loss(pred, tgt, mask_pos_weight=3.0)[1]["mask"])
+    np.testing.assert_allclose(got, 2.0 * np.log(2.0) + dice, rtol=1e-5)
+    # default: classes balanced per batch (1 occupied, 1 empty voxel -> weight 1)
+    bal = float(L.detection_loss(pred, tgt)[1]["mask"])
+    np.testing.assert_allclose(bal, np.log(2.0) + dice, rtol=1e-5)
+
+
 def _centered_cos(a, b, ma, mb):
     a, b = a - ma, b - mb
     return float(np.mean(np.sum(a * b, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1) + 1e-9)))
