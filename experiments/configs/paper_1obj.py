@@ -18,6 +18,7 @@ def get_config():
     c.data.generator_config = "envs/configs/paper_1obj.py"
     c.data.n_objects = 1
     c.model.crop_scale = 1.5
+    c.model.action_gain = 4.0   # action fields vs memory channels (measured on quickstart: 0.76x -> 0.50x)
     c.train.steps = 20000
     c.train.batch_size = 8
     c.train.num_views = 3
