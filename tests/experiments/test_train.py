@@ -88,12 +88,19 @@ def _run(trained, n):
     return (time.time() - t0) / n
 
 
-def test_loss_decreases_over_50_steps(trained):
-    dt = _run(trained, 50)
+def test_loss_decreases_over_100_steps(trained):
+    # 100 steps: with the class-balanced mask loss (losses.detection_loss) the detector no longer
+    # drops its loss by collapsing to an empty mask, so the total falls more slowly than it did.
+    dt = _run(trained, 100)
     L = np.asarray(trained["losses"])
-    print(f"tiny step {dt * 1e3:.0f} ms; loss first 6 {L[:6].mean():.3f} -> last 6 {L[-6:].mean():.3f}")
+    M = np.asarray(trained["motion"])
+    print(f"tiny step {dt * 1e3:.0f} ms; loss first 6 {L[:6].mean():.3f} -> last 6 {L[-6:].mean():.3f}; "
+          f"motion {M[:6].mean():.4f} -> {M[-6:].mean():.4f}")
     assert np.all(np.isfinite(L))
-    assert L[-6:].mean() < 0.7 * L[:6].mean()
+    # The total is dominated by the detector, whose class-balanced mask term has a high floor; the
+    # motion part (eq. 1), the one this model exists for, must fall by 30%, the total by 20%.
+    assert M[-6:].mean() < 0.7 * M[:6].mean()
+    assert L[-6:].mean() < 0.8 * L[:6].mean()
 
 
 def test_model_learns_translation_below_zero_motion(trained):
