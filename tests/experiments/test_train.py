@@ -22,20 +22,10 @@ from gphys_jax import train as TL
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def tiny_data(tmp_path_factory):
-    """The `tiny` dataset, generated once per session with the CLI (shared with tests/gphys_jax)."""
-    out = tmp_path_factory.getbasetemp() / "tiny_model_data"
-    m = out / "manifest.json"
-    if not (m.exists() and json.loads(m.read_text()).get("complete")):
-        p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py",
-                            "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300, cwd=REPO)
-        assert p.returncode == 0, p.stderr
-    return out
-
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    return tiny_data(tmp_path_factory)
+def data(tiny_model_data):
+    return tiny_model_data
 
 
 def tiny_config(data, **over):

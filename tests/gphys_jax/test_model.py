@@ -1,9 +1,6 @@
 """Tests for gphys_jax.model and gphys_jax.action: perceive/predict API, input errors, action fields,
 detector decoding, detection metrics against hand-computed values, and a geometry-consistency check
 of the scene memory across camera subsets (untrained model: the geometry does the work)."""
-import json
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -15,21 +12,11 @@ from gphys_jax import geometry as geo
 from gphys_jax import model as M
 
 
-def tiny_data(tmp_path_factory):
-    """The `tiny` dataset, generated once per session with the CLI (shared with tests/experiments)."""
-    out = tmp_path_factory.getbasetemp() / "tiny_model_data"
-    m = out / "manifest.json"
-    if not (m.exists() and json.loads(m.read_text()).get("complete")):
-        p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py",
-                            "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
-        assert p.returncode == 0, p.stderr
-    return out
-
 
 @pytest.fixture(scope="module")
-def ds(tmp_path_factory):
+def ds(tiny_model_data):
     from envs.dataset import Dataset
-    return Dataset(tiny_data(tmp_path_factory), "train")
+    return Dataset(tiny_model_data, "train")
 
 
 def tiny_cfg(ds, **kw):

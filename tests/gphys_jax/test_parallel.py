@@ -15,19 +15,9 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 ENV4 = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
 
 
-def tiny_data(tmp_path_factory):
-    """The `tiny` dataset, generated once per session with the CLI (shared with the other tests)."""
-    out = tmp_path_factory.getbasetemp() / "tiny_model_data"
-    m = out / "manifest.json"
-    if not (m.exists() and json.loads(m.read_text()).get("complete")):
-        p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py",
-                            "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300, cwd=REPO)
-        assert p.returncode == 0, p.stderr
-    return out
 
-
-def test_one_vs_four_devices_same_losses(tmp_path_factory):
-    data = tiny_data(tmp_path_factory)
+def test_one_vs_four_devices_same_losses(tiny_model_data):
+    data = tiny_model_data
     p = subprocess.run([sys.executable, os.path.join(REPO, "tests/gphys_jax/_parallel_worker.py"), str(data),
                         "ours", "group", "5"], capture_output=True, text=True, timeout=600, cwd=REPO, env=ENV4)
     assert p.returncode == 0, p.stderr[-3000:]
