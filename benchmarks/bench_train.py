@@ -17,7 +17,7 @@ Per row (kind, compute dtype, batch size), on synthetic batches of the loader's 
                  pure device step time (what the GPU needs per step)
   examples_per_s batch / pipelined_ms
 With --data DIR (an envs.generate dataset of the config's shape), also the loop experiments.train runs:
-Dataset.batches (--loader-workers threads) -> train.device_prefetch(2) -> step -> device_get(metrics),
+Dataset.batches (--loader-workers threads) -> train.device_prefetch(2) -> step -> device_get(previous metrics),
   loader_wall_ms wall time per step, and busy_frac = pipelined_ms / loader_wall_ms (1 = the loader
   keeps up; below 1 the GPU waits for data or for the host).
 Prints a table; writes JSON to --out.
@@ -136,9 +136,13 @@ def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed):
             state, m = step(state, next(it))
             jax.device_get(m)
         t0 = time.perf_counter()
+        prev = None
         for _ in range(steps):
             state, m = step(state, next(it))
-            jax.device_get(m)                    # as experiments.train does every step
+            if prev is not None:
+                jax.device_get(prev)             # as experiments.train does: the previous step's metrics,
+            prev = m                             # read while this step runs
+        jax.device_get(prev)
         wall = (time.perf_counter() - t0) * 1e3 / steps
         row.update(loader_wall_ms=wall, busy_frac=pipe_ms / wall, loader_examples_per_s=B / wall * 1e3,
                    loader_workers=workers)

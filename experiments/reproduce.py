@@ -247,16 +247,20 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), mjx: bool | None = None) ->
             json.dump(results, f, indent=2)
 
 
-def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "mpc", "mjx")) -> None:
+def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "train_kinds", "mpc", "mjx")) -> None:
     b = os.path.join(out, "bench")
+    d1 = os.path.join(out, "data", "paper_1obj")
     small = ["--small"] if sc is SCALES["smoke"] else []
     jobs = [
         ("geometry", [PY, "benchmarks/bench_geometry.py", *small, "--out", f"{b}/geometry.json"]),
         ("encoder", [PY, "benchmarks/bench_encoder.py", *small, *([] if small else ["--torch-variants", "default"]),
                      "--out", f"{b}/encoder.json"]),
         ("train", [PY, "benchmarks/bench_train.py", *small,
-                   *([] if small else ["--kinds", "ours", "--batch-sizes", "32"]),
-                   "--out", f"{b}/train.json"]),
+                   *([] if small else ["--kinds", "ours", "--batch-sizes", "8,32"]),
+                   *(["--data", d1] if _complete_dataset(d1) else []), "--out", f"{b}/train.json"]),
+        ("train_kinds", [PY, "benchmarks/bench_train.py", *small,
+                         *([] if small else ["--kinds", "ours-depth,xyz,2d-multiview", "--batch-sizes", "32",
+                                             "--dtypes", "f32"]), "--out", f"{b}/train_kinds.json"]),
         ("mpc", [PY, "benchmarks/bench_mpc.py", *small, "--repeats", "3", "--out", f"{b}/mpc.json"]),
         ("mjx", [PY, "benchmarks/bench_mjx.py", *(small or ["--batch", "256", "1024", "4096"]),
                  "--out", f"{b}/mjx.json"]),
@@ -294,7 +298,7 @@ STAGES = {
     "data1n": lambda o, s: stage_data(o, s, ["paper_1obj", "novel"]),
     "bench": stage_bench,
     "bench_enc": lambda o, s: stage_bench(o, s, ("geometry", "encoder")),
-    "bench_train": lambda o, s: stage_bench(o, s, ("train",)),
+    "bench_train": lambda o, s: stage_bench(o, s, ("train", "train_kinds")),
     "bench_sim": lambda o, s: stage_bench(o, s, ("mpc", "mjx")),
     "train1": lambda o, s: stage_train(o, s, (1,)),
     "train2": lambda o, s: stage_train(o, s, (2,)),

@@ -336,49 +336,68 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     max_s = float(config.train.get("max_seconds", 0.0))
     t_start = None   # the budget starts after the first (compiling) step
 
+    def handle(step: int, m) -> None:
+        """Host side of one finished step: NaN guard, progress, logging, periodic eval, checkpoint."""
+        nonlocal last_good, t_last, n_last
+        m = jax.device_get(m)
+        if not m["isfinite"]:
+            bad = sorted(k[len("finite_"):] for k, v in m.items() if k.startswith("finite_") and not v)
+            bad = bad or ["gradient"]
+            msg = (f"non-finite loss at step {step}: {', '.join(bad)} "
+                   f"(loss={m['loss']}, grad_norm={m['grad_norm']}); update skipped")
+            write({"step": step, "event": "nonfinite", "parts": bad})
+            if config.nan_policy == "stop":
+                raise TrainingDiverged(msg + f"; stopping, last good checkpoint is step "
+                                       f"{ckpt.latest_step()} in {ckpt.directory}")
+            log(msg)
+        else:
+            last_good = step
+        n_last += B
+        bar.update(1)
+        if step % int(config.train.log_every) == 0 or step == stop_at:
+            dt = time.time() - t_last
+            rec = {"step": step, **_scalars(m), "examples_per_s": n_last / max(dt, 1e-9)}
+            write(rec)
+            bar.set_postfix(loss=f"{m['loss']:.4f}", ex_s=f"{rec['examples_per_s']:.1f}")
+            t_last, n_last = time.time(), 0
+
     try:
         it = train_lib.device_prefetch(batches, 2, mesh=mesh)
-        while int(state.step) < stop_at:
+        step = start   # host-side step count: reading state.step would wait for the device every step
+        pending = None  # (step, metrics) of the step before: its metrics are read after the next is queued
+        while step < stop_at:
             if max_s and t_start is not None and time.time() - t_start > max_s:
                 # A wall-clock budget (experiments.reproduce gives every model the same one): the run
                 # counts as finished at this step, so the final evaluation below still happens.
-                log(f"train.max_seconds={max_s:g} reached at step {int(state.step)}")
-                total = stop_at = int(state.step)
+                log(f"train.max_seconds={max_s:g} reached at step {step}")
+                total = stop_at = step
                 break
             batch = next(it)
             state, m = step_fn(state, batch)
-            step = int(state.step)
+            step += 1
             if t_start is None:
                 jax.block_until_ready(state.step)
                 t_start = time.time()
-            m = jax.device_get(m)
-            if not m["isfinite"]:
-                bad = sorted(k[len("finite_"):] for k, v in m.items() if k.startswith("finite_") and not v)
-                bad = bad or ["gradient"]
-                msg = (f"non-finite loss at step {step}: {', '.join(bad)} "
-                       f"(loss={m['loss']}, grad_norm={m['grad_norm']}); update skipped")
-                write({"step": step, "event": "nonfinite", "parts": bad})
-                if config.nan_policy == "stop":
-                    raise TrainingDiverged(msg + f"; stopping, last good checkpoint is step "
-                                           f"{ckpt.latest_step()} in {ckpt.directory}")
-                log(msg)
-            else:
-                last_good = step
-            n_last += B
-            bar.update(1)
-            if step % int(config.train.log_every) == 0 or step == stop_at:
-                dt = time.time() - t_last
-                rec = {"step": step, **_scalars(m), "examples_per_s": n_last / max(dt, 1e-9)}
-                write(rec)
-                bar.set_postfix(loss=f"{m['loss']:.4f}", ex_s=f"{rec['examples_per_s']:.1f}")
-                t_last, n_last = time.time(), 0
-            if config.eval.every and step % int(config.eval.every) == 0 and step < total:
+            # The step just queued runs on the device while the host reads the previous one's metrics
+            # (a skipped non-finite update leaves the parameters as they were, so reading one step late
+            # is safe: the state saved below is never a diverged one).
+            if pending is not None:
+                handle(*pending)
+            pending = (step, m)
+            evaluate_now = config.eval.every and step % int(config.eval.every) == 0 and step < total
+            save_now = int(config.checkpoint.every) > 0 and step % int(config.checkpoint.every) == 0
+            if evaluate_now or save_now or step == stop_at:
+                handle(*pending)
+                pending = None
+            if evaluate_now:
                 ev = _eval_all(state.params, test_ds, eval_step, config, detection, mesh)
                 for v, r in ev.items():
                     write({"step": step, **{f"eval_{v}v/{k}": x for k, x in _scalars(r).items()}})
-            if step == last_good:
+            if save_now and step == last_good:
                 ckpt.maybe_save(state)
-        if int(state.step) == last_good:
+        if pending is not None:
+            handle(*pending)
+        if step == last_good:
             ckpt.maybe_save(state, force=True)
     finally:
         bar.close()
