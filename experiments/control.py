@@ -43,7 +43,7 @@ from envs import scene as _scene  # noqa: E402
 from gphys_jax import mpc  # noqa: E402
 
 __all__ = ["wilson_interval", "validate_config", "sample_goals", "project_points", "draw_marker", "planner_config_from",
-           "load_model", "make_model", "run_episode", "run", "write_table4", "main", "REFERENCE_MODELS"]
+           "load_model", "make_model", "run_episode", "run", "merge_results", "write_table4", "main", "REFERENCE_MODELS"]
 
 REFERENCE_MODELS = ("analytic", "mjx")
 
@@ -127,6 +127,7 @@ def draw_marker(img: np.ndarray, uv, color, size: int = 4) -> np.ndarray:
 def validate_config(c) -> None:
     """Raise ConfigError on out-of-range control settings (called by the config files' validate)."""
     cli.check_range("episodes", c.episodes, 1)
+    cli.check_range("first_episode", c.get("first_episode", 0), 0)
     cli.check_range("max_steps", c.max_steps, 1)
     cli.check_range("n_objects", c.n_objects, 1, 4)
     cli.check_range("num_views", c.num_views, 1, _scene.N_CAMERAS)
@@ -486,13 +487,43 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
     for name in names:
         model = make_model(name, cfg, checkpoint)
         eps = []
-        for ep in tqdm(range(int(cfg.episodes)), desc=f"control {name} {cfg.n_objects}obj", disable=not progress):
+        first = int(cfg.get("first_episode", 0))
+        for ep in tqdm(range(first, first + int(cfg.episodes)), desc=f"control {name} {cfg.n_objects}obj",
+                       disable=not progress):
             vd = os.path.join(out, "videos") if ep < int(cfg.num_videos) else None
             eps.append(run_episode(cfg, ep, model, vd))
         res["episodes"][name] = eps
         res["aggregate"][name] = _aggregate(eps)
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(res, f, indent=1)
+    return res
+
+
+def merge_results(parts: list[dict], out: str) -> dict:
+    """Merge results.json dicts of disjoint episode ranges (shards of one setting, run as separate
+    processes with `first_episode`) into one, episodes sorted, aggregates recomputed over all of them;
+    video paths are rewritten relative to `out`. Raises ValueError on mixed settings or repeated episodes."""
+    if not parts:
+        raise ValueError("merge_results: nothing to merge")
+    n_obj = {p["n_objects"] for p in parts}
+    if len(n_obj) != 1:
+        raise ValueError(f"merge_results: shards of different settings (n_objects {sorted(n_obj)})")
+    res = dict(parts[0], out=os.path.abspath(out), episodes={}, aggregate={},
+               shards=[p.get("out") for p in parts])
+    for p in parts:
+        for name, eps in p["episodes"].items():
+            for e in eps:
+                e = dict(e)
+                for k in ("video", "paths_png"):
+                    if k in e:
+                        e[k] = os.path.relpath(os.path.join(p.get("out", "."), e[k]), res["out"])
+                res["episodes"].setdefault(name, []).append(e)
+    for name, eps in res["episodes"].items():
+        eps.sort(key=lambda e: e["episode"])
+        ids = [e["episode"] for e in eps]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"merge_results: model {name} has repeated episodes {sorted(ids)}")
+        res["aggregate"][name] = _aggregate(eps)
     return res
 
 

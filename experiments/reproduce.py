@@ -48,11 +48,11 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=60, batch=8, steps=100000, episodes=12,
+    "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=60, batch=8, steps=100000, episodes=48, control_shards=6,
                   mjx_episodes=3, bench_timeout=150,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
-    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=2,
+    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=3, control_shards=2,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
@@ -210,7 +210,17 @@ def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
     _run_many([j for j in jobs if j is not None])
 
 
+def _shards(n: int, k: int) -> list[tuple[int, int]]:
+    """Split episodes 0..n-1 into at most k contiguous (first, count) ranges of near-equal size."""
+    k = max(1, min(k, n))
+    sizes = [n // k + (i < n % k) for i in range(k)]
+    return [(sum(sizes[:i]), sizes[i]) for i in range(k)]
+
+
 def stage_control(out: str, sc: dict, n_objs=(1, 2), mjx: bool | None = None) -> None:
+    """Table 4: closed-loop episodes, each model's episodes split over `control_shards` processes
+    (disjoint `first_episode` ranges: the same episodes as one process would run), then merged."""
+    from experiments.control import merge_results, write_table4
     mjx = sc["mjx"] if mjx is None else mjx
     for n_obj in n_objs:
         dest = os.path.join(out, "control", f"{n_obj}obj")
@@ -224,23 +234,32 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), mjx: bool | None = None) ->
                 runs.append((kind, wd))
         parts, jobs = [], []
         for kind, wd in runs + ([("mjx", None)] if mjx else []):
-            d = os.path.join(out, "control", f"{n_obj}obj_{kind}")
-            parts.append(d)
-            if os.path.isfile(os.path.join(d, "results.json")):
-                continue
             ck = ["--checkpoint", wd] if wd else []
             # MJX compiles a model per episode's object set (~1 min each): fewer episodes for it
             eps = sc["mjx_episodes"] if kind == "mjx" else sc["episodes"]
-            jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
-                          f"--config.model={kind}", *ck, "--out", d, "--no_progress",
-                          f"--config.episodes={eps}", f"--config.num_views={sc['control_views']}",
-                          *sc["extra_control"]], os.path.join(out, "logs", f"control_{n_obj}obj_{kind}.log")))
+            shard_dirs = []
+            for i, (first, count) in enumerate(_shards(eps, sc["control_shards"])):
+                d = os.path.join(out, "control", f"{n_obj}obj_{kind}", f"shard{i}")
+                shard_dirs.append(d)
+                if os.path.isfile(os.path.join(d, "results.json")):
+                    continue
+                jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
+                              f"--config.model={kind}", *ck, "--out", d, "--no_progress",
+                              f"--config.episodes={count}", f"--config.first_episode={first}",
+                              f"--config.num_views={sc['control_views']}", *sc["extra_control"]],
+                             os.path.join(out, "logs", f"control_{n_obj}obj_{kind}_{i}.log")))
+            parts.append((os.path.join(out, "control", f"{n_obj}obj_{kind}"), shard_dirs))
         _run_many(jobs)
-        from experiments.control import write_table4
         results = []
-        for d in parts:
-            with open(os.path.join(d, "results.json")) as f:
-                results.append(json.load(f))
+        for d, shard_dirs in parts:
+            shards = []
+            for sd in shard_dirs:
+                with open(os.path.join(sd, "results.json")) as f:
+                    shards.append(json.load(f))
+            r = merge_results(shards, d)
+            with open(os.path.join(d, "results.json"), "w") as f:
+                json.dump(r, f, indent=1)
+            results.append(r)
         os.makedirs(dest, exist_ok=True)
         print(write_table4(os.path.join(dest, "table4.md"), results))
         with open(os.path.join(dest, "results.json"), "w") as f:

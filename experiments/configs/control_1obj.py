@@ -16,6 +16,7 @@ def base():
     c.model = "analytic"            # analytic | mjx | ours | xyz | ... (comma-separated: several)
     c.seed = 0
     c.episodes = 50
+    c.first_episode = 0             # episodes first_episode .. first_episode + episodes - 1 (shards merge)
     c.max_steps = 10
     c.success_dist = 0.05           # m, mean over objects (section 4.3)
     c.n_objects = 1

@@ -48,3 +48,37 @@ def test_config_errors():
         control.main(["--config", "experiments/configs/control_1obj.py", "--config.model=ours"])   # no checkpoint
     with pytest.raises(ConfigError):
         control.main(["--config", "experiments/configs/control_2obj.py", "--config.planner.method=foo"])
+
+
+def test_sharded_episodes_merge_to_the_unsharded_run(tmp_path):
+    """Episodes 0-1 run as two processes' shards (first_episode) and merged equal one run of both."""
+    base = ["--config", "experiments/configs/control_1obj.py", "--config.model=analytic",
+            "--config.image_size=(48,48)", "--config.num_views=1", "--config.max_steps=2",
+            "--config.num_videos=1", "--config.planner.num_candidates=64", "--config.settle_s=0.2", "--no_progress"]
+    control.main(base + ["--config.episodes=2", "--out", str(tmp_path / "all")])
+    for i in range(2):
+        control.main(base + ["--config.episodes=1", f"--config.first_episode={i}", "--out", str(tmp_path / f"s{i}")])
+    parts = [json.load(open(tmp_path / f"s{i}" / "results.json")) for i in (1, 0)]   # any order
+    os.makedirs(tmp_path / "merged")
+    merged = control.merge_results(parts, str(tmp_path / "merged"))
+    whole = json.load(open(tmp_path / "all" / "results.json"))
+    a, b = merged["episodes"]["analytic"], whole["episodes"]["analytic"]
+    assert [e["episode"] for e in a] == [0, 1]
+    for x, y in zip(a, b):
+        assert x["objects"] == y["objects"] and x["goals"] == y["goals"]
+        np.testing.assert_allclose(x["final_dist"], y["final_dist"], atol=1e-6)
+        assert x["success"] == y["success"]
+    assert merged["aggregate"]["analytic"]["episodes"] == 2
+    assert merged["aggregate"]["analytic"]["successes"] == whole["aggregate"]["analytic"]["successes"]
+    # the video of episode 0 (made by shard 0) is reachable from the merged directory
+    assert os.path.isfile(os.path.join(merged["out"], a[0]["video"]))
+    with pytest.raises(ValueError, match="repeated"):
+        control.merge_results([parts[0], parts[0]], str(tmp_path / "bad"))
+
+
+def test_reproduce_shards_cover_all_episodes():
+    from experiments.reproduce import _shards
+    for n, k in [(48, 6), (50, 4), (3, 8), (1, 1)]:
+        sh = _shards(n, k)
+        assert [i for f, c in sh for i in range(f, f + c)] == list(range(n))
+        assert max(c for _, c in sh) - min(c for _, c in sh) <= 1
