@@ -48,8 +48,8 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=60, batch=8, steps=100000, episodes=48, control_shards=6,
-                  mjx_episodes=3, bench_timeout=150,
+    "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=120, batch=8, steps=100000, episodes=48, control_shards=6,
+                  mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=3, control_shards=2,
