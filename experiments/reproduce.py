@@ -21,8 +21,10 @@ On the device machine (16 cores, one H100), two 10-minute calls cover it (`--sta
   call 1: (reproduce --stages bench_enc &) ; reproduce --stages data1,data2 ; wait ;
           reproduce --stages train ;            # all 8 models at once, sharing the GPU
           (reproduce --stages control1 &) ; reproduce --stages eval ; wait ; reproduce --stages report
-  call 2: (reproduce --stages control2 &) ; reproduce --stages bench_train,bench_sim ; wait ;
-          reproduce --stages control_mjx,report
+  call 2: (reproduce --stages control2 &) ; reproduce --stages bench_train,bench_sim ;
+          reproduce --stages control_mjx ; wait ; reproduce --stages report
+Control stages run each model's episodes as `control_shards` parallel processes and merge them;
+control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
 share the 16 CPU cores with those jobs.
 
@@ -217,53 +219,70 @@ def _shards(n: int, k: int) -> list[tuple[int, int]]:
     return [(sum(sizes[:i]), sizes[i]) for i in range(k)]
 
 
-def stage_control(out: str, sc: dict, n_objs=(1, 2), mjx: bool | None = None) -> None:
+def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "xyz", "mjx")) -> None:
     """Table 4: closed-loop episodes, each model's episodes split over `control_shards` processes
-    (disjoint `first_episode` ranges: the same episodes as one process would run), then merged."""
-    from experiments.control import merge_results, write_table4
-    mjx = sc["mjx"] if mjx is None else mjx
+    (disjoint `first_episode` ranges: the same episodes as one process would run), merged per model
+    into control/<n>obj_<kind>/results.json; then the table of every model run so far (control_table)."""
+    from experiments.control import merge_results
+    jobs, parts = [], []
     for n_obj in n_objs:
-        dest = os.path.join(out, "control", f"{n_obj}obj")
-        if os.path.isfile(os.path.join(dest, "results.json")):
-            print(f"control {n_obj}obj: done, skipped")
-            continue
-        runs = []
-        for kind in ("ours", "xyz"):
-            wd = _workdir(out, n_obj, kind)
-            if os.path.isfile(os.path.join(wd, "final_metrics.json")):
-                runs.append((kind, wd))
-        parts, jobs = [], []
-        for kind, wd in runs + ([("mjx", None)] if mjx else []):
-            ck = ["--checkpoint", wd] if wd else []
+        for kind in kinds:
+            d = os.path.join(out, "control", f"{n_obj}obj_{kind}")
+            if os.path.isfile(os.path.join(d, "results.json")):
+                print(f"control {n_obj}obj {kind}: done, skipped")
+                continue
+            if kind == "mjx":
+                if not sc["mjx"]:
+                    continue
+                ck = []
+            else:
+                wd = _workdir(out, n_obj, kind)
+                if not os.path.isfile(os.path.join(wd, "final_metrics.json")):
+                    print(f"control {n_obj}obj {kind}: model not trained, skipped")
+                    continue
+                ck = ["--checkpoint", wd]
             # MJX compiles a model per episode's object set (~1 min each): fewer episodes for it
             eps = sc["mjx_episodes"] if kind == "mjx" else sc["episodes"]
             shard_dirs = []
             for i, (first, count) in enumerate(_shards(eps, sc["control_shards"])):
-                d = os.path.join(out, "control", f"{n_obj}obj_{kind}", f"shard{i}")
-                shard_dirs.append(d)
-                if os.path.isfile(os.path.join(d, "results.json")):
+                sd = os.path.join(d, f"shard{i}")
+                shard_dirs.append(sd)
+                if os.path.isfile(os.path.join(sd, "results.json")):
                     continue
                 jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
-                              f"--config.model={kind}", *ck, "--out", d, "--no_progress",
+                              f"--config.model={kind}", *ck, "--out", sd, "--no_progress",
                               f"--config.episodes={count}", f"--config.first_episode={first}",
                               f"--config.num_views={sc['control_views']}", *sc["extra_control"]],
                              os.path.join(out, "logs", f"control_{n_obj}obj_{kind}_{i}.log")))
-            parts.append((os.path.join(out, "control", f"{n_obj}obj_{kind}"), shard_dirs))
-        _run_many(jobs)
-        results = []
-        for d, shard_dirs in parts:
-            shards = []
-            for sd in shard_dirs:
-                with open(os.path.join(sd, "results.json")) as f:
-                    shards.append(json.load(f))
-            r = merge_results(shards, d)
-            with open(os.path.join(d, "results.json"), "w") as f:
-                json.dump(r, f, indent=1)
-            results.append(r)
-        os.makedirs(dest, exist_ok=True)
-        print(write_table4(os.path.join(dest, "table4.md"), results))
-        with open(os.path.join(dest, "results.json"), "w") as f:
-            json.dump(results, f, indent=2)
+            parts.append((d, shard_dirs))
+    _run_many(jobs)
+    for d, shard_dirs in parts:
+        shards = []
+        for sd in shard_dirs:
+            with open(os.path.join(sd, "results.json")) as f:
+                shards.append(json.load(f))
+        with open(os.path.join(d, "results.json"), "w") as f:
+            json.dump(merge_results(shards, d), f, indent=1)
+    for n_obj in n_objs:
+        control_table(out, n_obj)
+
+
+def control_table(out: str, n_obj: int) -> None:
+    """control/<n>obj/{table4.md,results.json} from every model's merged results present so far."""
+    from experiments.control import write_table4
+    results = []
+    for kind in ("ours", "xyz", "mjx"):
+        f = os.path.join(out, "control", f"{n_obj}obj_{kind}", "results.json")
+        if os.path.isfile(f):
+            with open(f) as fh:
+                results.append(json.load(fh))
+    if not results:
+        return
+    dest = os.path.join(out, "control", f"{n_obj}obj")
+    os.makedirs(dest, exist_ok=True)
+    print(write_table4(os.path.join(dest, "table4.md"), results))
+    with open(os.path.join(dest, "results.json"), "w") as f:
+        json.dump(results, f, indent=2)
 
 
 def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "train_kinds", "mpc", "mjx")) -> None:
@@ -309,6 +328,8 @@ def stage_report(out: str, sc: dict) -> None:
     os.makedirs(os.path.join(out, "report"), exist_ok=True)
     with open(os.path.join(out, "report", "final_metrics.json"), "w") as f:
         json.dump(finals, f, indent=2)
+    for n_obj in (1, 2):
+        control_table(out, n_obj)
 
 
 STAGES = {
@@ -326,9 +347,9 @@ STAGES = {
     "eval2": lambda o, s: stage_eval(o, s, (2,)),
     "eval": lambda o, s: stage_eval(o, s, (1, 2)),
     "control": stage_control,
-    "control1": lambda o, s: stage_control(o, s, (1,), mjx=False),
-    "control2": lambda o, s: stage_control(o, s, (2,), mjx=False),
-    "control_mjx": lambda o, s: stage_control(o, s, (1, 2), mjx=True),
+    "control1": lambda o, s: stage_control(o, s, (1,), ("ours", "xyz")),
+    "control2": lambda o, s: stage_control(o, s, (2,), ("ours", "xyz")),
+    "control_mjx": lambda o, s: stage_control(o, s, (1, 2), ("mjx",)),
     "report": stage_report,
 }
 
