@@ -483,7 +483,7 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
     os.makedirs(out, exist_ok=True)
     names = [m.strip() for m in str(cfg.model).split(",") if m.strip()]
     res = dict(n_objects=int(cfg.n_objects), config=json.loads(cfg.to_json()), out=os.path.abspath(out),
-               checkpoint=checkpoint, device=str(jax.devices()[0]), episodes={}, aggregate={})
+               checkpoint=checkpoint, device=str(jax.devices()[0]), episodes={}, aggregate={}, complete=False)
     for name in names:
         model = make_model(name, cfg, checkpoint)
         eps = []
@@ -492,11 +492,18 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
                        disable=not progress):
             vd = os.path.join(out, "videos") if ep < int(cfg.num_videos) else None
             eps.append(run_episode(cfg, ep, model, vd))
-        res["episodes"][name] = eps
-        res["aggregate"][name] = _aggregate(eps)
-    with open(os.path.join(out, "results.json"), "w") as f:
-        json.dump(res, f, indent=1)
+            res["episodes"][name] = eps
+            res["aggregate"][name] = _aggregate(eps)
+            _write_json(os.path.join(out, "results.json"), res)   # after every episode: a killed run keeps them
+    res["complete"] = True
+    _write_json(os.path.join(out, "results.json"), res)
     return res
+
+
+def _write_json(path: str, obj) -> None:
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(path + ".tmp", path)
 
 
 def merge_results(parts: list[dict], out: str) -> dict:
@@ -509,7 +516,7 @@ def merge_results(parts: list[dict], out: str) -> dict:
     if len(n_obj) != 1:
         raise ValueError(f"merge_results: shards of different settings (n_objects {sorted(n_obj)})")
     res = dict(parts[0], out=os.path.abspath(out), episodes={}, aggregate={},
-               shards=[p.get("out") for p in parts])
+               shards=[p.get("out") for p in parts], complete=all(p.get("complete", True) for p in parts))
     for p in parts:
         for name, eps in p["episodes"].items():
             for e in eps:

@@ -126,6 +126,15 @@ def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True) -> None
         raise RuntimeError(f"{len(failed)} of {len(procs)} parallel commands failed:\n" + "\n".join(failed))
 
 
+def _complete_json(path: str) -> bool:
+    """A control results.json that its run finished (not one written part-way)."""
+    try:
+        with open(path) as f:
+            return bool(json.load(f).get("complete", False))
+    except (OSError, ValueError):
+        return False
+
+
 def _complete_dataset(path: str) -> bool:
     m = os.path.join(path, "manifest.json")
     if not os.path.isfile(m):
@@ -191,7 +200,7 @@ def _eval_job(out: str, sc: dict, n_obj: int, kind: str, tag: str, args: list[st
 
 def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
     """Every evaluation (of the given settings) at once (they share the GPU; each is one jitted pass)."""
-    views = "2,1" if sc is SCALES["smoke"] else "3,1"
+    views = "2,1" if sc.get("name") == "smoke" else "3,1"
     jobs = []
     for n_obj, kind in [(n, k) for n in n_objs for k in MODELS]:
         if not os.path.isfile(os.path.join(_workdir(out, n_obj, kind), "final_metrics.json")):
@@ -247,7 +256,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "xyz", "mjx"
             for i, (first, count) in enumerate(_shards(eps, sc["control_shards"])):
                 sd = os.path.join(d, f"shard{i}")
                 shard_dirs.append(sd)
-                if os.path.isfile(os.path.join(sd, "results.json")):
+                if _complete_json(os.path.join(sd, "results.json")):
                     continue
                 jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
                               f"--config.model={kind}", *ck, "--out", sd, "--no_progress",
@@ -270,12 +279,29 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "xyz", "mjx"
 def control_table(out: str, n_obj: int) -> None:
     """control/<n>obj/{table4.md,results.json} from every model's merged results present so far."""
     from experiments.control import write_table4
+    from experiments.control import merge_results
     results = []
     for kind in ("ours", "xyz", "mjx"):
-        f = os.path.join(out, "control", f"{n_obj}obj_{kind}", "results.json")
+        d = os.path.join(out, "control", f"{n_obj}obj_{kind}")
+        f = os.path.join(d, "results.json")
         if os.path.isfile(f):
             with open(f) as fh:
                 results.append(json.load(fh))
+            continue
+        # a stage cut off by its time limit: merge the episodes its shards finished (marked incomplete)
+        shards = []
+        for sd in sorted(os.listdir(d)) if os.path.isdir(d) else []:
+            sf = os.path.join(d, sd, "results.json")
+            if os.path.isfile(sf):
+                with open(sf) as fh:
+                    r = json.load(fh)
+                if any(r["episodes"].values()):
+                    shards.append(r)
+        if shards:
+            r = merge_results(shards, d)
+            n = sum(a["episodes"] for a in r["aggregate"].values())
+            print(f"control {n_obj}obj {kind}: incomplete, {n} episodes so far")
+            results.append(r)
     if not results:
         return
     dest = os.path.join(out, "control", f"{n_obj}obj")
@@ -288,7 +314,7 @@ def control_table(out: str, n_obj: int) -> None:
 def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "train_kinds", "mpc", "mjx")) -> None:
     b = os.path.join(out, "bench")
     d1 = os.path.join(out, "data", "paper_1obj")
-    small = ["--small"] if sc is SCALES["smoke"] else []
+    small = ["--small"] if sc.get("name") == "smoke" else []
     jobs = [
         ("geometry", [PY, "benchmarks/bench_geometry.py", *small, "--out", f"{b}/geometry.json"]),
         ("encoder", [PY, "benchmarks/bench_encoder.py", *small, *([] if small else ["--torch-variants", "default"]),
@@ -355,11 +381,11 @@ STAGES = {
 
 
 def main(argv) -> None:
-    args = {"out": "runs/repro", "stages": ",".join(STAGES), "scale": "paper"}
+    args = {"out": "runs/repro", "stages": ",".join(STAGES), "scale": "paper", "sizes": ""}
     it = iter(argv)
     for a in it:
         if not a.startswith("--") or a[2:].split("=")[0] not in args:
-            raise ConfigError(f"unknown argument {a!r}; use --out DIR --stages a,b --scale paper|smoke")
+            raise ConfigError(f"unknown argument {a!r}; use --out DIR --stages a,b --scale paper|smoke --sizes k=v,...")
         k, _, v = a[2:].partition("=")
         args[k] = v or next(it, "")
     if args["scale"] not in SCALES:
@@ -368,7 +394,16 @@ def main(argv) -> None:
     for s in stages:
         if s not in STAGES:
             raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(STAGES)}")
-    sc = SCALES[args["scale"]]
+    sc = dict(SCALES[args["scale"]], name=args["scale"])
+    for kv in [x for x in args["sizes"].split(",") if x]:   # e.g. --sizes train_s=90,episodes=24
+        k, _, v = kv.partition("=")
+        if k not in sc or not isinstance(sc[k], int) or isinstance(sc[k], bool):
+            raise ConfigError(f"--sizes: {k!r} is not an integer size; sizes: "
+                              + ", ".join(n for n, x in sc.items() if isinstance(x, int) and not isinstance(x, bool)))
+        try:
+            sc[k] = int(v)
+        except ValueError:
+            raise ConfigError(f"--sizes: {k}={v!r} is not an integer") from None
     out = args["out"]
     os.makedirs(out, exist_ok=True)
     for s in stages:

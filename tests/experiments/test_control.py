@@ -74,6 +74,26 @@ def test_sharded_episodes_merge_to_the_unsharded_run(tmp_path):
     assert os.path.isfile(os.path.join(merged["out"], a[0]["video"]))
     with pytest.raises(ValueError, match="repeated"):
         control.merge_results([parts[0], parts[0]], str(tmp_path / "bad"))
+    assert whole["complete"] and merged["complete"]
+    # a shard cut off part-way (results.json written after each episode, complete=False): the
+    # reproduction's Table 4 still shows the episodes it finished, and the stage would rerun it
+    from experiments import reproduce
+    shard = tmp_path / "repro" / "control" / "1obj_ours" / "shard0"
+    os.makedirs(shard)
+    json.dump(dict(parts[1], complete=False), open(shard / "results.json", "w"))
+    assert not reproduce._complete_json(str(shard / "results.json"))
+    reproduce.control_table(str(tmp_path / "repro"), 1)
+    table = open(tmp_path / "repro" / "control" / "1obj" / "table4.md").read()
+    assert "(1) |" in table
+
+
+def test_reproduce_sizes_override_errors():
+    from envs.cli import ConfigError
+    from experiments import reproduce
+    with pytest.raises(ConfigError, match="not an integer size"):
+        reproduce.main(["--out", "/nonexistent/x", "--stages", "", "--sizes", "nope=3"])
+    with pytest.raises(ConfigError, match="not an integer"):
+        reproduce.main(["--out", "/nonexistent/x", "--stages", "", "--sizes", "train_s=abc"])
 
 
 def test_reproduce_shards_cover_all_episodes():
