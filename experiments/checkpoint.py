@@ -19,7 +19,7 @@ import orbax.checkpoint as ocp
 
 from gphys_jax.train import TrainState
 
-__all__ = ["Checkpointer", "CheckpointMismatch"]
+__all__ = ["Checkpointer", "CheckpointMismatch", "restore_latest"]
 
 
 class CheckpointMismatch(ValueError):
@@ -113,3 +113,18 @@ class Checkpointer:
 
     def close(self) -> None:
         self.manager.close()
+
+
+def restore_latest(directory: str, template: TrainState) -> Optional[TrainState]:
+    """The newest readable checkpoint in `directory` restored into `template`'s structure, or None.
+
+    For evaluation and control (a fresh process reading a finished run): `template` may be abstract
+    (`jax.eval_shape(create_train_state ...)`), which skips a real initialisation. Same checks as
+    `Checkpointer.restore`: CheckpointMismatch for another model config, fall back past a corrupted
+    newest step with a warning.
+    """
+    ckpt = Checkpointer(directory, 0, 1)
+    try:
+        return ckpt.restore(template)
+    finally:
+        ckpt.close()

@@ -185,18 +185,16 @@ def load_model(checkpoint: str):
     with open(cpath) as f:
         tconf = ml_collections.ConfigDict(json.load(f))
     mcfg, tcfg = T.build_model_config(tconf), T.build_train_config(tconf)
-    template = create_train_state(mcfg, tcfg, 0)
+    # shapes only: a real init runs op by op (slow); the checkpoint fills in every array
+    template = jax.eval_shape(lambda: create_train_state(mcfg, tcfg, 0))
     ckdir = os.path.join(work, "checkpoints")
-    mgr = ck.Checkpointer(ckdir if os.path.isdir(ckdir) else work).manager
-    step = mgr.latest_step()
-    if step is None:
+    try:
+        state = ck.restore_latest(ckdir if os.path.isdir(ckdir) else work, template)
+    except ck.CheckpointMismatch as e:
+        raise cli.ConfigError(str(e).splitlines()[0]) from None
+    if state is None:
         raise cli.ConfigError(f"no checkpoint under {ckdir}")
-    # restore params straight from the manager: Checkpointer.restore's shape check reads
-    # item_metadata, which is None in a fresh process (no handler registered yet)
-    import orbax.checkpoint as ocp
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, ck._tree(template))
-    tree = mgr.restore(step, args=ocp.args.StandardRestore(abstract))
-    params = template.params.replace(variables=tree["params"])
+    params = state.params
     rollout = getattr(M, "rollout", None)
     rollout_fn = rollout if rollout is not None else mpc.rollout_from_predict(M.predict)
     return params, M.perceive, rollout_fn

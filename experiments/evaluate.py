@@ -58,9 +58,7 @@ def _ckpt_dirs(path: str) -> tuple[str, str]:
 def load_checkpoint(config, checkpoint: str, boxes: str | None = None):
     """Params of the latest checkpoint in `checkpoint` for `config` -> (Params, step)."""
     import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview')
-    import orbax.checkpoint as ocp
-
-    from experiments.checkpoint import Checkpointer
+    from experiments.checkpoint import CheckpointMismatch, restore_latest
     from experiments.train import build_model_config, build_train_config
     from gphys_jax import train as train_lib
     if boxes is not None:
@@ -70,27 +68,14 @@ def load_checkpoint(config, checkpoint: str, boxes: str | None = None):
     # shapes only: a real init runs op by op (hundreds of small compiles, ~30 s on the CPU)
     template = jax.eval_shape(lambda: train_lib.create_train_state(mcfg, tcfg, int(config.seed)))
     _, d = _ckpt_dirs(checkpoint)
-    ck = Checkpointer(d, 0, 1)
     try:
-        step = ck.latest_step()
-        if step is None:
-            raise ConfigError(f"no checkpoint in {d}")
-        # Restore straight through the manager: Checkpointer.check_compatible reads item_metadata,
-        # which a fresh manager (new process, nothing saved yet) returns without the tree.
-        tree = {"step": template.step, "params": template.params.variables, "opt_state": template.opt_state,
-                "rng": template.rng}
-        try:
-            got = ck.manager.restore(step, args=ocp.args.StandardRestore(tree))
-        except (ValueError, KeyError, TypeError) as e:
-            raise ConfigError(f"checkpoint {d}/{step} does not fit config {config.name!r} "
-                              f"(model kind {mcfg.kind!r}): {str(e).splitlines()[0][:300]}") from None
-    finally:
-        ck.close()
-    want = jax.tree.map(lambda x: x.shape, template.params.variables)
-    have = jax.tree.map(lambda x: x.shape, got["params"])
-    if want != have:
-        raise ConfigError(f"checkpoint {d}/{step} has other parameter shapes than config {config.name!r}")
-    return template.params.replace(variables=got["params"]), int(got["step"])
+        got = restore_latest(d, template)
+    except CheckpointMismatch as e:
+        raise ConfigError(f"checkpoint in {d} does not fit config {config.name!r} (model kind {mcfg.kind!r}): "
+                          f"{str(e).splitlines()[0][:300]}") from None
+    if got is None:
+        raise ConfigError(f"no checkpoint in {d}")
+    return got.params, int(got.step)
 
 
 # ----------------------------------------------------------------------------------------------
