@@ -88,17 +88,21 @@ def main():
     rows = []
     dev = str(jax.devices()[0])
     for name, params, state, rollout, t_perc, hs in models:
-        for H in hs:
-            for N in Ns:
-                for method in ("random", "cem") if name == "analytic" else ("random",):
-                    cfg = mpc.PlannerConfig(num_candidates=N, horizon=H, method=method, cem_elites=min(64, N),
-                                            rollout_chunk=256 if name == "ours" else 0)
-                    fn = lambda i: mpc.plan(rollout, params, state, goal, jax.random.PRNGKey(i), cfg)
-                    med, ts = _time(fn, args.repeats)
-                    rows.append(dict(model=name, method=method, N=N, H=H, plan_ms=med * 1e3,
-                                     perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
-                    print(f"{name:9s} {method:6s} N={N:5d} H={H}  plan {med * 1e3:9.2f} ms"
-                          + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)
+        # the headline cell (N=1024, H=5) first, then H=1: under a time limit these rows matter most
+        order = sorted(((H, N) for H in hs for N in Ns), key=lambda hn: (hn != (5, 1024), -(hn[0] == 1), hn[1]))
+        for H, N in order:
+            for method in ("random", "cem") if name == "analytic" else ("random",):
+                cfg = mpc.PlannerConfig(num_candidates=N, horizon=H, method=method, cem_elites=min(64, N),
+                                        rollout_chunk=256 if name == "ours" else 0)
+                fn = lambda i: mpc.plan(rollout, params, state, goal, jax.random.PRNGKey(i), cfg)
+                med, ts = _time(fn, args.repeats)
+                rows.append(dict(model=name, method=method, N=N, H=H, plan_ms=med * 1e3,
+                                 perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
+                print(f"{name:9s} {method:6s} N={N:5d} H={H}  plan {med * 1e3:9.2f} ms"
+                      + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)
+                if args.out:   # after every row: a run cut off by a time limit keeps what it measured
+                    with open(args.out, "w") as f:
+                        json.dump(dict(device=dev, small=args.small, rows=rows), f, indent=1)
     print("\n| model | method | N | H | plan ms (median) | perceive ms |\n|---|---|---|---|---|---|")
     for r in rows:
         pm = "-" if r["perceive_ms"] is None else f"{r['perceive_ms']:.1f}"
