@@ -18,11 +18,13 @@ limit picks up where it stopped; run them in the order listed, several per call)
 On the device machine (16 cores, one H100), two 10-minute calls cover it (`--stages` accepts a list;
 `&` runs the CPU-bound generation beside GPU work):
 
-  call 1: (reproduce --stages bench_enc &) ; reproduce --stages data1,data2 ; wait ;
+  call 1: (reproduce --stages bench_enc,bench_sim &) ; reproduce --stages data1,data2 ;
           reproduce --stages train ;            # all 8 models at once, sharing the GPU
-          (reproduce --stages control1 &) ; reproduce --stages eval ; wait ; reproduce --stages report
-  call 2: (reproduce --stages control2 &) ; reproduce --stages bench_train,bench_sim ;
-          reproduce --stages control_mjx ; wait ; reproduce --stages report
+          (reproduce --stages control1 &) ; (reproduce --stages control2 &) ;
+          reproduce --stages eval ; wait ; reproduce --stages report
+  call 2: reproduce --stages train,eval,control1,control2,bench_train,control_mjx,report
+          (each stage skips what call 1 finished, so this completes whatever it cut off)
+`--sizes k=v,...` overrides integer sizes of the scale (e.g. --sizes train_s=100,episodes=24).
 Control stages run each model's episodes as `control_shards` parallel processes and merge them;
 control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
@@ -30,7 +32,7 @@ share the 16 CPU cores with those jobs.
 
 `--scale smoke` runs the same stages at toy sizes on a CPU (minutes) to check the wiring.
 Every model gets the same number of training trajectories and the same wall-clock training budget
-(`train.max_seconds`, compile included); a longer run (more trajectories, more seconds) would lower
+(`train.max_seconds`, counted from the first compiled step); a longer run (more trajectories, more seconds) would lower
 every model's error — the paper trained far longer than our 25-minute device budget allows.
 """
 from __future__ import annotations
