@@ -482,10 +482,10 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
     names = [m.strip() for m in str(cfg.model).split(",") if m.strip()]
     res = dict(n_objects=int(cfg.n_objects), config=json.loads(cfg.to_json()), out=os.path.abspath(out),
                checkpoint=checkpoint, device=str(jax.devices()[0]), episodes={}, aggregate={}, complete=False)
+    first = int(cfg.get("first_episode", 0))
     for name in names:
         model = make_model(name, cfg, checkpoint)
         eps = []
-        first = int(cfg.get("first_episode", 0))
         for ep in tqdm(range(first, first + int(cfg.episodes)), desc=f"control {name} {cfg.n_objects}obj",
                        disable=not progress):
             vd = os.path.join(out, "videos") if ep < int(cfg.num_videos) else None

@@ -32,8 +32,8 @@ share the 16 CPU cores with those jobs.
 
 `--scale smoke` runs the same stages at toy sizes on a CPU (minutes) to check the wiring.
 Every model gets the same number of training trajectories and the same wall-clock training budget
-(`train.max_seconds`, counted from the first compiled step); a longer run (more trajectories, more seconds) would lower
-every model's error — the paper trained far longer than our 25-minute device budget allows.
+(`train.max_seconds`, counted from the first compiled step); a longer run (more trajectories, more
+seconds) would lower every model's error — the paper trained far longer than our 25-minute device budget allows.
 """
 from __future__ import annotations
 
@@ -129,7 +129,8 @@ def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True) -> None
 
 
 def _complete_json(path: str) -> bool:
-    """A control results.json that its run finished (not one written part-way)."""
+    """A JSON file whose writer finished (`"complete": true`): a dataset manifest or a control results.json
+    (both are written part-way first)."""
     try:
         with open(path) as f:
             return bool(json.load(f).get("complete", False))
@@ -138,14 +139,7 @@ def _complete_json(path: str) -> bool:
 
 
 def _complete_dataset(path: str) -> bool:
-    m = os.path.join(path, "manifest.json")
-    if not os.path.isfile(m):
-        return False
-    try:
-        with open(m) as f:
-            return bool(json.load(f).get("complete", False))
-    except (OSError, ValueError):
-        return False
+    return _complete_json(os.path.join(path, "manifest.json"))
 
 
 def stage_data(out: str, sc: dict, names, workers: int | None = None) -> None:
@@ -280,8 +274,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "xyz", "mjx"
 
 def control_table(out: str, n_obj: int) -> None:
     """control/<n>obj/{table4.md,results.json} from every model's merged results present so far."""
-    from experiments.control import write_table4
-    from experiments.control import merge_results
+    from experiments.control import merge_results, write_table4
     results = []
     for kind in ("ours", "xyz", "mjx"):
         d = os.path.join(out, "control", f"{n_obj}obj_{kind}")
@@ -324,15 +317,15 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
         ("train", [PY, "benchmarks/bench_train.py", *small,
                    *([] if small else ["--kinds", "ours", "--batch-sizes", "8,32"]),
                    *(["--data", d1] if _complete_dataset(d1) else []), "--out", f"{b}/train.json"]),
-        ("train_kinds", [PY, "benchmarks/bench_train.py", *small,
-                         *([] if small else ["--kinds", "ours-depth,xyz,2d-multiview", "--batch-sizes", "32",
-                                             "--dtypes", "f32"]), "--out", f"{b}/train_kinds.json"]),
+        # the other kinds at one size (--small's 'train' row above already times every kind)
+        ("train_kinds", [PY, "benchmarks/bench_train.py", "--kinds", "ours-depth,xyz,2d-multiview",
+                         "--batch-sizes", "32", "--dtypes", "f32", "--out", f"{b}/train_kinds.json"]),
         ("mpc", [PY, "benchmarks/bench_mpc.py", *small, "--repeats", "3", "--out", f"{b}/mpc.json"]),
         ("mjx", [PY, "benchmarks/bench_mjx.py", *(small or ["--batch", "256", "1024", "4096"]),
                  "--out", f"{b}/mjx.json"]),
     ]
     for name, cmd in jobs:
-        if name not in names or os.path.isfile(f"{b}/{name}.json"):
+        if name not in names or os.path.isfile(f"{b}/{name}.json") or (small and name == "train_kinds"):
             continue
         try:
             _run(cmd, os.path.join(out, "logs", f"bench_{name}.log"), timeout=sc["bench_timeout"])
@@ -397,11 +390,11 @@ def main(argv) -> None:
         if s not in STAGES:
             raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(STAGES)}")
     sc = dict(SCALES[args["scale"]], name=args["scale"])
+    int_sizes = [n for n, x in sc.items() if isinstance(x, int) and not isinstance(x, bool)]
     for kv in [x for x in args["sizes"].split(",") if x]:   # e.g. --sizes train_s=90,episodes=24
         k, _, v = kv.partition("=")
-        if k not in sc or not isinstance(sc[k], int) or isinstance(sc[k], bool):
-            raise ConfigError(f"--sizes: {k!r} is not an integer size; sizes: "
-                              + ", ".join(n for n, x in sc.items() if isinstance(x, int) and not isinstance(x, bool)))
+        if k not in int_sizes:
+            raise ConfigError(f"--sizes: {k!r} is not an integer size; sizes: {', '.join(int_sizes)}")
         try:
             sc[k] = int(v)
         except ValueError:

@@ -337,7 +337,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     t_start = None   # the budget starts after the first (compiling) step
 
     def handle(step: int, m) -> None:
-        """Host side of one finished step: NaN guard, progress, logging, periodic eval, checkpoint."""
+        """Host side of one finished step: NaN guard (sets last_good), progress bar, metrics log."""
         nonlocal last_good, t_last, n_last
         m = jax.device_get(m)
         if not m["isfinite"]:
@@ -385,7 +385,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
                 handle(*pending)
             pending = (step, m)
             evaluate_now = config.eval.every and step % int(config.eval.every) == 0 and step < total
-            save_now = int(config.checkpoint.every) > 0 and step % int(config.checkpoint.every) == 0
+            save_now = ckpt.save_every > 0 and step % ckpt.save_every == 0
             if evaluate_now or save_now or step == stop_at:
                 handle(*pending)
                 pending = None
