@@ -2,12 +2,17 @@
 
 Picks MuJoCo's headless GL backend (``envs.gl.configure_gl``: MUJOCO_GL / PYOPENGL_PLATFORM, only if
 unset) before any test module imports mujoco, which reads MUJOCO_GL once at import.
-Provides ``tiny_model_data``: the `tiny` dataset, generated once per session with the CLI.
+Provides ``tiny_model_data``: the `tiny` dataset, generated once per session with the CLI (and once
+for all workers when the suite runs under pytest-xdist, `-n 2`), and one persistent JAX compilation
+cache for the session, inherited by every test process and child process: several tests compile the
+same tiny train step, and on a 2-core CPU a compile costs tens of seconds.
 """
+import fcntl
 import json
 import os
 import subprocess
 import sys
+import tempfile
 
 import pytest
 
@@ -18,13 +23,52 @@ _gl.configure_gl()
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+_CACHE_ENV = {"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+
+
+def pytest_configure(config):
+    """Session compilation cache: made by the first process (the xdist controller, whose environment
+    the workers inherit), unless the caller set JAX_COMPILATION_CACHE_DIR."""
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="gphys_jax_test_cache_")
+        for k, v in _CACHE_ENV.items():
+            os.environ.setdefault(k, v)
+    import jax
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes",
+                      int(os.environ.get("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")))
+
+
+def shared_tmp(tmp_path_factory):
+    """A directory shared by all xdist workers of this session (the session's base temp otherwise)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+def make_tiny(tmp_path_factory):
+    """The `tiny` dataset (envs/configs/tiny.py) made once per session by the generator CLI, under a
+    file lock so that concurrent xdist workers wait for one generation; its stdout in stdout.txt."""
+    root = shared_tmp(tmp_path_factory)
+    out = root / "tiny_ref"
+    with open(root / "tiny_ref.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        m = out / "manifest.json"
+        if not (m.exists() and json.loads(m.read_text()).get("complete")):
+            env = dict(os.environ)
+            env["PYTHONPATH"] = REPO + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+            env.setdefault("JAX_PLATFORMS", "cpu")
+            p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py",
+                                "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300,
+                               cwd=REPO, env=env)
+            assert p.returncode == 0, p.stderr
+            (out / "stdout.txt").write_text(p.stdout)
+    return out
+
+
 @pytest.fixture(scope="session")
 def tiny_model_data(tmp_path_factory):
-    """Path of the `tiny` dataset (envs/configs/tiny.py), generated once per session by the CLI."""
-    out = tmp_path_factory.getbasetemp() / "tiny_model_data"
-    m = out / "manifest.json"
-    if not (m.exists() and json.loads(m.read_text()).get("complete")):
-        p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py",
-                            "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300, cwd=REPO)
-        assert p.returncode == 0, p.stderr
-    return out
+    """Path of the `tiny` dataset (envs/configs/tiny.py), generated once per session by the CLI.
+    Tests must not modify it (copy it first)."""
+    return make_tiny(tmp_path_factory)

@@ -8,12 +8,9 @@ import pytest
 
 from envs.dataset import Dataset, DatasetError
 
-from test_generate import tiny_dataset  # noqa: E402  (tests/envs is on sys.path under pytest)
-
-
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return tiny_dataset(tmp_path_factory)
+def tiny(tiny_model_data):
+    return tiny_model_data
 
 
 @pytest.fixture

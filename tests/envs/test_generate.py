@@ -23,21 +23,10 @@ def _cli(out, *extra, **kw):
                              *extra], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
-def tiny_dataset(tmp_path_factory):
-    """The tiny dataset generated once per session by the CLI (shared with test_dataset.py)."""
-    out = tmp_path_factory.getbasetemp() / "tiny_ref"
-    m = out / "manifest.json"
-    if not (m.exists() and json.loads(m.read_text()).get("complete")):
-        p = _cli(out)
-        so, se = p.communicate(timeout=300)
-        assert p.returncode == 0, se
-        (out / "stdout.txt").write_text(so)
-    return out
-
-
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    return tiny_dataset(tmp_path_factory)
+def tiny(tiny_model_data):
+    """The tiny dataset generated once per session by the CLI (tests/conftest.py; stdout in stdout.txt)."""
+    return tiny_model_data
 
 
 def _arrays(root):

@@ -63,21 +63,22 @@ def test_summaries_and_multistep():
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """The tiny dataset and an 'xyz' model trained two steps with experiments.train's library function."""
-    from envs import cli
-    from experiments import train as T
-    base = tmp_path_factory.mktemp("eval")
-    data = base / "data"
-    p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py", "--out", str(data),
-                        "--quiet"], capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr
-    cfg, _ = cli.load_config_file("experiments/configs/tiny.py")
-    cfg.data.path = str(data)
-    cfg.model.kind = "xyz"
-    cfg.train.steps = 1000
-    wd = base / "wd_xyz"
-    T.train(cfg, str(wd), log=lambda *a: None, progress=False, max_steps=2)
+def tiny_run(tiny_model_data, tmp_path_factory):
+    """The tiny dataset and an 'xyz' model trained two steps by the train CLI (which also writes
+    its config, TensorBoard events and a final evaluation: checked here)."""
+    data = tiny_model_data
+    wd = tmp_path_factory.mktemp("eval") / "wd_xyz"
+    p = subprocess.run([sys.executable, "-m", "experiments.train", "--config", "experiments/configs/tiny.py",
+                        f"--config.data.path={data}", "--config.model.kind=xyz", "--config.train.steps=2",
+                        "--config.train.log_every=1", "--config.checkpoint.every=1", "--config.checkpoint.keep=1",
+                        "--config.eval.num_views=(2,)", "--workdir", str(wd)], capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    fm = json.loads((wd / "final_metrics.json").read_text())
+    assert {"trans_mm", "zero_motion_trans_mm", "rot_deg", "zero_motion_rot_deg"} <= set(fm), fm
+    assert np.isfinite(fm["trans_mm"]) and fm["zero_motion_trans_mm"] > 0
+    assert (wd / "config.json").exists() and any(f.startswith("events") for f in os.listdir(wd / "tb"))
+    assert sorted(d for d in os.listdir(wd / "checkpoints") if d.isdigit()) == ["2"]   # keep=1
     return data, wd
 
 

@@ -1,11 +1,9 @@
 """Tests for the training library and CLI on the real `tiny` dataset: one jitted step end to end,
-the loss falls, the model learns (translation error well under zero motion), kill -9 + resume gives
-identical losses, checkpoint/config mismatch and missing-data errors are clear."""
-import json
+the loss falls, the model learns (translation error well under zero motion), checkpoint/config
+mismatch and missing-data errors are clear. Kill -9 + resume with identical losses is
+tests/reliability/test_training_faults.py's chain; the CLI's outputs (final metrics, TensorBoard,
+keep-last-k) are checked by tests/experiments/test_evaluate.py's `tiny_run`."""
 import os
-import signal
-import subprocess
-import sys
 import time
 
 import jax
@@ -105,69 +103,17 @@ def test_model_learns_translation_below_zero_motion(trained):
     assert ratio < 0.6
 
 
-def _cli(workdir, data, *extra):
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(workdir.parent / "jax_cache"),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
-    cmd = [sys.executable, "-m", "experiments.train", "--config", "experiments/configs/tiny.py",
-           f"--config.data.path={data}", "--workdir", str(workdir), "--config.train.steps=16",
-           "--config.train.log_every=1", "--config.checkpoint.every=4", "--config.checkpoint.keep=2",
-           "--config.eval.num_views=(2,)", *extra]
-    return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _losses(workdir):
-    out = {}
-    for line in open(workdir / "metrics.jsonl"):
-        r = json.loads(line)
-        if "loss" in r:
-            out[r["step"]] = r["loss"]
-    return out
-
-
-def test_kill_and_resume_gives_identical_losses(data, tmp_path):
-    ref = tmp_path / "ref"
-    p = _cli(ref, data)
-    so, se = p.communicate(timeout=400)
-    assert p.returncode == 0, se
-    fm = json.loads((ref / "final_metrics.json").read_text())
-    assert {"trans_mm", "zero_motion_trans_mm", "rot_deg", "zero_motion_rot_deg"} <= set(fm)
-    assert (ref / "config.json").exists() and any(f.startswith("events") for f in os.listdir(ref / "tb"))
-
-    run = tmp_path / "run"
-    p = _cli(run, data, "--config.eval.final=false")
-    ck = run / "checkpoints"
-    deadline = time.time() + 400
-    while time.time() < deadline and p.poll() is None:
-        if ck.exists() and any(d.isdigit() and int(d) >= 8 for d in os.listdir(ck)):
-            break
-        time.sleep(0.05)
-    assert p.poll() is None, "run ended before it could be killed: " + p.communicate()[1][-2000:]
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    killed_at = max(_losses(run))
-    assert killed_at < 16
-    p = _cli(run, data, "--config.eval.final=false")
-    so, se = p.communicate(timeout=400)
-    assert p.returncode == 0, se
-    assert "resumed from" in so + se
-    a, b = _losses(ref), _losses(run)
-    resumed = [s for s in range(9, 17)]
-    np.testing.assert_array_equal([b[s] for s in resumed], [a[s] for s in resumed])
-    kept = sorted(int(d) for d in os.listdir(ck) if d.isdigit())
-    assert kept == [12, 16]
-
-
-def test_checkpoint_from_another_config_names_shapes(data, tmp_path):
-    cfg = tiny_config(data)
-    state = TL.create_train_state(T.build_model_config(cfg), T.build_train_config(cfg), 0)
+def test_checkpoint_from_another_config_names_shapes(trained, tmp_path):
+    cfg, state = trained["cfg"], trained["state"]
     ck = Checkpointer(str(tmp_path / "ck"), save_every=1, keep=1)
     ck.maybe_save(state, force=True)
-    other = tiny_config(data, **{"model.feat": 16})
-    tmpl = TL.create_train_state(T.build_model_config(other), T.build_train_config(other), 0)
+    other = tiny_config(cfg.data.path, **{"model.feat": 16})
+    tmpl = jax.eval_shape(lambda: TL.create_train_state(T.build_model_config(other), T.build_train_config(other), 0))
     with pytest.raises(CheckpointMismatch, match=r"parameter shapes differ: .*\(.*8\).* vs config \(.*16\)"):
         ck.restore(tmpl)
-    restored = ck.restore(state)
-    assert int(restored.step) == 0
+    same = jax.eval_shape(lambda: TL.create_train_state(T.build_model_config(cfg), T.build_train_config(cfg), 0))
+    restored = ck.restore(same)
+    assert int(restored.step) == int(state.step)
     ck.close()
 
 

@@ -1,17 +1,14 @@
 """Shared helpers and fixtures of the fault-injection suite (docs/RELIABILITY.md).
 
-`tiny_ref`: the `envs/configs/tiny.py` dataset made once per session by the generator CLI, at the
-same place and in the same way as tests/envs/test_generate.py's `tiny_dataset` (so a session running
-both suites generates it once). `traj_bytes(root)`: every trajectory of a dataset, keyed by its
+`tiny_ref` (conftest.py): the `envs/configs/tiny.py` dataset made once per session by the generator
+CLI, the same one as tests/conftest.py's `tiny_model_data`. `traj_bytes(root)`: every trajectory of a dataset, keyed by its
 global index, as raw bytes per array, read through `envs.dataset.Dataset` with eager checksums.
 """
-import json
 import os
 import subprocess
 import sys
 
 import numpy as np
-import pytest
 
 from envs import gl as _gl
 
@@ -35,17 +32,6 @@ def gen_cli(out, *extra, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "envs.generate", "--config", TINY, "--out", str(out), "--quiet",
                              *extra], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=sub_env(), **kw)
-
-
-def make_tiny_ref(tmp_path_factory):
-    out = tmp_path_factory.getbasetemp() / "tiny_ref"
-    m = out / "manifest.json"
-    if not (m.exists() and json.loads(m.read_text()).get("complete")):
-        p = gen_cli(out)
-        so, se = p.communicate(timeout=300)
-        assert p.returncode == 0, se
-        (out / "stdout.txt").write_text(so)
-    return out
 
 
 def traj_bytes(root) -> dict:

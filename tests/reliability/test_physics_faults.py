@@ -7,7 +7,6 @@ the first attempt of every trajectory: an object teleported half into the table,
 push speed of 50 m/s (config override for that attempt only). Each broken attempt must be rejected
 by the sanity checks (never stored), the generator must retry and finish with all trajectories kept.
 """
-import os
 import subprocess
 import sys
 

@@ -8,8 +8,10 @@ restart that SIGKILLs itself the moment Orbax creates its next temporary checkpo
 (mid-write), (3) a restart run to the end. Every loss logged by any of them must equal, exactly, the
 loss of the same step of an uninterrupted run (same data order: the loader's start_step; same RNG:
 fold_in(rng, step)). The first segment, a fresh run, is also the CPU determinism check.
+All processes share the session's persistent compilation cache (tests/conftest.py), so the CPU
+compile of the tiny train step is paid about once; a cold and a warm cache gave bit-identical
+losses when checked by hand (2026-12-14).
 """
-import copy
 import json
 import os
 import shutil
@@ -66,35 +68,11 @@ def _overrides(data):
             "--config.eval.every=0"]
 
 
-_CACHE = {}
-
-
-@pytest.fixture(scope="module", autouse=True)
-def jax_cache(tmp_path_factory):
-    """One JAX persistent compilation cache for this module's processes (the CPU compile of the tiny
-    train step is most of each run's time). It starts empty, so the reference and the first killed
-    run, started together, each compile on their own: the determinism check compares two compiles.
-    A cold and a warm cache gave bit-identical losses when checked by hand."""
-    d = str(tmp_path_factory.mktemp("jax_cache"))
-    keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-            "jax_persistent_cache_min_entry_size_bytes")
-    old = {k: getattr(jax.config, k) for k in keys}
-    jax.config.update("jax_compilation_cache_dir", d)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    _CACHE.update(JAX_COMPILATION_CACHE_DIR=d, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0,
-                  JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0)
-    yield d
-    for k, v in old.items():
-        jax.config.update(k, v)
-    _CACHE.clear()
-
-
 def _child(workdir, data, max_steps=STEPS, extra=(), **env):
     return subprocess.Popen([sys.executable, "-c", _CHILD, str(max_steps), "--config", TINY_TRAIN,
                              "--workdir", str(workdir), *_overrides(data), *extra],
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=sub_env(PYTHONUNBUFFERED=1, **_CACHE, **env))
+                            env=sub_env(PYTHONUNBUFFERED=1, **env))
 
 
 def _records(workdir):
@@ -120,7 +98,7 @@ def _steps_dirs(workdir):
 
 
 @pytest.fixture(scope="module")
-def chain(tiny_ref, tmp_path_factory, jax_cache):
+def chain(tiny_ref, tmp_path_factory):
     """Runs the reference and the killed chain once; returns what the tests check."""
     base = tmp_path_factory.mktemp("train_chain")
     ref_wd, wd = base / "ref", base / "killed"
@@ -254,7 +232,7 @@ def test_checkpoint_from_another_config_names_the_shapes(chain, tiny_ref, tmp_pa
     shutil.copytree(chain["ref_wd"], wd)
     p = subprocess.run([sys.executable, "-m", "experiments.train", "--config", TINY_TRAIN, "--workdir", str(wd),
                         *_overrides(tiny_ref), "--config.model.feat=12"], cwd=REPO, capture_output=True, text=True,
-                       env=sub_env(**_CACHE), timeout=600)
+                       env=sub_env(), timeout=600)
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
     assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr[-3000:]
     assert len(err) == 1 and "another model config" in err[0] and "parameter shapes differ" in err[0], p.stderr
