@@ -259,7 +259,10 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
         ob = {"rgb": obs["rgb"], "depth": obs["depth"], "K": obs["K"], "T_wc": obs["T_wc"],
               "obj_pos": pad(pos, [0, 0, 0]).astype(np.float32),
               "obj_quat": pad(quat, [1, 0, 0, 0]).astype(np.float32),
-              "obj_valid": np.arange(O) < n}
+              "obj_valid": np.arange(O) < n,
+              # gt footprint radii: used by kinds without object masks (xyz, 2d-multiview), which get
+              # the gt object state anyway; 'ours' places pushes by its own perceived masks
+              "obj_radius": np.concatenate([_radii(scene)[0], np.full(O - n, 0.04, np.float32)])}
         return perceive_fn(params, ob)
     return Model(name, params, rollout_fn, perceive)
 

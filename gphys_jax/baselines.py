@@ -114,7 +114,7 @@ def _perceive(variables, cfg, obs, train=False, boxes=None):
     valid = jnp.asarray(obs["obj_valid"], bool)
     mem = pack_views(rgb, depth, K, T, vv)
     st = M.SceneState(mem, pos, quat, valid, jnp.zeros((B, pos.shape[1], 1, 1, 1, 1)),
-                      jnp.zeros((B, pos.shape[1], 1, 1, 1)), cfg.grid, cfg.crop_scale)
+                      jnp.zeros((B, pos.shape[1], 1, 1, 1)), cfg.grid, cfg.crop_scale, M.obs_radius(obs))
     st = st.replace(crops=_patches(cfg, st))
     return st, {}, None
 

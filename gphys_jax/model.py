@@ -10,8 +10,9 @@ Public API (pure, jit-able; `predict` vmaps over actions):
 (metres, 0 = no return), K f32[V, 3, 3], T_wc f32[V, 4, 4], and optionally gt objects obj_pos
 f32[O, 3], obj_quat f32[O, 4], obj_valid bool[O] (needed when `boxes='gt'`, the default, and by
 'xyz'), obj_box f32[O, 2, 3], obj_occ u8[O, X, Y, Z] (gt occupancy on the model grid: then the
-object masks are the gt occupancy resampled), view_valid bool[V] (padding views). Any number of
-views V >= 1 works with the same parameters.
+object masks are the gt occupancy resampled), obj_radius f32[O] (gt footprint radii: kept in the
+state by kinds without object masks, 'xyz' and '2d-multiview', for the planner's push placement),
+view_valid bool[V] (padding views). Any number of views V >= 1 works with the same parameters.
 
 Model kinds (`MODEL_KINDS`, a registry: add an entry to plug in another baseline):
   'ours'        Figure 1 A-D: per-view UNet2D over RGB-D at output stride 2, `unproject` into the
@@ -137,6 +138,8 @@ class SceneState:
     crops   f32[O, S, S, S, F]   initial object crops of M (M_0^o of eqs. 2-4)
     masks   f32[O, S, S, S]      object occupancy in the crops (m^o, eqs. 2-4), in [0, 1]
     grid, crop_scale: static, the scene grid and crop voxel scale the crops were taken with.
+    radius  f32[O] | None        footprint radii (m) where the kind has no masks and the observation
+                                 gave `obj_radius`; None: the planner derives them from `masks`.
     """
     memory: Array
     pos: Array
@@ -146,6 +149,7 @@ class SceneState:
     masks: Array
     grid: geo.GridSpec = struct.field(pytree_node=False, default=geo.DEFAULT_GRID)
     crop_scale: float = struct.field(pytree_node=False, default=1.0)
+    radius: Optional[Array] = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -469,12 +473,18 @@ def _xyz_init(cfg, key):
     return _xyz_net(cfg).init(key, jnp.zeros((1, 3)), jnp.zeros((1, 4)), jnp.zeros((1, 4)), n)
 
 
+def obs_radius(obs) -> Optional[Array]:
+    """The observation's gt footprint radii f32[B, O] (`obj_radius`), or None."""
+    r = obs.get("obj_radius") if hasattr(obs, "get") else None
+    return None if r is None else jnp.asarray(r, jnp.float32)
+
+
 def _xyz_perceive(variables, cfg, obs, train=False, boxes=None):
     pos = jnp.asarray(obs["obj_pos"], jnp.float32)
     B, O = pos.shape[:2]
     state = SceneState(jnp.zeros((B, 1, 1, 1, 1)), pos, jnp.asarray(obs["obj_quat"], jnp.float32),
                        jnp.asarray(obs["obj_valid"], bool), jnp.zeros((B, O, 1, 1, 1, 1)),
-                       jnp.zeros((B, O, 1, 1, 1)), cfg.grid, cfg.crop_scale)
+                       jnp.zeros((B, O, 1, 1, 1)), cfg.grid, cfg.crop_scale, obs_radius(obs))
     return state, {}, None
 
 
@@ -525,6 +535,7 @@ def _init_jit(cfg, key):
 
 
 _GT_KEYS = {"obj_pos": (3,), "obj_quat": (4,), "obj_valid": ()}
+_OPTIONAL_GT_KEYS = {"obj_radius": ()}
 
 
 def check_observation(cfg: ModelConfig, obs: Mapping[str, Any], batched: bool = False,
@@ -563,7 +574,7 @@ def check_observation(cfg: ModelConfig, obs: Mapping[str, Any], batched: bool = 
     if "view_valid" in obs and V is not None and shp["view_valid"][lead - 1:] != (V,):
         raise ValueError(f"observation['view_valid'] has shape {shp['view_valid']}, expected {pre}{V}]")
     O = cfg.num_objects
-    for k, tail in _GT_KEYS.items():
+    for k, tail in {**_GT_KEYS, **_OPTIONAL_GT_KEYS}.items():
         if k in obs:
             s = shp[k]
             if s[lead - 1:] != (O,) + tail:
@@ -590,7 +601,8 @@ def predict_batch(params: Params, state: SceneState, action: Array):
     return MODEL_KINDS[cfg.kind].predict(params.variables, cfg, state, jnp.asarray(action, jnp.float32))
 
 
-_OBS_KEYS = ("rgb", "depth", "K", "T_wc", "view_valid", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ")
+_OBS_KEYS = ("rgb", "depth", "K", "T_wc", "view_valid", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ",
+             "obj_radius")
 
 
 def perceive(params: Params, observation: Mapping[str, Any]) -> SceneState:

@@ -105,6 +105,16 @@ def test_xyz_kind_same_api(ds):
     assert "2d-multiview" not in M.MODEL_KINDS or True  # registry: other kinds plug in by name
     with pytest.raises(ValueError, match="missing key 'obj_quat'"):
         M.perceive(p, {"obj_pos": obs["obj_pos"], "obj_valid": obs["obj_valid"]})
+    # no masks: the planner's footprint radii are the observation's gt radii, else its default
+    from gphys_jax import mpc
+    assert st.radius is None
+    np.testing.assert_allclose(mpc.state_fields(st)[3], mpc.PlannerConfig().default_radius)
+    st_r = M.perceive(p, {**{k: obs[k] for k in ("obj_pos", "obj_quat", "obj_valid")},
+                          "obj_radius": np.array([0.07, 0.03], np.float32)})
+    np.testing.assert_allclose(mpc.state_fields(st_r)[3], [0.07, 0.03])
+    np.testing.assert_allclose(M.predict(p, st_r, jnp.array([-0.1, 0.0, 0.0, 0.0]))[0], dp)   # same motion
+    with pytest.raises(ValueError, match="obj_radius"):
+        M.perceive(p, {**{k: obs[k] for k in ("obj_pos", "obj_quat", "obj_valid")}, "obj_radius": np.ones(3)})
 
 
 def test_action_fields_capsule_and_flow():
