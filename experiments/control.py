@@ -262,7 +262,7 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
               "obj_valid": np.arange(O) < n,
               # gt footprint radii: used by kinds without object masks (xyz, 2d-multiview), which get
               # the gt object state anyway; 'ours' places pushes by its own perceived masks
-              "obj_radius": np.concatenate([_radii(scene)[0], np.full(O - n, 0.04, np.float32)])}
+              "obj_radius": pad(_radii(scene)[0][:, None], [mpc.PlannerConfig.default_radius])[:, 0]}
         return perceive_fn(params, ob)
     return Model(name, params, rollout_fn, perceive)
 

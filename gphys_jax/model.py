@@ -475,7 +475,7 @@ def _xyz_init(cfg, key):
 
 def obs_radius(obs) -> Optional[Array]:
     """The observation's gt footprint radii f32[B, O] (`obj_radius`), or None."""
-    r = obs.get("obj_radius") if hasattr(obs, "get") else None
+    r = obs.get("obj_radius")
     return None if r is None else jnp.asarray(r, jnp.float32)
 
 
@@ -534,8 +534,8 @@ def _init_jit(cfg, key):
     return MODEL_KINDS[cfg.kind].init(cfg, key)
 
 
-_GT_KEYS = {"obj_pos": (3,), "obj_quat": (4,), "obj_valid": ()}
-_OPTIONAL_GT_KEYS = {"obj_radius": ()}
+_GT_KEYS = {"obj_pos": (3,), "obj_quat": (4,), "obj_valid": ()}       # required with gt boxes
+_GT_SHAPES = {**_GT_KEYS, "obj_radius": ()}                               # shape-checked when given
 
 
 def check_observation(cfg: ModelConfig, obs: Mapping[str, Any], batched: bool = False,
@@ -574,7 +574,7 @@ def check_observation(cfg: ModelConfig, obs: Mapping[str, Any], batched: bool = 
     if "view_valid" in obs and V is not None and shp["view_valid"][lead - 1:] != (V,):
         raise ValueError(f"observation['view_valid'] has shape {shp['view_valid']}, expected {pre}{V}]")
     O = cfg.num_objects
-    for k, tail in {**_GT_KEYS, **_OPTIONAL_GT_KEYS}.items():
+    for k, tail in _GT_SHAPES.items():
         if k in obs:
             s = shp[k]
             if s[lead - 1:] != (O,) + tail:
@@ -584,7 +584,7 @@ def check_observation(cfg: ModelConfig, obs: Mapping[str, Any], batched: bool = 
         raise ValueError(f"observation['obj_occ'] has shape {shp['obj_occ']}, expected {pre}{O}, "
                          f"{', '.join(map(str, cfg.grid.shape))}] (the model grid)")
     if batched:
-        bs = {s[0] for k, s in shp.items() if k in expect or k in _GT_KEYS}
+        bs = {s[0] for k, s in shp.items() if k in expect or k in _GT_SHAPES}
         if len(bs) > 1:
             raise ValueError(f"observation arrays disagree on the batch size: {sorted(bs)}")
 

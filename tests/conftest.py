@@ -56,12 +56,8 @@ def make_tiny(tmp_path_factory):
         fcntl.flock(lock, fcntl.LOCK_EX)
         m = out / "manifest.json"
         if not (m.exists() and json.loads(m.read_text()).get("complete")):
-            env = dict(os.environ)
-            env["PYTHONPATH"] = REPO + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-            env.setdefault("JAX_PLATFORMS", "cpu")
             p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py",
-                                "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300,
-                               cwd=REPO, env=env)
+                                "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300, cwd=REPO)
             assert p.returncode == 0, p.stderr
             (out / "stdout.txt").write_text(p.stdout)
     return out

@@ -1,8 +1,9 @@
 """Shared helpers and fixtures of the fault-injection suite (docs/RELIABILITY.md).
 
 `tiny_ref` (conftest.py): the `envs/configs/tiny.py` dataset made once per session by the generator
-CLI, the same one as tests/conftest.py's `tiny_model_data`. `traj_bytes(root)`: every trajectory of a dataset, keyed by its
-global index, as raw bytes per array, read through `envs.dataset.Dataset` with eager checksums.
+CLI, the same one as tests/conftest.py's `tiny_model_data`. `traj_bytes(root)`: every trajectory of
+a dataset, keyed by its global index, as raw bytes per array, read through `envs.dataset.Dataset`
+with eager checksums.
 """
 import os
 import subprocess
