@@ -152,6 +152,7 @@ def planner_config_from(cfg, model: str) -> mpc.PlannerConfig:
         grad_lr=float(p.grad_lr), travel_range=tuple(p.travel_range), ring_margin=float(p.ring_margin),
         lateral_fraction=float(p.lateral_fraction), goal_dir_prob=float(p.goal_dir_prob),
         goal_dir_std=float(p.goal_dir_std), rollout_chunk=int(p.rollout_chunk),
+        support=bool(p.support), support_slack=float(p.support_slack),
         reach_center=tuple(float(x) for x in _arm.ARM_BASE_POS[:2]), reach_radius=tuple(p.reach_radius))
 
 

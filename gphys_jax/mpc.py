@@ -18,7 +18,9 @@ The planner is a pure function of (rollout_fn, params, state, goal, key, cfg) ->
 Methods: 'random' (the paper's: N sampled sequences, keep the best), 'cem' (refit a Gaussian over the
 flattened sequence to the elites, `lax.scan` over iterations, elites carried so it never gets worse
 than its first population), 'grad' (the top-k of the random population refined by Adam on the cost
-through the differentiable rollout; the best of before/after is kept).
+through the differentiable rollout; the best of before/after is kept). Refined first pushes that
+leave the sampler's support (`in_support`: a push that grazes or misses its object) are charged
+`infeasible_cost`, so neither method can exploit a learned model where it has never been trained.
 """
 from __future__ import annotations
 
@@ -37,7 +39,7 @@ Array = jax.Array
 
 __all__ = ["PlannerConfig", "plan", "sample_candidates", "score", "goal_distance", "is_success",
            "footprint_radius", "analytic_rollout", "analytic_params", "rollout_from_predict", "mjx_rollout",
-           "state_fields", "feasible"]
+           "state_fields", "feasible", "in_support"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +64,9 @@ class PlannerConfig:
     reach_center: tuple = (-0.45, 0.0)  # arm base xy (envs.arm.ARM_BASE_POS)
     reach_radius: tuple = (0.17, 0.69)  # tip reachable within this xy annulus at push height
     bounds: float = 0.33                # |x|, |y| of every tip point
-    infeasible_cost: float = 1.0        # added to the cost of unreachable / colliding pushes
+    infeasible_cost: float = 1.0        # added to the cost of unreachable / colliding / unsupported pushes
+    support: bool = True                # refined first pushes must stay where the sampler puts pushes
+    support_slack: float = 0.01         # m of slack on the sampler's lateral / start / travel ranges
     rollout_chunk: int = 0              # >0: lax.map the rollouts in chunks of this many (memory)
 
     def __post_init__(self):
@@ -183,6 +187,31 @@ def feasible(actions: Array, obj_pos: Array, obj_valid: Array, obj_radius: Array
     return ok & jnp.all(jnp.where(obj_valid, gap > 0, True))
 
 
+def in_support(action: Array, obj_pos: Array, obj_valid: Array, obj_radius: Array, cfg: PlannerConfig) -> Array:
+    """bool[]: push action f32[4] is one `sample_candidates` could have drawn (up to support_slack m).
+
+    True when some valid object (obj_pos f32[O, 3], obj_radius f32[O]) has the push start upstream of
+    its centre on the ring (along-distance in [r + ring_margin / 2, r + ring_margin + slack]), within
+    lateral_fraction * r + slack of the push line, and a travel past the ring in travel_range +- slack.
+    CEM and gradient refinement leave the sampler's distribution; a learned model is only trained on
+    pushes that hit their object, and readily predicts motion for a push that grazes or misses it
+    (measured: xyz, 1 object, CEM without this check 6/20 successes vs 16/20 for random shooting, its
+    chosen pushes moving nothing). The planner adds infeasible_cost to unsupported first pushes.
+    """
+    p, e = action[:2], action[2:4]
+    L = jnp.sqrt(jnp.sum((e - p) ** 2) + 1e-12)
+    u = (e - p) / L
+    n = jnp.stack([-u[1], u[0]])
+    w = obj_pos[:, :2] - p
+    along, lat = w @ u, jnp.abs(w @ n)
+    r, m, sl = obj_radius, cfg.ring_margin, cfg.support_slack
+    lo, hi = cfg.travel_range
+    travel = L - (along - r)
+    ok = ((lat <= cfg.lateral_fraction * r + sl) & (along >= r + 0.5 * m) & (along <= r + m + sl)
+          & (travel >= lo - sl) & (travel <= hi + sl))
+    return jnp.any(ok & obj_valid)
+
+
 # ----------------------------------------------------------------------------------------------
 # cost
 
@@ -209,6 +238,8 @@ def score(rollout_fn: Callable, params, state, actions: Array, goal: Array, cfg:
     else:
         final = jax.vmap(one)(actions)
     ok = jax.vmap(lambda a: feasible(a, pos0, valid, radius, cfg))(actions)
+    if cfg.support:
+        ok &= jax.vmap(lambda a: in_support(a[0], pos0, valid, radius, cfg))(actions)
     cost = goal_distance(final, goal, valid) + jnp.where(ok, 0.0, cfg.infeasible_cost)
     return cost, final
 

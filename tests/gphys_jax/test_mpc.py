@@ -101,6 +101,42 @@ def test_cem_and_grad_no_worse_than_random_same_seeds():
             assert best <= rand_best + 1e-6, (m, seed, best, rand_best)
 
 
+def test_sampled_pushes_are_in_support_and_misses_are_not():
+    obj = jnp.array([[0.0, 0.1, 0.025], [0.1, -0.1, 0.025]])
+    valid, rad = jnp.ones(2, bool), jnp.array([R, 0.06])
+    cfg = mpc.PlannerConfig()
+    acts = mpc.sample_candidates(jax.random.PRNGKey(3), obj, valid, rad, jnp.array([[0.1, 0.2], [-0.1, 0.0]]),
+                                 500, 2, cfg)
+    assert bool(jax.vmap(lambda a: mpc.in_support(a[0], obj, valid, rad, cfg))(acts).all())
+    sup = lambda a: bool(mpc.in_support(jnp.asarray(a, jnp.float32), obj, valid, rad, cfg))
+    assert sup([-0.07, 0.1, 0.0, 0.1])               # 6.5 cm start, 3 cm travel past the ring: a sampler push
+    assert not sup([-0.07, 0.16, 0.0, 0.16])         # passes 6 cm beside object 0 (r = 4 cm): a miss
+    assert not sup([-0.07, 0.1, -0.06, 0.1])         # stops before the object
+    assert not sup([-0.3, 0.1, 0.0, 0.1])            # starts 30 cm away
+
+
+def test_cem_cannot_exploit_a_model_off_the_sampler_support():
+    # a 'learned model' that is wrong where it was never trained: a push that misses teleports the
+    # object to its goal; a push that hits it leaves it where it is (cost = distance to goal)
+    def exploitable(params, state, actions):
+        out = mpc.analytic_rollout(params, state, actions)
+        moved = jnp.any(jnp.abs(out["pos"][-1] - state["obj_pos"]) > 1e-4)
+        goal = jnp.array([[0.15, 0.0, 0.025]])
+        return {**out, "pos": jnp.where(moved, state["obj_pos"], goal)[None]}
+
+    st = _state([[0.0, 0.0, 0.025]])
+    params = mpc.analytic_params(jnp.array([R]))
+    goal = jnp.array([[0.15, 0.0]])
+    for support in (False, True):
+        cfg = mpc.PlannerConfig(num_candidates=256, method="cem", cem_iters=4, cem_elites=32, support=support)
+        a, info = mpc.plan(exploitable, params, st, goal, jax.random.PRNGKey(0), cfg)
+        hits = bool(jnp.any(jnp.abs(mpc.analytic_rollout(params, st, a[None])["pos"][-1] - st["obj_pos"]) > 1e-4))
+        if not support:   # the exploit exists: unconstrained CEM finds a push that misses
+            assert not hits and float(info["best_cost"]) < 0.01, (a, info["best_cost"])
+        else:             # with the support check it keeps a push that hits the object
+            assert hits and bool(mpc.in_support(a, st["obj_pos"], st["obj_valid"], st["obj_radius"], cfg))
+
+
 def test_plan_is_one_jit_without_retrace():
     traces = []
 
