@@ -106,28 +106,49 @@ def state_fields(state, cfg: PlannerConfig | None = None):
     radius = _field(state, ("obj_radius", "radius"))
     if radius is None and _field(state, ("masks",)) is not None and hasattr(state, "grid"):
         vs = float(max(state.grid.voxel_size)) * float(getattr(state, "crop_scale", 1.0))
-        radius = jax.vmap(lambda m: footprint_radius(m, vs))(state.masks)
+        off = pos[None, :, :2] - pos[:, None, :2]                               # [O, O, 2]: j's offset from i
+        ov = valid[None, :] & ~jnp.eye(O, dtype=bool)
+        radius = jax.vmap(lambda m, o, v: footprint_radius(m, vs, others=o, others_valid=v))(state.masks, off, ov)
         radius = jnp.where(radius > 0, radius, (cfg or PlannerConfig()).default_radius)
     if radius is None:
         radius = jnp.full((O,), (cfg or PlannerConfig()).default_radius, jnp.float32)
     return pos, quat, valid, jnp.asarray(radius, jnp.float32)
 
 
-def footprint_radius(mask: Array, voxel_size: float, thresh: float = 0.5) -> Array:
+def footprint_radius(mask: Array, voxel_size: float, thresh: float = 0.5, others: Array | None = None,
+                     others_valid: Array | None = None) -> Array:
     """Radius (m) of the xy circle around the crop centre that holds an object mask's footprint.
 
     mask f32[X, Y, Z] (or f32[X, Y]) centred on the object (`SceneState.masks`), voxel_size: m per
-    voxel. The footprint is the mask's max over z; the radius reaches the far edge of the farthest
-    occupied voxel (circumscribed, so pushes started outside it do not start inside the object).
-    Returns f32[]; 0 for an empty mask.
+    voxel. The footprint is the mask's max over z, thresholded; only its 8-connected component that
+    holds the occupied voxel nearest the crop centre counts, so a neighbour seen in the crop (the
+    2-object crops contain it) or a stray voxel does not inflate the radius. The radius reaches the
+    far edge of that component's farthest voxel (circumscribed, so pushes started outside it do not
+    start inside the object). `others` f32[K, 2] (with `others_valid` bool[K]): xy offsets (m) of the
+    other objects' centres from this crop's centre; voxels nearer one of them than this centre are
+    theirs (a Voronoi split: two masks that bleed into each other do not merge). Returns f32[]; 0
+    for an empty mask.
     """
     m = jnp.asarray(mask, jnp.float32)
-    fp = m.max(-1) if m.ndim == 3 else m
+    fp = (m.max(-1) if m.ndim == 3 else m) > thresh
     X, Y = fp.shape
     ix = (jnp.arange(X) - (X - 1) / 2.0)[:, None]
     iy = (jnp.arange(Y) - (Y - 1) / 2.0)[None, :]
-    r = (jnp.sqrt(ix ** 2 + iy ** 2) + 0.5) * voxel_size
-    return jnp.max(jnp.where(fp > thresh, r, 0.0))
+    d = jnp.sqrt(ix ** 2 + iy ** 2)
+    if others is not None:
+        o = jnp.asarray(others, jnp.float32) / voxel_size                       # [K, 2] in voxels
+        ov = jnp.ones(o.shape[:1], bool) if others_valid is None else jnp.asarray(others_valid, bool)
+        d_o = jnp.sqrt((ix[None] - o[:, 0, None, None]) ** 2 + (iy[None] - o[:, 1, None, None]) ** 2)
+        fp &= ~jnp.any(ov[:, None, None] & (d_o < d[None]), axis=0)
+    dmin = jnp.min(jnp.where(fp, d, jnp.inf))
+    seed = fp & (d <= dmin + 1e-6)
+
+    def grow(_, comp):      # one 3x3 dilation, kept inside the footprint
+        nb = jax.lax.reduce_window(comp.astype(jnp.float32), 0.0, jax.lax.max, (3, 3), (1, 1), "SAME")
+        return fp & (nb > 0)
+
+    comp = jax.lax.fori_loop(0, X + Y, grow, seed)
+    return jnp.max(jnp.where(comp, (d + 0.5) * voxel_size, 0.0))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -189,5 +189,20 @@ def test_rollout_from_predict_chains_and_is_cached():
 def test_footprint_radius():
     m = jnp.zeros((16, 16, 4)).at[6:10, 6:10, 1].set(1.0)    # 4 x 4 voxels of 1 cm around the centre
     r = float(mpc.footprint_radius(m, 0.01))
-    assert 0.02 <= r <= 0.035
+    # farthest voxel centre at (1.5, 1.5) voxels from the crop centre, plus half a voxel
+    assert r == pytest.approx((np.hypot(1.5, 1.5) + 0.5) * 0.01, abs=1e-6)
     assert float(mpc.footprint_radius(jnp.zeros((8, 8, 2)), 0.01)) == 0.0
+    # a neighbour in the crop (2-object scenes) and a stray voxel are not part of the object
+    m2 = m.at[0:4, 12:16, 0].set(1.0).at[15, 0, 2].set(1.0)
+    assert float(mpc.footprint_radius(m2, 0.01)) == pytest.approx(r, abs=1e-6)
+    # a neighbour touching the object (8-connected) is: the radius reaches its far corner
+    m3 = m.at[10:12, 10:12, 0].set(1.0)
+    assert float(mpc.footprint_radius(m3, 0.01)) == pytest.approx((np.hypot(3.5, 3.5) + 0.5) * 0.01, abs=1e-6)
+    # ... unless the other object's centre is known: voxels nearer it (a Voronoi split) are its own
+    # (neighbour centre 4 voxels = 4 cm off along x and y: the bisector cuts the touching block off)
+    r3 = mpc.footprint_radius(m3, 0.01, others=jnp.array([[0.04, 0.04], [0.0, 0.0]]),
+                              others_valid=jnp.array([True, False]))
+    assert float(r3) == pytest.approx(r, abs=1e-6)
+    # an object off the crop centre: the occupied voxel nearest the centre seeds the component
+    m4 = jnp.zeros((16, 16)).at[9:12, 7:9].set(1.0)
+    assert float(mpc.footprint_radius(m4, 0.01)) == pytest.approx((np.hypot(3.5, 0.5) + 0.5) * 0.01, abs=1e-6)
