@@ -107,8 +107,9 @@ def test_sampled_pushes_are_in_support_and_misses_are_not():
     cfg = mpc.PlannerConfig()
     acts = mpc.sample_candidates(jax.random.PRNGKey(3), obj, valid, rad, jnp.array([[0.1, 0.2], [-0.1, 0.0]]),
                                  500, 2, cfg)
-    assert bool(jax.vmap(lambda a: mpc.in_support(a[0], obj, valid, rad, cfg))(acts).all())
-    sup = lambda a: bool(mpc.in_support(jnp.asarray(a, jnp.float32), obj, valid, rad, cfg))
+    assert bool(jax.jit(jax.vmap(lambda a: mpc.in_support(a[0], obj, valid, rad, cfg)))(acts).all())
+    one = jax.jit(lambda a: mpc.in_support(a, obj, valid, rad, cfg))
+    sup = lambda a: bool(one(jnp.asarray(a, jnp.float32)))
     assert sup([-0.07, 0.1, 0.0, 0.1])               # 6.5 cm start, 3 cm travel past the ring: a sampler push
     assert not sup([-0.07, 0.16, 0.0, 0.16])         # passes 6 cm beside object 0 (r = 4 cm): a miss
     assert not sup([-0.07, 0.1, -0.06, 0.1])         # stops before the object
