@@ -250,9 +250,13 @@ def is_success(final_pos, goal, valid, thresh: float = 0.05):
     return goal_distance(final_pos, goal, valid) <= thresh
 
 
-def score(rollout_fn: Callable, params, state, actions: Array, goal: Array, cfg: PlannerConfig):
-    """Roll out actions f32[N, H, 4] (one vmapped call) -> (cost f32[N], final pos f32[N, O, 3])."""
-    pos0, _, valid, radius = state_fields(state, cfg)
+def score(rollout_fn: Callable, params, state, actions: Array, goal: Array, cfg: PlannerConfig, fields=None):
+    """Roll out actions f32[N, H, 4] (one vmapped call) -> (cost f32[N], final pos f32[N, O, 3]).
+
+    fields: `state_fields(state, cfg)` if the caller already has them (the planner scores one state
+    many times; the radii from masks cost a connected-component pass per object).
+    """
+    pos0, _, valid, radius = state_fields(state, cfg) if fields is None else fields
     one = lambda a: rollout_fn(params, state, a)["pos"][-1]
     if cfg.rollout_chunk and actions.shape[0] > cfg.rollout_chunk:
         final = jax.lax.map(one, actions, batch_size=cfg.rollout_chunk)
@@ -279,10 +283,11 @@ def plan(rollout_fn: Callable, params: Any, state: Any, goal: Array, key: Array,
     """
     N, H = cfg.num_candidates, cfg.horizon
     goal = jnp.asarray(goal, jnp.float32)
-    pos0, _, valid, radius = state_fields(state, cfg)
+    fields = state_fields(state, cfg)
+    pos0, _, valid, radius = fields
     k_sample, k_refine = jax.random.split(key)
     acts = sample_candidates(k_sample, pos0, valid, radius, goal, N, H, cfg)
-    costs, finals = score(rollout_fn, params, state, acts, goal, cfg)
+    costs, finals = score(rollout_fn, params, state, acts, goal, cfg, fields)
     init_best = jnp.min(costs)
 
     if cfg.method == "cem":
@@ -295,7 +300,7 @@ def plan(rollout_fn: Callable, params: Any, state: Any, goal: Array, key: Array,
             flat = elites.reshape(K, -1)
             mean, std = flat.mean(0), flat.std(0) + cfg.cem_min_std
             cand = (mean + std * jax.random.normal(k, (N, flat.shape[1]))).reshape(N, H, 4)
-            c, _ = score(rollout_fn, params, state, cand, goal, cfg)
+            c, _ = score(rollout_fn, params, state, cand, goal, cfg, fields)
             pool = jnp.concatenate([elites, cand])
             pool_c = jnp.concatenate([elite_cost, c])
             neg, idx = jax.lax.top_k(-pool_c, K)
@@ -310,7 +315,7 @@ def plan(rollout_fn: Callable, params: Any, state: Any, goal: Array, key: Array,
         opt = optax.adam(cfg.grad_lr)
 
         def cost_one(a):
-            c, _ = score(rollout_fn, params, state, a[None], goal, cfg)
+            c, _ = score(rollout_fn, params, state, a[None], goal, cfg, fields)
             return c[0]
 
         def refine(a0, c0):
