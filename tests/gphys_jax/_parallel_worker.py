@@ -1,6 +1,8 @@
 """Run by test_parallel.py in a subprocess with 4 fake CPU devices (XLA_FLAGS): trains a few steps
-of the tiny config with no mesh, a 1-device mesh and a 4-device mesh on the same global batches and
-prints how far apart their losses and final parameters are, as one JSON line."""
+of the tiny config with a 1-device mesh (what `experiments.train` uses on one device) and a 4-device
+mesh on the same global batches and prints how far apart their losses and final parameters are, as
+one JSON line. (No mesh vs a 1-device mesh is checked in test_parallel.py's own process, on the
+cheaper xyz model: each compile of the `ours` train step costs about a minute on a 2-core CPU.)"""
 import json
 import os
 import sys
@@ -35,8 +37,7 @@ def main(data, kind, norm, steps):
     batches = [TL.model_batch(b) for _, b in
                zip(range(steps), ds.batches(4, 2, rng_seed=0, with_view=kind != "xyz"))]
     out, starts = {}, []
-    for name, mesh in (("none", None), ("mesh1", parallel.make_mesh(jax.devices()[:1])),
-                       ("mesh4", parallel.make_mesh())):
+    for name, mesh in (("mesh1", parallel.make_mesh(jax.devices()[:1])), ("mesh4", parallel.make_mesh())):
         t0 = time.time()
         state = TL.create_train_state(mcfg, tcfg, 0, mesh=mesh)
         step = TL.make_train_step(tcfg, mesh)
@@ -47,7 +48,7 @@ def main(data, kind, norm, steps):
                 # the same step from the 1-device run's state: one step's losses, no Adam drift
                 _, m = step(parallel.replicate(starts[i], mesh), b)
                 same.append(_metrics(m))
-            if name == "none":
+            if name == "mesh1":
                 starts.append(jax.device_get(state))   # copy: the step donates the state
             state, m = step(state, b)
             rec.append(_metrics(m))
@@ -63,16 +64,14 @@ def main(data, kind, norm, steps):
     def pdiff(a, b):
         return max(float(np.max(np.abs(x - y))) for x, y in zip(a, b))
 
-    ref = out["none"]
+    ref = out["mesh1"]
     res = {"steps": len(ref["metrics"]), "keys": sorted(ref["metrics"][0]),
-           "losses_none": [m["loss"] for m in ref["metrics"]],
+           "losses_mesh1": [m["loss"] for m in ref["metrics"]],
            "losses_mesh4": [m["loss"] for m in out["mesh4"]["metrics"]],
-           "rel_mesh1": rel(ref["metrics"], out["mesh1"]["metrics"]),
            "rel_mesh4": rel(ref["metrics"], out["mesh4"]["metrics"]),
            "rel_mesh4_same_start": rel(ref["metrics"], out["mesh4"]["same_start"]),
            "rel_mesh4_loss": max(abs(x["loss"] - y["loss"]) / abs(x["loss"])
                                  for x, y in zip(ref["metrics"], out["mesh4"]["metrics"])),
-           "param_mesh1": pdiff(ref["params"], out["mesh1"]["params"]),
            "param_mesh4": pdiff(ref["params"], out["mesh4"]["params"]),
            "state_devices": {k: v["state_devices"] for k, v in out.items()},
            "seconds": {k: v["seconds"] for k, v in out.items()}}

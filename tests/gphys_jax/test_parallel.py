@@ -1,7 +1,9 @@
 """Data parallelism on 4 fake CPU devices (a subprocess with XLA_FLAGS, so this process's jax keeps
-its own device count): 1-device and 4-device training of the tiny `ours` model give the same
-losses for the same global batches, and a batch that does not split over the devices is a one-line
-ConfigError before any data is read."""
+its own device count): 1-device-mesh and 4-device-mesh training of the tiny `ours` model give the
+same losses for the same global batches, and a batch that does not split over the devices is a
+one-line ConfigError before any data is read. In this process: a 1-device mesh trains bit for bit
+like no mesh (the library default), on the tiny `xyz` model (the mesh code is model-agnostic, and
+xyz compiles in seconds where ours takes a minute)."""
 import json
 import os
 import subprocess
@@ -24,9 +26,7 @@ def test_one_vs_four_devices_same_losses(tiny_model_data):
     r = json.loads(next(l for l in p.stdout.splitlines() if l.startswith("RESULT "))[len("RESULT "):])
     print(json.dumps({k: v for k, v in r.items() if k != "keys"}))
     assert r["steps"] == 5 and {"loss_motion", "loss_detection", "loss_view", "grad_norm"} <= set(r["keys"])
-    assert r["state_devices"] == {"none": 1, "mesh1": 1, "mesh4": 4}
-    # a 1-device mesh is today's single-device training, bit for bit
-    assert r["rel_mesh1"] == 0.0 and r["param_mesh1"] == 0.0
+    assert r["state_devices"] == {"mesh1": 1, "mesh4": 4}
     # the same state and global batch: every loss part and the gradient norm agree to float rounding
     # (the 4 devices only sum in another order), at each of 5 points along the training run
     assert r["rel_mesh4_same_start"] < 1e-5, r
@@ -34,6 +34,32 @@ def test_one_vs_four_devices_same_losses(tiny_model_data):
     # differences grow (measured ~1e-4 after 5 steps); the runs still track each other
     assert r["rel_mesh4_loss"] < 2e-3, r
     assert r["losses_mesh4"][-1] < r["losses_mesh4"][0]
+
+
+def test_one_device_mesh_is_no_mesh_bit_for_bit(tiny_model_data):
+    """No mesh (gphys_jax's default) and a 1-device mesh (what experiments.train uses on one device):
+    the same losses, gradient norms and final parameters, exactly."""
+    import numpy as np
+    from envs import cli
+    from envs.dataset import Dataset
+    from experiments import train as T
+    from gphys_jax import train as TL
+    cfg, validate = cli.load_config_file(os.path.join(REPO, "experiments/configs/tiny.py"))
+    cfg.data.path = str(tiny_model_data)
+    cli.apply_override(cfg, "model.kind", "xyz")
+    validate(cfg)
+    mcfg, tcfg = T.build_model_config(cfg), T.build_train_config(cfg)
+    batches = [TL.model_batch(b) for _, b in
+               zip(range(3), Dataset(tiny_model_data, "train").batches(4, 2, rng_seed=0, with_view=False))]
+    out = {}
+    for name, mesh in (("none", None), ("mesh1", parallel.make_mesh(jax.devices()[:1]))):
+        state, step, rec = TL.create_train_state(mcfg, tcfg, 0, mesh=mesh), TL.make_train_step(tcfg, mesh), []
+        for b in TL.device_prefetch(batches, 2, mesh=mesh):
+            state, m = step(state, b)
+            rec.append({k: float(v) for k, v in jax.device_get(m).items() if k == "grad_norm" or "loss" in k})
+        out[name] = (rec, [np.asarray(x) for x in jax.tree.leaves(jax.device_get(state.params.variables))])
+    assert out["none"][0] == out["mesh1"][0] and out["none"][0][-1]["loss"] > 0
+    assert all(np.array_equal(a, b) for a, b in zip(out["none"][1], out["mesh1"][1]))
 
 
 def test_batch_not_divisible_is_one_line_config_error(tmp_path):

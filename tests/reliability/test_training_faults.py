@@ -104,6 +104,11 @@ def chain(tiny_ref, tmp_path_factory):
     ref_wd, wd = base / "ref", base / "killed"
     res = {"ref_wd": ref_wd, "wd": wd, "log": []}
     ref = _child(ref_wd, tiny_ref)   # uninterrupted reference, started first, runs alongside
+    t0 = time.time()
+    while not _records(ref_wd):      # its first logged step: the train step is compiled and in the
+        assert ref.poll() is None, ref.stdout.read()   # session cache, so the chain's runs load it
+        assert time.time() - t0 < 400                  # instead of compiling it a second time
+        time.sleep(0.05)
     # (1) fresh run, SIGKILL at a seeded random moment after the step-2 checkpoint exists
     rng = np.random.default_rng(7)
     delay = float(rng.uniform(0.0, 0.6))
