@@ -15,6 +15,10 @@ limit picks up where it stopped; run them in the order listed, several per call)
   control Table 4: closed-loop MPC in MuJoCo for ours and xyz (1 and 2 objects) and the MJX upper bound
   report  combine everything into OUT/report/results.md (+ figures) and OUT/report/table4.md
 
+Finer and combined stages: bench_enc (geometry, encoder), bench_sim (MPC, MJX), bench_train (train
+throughput per model), train / eval (1 and 2 objects), data1n (paper_1obj + novel), control1 /
+control2 (ours and xyz, 1 or 2 objects), control_mjx (the MJX bound, both settings).
+
 On the device machine (16 cores, one H100), two 10-minute calls cover it (`--stages` accepts a list;
 `&` runs the CPU-bound generation beside GPU work):
 
