@@ -61,6 +61,7 @@ class PlannerConfig:
     goal_dir_std: float = 0.35          # rad, spread around the goal direction
     target_power: float = 2.0           # P(object) ~ (distance to goal + 1 cm) ** power
     default_radius: float = 0.04        # footprint radius when the state has none
+    mask_thresh: float = 0.5            # occupancy above which a mask voxel is the object (radii from masks)
     reach_center: tuple = (-0.45, 0.0)  # arm base xy (envs.arm.ARM_BASE_POS)
     reach_radius: tuple = (0.17, 0.69)  # tip reachable within this xy annulus at push height
     bounds: float = 0.33                # |x|, |y| of every tip point
@@ -72,6 +73,8 @@ class PlannerConfig:
     def __post_init__(self):
         if self.method not in ("random", "cem", "grad"):
             raise ValueError(f"PlannerConfig.method must be 'random', 'cem' or 'grad', got {self.method!r}")
+        if not 0.0 < self.mask_thresh < 1.0:
+            raise ValueError(f"PlannerConfig.mask_thresh must be in (0, 1), got {self.mask_thresh}")
         if self.num_candidates < 1 or self.horizon < 1:
             raise ValueError("PlannerConfig: num_candidates and horizon must be >= 1")
         if self.method == "cem" and not 1 <= self.cem_elites <= self.num_candidates:
@@ -108,7 +111,9 @@ def state_fields(state, cfg: PlannerConfig | None = None):
         vs = float(max(state.grid.voxel_size)) * float(getattr(state, "crop_scale", 1.0))
         off = pos[None, :, :2] - pos[:, None, :2]                               # [O, O, 2]: j's offset from i
         ov = valid[None, :] & ~jnp.eye(O, dtype=bool)
-        radius = jax.vmap(lambda m, o, v: footprint_radius(m, vs, others=o, others_valid=v))(state.masks, off, ov)
+        thresh = (cfg or PlannerConfig()).mask_thresh
+        radius = jax.vmap(lambda m, o, v: footprint_radius(m, vs, thresh, others=o, others_valid=v))(
+            state.masks, off, ov)
         radius = jnp.where(radius > 0, radius, (cfg or PlannerConfig()).default_radius)
     if radius is None:
         radius = jnp.full((O,), (cfg or PlannerConfig()).default_radius, jnp.float32)
