@@ -61,7 +61,8 @@ class PlannerConfig:
     goal_dir_std: float = 0.35          # rad, spread around the goal direction
     target_power: float = 2.0           # P(object) ~ (distance to goal + 1 cm) ** power
     default_radius: float = 0.04        # footprint radius when the state has none
-    mask_thresh: float = 0.5            # occupancy above which a mask voxel is the object (radii from masks)
+    mask_thresh: float = 0.7            # occupancy above which a mask voxel is the object (radii from masks;
+                                        # 0.5 overestimated quickstart radii by ~2.7 cm, docs/RESULTS.md)
     reach_center: tuple = (-0.45, 0.0)  # arm base xy (envs.arm.ARM_BASE_POS)
     reach_radius: tuple = (0.17, 0.69)  # tip reachable within this xy annulus at push height
     bounds: float = 0.33                # |x|, |y| of every tip point

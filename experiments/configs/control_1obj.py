@@ -40,7 +40,7 @@ def base():
     p.grad_lr = 0.005
     p.support = True                # cem/grad: charge first pushes the sampler could not draw (mpc.in_support)
     p.support_slack = 0.01
-    p.mask_thresh = 0.5             # ours: mask occupancy counted as the object when sizing push rings
+    p.mask_thresh = 0.7             # ours: mask occupancy counted as the object when sizing push rings
     p.travel_range = (0.02, 0.15)
     p.ring_margin = 0.025
     p.lateral_fraction = 0.5

@@ -207,3 +207,19 @@ def test_footprint_radius():
     # an object off the crop centre: the occupied voxel nearest the centre seeds the component
     m4 = jnp.zeros((16, 16)).at[9:12, 7:9].set(1.0)
     assert float(mpc.footprint_radius(m4, 0.01)) == pytest.approx((np.hypot(3.5, 0.5) + 0.5) * 0.01, abs=1e-6)
+
+
+def test_state_fields_sizes_rings_at_the_planner_mask_threshold():
+    """A soft mask (core 0.9 over 4 x 4 voxels, a halo of 0.6 one voxel wide around it, the bleed of
+    a trained mask head): radii from the masks use PlannerConfig.mask_thresh."""
+    from types import SimpleNamespace
+    m = jnp.zeros((16, 16, 4)).at[5:11, 5:11, 1].set(0.6).at[6:10, 6:10, 1].set(0.9)
+    st = SimpleNamespace(pos=jnp.array([[0.0, 0.0, 0.02]]), quat=jnp.array([[1.0, 0, 0, 0]]),
+                         valid=jnp.array([True]), masks=m[None], grid=SimpleNamespace(voxel_size=(0.01,) * 3),
+                         crop_scale=1.0)
+    core, halo = (np.hypot(1.5, 1.5) + 0.5) * 0.01, (np.hypot(2.5, 2.5) + 0.5) * 0.01
+    assert float(mpc.state_fields(st, mpc.PlannerConfig(mask_thresh=0.5))[3][0]) == pytest.approx(halo, abs=1e-6)
+    assert float(mpc.state_fields(st, mpc.PlannerConfig(mask_thresh=0.7))[3][0]) == pytest.approx(core, abs=1e-6)
+    assert float(mpc.state_fields(st)[3][0]) == pytest.approx(core, abs=1e-6)   # the default, 0.7
+    with pytest.raises(ValueError, match="mask_thresh"):
+        mpc.PlannerConfig(mask_thresh=1.0)
