@@ -18,6 +18,7 @@ from envs import cli
 from relutil import REPO, TINY, TINY_TRAIN, sub_env
 
 GEN = [sys.executable, "-m", "envs.generate", "--config", TINY, "--quiet"]
+CONTROL = REPO + "/experiments/configs/control_1obj.py"
 TRAIN = [sys.executable, "-m", "experiments.train", "--config", TINY_TRAIN, "--config.data.auto_generate=false"]
 
 # name -> (argv tail, fragments the one error line must contain)
@@ -44,6 +45,10 @@ CASES = {
                             ["dataset does not match the config", "n_objects", "expected 1"]),
     "train_tuple_elements": (TRAIN + ["--workdir", "{tmp}/t7", "--config.model.unet2d_features=(8,x)"],
                              ["unet2d_features"]),
+    "control_mask_thresh": ([sys.executable, "-m", "experiments.control", "--config", CONTROL,
+                             "--config.planner.mask_thresh=1.5"], ["planner.mask_thresh", "(0, 1)", "1.5"]),
+    "mask_radii_thresholds": ([sys.executable, "-m", "experiments.mask_radii", "--config", CONTROL,
+                               "--thresholds", "0.5,2"], ["--thresholds", "(0, 1)"]),
 }
 XFAIL: dict = {}   # all bugs these cases found are fixed
 
