@@ -5,8 +5,9 @@
 
 For each control episode's initial scene (`experiments.control`'s seeded scenes, cameras and
 image size from the control config), it renders the views, runs the model's `perceive`, and
-sizes each object's footprint from its predicted mask with `gphys_jax.mpc.footprint_radius` at
-each threshold (the Voronoi split against the other objects included, as the planner does). The
+sizes each object's footprint from its predicted mask at each threshold exactly as the planner
+does (`gphys_jax.mpc.state_fields`: `footprint_radius` with the Voronoi split against the other
+objects). The
 reference is the true circumscribed xy radius of the object's box (what the planner uses for the
 gt-state models). Prints the perceived - true difference (mean, median, min, max over objects) per
 threshold and writes it as JSON with `--out FILE`. Calibrate on seeds other than the evaluation
@@ -30,7 +31,6 @@ def main(argv) -> None:
         raise cli.ConfigError(f"--thresholds must be comma-separated numbers, got {extra['thresholds']!r}") from None
     if not ths or not all(0.0 < t < 1.0 for t in ths):
         raise cli.ConfigError(f"--thresholds must lie in (0, 1), got {extra['thresholds']!r}")
-    import jax
     import mujoco
     from tqdm import tqdm
 
@@ -48,12 +48,8 @@ def main(argv) -> None:
         mujoco.mj_forward(scene.model, scene.data)
         st = model.perceive(scene, rend.render(scene.data, scene.camera_ids, seg=False))
         ring, _ = C._radii(scene)
-        pos, valid = np.asarray(st.pos), np.asarray(st.valid)
-        vs = float(max(st.grid.voxel_size)) * float(getattr(st, "crop_scale", 1.0))
-        off = pos[None, :, :2] - pos[:, None, :2]
-        ov = valid[None, :] & ~np.eye(len(pos), dtype=bool)
-        for t in ths:
-            r = jax.vmap(lambda m, o, v: mpc.footprint_radius(m, vs, t, o, v))(st.masks, off, ov)
+        for t in ths:   # the planner's own radii (mpc.state_fields) at this threshold
+            r = np.asarray(mpc.state_fields(st, mpc.PlannerConfig(mask_thresh=t))[3])
             diffs[t] += [float(r[i]) - float(ring[i]) for i in range(len(ring))]
     res = {}
     for t in ths:
