@@ -134,7 +134,7 @@ def validate_config(c) -> None:
     cli.check_range("success_dist", c.success_dist, 0.0)
     cli.check_range("planner.num_candidates", c.planner.num_candidates, 1)
     cli.check_range("planner.horizon", c.planner.horizon, 1)
-    if not 0.0 < float(c.planner.get("mask_thresh", 0.7)) < 1.0:
+    if not 0.0 < float(c.planner.mask_thresh) < 1.0:
         raise cli.ConfigError(f"config.planner.mask_thresh must be in (0, 1), got {c.planner.mask_thresh}")
     if c.planner.method not in ("random", "cem", "grad"):
         raise cli.ConfigError(f"config.planner.method must be random, cem or grad, got {c.planner.method!r}")
@@ -154,7 +154,7 @@ def planner_config_from(cfg, model: str) -> mpc.PlannerConfig:
         grad_lr=float(p.grad_lr), travel_range=tuple(p.travel_range), ring_margin=float(p.ring_margin),
         lateral_fraction=float(p.lateral_fraction), goal_dir_prob=float(p.goal_dir_prob),
         goal_dir_std=float(p.goal_dir_std), rollout_chunk=int(p.rollout_chunk),
-        support=bool(p.support), support_slack=float(p.support_slack), mask_thresh=float(p.get("mask_thresh", 0.7)),
+        support=bool(p.support), support_slack=float(p.support_slack), mask_thresh=float(p.mask_thresh),
         reach_center=tuple(float(x) for x in _arm.ARM_BASE_POS[:2]), reach_radius=tuple(p.reach_radius))
 
 

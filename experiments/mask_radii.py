@@ -45,8 +45,11 @@ def main(argv) -> None:
     for ep in tqdm(range(first, first + int(cfg.episodes)), desc="mask radii", disable=not sys.stderr.isatty()):
         scene, _, _ = C._scene_for(cfg, ep)
         rend = _render.MultiViewRenderer(scene.model, H, W)
-        mujoco.mj_forward(scene.model, scene.data)
-        st = model.perceive(scene, rend.render(scene.data, scene.camera_ids, seg=False))
+        try:
+            mujoco.mj_forward(scene.model, scene.data)
+            st = model.perceive(scene, rend.render(scene.data, scene.camera_ids, seg=False))
+        finally:
+            rend.close()
         ring, _ = C._radii(scene)
         for t in ths:   # the planner's own radii (mpc.state_fields) at this threshold
             r = np.asarray(mpc.state_fields(st, mpc.PlannerConfig(mask_thresh=t))[3])

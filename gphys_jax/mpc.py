@@ -101,6 +101,7 @@ def _field(state, names, default=None):
 
 def state_fields(state, cfg: PlannerConfig | None = None):
     """(obj_pos f32[O, 3], obj_quat f32[O, 4], obj_valid bool[O], obj_radius f32[O]) of a state."""
+    cfg = cfg or PlannerConfig()
     pos = jnp.asarray(_field(state, ("obj_pos", "pos")), jnp.float32)
     O = pos.shape[0]
     quat = _field(state, ("obj_quat", "quat"))
@@ -112,12 +113,11 @@ def state_fields(state, cfg: PlannerConfig | None = None):
         vs = float(max(state.grid.voxel_size)) * float(getattr(state, "crop_scale", 1.0))
         off = pos[None, :, :2] - pos[:, None, :2]                               # [O, O, 2]: j's offset from i
         ov = valid[None, :] & ~jnp.eye(O, dtype=bool)
-        thresh = (cfg or PlannerConfig()).mask_thresh
-        radius = jax.vmap(lambda m, o, v: footprint_radius(m, vs, thresh, others=o, others_valid=v))(
+        radius = jax.vmap(lambda m, o, v: footprint_radius(m, vs, cfg.mask_thresh, others=o, others_valid=v))(
             state.masks, off, ov)
-        radius = jnp.where(radius > 0, radius, (cfg or PlannerConfig()).default_radius)
+        radius = jnp.where(radius > 0, radius, cfg.default_radius)
     if radius is None:
-        radius = jnp.full((O,), (cfg or PlannerConfig()).default_radius, jnp.float32)
+        radius = jnp.full((O,), cfg.default_radius, jnp.float32)
     return pos, quat, valid, jnp.asarray(radius, jnp.float32)
 
 

@@ -25,17 +25,24 @@ def _metrics(m) -> dict:
     return {k: float(v) for k, v in m.items() if k in ("loss", "grad_norm") or k.startswith("loss_")}
 
 
-def main(data, kind, norm, steps):
-    assert jax.device_count() == 4, jax.devices()
+def tiny_setup(data, kind, steps, norm=None):
+    """(ModelConfig, TrainConfig, `steps` model batches of 4 examples x 2 views) of the tiny training
+    config with model.kind (and model.norm) overridden; also used by test_parallel.py in-process."""
     cfg, validate = cli.load_config_file(os.path.join(REPO, "experiments/configs/tiny.py"))
-    cfg.data.path = data
+    cfg.data.path = str(data)
     cli.apply_override(cfg, "model.kind", kind)
-    cli.apply_override(cfg, "model.norm", norm)
+    if norm is not None:
+        cli.apply_override(cfg, "model.norm", norm)
     validate(cfg)
-    mcfg, tcfg = T.build_model_config(cfg), T.build_train_config(cfg)
     ds = Dataset(data, "train")
     batches = [TL.model_batch(b) for _, b in
                zip(range(steps), ds.batches(4, 2, rng_seed=0, with_view=kind != "xyz"))]
+    return T.build_model_config(cfg), T.build_train_config(cfg), batches
+
+
+def main(data, kind, norm, steps):
+    assert jax.device_count() == 4, jax.devices()
+    mcfg, tcfg, batches = tiny_setup(data, kind, steps, norm)
     out, starts = {}, []
     for name, mesh in (("mesh1", parallel.make_mesh(jax.devices()[:1])), ("mesh4", parallel.make_mesh())):
         t0 = time.time()

@@ -40,17 +40,9 @@ def test_one_device_mesh_is_no_mesh_bit_for_bit(tiny_model_data):
     """No mesh (gphys_jax's default) and a 1-device mesh (what experiments.train uses on one device):
     the same losses, gradient norms and final parameters, exactly."""
     import numpy as np
-    from envs import cli
-    from envs.dataset import Dataset
-    from experiments import train as T
+    from _parallel_worker import tiny_setup
     from gphys_jax import train as TL
-    cfg, validate = cli.load_config_file(os.path.join(REPO, "experiments/configs/tiny.py"))
-    cfg.data.path = str(tiny_model_data)
-    cli.apply_override(cfg, "model.kind", "xyz")
-    validate(cfg)
-    mcfg, tcfg = T.build_model_config(cfg), T.build_train_config(cfg)
-    batches = [TL.model_batch(b) for _, b in
-               zip(range(3), Dataset(tiny_model_data, "train").batches(4, 2, rng_seed=0, with_view=False))]
+    mcfg, tcfg, batches = tiny_setup(tiny_model_data, "xyz", 3)
     out = {}
     for name, mesh in (("none", None), ("mesh1", parallel.make_mesh(jax.devices()[:1]))):
         state, step, rec = TL.create_train_state(mcfg, tcfg, 0, mesh=mesh), TL.make_train_step(tcfg, mesh), []

@@ -92,6 +92,15 @@ def _records(workdir):
     return out
 
 
+def _wait_for_step(proc, workdir, step, timeout=400):
+    """Block until the child `proc` has logged `step` (or a later one) in workdir's metrics.jsonl."""
+    t0 = time.time()
+    while not any(r["step"] >= step for r in _records(workdir)):
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.time() - t0 < timeout
+        time.sleep(0.02)
+
+
 def _steps_dirs(workdir):
     ck = os.path.join(workdir, "checkpoints")
     return sorted(int(n) for n in os.listdir(ck) if n.isdigit()) if os.path.isdir(ck) else []
@@ -104,20 +113,14 @@ def chain(tiny_ref, tmp_path_factory):
     ref_wd, wd = base / "ref", base / "killed"
     res = {"ref_wd": ref_wd, "wd": wd, "log": []}
     ref = _child(ref_wd, tiny_ref)   # uninterrupted reference, started first, runs alongside
-    t0 = time.time()
-    while not _records(ref_wd):      # its first logged step: the train step is compiled and in the
-        assert ref.poll() is None, ref.stdout.read()   # session cache, so the chain's runs load it
-        assert time.time() - t0 < 400                  # instead of compiling it a second time
-        time.sleep(0.05)
+    # its first logged step: the train step is compiled and in the session cache, so the chain's
+    # runs load it instead of compiling it a second time
+    _wait_for_step(ref, ref_wd, 1)
     # (1) fresh run, SIGKILL at a seeded random moment after the step-2 checkpoint exists
     rng = np.random.default_rng(7)
     delay = float(rng.uniform(0.0, 0.6))
     p = _child(wd, tiny_ref)
-    t0 = time.time()
-    while not any(r["step"] >= EVERY + 1 for r in _records(wd)):
-        assert p.poll() is None, p.stdout.read()
-        assert time.time() - t0 < 400
-        time.sleep(0.02)
+    _wait_for_step(p, wd, EVERY + 1)
     time.sleep(delay)
     p.send_signal(signal.SIGKILL)
     out1 = p.communicate()[0]
