@@ -69,15 +69,20 @@ def main():
     ap.add_argument("--small", action="store_true")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-learned", action="store_true")
+    ap.add_argument("--models", default="ours,xyz,analytic", help="comma list of ours, xyz, analytic")
     args = ap.parse_args()
     Ns = (64, 256) if args.small else (256, 1024, 4096)
     Hs = (1, 5)
     goal = jnp.array([[-0.1, -0.1], [0.05, 0.2]])
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
                 "obj_radius": jnp.full(2, 0.04)}
+    want = [m for m in args.models.split(",") if m]
+    if set(want) - {"ours", "xyz", "analytic"}:
+        ap.error(f"--models: unknown {sorted(set(want) - {'ours', 'xyz', 'analytic'})}; choose from ours, xyz, analytic")
     models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs)]
+    models = models if "analytic" in want else []
     if not args.no_learned:
-        for kind in ("xyz", "ours"):
+        for kind in [k for k in ("xyz", "ours") if k in want]:
             try:
                 p, st, ro, tp = _learned(kind, args.small)
                 hs = (1,) if (args.small and kind == "ours") else Hs
