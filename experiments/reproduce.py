@@ -19,15 +19,21 @@ Finer and combined stages: bench_enc (geometry, encoder), bench_sim (MPC, MJX), 
 throughput per model), train / eval (1 and 2 objects), data1n (paper_1obj + novel), control1 /
 control2 (ours and xyz, 1 or 2 objects), control_mjx (the MJX bound, both settings).
 
-On the device machine (16 cores, one H100), two 10-minute calls cover it (`--stages` accepts a list;
-`&` runs the CPU-bound generation beside GPU work):
+On the device machine (16 cores, one GPU), three 10-minute calls cover it (`--stages` accepts a list;
+`&` runs CPU-bound work beside GPU work):
 
-  call 1: (reproduce --stages bench_enc,bench_sim &) ; reproduce --stages data1,data2 ;
-          reproduce --stages train ;            # all 8 models at once, sharing the GPU
+  call 1: reproduce --stages data1,data2 ; reproduce --stages train ;   # 8 models at once, sharing the GPU
           (reproduce --stages control1 &) ; (reproduce --stages control2 &) ;
           reproduce --stages eval ; wait ; reproduce --stages report
-  call 2: reproduce --stages train,eval,control1,control2,bench_train,control_mjx,report
+  call 2: reproduce --stages eval,control1,control2,control_mjx,report
           (each stage skips what call 1 finished, so this completes whatever it cut off)
+  call 3: reproduce --stages bench_enc,bench_sim,bench_train    # alone: nothing else on the GPU
+
+Measured on an H200 (2026-12-17, --sizes train_s=100,episodes=24): data1+data2 87 s, train 277 s
+(8 x 100 s of training plus compilation), then eval and control did not finish in the 156 s left.
+The benchmarks must not share the GPU: in that run they were started beside generation (87 s)
+and ran on into the training, which made their figures unusable. Each benchmark now records how
+many other processes were on the GPU when it started (`OUT/bench/NAME.context.json`, and a warning).
 `--sizes k=v,...` overrides integer sizes of the scale (e.g. --sizes train_s=100,episodes=24).
 Control stages run each model's episodes as `control_shards` parallel processes and merge them;
 control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
@@ -310,6 +316,17 @@ def control_table(out: str, n_obj: int) -> None:
         json.dump(results, f, indent=2)
 
 
+def gpu_processes() -> list[str]:
+    """Compute processes on the GPU other than this one, as 'pid name' strings; [] without nvidia-smi."""
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-compute-apps=pid,process_name", "--format=csv,noheader"],
+                             capture_output=True, text=True, timeout=20).stdout
+    except (OSError, subprocess.SubprocessError):
+        return []
+    rows = [r.strip() for r in out.splitlines() if r.strip()]
+    return [r.replace(",", "") for r in rows if r.split(",")[0].strip() != str(os.getpid())]
+
+
 def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "train_kinds", "mpc", "mjx")) -> None:
     b = os.path.join(out, "bench")
     d1 = os.path.join(out, "data", "paper_1obj")
@@ -328,9 +345,16 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
         ("mjx", [PY, "benchmarks/bench_mjx.py", *(small or ["--batch", "256", "1024", "4096"]),
                  "--out", f"{b}/mjx.json"]),
     ]
+    os.makedirs(b, exist_ok=True)
     for name, cmd in jobs:
         if name not in names or os.path.isfile(f"{b}/{name}.json") or (small and name == "train_kinds"):
             continue
+        others = gpu_processes()
+        with open(f"{b}/{name}.context.json", "w") as f:
+            json.dump(dict(other_gpu_processes=others, started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())), f)
+        if others:
+            print(f"bench {name}: WARNING {len(others)} other process(es) on the GPU; its figures are not clean: "
+                  + ", ".join(others[:4]), flush=True)
         try:
             _run(cmd, os.path.join(out, "logs", f"bench_{name}.log"), timeout=sc["bench_timeout"])
         except RuntimeError as e:  # one failed benchmark must not cost the others

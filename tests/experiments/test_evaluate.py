@@ -152,3 +152,29 @@ def test_footprint_image_colours():
     red = np.argwhere(np.all(img == (220, 30, 30), -1))[:, 1].mean()
     green = np.argwhere(np.all(img == (30, 170, 30), -1))[:, 1].mean()
     assert green > red
+
+
+def test_single_step_pads_the_last_batch_one_compilation(tiny_run):
+    """A split that is not a multiple of the batch is padded (one shape, one jit trace), and the
+    padding is dropped: per-example results equal one big batch's ('xyz' reads no views, so the
+    per-batch view draws cannot differ)."""
+    from envs import cli
+    from envs.dataset import Dataset
+    from experiments import evaluate as ev
+    data, wd = tiny_run
+    config, _ = cli.parse_args(["--config", "experiments/configs/tiny.py", f"--config.data.path={data}",
+                                "--config.model.kind=xyz"])
+    params, _ = ev.load_checkpoint(config, str(wd))
+    ds = Dataset(str(data), "train")                 # the tiny test split is 2 examples
+    n = len(ds)
+    bs = next(b for b in (3, 4, 5, 7) if n % b)
+    assert n > bs, (n, bs)
+    before = ev._single_fn._cache_size()
+    small = ev.single_step(params, ds, 2, bs)
+    assert ev._single_fn._cache_size() - before == 1            # every batch, the short last one included
+    big = ev.single_step(params, ds, 2, n)
+    assert small["num_examples"] == big["num_examples"] == n
+    for k in ("trans_mm", "rot_deg", "zero_trans_mm"):
+        assert small[k]["n"] == big[k]["n"]
+        np.testing.assert_allclose(small[k]["mean"], big[k]["mean"], rtol=1e-5)
+    assert list(ev._pad_ids(np.arange(5, 7), 4)) == [5, 6, 6, 6] and list(ev._pad_ids(np.arange(4), 4)) == [0, 1, 2, 3]
