@@ -5,7 +5,8 @@ T_wc and a P x P patch of RGB-D (P = H / 4: 32 at 128^2, 16 at 64^2, at the imag
 spacing) is bilinearly sampled around it (jit-able, `extract_patches`). `nets.MultiView2DNet` embeds
 each patch with the appendix's seven-layer CNN (16, 32, 32, 64, 64, 128, 128; kernels 3, 5, 3, 5, 3, 5,
 3; weights shared across views), tiles the embedding with the action and the camera pose, concatenates
-across views and maps it through two dense layers to (dp, dq) per object.
+across views and maps it through two dense layers to (dp, dq) per object (the first followed by a
+LayerNorm before its ReLU, our addition: see `nets.MultiView2DNet`).
 
 The dense layer fixes the number of view slots (`MV_VIEWS` = 3, the paper's training views). An
 observation with fewer views fills the slots cyclically (1 view: that view three times; 2 views:

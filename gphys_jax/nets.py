@@ -12,7 +12,7 @@ Parameter counts at the defaults (asserted by tests/gphys_jax/test_nets.py::test
   UNet2D (128^2 RGB-D in)          649,696    UNet3D (32 ch in, 32 out)   828,176 (sub-pixel convs
   DynamicsHead (16^3, 32 + 4 ch)   357,959                                 to 8C hold ~90% of it)
   Detector3D (32 ch in)             55,688    ViewDecoder2D (D=16, C=32)  378,339
-  XYZMLP (A = 4)                     3,783    MultiView2DNet (V=3, 32^2)  871,399
+  XYZMLP (A = 4)                     3,783    MultiView2DNet (V=3, 32^2)  871,911
 """
 from __future__ import annotations
 
@@ -392,7 +392,8 @@ class MultiView2DNet(nn.Module):
     CNN (weights shared across views): channels 16, 32, 32, 64, 64, 128, 128 (the paper lists six
     sizes for seven layers; we repeat 128 for the last), kernels 3, 5, 3, 5, 3, 5, 3, strides
     2, 1, 2, 1, 2, 1, 2 (h / 16: 32^2 -> 2^2, 64^2 -> 4^2), each norm + ReLU. Per view: flatten,
-    concatenate the action and the flattened top 3x4 of T_wc; concatenate views; Dense(256) + ReLU;
+    concatenate the action and the flattened top 3x4 of T_wc; concatenate views; Dense(256),
+    LayerNorm (`fc_norm`, our addition: without it the dense layer died on paper_1obj), ReLU;
     `MotionOutput` (Dense(7)). Returns dp f32[B, 3], dq f32[B, 4].
     """
     channels: Sequence[int] = (16, 32, 32, 64, 64, 128, 128)
@@ -401,6 +402,7 @@ class MultiView2DNet(nn.Module):
     hidden: int = 256
     dp_scale: float = 0.05
     norm: str = "group"
+    fc_norm: bool = True          # LayerNorm before the dense layer's ReLU (see __call__; False = as in the paper)
 
     @nn.compact
     def __call__(self, patches: Array, action: Array, T_wc: Array,
@@ -417,5 +419,13 @@ class MultiView2DNet(nn.Module):
         pose = T_wc[..., :3, :4].reshape(B, V, 12).astype(x.dtype)
         act = jnp.broadcast_to(action[:, None, :].astype(x.dtype), (B, V, action.shape[-1]))
         x = jnp.concatenate([x, act, pose], axis=-1).reshape(B, -1)
-        x = nn.relu(nn.Dense(self.hidden, name="fc")(x))
+        x = nn.Dense(self.hidden, name="fc")(x)
+        # LayerNorm between the dense layer and its ReLU (not in the paper, which normalises its conv
+        # layers only). The dense input is mostly non-negative ReLU features (fan-in ~1.6k), so Adam's
+        # near-uniform early steps on the kernel shift every unit's pre-activation the same way for
+        # every input. On paper_1obj (256 trajectories, seed 0) all 256 units were dead by step 100,
+        # on the GPU and on the CPU alike, and the net predicted a constant (about zero motion).
+        # Normalising the pre-activations across units keeps about half of them active per input.
+        x = nn.LayerNorm(name="fc_norm")(x) if self.fc_norm else x
+        x = nn.relu(x)
         return MotionOutput(self.dp_scale, name="head")(x)

@@ -200,7 +200,7 @@ def test_param_counts():
     assert got == {
         "UNet2D(128^2 RGB-D)": 649696, "UNet3D(32 -> 32)": 828176, "DynamicsHead(16^3, 32 + 4 ch)": 357959,
         "Detector3D(32 ch)": 55688, "ViewDecoder2D(D=16, C=32)": 378339, "XYZMLP(A=4)": 3783,
-        "MultiView2DNet(V=3, 32^2)": 871399,
+        "MultiView2DNet(V=3, 32^2)": 871399 + 2 * 256,   # + the fc LayerNorm (scale, bias)
     }
 
 
@@ -303,3 +303,26 @@ def test_grads_finite_unet3d_dynamics():
     leaves = jax.tree_util.tree_leaves((gu, gh))
     assert all(np.isfinite(np.asarray(g)).all() for g in leaves)
     assert sum(float(jnp.abs(g).sum()) for g in jax.tree_util.tree_leaves(gu)) > 0
+
+
+@pytest.mark.parametrize("fc_norm", [True, False])
+def test_multiview_dense_layer_survives_a_uniform_kernel_shift(fc_norm):
+    """The failure seen on paper_1obj (all 256 dense units dead by step 100, a constant prediction):
+    shift every dense weight by the same negative amount, as Adam's early sign-like steps did over
+    the non-negative ReLU inputs. With the LayerNorm (the default) the output still depends on the
+    input; without it (the paper's layout) every unit is dead and the output is constant."""
+    net = N.MultiView2DNet(channels=(8, 8, 8, 8, 16, 16, 16), hidden=32, fc_norm=fc_norm)
+    k = jax.random.split(FAST_KEY, 4)
+    x = jax.random.uniform(k[0], (6, 3, 32, 32, 4))
+    a = jax.random.normal(k[1], (6, 4))
+    T = jnp.broadcast_to(jnp.eye(4), (6, 3, 4, 4))
+    v = net.init(k[2], x, a, T)
+    v = jax.tree_util.tree_map_with_path(
+        lambda p, w: w - 0.5 if "fc" in jax.tree_util.keystr(p) and "kernel" in jax.tree_util.keystr(p)
+        and "fc_norm" not in jax.tree_util.keystr(p) else w, v)
+    dp, _ = net.apply(v, x, a, T)
+    spread = float(jnp.max(jnp.std(dp, axis=0)))
+    if fc_norm:
+        assert spread > 1e-6, spread
+    else:
+        assert spread < 1e-9, spread
