@@ -62,6 +62,7 @@ def default_config():
     m.dyn_channels = (32, 32, 64, 64)
     m.dyn_strides = (1, 2, 2, 2)
     m.dyn_hidden = 256
+    m.dyn_fc_norm = False                 # True: LayerNorm before the dynamics head's dense ReLU
     m.view_prediction = True
     m.view_hw = (32, 32)
     m.view_planes = 16

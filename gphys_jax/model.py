@@ -83,6 +83,7 @@ class ModelConfig:
     dyn_channels: tuple = (32, 32, 64, 64)
     dyn_strides: tuple = (1, 2, 2, 2)
     dyn_hidden: int = 256
+    dyn_fc_norm: bool = False                 # LayerNorm before the dynamics head's dense ReLU (not in the paper)
     dp_scale: float = 0.05                     # metres per unit of the raw translation output
     effector_radius: float = 0.01              # rod capsule radius (envs/arm.py)
     effector_length: float = 0.10              # the effector prism's height above its tip (envs/arm.py)
@@ -251,7 +252,8 @@ class GeometryAwareNet(nn.Module):
         self.view3d = nets.UNet3D(c.unet3d_channels, c.feat_view, c.norm)
         self.agg3d = nets.UNet3D(c.unet3d_channels, c.feat, c.norm)
         self.detector = nets.Detector3D(c.det_features, c.norm)
-        self.dynamics = nets.DynamicsHead(c.dyn_channels, c.dyn_strides, c.dyn_hidden, c.dp_scale)
+        self.dynamics = nets.DynamicsHead(c.dyn_channels, c.dyn_strides, c.dyn_hidden, c.dp_scale,
+                                          fc_norm=c.dyn_fc_norm)
         if c.view_prediction:
             self.view_decoder = nets.ViewDecoder2D(c.view_features, c.norm)
 

@@ -271,7 +271,8 @@ class DynamicsHead(nn.Module):
     the same crop); if `action` is None, `crop` must already hold those channels.
     Four 3^3 convs without normalisation (the appendix lists "32, 32, 64" for four layers: we use
     32, 32, 64, 64), ReLU, strides (1, 2, 2, 2): 16^3 -> 2^3 x 64 = 512 features; flatten;
-    Dense(256) + ReLU; `MotionOutput` (Dense(7)).
+    Dense(256) (+ LayerNorm with `fc_norm`, off by default as in the paper) + ReLU;
+    `MotionOutput` (Dense(7)).
     Returns dp f32[B, 3] (metres, raw scaled by `dp_scale` so init predicts ~0) and dq f32[B, 4]
     (unit quaternion, biased to identity at init).
     """
@@ -279,6 +280,7 @@ class DynamicsHead(nn.Module):
     conv_strides: Sequence[int] = (1, 2, 2, 2)
     hidden: int = 256
     dp_scale: float = 0.05
+    fc_norm: bool = False         # LayerNorm between the dense layer and its ReLU (as MultiView2DNet)
 
     @nn.compact
     def __call__(self, crop: Array, action: Optional[Array] = None) -> Tuple[Array, Array]:
@@ -290,7 +292,8 @@ class DynamicsHead(nn.Module):
         for l, (c, s) in enumerate(zip(self.conv_channels, self.conv_strides)):
             x = nn.relu(nn.Conv(c, (3, 3, 3), strides=(s,) * 3, padding="SAME", name=f"conv{l}")(x))
         x = x.reshape(x.shape[0], -1)
-        x = nn.relu(nn.Dense(self.hidden, name="fc")(x))
+        x = nn.Dense(self.hidden, name="fc")(x)
+        x = nn.relu(nn.LayerNorm(name="fc_norm")(x) if self.fc_norm else x)
         return MotionOutput(self.dp_scale, name="head")(x)
 
 

@@ -326,3 +326,11 @@ def test_multiview_dense_layer_survives_a_uniform_kernel_shift(fc_norm):
         assert spread > 1e-6, spread
     else:
         assert spread < 1e-9, spread
+
+
+def test_dynamics_head_fc_norm_adds_only_the_norm():
+    """`fc_norm` (off by default, as in the paper) adds a LayerNorm's scale and bias per hidden unit."""
+    x, a = (1, 16, 16, 16, 8), (1, 16, 16, 16, 4)
+    shapes = lambda m: jax.eval_shape(m.init, FAST_KEY, jnp.zeros(x), jnp.zeros(a))
+    off, on = shapes(N.DynamicsHead(hidden=32)), shapes(N.DynamicsHead(hidden=32, fc_norm=True))
+    assert "fc_norm" not in off["params"] and n_params(on) - n_params(off) == 2 * 32
