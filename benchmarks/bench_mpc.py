@@ -76,11 +76,11 @@ def main():
     goal = jnp.array([[-0.1, -0.1], [0.05, 0.2]])
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
                 "obj_radius": jnp.full(2, 0.04)}
-    want = [m for m in args.models.split(",") if m]
-    if set(want) - {"ours", "xyz", "analytic"}:
-        ap.error(f"--models: unknown {sorted(set(want) - {'ours', 'xyz', 'analytic'})}; choose from ours, xyz, analytic")
-    models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs)]
-    models = models if "analytic" in want else []
+    want = {m for m in args.models.split(",") if m}
+    if want - {"ours", "xyz", "analytic"}:
+        ap.error(f"--models: unknown {sorted(want - {'ours', 'xyz', 'analytic'})}; choose from ours, xyz, analytic")
+    models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs)
+              ] if "analytic" in want else []
     if not args.no_learned:
         for kind in [k for k in ("xyz", "ours") if k in want]:
             try:

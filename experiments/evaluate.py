@@ -122,10 +122,11 @@ _MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", 
 # evaluations
 
 
-def _pad_ids(ids: np.ndarray, size: int) -> np.ndarray:
-    """i64[n] (0 < n <= size) -> i64[size]: the last id repeated, so every batch has one shape (one jit)."""
-    ids = np.asarray(ids)
-    return np.concatenate([ids, np.full(size - len(ids), ids[-1], ids.dtype)]) if len(ids) < size else ids
+def _pad_rows(tree, size: int):
+    """Batched arrays [n, ...] (0 < n <= size) -> [size, ...], the last row repeated, so every batch
+    of an evaluation has one shape (one jit trace); `_head` drops the padding again."""
+    return jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], size - len(x), 0)]) if len(x) < size else x,
+                        tree)
 
 
 def _head(tree, n: int):
@@ -145,12 +146,11 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
     errs = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg")}
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "obj_box", "obj_valid")}
     mask_iou, n_gt_mask = 0.0, 0
+    size = min(batch_size, len(ids))                          # every batch padded to this: one compilation
     for bi, s in enumerate(range(0, len(ids), batch_size)):
-        chunk = _pad_ids(ids[s:s + batch_size], batch_size)
-        b = ds.make_batch(chunk, num_views, np.random.default_rng([seed, 1, bi]), with_view=False)
-        out = jax.device_get(_single_fn(params, det_params, {k: b[k] for k in _MODEL_KEYS}))
-        n = min(batch_size, len(ids) - s)                     # drop the padding (views of rows < n unchanged)
-        b, out = _head(b, n), _head(out, n)
+        b = ds.make_batch(ids[s:s + batch_size], num_views, np.random.default_rng([seed, 1, bi]), with_view=False)
+        n = len(b["dp"])
+        out = _head(jax.device_get(_single_fn(params, det_params, _pad_rows({k: b[k] for k in _MODEL_KEYS}, size))), n)
         v = np.asarray(b["obj_valid"], bool)
         errs["trans_mm"].append(mx.translation_error_mm(out["dp"], b["dp"])[v])
         errs["rot_deg"].append(mx.rotation_error_deg(out["dq"], b["dq"])[v])
@@ -202,12 +202,13 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     gts = {"pos": [], "quat": [], "valid": []}
     figs = []
     grid = ds.manifest["grid"]
+    size = min(batch_size, n)                                 # every batch padded to this: one compilation
     for s in range(0, n, batch_size):
         ids = range(s, min(n, s + batch_size))
         cols = {k: [] for k in ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ")}
         acts, gp, gq = [], [], []
         trajs = []
-        for i in _pad_ids(np.asarray(ids), batch_size):      # padded to a fixed batch: one compilation
+        for i in ids:
             a = ds.trajectory(i)
             trajs.append(a)
             v = np.sort(np.random.default_rng([seed, 2, i]).choice(ds.n_cameras, num_views, replace=False))
@@ -222,10 +223,9 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
             gp.append(a["obj_pos"][1:])
             gq.append(a["obj_quat"][1:])
         obs = {k: np.stack(v) for k, v in cols.items()}
-        outs = jax.device_get(_multi_fn(params, det_params, obs, np.stack(acts).astype(np.float32), skips))
-        m = len(ids)
-        outs = [_head(o, m) for o in outs]
-        obs, trajs, gp, gq = _head(obs, m), trajs[:m], gp[:m], gq[:m]
+        outs = jax.device_get(_multi_fn(params, det_params, _pad_rows(obs, size),
+                                        _pad_rows(np.stack(acts).astype(np.float32), size), skips))
+        outs = [_head(o, len(ids)) for o in outs]
         for sk, o in zip(skips, outs):
             preds[sk]["pos"].append(np.asarray(o["pos"]))
             preds[sk]["quat"].append(np.asarray(o["quat"]))

@@ -177,4 +177,4 @@ def test_single_step_pads_the_last_batch_one_compilation(tiny_run):
     for k in ("trans_mm", "rot_deg", "zero_trans_mm"):
         assert small[k]["n"] == big[k]["n"]
         np.testing.assert_allclose(small[k]["mean"], big[k]["mean"], rtol=1e-5)
-    assert list(ev._pad_ids(np.arange(5, 7), 4)) == [5, 6, 6, 6] and list(ev._pad_ids(np.arange(4), 4)) == [0, 1, 2, 3]
+    assert list(ev._pad_rows(np.arange(5, 7), 4)) == [5, 6, 6, 6] and list(ev._pad_rows(np.arange(4), 4)) == [0, 1, 2, 3]

@@ -317,9 +317,7 @@ def test_multiview_dense_layer_survives_a_uniform_kernel_shift(fc_norm):
     a = jax.random.normal(k[1], (6, 4))
     T = jnp.broadcast_to(jnp.eye(4), (6, 3, 4, 4))
     v = net.init(k[2], x, a, T)
-    v = jax.tree_util.tree_map_with_path(
-        lambda p, w: w - 0.5 if "fc" in jax.tree_util.keystr(p) and "kernel" in jax.tree_util.keystr(p)
-        and "fc_norm" not in jax.tree_util.keystr(p) else w, v)
+    v["params"]["fc"]["kernel"] = v["params"]["fc"]["kernel"] - 0.5
     dp, _ = net.apply(v, x, a, T)
     spread = float(jnp.max(jnp.std(dp, axis=0)))
     if fc_norm:
