@@ -22,12 +22,15 @@ control2 (ours and xyz, 1 or 2 objects), control_mjx (the MJX bound, both settin
 On the device machine (16 cores, one GPU), three 10-minute calls cover it (`--stages` accepts a list;
 `&` runs CPU-bound work beside GPU work):
 
-  call 1: reproduce --stages data1,data2 ; reproduce --stages train ;   # 8 models at once, sharing the GPU
+  call 1: reproduce --stages data1,bench    # the benchmarks alone on the GPU, fed by the real paper_1obj set
+  call 2: reproduce --stages data2 ; reproduce --stages train ;   # 8 models at once, sharing the GPU
           (reproduce --stages control1 &) ; (reproduce --stages control2 &) ;
           reproduce --stages eval ; wait ; reproduce --stages report
-  call 2: reproduce --stages eval,control1,control2,control_mjx,report
-          (each stage skips what call 1 finished, so this completes whatever it cut off)
-  call 3: reproduce --stages bench_enc,bench_sim,bench_train    # alone: nothing else on the GPU
+  call 3: reproduce --stages eval,control1,control2,control_mjx,report
+          (each stage skips what call 2 finished, so this completes whatever it cut off)
+
+`bench` runs its benchmarks in priority order (train, mpc, mjx, encoder, train_kinds, geometry), so a
+call cut at its limit keeps the figures it finished; rerunning skips those.
 
 Measured on an H200 (2026-12-17, --sizes train_s=100,episodes=24): data1+data2 87 s, train 277 s
 (8 x 100 s of training plus compilation), then eval and control did not finish in the 156 s left.
@@ -331,19 +334,20 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
     b = os.path.join(out, "bench")
     d1 = os.path.join(out, "data", "paper_1obj")
     small = ["--small"] if sc.get("name") == "smoke" else []
+    # priority order (a call cut at its limit keeps the ones it finished): the owed issue figures first
     jobs = [
-        ("geometry", [PY, "benchmarks/bench_geometry.py", *small, "--out", f"{b}/geometry.json"]),
-        ("encoder", [PY, "benchmarks/bench_encoder.py", *small, *([] if small else ["--torch-variants", "default"]),
-                     "--out", f"{b}/encoder.json"]),
         ("train", [PY, "benchmarks/bench_train.py", *small,
                    *([] if small else ["--kinds", "ours", "--batch-sizes", "8,32"]),
                    *(["--data", d1] if _complete_dataset(d1) else []), "--out", f"{b}/train.json"]),
-        # the other kinds at one size (--small's 'train' row above already times every kind)
-        ("train_kinds", [PY, "benchmarks/bench_train.py", "--kinds", "ours-depth,xyz,2d-multiview",
-                         "--batch-sizes", "32", "--dtypes", "f32", "--out", f"{b}/train_kinds.json"]),
         ("mpc", [PY, "benchmarks/bench_mpc.py", *small, "--repeats", "3", "--out", f"{b}/mpc.json"]),
         ("mjx", [PY, "benchmarks/bench_mjx.py", *(small or ["--batch", "256", "1024", "4096"]),
                  "--out", f"{b}/mjx.json"]),
+        ("encoder", [PY, "benchmarks/bench_encoder.py", *small, *([] if small else ["--torch-variants", "default"]),
+                     "--out", f"{b}/encoder.json"]),
+        # the other kinds at one size (--small's 'train' row above already times every kind)
+        ("train_kinds", [PY, "benchmarks/bench_train.py", "--kinds", "ours-depth,xyz,2d-multiview",
+                         "--batch-sizes", "32", "--dtypes", "f32", "--out", f"{b}/train_kinds.json"]),
+        ("geometry", [PY, "benchmarks/bench_geometry.py", *small, "--out", f"{b}/geometry.json"]),
     ]
     os.makedirs(b, exist_ok=True)
     for name, cmd in jobs:
