@@ -43,6 +43,7 @@ control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound,
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
 share the 16 CPU cores with those jobs.
 
+Children share a persistent XLA compilation cache in OUT/jax_cache (set JAX_COMPILATION_CACHE_DIR to move it).
 `--scale smoke` runs the same stages at toy sizes on a CPU (minutes) to check the wiring.
 Every model gets the same number of training trajectories and the same wall-clock training budget
 (`train.max_seconds`, counted from the first compiled step); a longer run (more trajectories, more
@@ -433,6 +434,9 @@ def main(argv) -> None:
             raise ConfigError(f"--sizes: {k}={v!r} is not an integer") from None
     out = args["out"]
     os.makedirs(out, exist_ok=True)
+    # every child shares one persistent XLA cache: a stage rerun after a cut, or a later call on the same
+    # machine, loads the compiled programs instead of compiling them again
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.abspath(out), "jax_cache"))
     for s in stages:
         t = time.time()
         print(f"=== stage {s} ({args['scale']}) ===", flush=True)
