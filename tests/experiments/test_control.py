@@ -102,3 +102,22 @@ def test_reproduce_shards_cover_all_episodes():
         sh = _shards(n, k)
         assert [i for f, c in sh for i in range(f, f + c)] == list(range(n))
         assert max(c for _, c in sh) - min(c for _, c in sh) <= 1
+
+
+def test_reproduce_bench_runs_owed_figures_first_and_skips_finished(tmp_path, monkeypatch):
+    """The bench stage runs train, mpc, mjx first (a call cut at its limit keeps those), skips a benchmark
+    whose JSON exists, and hands every child the shared persistent compilation cache."""
+    from experiments import reproduce
+    ran = []
+    monkeypatch.setattr(reproduce, "gpu_processes", lambda: [])
+    monkeypatch.setattr(reproduce, "_run", lambda cmd, log, env=None, timeout=None: ran.append(
+        (os.path.basename(cmd[1]), cmd[cmd.index("--out") + 1], os.environ.get("JAX_COMPILATION_CACHE_DIR"))))
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    out = tmp_path / "repro"
+    (out / "bench").mkdir(parents=True)
+    (out / "bench" / "mjx.json").write_text("{}")
+    reproduce.main(["--out", str(out), "--stages", "bench"])
+    names = [os.path.basename(o)[:-5] for _, o, _ in ran]
+    assert names == ["train", "mpc", "encoder", "train_kinds", "geometry"]
+    assert {c for _, _, c in ran} == {str(out / "jax_cache")}
+    assert all(os.path.isfile(out / "bench" / f"{n}.context.json") for n in names)
