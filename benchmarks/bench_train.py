@@ -193,6 +193,7 @@ def main(argv=None):
                           f"{r['examples_per_s']:.1f} ex/s (compile {r['compile_s']:.1f} s)"
                           + (f", loader {r['loader_wall_ms']:.1f} ms/step, busy {r['busy_frac']:.2f}" if args.data else ""))
                 res["rows"].append(r)
+                _write(args.out, res)   # after every row: a run cut by a time limit keeps what it measured
     print()
     hdr = f"{'kind':<14} {'prec':<5} {'batch':>5} {'params':>10} {'step ms':>9} {'pipe ms':>9} {'ex/s':>9}"
     if args.data:
@@ -210,10 +211,15 @@ def main(argv=None):
     for k, why in res["skipped"].items():
         print(f"{k:<14} skipped: {why}")
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=2)
+        _write(args.out, res)
         print(f"wrote {args.out}")
+
+
+def _write(path, res):
+    if path:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(path, "w") as f:
+            json.dump(res, f, indent=2)
     return res
 
 
