@@ -213,6 +213,7 @@ def main(argv=None):
     if args.out:
         _write(args.out, res)
         print(f"wrote {args.out}")
+    return res
 
 
 def _write(path, res):
@@ -220,7 +221,6 @@ def _write(path, res):
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         with open(path, "w") as f:
             json.dump(res, f, indent=2)
-    return res
 
 
 if __name__ == "__main__":
