@@ -19,7 +19,6 @@ pushes / wall time. The MJX-vs-C errors are over the first min(B, cpu-pushes) pu
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import os
 import platform
@@ -153,14 +152,14 @@ def main(argv=None):
         print(f"{r['batch']:>6} {r['compile_s']:>9.1f} {r['mjx_pushes_per_s']:>11.1f} {r['mjx_steps_per_s']:>11.0f} "
               f"{r['cpu_pushes_per_s']:>9.1f} {r['speedup']:>6.2f} "
               f"{r['err_mm_median']:>7.2f}/{r['err_mm_max']:<7.2f} {r['yaw_deg_median']:>7.2f}/{r['yaw_deg_max']:<7.2f}")
-    _write(args.out, info, rows)
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out}")   # (written after every batch size above)
 
 
 def _write(path, info, rows):
+    """Atomically (a run killed mid-write leaves the previous file, never a truncated one)."""
+    from envs.generate import _write_json_atomic
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(dict(info=info, rows=rows), f, indent=2)
+    _write_json_atomic(path, dict(info=info, rows=rows))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ for it. Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 
@@ -20,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.generate import _write_json_atomic  # atomic: a killed run never leaves a truncated file
 from gphys_jax import mpc
 
 
@@ -106,15 +106,13 @@ def main():
                 print(f"{name:9s} {method:6s} N={N:5d} H={H}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)
                 if args.out:   # after every row: a run cut off by a time limit keeps what it measured
-                    with open(args.out, "w") as f:
-                        json.dump(dict(device=dev, small=args.small, rows=rows), f, indent=1)
+                    _write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows))
     print("\n| model | method | N | H | plan ms (median) | perceive ms |\n|---|---|---|---|---|---|")
     for r in rows:
         pm = "-" if r["perceive_ms"] is None else f"{r['perceive_ms']:.1f}"
         print(f"| {r['model']} | {r['method']} | {r['N']} | {r['H']} | {r['plan_ms']:.2f} | {pm} |")
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(dict(device=dev, small=args.small, rows=rows), f, indent=1)
+        _write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows))
 
 
 if __name__ == "__main__":

@@ -25,7 +25,6 @@ Prints a table; writes JSON to --out.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -217,10 +216,11 @@ def main(argv=None):
 
 
 def _write(path, res):
+    """Atomically (a run killed mid-write leaves the previous file, never a truncated one); '' = no file."""
     if path:
+        from envs.generate import _write_json_atomic
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        with open(path, "w") as f:
-            json.dump(res, f, indent=2)
+        _write_json_atomic(path, res)
 
 
 if __name__ == "__main__":
