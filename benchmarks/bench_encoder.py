@@ -24,7 +24,6 @@ Before timing, the JAX parameters are copied into the torch model and M compared
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -396,9 +395,9 @@ def main(argv=None):
         print(f"{r['framework']:<10} {r['variant']:<14} {r['precision']:<5} {r['fwd_ms']:>9.2f} "
               f"{r['fwdbwd_ms']:>11.2f} {r['examples_per_s']:>9.1f} {rs} {str(r['finite']):>7}")
     if args.out:
+        from envs.generate import _write_json_atomic
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(res, f, indent=2)
+        _write_json_atomic(args.out, dict(res, complete=True))   # `complete`: experiments.reproduce skips it
         print(f"wrote {args.out}")
     return res
 

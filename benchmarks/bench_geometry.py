@@ -14,7 +14,6 @@ compulsory traffic (output + each input byte once), a lower bound on what HBM mu
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 
@@ -107,9 +106,9 @@ def main():
         print(f"{r['case']:<16}{r['shape']:<36}{r['dtype']:<10}{r['ms']:>10.3f}{r['bytes'] / 1e6:>12.1f}{r['gbps']:>10.1f}"
               f"{r['min_bytes'] / 1e6:>10.1f}{r['min_gbps']:>10.1f}")
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__, n=n,
-                           small=args.small, results=rows), f, indent=2)
+        from envs.generate import _write_json_atomic   # `complete`: experiments.reproduce skips it
+        _write_json_atomic(args.out, dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__, n=n,
+                                          small=args.small, results=rows, complete=True))
 
 
 if __name__ == "__main__":

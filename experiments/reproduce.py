@@ -30,7 +30,8 @@ On the device machine (16 cores, one GPU), three 10-minute calls cover it (`--st
           (each stage skips what call 2 finished, so this completes whatever it cut off)
 
 `bench` runs its benchmarks in priority order (train, mpc, mjx, encoder, train_kinds, geometry), so a
-call cut at its limit keeps the figures it finished; rerunning skips those.
+call cut at its limit keeps the figures it finished (each writes its JSON after every row, with
+`"complete": false` until it ends); rerunning skips the complete ones and redoes the rest.
 
 Measured on an H200 (2026-12-17, --sizes train_s=100,episodes=24): data1+data2 87 s, train 277 s
 (8 x 100 s of training plus compilation), then eval and control did not finish in the 156 s left.
@@ -143,8 +144,8 @@ def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True) -> None
 
 
 def _complete_json(path: str) -> bool:
-    """A JSON file whose writer finished (`"complete": true`): a dataset manifest or a control results.json
-    (both are written part-way first)."""
+    """A JSON file whose writer finished (`"complete": true`): a dataset manifest, a control results.json
+    or a benchmark's JSON (all written part-way first)."""
     try:
         with open(path) as f:
             return bool(json.load(f).get("complete", False))
@@ -352,7 +353,7 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
     ]
     os.makedirs(b, exist_ok=True)
     for name, cmd in jobs:
-        if name not in names or os.path.isfile(f"{b}/{name}.json") or (small and name == "train_kinds"):
+        if name not in names or _complete_json(f"{b}/{name}.json") or (small and name == "train_kinds"):
             continue
         others = gpu_processes()
         with open(f"{b}/{name}.context.json", "w") as f:

@@ -106,7 +106,8 @@ def test_reproduce_shards_cover_all_episodes():
 
 def test_reproduce_bench_runs_owed_figures_first_and_skips_finished(tmp_path, monkeypatch):
     """The bench stage runs train, mpc, mjx first (a call cut at its limit keeps those), skips a benchmark
-    whose JSON exists, and hands every child the shared persistent compilation cache."""
+    whose JSON is complete, reruns one a cut left incomplete, and hands every child the shared
+    persistent compilation cache."""
     from experiments import reproduce
     ran = []
     monkeypatch.setattr(reproduce, "gpu_processes", lambda: [])
@@ -115,7 +116,8 @@ def test_reproduce_bench_runs_owed_figures_first_and_skips_finished(tmp_path, mo
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
     out = tmp_path / "repro"
     (out / "bench").mkdir(parents=True)
-    (out / "bench" / "mjx.json").write_text("{}")
+    (out / "bench" / "mjx.json").write_text('{"complete": true, "rows": []}')
+    (out / "bench" / "mpc.json").write_text('{"complete": false, "rows": []}')   # cut part-way
     reproduce.main(["--out", str(out), "--stages", "bench"])
     names = [os.path.basename(o)[:-5] for _, o, _ in ran]
     assert names == ["train", "mpc", "encoder", "train_kinds", "geometry"]
