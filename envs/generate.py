@@ -199,8 +199,11 @@ def code_version() -> str:
 # one trajectory (runs in workers)
 # --------------------------------------------------------------------------------------------
 
-def run_trajectory(cfg, index: int):
-    """(index, attempt, arrays, rejects Counter) of trajectory ``index``; raises after max_attempts."""
+def run_trajectory(cfg, index: int, render: bool = True):
+    """(index, attempt, arrays, rejects Counter) of trajectory ``index``; raises after max_attempts.
+
+    ``render=False``: physics only (``envs.push.simulate_trajectory``), the same trajectory without images.
+    """
     from envs import push as _push
 
     if isinstance(cfg, dict):
@@ -208,7 +211,7 @@ def run_trajectory(cfg, index: int):
     rejects: collections.Counter = collections.Counter()
     for attempt in range(int(cfg.max_attempts)):
         try:
-            arr = _push.simulate_trajectory(cfg, (int(cfg.seed), int(index), attempt))
+            arr = _push.simulate_trajectory(cfg, (int(cfg.seed), int(index), attempt), render=render)
             return index, attempt, arr, rejects
         except _push.Rejected as e:
             rejects[e.reason] += 1

@@ -445,11 +445,16 @@ def grid_of(cfg):
     return lo, float(cfg.voxel_size), shape
 
 
-def simulate_trajectory(cfg, seed) -> dict:
+def simulate_trajectory(cfg, seed, render: bool = True) -> dict:
     """One trajectory as a dict of arrays (envs/dataset.py layout, no leading trajectory axis).
 
     ``seed``: anything ``np.random.default_rng`` accepts (the generator passes (seed, i, attempt)).
     Raises Rejected(reason). The result is a pure function of (cfg, seed).
+
+    ``render=False``: physics only, for studies that need no pixels (``experiments.ceiling``): the
+    same scene, pushes and motions as with rendering (rendering draws no random numbers and leaves
+    the physics state alone), without rgb, depth, K, T_wc, obj_box, obj_occ and seg; obj_pos f32[T+1, O, 3]
+    and obj_quat f32[T+1, O, 4] are read from qpos.
     """
     from envs import render as _render
 
@@ -465,11 +470,15 @@ def simulate_trajectory(cfg, seed) -> dict:
     target = int(rng.integers(O))
     other = (target + 1 + int(rng.integers(O - 1))) % O if O >= 2 else None
     H, W = (int(x) for x in cfg.image_size)
-    rend = _render.MultiViewRenderer(scene.model, H, W)
+    rend = _render.MultiViewRenderer(scene.model, H, W) if render else None
     frames = []
     try:
         def observe():
             mujoco.mj_forward(scene.model, scene.data)
+            if rend is None:
+                pos, quat = scene.object_poses()
+                frames.append((None, dict(obj_pos=pos, obj_quat=quat)))
+                return
             r = rend.render(scene.data, scene.camera_ids, seg=bool(cfg.store_seg))
             g = _render.ground_truth(scene, lo, vs, shape)
             frames.append((r, g))
@@ -488,19 +497,11 @@ def simulate_trajectory(cfg, seed) -> dict:
             results.append(execute_push(scene, a, pcfg, target=tgt))
             observe()
     finally:
-        rend.close()
-    r0 = frames[0][0]
-    depth = np.stack([f[0]["depth"] for f in frames])
-    depth_mm = np.round(np.clip(depth, 0, 65.535) * 1000.0).astype(np.uint16)
-    out = dict(
-        rgb=np.stack([f[0]["rgb"] for f in frames]),
-        depth=depth_mm,
-        K=r0["K"].astype(np.float32),
-        T_wc=r0["T_wc"].astype(np.float32),
+        if rend is not None:
+            rend.close()
+    motion = dict(
         obj_pos=np.stack([f[1]["obj_pos"] for f in frames]).astype(np.float32),
         obj_quat=np.stack([f[1]["obj_quat"] for f in frames]).astype(np.float32),
-        obj_box=np.stack([f[1]["obj_box"] for f in frames]).astype(np.float32),
-        obj_occ=np.round(np.clip(np.stack([f[1]["obj_occ"] for f in frames]), 0, 1) * 255).astype(np.uint8),
         obj_valid=np.ones(O, bool),
         obj_id=np.array([_objects.OBJECT_NAMES.index(n) for n in scene.object_names], np.int16),
         action=np.stack([r.action for r in results]).astype(np.float32),
@@ -512,6 +513,22 @@ def simulate_trajectory(cfg, seed) -> dict:
         target=np.array([r.target for r in results], np.int16),
         interact=np.array(interact, bool),
         effector=np.array(_arm.EFFECTORS.index(effector), np.int16),
+    )
+    if rend is None:
+        return motion
+    r0 = frames[0][0]
+    depth = np.stack([f[0]["depth"] for f in frames])
+    depth_mm = np.round(np.clip(depth, 0, 65.535) * 1000.0).astype(np.uint16)
+    out = dict(
+        rgb=np.stack([f[0]["rgb"] for f in frames]),
+        depth=depth_mm,
+        K=r0["K"].astype(np.float32),
+        T_wc=r0["T_wc"].astype(np.float32),
+        obj_pos=motion["obj_pos"],
+        obj_quat=motion["obj_quat"],
+        obj_box=np.stack([f[1]["obj_box"] for f in frames]).astype(np.float32),
+        obj_occ=np.round(np.clip(np.stack([f[1]["obj_occ"] for f in frames]), 0, 1) * 255).astype(np.uint8),
+        **{k: v for k, v in motion.items() if k not in ("obj_pos", "obj_quat")},
     )
     if cfg.store_seg:
         out["seg"] = np.stack([f[0]["seg"] for f in frames]).astype(np.int8)

@@ -106,3 +106,23 @@ def test_sanity_failure_rejects_with_reason():
         push.execute_push(s, a, bad, target=0)
     assert ei.value.reason == "left_workspace"
     assert ei.value.reason in push.REJECT_REASONS
+
+
+def test_physics_only_trajectory_equals_the_rendered_one():
+    """render=False (experiments.ceiling) must give the very trajectory envs.generate stores: the same
+    scene, pushes and motions, bit for bit, only without the image keys."""
+    from envs.cli import load_config_file
+
+    cfg, _ = load_config_file("envs/configs/tiny.py")
+    cfg.n_objects = 1
+    for attempt in range(10):
+        try:
+            full = push.simulate_trajectory(cfg, (0, 0, attempt))
+            break
+        except push.Rejected:
+            continue
+    phys = push.simulate_trajectory(cfg, (0, 0, attempt), render=False)
+    assert set(full) - set(phys) == {"rgb", "depth", "K", "T_wc", "obj_box", "obj_occ", "seg"}
+    for k, v in phys.items():
+        np.testing.assert_array_equal(v, full[k], err_msg=k)
+    assert phys["obj_pos"].shape == (cfg.n_steps + 1, 1, 3)

@@ -1,0 +1,338 @@
+"""How much better than 'xyz' can any model be on our push data? The shape-oracle ceiling.
+
+    python -m experiments.ceiling --config envs/configs/paper_1obj.py --out runs/ceiling \
+        [--trajectories 1200] [--gpu-n 256] [--workers 2] [--steps 12000] [--seeds 3]
+
+Table 1's gap between ours and xyz rests on one premise: the motion of an object under a push
+depends on its shape, which xyz (pose + action) cannot see and ours (3D features) can. This study
+measures how much that dependence is worth on our benchmark, without images and without the
+expensive models: it fits the same MLP as the 'xyz' baseline (`nets.XYZMLP`, the exact input
+encoding of `gphys_jax.model`'s xyz kind, 1 object) with and without an oracle of the object's
+shape (a one-hot of its mesh id: in our scenes the id fixes shape, size, mass and friction), on the
+same pushes. If the oracle does not beat xyz by much, no image model can, and Table 1's 0.51x is out
+of reach on this benchmark; if it does, ours' gap to the paper is a matter of training.
+
+Data: physics-only trajectories (`envs.push.simulate_trajectory(render=False)`) of the config's
+scenes, trajectory indices 0..N-1 with `envs.generate`'s seeds (seed, index, attempt). The first
+`--gpu-n` of them are exactly the trajectories of `experiments.reproduce`'s paper_1obj set (the
+generator's split: its last 10% are Table 1's test set), so the 'gpu' rows train on the very data
+the GPU models trained on and are scored on the same 130 test pushes. Pushes of indices
+[gpu-n, N) give a larger training set ('large': everything except both test sets) and a second,
+larger test set (the last 10% of N). The simulation is cached in OUT/sim/, one file per trajectory written
+atomically; a rerun (or a larger --trajectories) simulates only what is missing.
+
+Fit: eq. 1 loss (`losses.motion_loss`), Adam 1e-3, batch 64, `--steps` steps; 10% of the training
+trajectories are held out for model selection (the parameters of the evaluation with the lowest
+validation loss, every 250 steps, are kept). `--seeds` seeds per cell; cells are the mean over
+seeds of the test error (mean over pushes), +- the std over seeds.
+
+Writes OUT/ceiling.json, OUT/ceiling.md (the table) and OUT/ceiling.png (test error per model and
+training set).
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+
+import numpy as np
+
+from envs import cli
+
+__all__ = ["simulate", "examples", "features", "fit", "run", "main", "MODELS"]
+
+# name: (one-hot shape oracle, hidden layers)
+MODELS = {
+    "xyz": (False, (32, 32, 32, 32)),
+    "xyz + shape oracle": (True, (32, 32, 32, 32)),
+    "xyz, wide": (False, (128, 128, 128, 128)),
+    "xyz + shape oracle, wide": (True, (128, 128, 128, 128)),
+}
+_SIM_KEYS = ("obj_pos", "obj_quat", "obj_id", "action", "dp", "dq", "contact")
+
+
+# ----------------------------------------------------------------------------------------------
+# physics-only data
+
+
+def _sim_one(args):
+    from envs import generate as G
+    cfg_dict, index = args
+    _, attempt, arr, rejects = G.run_trajectory(cfg_dict, index, render=False)
+    return index, attempt, {k: arr[k] for k in _SIM_KEYS}, dict(rejects)
+
+
+def _traj_path(sim_dir: str, i: int) -> str:
+    return os.path.join(sim_dir, f"traj_{i:05d}.npz")
+
+
+def _save(sim_dir: str, r) -> None:
+    index, attempt, arr, rejects = r
+    tmp = _traj_path(sim_dir, index) + ".tmp.npz"
+    np.savez(tmp, attempt=np.int32(attempt), rejected_json=np.array(json.dumps(rejects)), **arr)
+    os.replace(tmp, _traj_path(sim_dir, index))
+
+
+def simulate(cfg, n: int, sim_dir: str, workers: int = 1, progress: bool = True) -> dict:
+    """Physics-only trajectories 0..n-1 of ``cfg``, cached one file per trajectory in ``sim_dir``, stacked.
+
+    Returns dict of numpy arrays with a leading trajectory axis N = n: obj_pos f32[N, T+1, O, 3],
+    obj_quat f32[N, T+1, O, 4], obj_id i16[N, O], action f32[N, T, 4], dp f32[N, T, O, 3],
+    dq f32[N, T, O, 4], contact bool[N, T], attempt i32[N]; plus 'rejected' (a dict reason -> count).
+    Only missing trajectories are simulated. Raises ValueError if ``sim_dir`` holds a simulation of
+    another config.
+    """
+    from tqdm import tqdm
+
+    from envs import generate as G
+
+    os.makedirs(sim_dir, exist_ok=True)
+    meta_path = os.path.join(sim_dir, "meta.json")
+    cj = G.config_json(cfg)
+    if os.path.isfile(meta_path):
+        with open(meta_path) as f:
+            old = json.load(f)
+        if not G._same_config(old["config"], cj):
+            raise ValueError(f"{meta_path}: a simulation of another config is cached here; use another --out")
+    else:
+        G._write_json_atomic(meta_path, {"config": cj, "code_version": G.code_version()})
+    todo = [i for i in range(n) if not os.path.isfile(_traj_path(sim_dir, i))]
+    jobs = [(cfg.to_dict(), i) for i in todo]
+    with tqdm(total=len(todo), desc="simulate (physics only)", unit="traj", disable=not progress) as bar:
+        if workers > 1 and len(todo) > 1:
+            with mp.get_context("spawn").Pool(workers) as pool:
+                for r in pool.imap_unordered(_sim_one, jobs):
+                    _save(sim_dir, r)
+                    bar.update(1)
+        else:
+            for j in jobs:
+                _save(sim_dir, _sim_one(j))
+                bar.update(1)
+    parts = []
+    for i in range(n):
+        with np.load(_traj_path(sim_dir, i)) as z:
+            parts.append({key: z[key] for key in z.files})
+    out = {key: np.stack([p[key] for p in parts]) for key in (*_SIM_KEYS, "attempt")}
+    rej: dict = {}
+    for p in parts:
+        for key, v in json.loads(str(p["rejected_json"])).items():
+            rej[key] = rej.get(key, 0) + v
+    out["rejected"] = rej
+    return out
+
+
+def examples(sim: dict, traj: np.ndarray) -> dict:
+    """Per-push examples of trajectories ``traj`` (int[n]) of a 1-object simulation.
+
+    Returns pos f32[E, 3], quat f32[E, 4], action f32[E, 4], obj_id i32[E], dp f32[E, 3], dq f32[E, 4],
+    contact bool[E], traj i32[E] (E = n * T).
+    """
+    traj = np.asarray(traj, int)
+    T = sim["action"].shape[1]
+    pos = sim["obj_pos"][traj, :T, 0]
+    return dict(pos=pos.reshape(-1, 3), quat=sim["obj_quat"][traj, :T, 0].reshape(-1, 4),
+                action=sim["action"][traj].reshape(-1, 4),
+                obj_id=np.repeat(sim["obj_id"][traj, 0].astype(np.int32), T),
+                dp=sim["dp"][traj, :, 0].reshape(-1, 3), dq=sim["dq"][traj, :, 0].reshape(-1, 4),
+                contact=sim["contact"][traj].reshape(-1), traj=np.repeat(traj.astype(np.int32), T))
+
+
+def features(ex: dict, oracle: bool, n_ids: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The xyz kind's inputs (`gphys_jax.model._xyz_predict`, 1 object): own f32[E, 3] = (0, 0, 10 z),
+    quat f32[E, 4], the push start/end relative to the object's centre in decimetres f32[E, 4] (with
+    ``oracle``: followed by a one-hot f32[E, n_ids] of the mesh id), and the neighbour slot f32[E, 7]
+    (zeros: one object)."""
+    pos = ex["pos"]
+    own = np.concatenate([np.zeros_like(pos[:, :2]), 10.0 * pos[:, 2:]], -1)
+    rel = 10.0 * (ex["action"] - np.concatenate([pos[:, :2], pos[:, :2]], -1))
+    if oracle:
+        rel = np.concatenate([rel, np.eye(n_ids, dtype=np.float32)[ex["obj_id"]]], -1)
+    return (own.astype(np.float32), ex["quat"].astype(np.float32), rel.astype(np.float32),
+            np.zeros((len(pos), 7), np.float32))
+
+
+# ----------------------------------------------------------------------------------------------
+# fitting
+
+
+def fit(train: dict, val: dict, tests: dict, oracle: bool, hidden, n_ids: int, steps: int, seed: int,
+        batch: int = 64, lr: float = 1e-3, every: int = 250) -> dict:
+    """Train one `nets.XYZMLP` on ``train`` (an `examples` dict), select on ``val``, score ``tests``.
+
+    Returns {test name: {"trans_mm": float, "rot_deg": float, "n": int}} (mean over pushes) and
+    "best_step", "val_loss".
+    """
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from gphys_jax import losses, metrics, nets
+
+    net = nets.XYZMLP(tuple(hidden))
+    X = {k: features(v, oracle, n_ids) for k, v in (("train", train), ("val", val), *tests.items())}
+    Y = {k: (v["dp"], v["dq"]) for k, v in (("train", train), ("val", val), *tests.items())}
+    key = jax.random.PRNGKey(seed)
+    params = net.init(key, *(x[:1] for x in X["train"]))
+    opt = optax.adam(lr)
+    state = opt.init(params)
+
+    def loss_fn(p, x, y):
+        dp, dq = net.apply(p, *x)
+        return losses.motion_loss(dp, dq, y[0], y[1])
+
+    @jax.jit
+    def step(p, s, x, y):
+        l, g = jax.value_and_grad(loss_fn)(p, x, y)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, l
+
+    apply = jax.jit(net.apply)
+    rng = np.random.default_rng(seed)
+    n = len(Y["train"][0])
+    best = (np.inf, params, 0)
+    for it in range(1, steps + 1):
+        b = rng.integers(0, n, size=batch)
+        params, state, _ = step(params, state, tuple(x[b] for x in X["train"]), (Y["train"][0][b], Y["train"][1][b]))
+        if it % every == 0 or it == steps:
+            vl = float(loss_fn(params, X["val"], Y["val"]))
+            if vl < best[0]:
+                best = (vl, params, it)
+    out = {"best_step": best[2], "val_loss": best[0]}
+    for name in tests:
+        dp, dq = apply(best[1], *X[name])
+        out[name] = {"trans_mm": float(np.mean(metrics.translation_error_mm(dp, Y[name][0]))),
+                     "rot_deg": float(np.mean(metrics.rotation_error_deg(dq, Y[name][1]))), "n": int(len(dp))}
+    return out
+
+
+def _zero(ex: dict) -> dict:
+    from gphys_jax import metrics
+    q0 = np.zeros_like(ex["dq"])
+    q0[:, 0] = 1.0
+    return {"trans_mm": float(np.mean(metrics.translation_error_mm(np.zeros_like(ex["dp"]), ex["dp"]))),
+            "rot_deg": float(np.mean(metrics.rotation_error_deg(q0, ex["dq"]))), "n": int(len(ex["dp"]))}
+
+
+def splits(n: int, gpu_n: int, test_fraction: float, val_fraction: float = 0.1, seed: int = 0) -> dict:
+    """Trajectory index sets: 'test_gpu' (the generator's test split of a gpu_n set), 'test_large'
+    (the last test_fraction of n), and per training set ('gpu', 'large') its train / val indices."""
+    n_test_gpu = int(round(test_fraction * gpu_n))
+    test_gpu = np.arange(gpu_n - n_test_gpu, gpu_n)
+    n_test_l = int(round(test_fraction * n))
+    if n - n_test_l <= gpu_n:
+        raise cli.ConfigError(f"--trajectories {n} leaves no trajectory beyond --gpu-n {gpu_n} for the large "
+                              f"training set; use at least {int(np.ceil((gpu_n + 1) / (1 - test_fraction)))}")
+    test_large = np.arange(n - n_test_l, n)
+    rng = np.random.default_rng(seed)
+    out = {"test_gpu": test_gpu, "test_large": test_large}
+    for name, pool in (("gpu", np.arange(gpu_n - n_test_gpu)),
+                       ("large", np.setdiff1d(np.arange(n - n_test_l), test_gpu))):
+        p = rng.permutation(pool)
+        k = max(1, int(round(val_fraction * len(p))))
+        out[name] = {"train": np.sort(p[k:]), "val": np.sort(p[:k])}
+    return out
+
+
+def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int, progress: bool = True) -> dict:
+    """The whole study; writes OUT/ceiling.{json,md,png}. Returns the results dict."""
+    from tqdm import tqdm
+
+    from envs import objects as _objects
+
+    if int(cfg.n_objects) != 1:
+        raise cli.ConfigError(f"the ceiling study is for 1-object scenes; {cfg.n_objects} objects given")
+    sp = splits(n, gpu_n, float(cfg.test_fraction))
+    t0 = time.time()
+    sim = simulate(cfg, n, os.path.join(out, "sim"), workers, progress)
+    sim_s = time.time() - t0
+    n_ids = len(_objects.OBJECT_NAMES)
+    tests = {"test_gpu": examples(sim, sp["test_gpu"]), "test_large": examples(sim, sp["test_large"])}
+    res = {"config": {"n": n, "gpu_n": gpu_n, "steps": steps, "seeds": seeds, "workers": workers,
+                      "seed": int(cfg.seed), "test_fraction": float(cfg.test_fraction)},
+           "sim": {"seconds": sim_s, "rejected": sim["rejected"],
+                   "contact_fraction": float(np.mean(sim["contact"])),
+                   "distinct_objects": int(len(np.unique(sim["obj_id"])))},
+           "zero": {k: _zero(v) for k, v in tests.items()}, "cells": {}}
+    jobs = [(m, t) for t in ("gpu", "large") for m in MODELS]
+    bar = tqdm(total=len(jobs) * seeds, desc="fit", disable=not progress)
+    for m, t in jobs:
+        oracle, hidden = MODELS[m]
+        tr, va = examples(sim, sp[t]["train"]), examples(sim, sp[t]["val"])
+        runs = []
+        for s in range(seeds):
+            runs.append(fit(tr, va, tests, oracle, hidden, n_ids, steps, seed=s))
+            bar.update(1)
+        cell = {"train_trajectories": int(len(sp[t]["train"])), "train_examples": int(len(tr["dp"])),
+                "runs": runs}
+        for name in tests:
+            for q in ("trans_mm", "rot_deg"):
+                v = np.array([r[name][q] for r in runs])
+                cell[f"{name}_{q}"] = [float(v.mean()), float(v.std())]
+        res["cells"][f"{m} | {t}"] = cell
+        _write_json(out, res)
+    bar.close()
+    write_outputs(out, res)
+    return res
+
+
+def _write_json(out: str, res: dict) -> None:
+    from envs import generate as G
+    G._write_json_atomic(os.path.join(out, "ceiling.json"), res)
+
+
+def write_outputs(out: str, res: dict) -> None:
+    """ceiling.json, ceiling.md and ceiling.png from a results dict."""
+    _write_json(out, res)
+    z = res["zero"]
+    c = res["config"]
+    lines = [f"Shape-oracle ceiling ({c['n']} physics-only trajectories, {c['seeds']} seeds x {c['steps']} steps; "
+             f"contact in {100 * res['sim']['contact_fraction']:.1f}% of pushes)", "",
+             f"| model | train set (trajectories) | test_gpu mm ({z['test_gpu']['n']} pushes) | test_gpu deg "
+             f"| test_large mm ({z['test_large']['n']} pushes) | test_large deg |",
+             "|---|---|---|---|---|---|",
+             f"| zero motion | - | {z['test_gpu']['trans_mm']:.2f} | {z['test_gpu']['rot_deg']:.2f} "
+             f"| {z['test_large']['trans_mm']:.2f} | {z['test_large']['rot_deg']:.2f} |"]
+    for name, cell in res["cells"].items():
+        m, t = name.split(" | ")
+        f = lambda k: f"{cell[k][0]:.2f} ± {cell[k][1]:.2f}"  # noqa: E731
+        lines.append(f"| {m} | {t} ({cell['train_trajectories']}) | {f('test_gpu_trans_mm')} | {f('test_gpu_rot_deg')} "
+                     f"| {f('test_large_trans_mm')} | {f('test_large_rot_deg')} |")
+    with open(os.path.join(out, "ceiling.md"), "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for ax, test in zip(axes, ("test_gpu", "test_large")):
+        names = list(res["cells"])
+        vals = [res["cells"][k][f"{test}_trans_mm"] for k in names]
+        ax.barh(range(len(names)), [v[0] for v in vals], xerr=[v[1] for v in vals], color=[
+            "tab:orange" if "oracle" in k else "tab:blue" for k in names])
+        ax.axvline(z[test]["trans_mm"], color="k", ls="--", label="zero motion")
+        ax.set_yticks(range(len(names)), names)
+        ax.set_xlabel(f"translation error, mm ({test}, {z[test]['n']} pushes)")
+        ax.legend(loc="lower right")
+    fig.suptitle("How much a perfect knowledge of the object's shape is worth (orange) over xyz (blue)")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "ceiling.png"), dpi=110)
+    plt.close(fig)
+
+
+def main(argv) -> None:
+    cfg, ex = cli.parse_args(argv, extra={"out": None, "trajectories": 1200, "gpu-n": 256, "workers": 1,
+                                          "steps": 12000, "seeds": 3})
+    if not ex["out"]:
+        raise cli.ConfigError("--out DIR is required")
+    for k, lo in (("trajectories", 2), ("gpu-n", 2), ("workers", 1), ("steps", 1), ("seeds", 1)):
+        cli.check_range(f"--{k}", int(ex[k]), lo)
+    res = run(cfg, ex["out"], int(ex["trajectories"]), int(ex["gpu-n"]), int(ex["workers"]), int(ex["steps"]),
+              int(ex["seeds"]), progress=sys.stderr.isatty())
+    with open(os.path.join(ex["out"], "ceiling.md")) as f:
+        print(f.read())
+    print(f"simulated in {res['sim']['seconds']:.0f} s; wrote {ex['out']}/ceiling.json, ceiling.md, ceiling.png")
+
+
+if __name__ == "__main__":
+    cli.run_main(main, sys.argv[1:])

@@ -1,0 +1,79 @@
+"""experiments.ceiling: the splits, the oracle fit, and the whole study on a small physics-only set."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from envs import generate as G
+from envs.cli import ConfigError, load_config_file
+from experiments import ceiling as C
+
+
+def test_splits_hold_the_generators_test_split_and_are_disjoint():
+    cfg, _ = load_config_file("envs/configs/paper_1obj.py")
+    cfg.n_trajectories = 256
+    sp = C.splits(800, 256, float(cfg.test_fraction))
+    # the 'gpu' test set is exactly envs.generate's test split of a 256-trajectory paper_1obj set
+    np.testing.assert_array_equal(sp["test_gpu"], G.split_indices(cfg)["test"])
+    gpu_train = np.concatenate([sp["gpu"]["train"], sp["gpu"]["val"]])
+    np.testing.assert_array_equal(np.sort(gpu_train), G.split_indices(cfg)["train"])
+    large = np.concatenate([sp["large"]["train"], sp["large"]["val"]])
+    tests = np.concatenate([sp["test_gpu"], sp["test_large"]])
+    assert len(np.intersect1d(large, tests)) == 0 and len(np.intersect1d(gpu_train, tests)) == 0
+    assert len(sp["test_large"]) == 80 and len(large) == 800 - 80 - 26
+    with pytest.raises(ConfigError, match="no trajectory beyond"):
+        C.splits(280, 256, 0.1)
+
+
+def _synthetic(n, rng, n_ids=6):
+    """Pushes whose outcome depends on the object's id: dp = gain(id) * push direction, gain in {3, 6 cm}."""
+    pos = np.concatenate([rng.uniform(-0.2, 0.2, (n, 2)), np.full((n, 1), 0.03)], -1).astype(np.float32)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    u = np.stack([np.cos(ang), np.sin(ang)], -1)
+    start = pos[:, :2] - 0.08 * u
+    action = np.concatenate([start, start + 0.12 * u], -1).astype(np.float32)
+    obj_id = rng.integers(0, n_ids, n).astype(np.int32)
+    gain = np.where(obj_id % 2 == 0, 0.03, 0.06)
+    dp = np.concatenate([gain[:, None] * u, np.zeros((n, 1))], -1).astype(np.float32)
+    dq = np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1))
+    return dict(pos=pos, quat=dq.copy(), action=action, obj_id=obj_id, dp=dp, dq=dq)
+
+
+def test_the_shape_oracle_learns_what_xyz_cannot_see():
+    rng = np.random.default_rng(0)
+    tr, va, te = _synthetic(2000, rng), _synthetic(200, rng), _synthetic(400, rng)
+    zero = C._zero(te)["trans_mm"]
+    xyz = C.fit(tr, va, {"t": te}, False, (32, 32), 6, steps=1500, seed=0)["t"]["trans_mm"]
+    ora = C.fit(tr, va, {"t": te}, True, (32, 32), 6, steps=1500, seed=0)["t"]["trans_mm"]
+    # blind to the id, the best xyz can do under eq. 1's L1 loss is a gain between 3 and 6 cm: 1.5 cm off,
+    # a third of zero motion's 4.5 cm; the oracle can be exact
+    assert 0.2 * zero < xyz < 0.5 * zero, (zero, xyz)
+    assert ora < 0.35 * xyz, (xyz, ora)
+
+
+def test_the_study_runs_caches_and_refuses_another_config(tmp_path):
+    cfg, _ = load_config_file("envs/configs/tiny.py")
+    cfg.n_objects = 1
+    cfg.test_fraction = 0.25
+    out = str(tmp_path / "ceil")
+    res = C.run(cfg, out, n=8, gpu_n=4, workers=1, steps=40, seeds=1, progress=False)
+    for f in ("ceiling.json", "ceiling.md", "ceiling.png"):
+        assert os.path.getsize(os.path.join(out, f)) > 0
+    assert set(res["cells"]) == {f"{m} | {t}" for m in C.MODELS for t in ("gpu", "large")}
+    assert res["zero"]["test_gpu"]["n"] == 1 * cfg.n_steps and res["zero"]["test_large"]["n"] == 2 * cfg.n_steps
+    saved = json.load(open(os.path.join(out, "ceiling.json")))
+    assert saved["cells"].keys() == res["cells"].keys()
+    # the zero-motion error is the mean length of the true motions (independent of the code under test)
+    sim = C.simulate(cfg, 8, os.path.join(out, "sim"), progress=False)  # all cached: nothing simulated
+    dp = sim["dp"][6:8, :, 0].reshape(-1, 3)
+    assert res["zero"]["test_large"]["trans_mm"] == pytest.approx(1000 * np.linalg.norm(dp, axis=-1).mean(), rel=1e-5)
+    mtimes = {f: os.path.getmtime(os.path.join(out, "sim", f)) for f in os.listdir(os.path.join(out, "sim"))}
+    C.simulate(cfg, 8, os.path.join(out, "sim"), progress=False)
+    assert mtimes == {f: os.path.getmtime(os.path.join(out, "sim", f)) for f in os.listdir(os.path.join(out, "sim"))}
+    cfg.push.speed = 0.2
+    with pytest.raises(ValueError, match="another config"):
+        C.simulate(cfg, 8, os.path.join(out, "sim"), progress=False)
+    cfg.n_objects = 2
+    with pytest.raises(ConfigError, match="1-object"):
+        C.run(cfg, str(tmp_path / "c2"), n=8, gpu_n=4, workers=1, steps=1, seeds=1, progress=False)
