@@ -1,36 +1,41 @@
 """How much better than 'xyz' can any model be on our push data? The shape-oracle ceiling.
 
     python -m experiments.ceiling --config envs/configs/paper_1obj.py --out runs/ceiling \
-        [--trajectories 1200] [--gpu-n 256] [--workers 2] [--steps 12000] [--seeds 3]
+        [--trajectories 1200] [--gpu-n 256] [--large-sizes 600,0] [--workers 2] [--steps 12000] [--seeds 3]
 
 Table 1's gap between ours and xyz rests on one premise: the motion of an object under a push
 depends on its shape, which xyz (pose + action) cannot see and ours (3D features) can. This study
 measures how much that dependence is worth on our benchmark, without images and without the
 expensive models: it fits the same MLP as the 'xyz' baseline (`nets.XYZMLP`, the exact input
-encoding of `gphys_jax.model`'s xyz kind, 1 object) with and without an oracle of the object's
-shape (a one-hot of its mesh id: in our scenes the id fixes shape, size, mass and friction), on the
-same pushes. If the oracle does not beat xyz by much, no image model can, and Table 1's 0.51x is out
-of reach on this benchmark; if it does, ours' gap to the paper is a matter of training.
+encoding of `gphys_jax.model`'s xyz kind, 1 object; also 4 x 128 wide) with and without an oracle
+of the object's shape, on the same pushes:
+  'id'        a one-hot of the mesh id (in our scenes the id fixes shape, size, mass and friction);
+  'geometry'  the footprint's radius at 16 angles from the push direction, mass and friction
+              (`features`): shape in a form shared across objects, as a 3D feature map gives it.
+If the oracles do not beat xyz by much, no image model will at this amount of data, and Table 1's
+0.51x is out of reach on this benchmark; if they do, ours' gap to the paper is a matter of training.
 
 Data: physics-only trajectories (`envs.push.simulate_trajectory(render=False)`) of the config's
 scenes, trajectory indices 0..N-1 with `envs.generate`'s seeds (seed, index, attempt). The first
 `--gpu-n` of them are exactly the trajectories of `experiments.reproduce`'s paper_1obj set (the
 generator's split: its last 10% are Table 1's test set), so the 'gpu' rows train on the very data
-the GPU models trained on and are scored on the same 130 test pushes. Pushes of indices
-[gpu-n, N) give a larger training set ('large': everything except both test sets) and a second,
-larger test set (the last 10% of N). The simulation is cached in OUT/sim/, one file per trajectory written
-atomically; a rerun (or a larger --trajectories) simulates only what is missing.
+the GPU models trained on and are scored on the same 130 test pushes ('test_gpu'). The others give
+a larger training set ('large:K', the first K of it in a random order, `--large-sizes`; 0 = all
+of it: every trajectory outside both test sets) and a second, larger test set ('test_large', the last
+10% of N). The simulation is cached in OUT/sim/, one file per trajectory, written atomically; a
+rerun (or a larger --trajectories) simulates only what is missing.
 
 Fit: eq. 1 loss (`losses.motion_loss`), Adam 1e-3, batch 64, `--steps` steps; 10% of the training
 trajectories are held out for model selection (the parameters of the evaluation with the lowest
 validation loss, every 250 steps, are kept). `--seeds` seeds per cell; cells are the mean over
 seeds of the test error (mean over pushes), +- the std over seeds.
 
-Writes OUT/ceiling.json, OUT/ceiling.md (the table) and OUT/ceiling.png (test error per model and
-training set).
+Writes OUT/ceiling.json, OUT/ceiling.md (the table) and OUT/ceiling.png (test error against the
+number of training trajectories, per model).
 """
 from __future__ import annotations
 
+import functools
 import json
 import multiprocessing as mp
 import os
@@ -43,13 +48,16 @@ from envs import cli
 
 __all__ = ["simulate", "examples", "features", "fit", "run", "main", "MODELS"]
 
-# name: (one-hot shape oracle, hidden layers)
+# name: (oracle: None | 'id' | 'geometry', hidden layers)
 MODELS = {
-    "xyz": (False, (32, 32, 32, 32)),
-    "xyz + shape oracle": (True, (32, 32, 32, 32)),
-    "xyz, wide": (False, (128, 128, 128, 128)),
-    "xyz + shape oracle, wide": (True, (128, 128, 128, 128)),
+    "xyz": (None, (32, 32, 32, 32)),
+    "xyz, wide": (None, (128, 128, 128, 128)),
+    "xyz + id oracle": ("id", (32, 32, 32, 32)),
+    "xyz + id oracle, wide": ("id", (128, 128, 128, 128)),
+    "xyz + geometry oracle": ("geometry", (32, 32, 32, 32)),
+    "xyz + geometry oracle, wide": ("geometry", (128, 128, 128, 128)),
 }
+PROFILE_ANGLES = 16   # the geometry oracle's footprint samples, every 22.5 degrees from the push direction
 _SIM_KEYS = ("obj_pos", "obj_quat", "obj_id", "action", "dp", "dq", "contact")
 
 
@@ -139,16 +147,69 @@ def examples(sim: dict, traj: np.ndarray) -> dict:
                 contact=sim["contact"][traj].reshape(-1), traj=np.repeat(traj.astype(np.int32), T))
 
 
-def features(ex: dict, oracle: bool, n_ids: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def footprint_profiles(names, samples: int = 360) -> np.ndarray:
+    """Radial footprint of each object: f32[len(names), samples], the distance (m) from the object's
+    origin to the boundary of the convex hull of its visual mesh projected on the object's xy plane,
+    along object-frame angle 2 pi k / samples."""
+    from scipy.spatial import ConvexHull
+
+    from envs import objects as _objects
+
+    ang = 2 * np.pi * np.arange(samples) / samples
+    d = np.stack([np.cos(ang), np.sin(ang)], -1)                       # [S, 2]
+    out = np.zeros((len(names), samples), np.float32)
+    for i, n in enumerate(names):
+        v = np.asarray(_objects.get_object(n).visual.vertices, float)[:, :2]
+        h = ConvexHull(v)
+        # facets: normal . x + offset <= 0 inside; ray t d hits facet at t = -offset / (normal . d)
+        nrm, off = h.equations[:, :2], h.equations[:, 2]
+        nd = d @ nrm.T                                                   # [S, F]
+        t = np.where(nd > 1e-12, -off[None] / np.where(nd > 1e-12, nd, 1.0), np.inf)
+        out[i] = t.min(-1)
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _all_profiles() -> np.ndarray:
+    from envs import objects as _objects
+    return footprint_profiles(_objects.OBJECT_NAMES)
+
+
+def _yaw(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def features(ex: dict, oracle: str | None, n_ids: int, profiles: np.ndarray | None = None):
     """The xyz kind's inputs (`gphys_jax.model._xyz_predict`, 1 object): own f32[E, 3] = (0, 0, 10 z),
-    quat f32[E, 4], the push start/end relative to the object's centre in decimetres f32[E, 4] (with
-    ``oracle``: followed by a one-hot f32[E, n_ids] of the mesh id), and the neighbour slot f32[E, 7]
-    (zeros: one object)."""
+    quat f32[E, 4], the push start/end relative to the object's centre in decimetres f32[E, 4 + k]
+    followed by the oracle's k features, and the neighbour slot f32[E, 7] (zeros: one object).
+
+    oracle None: k = 0. 'id': a one-hot f32[E, n_ids] of the mesh id (in our scenes it fixes shape,
+    size, mass and friction). 'geometry': the object's footprint radius (`footprint_profiles`
+    f32[n_ids, S], decimetres) at PROFILE_ANGLES angles from the push direction, at the object's
+    current yaw, then its mass (kg) and friction: what a model that sees the shape could know,
+    in a form shared across objects.
+    """
     pos = ex["pos"]
     own = np.concatenate([np.zeros_like(pos[:, :2]), 10.0 * pos[:, 2:]], -1)
     rel = 10.0 * (ex["action"] - np.concatenate([pos[:, :2], pos[:, :2]], -1))
-    if oracle:
+    if oracle == "id":
         rel = np.concatenate([rel, np.eye(n_ids, dtype=np.float32)[ex["obj_id"]]], -1)
+    elif oracle == "geometry":
+        from envs import objects as _objects
+        if profiles is None:
+            profiles = _all_profiles()
+        S = profiles.shape[1]
+        u = ex["action"][:, 2:] - ex["action"][:, :2]
+        phi = np.arctan2(u[:, 1], u[:, 0])[:, None] + 2 * np.pi * np.arange(PROFILE_ANGLES) / PROFILE_ANGLES
+        k = np.round((phi - _yaw(ex["quat"])[:, None]) / (2 * np.pi) * S).astype(int) % S
+        prof = 10.0 * profiles[ex["obj_id"][:, None], k]
+        phys = np.array([[_objects.get_object(n).mass, _objects.get_object(n).friction]
+                         for n in _objects.OBJECT_NAMES], np.float32)[ex["obj_id"]]
+        rel = np.concatenate([rel, prof, phys], -1)
+    elif oracle is not None:
+        raise ValueError(f"oracle must be None, 'id' or 'geometry', got {oracle!r}")
     return (own.astype(np.float32), ex["quat"].astype(np.float32), rel.astype(np.float32),
             np.zeros((len(pos), 7), np.float32))
 
@@ -157,7 +218,7 @@ def features(ex: dict, oracle: bool, n_ids: int) -> tuple[np.ndarray, np.ndarray
 # fitting
 
 
-def fit(train: dict, val: dict, tests: dict, oracle: bool, hidden, n_ids: int, steps: int, seed: int,
+def fit(train: dict, val: dict, tests: dict, oracle: str | None, hidden, n_ids: int, steps: int, seed: int,
         batch: int = 64, lr: float = 1e-3, every: int = 250) -> dict:
     """Train one `nets.XYZMLP` on ``train`` (an `examples` dict), select on ``val``, score ``tests``.
 
@@ -232,11 +293,25 @@ def splits(n: int, gpu_n: int, test_fraction: float, val_fraction: float = 0.1, 
         p = rng.permutation(pool)
         k = max(1, int(round(val_fraction * len(p))))
         out[name] = {"train": np.sort(p[k:]), "val": np.sort(p[:k])}
+        out[name]["order"] = p[k:]          # the train set in a random order: its prefixes are the subsets
     return out
 
 
-def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int, progress: bool = True) -> dict:
-    """The whole study; writes OUT/ceiling.{json,md,png}. Returns the results dict."""
+def train_sets(sp: dict, sizes) -> dict:
+    """{'gpu': ..., 'large:K': ... (the first K of the large train set's random order; 0 = all)}:
+    train / val index sets; every 'large' subset shares the large set's validation trajectories."""
+    out = {"gpu": {"train": sp["gpu"]["train"], "val": sp["gpu"]["val"]}}
+    n_large = len(sp["large"]["train"])
+    for k in sizes:
+        k = n_large if int(k) <= 0 or int(k) >= n_large else int(k)
+        out[f"large:{k}"] = {"train": np.sort(sp["large"]["order"][:k]), "val": sp["large"]["val"]}
+    return out
+
+
+def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int, progress: bool = True,
+        sizes=(0,)) -> dict:
+    """The whole study; writes OUT/ceiling.{json,md,png}. ``sizes``: the large training subsets
+    (trajectories; 0 = all). Returns the results dict."""
     from tqdm import tqdm
 
     from envs import objects as _objects
@@ -249,22 +324,23 @@ def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int,
     sim_s = time.time() - t0
     n_ids = len(_objects.OBJECT_NAMES)
     tests = {"test_gpu": examples(sim, sp["test_gpu"]), "test_large": examples(sim, sp["test_large"])}
+    sets = train_sets(sp, sizes)
     res = {"config": {"n": n, "gpu_n": gpu_n, "steps": steps, "seeds": seeds, "workers": workers,
                       "seed": int(cfg.seed), "test_fraction": float(cfg.test_fraction)},
            "sim": {"seconds": sim_s, "rejected": sim["rejected"],
                    "contact_fraction": float(np.mean(sim["contact"])),
                    "distinct_objects": int(len(np.unique(sim["obj_id"])))},
            "zero": {k: _zero(v) for k, v in tests.items()}, "cells": {}}
-    jobs = [(m, t) for t in ("gpu", "large") for m in MODELS]
+    jobs = [(m, t) for t in sets for m in MODELS]
     bar = tqdm(total=len(jobs) * seeds, desc="fit", disable=not progress)
     for m, t in jobs:
         oracle, hidden = MODELS[m]
-        tr, va = examples(sim, sp[t]["train"]), examples(sim, sp[t]["val"])
+        tr, va = examples(sim, sets[t]["train"]), examples(sim, sets[t]["val"])
         runs = []
         for s in range(seeds):
             runs.append(fit(tr, va, tests, oracle, hidden, n_ids, steps, seed=s))
             bar.update(1)
-        cell = {"train_trajectories": int(len(sp[t]["train"])), "train_examples": int(len(tr["dp"])),
+        cell = {"train_trajectories": int(len(sets[t]["train"])), "train_examples": int(len(tr["dp"])),
                 "runs": runs}
         for name in tests:
             for q in ("trans_mm", "rot_deg"):
@@ -304,17 +380,25 @@ def write_outputs(out: str, res: dict) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    models = list(dict.fromkeys(k.split(" | ")[0] for k in res["cells"]))
     for ax, test in zip(axes, ("test_gpu", "test_large")):
-        names = list(res["cells"])
-        vals = [res["cells"][k][f"{test}_trans_mm"] for k in names]
-        ax.barh(range(len(names)), [v[0] for v in vals], xerr=[v[1] for v in vals], color=[
-            "tab:orange" if "oracle" in k else "tab:blue" for k in names])
-        ax.axvline(z[test]["trans_mm"], color="k", ls="--", label="zero motion")
-        ax.set_yticks(range(len(names)), names)
-        ax.set_xlabel(f"translation error, mm ({test}, {z[test]['n']} pushes)")
-        ax.legend(loc="lower right")
-    fig.suptitle("How much a perfect knowledge of the object's shape is worth (orange) over xyz (blue)")
+        for m in models:
+            cells = sorted((v for k, v in res["cells"].items() if k.split(" | ")[0] == m),
+                           key=lambda v: v["train_trajectories"])
+            x = [v["train_trajectories"] for v in cells]
+            y = np.array([v[f"{test}_trans_mm"] for v in cells])
+            style = dict(color="tab:blue" if "oracle" not in m else ("tab:orange" if "id" in m else "tab:green"),
+                         ls="--" if "wide" in m else "-", marker="o")
+            ax.errorbar(x, y[:, 0], yerr=y[:, 1], label=m, capsize=3, **style)
+        ax.axhline(z[test]["trans_mm"], color="k", ls=":", label="zero motion")
+        ax.set_xscale("log")
+        ax.set_xlabel("training trajectories (5 pushes each)")
+        ax.set_title(f"{test} ({z[test]['n']} pushes)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("translation error, mm")
+    axes[1].legend(fontsize=7, loc="upper right")
+    fig.suptitle("What knowing the object's shape is worth over xyz (same MLP, same pushes)")
     fig.tight_layout()
     fig.savefig(os.path.join(out, "ceiling.png"), dpi=110)
     plt.close(fig)
@@ -322,13 +406,17 @@ def write_outputs(out: str, res: dict) -> None:
 
 def main(argv) -> None:
     cfg, ex = cli.parse_args(argv, extra={"out": None, "trajectories": 1200, "gpu-n": 256, "workers": 1,
-                                          "steps": 12000, "seeds": 3})
+                                          "steps": 12000, "seeds": 3, "large-sizes": "0"})
     if not ex["out"]:
         raise cli.ConfigError("--out DIR is required")
     for k, lo in (("trajectories", 2), ("gpu-n", 2), ("workers", 1), ("steps", 1), ("seeds", 1)):
         cli.check_range(f"--{k}", int(ex[k]), lo)
+    try:
+        sizes = [int(k) for k in str(ex["large-sizes"]).split(",") if k.strip()]
+    except ValueError:
+        raise cli.ConfigError(f"--large-sizes must be comma-separated integers, got {ex['large-sizes']!r}") from None
     res = run(cfg, ex["out"], int(ex["trajectories"]), int(ex["gpu-n"]), int(ex["workers"]), int(ex["steps"]),
-              int(ex["seeds"]), progress=sys.stderr.isatty())
+              int(ex["seeds"]), progress=sys.stderr.isatty(), sizes=sizes or [0])
     with open(os.path.join(ex["out"], "ceiling.md")) as f:
         print(f.read())
     print(f"simulated in {res['sim']['seconds']:.0f} s; wrote {ex['out']}/ceiling.json, ceiling.md, ceiling.png")

@@ -40,12 +40,26 @@ def _synthetic(n, rng, n_ids=6):
     return dict(pos=pos, quat=dq.copy(), action=action, obj_id=obj_id, dp=dp, dq=dq)
 
 
+def test_footprint_profile_of_a_square_and_the_geometry_features():
+    prof = C.footprint_profiles(["rect1"], samples=8)[0]       # rect1: a 9 cm square prism
+    h = 0.045
+    np.testing.assert_allclose(prof, [h, h * np.sqrt(2)] * 4, rtol=1e-6)
+    # geometry features: in the push frame, so turning object and push together changes nothing
+    ex = dict(pos=np.array([[0.1, 0.0, 0.025]] * 2, np.float32), obj_id=np.array([0, 0]),
+              quat=np.array([[1, 0, 0, 0], [np.cos(np.pi / 8), 0, 0, np.sin(np.pi / 8)]], np.float32),
+              action=np.array([[0.0, 0.0, 0.2, 0.0], [0.0, 0.0, 0.2 * np.cos(np.pi / 4), 0.2 * np.sin(np.pi / 4)]],
+                              np.float32))
+    f = C.features(ex, "geometry", 31)[2][:, 4:]
+    np.testing.assert_allclose(f[0], f[1], atol=5e-3)   # decimetres: the 1-degree sampling of the profile
+    assert f.shape == (2, C.PROFILE_ANGLES + 2)
+
+
 def test_the_shape_oracle_learns_what_xyz_cannot_see():
     rng = np.random.default_rng(0)
     tr, va, te = _synthetic(2000, rng), _synthetic(200, rng), _synthetic(400, rng)
     zero = C._zero(te)["trans_mm"]
-    xyz = C.fit(tr, va, {"t": te}, False, (32, 32), 6, steps=1500, seed=0)["t"]["trans_mm"]
-    ora = C.fit(tr, va, {"t": te}, True, (32, 32), 6, steps=1500, seed=0)["t"]["trans_mm"]
+    xyz = C.fit(tr, va, {"t": te}, None, (32, 32), 6, steps=1500, seed=0)["t"]["trans_mm"]
+    ora = C.fit(tr, va, {"t": te}, "id", (32, 32), 6, steps=1500, seed=0)["t"]["trans_mm"]
     # blind to the id, the best xyz can do under eq. 1's L1 loss is a gain between 3 and 6 cm: 1.5 cm off,
     # a third of zero motion's 4.5 cm; the oracle can be exact
     assert 0.2 * zero < xyz < 0.5 * zero, (zero, xyz)
@@ -57,10 +71,12 @@ def test_the_study_runs_caches_and_refuses_another_config(tmp_path):
     cfg.n_objects = 1
     cfg.test_fraction = 0.25
     out = str(tmp_path / "ceil")
-    res = C.run(cfg, out, n=8, gpu_n=4, workers=1, steps=40, seeds=1, progress=False)
+    res = C.run(cfg, out, n=8, gpu_n=4, workers=1, steps=40, seeds=1, progress=False, sizes=(2, 0))
     for f in ("ceiling.json", "ceiling.md", "ceiling.png"):
         assert os.path.getsize(os.path.join(out, f)) > 0
-    assert set(res["cells"]) == {f"{m} | {t}" for m in C.MODELS for t in ("gpu", "large")}
+    # 8 trajectories: test_gpu = {3}, test_large = {6, 7}; gpu = {0, 1, 2} (1 for validation), large = {0, 1, 2, 4, 5}
+    assert set(res["cells"]) == {f"{m} | {t}" for m in C.MODELS for t in ("gpu", "large:2", "large:4")}
+    assert [res["cells"][f"xyz | {t}"]["train_trajectories"] for t in ("gpu", "large:2", "large:4")] == [2, 2, 4]
     assert res["zero"]["test_gpu"]["n"] == 1 * cfg.n_steps and res["zero"]["test_large"]["n"] == 2 * cfg.n_steps
     saved = json.load(open(os.path.join(out, "ceiling.json")))
     assert saved["cells"].keys() == res["cells"].keys()
