@@ -388,11 +388,12 @@ def write_outputs(out: str, res: dict) -> None:
                            key=lambda v: v["train_trajectories"])
             x = [v["train_trajectories"] for v in cells]
             y = np.array([v[f"{test}_trans_mm"] for v in cells])
-            style = dict(color="tab:blue" if "oracle" not in m else ("tab:orange" if "id" in m else "tab:green"),
+            style = dict(color="tab:blue" if "oracle" not in m else ("tab:orange" if "id oracle" in m else "tab:green"),
                          ls="--" if "wide" in m else "-", marker="o")
             ax.errorbar(x, y[:, 0], yerr=y[:, 1], label=m, capsize=3, **style)
         ax.axhline(z[test]["trans_mm"], color="k", ls=":", label="zero motion")
         ax.set_xscale("log")
+        ax.set_ylim(0, None)
         ax.set_xlabel("training trajectories (5 pushes each)")
         ax.set_title(f"{test} ({z[test]['n']} pushes)")
         ax.grid(alpha=0.3)
