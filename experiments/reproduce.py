@@ -49,6 +49,10 @@ Children share a persistent XLA compilation cache in OUT/jax_cache (set JAX_COMP
 Every model gets the same number of training trajectories and the same wall-clock training budget
 (`train.max_seconds`, counted from the first compiled step); a longer run (more trajectories, more
 seconds) would lower every model's error — the paper trained far longer than our 25-minute device budget allows.
+The number of trajectories matters as much as the seconds: `python -m experiments.ceiling` shows that an
+MLP told the object's footprint geometry gets only 0.67x xyz's error from the 256-trajectory paper_1obj
+set, 0.60x from 600 trajectories and 0.52x (the paper's ratio) from about 1,300 (docs/RESULTS.md). A run
+that tests issue 8's 0.6x target needs `--sizes n1=1000` or more (about 4 min of generation on 16 cores).
 """
 from __future__ import annotations
 
