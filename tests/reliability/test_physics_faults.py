@@ -66,7 +66,7 @@ def test_injected_physics_faults_are_rejected_counted_and_generation_goes_on(tmp
     seen = {}   # (i, attempt) -> reason the injected attempt was rejected with
     real_sim, real_push = push.simulate_trajectory, push.execute_push
 
-    def sim(c, seed):
+    def sim(c, seed, render=True):
         _, i, attempt = seed
         fault = plan.get((i, attempt))
         current["fault"], current["pushes"] = fault, 0
@@ -74,7 +74,7 @@ def test_injected_physics_faults_are_rejected_counted_and_generation_goes_on(tmp
             c = c.copy_and_resolve_references() if hasattr(c, "copy_and_resolve_references") else c
             c.push.speed = 50.0
         try:
-            return real_sim(c, seed)
+            return real_sim(c, seed, render=render)
         except push.Rejected as e:
             if fault:
                 seen[(i, attempt)] = e.reason
