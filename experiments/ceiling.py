@@ -46,7 +46,8 @@ import numpy as np
 
 from envs import cli
 
-__all__ = ["simulate", "examples", "features", "fit", "run", "main", "MODELS"]
+__all__ = ["simulate", "examples", "footprint_profiles", "features", "fit", "splits", "train_sets", "run",
+           "write_outputs", "main", "MODELS", "PROFILE_ANGLES"]
 
 # name: (oracle: None | 'id' | 'geometry', hidden layers)
 MODELS = {
@@ -226,7 +227,6 @@ def fit(train: dict, val: dict, tests: dict, oracle: str | None, hidden, n_ids: 
     "best_step", "val_loss".
     """
     import jax
-    import jax.numpy as jnp
     import optax
 
     from gphys_jax import losses, metrics, nets
