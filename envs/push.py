@@ -520,15 +520,13 @@ def simulate_trajectory(cfg, seed, render: bool = True) -> dict:
     depth = np.stack([f[0]["depth"] for f in frames])
     depth_mm = np.round(np.clip(depth, 0, 65.535) * 1000.0).astype(np.uint16)
     out = dict(
+        motion,
         rgb=np.stack([f[0]["rgb"] for f in frames]),
         depth=depth_mm,
         K=r0["K"].astype(np.float32),
         T_wc=r0["T_wc"].astype(np.float32),
-        obj_pos=motion["obj_pos"],
-        obj_quat=motion["obj_quat"],
         obj_box=np.stack([f[1]["obj_box"] for f in frames]).astype(np.float32),
         obj_occ=np.round(np.clip(np.stack([f[1]["obj_occ"] for f in frames]), 0, 1) * 255).astype(np.uint8),
-        **{k: v for k, v in motion.items() if k not in ("obj_pos", "obj_quat")},
     )
     if cfg.store_seg:
         out["seg"] = np.stack([f[0]["seg"] for f in frames]).astype(np.int8)

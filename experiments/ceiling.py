@@ -41,6 +41,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -151,7 +152,9 @@ def examples(sim: dict, traj: np.ndarray) -> dict:
 def footprint_profiles(names, samples: int = 360) -> np.ndarray:
     """Radial footprint of each object: f32[len(names), samples], the distance (m) from the object's
     origin to the boundary of the convex hull of its visual mesh projected on the object's xy plane,
-    along object-frame angle 2 pi k / samples."""
+    along object-frame angle 2 pi k / samples. The origin is the visual AABB centre, which for the
+    right triangles (tri1-3) lies on the hypotenuse: their profile is 0 over the half of the angles
+    that leave through it (still a complete description of the outline, seen from that point)."""
     from scipy.spatial import ConvexHull
 
     from envs import objects as _objects
@@ -171,9 +174,12 @@ def footprint_profiles(names, samples: int = 360) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=1)
-def _all_profiles() -> np.ndarray:
+def _object_table() -> tuple[np.ndarray, np.ndarray]:
+    """(footprint_profiles f32[31, 360], (mass, friction) f32[31, 2]) of every object in OBJECT_NAMES."""
     from envs import objects as _objects
-    return footprint_profiles(_objects.OBJECT_NAMES)
+    names = _objects.OBJECT_NAMES
+    phys = np.array([[_objects.get_object(n).mass, _objects.get_object(n).friction] for n in names], np.float32)
+    return footprint_profiles(names), phys
 
 
 def _yaw(q: np.ndarray) -> np.ndarray:
@@ -198,17 +204,14 @@ def features(ex: dict, oracle: str | None, n_ids: int, profiles: np.ndarray | No
     if oracle == "id":
         rel = np.concatenate([rel, np.eye(n_ids, dtype=np.float32)[ex["obj_id"]]], -1)
     elif oracle == "geometry":
-        from envs import objects as _objects
-        if profiles is None:
-            profiles = _all_profiles()
+        table, phys = _object_table()
+        profiles = table if profiles is None else profiles
         S = profiles.shape[1]
         u = ex["action"][:, 2:] - ex["action"][:, :2]
         phi = np.arctan2(u[:, 1], u[:, 0])[:, None] + 2 * np.pi * np.arange(PROFILE_ANGLES) / PROFILE_ANGLES
         k = np.round((phi - _yaw(ex["quat"])[:, None]) / (2 * np.pi) * S).astype(int) % S
         prof = 10.0 * profiles[ex["obj_id"][:, None], k]
-        phys = np.array([[_objects.get_object(n).mass, _objects.get_object(n).friction]
-                         for n in _objects.OBJECT_NAMES], np.float32)[ex["obj_id"]]
-        rel = np.concatenate([rel, prof, phys], -1)
+        rel = np.concatenate([rel, prof, phys[ex["obj_id"]]], -1)
     elif oracle is not None:
         raise ValueError(f"oracle must be None, 'id' or 'geometry', got {oracle!r}")
     return (own.astype(np.float32), ex["quat"].astype(np.float32), rel.astype(np.float32),
@@ -277,19 +280,21 @@ def _zero(ex: dict) -> dict:
 
 
 def splits(n: int, gpu_n: int, test_fraction: float, val_fraction: float = 0.1, seed: int = 0) -> dict:
-    """Trajectory index sets: 'test_gpu' (the generator's test split of a gpu_n set), 'test_large'
-    (the last test_fraction of n), and per training set ('gpu', 'large') its train / val indices."""
-    n_test_gpu = int(round(test_fraction * gpu_n))
-    test_gpu = np.arange(gpu_n - n_test_gpu, gpu_n)
-    n_test_l = int(round(test_fraction * n))
-    if n - n_test_l <= gpu_n:
+    """Trajectory index sets: 'test_gpu' (`envs.generate.split_indices`' test split of a gpu_n set),
+    'test_large' (its test split of an n set), and per training set ('gpu', 'large') its train / val indices."""
+    from envs import generate as G
+
+    gpu = {k: np.asarray(v, int) for k, v in
+           G.split_indices(SimpleNamespace(n_trajectories=gpu_n, test_fraction=test_fraction)).items()}
+    full = {k: np.asarray(v, int) for k, v in
+            G.split_indices(SimpleNamespace(n_trajectories=n, test_fraction=test_fraction)).items()}
+    if len(full["train"]) <= gpu_n:
         raise cli.ConfigError(f"--trajectories {n} leaves no trajectory beyond --gpu-n {gpu_n} for the large "
                               f"training set; use at least {int(np.ceil((gpu_n + 1) / (1 - test_fraction)))}")
-    test_large = np.arange(n - n_test_l, n)
+    test_gpu, test_large = gpu["test"], full["test"]
     rng = np.random.default_rng(seed)
     out = {"test_gpu": test_gpu, "test_large": test_large}
-    for name, pool in (("gpu", np.arange(gpu_n - n_test_gpu)),
-                       ("large", np.setdiff1d(np.arange(n - n_test_l), test_gpu))):
+    for name, pool in (("gpu", gpu["train"]), ("large", np.setdiff1d(full["train"], test_gpu))):
         p = rng.permutation(pool)
         k = max(1, int(round(val_fraction * len(p))))
         out[name] = {"train": np.sort(p[k:]), "val": np.sort(p[:k])}
