@@ -2,6 +2,7 @@
 
     python -m experiments.ceiling --config envs/configs/paper_1obj.py --out runs/ceiling \
         [--trajectories 1200] [--gpu-n 256] [--large-sizes 600,0] [--workers 2] [--steps 12000] [--seeds 3]
+        [--models 'NAME;NAME'] [--head-steps 6000] [--train-config experiments/configs/paper_1obj.py]
 
 Table 1's gap between ours and xyz rests on one premise: the motion of an object under a push
 depends on its shape, which xyz (pose + action) cannot see and ours (3D features) can. This study
@@ -14,6 +15,16 @@ of the object's shape, on the same pushes:
               (`features`): shape in a form shared across objects, as a 3D feature map gives it.
 If the oracles do not beat xyz by much, no image model will at this amount of data, and Table 1's
 0.51x is out of reach on this benchmark; if they do, ours' gap to the paper is a matter of training.
+
+Two more models ask the same of ours' own dynamics head (`fit_head`; `nets.DynamicsHead` with the
+`--train-config` model's crop, action encoding and widths), with perception replaced by the truth:
+  'dynamics head, action only'        the gripper mask + flow in the object's crop, nothing else;
+  'dynamics head + occupancy oracle'  plus the object's true voxel occupancy in that crop
+              (`occupancy_crops`): ours given a perfect scene memory.
+If the occupancy head does not come near the geometry oracle, the head or the action encoding is
+what holds ours back; if it does, it is the scene memory and its training. 3D convolutions are
+very slow under XLA on a CPU (about 10 s a step at batch 64 on 2 cores): run these on a GPU
+(`--models 'dynamics head, action only;dynamics head + occupancy oracle'`, CUDA jax).
 
 Data: physics-only trajectories (`envs.push.simulate_trajectory(render=False)`) of the config's
 scenes, trajectory indices 0..N-1 with `envs.generate`'s seeds (seed, index, attempt). The first
@@ -50,7 +61,8 @@ from envs import cli
 __all__ = ["simulate", "examples", "footprint_profiles", "features", "fit", "splits", "train_sets", "run",
            "write_outputs", "main", "MODELS", "PROFILE_ANGLES"]
 
-# name: (oracle: None | 'id' | 'geometry', hidden layers)
+# name: (oracle: None | 'id' | 'geometry', hidden layers) for the xyz MLP;
+#       ('head' | 'occupancy', None) for ours' dynamics head (`fit_head`)
 MODELS = {
     "xyz": (None, (32, 32, 32, 32)),
     "xyz, wide": (None, (128, 128, 128, 128)),
@@ -58,7 +70,10 @@ MODELS = {
     "xyz + id oracle, wide": ("id", (128, 128, 128, 128)),
     "xyz + geometry oracle": ("geometry", (32, 32, 32, 32)),
     "xyz + geometry oracle, wide": ("geometry", (128, 128, 128, 128)),
+    "dynamics head, action only": ("head", None),
+    "dynamics head + occupancy oracle": ("occupancy", None),
 }
+HEAD_MODELS = ("head", "occupancy")
 PROFILE_ANGLES = 16   # the geometry oracle's footprint samples, every 22.5 degrees from the push direction
 _SIM_KEYS = ("obj_pos", "obj_quat", "obj_id", "action", "dp", "dq", "contact")
 
@@ -133,20 +148,24 @@ def simulate(cfg, n: int, sim_dir: str, workers: int = 1, progress: bool = True)
     return out
 
 
-def examples(sim: dict, traj: np.ndarray) -> dict:
+def examples(sim: dict, traj: np.ndarray, occ: np.ndarray | None = None) -> dict:
     """Per-push examples of trajectories ``traj`` (int[n]) of a 1-object simulation.
 
     Returns pos f32[E, 3], quat f32[E, 4], action f32[E, 4], obj_id i32[E], dp f32[E, 3], dq f32[E, 4],
-    contact bool[E], traj i32[E] (E = n * T).
+    contact bool[E], traj i32[E] (E = n * T); with ``occ`` (`occupancy_crops`' u8[N, T, S, S, S])
+    also occ u8[E, S, S, S].
     """
     traj = np.asarray(traj, int)
     T = sim["action"].shape[1]
     pos = sim["obj_pos"][traj, :T, 0]
-    return dict(pos=pos.reshape(-1, 3), quat=sim["obj_quat"][traj, :T, 0].reshape(-1, 4),
-                action=sim["action"][traj].reshape(-1, 4),
-                obj_id=np.repeat(sim["obj_id"][traj, 0].astype(np.int32), T),
-                dp=sim["dp"][traj, :, 0].reshape(-1, 3), dq=sim["dq"][traj, :, 0].reshape(-1, 4),
-                contact=sim["contact"][traj].reshape(-1), traj=np.repeat(traj.astype(np.int32), T))
+    out = dict(pos=pos.reshape(-1, 3), quat=sim["obj_quat"][traj, :T, 0].reshape(-1, 4),
+               action=sim["action"][traj].reshape(-1, 4),
+               obj_id=np.repeat(sim["obj_id"][traj, 0].astype(np.int32), T),
+               dp=sim["dp"][traj, :, 0].reshape(-1, 3), dq=sim["dq"][traj, :, 0].reshape(-1, 4),
+               contact=sim["contact"][traj].reshape(-1), traj=np.repeat(traj.astype(np.int32), T))
+    if occ is not None:
+        out["occ"] = occ[traj].reshape((-1,) + occ.shape[2:])
+    return out
 
 
 def footprint_profiles(names, samples: int = 360) -> np.ndarray:
@@ -271,6 +290,123 @@ def fit(train: dict, val: dict, tests: dict, oracle: str | None, hidden, n_ids: 
     return out
 
 
+def head_config(train_config: str = "experiments/configs/paper_1obj.py"):
+    """The `gphys_jax.model.ModelConfig` of a training config (crop size and scale, action encoding,
+    dynamics head): the head models are fitted with exactly ours' settings."""
+    import importlib.util
+
+    from experiments.train import build_model_config
+    spec = importlib.util.spec_from_file_location("_ceiling_train_config", train_config)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return build_model_config(mod.get_config())
+
+
+def occupancy_crops(sim: dict, sim_dir: str, size: int, voxel: float, progress: bool = True) -> np.ndarray:
+    """Ground-truth occupancy of the object before each push, in ours' object crop: u8[N, T, S, S, S]
+    (fraction x 255; `envs.objects.occupancy`, 2^3 samples per voxel) on the axis-aligned S^3 grid of
+    `voxel` metres centred on the object's position, the placement of `gphys_jax.action.crop_points`.
+    Cached in ``sim_dir`` (recomputed when the simulation grew)."""
+    from tqdm import tqdm
+
+    from envs import objects as _objects
+
+    N, T = sim["action"].shape[:2]
+    path = os.path.join(sim_dir, f"occ_s{size}_v{voxel * 1000:.1f}mm.npz")
+    if os.path.isfile(path):
+        with np.load(path) as z:
+            occ = z["occ"]
+        if occ.shape[0] >= N:
+            return occ[:N]
+    out = np.zeros((N, T, size, size, size), np.uint8)
+    names = _objects.OBJECT_NAMES
+    for i in tqdm(range(N), desc="occupancy crops", unit="traj", disable=not progress):
+        a = _objects.get_object(names[int(sim["obj_id"][i, 0])])
+        for t in range(T):
+            p, q = sim["obj_pos"][i, t, 0].astype(np.float64), sim["obj_quat"][i, t, 0].astype(np.float64)
+            o = _objects.occupancy(a, p, q, lo=p - 0.5 * size * voxel, voxel_size=voxel, shape=(size,) * 3)
+            out[i, t] = np.round(np.clip(o, 0, 1) * 255).astype(np.uint8)
+    tmp = path + ".tmp.npz"
+    np.savez_compressed(tmp, occ=out)          # mostly zeros: 32 MB -> 0.5 MB for 1,600 trajectories
+    os.replace(tmp, path)
+    return out
+
+
+def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: int, seed: int,
+             batch: int = 64, lr: float = 1e-3, every: int = 250) -> dict:
+    """Train ours' dynamics head (`nets.DynamicsHead` with ``mc``'s channels, strides, width and
+    dp_scale) on ``train``, select on ``val``, score ``tests``: the same protocol and returns as `fit`.
+
+    Its input is what ours' head sees, with perception replaced by the truth: the push as ours
+    encodes it (`gphys_jax.model._action_fields`: gripper mask + flow in the object's crop, times
+    mc.action_gain) and, with ``occupancy``, the object's true occupancy in that crop (the examples'
+    'occ' u8[E, S, S, S]) as one more channel, in place of the scene memory. So 'occupancy' is ours
+    with perfect perception, and 'head' is ours with none (it knows only the push relative to the object).
+    """
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from gphys_jax import losses, metrics, nets
+    from gphys_jax.model import _action_fields
+
+    net = nets.DynamicsHead(mc.dyn_channels, mc.dyn_strides, mc.dyn_hidden, mc.dp_scale, fc_norm=mc.dyn_fc_norm)
+    S = mc.crop_size
+
+    def inputs(pos, action, occ):
+        st = SimpleNamespace(grid=mc.grid, pos=pos[:, None], crop_scale=mc.crop_scale)
+        f = _action_fields(mc, st, action)[:, 0]                                 # [B, S, S, S, 4]
+        if occupancy:
+            f = jnp.concatenate([occ[..., None].astype(jnp.float32) / 255.0, f], -1)
+        return f
+
+    def data(ex):
+        occ = ex["occ"] if occupancy else np.zeros((len(ex["dp"]), 1, 1, 1), np.uint8)
+        return (ex["pos"].astype(np.float32), ex["action"].astype(np.float32), occ), (ex["dp"], ex["dq"])
+
+    D = {k: data(v) for k, v in (("train", train), ("val", val), *tests.items())}
+    params = net.init(jax.random.PRNGKey(seed), jnp.zeros((1, S, S, S, 5 if occupancy else 4)))
+    opt = optax.adam(lr)
+    state = opt.init(params)
+
+    def loss_fn(p, x, y):
+        dp, dq = net.apply(p, inputs(*x))
+        return losses.motion_loss(dp, dq, y[0], y[1])
+
+    @jax.jit
+    def step(p, s, x, y):
+        l, g = jax.value_and_grad(loss_fn)(p, x, y)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, l
+
+    predict = jax.jit(lambda p, x: net.apply(p, inputs(*x)))
+
+    def evaluate(p, name, chunk=512):
+        x, _ = D[name]
+        out = [predict(p, tuple(a[i:i + chunk] for a in x)) for i in range(0, len(x[0]), chunk)]
+        return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
+
+    rng = np.random.default_rng(seed)
+    x_tr, y_tr = D["train"]
+    n = len(y_tr[0])
+    best = (np.inf, params, 0)
+    for it in range(1, steps + 1):
+        b = rng.integers(0, n, size=batch)
+        params, state, _ = step(params, state, tuple(a[b] for a in x_tr), (y_tr[0][b], y_tr[1][b]))
+        if it % every == 0 or it == steps:
+            dp, dq = evaluate(params, "val")
+            vl = float(losses.motion_loss(dp, dq, *D["val"][1]))
+            if vl < best[0]:
+                best = (vl, params, it)
+    out = {"best_step": best[2], "val_loss": best[0]}
+    for name in tests:
+        dp, dq = evaluate(best[1], name)
+        y = D[name][1]
+        out[name] = {"trans_mm": float(np.mean(metrics.translation_error_mm(dp, y[0]))),
+                     "rot_deg": float(np.mean(metrics.rotation_error_deg(dq, y[1]))), "n": int(len(dp))}
+    return out
+
+
 def _zero(ex: dict) -> dict:
     from gphys_jax import metrics
     q0 = np.zeros_like(ex["dq"])
@@ -314,39 +450,69 @@ def train_sets(sp: dict, sizes) -> dict:
 
 
 def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int, progress: bool = True,
-        sizes=(0,)) -> dict:
+        sizes=(0,), models=None, head_steps: int | None = None,
+        train_config: str = "experiments/configs/paper_1obj.py") -> dict:
     """The whole study; writes OUT/ceiling.{json,md,png}. ``sizes``: the large training subsets
-    (trajectories; 0 = all). Returns the results dict."""
+    (trajectories; 0 = all); ``models``: names of MODELS (default all); ``head_steps``: the head
+    models' steps (default ``steps``), their ModelConfig from ``train_config``. Cells already in
+    OUT/ceiling.json from a run of the same study (same data, seeds and steps) are kept, not refitted,
+    so a run that adds models or sizes fits only those. Returns the results dict."""
     from tqdm import tqdm
 
     from envs import objects as _objects
 
     if int(cfg.n_objects) != 1:
         raise cli.ConfigError(f"the ceiling study is for 1-object scenes; {cfg.n_objects} objects given")
+    models = list(MODELS) if models is None else list(models)
+    unknown = [m for m in models if m not in MODELS]
+    if unknown:
+        raise cli.ConfigError(f"unknown model(s) {unknown}; choose from {list(MODELS)}")
+    head_steps = int(head_steps or steps)
     sp = splits(n, gpu_n, float(cfg.test_fraction))
     t0 = time.time()
-    sim = simulate(cfg, n, os.path.join(out, "sim"), workers, progress)
+    sim_dir = os.path.join(out, "sim")
+    sim = simulate(cfg, n, sim_dir, workers, progress)
     sim_s = time.time() - t0
+    mc = occ = None
+    if any(MODELS[m][0] in HEAD_MODELS for m in models):
+        mc = head_config(train_config)
+        if any(MODELS[m][0] == "occupancy" for m in models):
+            occ = occupancy_crops(sim, sim_dir, mc.crop_size, mc.crop_scale * float(mc.grid.voxel_size[0]), progress)
     n_ids = len(_objects.OBJECT_NAMES)
-    tests = {"test_gpu": examples(sim, sp["test_gpu"]), "test_large": examples(sim, sp["test_large"])}
+    tests = {"test_gpu": examples(sim, sp["test_gpu"], occ), "test_large": examples(sim, sp["test_large"], occ)}
     sets = train_sets(sp, sizes)
-    res = {"config": {"n": n, "gpu_n": gpu_n, "steps": steps, "seeds": seeds, "workers": workers,
-                      "seed": int(cfg.seed), "test_fraction": float(cfg.test_fraction)},
+    conf = {"n": n, "gpu_n": gpu_n, "steps": steps, "seeds": seeds, "workers": workers,
+            "seed": int(cfg.seed), "test_fraction": float(cfg.test_fraction)}
+    res = {"config": conf,
            "sim": {"seconds": sim_s, "rejected": sim["rejected"],
                    "contact_fraction": float(np.mean(sim["contact"])),
                    "distinct_objects": int(len(np.unique(sim["obj_id"])))},
            "zero": {k: _zero(v) for k, v in tests.items()}, "cells": {}}
-    jobs = [(m, t) for t in sets for m in MODELS]
+    old_path = os.path.join(out, "ceiling.json")
+    if os.path.isfile(old_path):
+        with open(old_path) as f:
+            old = json.load(f)
+        same = all(old["config"].get(k) == conf[k] for k in ("n", "gpu_n", "seeds", "seed", "test_fraction"))
+        if same:
+            res["cells"] = {k: c for k, c in old.get("cells", {}).items()
+                            if c.get("steps", old["config"]["steps"]) == (
+                                head_steps if MODELS.get(k.split(" | ")[0], (None,))[0] in HEAD_MODELS else steps)}
+    jobs = [(m, t) for t in sets for m in models if f"{m} | {t}" not in res["cells"]]
     bar = tqdm(total=len(jobs) * seeds, desc="fit", disable=not progress)
     for m, t in jobs:
         oracle, hidden = MODELS[m]
-        tr, va = examples(sim, sets[t]["train"]), examples(sim, sets[t]["val"])
+        head = oracle in HEAD_MODELS
+        tr, va = examples(sim, sets[t]["train"], occ), examples(sim, sets[t]["val"], occ)
         runs = []
+        t1 = time.time()
         for s in range(seeds):
-            runs.append(fit(tr, va, tests, oracle, hidden, n_ids, steps, seed=s))
+            if head:
+                runs.append(fit_head(tr, va, tests, oracle == "occupancy", mc, head_steps, seed=s))
+            else:
+                runs.append(fit(tr, va, tests, oracle, hidden, n_ids, steps, seed=s))
             bar.update(1)
         cell = {"train_trajectories": int(len(sets[t]["train"])), "train_examples": int(len(tr["dp"])),
-                "runs": runs}
+                "steps": head_steps if head else steps, "fit_seconds": time.time() - t1, "runs": runs}
         for name in tests:
             for q in ("trans_mm", "rot_deg"):
                 v = np.array([r[name][q] for r in runs])
@@ -370,15 +536,15 @@ def write_outputs(out: str, res: dict) -> None:
     c = res["config"]
     lines = [f"Shape-oracle ceiling ({c['n']} physics-only trajectories, {c['seeds']} seeds x {c['steps']} steps; "
              f"contact in {100 * res['sim']['contact_fraction']:.1f}% of pushes)", "",
-             f"| model | train set (trajectories) | test_gpu mm ({z['test_gpu']['n']} pushes) | test_gpu deg "
+             f"| model | train set (trajectories) | steps | test_gpu mm ({z['test_gpu']['n']} pushes) | test_gpu deg "
              f"| test_large mm ({z['test_large']['n']} pushes) | test_large deg |",
-             "|---|---|---|---|---|---|",
-             f"| zero motion | - | {z['test_gpu']['trans_mm']:.2f} | {z['test_gpu']['rot_deg']:.2f} "
+             "|---|---|---|---|---|---|---|",
+             f"| zero motion | - | - | {z['test_gpu']['trans_mm']:.2f} | {z['test_gpu']['rot_deg']:.2f} "
              f"| {z['test_large']['trans_mm']:.2f} | {z['test_large']['rot_deg']:.2f} |"]
     for name, cell in res["cells"].items():
         m, t = name.split(" | ")
         f = lambda k: f"{cell[k][0]:.2f} ± {cell[k][1]:.2f}"  # noqa: E731
-        lines.append(f"| {m} | {t} ({cell['train_trajectories']}) | {f('test_gpu_trans_mm')} | {f('test_gpu_rot_deg')} "
+        lines.append(f"| {m} | {t} ({cell['train_trajectories']}) | {cell.get('steps', c['steps'])} | {f('test_gpu_trans_mm')} | {f('test_gpu_rot_deg')} "
                      f"| {f('test_large_trans_mm')} | {f('test_large_rot_deg')} |")
     with open(os.path.join(out, "ceiling.md"), "w") as fh:
         fh.write("\n".join(lines) + "\n")
@@ -393,8 +559,9 @@ def write_outputs(out: str, res: dict) -> None:
                            key=lambda v: v["train_trajectories"])
             x = [v["train_trajectories"] for v in cells]
             y = np.array([v[f"{test}_trans_mm"] for v in cells])
-            style = dict(color="tab:blue" if "oracle" not in m else ("tab:orange" if "id oracle" in m else "tab:green"),
-                         ls="--" if "wide" in m else "-", marker="o")
+            color = ("tab:red" if "occupancy" in m else "tab:purple") if "head" in m else (
+                "tab:blue" if "oracle" not in m else ("tab:orange" if "id oracle" in m else "tab:green"))
+            style = dict(color=color, ls="--" if "wide" in m or "head" in m else "-", marker="o")
             ax.errorbar(x, y[:, 0], yerr=y[:, 1], label=m, capsize=3, **style)
         ax.axhline(z[test]["trans_mm"], color="k", ls=":", label="zero motion")
         ax.set_xscale("log")
@@ -412,17 +579,22 @@ def write_outputs(out: str, res: dict) -> None:
 
 def main(argv) -> None:
     cfg, ex = cli.parse_args(argv, extra={"out": None, "trajectories": 1200, "gpu-n": 256, "workers": 1,
-                                          "steps": 12000, "seeds": 3, "large-sizes": "0"})
+                                          "steps": 12000, "seeds": 3, "large-sizes": "0", "models": "",
+                                          "head-steps": 0, "train-config": "experiments/configs/paper_1obj.py"})
     if not ex["out"]:
         raise cli.ConfigError("--out DIR is required")
-    for k, lo in (("trajectories", 2), ("gpu-n", 2), ("workers", 1), ("steps", 1), ("seeds", 1)):
+    for k, lo in (("trajectories", 2), ("gpu-n", 2), ("workers", 1), ("steps", 1), ("seeds", 1), ("head-steps", 0)):
         cli.check_range(f"--{k}", int(ex[k]), lo)
     try:
         sizes = [int(k) for k in str(ex["large-sizes"]).split(",") if k.strip()]
     except ValueError:
         raise cli.ConfigError(f"--large-sizes must be comma-separated integers, got {ex['large-sizes']!r}") from None
+    models = [m.strip() for m in str(ex["models"]).split(";") if m.strip()] or None   # names hold commas
+    if not os.path.isfile(ex["train-config"]):
+        raise cli.ConfigError(f"--train-config {ex['train-config']}: no such file")
     res = run(cfg, ex["out"], int(ex["trajectories"]), int(ex["gpu-n"]), int(ex["workers"]), int(ex["steps"]),
-              int(ex["seeds"]), progress=sys.stderr.isatty(), sizes=sizes or [0])
+              int(ex["seeds"]), progress=sys.stderr.isatty(), sizes=sizes or [0], models=models,
+              head_steps=int(ex["head-steps"]) or None, train_config=ex["train-config"])
     with open(os.path.join(ex["out"], "ceiling.md")) as f:
         print(f.read())
     print(f"simulated in {res['sim']['seconds']:.0f} s; wrote {ex['out']}/ceiling.json, ceiling.md, ceiling.png")

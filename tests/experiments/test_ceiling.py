@@ -71,11 +71,17 @@ def test_the_study_runs_caches_and_refuses_another_config(tmp_path):
     cfg.n_objects = 1
     cfg.test_fraction = 0.25
     out = str(tmp_path / "ceil")
-    res = C.run(cfg, out, n=8, gpu_n=4, workers=1, steps=40, seeds=1, progress=False, sizes=(2, 0))
+    mlps = [m for m, (o, _) in C.MODELS.items() if o not in C.HEAD_MODELS]   # 3D convs: too slow on a CPU
+    res = C.run(cfg, out, n=8, gpu_n=4, workers=1, steps=40, seeds=1, progress=False, sizes=(2, 0), models=mlps)
     for f in ("ceiling.json", "ceiling.md", "ceiling.png"):
         assert os.path.getsize(os.path.join(out, f)) > 0
     # 8 trajectories: test_gpu = {3}, test_large = {6, 7}; gpu = {0, 1, 2} (1 for validation), large = {0, 1, 2, 4, 5}
-    assert set(res["cells"]) == {f"{m} | {t}" for m in C.MODELS for t in ("gpu", "large:2", "large:4")}
+    assert set(res["cells"]) == {f"{m} | {t}" for m in mlps for t in ("gpu", "large:2", "large:4")}
+    # a second run of the same study keeps its cells instead of refitting them
+    again = C.run(cfg, out, n=8, gpu_n=4, workers=1, steps=40, seeds=1, progress=False, sizes=(2, 0), models=["xyz"])
+    assert again["cells"] == res["cells"]
+    with pytest.raises(ConfigError, match="unknown model"):
+        C.run(cfg, out, n=8, gpu_n=4, workers=1, steps=40, seeds=1, progress=False, models=["xyz, deep"])
     assert [res["cells"][f"xyz | {t}"]["train_trajectories"] for t in ("gpu", "large:2", "large:4")] == [2, 2, 4]
     assert res["zero"]["test_gpu"]["n"] == 1 * cfg.n_steps and res["zero"]["test_large"]["n"] == 2 * cfg.n_steps
     saved = json.load(open(os.path.join(out, "ceiling.json")))
@@ -93,3 +99,56 @@ def test_the_study_runs_caches_and_refuses_another_config(tmp_path):
     cfg.n_objects = 2
     with pytest.raises(ConfigError, match="1-object"):
         C.run(cfg, str(tmp_path / "c2"), n=8, gpu_n=4, workers=1, steps=1, seeds=1, progress=False)
+
+
+def test_occupancy_crop_sits_where_ours_crops_the_scene_grid():
+    """`occupancy_crops` against an independent route: the object's occupancy on the 1 cm scene grid,
+    cropped by ours' own crop (`model._crop_scaled`, trilinear at 1.5 cm)."""
+    import jax.numpy as jnp
+
+    from envs import objects as O
+    from gphys_jax import geometry as geo
+    from gphys_jax.model import _crop_scaled
+
+    g = geo.DEFAULT_GRID
+    names = O.OBJECT_NAMES
+    i = names.index("rect1")
+    q = np.array([np.cos(0.3), 0, 0, np.sin(0.3)])
+    sim = {"action": np.zeros((1, 1, 4), np.float32), "obj_id": np.array([[i]]),
+           "obj_pos": np.array([[[[0.053, -0.021, 0.025]]]], np.float32), "obj_quat": q[None, None, None].astype(np.float32)}
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:
+        crop = C.occupancy_crops(sim, d, 16, 0.015, progress=False)[0, 0] / 255.0
+    scene = O.occupancy(O.get_object("rect1"), sim["obj_pos"][0, 0, 0], q, lo=g.lo, voxel_size=g.voxel_size, shape=g.shape)
+    ref = np.asarray(_crop_scaled(jnp.asarray(scene)[..., None], g, jnp.asarray(sim["obj_pos"][0, 0, 0]), 16, 1.5))[..., 0]
+    a, b = crop > 0.5, ref > 0.5
+    assert a.sum() > 20 and (a & b).sum() / (a | b).sum() > 0.7
+    k = np.stack(np.meshgrid(*[np.arange(16)] * 3, indexing="ij"), -1)
+    centroid = lambda o: (o[..., None] * k).sum((0, 1, 2)) / o.sum()  # noqa: E731
+    np.testing.assert_allclose(centroid(crop), centroid(ref), atol=0.2)          # voxels of 1.5 cm
+    np.testing.assert_allclose(centroid(crop), [7.5, 7.5, 7.5], atol=0.2)        # centred on the object
+
+
+def test_the_occupancy_head_learns_what_the_action_alone_cannot_say():
+    """The head fit (a small head: the 16^3 one is too slow under XLA on a CPU): two object sizes, a
+    push moves the small one 3 cm and the large one 6 cm; only the occupancy channel tells them apart."""
+    import dataclasses
+
+    mc = dataclasses.replace(C.head_config(), crop_size=8, dyn_channels=(8, 16), dyn_strides=(2, 2), dyn_hidden=32)
+    rng = np.random.default_rng(0)
+
+    def data(n):
+        ex = _synthetic(n, rng)
+        occ = np.zeros((n, 8, 8, 8), np.uint8)
+        big = ex["obj_id"] % 2 == 1
+        occ[~big, 3:5, 3:5, 3:5] = 255
+        occ[big, 1:7, 1:7, 2:6] = 255
+        ex["occ"] = occ
+        return ex
+
+    tr, va, te = data(1500), data(100), data(300)
+    zero = C._zero(te)["trans_mm"]
+    blind = C.fit_head(tr, va, {"t": te}, False, mc, steps=600, seed=0, every=100)["t"]["trans_mm"]
+    seeing = C.fit_head(tr, va, {"t": te}, True, mc, steps=600, seed=0, every=100)["t"]["trans_mm"]
+    assert blind < 0.6 * zero, (zero, blind)           # it learns the push direction
+    assert seeing < 0.6 * blind, (blind, seeing)       # and, seeing the size, the distance
