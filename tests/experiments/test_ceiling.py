@@ -134,7 +134,7 @@ def test_the_occupancy_head_learns_what_the_action_alone_cannot_say():
     push moves the small one 3 cm and the large one 6 cm; only the occupancy channel tells them apart."""
     import dataclasses
 
-    mc = dataclasses.replace(C.head_config(), crop_size=8, dyn_channels=(8, 16), dyn_strides=(2, 2), dyn_hidden=32)
+    mc = dataclasses.replace(C.head_config(), crop_size=8, dyn_channels=(8, 8), dyn_strides=(2, 2), dyn_hidden=32)
     rng = np.random.default_rng(0)
 
     def data(n):
@@ -148,7 +148,7 @@ def test_the_occupancy_head_learns_what_the_action_alone_cannot_say():
 
     tr, va, te = data(1500), data(100), data(300)
     zero = C._zero(te)["trans_mm"]
-    blind = C.fit_head(tr, va, {"t": te}, False, mc, steps=600, seed=0, every=100)["t"]["trans_mm"]
-    seeing = C.fit_head(tr, va, {"t": te}, True, mc, steps=600, seed=0, every=100)["t"]["trans_mm"]
+    blind = C.fit_head(tr, va, {"t": te}, False, mc, steps=150, seed=0, batch=16, every=50)["t"]["trans_mm"]
+    seeing = C.fit_head(tr, va, {"t": te}, True, mc, steps=150, seed=0, batch=16, every=50)["t"]["trans_mm"]
     assert blind < 0.6 * zero, (zero, blind)           # it learns the push direction
     assert seeing < 0.6 * blind, (blind, seeing)       # and, seeing the size, the distance
