@@ -71,7 +71,9 @@ def test_the_study_runs_caches_and_refuses_another_config(tmp_path):
     cfg.n_objects = 1
     cfg.test_fraction = 0.25
     out = str(tmp_path / "ceil")
-    mlps = [m for m, (o, _) in C.MODELS.items() if o not in C.HEAD_MODELS]   # 3D convs: too slow on a CPU
+    # one model without and one with an oracle (the others differ only in width or oracle, tested above;
+    # the head models' 3D convs are too slow on a CPU for this test)
+    mlps = ["xyz", "xyz + geometry oracle"]
     res = C.run(cfg, out, n=8, gpu_n=4, workers=1, steps=40, seeds=1, progress=False, sizes=(2, 0), models=mlps)
     for f in ("ceiling.json", "ceiling.md", "ceiling.png"):
         assert os.path.getsize(os.path.join(out, f)) > 0
