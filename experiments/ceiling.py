@@ -2,7 +2,8 @@
 
     python -m experiments.ceiling --config envs/configs/paper_1obj.py --out runs/ceiling \
         [--trajectories 1200] [--gpu-n 256] [--large-sizes 600,0] [--workers 2] [--steps 12000] [--seeds 3]
-        [--models 'NAME;NAME'] [--head-steps 6000] [--train-config experiments/configs/paper_1obj.py]
+        [--models 'NAME;NAME'] [--head-steps 6000] [--head-batch 64] [--train-config experiments/configs/paper_1obj.py]
+    (--large-sizes none: the 'gpu' training set only)
 
 Table 1's gap between ours and xyz rests on one premise: the motion of an object under a push
 depends on its shape, which xyz (pose + action) cannot see and ours (3D features) can. This study
@@ -22,9 +23,10 @@ Two more models ask the same of ours' own dynamics head (`fit_head`; `nets.Dynam
   'dynamics head + occupancy oracle'  plus the object's true voxel occupancy in that crop
               (`occupancy_crops`): ours given a perfect scene memory.
 If the occupancy head does not come near the geometry oracle, the head or the action encoding is
-what holds ours back; if it does, it is the scene memory and its training. 3D convolutions are
-very slow under XLA on a CPU (about 10 s a step at batch 64 on 2 cores): run these on a GPU
-(`--models 'dynamics head, action only;dynamics head + occupancy oracle'`, CUDA jax).
+what holds ours back; if it does, it is the scene memory and its training. The head's 3D convs
+cost about 0.74 s a step at batch 64 on 2 CPU cores (with `nets.conv3d`'s im2col; 11 s with XLA's
+own CPU convolution), so the full grid is GPU work (`--models 'dynamics head, action only;dynamics
+head + occupancy oracle'`, CUDA jax); on a CPU, `--large-sizes none --seeds 1 --head-batch 32`.
 
 Data: physics-only trajectories (`envs.push.simulate_trajectory(render=False)`) of the config's
 scenes, trajectory indices 0..N-1 with `envs.generate`'s seeds (seed, index, attempt). The first
@@ -451,10 +453,11 @@ def train_sets(sp: dict, sizes) -> dict:
 
 def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int, progress: bool = True,
         sizes=(0,), models=None, head_steps: int | None = None,
-        train_config: str = "experiments/configs/paper_1obj.py") -> dict:
+        train_config: str = "experiments/configs/paper_1obj.py", head_batch: int = 64) -> dict:
     """The whole study; writes OUT/ceiling.{json,md,png}. ``sizes``: the large training subsets
-    (trajectories; 0 = all); ``models``: names of MODELS (default all); ``head_steps``: the head
-    models' steps (default ``steps``), their ModelConfig from ``train_config``. Cells already in
+    (trajectories; 0 = all; empty: the 'gpu' set only); ``models``: names of MODELS (default all);
+    ``head_steps``, ``head_batch``: the head models' steps (default ``steps``) and batch, their
+    ModelConfig from ``train_config``. Cells already in
     OUT/ceiling.json from a run of the same study (same data, seeds and steps) are kept, not refitted,
     so a run that adds models or sizes fits only those. Returns the results dict."""
     from tqdm import tqdm
@@ -507,12 +510,12 @@ def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int,
         t1 = time.time()
         for s in range(seeds):
             if head:
-                runs.append(fit_head(tr, va, tests, oracle == "occupancy", mc, head_steps, seed=s))
+                runs.append(fit_head(tr, va, tests, oracle == "occupancy", mc, head_steps, seed=s, batch=head_batch))
             else:
                 runs.append(fit(tr, va, tests, oracle, hidden, n_ids, steps, seed=s))
             bar.update(1)
         cell = {"train_trajectories": int(len(sets[t]["train"])), "train_examples": int(len(tr["dp"])),
-                "steps": head_steps if head else steps, "fit_seconds": time.time() - t1, "runs": runs}
+                "steps": head_steps if head else steps, "batch": head_batch if head else 64, "fit_seconds": time.time() - t1, "runs": runs}
         for name in tests:
             for q in ("trans_mm", "rot_deg"):
                 v = np.array([r[name][q] for r in runs])
@@ -580,21 +583,24 @@ def write_outputs(out: str, res: dict) -> None:
 def main(argv) -> None:
     cfg, ex = cli.parse_args(argv, extra={"out": None, "trajectories": 1200, "gpu-n": 256, "workers": 1,
                                           "steps": 12000, "seeds": 3, "large-sizes": "0", "models": "",
-                                          "head-steps": 0, "train-config": "experiments/configs/paper_1obj.py"})
+                                          "head-steps": 0, "head-batch": 64,
+                                          "train-config": "experiments/configs/paper_1obj.py"})
     if not ex["out"]:
         raise cli.ConfigError("--out DIR is required")
-    for k, lo in (("trajectories", 2), ("gpu-n", 2), ("workers", 1), ("steps", 1), ("seeds", 1), ("head-steps", 0)):
+    for k, lo in (("trajectories", 2), ("gpu-n", 2), ("workers", 1), ("steps", 1), ("seeds", 1), ("head-steps", 0), ("head-batch", 1)):
         cli.check_range(f"--{k}", int(ex[k]), lo)
     try:
-        sizes = [int(k) for k in str(ex["large-sizes"]).split(",") if k.strip()]
+        sizes = [] if str(ex["large-sizes"]) == "none" else [
+            int(k) for k in str(ex["large-sizes"]).split(",") if k.strip()]
     except ValueError:
         raise cli.ConfigError(f"--large-sizes must be comma-separated integers, got {ex['large-sizes']!r}") from None
     models = [m.strip() for m in str(ex["models"]).split(";") if m.strip()] or None   # names hold commas
     if not os.path.isfile(ex["train-config"]):
         raise cli.ConfigError(f"--train-config {ex['train-config']}: no such file")
     res = run(cfg, ex["out"], int(ex["trajectories"]), int(ex["gpu-n"]), int(ex["workers"]), int(ex["steps"]),
-              int(ex["seeds"]), progress=sys.stderr.isatty(), sizes=sizes or [0], models=models,
-              head_steps=int(ex["head-steps"]) or None, train_config=ex["train-config"])
+              int(ex["seeds"]), progress=sys.stderr.isatty(), sizes=sizes, models=models,
+              head_steps=int(ex["head-steps"]) or None, train_config=ex["train-config"],
+              head_batch=int(ex["head-batch"]))
     with open(os.path.join(ex["out"], "ceiling.md")) as f:
         print(f.read())
     print(f"simulated in {res['sim']['seconds']:.0f} s; wrote {ex['out']}/ceiling.json, ceiling.md, ceiling.png")

@@ -25,10 +25,90 @@ import flax.linen as nn
 Array = jax.Array
 
 __all__ = [
-    "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
+    "conv3d", "Conv3D", "IM2COL_MAX_ELEMENTS", "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
     "UNet2D", "Encoder2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
     "MultiView2DNet", "motion_from_raw", "MotionOutput",
 ]
+
+
+# ----------------------------------------------------------------------------------------------
+# 3D convolution (fast on the CPU too)
+
+IM2COL_MAX_ELEMENTS = 1 << 28     # patch tensor above this (1 GiB in f32): lax.conv even on the CPU
+IM2COL_MIN_ELEMENTS = 1 << 20     # and below this: small convs are not slow in XLA, and im2col compiles slower
+
+
+def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: str = "auto") -> Array:
+    """'SAME'-padded 3D convolution, channels-last: x f32[B, X, Y, Z, C], kernel f32[kx, ky, kz, C, F]
+    -> f32[B, ceil(X / sx), ceil(Y / sy), ceil(Z / sz), F]; the same numbers as
+    `lax.conv_general_dilated(x, kernel, strides, 'SAME', ('NDHWC', 'DHWIO', 'NDHWC'))` (and `nn.Conv`).
+
+    impl 'xla': that lax call (cuDNN on a GPU). 'im2col': the kx*ky*kz shifted, strided views of the
+    padded input concatenated on the channel axis, then one matmul with the flattened kernel.
+    'auto' (default): 'im2col' on the CPU backend when its patch tensor has between
+    IM2COL_MIN_ELEMENTS and IM2COL_MAX_ELEMENTS elements, else 'xla'. Why: XLA's CPU 3D convolution
+    is slow; on this project's 2-core CPU (JAX 0.9.2, fwd+bwd) im2col took 0.54 s vs 8.1 s for
+    32 -> 32 channels, stride 2, batch 64 at 16^3 (ours' dynamics head), 0.57 vs 8.8 s for 16 -> 16,
+    stride 2, batch 8 at 64x64x16, and 0.93 vs 4.4 s for 8 -> 64, stride 1, batch 24 at 32x32x8 (a
+    sub-pixel up-sampling conv). It compiles slower (1.3 s vs 0.5 s for one conv's gradient), so
+    small convs stay on XLA: ours' quickstart train step (batch 4, 2 views, 32x32x8) took 2.53 s with
+    XLA's convs (compile 39 s), 1.05 s with im2col everywhere (compile 104 s) and 1.04 s at the
+    2^20 threshold (compile 62 s). 2D convolutions are not slow there and stay `nn.Conv`.
+    """
+    if impl not in ("auto", "xla", "im2col"):
+        raise ValueError(f"conv3d impl must be 'auto', 'xla' or 'im2col', got {impl!r}")
+    strides = tuple(int(s) for s in strides)
+    ks = kernel.shape[:3]
+    B, C = x.shape[0], x.shape[-1]
+    pads, outs = [], []
+    for n, k, st in zip(x.shape[1:4], ks, strides):
+        o = -(-n // st)
+        tot = max((o - 1) * st + k - n, 0)
+        pads.append((tot // 2, tot - tot // 2))
+        outs.append(o)
+    if impl == "auto":
+        n = B * outs[0] * outs[1] * outs[2] * ks[0] * ks[1] * ks[2] * C
+        fits = IM2COL_MIN_ELEMENTS <= n <= IM2COL_MAX_ELEMENTS
+        impl = "im2col" if jax.default_backend() == "cpu" and fits else "xla"
+    if impl == "xla":
+        return jax.lax.conv_general_dilated(x, kernel, strides, "SAME",
+                                            dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+    if ks == (1, 1, 1) and strides == (1, 1, 1):
+        return x @ kernel.reshape(C, -1)
+    xp = jnp.pad(x, ((0, 0), *pads, (0, 0)))
+    cols = [jax.lax.slice(xp, (0, a, b, c, 0),
+                          (B, a + (outs[0] - 1) * strides[0] + 1, b + (outs[1] - 1) * strides[1] + 1,
+                           c + (outs[2] - 1) * strides[2] + 1, C), (1, *strides, 1))
+            for a in range(ks[0]) for b in range(ks[1]) for c in range(ks[2])]
+    return jnp.concatenate(cols, axis=-1) @ kernel.reshape(-1, kernel.shape[-1])
+
+
+class Conv3D(nn.Module):
+    """`nn.Conv` for 3D kernels with 'SAME' padding, computed by `conv3d` (fast on the CPU as well).
+
+    Its parameters are nn.Conv's, with the same names, shapes, initialisers and creation order
+    (kernel f32[kx, ky, kz, C, features] lecun-normal, bias f32[features] zeros), so params and
+    checkpoints of either load into the other and `init` draws the same values.
+    f32[B, X, Y, Z, C] -> f32[B, X', Y', Z', features] (X' = ceil(X / stride), ...).
+    """
+    features: int
+    kernel_size: Sequence[int] = (3, 3, 3)
+    strides: Sequence[int] = (1, 1, 1)
+    use_bias: bool = True
+    kernel_init: nn.initializers.Initializer = nn.initializers.lecun_normal()
+    bias_init: nn.initializers.Initializer = nn.initializers.zeros_init()
+    impl: str = "auto"
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        ks = tuple(self.kernel_size)
+        if x.ndim != 5 or len(ks) != 3:
+            raise ValueError(f"Conv3D wants f32[B, X, Y, Z, C] and a 3D kernel, got {x.shape} and {ks}")
+        kernel = self.param("kernel", self.kernel_init, ks + (x.shape[-1], self.features), jnp.float32)
+        bias = self.param("bias", self.bias_init, (self.features,), jnp.float32) if self.use_bias else None
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias)
+        y = conv3d(x, kernel, self.strides, self.impl)
+        return y if bias is None else y + bias
 
 
 # ----------------------------------------------------------------------------------------------
@@ -77,7 +157,7 @@ class SubpixelUp3D(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        x = nn.Conv(8 * self.features, (self.kernel,) * 3, padding="SAME", name="conv")(x)
+        x = Conv3D(8 * self.features, (self.kernel,) * 3, name="conv")(x)
         return depth_to_space_3d(x)
 
 
@@ -134,8 +214,9 @@ class _ConvNormRelu(nn.Module):
     @nn.compact
     def __call__(self, x: Array, train: bool = False) -> Array:
         nd = len(self.kernel)
-        x = nn.Conv(self.features, self.kernel, strides=(self.stride,) * nd, padding="SAME",
-                    use_bias=self.norm == "none", name="conv")(x)
+        conv = Conv3D if nd == 3 else nn.Conv
+        x = conv(self.features, self.kernel, strides=(self.stride,) * nd, use_bias=self.norm == "none",
+                 name="conv")(x)
         return nn.relu(Norm(self.norm, name="norm")(x, train))
 
 
@@ -227,7 +308,7 @@ class UNet3D(nn.Module):
             x = SubpixelUp3D(c, name=f"up{l}")(x)
             x = nn.relu(Norm(self.norm, name=f"up{l}_norm")(x, train))
             x = jnp.concatenate([x, skips[-1 - l]], axis=-1)
-        return nn.Conv(self.out_features, (1, 1, 1), name="out")(x)
+        return Conv3D(self.out_features, (1, 1, 1), name="out")(x)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -290,7 +371,7 @@ class DynamicsHead(nn.Module):
         if len(self.conv_channels) != len(self.conv_strides):
             raise ValueError("DynamicsHead: conv_channels and conv_strides differ in length")
         for l, (c, s) in enumerate(zip(self.conv_channels, self.conv_strides)):
-            x = nn.relu(nn.Conv(c, (3, 3, 3), strides=(s,) * 3, padding="SAME", name=f"conv{l}")(x))
+            x = nn.relu(Conv3D(c, (3, 3, 3), strides=(s,) * 3, name=f"conv{l}")(x))
         x = x.reshape(x.shape[0], -1)
         x = nn.Dense(self.hidden, name="fc")(x)
         x = nn.relu(nn.LayerNorm(name="fc_norm")(x) if self.fc_norm else x)
@@ -327,10 +408,10 @@ class Detector3D(nn.Module):
         x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, name="trunk0")(m, train)
         x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, name="trunk1")(x, train)
         k1 = (1, 1, 1)
-        heat = nn.Conv(1, k1, bias_init=nn.initializers.constant(-2.19), name="heatmap")(x)[..., 0]
-        size = nn.Conv(3, k1, name="size")(x)
-        offset = nn.Conv(3, k1, name="offset")(x)
-        mask = nn.Conv(1, k1, name="mask")(x)[..., 0]
+        heat = Conv3D(1, k1, bias_init=nn.initializers.constant(-2.19), name="heatmap")(x)[..., 0]
+        size = Conv3D(3, k1, name="size")(x)
+        offset = Conv3D(3, k1, name="offset")(x)
+        mask = Conv3D(1, k1, name="mask")(x)[..., 0]
         return {"heatmap": heat, "size": size, "offset": offset, "mask": mask}
 
 

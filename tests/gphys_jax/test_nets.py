@@ -332,3 +332,33 @@ def test_dynamics_head_fc_norm_adds_only_the_norm():
     shapes = lambda m: jax.eval_shape(m.init, FAST_KEY, jnp.zeros(x), jnp.zeros(a))
     off, on = shapes(N.DynamicsHead(hidden=32)), shapes(N.DynamicsHead(hidden=32, fc_norm=True))
     assert "fc_norm" not in off["params"] and n_params(on) - n_params(off) == 2 * 32
+
+
+@pytest.mark.parametrize("shape,kernel,strides", [((2, 5, 7, 3, 4), 3, (1, 1, 1)), ((2, 5, 7, 3, 4), 3, (2, 2, 2)),
+                                                  ((1, 9, 6, 4, 3), 3, (2, 1, 2)), ((2, 4, 4, 4, 3), 1, (1, 1, 1))])
+def test_conv3d_im2col_is_lax_conv(shape, kernel, strides):
+    """`Conv3D` (im2col and xla) against flax's own nn.Conv: same init draws, outputs and gradients."""
+    import flax.linen as nn
+    x = jax.random.normal(jax.random.PRNGKey(1), shape)
+    ref = nn.Conv(6, (kernel,) * 3, strides=strides, padding="SAME")
+    pr = ref.init(jax.random.PRNGKey(3), x)
+    loss = lambda m: lambda p, x: jnp.sum(jnp.sin(m.apply(p, x)))  # noqa: E731
+    g_ref = jax.grad(loss(ref), argnums=(0, 1))(pr, x)
+    for impl in ("im2col", "xla"):
+        m = N.Conv3D(6, (kernel,) * 3, strides=strides, impl=impl)
+        pm = m.init(jax.random.PRNGKey(3), x)
+        assert jax.tree.structure(pm) == jax.tree.structure(pr)
+        assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(pm), jax.tree.leaves(pr)))
+        np.testing.assert_allclose(m.apply(pr, x), ref.apply(pr, x), atol=1e-5, rtol=1e-5)
+        for a, b in zip(jax.tree.leaves(jax.grad(loss(m), argnums=(0, 1))(pr, x)), jax.tree.leaves(g_ref)):
+            np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="impl"):
+        N.conv3d(x, pr["params"]["kernel"], strides, impl="fft")
+
+
+def test_conv3d_auto_uses_im2col_for_large_convs_on_the_cpu():
+    prims = lambda shape: {e.primitive.name for e in jax.make_jaxpr(  # noqa: E731
+        lambda x, k: N.conv3d(x, k, (2, 2, 2)))(jnp.zeros(shape), jnp.zeros((3, 3, 3, shape[-1], 8))).eqns}
+    assert jax.default_backend() == "cpu"
+    assert "conv_general_dilated" in prims((1, 8, 8, 8, 4))                     # 3,456 patch elements: XLA
+    assert "conv_general_dilated" not in prims((8, 32, 32, 16, 8))              # 1.8M: im2col
