@@ -60,8 +60,9 @@ import numpy as np
 
 from envs import cli
 
-__all__ = ["simulate", "examples", "footprint_profiles", "features", "fit", "splits", "train_sets", "run",
-           "write_outputs", "main", "MODELS", "PROFILE_ANGLES"]
+__all__ = ["simulate", "examples", "footprint_profiles", "features", "fit", "head_config", "occupancy_crops",
+           "fit_head", "splits", "train_sets", "run", "write_outputs", "main", "MODELS", "HEAD_MODELS",
+           "PROFILE_ANGLES"]
 
 # name: (oracle: None | 'id' | 'geometry', hidden layers) for the xyz MLP;
 #       ('head' | 'occupancy', None) for ours' dynamics head (`fit_head`)
