@@ -45,7 +45,8 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
 
     impl 'xla': that lax call (cuDNN on a GPU). 'im2col': the kx*ky*kz shifted, strided views of the
     padded input concatenated on the channel axis, then one matmul with the flattened kernel.
-    'auto' (default): 'im2col' on the CPU backend when its patch tensor has between
+    'auto' (default; decided at trace time from `jax.default_backend()`, so a program jitted onto
+    CPU devices of a GPU machine keeps 'xla'): 'im2col' on the CPU backend when its patch tensor has between
     IM2COL_MIN_ELEMENTS and IM2COL_MAX_ELEMENTS elements, else 'xla'. Why: XLA's CPU 3D convolution
     is slow; on this project's 2-core CPU (JAX 0.9.2, fwd+bwd) im2col took 0.54 s vs 8.1 s for
     32 -> 32 channels, stride 2, batch 64 at 16^3 (ours' dynamics head), 0.57 vs 8.8 s for 16 -> 16,
