@@ -252,29 +252,47 @@ def fit(train: dict, val: dict, tests: dict, oracle: str | None, hidden, n_ids: 
     "best_step", "val_loss".
     """
     import jax
-    import optax
 
-    from gphys_jax import losses, metrics, nets
+    from gphys_jax import nets
 
     net = nets.XYZMLP(tuple(hidden))
     X = {k: features(v, oracle, n_ids) for k, v in (("train", train), ("val", val), *tests.items())}
     Y = {k: (v["dp"], v["dq"]) for k, v in (("train", train), ("val", val), *tests.items())}
-    key = jax.random.PRNGKey(seed)
-    params = net.init(key, *(x[:1] for x in X["train"]))
+    params = net.init(jax.random.PRNGKey(seed), *(x[:1] for x in X["train"]))
+    return _train_select_score(lambda p, x: net.apply(p, *x), params, X, Y, list(tests), steps, seed, batch,
+                               lr, every, chunk=None)
+
+
+def _train_select_score(forward, params, X: dict, Y: dict, tests, steps: int, seed: int, batch: int,
+                        lr: float, every: int, chunk: int | None) -> dict:
+    """The fit protocol shared by `fit` and `fit_head`: Adam on eq. 1 over random batches of
+    X['train'] (a tuple of arrays, one row per example) against Y['train'] = (dp, dq); every `every`
+    steps the eq. 1 loss on X['val'], keeping the parameters of the lowest; then the kept ones
+    scored on each name in ``tests``. forward(params, x) -> (dp, dq); ``chunk``: predict that many
+    examples per call (None: all at once). Returns {"best_step", "val_loss", name: {...}}."""
+    import jax
+    import optax
+
+    from gphys_jax import losses, metrics
+
     opt = optax.adam(lr)
     state = opt.init(params)
 
-    def loss_fn(p, x, y):
-        dp, dq = net.apply(p, *x)
-        return losses.motion_loss(dp, dq, y[0], y[1])
-
     @jax.jit
     def step(p, s, x, y):
-        l, g = jax.value_and_grad(loss_fn)(p, x, y)
+        l, g = jax.value_and_grad(lambda p: losses.motion_loss(*forward(p, x), y[0], y[1]))(p)
         u, s = opt.update(g, s, p)
         return optax.apply_updates(p, u), s, l
 
-    apply = jax.jit(net.apply)
+    predict_jit = jax.jit(forward)
+
+    def predict(p, name):
+        x = X[name]
+        if chunk is None:
+            return predict_jit(p, x)
+        out = [predict_jit(p, tuple(a[i:i + chunk] for a in x)) for i in range(0, len(x[0]), chunk)]
+        return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
+
     rng = np.random.default_rng(seed)
     n = len(Y["train"][0])
     best = (np.inf, params, 0)
@@ -282,12 +300,12 @@ def fit(train: dict, val: dict, tests: dict, oracle: str | None, hidden, n_ids: 
         b = rng.integers(0, n, size=batch)
         params, state, _ = step(params, state, tuple(x[b] for x in X["train"]), (Y["train"][0][b], Y["train"][1][b]))
         if it % every == 0 or it == steps:
-            vl = float(loss_fn(params, X["val"], Y["val"]))
+            vl = float(losses.motion_loss(*predict(params, "val"), *Y["val"]))
             if vl < best[0]:
                 best = (vl, params, it)
     out = {"best_step": best[2], "val_loss": best[0]}
     for name in tests:
-        dp, dq = apply(best[1], *X[name])
+        dp, dq = predict(best[1], name)
         out[name] = {"trans_mm": float(np.mean(metrics.translation_error_mm(dp, Y[name][0]))),
                      "rot_deg": float(np.mean(metrics.rotation_error_deg(dq, Y[name][1]))), "n": int(len(dp))}
     return out
@@ -348,9 +366,8 @@ def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: in
     """
     import jax
     import jax.numpy as jnp
-    import optax
 
-    from gphys_jax import losses, metrics, nets
+    from gphys_jax import nets
     from gphys_jax.model import _action_fields
 
     net = nets.DynamicsHead(mc.dyn_channels, mc.dyn_strides, mc.dyn_hidden, mc.dp_scale, fc_norm=mc.dyn_fc_norm)
@@ -369,45 +386,8 @@ def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: in
 
     D = {k: data(v) for k, v in (("train", train), ("val", val), *tests.items())}
     params = net.init(jax.random.PRNGKey(seed), jnp.zeros((1, S, S, S, 5 if occupancy else 4)))
-    opt = optax.adam(lr)
-    state = opt.init(params)
-
-    def loss_fn(p, x, y):
-        dp, dq = net.apply(p, inputs(*x))
-        return losses.motion_loss(dp, dq, y[0], y[1])
-
-    @jax.jit
-    def step(p, s, x, y):
-        l, g = jax.value_and_grad(loss_fn)(p, x, y)
-        u, s = opt.update(g, s, p)
-        return optax.apply_updates(p, u), s, l
-
-    predict = jax.jit(lambda p, x: net.apply(p, inputs(*x)))
-
-    def evaluate(p, name, chunk=512):
-        x, _ = D[name]
-        out = [predict(p, tuple(a[i:i + chunk] for a in x)) for i in range(0, len(x[0]), chunk)]
-        return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
-
-    rng = np.random.default_rng(seed)
-    x_tr, y_tr = D["train"]
-    n = len(y_tr[0])
-    best = (np.inf, params, 0)
-    for it in range(1, steps + 1):
-        b = rng.integers(0, n, size=batch)
-        params, state, _ = step(params, state, tuple(a[b] for a in x_tr), (y_tr[0][b], y_tr[1][b]))
-        if it % every == 0 or it == steps:
-            dp, dq = evaluate(params, "val")
-            vl = float(losses.motion_loss(dp, dq, *D["val"][1]))
-            if vl < best[0]:
-                best = (vl, params, it)
-    out = {"best_step": best[2], "val_loss": best[0]}
-    for name in tests:
-        dp, dq = evaluate(best[1], name)
-        y = D[name][1]
-        out[name] = {"trans_mm": float(np.mean(metrics.translation_error_mm(dp, y[0]))),
-                     "rot_deg": float(np.mean(metrics.rotation_error_deg(dq, y[1]))), "n": int(len(dp))}
-    return out
+    return _train_select_score(lambda p, x: net.apply(p, inputs(*x)), params, {k: v[0] for k, v in D.items()},
+                               {k: v[1] for k, v in D.items()}, list(tests), steps, seed, batch, lr, every, chunk=512)
 
 
 def _zero(ex: dict) -> dict:
