@@ -65,7 +65,7 @@ __all__ = ["simulate", "examples", "footprint_profiles", "features", "fit", "hea
            "PROFILE_ANGLES"]
 
 # name: (oracle: None | 'id' | 'geometry', hidden layers) for the xyz MLP;
-#       ('head' | 'occupancy', None) for ours' dynamics head (`fit_head`)
+#       ('head' | 'occupancy' [+ '+push'], None) for ours' dynamics head (`fit_head`)
 MODELS = {
     "xyz": (None, (32, 32, 32, 32)),
     "xyz, wide": (None, (128, 128, 128, 128)),
@@ -75,8 +75,10 @@ MODELS = {
     "xyz + geometry oracle, wide": ("geometry", (128, 128, 128, 128)),
     "dynamics head, action only": ("head", None),
     "dynamics head + occupancy oracle": ("occupancy", None),
+    "dynamics head + push numbers": ("head+push", None),
+    "dynamics head + occupancy oracle + push numbers": ("occupancy+push", None),
 }
-HEAD_MODELS = ("head", "occupancy")
+HEAD_MODELS = ("head", "occupancy", "head+push", "occupancy+push")
 PROFILE_ANGLES = 16   # the geometry oracle's footprint samples, every 22.5 degrees from the push direction
 _SIM_KEYS = ("obj_pos", "obj_quat", "obj_id", "action", "dp", "dq", "contact")
 
@@ -354,7 +356,7 @@ def occupancy_crops(sim: dict, sim_dir: str, size: int, voxel: float, progress: 
 
 
 def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: int, seed: int,
-             batch: int = 64, lr: float = 1e-3, every: int = 250) -> dict:
+             batch: int = 64, lr: float = 1e-3, every: int = 250, push_vector: bool = False) -> dict:
     """Train ours' dynamics head (`nets.DynamicsHead` with ``mc``'s channels, strides, width and
     dp_scale) on ``train``, select on ``val``, score ``tests``: the same protocol and returns as `fit`.
 
@@ -363,12 +365,14 @@ def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: in
     mc.action_gain) and, with ``occupancy``, the object's true occupancy in that crop (the examples'
     'occ' u8[E, S, S, S]) as one more channel, in place of the scene memory. So 'occupancy' is ours
     with perfect perception, and 'head' is ours with none (it knows only the push relative to the object).
+    With ``push_vector`` the head also gets the push as 4 numbers at its dense layer
+    (`gphys_jax.model.push_vector`, ours' `dyn_push_vector` option).
     """
     import jax
     import jax.numpy as jnp
 
     from gphys_jax import nets
-    from gphys_jax.model import _action_fields
+    from gphys_jax.model import _action_fields, push_vector as push_numbers
 
     net = nets.DynamicsHead(mc.dyn_channels, mc.dyn_strides, mc.dyn_hidden, mc.dp_scale, fc_norm=mc.dyn_fc_norm)
     S = mc.crop_size
@@ -384,9 +388,14 @@ def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: in
         occ = ex["occ"] if occupancy else np.zeros((len(ex["dp"]), 1, 1, 1), np.uint8)
         return (ex["pos"].astype(np.float32), ex["action"].astype(np.float32), occ), (ex["dp"], ex["dq"])
 
+    def apply(p, x):
+        vec = push_numbers(x[0][:, None], x[1])[:, 0] if push_vector else None
+        return net.apply(p, inputs(*x), vec=vec)
+
     D = {k: data(v) for k, v in (("train", train), ("val", val), *tests.items())}
-    params = net.init(jax.random.PRNGKey(seed), jnp.zeros((1, S, S, S, 5 if occupancy else 4)))
-    return _train_select_score(lambda p, x: net.apply(p, inputs(*x)), params, {k: v[0] for k, v in D.items()},
+    params = net.init(jax.random.PRNGKey(seed), jnp.zeros((1, S, S, S, 5 if occupancy else 4)),
+                      vec=jnp.zeros((1, 4)) if push_vector else None)
+    return _train_select_score(apply, params, {k: v[0] for k, v in D.items()},
                                {k: v[1] for k, v in D.items()}, list(tests), steps, seed, batch, lr, every, chunk=512)
 
 
@@ -460,7 +469,7 @@ def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int,
     mc = occ = None
     if any(MODELS[m][0] in HEAD_MODELS for m in models):
         mc = head_config(train_config)
-        if any(MODELS[m][0] == "occupancy" for m in models):
+        if any(MODELS[m][0].startswith("occupancy") for m in models if MODELS[m][0]):
             occ = occupancy_crops(sim, sim_dir, mc.crop_size, mc.crop_scale * float(mc.grid.voxel_size[0]), progress)
     n_ids = len(_objects.OBJECT_NAMES)
     tests = {"test_gpu": examples(sim, sp["test_gpu"], occ), "test_large": examples(sim, sp["test_large"], occ)}
@@ -491,7 +500,8 @@ def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int,
         t1 = time.time()
         for s in range(seeds):
             if head:
-                runs.append(fit_head(tr, va, tests, oracle == "occupancy", mc, head_steps, seed=s, batch=head_batch))
+                runs.append(fit_head(tr, va, tests, oracle.startswith("occupancy"), mc, head_steps, seed=s,
+                                     batch=head_batch, push_vector=oracle.endswith("+push")))
             else:
                 runs.append(fit(tr, va, tests, oracle, hidden, n_ids, steps, seed=s))
             bar.update(1)

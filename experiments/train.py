@@ -63,6 +63,7 @@ def default_config():
     m.dyn_strides = (1, 2, 2, 2)
     m.dyn_hidden = 256
     m.dyn_fc_norm = False                 # True: LayerNorm before the dynamics head's dense ReLU
+    m.dyn_push_vector = False             # True: the push as 4 numbers into the head's dense layer too (not in the paper)
     m.view_prediction = True
     m.view_hw = (32, 32)
     m.view_planes = 16

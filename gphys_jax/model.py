@@ -84,6 +84,8 @@ class ModelConfig:
     dyn_strides: tuple = (1, 2, 2, 2)
     dyn_hidden: int = 256
     dyn_fc_norm: bool = False                 # LayerNorm before the dynamics head's dense ReLU (not in the paper)
+    dyn_push_vector: bool = False              # also give the head the push as 4 numbers (start/end relative
+                                               # to the object, dm; 'xyz''s encoding) at its dense layer (not in the paper)
     dp_scale: float = 0.05                     # metres per unit of the raw translation output
     effector_radius: float = 0.01              # rod capsule radius (envs/arm.py)
     effector_length: float = 0.10              # the effector prism's height above its tip (envs/arm.py)
@@ -290,15 +292,16 @@ class GeometryAwareNet(nn.Module):
             view = self.view_decoder(feats, train)
         return m, det, view
 
-    def dyn(self, crops, fields):
-        """crops f32[N, S, S, S, F], fields f32[N, S, S, S, 4] -> (dp f32[N, 3], dq f32[N, 4])."""
-        return self.dynamics(crops, fields.astype(crops.dtype))
+    def dyn(self, crops, fields, push=None):
+        """crops f32[N, S, S, S, F], fields f32[N, S, S, S, 4], push f32[N, 4] (with `dyn_push_vector`)
+        -> (dp f32[N, 3], dq f32[N, 4])."""
+        return self.dynamics(crops, fields.astype(crops.dtype), push if self.cfg.dyn_push_vector else None)
 
     def init_all(self, rgb, depth, K, T_wc, view_valid, train=False):
         m, det, view = self.scene(rgb, depth, K, T_wc, view_valid, K[:, 0], T_wc[:, 0], train)
         S = self.cfg.crop_size
         crops = jnp.zeros((1, S, S, S, m.shape[-1]), m.dtype)
-        return self.dyn(crops, jnp.zeros((1, S, S, S, 4), m.dtype))
+        return self.dyn(crops, jnp.zeros((1, S, S, S, 4), m.dtype), jnp.zeros((1, 4), m.dtype))
 
 
 def _dummy_obs(cfg: ModelConfig, V: int = 1):
@@ -424,6 +427,12 @@ def _action_fields(cfg, state, action):
     return fields if cfg.action_gain == 1.0 else cfg.action_gain * fields
 
 
+def push_vector(pos: Array, action: Array) -> Array:
+    """The push relative to each object, as 'xyz' encodes it: pos f32[B, O, 3], action f32[B, 4]
+    (x0, y0, x1, y1 in metres) -> f32[B, O, 4], start and end minus the object's xy, in decimetres."""
+    return 10.0 * (action[:, None, :].astype(jnp.float32) - jnp.concatenate([pos[..., :2], pos[..., :2]], -1))
+
+
 def _mask_invalid(dp, dq, valid):
     dp = jnp.where(valid[..., None], dp, 0.0)
     dq = jnp.where(valid[..., None], dq, jnp.array([1.0, 0.0, 0.0, 0.0], dq.dtype))
@@ -435,8 +444,9 @@ def _ours_predict(variables, cfg, state, action):
     fields = _action_fields(cfg, state, action)
     S = cfg.crop_size
     crops = state.crops.reshape(B * O, S, S, S, -1).astype(cfg.dtype)
+    push = push_vector(state.pos, action).reshape(B * O, 4)
     (dp, dq), _ = _apply(GeometryAwareNet(cfg), variables, cfg, crops, fields.reshape(B * O, S, S, S, 4),
-                         method=GeometryAwareNet.dyn)
+                         push, method=GeometryAwareNet.dyn)
     dp = dp.astype(jnp.float32).reshape(B, O, 3)
     dq = dq.astype(jnp.float32).reshape(B, O, 4)
     return _mask_invalid(dp, dq, state.valid)
@@ -496,7 +506,7 @@ def _xyz_predict(variables, cfg, state, action):
     position and orientation (zeros if none)."""
     B, O = state.pos.shape[:2]
     pos, quat, valid = state.pos, state.quat, state.valid
-    rel_a = 10.0 * (action[:, None, :] - jnp.concatenate([pos[..., :2], pos[..., :2]], -1))   # [B, O, 4]
+    rel_a = push_vector(pos, action)                                                           # [B, O, 4]
     own = jnp.concatenate([jnp.zeros_like(pos[..., :2]), 10.0 * pos[..., 2:]], -1)
     neigh = None
     if cfg.xyz_neighbour:

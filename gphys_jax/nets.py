@@ -351,7 +351,9 @@ class DynamicsHead(nn.Module):
 
     Inputs: `crop` f32[B, S, S, S, C] (object-centred crop of the scene memory, S = 16 by default)
     and optionally `action` f32[B, S, S, S, A] (gripper occupancy 1 ch + gripper 3D flow 3 ch, in
-    the same crop); if `action` is None, `crop` must already hold those channels.
+    the same crop); if `action` is None, `crop` must already hold those channels. Optionally `vec`
+    f32[B, D]: numbers joined to the flattened conv features before the dense layer (the model's
+    `dyn_push_vector`: the push start/end relative to the object, as 'xyz' sees it; not in the paper).
     Four 3^3 convs without normalisation (the appendix lists "32, 32, 64" for four layers: we use
     32, 32, 64, 64), ReLU, strides (1, 2, 2, 2): 16^3 -> 2^3 x 64 = 512 features; flatten;
     Dense(256) (+ LayerNorm with `fc_norm`, off by default as in the paper) + ReLU;
@@ -366,7 +368,8 @@ class DynamicsHead(nn.Module):
     fc_norm: bool = False         # LayerNorm between the dense layer and its ReLU (as MultiView2DNet)
 
     @nn.compact
-    def __call__(self, crop: Array, action: Optional[Array] = None) -> Tuple[Array, Array]:
+    def __call__(self, crop: Array, action: Optional[Array] = None,
+                 vec: Optional[Array] = None) -> Tuple[Array, Array]:
         if crop.ndim != 5:
             raise ValueError(f"DynamicsHead wants crop f32[B, X, Y, Z, C], got shape {crop.shape}")
         x = crop if action is None else jnp.concatenate([crop, action.astype(crop.dtype)], axis=-1)
@@ -375,6 +378,10 @@ class DynamicsHead(nn.Module):
         for l, (c, s) in enumerate(zip(self.conv_channels, self.conv_strides)):
             x = nn.relu(Conv3D(c, (3, 3, 3), strides=(s,) * 3, name=f"conv{l}")(x))
         x = x.reshape(x.shape[0], -1)
+        if vec is not None:
+            if vec.ndim != 2 or vec.shape[0] != x.shape[0]:
+                raise ValueError(f"DynamicsHead wants vec f32[B, D] with B = {x.shape[0]}, got shape {vec.shape}")
+            x = jnp.concatenate([x, vec.astype(x.dtype)], -1)
         x = nn.Dense(self.hidden, name="fc")(x)
         x = nn.relu(nn.LayerNorm(name="fc_norm")(x) if self.fc_norm else x)
         return MotionOutput(self.dp_scale, name="head")(x)

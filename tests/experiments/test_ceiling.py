@@ -154,3 +154,6 @@ def test_the_occupancy_head_learns_what_the_action_alone_cannot_say():
     seeing = C.fit_head(tr, va, {"t": te}, True, mc, steps=150, seed=0, batch=16, every=50)["t"]["trans_mm"]
     assert blind < 0.6 * zero, (zero, blind)           # it learns the push direction
     assert seeing < 0.6 * blind, (blind, seeing)       # and, seeing the size, the distance
+    both = C.fit_head(tr, va, {"t": te}, True, mc, steps=150, seed=0, batch=16, every=50,
+                      push_vector=True)["t"]["trans_mm"]   # the push as numbers too (dyn_push_vector)
+    assert both < 0.6 * blind, (blind, both)

@@ -279,3 +279,26 @@ def test_memory_is_consistent_across_camera_subsets(ds, params):
     print(f"mean centred cosine similarity across camera subsets: memory {ours:.3f} vs 2D features {base:.3f}")
     assert ours > base
     assert ours > 0.3
+
+
+def test_push_vector_option_enters_only_the_dense_layer(ds, params):
+    """`dyn_push_vector`: the head's dense layer gets 4 more inputs, 10 * (push - object xy) in dm; with
+    those 4 kernel rows zeroed the model is exactly the default one with the same other weights."""
+    pos = jnp.array([[[0.1, -0.05, 0.03], [0.0, 0.2, 0.04]]])
+    a = jnp.array([[0.05, -0.05, 0.15, 0.0]])
+    np.testing.assert_allclose(M.push_vector(pos, a)[0], [[-0.5, 0.0, 0.5, 0.5], [0.5, -2.5, 1.5, -2.0]], atol=1e-6)
+    pv = M.init_params(tiny_cfg(ds, dyn_push_vector=True), 0)
+    k0 = params.variables["params"]["dynamics"]["fc"]["kernel"]
+    k1 = pv.variables["params"]["dynamics"]["fc"]["kernel"]
+    assert k1.shape == (k0.shape[0] + 4, k0.shape[1])
+    v = jax.tree.map(lambda x: x, params.variables)                      # default weights, fc widened
+    v["params"]["dynamics"]["fc"]["kernel"] = jnp.concatenate([k0, jnp.zeros((4, k0.shape[1]))], 0)
+    zero = M.Params(v, pv.config)
+    obs, _ = observation(ds, [0, 1])
+    st = M.perceive(params, obs)
+    acts = jnp.array([[-0.1, 0.0, 0.0, 0.0], [0.0, -0.1, 0.0, 0.05]])
+    for act in acts:
+        np.testing.assert_allclose(M.predict(zero, st, act)[0], M.predict(params, st, act)[0], atol=1e-6)
+    v["params"]["dynamics"]["fc"]["kernel"] = k1.at[:-4].set(k0)        # now the push rows count
+    moved = M.Params(v, pv.config)
+    assert not np.allclose(M.predict(moved, st, acts[0])[0], M.predict(params, st, acts[0])[0], atol=1e-6)
