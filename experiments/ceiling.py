@@ -65,7 +65,7 @@ __all__ = ["simulate", "examples", "footprint_profiles", "features", "fit", "hea
            "PROFILE_ANGLES"]
 
 # name: (oracle: None | 'id' | 'geometry', hidden layers) for the xyz MLP;
-#       ('head' | 'occupancy' [+ '+push'], None) for ours' dynamics head (`fit_head`)
+#       ('head' | 'occupancy' [+ '+push' | '@frame'], None) for ours' dynamics head (`fit_head`)
 MODELS = {
     "xyz": (None, (32, 32, 32, 32)),
     "xyz, wide": (None, (128, 128, 128, 128)),
@@ -77,8 +77,10 @@ MODELS = {
     "dynamics head + occupancy oracle": ("occupancy", None),
     "dynamics head + push numbers": ("head+push", None),
     "dynamics head + occupancy oracle + push numbers": ("occupancy+push", None),
+    "dynamics head, action only, push frame": ("head@frame", None),
+    "dynamics head + occupancy oracle, push frame": ("occupancy@frame", None),
 }
-HEAD_MODELS = ("head", "occupancy", "head+push", "occupancy+push")
+HEAD_MODELS = ("head", "occupancy", "head+push", "occupancy+push", "head@frame", "occupancy@frame")
 PROFILE_ANGLES = 16   # the geometry oracle's footprint samples, every 22.5 degrees from the push direction
 _SIM_KEYS = ("obj_pos", "obj_quat", "obj_id", "action", "dp", "dq", "contact")
 
@@ -356,7 +358,8 @@ def occupancy_crops(sim: dict, sim_dir: str, size: int, voxel: float, progress: 
 
 
 def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: int, seed: int,
-             batch: int = 64, lr: float = 1e-3, every: int = 250, push_vector: bool = False) -> dict:
+             batch: int = 64, lr: float = 1e-3, every: int = 250, push_vector: bool = False,
+             push_frame: bool = False) -> dict:
     """Train ours' dynamics head (`nets.DynamicsHead` with ``mc``'s channels, strides, width and
     dp_scale) on ``train``, select on ``val``, score ``tests``: the same protocol and returns as `fit`.
 
@@ -366,13 +369,17 @@ def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: in
     'occ' u8[E, S, S, S]) as one more channel, in place of the scene memory. So 'occupancy' is ours
     with perfect perception, and 'head' is ours with none (it knows only the push relative to the object).
     With ``push_vector`` the head also gets the push as 4 numbers at its dense layer
-    (`gphys_jax.model.push_vector`, ours' `dyn_push_vector` option).
+    (`gphys_jax.model.push_vector`, ours' `dyn_push_vector` option). With ``push_frame`` it works in
+    the push's frame (`gphys_jax.model.push_frame`): crop and push rotated about the object's centre so
+    that every push runs along +x, the prediction rotated back (`from_push_frame`) before the loss.
     """
     import jax
     import jax.numpy as jnp
 
     from gphys_jax import nets
+    from gphys_jax import model as M
     from gphys_jax.model import _action_fields, push_vector as push_numbers
+    from gphys_jax.rollout import rotate_crop
 
     net = nets.DynamicsHead(mc.dyn_channels, mc.dyn_strides, mc.dyn_hidden, mc.dp_scale, fc_norm=mc.dyn_fc_norm)
     S = mc.crop_size
@@ -388,9 +395,21 @@ def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: in
         occ = ex["occ"] if occupancy else np.zeros((len(ex["dp"]), 1, 1, 1), np.uint8)
         return (ex["pos"].astype(np.float32), ex["action"].astype(np.float32), occ), (ex["dp"], ex["dq"])
 
+    voxel = jnp.asarray(mc.grid.voxel_size, jnp.float32) * mc.crop_scale
+
     def apply(p, x):
-        vec = push_numbers(x[0][:, None], x[1])[:, 0] if push_vector else None
-        return net.apply(p, inputs(*x), vec=vec)
+        pos, action, occ = x
+        if not push_frame:
+            vec = push_numbers(pos[:, None], action)[:, 0] if push_vector else None
+            return net.apply(p, inputs(pos, action, occ), vec=vec)
+        yaw, act = M.push_frame(pos[:, None], action)
+        act = act[:, 0]
+        if occupancy:
+            q = M.geo.quat_from_yaw(-yaw)
+            occ = jax.vmap(lambda o, qq: rotate_crop(o[..., None].astype(jnp.float32), qq, voxel)[..., 0])(occ, q)
+        vec = push_numbers(pos[:, None], act)[:, 0] if push_vector else None
+        dp, dq = net.apply(p, inputs(pos, act, occ), vec=vec)
+        return M.from_push_frame(dp, dq, yaw)
 
     D = {k: data(v) for k, v in (("train", train), ("val", val), *tests.items())}
     params = net.init(jax.random.PRNGKey(seed), jnp.zeros((1, S, S, S, 5 if occupancy else 4)),
@@ -501,7 +520,8 @@ def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int,
         for s in range(seeds):
             if head:
                 runs.append(fit_head(tr, va, tests, oracle.startswith("occupancy"), mc, head_steps, seed=s,
-                                     batch=head_batch, push_vector=oracle.endswith("+push")))
+                                     batch=head_batch, push_vector=oracle.endswith("+push"),
+                                     push_frame=oracle.endswith("@frame")))
             else:
                 runs.append(fit(tr, va, tests, oracle, hidden, n_ids, steps, seed=s))
             bar.update(1)

@@ -433,6 +433,33 @@ def push_vector(pos: Array, action: Array) -> Array:
     return 10.0 * (action[:, None, :].astype(jnp.float32) - jnp.concatenate([pos[..., :2], pos[..., :2]], -1))
 
 
+def push_frame(pos: Array, action: Array):
+    """The push frame of each object: yaw about +z that turns the push direction into +x, and the push
+    rotated by minus that yaw about the object's centre. pos f32[B, O, 3], action f32[B, 4] (x0, y0,
+    x1, y1) -> (yaw f32[B], action f32[B, O, 4]). Physics on a level table is the same under any yaw,
+    so a head fed crops rotated by -yaw (`rollout.rotate_crop`) and these actions sees every push along
+    +x; `from_push_frame` turns its prediction back into the world frame."""
+    action = action.astype(jnp.float32)
+    d = action[:, 2:] - action[:, :2]
+    yaw = jnp.arctan2(d[:, 1], d[:, 0])
+    c, s = jnp.cos(-yaw)[:, None], jnp.sin(-yaw)[:, None]
+    ctr = pos[..., :2]
+
+    def rot(v):                                                  # v f32[B, O, 2] about the centres
+        r = v - ctr
+        return ctr + jnp.stack([c * r[..., 0] - s * r[..., 1], s * r[..., 0] + c * r[..., 1]], -1)
+
+    return yaw, jnp.concatenate([rot(jnp.broadcast_to(action[:, None, :2], ctr.shape)),
+                                 rot(jnp.broadcast_to(action[:, None, 2:], ctr.shape))], -1)
+
+
+def from_push_frame(dp: Array, dq: Array, yaw: Array):
+    """Motion predicted in the push frame -> world frame: dp f32[..., 3], dq f32[..., 4], yaw f32[...]
+    (broadcast against dp[..., 0]) -> (R_z(yaw) dp, q_z(yaw) dq q_z(yaw)^-1)."""
+    q = geo.quat_from_yaw(jnp.broadcast_to(yaw, dp.shape[:-1]))
+    return geo.quat_rotate(q, dp), geo.quat_mul(geo.quat_mul(q, dq), geo.quat_conj(q))
+
+
 def _mask_invalid(dp, dq, valid):
     dp = jnp.where(valid[..., None], dp, 0.0)
     dq = jnp.where(valid[..., None], dq, jnp.array([1.0, 0.0, 0.0, 0.0], dq.dtype))

@@ -157,3 +157,6 @@ def test_the_occupancy_head_learns_what_the_action_alone_cannot_say():
     both = C.fit_head(tr, va, {"t": te}, True, mc, steps=150, seed=0, batch=16, every=50,
                       push_vector=True)["t"]["trans_mm"]   # the push as numbers too (dyn_push_vector)
     assert both < 0.6 * blind, (blind, both)
+    framed = C.fit_head(tr, va, {"t": te}, True, mc, steps=150, seed=0, batch=16, every=50,
+                        push_frame=True)["t"]["trans_mm"]   # crop and push turned into the push's frame
+    assert framed < 0.6 * blind, (blind, framed)

@@ -302,3 +302,30 @@ def test_push_vector_option_enters_only_the_dense_layer(ds, params):
     v["params"]["dynamics"]["fc"]["kernel"] = k1.at[:-4].set(k0)        # now the push rows count
     moved = M.Params(v, pv.config)
     assert not np.allclose(M.predict(moved, st, acts[0])[0], M.predict(params, st, acts[0])[0], atol=1e-6)
+
+
+def test_push_frame_against_scipy():
+    """push_frame turns the push into +x about each object's centre; from_push_frame maps a push-frame
+    motion back to the world (checked with scipy's rotations, wxyz vs scipy's xyzw)."""
+    from scipy.spatial.transform import Rotation as Rot
+
+    pos = jnp.array([[[0.1, 0.0, 0.03], [0.0, 0.2, 0.05]]])
+    a = jnp.array([[0.1, -0.05, 0.1, 0.05]])                            # from (0.1, -0.05) along +y, 10 cm
+    yaw, act = M.push_frame(pos, a)
+    np.testing.assert_allclose(yaw, [np.pi / 2], atol=1e-6)
+    # about object 0 (0.1, 0): start (0, -0.05) -> (-0.05, 0); end (0, 0.05) -> (0.05, 0)
+    np.testing.assert_allclose(act[0, 0], [0.05, 0.0, 0.15, 0.0], atol=1e-6)
+    # about object 1 (0, 0.2): start (0.1, -0.25) -> (-0.25, -0.1)
+    np.testing.assert_allclose(act[0, 1], [-0.25, 0.1, -0.15, 0.1], atol=1e-6)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        y = rng.uniform(-np.pi, np.pi)
+        dp = rng.normal(size=3)
+        r = Rot.from_rotvec(rng.normal(size=3) * 0.5)
+        x, yy, z, w = r.as_quat()
+        wp, wq = M.from_push_frame(jnp.asarray(dp, jnp.float32), jnp.array([w, x, yy, z], jnp.float32), jnp.float32(y))
+        Rz = Rot.from_euler("z", y)
+        np.testing.assert_allclose(wp, Rz.apply(dp), atol=1e-5)
+        ref = (Rz * r * Rz.inv()).as_quat()
+        got = np.array([wq[1], wq[2], wq[3], wq[0]])
+        assert min(np.abs(got - ref).max(), np.abs(got + ref).max()) < 1e-5
