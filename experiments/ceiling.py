@@ -64,7 +64,7 @@ __all__ = ["simulate", "examples", "footprint_profiles", "features", "fit", "hea
            "fit_head", "splits", "train_sets", "run", "write_outputs", "main", "MODELS", "HEAD_MODELS",
            "PROFILE_ANGLES"]
 
-# name: (oracle: None | 'id' | 'geometry', hidden layers) for the xyz MLP;
+# name: (oracle: None | 'id' | 'geometry' [+ '@frame': in the push's frame, `fit`], hidden layers) for the xyz MLP;
 #       ('head' | 'occupancy' [+ '+push' | '@frame'], None) for ours' dynamics head (`fit_head`)
 MODELS = {
     "xyz": (None, (32, 32, 32, 32)),
@@ -73,6 +73,9 @@ MODELS = {
     "xyz + id oracle, wide": ("id", (128, 128, 128, 128)),
     "xyz + geometry oracle": ("geometry", (32, 32, 32, 32)),
     "xyz + geometry oracle, wide": ("geometry", (128, 128, 128, 128)),
+    "xyz, push frame": ("@frame", (32, 32, 32, 32)),
+    "xyz, wide, push frame": ("@frame", (128, 128, 128, 128)),
+    "xyz + geometry oracle, wide, push frame": ("geometry@frame", (128, 128, 128, 128)),
     "dynamics head, action only": ("head", None),
     "dynamics head + occupancy oracle": ("occupancy", None),
     "dynamics head + push numbers": ("head+push", None),
@@ -259,12 +262,26 @@ def fit(train: dict, val: dict, tests: dict, oracle: str | None, hidden, n_ids: 
 
     from gphys_jax import nets
 
+    from gphys_jax import model as M
+
     net = nets.XYZMLP(tuple(hidden))
-    X = {k: features(v, oracle, n_ids) for k, v in (("train", train), ("val", val), *tests.items())}
+    framed = oracle is not None and oracle.endswith("@frame")
+    base = (oracle[:-len("@frame")] or None) if framed else oracle
+
+    def feats(ex):
+        if not framed:
+            return features(ex, base, n_ids)
+        yaw, act = M.push_frame(np.asarray(ex["pos"])[:, None], np.asarray(ex["action"]))
+        yaw = np.asarray(yaw, np.float32)
+        quat = np.asarray(M.geo.quat_mul(M.geo.quat_from_yaw(-yaw), ex["quat"]), np.float32)
+        return (*features(dict(ex, action=np.asarray(act[:, 0]), quat=quat), base, n_ids), yaw)
+
+    X = {k: feats(v) for k, v in (("train", train), ("val", val), *tests.items())}
     Y = {k: (v["dp"], v["dq"]) for k, v in (("train", train), ("val", val), *tests.items())}
-    params = net.init(jax.random.PRNGKey(seed), *(x[:1] for x in X["train"]))
-    return _train_select_score(lambda p, x: net.apply(p, *x), params, X, Y, list(tests), steps, seed, batch,
-                               lr, every, chunk=None)
+    params = net.init(jax.random.PRNGKey(seed), *(x[:1] for x in X["train"][:4]))
+    forward = ((lambda p, x: M.from_push_frame(*net.apply(p, *x[:4]), x[4])) if framed
+               else (lambda p, x: net.apply(p, *x)))
+    return _train_select_score(forward, params, X, Y, list(tests), steps, seed, batch, lr, every, chunk=None)
 
 
 def _train_select_score(forward, params, X: dict, Y: dict, tests, steps: int, seed: int, batch: int,

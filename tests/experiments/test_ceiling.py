@@ -64,6 +64,11 @@ def test_the_shape_oracle_learns_what_xyz_cannot_see():
     # a third of zero motion's 4.5 cm; the oracle can be exact
     assert 0.2 * zero < xyz < 0.5 * zero, (zero, xyz)
     assert ora < 0.35 * xyz, (xyz, ora)
+    # in the push frame every push runs along +x: the same ceiling for the blind one, the oracle still exact
+    xyz_f = C.fit(tr, va, {"t": te}, "@frame", (32, 32), 6, steps=1500, seed=0)["t"]["trans_mm"]
+    ora_f = C.fit(tr, va, {"t": te}, "id@frame", (32, 32), 6, steps=1500, seed=0)["t"]["trans_mm"]
+    assert 0.2 * zero < xyz_f < 0.5 * zero, (zero, xyz_f)
+    assert ora_f < 0.35 * xyz_f, (xyz_f, ora_f)
 
 
 def test_the_study_runs_caches_and_refuses_another_config(tmp_path):
