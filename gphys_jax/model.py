@@ -86,6 +86,9 @@ class ModelConfig:
     dyn_fc_norm: bool = False                 # LayerNorm before the dynamics head's dense ReLU (not in the paper)
     dyn_push_vector: bool = False              # also give the head the push as 4 numbers (start/end relative
                                                # to the object, dm; 'xyz''s encoding) at its dense layer (not in the paper)
+    dyn_push_frame: bool = False               # the head works in the push's frame: crop and push turned about
+                                               # the object so every push runs along +x, motion turned back
+                                               # (`push_frame`; not in the paper; docs/RESULTS.md)
     dp_scale: float = 0.05                     # metres per unit of the raw translation output
     effector_radius: float = 0.01              # rod capsule radius (envs/arm.py)
     effector_length: float = 0.10              # the effector prism's height above its tip (envs/arm.py)
@@ -411,7 +414,8 @@ def _ours_perceive(variables, cfg, obs, train=False, boxes=None):
 
 
 def _action_fields(cfg, state, action):
-    """Gripper mask + flow in every object's crop, times `cfg.action_gain`: -> f32[B, O, S, S, S, 4].
+    """Gripper mask + flow in every object's crop, times `cfg.action_gain`: action f32[B, 4] (one push
+    per scene) or f32[B, O, 4] (one per object: `push_frame`'s) -> f32[B, O, S, S, S, 4].
 
     Why the gain: the head sees F memory channels (std ~0.4-0.6 each, GroupNorm'd) beside these 4
     channels (mask <= 0.73 at 2 cm voxels, flow ~1). Measured on the quickstart data (dynamics head
@@ -423,14 +427,18 @@ def _action_fields(cfg, state, action):
     pts = jax.vmap(jax.vmap(lambda p: action_lib.crop_points(p, cfg.crop_size, vs, state.crop_scale)))(state.pos)
     f = lambda pt, a: action_lib.action_fields(pt, a, cfg.effector_radius, cfg.push_height, cfg.softness,
                                                cfg.flow_scale, cfg.effector_length)
-    fields = jax.vmap(f)(pts, action.astype(jnp.float32))
+    action = action.astype(jnp.float32)
+    fields = jax.vmap(jax.vmap(f))(pts, action) if action.ndim == 3 else jax.vmap(f)(pts, action)
     return fields if cfg.action_gain == 1.0 else cfg.action_gain * fields
 
 
 def push_vector(pos: Array, action: Array) -> Array:
     """The push relative to each object, as 'xyz' encodes it: pos f32[B, O, 3], action f32[B, 4]
-    (x0, y0, x1, y1 in metres) -> f32[B, O, 4], start and end minus the object's xy, in decimetres."""
-    return 10.0 * (action[:, None, :].astype(jnp.float32) - jnp.concatenate([pos[..., :2], pos[..., :2]], -1))
+    (x0, y0, x1, y1 in metres) or f32[B, O, 4] (one per object) -> f32[B, O, 4], start and end minus
+    the object's xy, in decimetres."""
+    a = action.astype(jnp.float32)
+    a = a if a.ndim == 3 else a[:, None, :]
+    return 10.0 * (a - jnp.concatenate([pos[..., :2], pos[..., :2]], -1))
 
 
 def push_frame(pos: Array, action: Array):
@@ -468,14 +476,22 @@ def _mask_invalid(dp, dq, valid):
 
 def _ours_predict(variables, cfg, state, action):
     B, O = state.pos.shape[:2]
-    fields = _action_fields(cfg, state, action)
     S = cfg.crop_size
     crops = state.crops.reshape(B * O, S, S, S, -1).astype(cfg.dtype)
+    if cfg.dyn_push_frame:                    # the head sees every push along +x (crop and push turned)
+        from .rollout import rotate_crop
+        yaw, action = push_frame(state.pos, action)                            # f32[B], f32[B, O, 4]
+        voxel = jnp.asarray(state.grid.voxel_size, jnp.float32) * state.crop_scale
+        q = jnp.repeat(geo.quat_from_yaw(-yaw), O, axis=0)                     # [B * O, 4]
+        crops = jax.vmap(lambda v, qq: rotate_crop(v, qq, voxel))(crops, q)
+    fields = _action_fields(cfg, state, action)
     push = push_vector(state.pos, action).reshape(B * O, 4)
     (dp, dq), _ = _apply(GeometryAwareNet(cfg), variables, cfg, crops, fields.reshape(B * O, S, S, S, 4),
                          push, method=GeometryAwareNet.dyn)
     dp = dp.astype(jnp.float32).reshape(B, O, 3)
     dq = dq.astype(jnp.float32).reshape(B, O, 4)
+    if cfg.dyn_push_frame:
+        dp, dq = from_push_frame(dp, dq, yaw[:, None])
     return _mask_invalid(dp, dq, state.valid)
 
 

@@ -329,3 +329,40 @@ def test_push_frame_against_scipy():
         ref = (Rz * r * Rz.inv()).as_quat()
         got = np.array([wq[1], wq[2], wq[3], wq[0]])
         assert min(np.abs(got - ref).max(), np.abs(got + ref).max()) < 1e-5
+
+
+def test_push_frame_model_is_equivariant_to_yaw(ds, params):
+    """With `dyn_push_frame`, turning an object's crop and the push by 90 degrees about the object turns
+    the predicted motion by the same 90 degrees (exactly: a lattice rotation); the default head is not."""
+    from scipy.spatial.transform import Rotation as Rot
+
+    from gphys_jax.rollout import rotate_crop
+
+    obs, _ = observation(ds, [0, 1])
+    st = M.perceive(params, obs)
+    voxel = jnp.asarray(st.grid.voxel_size, jnp.float32) * st.crop_scale
+    q90 = geo.quat_from_yaw(jnp.float32(np.pi / 2))
+    st2 = st.replace(crops=st.crops.at[0].set(rotate_crop(st.crops[0], q90, voxel)))
+    c = np.asarray(st.pos[0, :2])
+    a = np.array([c[0] - 0.06, c[1] - 0.01, c[0] + 0.02, c[1] + 0.015], np.float32)
+    r90 = lambda v: c + np.array([-(v[1] - c[1]), v[0] - c[0]])  # noqa: E731
+    a2 = np.concatenate([r90(a[:2]), r90(a[2:])]).astype(np.float32)
+    Rz = Rot.from_euler("z", 90, degrees=True)
+
+    def turned(p):
+        dp1, dq1 = M.predict(p, st, a)
+        dp2, dq2 = M.predict(p, st2, a2)
+        want_q = (Rz * Rot.from_quat(np.asarray(dq1[0])[[1, 2, 3, 0]]) * Rz.inv()).as_quat()
+        got_q = np.asarray(dq2[0])[[1, 2, 3, 0]]
+        return (np.abs(np.asarray(dp2[0]) - Rz.apply(np.asarray(dp1[0]))).max(),
+                min(np.abs(got_q - want_q).max(), np.abs(got_q + want_q).max()), np.abs(np.asarray(dp1[0])).max())
+
+    def loud(p):   # the output layer x 300, so an untrained head predicts cm-scale motions and turns
+        v = jax.tree.map(lambda x: x, p.variables)
+        v["params"]["dynamics"]["head"] = jax.tree.map(lambda x: 300.0 * x, v["params"]["dynamics"]["head"])
+        return M.Params(v, p.config)
+
+    err_p, err_q, scale = turned(loud(M.init_params(tiny_cfg(ds, dyn_push_frame=True), 0)))
+    assert scale > 1e-3 and err_p < 1e-4 * scale and err_q < 1e-4, (err_p, err_q, scale)
+    err_p0, _, scale0 = turned(loud(params))
+    assert scale0 > 1e-3 and err_p0 > 0.05 * scale0, (err_p0, scale0)   # the world-frame head is not equivariant
