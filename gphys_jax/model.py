@@ -104,6 +104,7 @@ class ModelConfig:
     view_features: tuple = (64, 32)
     xyz_hidden: tuple = (32, 32, 32, 32)
     xyz_neighbour: bool = True
+    xyz_push_frame: bool = False               # 'xyz' in the push's frame, as `dyn_push_frame` for ours (not in the paper)
     compute_dtype: str = "float32"             # 'float32' | 'bfloat16' (params and losses stay f32)
 
     def __post_init__(self):
@@ -546,9 +547,15 @@ def _xyz_perceive(variables, cfg, obs, train=False, boxes=None):
 def _xyz_predict(variables, cfg, state, action):
     """Inputs in decimetres and relative to the object (translation-invariant): the object's height and
     orientation, the push start/end relative to its centre, the nearest other valid object's relative
-    position and orientation (zeros if none)."""
+    position and orientation (zeros if none). With `xyz_push_frame` all of them in the push's frame
+    (`push_frame`: turned by minus the push's yaw) and the motion turned back."""
     B, O = state.pos.shape[:2]
     pos, quat, valid = state.pos, state.quat, state.valid
+    if cfg.xyz_push_frame:
+        yaw, action = push_frame(pos, action)                                  # f32[B], f32[B, O, 4]
+        qz = jnp.broadcast_to(geo.quat_from_yaw(-yaw)[:, None], quat.shape)
+        turn = lambda v: geo.quat_rotate(qz, v)                                 # noqa: E731
+        quat = geo.quat_mul(qz, quat)
     rel_a = push_vector(pos, action)                                                           # [B, O, 4]
     own = jnp.concatenate([jnp.zeros_like(pos[..., :2]), 10.0 * pos[..., 2:]], -1)
     neigh = None
@@ -558,12 +565,17 @@ def _xyz_predict(variables, cfg, state, action):
         j = jnp.argmin(jnp.where(ok, d2, jnp.inf), axis=-1)
         has = jnp.any(ok, axis=-1)
         npos = jnp.take_along_axis(pos, j[..., None], 1)
-        nq = jnp.take_along_axis(quat, j[..., None], 1)
-        neigh = jnp.where(has[..., None], jnp.concatenate([10.0 * (npos - pos), nq], -1), 0.0)
+        nq = jnp.take_along_axis(quat, j[..., None], 1)             # already turned with `quat`
+        rel = npos - pos
+        rel = turn(rel) if cfg.xyz_push_frame else rel
+        neigh = jnp.where(has[..., None], jnp.concatenate([10.0 * rel, nq], -1), 0.0)
         neigh = neigh.reshape(B * O, 7)
     (dp, dq), _ = _apply(_xyz_net(cfg), variables, cfg, own.reshape(B * O, 3), quat.reshape(B * O, 4),
                          rel_a.reshape(B * O, 4), neigh)
-    return _mask_invalid(dp.reshape(B, O, 3).astype(jnp.float32), dq.reshape(B, O, 4).astype(jnp.float32), valid)
+    dp, dq = dp.reshape(B, O, 3).astype(jnp.float32), dq.reshape(B, O, 4).astype(jnp.float32)
+    if cfg.xyz_push_frame:
+        dp, dq = from_push_frame(dp, dq, yaw[:, None])
+    return _mask_invalid(dp, dq, valid)
 
 
 register_kind("xyz", ModelKind(_xyz_init, _xyz_perceive, _xyz_predict, lambda cfg, aux, batch: {}, ()))

@@ -366,3 +366,36 @@ def test_push_frame_model_is_equivariant_to_yaw(ds, params):
     assert scale > 1e-3 and err_p < 1e-4 * scale and err_q < 1e-4, (err_p, err_q, scale)
     err_p0, _, scale0 = turned(loud(params))
     assert scale0 > 1e-3 and err_p0 > 0.05 * scale0, (err_p0, scale0)   # the world-frame head is not equivariant
+
+
+def test_xyz_push_frame_is_equivariant_to_yaw(ds):
+    """'xyz' with `xyz_push_frame`: turning the whole scene (both objects' poses and the push) by an
+    arbitrary yaw about a point turns both predicted motions by that yaw; the world-frame MLP does not."""
+    from scipy.spatial.transform import Rotation as Rot
+
+    pos = np.array([[0.05, -0.02, 0.03], [0.16, 0.04, 0.04]], np.float32)
+    quat = np.array([[np.cos(0.2), 0, 0, np.sin(0.2)], [np.cos(-0.5), 0, 0, np.sin(-0.5)]], np.float32)
+    a = np.array([-0.04, -0.05, 0.1, 0.0], np.float32)
+    th = 1.1
+    Rz = Rot.from_euler("z", th)
+    c = np.array([0.02, 0.01, 0.0])
+    pos2 = (Rz.apply(pos - c) + c).astype(np.float32)
+    quat2 = (Rz * Rot.from_quat(quat[:, [1, 2, 3, 0]])).as_quat()[:, [3, 0, 1, 2]].astype(np.float32)
+    a2 = np.concatenate([Rz.apply([*a[:2] - c[:2], 0])[:2] + c[:2], Rz.apply([*a[2:] - c[:2], 0])[:2] + c[:2]])
+
+    def err(push_frame):
+        p = M.init_params(tiny_cfg(ds, kind="xyz", xyz_push_frame=push_frame), 1)
+        v = jax.tree.map(lambda x: 300.0 * x if x.ndim == 2 and x.shape[-1] == 7 else x, p.variables)
+        p = M.Params(v, p.config)                          # output layer x 300: cm-scale motions
+        st = lambda P, Q: M.perceive(p, {"obj_pos": P, "obj_quat": Q, "obj_valid": np.array([True, True])})  # noqa: E731
+        dp1, dq1 = M.predict(p, st(pos, quat), a)
+        dp2, dq2 = M.predict(p, st(pos2, quat2), a2.astype(np.float32))
+        want_q = (Rz * Rot.from_quat(np.asarray(dq1)[:, [1, 2, 3, 0]]) * Rz.inv()).as_quat()
+        got_q = np.asarray(dq2)[:, [1, 2, 3, 0]]
+        eq = np.minimum(np.abs(got_q - want_q).max(-1), np.abs(got_q + want_q).max(-1)).max()
+        return np.abs(np.asarray(dp2) - Rz.apply(np.asarray(dp1))).max(), eq, np.abs(np.asarray(dp1)).max()
+
+    e_p, e_q, scale = err(True)
+    assert scale > 1e-3 and e_p < 1e-4 * scale + 1e-7 and e_q < 1e-4, (e_p, e_q, scale)
+    e_p0, _, scale0 = err(False)
+    assert e_p0 > 0.05 * scale0, (e_p0, scale0)
