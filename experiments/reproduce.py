@@ -39,6 +39,9 @@ The benchmarks must not share the GPU: in that run they were started beside gene
 and ran on into the training, which made their figures unusable. Each benchmark now records how
 many other processes were on the GPU when it started (`OUT/bench/NAME.context.json`, and a warning).
 `--sizes k=v,...` overrides integer sizes of the scale (e.g. --sizes train_s=100,episodes=24).
+`--sizes push_frame=1` trains ours and ours-depth with `model.dyn_push_frame` and xyz with
+`model.xyz_push_frame` (not in the paper; docs/RESULTS.md "Push frame and push numbers": on the
+physics-only data it takes ours' head with the true shape from 0.91x to 0.65x xyz). Use another --out.
 Control stages run each model's episodes as `control_shards` parallel processes and merge them;
 control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
@@ -72,10 +75,12 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
     "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=120, batch=8, steps=100000, episodes=48, control_shards=6,
+                  push_frame=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=3, control_shards=2,
+                  push_frame=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
@@ -178,8 +183,12 @@ def _train_cfg(n_obj: int) -> str:
 
 
 def _model_overrides(out: str, sc: dict, n_obj: int, kind: str) -> list[str]:
+    frame = []
+    if sc.get("push_frame"):   # --sizes push_frame=1: ours' head and xyz in the push's frame (not in the paper)
+        frame = {"ours": ["--config.model.dyn_push_frame=True"], "ours-depth": ["--config.model.dyn_push_frame=True"],
+                 "xyz": ["--config.model.xyz_push_frame=True"]}.get(kind, [])
     return [f"--config.model.kind={kind}", f"--config.data.path={os.path.join(out, 'data', f'paper_{n_obj}obj')}",
-            f"--config.name=paper_{n_obj}obj_{kind}", *sc["extra_train"]]
+            f"--config.name=paper_{n_obj}obj_{kind}", *frame, *sc["extra_train"]]
 
 
 def _workdir(out: str, n_obj: int, kind: str) -> str:

@@ -96,6 +96,22 @@ def test_reproduce_sizes_override_errors():
         reproduce.main(["--out", "/nonexistent/x", "--stages", "", "--sizes", "train_s=abc"])
 
 
+def test_reproduce_push_frame_overrides_build_the_models():
+    """--sizes push_frame=1: ours/ours-depth get dyn_push_frame, xyz xyz_push_frame, 2d-multiview nothing;
+    each override list parses into a model config with that flag on."""
+    from envs import cli
+    from experiments import reproduce, train
+    sc = dict(reproduce.SCALES["paper"], push_frame=1)
+    for kind, flag in (("ours", "dyn_push_frame"), ("ours-depth", "dyn_push_frame"), ("xyz", "xyz_push_frame"),
+                       ("2d-multiview", None)):
+        ov = reproduce._model_overrides("/tmp/r", sc, 1, kind)
+        config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py", *ov])
+        mc = train.build_model_config(config)
+        assert mc.kind == kind
+        assert mc.dyn_push_frame == (flag == "dyn_push_frame") and mc.xyz_push_frame == (flag == "xyz_push_frame")
+    assert not any("push_frame" in o for o in reproduce._model_overrides("/tmp/r", reproduce.SCALES["paper"], 1, "ours"))
+
+
 def test_reproduce_shards_cover_all_episodes():
     from experiments.reproduce import _shards
     for n, k in [(48, 6), (50, 4), (3, 8), (1, 1)]:
