@@ -52,7 +52,7 @@ Array = jax.Array
 __all__ = ["ModelConfig", "Params", "SceneState", "ModelKind", "MODEL_KINDS", "register_kind",
            "init_params", "perceive", "predict", "perceive_batch", "predict_batch", "model_losses",
            "check_observation", "decode_detections", "instance_masks", "detection_metrics",
-           "param_count"]
+           "param_count", "push_vector", "push_frame", "from_push_frame"]
 
 
 # ----------------------------------------------------------------------------------------------
