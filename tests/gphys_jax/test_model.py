@@ -362,8 +362,15 @@ def test_push_frame_model_is_equivariant_to_yaw(ds, params):
         v["params"]["dynamics"]["head"] = jax.tree.map(lambda x: 300.0 * x, v["params"]["dynamics"]["head"])
         return M.Params(v, p.config)
 
-    err_p, err_q, scale = turned(loud(M.init_params(tiny_cfg(ds, dyn_push_frame=True), 0)))
+    pf = loud(M.init_params(tiny_cfg(ds, dyn_push_frame=True), 0))
+    err_p, err_q, scale = turned(pf)
     assert scale > 1e-3 and err_p < 1e-4 * scale and err_q < 1e-4, (err_p, err_q, scale)
+    # and it rolls out vmapped over candidates (the planner's call); step 1 is predict's motion
+    from gphys_jax.rollout import rollout
+    cands = jnp.stack([jnp.stack([a, a]), jnp.stack([a2, a])])
+    out = jax.jit(jax.vmap(rollout, in_axes=(None, None, 0)))(pf, st, cands)
+    assert out["dp"].shape == (2, 2, st.pos.shape[0], 3) and bool(jnp.all(jnp.isfinite(out["dp"])))
+    np.testing.assert_allclose(out["dp"][0, 0], M.predict(pf, st, a)[0], atol=1e-6)
     err_p0, _, scale0 = turned(loud(params))
     assert scale0 > 1e-3 and err_p0 > 0.05 * scale0, (err_p0, scale0)   # the world-frame head is not equivariant
 
