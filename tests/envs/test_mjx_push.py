@@ -153,7 +153,15 @@ def test_schedule():
 
 @pytest.mark.slow
 def test_mjx_two_objects_hexagon():
-    """Two objects, the hexagon (mesh) effector: the pushed box hits a second box; MJX vs MuJoCo."""
+    """Two objects, the hexagon (mesh) effector: the pushed box hits a second box; MJX vs MuJoCo.
+
+    Where the second box ends up across the push (y) is ill-conditioned: an edge-on box-box hit.
+    Measured 2026-12-17 (AMD EPYC, 2 cores): moving the first box by -2..+2 mm in y moves the second
+    box's final y between 12 and 24 mm in MJX and between 20 and 27 mm in MuJoCo C; for the same
+    input MJX gives 20.0 mm alone and 24.0 mm in a batch of 5 (batched float32, presumably another
+    order of the same arithmetic); the two simulators differed by 3.3-8.1 mm over those offsets.
+    So: the pushed box, and the second box's travel along the push, within POS_TOL; the second
+    box's position across the push within 1 cm (an earlier machine saw 3.4 mm here)."""
     hb = float(_objects.get_object("rect3").half_extents[2])
     model = build_push_model(["rect1", "rect3"], "hexagon", timestep=DT)
     sim = MJXPusher(model, **KW)
@@ -163,5 +171,8 @@ def test_mjx_two_objects_hexagon():
     p, q = sim.push_batch(pos, quat, action)
     ref_p, ref_q = mujoco_push(model, pos[0], quat[0], action[0], **KW)
     assert ref_p[1, 0] - pos[0, 1, 0] > 0.01   # the second box was pushed by the first
-    np.testing.assert_allclose(np.asarray(p[0]), ref_p, atol=POS_TOL)
+    got = np.asarray(p[0])
+    np.testing.assert_allclose(got[0], ref_p[0], atol=POS_TOL)               # the pushed box
+    np.testing.assert_allclose(got[1, [0, 2]], ref_p[1, [0, 2]], atol=POS_TOL)  # the hit box, along the push
+    np.testing.assert_allclose(got[1, 1], ref_p[1, 1], atol=0.01)            # ... and across it
     assert np.all(abs(_wrap(_yaw_deg(np.asarray(q[0])) - _yaw_deg(ref_q))) < YAW_TOL)
