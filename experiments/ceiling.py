@@ -260,9 +260,8 @@ def fit(train: dict, val: dict, tests: dict, oracle: str | None, hidden, n_ids: 
     """
     import jax
 
-    from gphys_jax import nets
-
     from gphys_jax import model as M
+    from gphys_jax import nets
 
     net = nets.XYZMLP(tuple(hidden))
     framed = oracle is not None and oracle.endswith("@frame")
@@ -393,10 +392,9 @@ def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: in
     import jax
     import jax.numpy as jnp
 
-    from gphys_jax import nets
     from gphys_jax import model as M
+    from gphys_jax import nets
     from gphys_jax.model import _action_fields, push_vector as push_numbers
-    from gphys_jax.rollout import rotate_crop
 
     net = nets.DynamicsHead(mc.dyn_channels, mc.dyn_strides, mc.dyn_hidden, mc.dp_scale, fc_norm=mc.dyn_fc_norm)
     S = mc.crop_size
@@ -422,8 +420,7 @@ def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: in
         yaw, act = M.push_frame(pos[:, None], action)
         act = act[:, 0]
         if occupancy:
-            q = M.geo.quat_from_yaw(-yaw)
-            occ = jax.vmap(lambda o, qq: rotate_crop(o[..., None].astype(jnp.float32), qq, voxel)[..., 0])(occ, q)
+            occ = M.turn_crops(occ[..., None].astype(jnp.float32), yaw, voxel)[..., 0]
         vec = push_numbers(pos[:, None], act)[:, 0] if push_vector else None
         dp, dq = net.apply(p, inputs(pos, act, occ), vec=vec)
         return M.from_push_frame(dp, dq, yaw)

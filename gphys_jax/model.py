@@ -52,7 +52,7 @@ Array = jax.Array
 __all__ = ["ModelConfig", "Params", "SceneState", "ModelKind", "MODEL_KINDS", "register_kind",
            "init_params", "perceive", "predict", "perceive_batch", "predict_batch", "model_losses",
            "check_observation", "decode_detections", "instance_masks", "detection_metrics",
-           "param_count", "push_vector", "push_frame", "from_push_frame"]
+           "param_count", "push_vector", "push_frame", "turn_crops", "from_push_frame"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -446,7 +446,7 @@ def push_frame(pos: Array, action: Array):
     """The push frame of each object: yaw about +z that turns the push direction into +x, and the push
     rotated by minus that yaw about the object's centre. pos f32[B, O, 3], action f32[B, 4] (x0, y0,
     x1, y1) -> (yaw f32[B], action f32[B, O, 4]). Physics on a level table is the same under any yaw,
-    so a head fed crops rotated by -yaw (`rollout.rotate_crop`) and these actions sees every push along
+    so a head fed crops rotated by -yaw (`turn_crops`) and these actions sees every push along
     +x; `from_push_frame` turns its prediction back into the world frame."""
     action = action.astype(jnp.float32)
     d = action[:, 2:] - action[:, :2]
@@ -460,6 +460,12 @@ def push_frame(pos: Array, action: Array):
 
     return yaw, jnp.concatenate([rot(jnp.broadcast_to(action[:, None, :2], ctr.shape)),
                                  rot(jnp.broadcast_to(action[:, None, 2:], ctr.shape))], -1)
+
+
+def turn_crops(crops: Array, yaw: Array, voxel: Array) -> Array:
+    """Object crops into the push frame: each turned by minus its push's yaw about its centre
+    (`geometry.rotate_crop`). crops f32[N, S, S, S, C], yaw f32[N], voxel f32[3] -> f32[N, S, S, S, C]."""
+    return jax.vmap(lambda v, q: geo.rotate_crop(v, q, voxel))(crops, geo.quat_from_yaw(-yaw))
 
 
 def from_push_frame(dp: Array, dq: Array, yaw: Array):
@@ -480,13 +486,11 @@ def _ours_predict(variables, cfg, state, action):
     S = cfg.crop_size
     crops = state.crops.reshape(B * O, S, S, S, -1).astype(cfg.dtype)
     if cfg.dyn_push_frame:                    # the head sees every push along +x (crop and push turned)
-        from .rollout import rotate_crop
         yaw, action = push_frame(state.pos, action)                            # f32[B], f32[B, O, 4]
         voxel = jnp.asarray(state.grid.voxel_size, jnp.float32) * state.crop_scale
-        q = jnp.repeat(geo.quat_from_yaw(-yaw), O, axis=0)                     # [B * O, 4]
-        crops = jax.vmap(lambda v, qq: rotate_crop(v, qq, voxel))(crops, q)
+        crops = turn_crops(crops, jnp.repeat(yaw, O), voxel)
     fields = _action_fields(cfg, state, action)
-    push = push_vector(state.pos, action).reshape(B * O, 4)
+    push = push_vector(state.pos, action).reshape(B * O, 4) if cfg.dyn_push_vector else None
     (dp, dq), _ = _apply(GeometryAwareNet(cfg), variables, cfg, crops, fields.reshape(B * O, S, S, S, 4),
                          push, method=GeometryAwareNet.dyn)
     dp = dp.astype(jnp.float32).reshape(B, O, 3)

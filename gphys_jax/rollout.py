@@ -66,21 +66,7 @@ def _crop_voxel(state: M.SceneState) -> Array:
     return jnp.asarray(state.grid.voxel_size, jnp.float32) * state.crop_scale
 
 
-def rotate_crop(vol: Array, quat: Array, voxel: Array) -> Array:
-    """R(vol, q): rotate an object crop by world rotation `quat` about its centre (trilinear, zero outside).
-
-    vol f32[S, S, S, C], quat f32[4], voxel f32[3] (the crop's voxel size, metres) -> f32[S, S, S, C].
-    output(x) = input(c + R^T (x - c)) in metric offsets from the centre c = (S - 1) / 2, so it is the
-    world rotation for anisotropic voxels too; for cubic voxels it equals
-    `geometry.transform_grid(vol, quat, 0)`.
-    """
-    S = vol.shape[:3]
-    c = (jnp.asarray(S, jnp.float32) - 1.0) / 2.0
-    axes = [jnp.arange(n, dtype=jnp.float32) for n in S]
-    k = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), -1)
-    off = (k - c) * voxel
-    src = (off @ geo.quat_to_mat(quat)) / voxel + c                   # row form of R^T off
-    return geo.trilinear(vol, src)
+rotate_crop = geo.rotate_crop   # R(vol, q) of eqs. 2-4; lives in geometry so the model can use it too
 
 
 def _shifted(vol: Array, shift: Array) -> Array:

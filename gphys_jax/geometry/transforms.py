@@ -21,7 +21,7 @@ from .quaternions import _maybe_check, quat_to_mat
 from .sampling import bilinear_image, nearest_image, trilinear
 
 __all__ = ["unproject", "depth_occupancy", "project_to_view", "transform_grid", "crop", "paste",
-           "draw", "draw_objects", "crop_and_transform", "OBJECT_CROP"]
+           "draw", "draw_objects", "crop_and_transform", "rotate_crop", "OBJECT_CROP"]
 
 OBJECT_CROP = (16, 16, 16)
 
@@ -269,3 +269,20 @@ def draw_objects(objs, grid: GridSpec, centers_world, masks=None, valid=None):
     if valid is not None:
         objs = jnp.where(jnp.asarray(valid)[:, None, None, None, None], objs, jnp.zeros((), objs.dtype))
     return jnp.sum(jax.vmap(lambda o, c: paste(o, grid, c))(objs, centers_world), axis=0)
+
+
+def rotate_crop(vol, quat, voxel):
+    """R(vol, q): rotate an object crop by world rotation `quat` about its centre (trilinear, zero outside).
+
+    vol f32[S, S, S, C], quat f32[4], voxel f32[3] (the crop's voxel size, metres) -> f32[S, S, S, C].
+    output(x) = input(c + R^T (x - c)) in metric offsets from the centre c = (S - 1) / 2, so it is the
+    world rotation for anisotropic voxels too; for cubic voxels it equals
+    `transform_grid(vol, quat, 0)`.
+    """
+    S = vol.shape[:3]
+    c = (jnp.asarray(S, jnp.float32) - 1.0) / 2.0
+    axes = [jnp.arange(n, dtype=jnp.float32) for n in S]
+    k = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), -1)
+    off = (k - c) * voxel
+    src = (off @ quat_to_mat(quat)) / voxel + c                   # row form of R^T off
+    return trilinear(vol, src)
