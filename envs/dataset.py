@@ -261,8 +261,22 @@ class Dataset:
             return np.arange(n)
         return np.random.default_rng([int(rng_seed), 0, int(epoch)]).permutation(n)
 
-    def make_batch(self, ex_ids, num_views: int, rng: np.random.Generator, with_view: bool = True) -> dict:
-        """The batch of examples ``ex_ids`` (rows of ``examples``); views drawn from ``rng``."""
+    def make_batch(self, ex_ids, num_views: int, rng: np.random.Generator, with_view: bool = True,
+                   unroll: int = 1) -> dict:
+        """The batch of examples ``ex_ids`` (rows of ``examples``); views drawn from ``rng``.
+
+        ``unroll`` U > 1 adds the next U - 1 pushes of each example's trajectory (for training on
+        teacher-forced unrolls, `gphys_jax.rollout.teacher_forced`), K = U - 1::
+
+            unroll_action f32[B,K,4]  unroll_dp f32[B,K,O,3]  unroll_dq f32[B,K,O,4]
+            unroll_pos f32[B,K,O,3]  unroll_quat f32[B,K,O,4]   (poses before push t+k)
+            unroll_valid bool[B,K]                              (t + k < T)
+
+        Steps past the trajectory's end are padding: zero action and motion, identity rotation,
+        the last poses, ``unroll_valid`` False.
+        """
+        if not 1 <= int(unroll) <= self.n_steps:
+            raise ValueError(f"unroll must be in [1, {self.n_steps}] (the trajectories' push steps), got {unroll}")
         C = self.n_cameras
         need = num_views + (1 if with_view else 0)
         if need > C:
@@ -273,6 +287,11 @@ class Dataset:
         if with_view:
             for k in ("view_rgb", "view_depth", "view_K", "view_T_wc", "view_index"):
                 cols[k] = []
+        U = int(unroll)
+        if U > 1:
+            for k in ("unroll_action", "unroll_dp", "unroll_dq", "unroll_pos", "unroll_quat", "unroll_valid"):
+                cols[k] = []
+        T = self.n_steps
         for e in ex_ids:
             traj, t = (int(x) for x in self.examples[int(e)])
             a, j = self._arrays(traj)
@@ -301,6 +320,19 @@ class Dataset:
                 cols["view_K"].append(a["K"][j, h])
                 cols["view_T_wc"].append(a["T_wc"][j, h])
                 cols["view_index"].append(h)
+            if U > 1:
+                ks = np.arange(t + 1, t + U)
+                ok = ks < T
+                kc = np.minimum(ks, T - 1)                 # padding rows read the last push, then are blanked
+                dq = a["dq"][j, kc].copy()
+                dq[~ok] = (1.0, 0.0, 0.0, 0.0)
+                cols["unroll_action"].append(np.where(ok[:, None], a["action"][j, kc], 0.0).astype(np.float32))
+                cols["unroll_dp"].append(np.where(ok[:, None, None], a["dp"][j, kc], 0.0).astype(np.float32))
+                cols["unroll_dq"].append(dq)
+                ps = np.minimum(ks, T)                      # poses before push t+k (time t+k <= T)
+                cols["unroll_pos"].append(a["obj_pos"][j, ps])
+                cols["unroll_quat"].append(a["obj_quat"][j, ps])
+                cols["unroll_valid"].append(ok)
         out = {k: np.stack(v) if k not in ("step", "traj", "view_index") else np.asarray(v, np.int32)
                for k, v in cols.items()}
         out["depth"] = out["depth"].astype(np.float32) * np.float32(0.001)
@@ -311,7 +343,8 @@ class Dataset:
 
     def batches(self, batch_size: int, num_views: int, rng_seed: int = 0, shuffle: bool = True,
                 epochs: int | None = None, with_view: bool = True, drop_last: bool = True,
-                workers: int = 0, start_step: int = 0, prefetch: int | None = None) -> Iterator[dict]:
+                workers: int = 0, start_step: int = 0, prefetch: int | None = None,
+                unroll: int = 1) -> Iterator[dict]:
         """Yield batches (numpy dicts) of docs/ARCHITECTURE.md's layout::
 
             rgb u8[B,V,H,W,3]  depth f32[B,V,H,W] (metres, 0 = no return)  K f32[B,V,3,3]  T_wc f32[B,V,4,4]
@@ -329,6 +362,7 @@ class Dataset:
         over epochs) in O(1), so a resumed training run sees the same data. ``epochs=None`` loops
         forever. ``workers > 0`` builds batches in that many background threads, ``prefetch``
         (default 2 * workers) batches ahead, yielded in the same order as with workers=0.
+        ``unroll`` > 1 adds each example's next pushes (``make_batch``).
         """
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -350,7 +384,8 @@ class Dataset:
                 cache.clear()
                 cache[e] = self._plan(e, rng_seed, shuffle)
             ids = cache[e][b * batch_size:(b + 1) * batch_size]
-            return self.make_batch(ids, num_views, np.random.default_rng([int(rng_seed), 1, e, b]), with_view)
+            return self.make_batch(ids, num_views, np.random.default_rng([int(rng_seed), 1, e, b]), with_view,
+                                   unroll)
 
         if workers <= 0:
             for e, b in keys():
@@ -366,7 +401,8 @@ class Dataset:
                     cache[e] = self._plan(e, rng_seed, shuffle)
                 perm = cache[e]
             ids = perm[b * batch_size:(b + 1) * batch_size]
-            return self.make_batch(ids, num_views, np.random.default_rng([int(rng_seed), 1, e, b]), with_view)
+            return self.make_batch(ids, num_views, np.random.default_rng([int(rng_seed), 1, e, b]), with_view,
+                                   unroll)
 
         ex = cf.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="gphys-loader")
         pending: list = []

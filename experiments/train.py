@@ -76,6 +76,8 @@ def default_config():
     t.max_seconds = 0.0                   # >0: stop after this much training wall time (after compile), then evaluate
     t.batch_size = 8
     t.num_views = 3
+    t.unroll = 1                          # >1: also train on the next unroll-1 pushes, teacher-forced from the
+                                          # perceived scene (rollout.teacher_forced; not in the paper)
     t.learning_rate = 1e-3
     t.grad_clip = 0.0
     t.w_motion = 1.0
@@ -116,6 +118,7 @@ def validate_config(c) -> None:
     cli.check_range("train.max_seconds", c.train.max_seconds, 0.0)
     cli.check_range("train.batch_size", c.train.batch_size, 1)
     cli.check_range("train.num_views", c.train.num_views, 1, 27)
+    cli.check_range("train.unroll", c.train.unroll, 1, 20)
     cli.check_range("train.learning_rate", c.train.learning_rate, 0.0, 1.0)
     cli.check_range("train.grad_clip", c.train.grad_clip, 0.0)
     cli.check_range("train.log_every", c.train.log_every, 1)
@@ -318,8 +321,11 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     stop_at = total if max_steps is None else min(total, int(max_steps))
     B, V = int(config.train.batch_size), int(config.train.num_views)
     with_view = model_cfg.view_prediction and tcfg.w_view > 0 and model_cfg.kind in ("ours", "ours-depth")
+    U = int(config.train.get("unroll", 1))
+    if U > train_ds.n_steps:
+        raise ConfigError(f"config.train.unroll = {U} > {train_ds.n_steps}, the push steps of {train_ds.path}")
     batches = train_ds.batches(B, V, rng_seed=int(config.seed), shuffle=True, with_view=with_view,
-                               start_step=start, workers=int(config.train.loader_workers))
+                               start_step=start, workers=int(config.train.loader_workers), unroll=U)
     if jax.process_count() > 1:
         # every host draws the same seeded global batch and keeps the rows its devices hold
         rows = parallel.process_rows(mesh, B)

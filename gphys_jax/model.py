@@ -714,8 +714,11 @@ def predict(params: Params, state: SceneState, action: Array):
 def model_losses(params: Params, batch: Mapping[str, Any], train: bool = True):
     """Loss parts on a loader batch (ARCHITECTURE.md layout). Crops at gt centres (teacher forcing).
 
-    Returns (parts dict name -> f32[], outputs dict(dp, dq, batch_stats)). 'motion' is eq. 1 over
-    valid objects; 'detection' and 'view' where the kind has them.
+    Returns (parts dict name -> f32[], outputs dict(dp, dq, batch_stats, aux, state)). 'motion' is
+    eq. 1 over valid objects; 'detection' and 'view' where the kind has them. With the loader's
+    `unroll_*` keys (`Dataset.batches(unroll=U)`), 'motion' is eq. 1 over the perceived push and
+    the U - 1 teacher-forced pushes after it together (`rollout.teacher_forced`), 'motion_first'
+    that of the perceived push alone.
     """
     cfg = params.config
     kind = MODEL_KINDS[cfg.kind]
@@ -723,8 +726,16 @@ def model_losses(params: Params, batch: Mapping[str, Any], train: bool = True):
     dp, dq = kind.predict(params.variables, cfg, state, jnp.asarray(batch["action"], jnp.float32))
     valid = jnp.asarray(batch["obj_valid"], bool)
     parts = {"motion": L.motion_loss(dp, dq, batch["dp"], batch["dq"], valid)}  # eq. 1
+    if "unroll_action" in batch:
+        dpk, dqk = _rollout.teacher_forced(params, state, batch["unroll_action"], batch["unroll_pos"], batch["unroll_quat"])
+        vk = valid[:, None, :] & jnp.asarray(batch["unroll_valid"], bool)[:, :, None]
+        per0 = L.motion_loss(dp, dq, batch["dp"], batch["dq"], reduce=False)
+        perk = L.motion_loss(dpk, dqk, batch["unroll_dp"], batch["unroll_dq"], reduce=False)
+        w0, wk = valid.astype(jnp.float32), vk.astype(jnp.float32)
+        parts["motion_first"] = parts["motion"]
+        parts["motion"] = (jnp.sum(per0 * w0) + jnp.sum(perk * wk)) / jnp.maximum(jnp.sum(w0) + jnp.sum(wk), 1.0)
     parts.update(kind.aux_losses(cfg, aux, batch))
-    return parts, {"dp": dp, "dq": dq, "batch_stats": upd, "aux": aux}
+    return parts, {"dp": dp, "dq": dq, "batch_stats": upd, "aux": aux, "state": state}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -826,3 +837,4 @@ def detection_metrics(pred_boxes, pred_scores, pred_valid, gt_boxes, gt_valid, p
     return out
 
 from . import baselines as _baselines  # noqa: E402,F401  (registers the 2d-multiview kind)
+from . import rollout as _rollout      # noqa: E402  (model_losses' teacher-forced unroll; rollout imports this module)

@@ -41,7 +41,7 @@ from . import model as M
 
 Array = jax.Array
 
-__all__ = ["rollout", "rollout_batch", "rotate_crop", "next_crops", "compose_scene", "ROLLOUT_MODES",
+__all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "compose_scene", "ROLLOUT_MODES",
            "register_rollout_mode", "rollout_mode"]
 
 ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "xyz": "poses",
@@ -149,6 +149,39 @@ def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: b
         _, (P, Q, DP, DQ) = jax.lax.scan(step, init, jnp.swapaxes(actions, 0, 1))
     sw = lambda x: jnp.swapaxes(x, 0, 1)
     return {"pos": sw(P), "quat": sw(Q), "dp": sw(DP), "dq": sw(DQ)}
+
+
+def teacher_forced(params: M.Params, state: M.SceneState, actions: Array, pos: Array, quat: Array):
+    """The model's motion for pushes after the perceived one, each from the TRUE poses before it.
+
+    state: SceneState[B] perceived at time t; actions f32[B, K, 4] (pushes t+1 .. t+K); pos
+    f32[B, K, O, 3], quat f32[B, K, O, 4]: the true poses before each of those pushes. Returns
+    (dp f32[B, K, O, 3], dq f32[B, K, O, 4]).
+
+    What `rollout` with skip connections feeds the head at step k, with the true cumulative motion
+    in place of the predicted one: 3D feature kinds warp the initial crops and masks by the true
+    rotation since t, Q = q_{t+k} q_t^-1, and compose them at the true positions (eqs. 2-4,
+    `next_crops`); pose kinds get the true poses. Training on it (`train.unroll`) gives the dynamics
+    head K more examples per scene-encoder pass, and examples of the warped features a rollout sees.
+    """
+    cfg = params.config
+    actions = jnp.asarray(actions, jnp.float32)
+    pos, quat = jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32)
+    valid = state.valid
+    features = rollout_mode(cfg.kind) == "features"
+    nxt = jax.vmap(functools.partial(next_crops, voxel=_crop_voxel(state)))
+
+    def one(a, p, q):                                                    # f32[B, 4], [B, O, 3], [B, O, 4]
+        st = state.replace(pos=p, quat=q)
+        if features:
+            cum = geo.quat_mul(q, geo.quat_conj(state.quat))
+            cum = jnp.where(valid[..., None], cum, _identity_like(cum))
+            crops, masks = nxt(state.crops, state.masks, cum, p, valid)
+            st = st.replace(crops=crops, masks=masks)
+        return M.predict_batch(params, st, a)
+
+    dp, dq = jax.vmap(one, in_axes=(1, 1, 1), out_axes=1)(actions, pos, quat)
+    return dp, dq
 
 
 def rollout(params: M.Params, state: M.SceneState, actions: Array, skip: bool = True) -> dict:

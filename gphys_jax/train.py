@@ -89,7 +89,8 @@ _create = jax.jit(_create_impl, static_argnums=(0, 1))
 
 
 _MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ",
-               "action", "dp", "dq", "view_rgb", "view_K", "view_T_wc")
+               "action", "dp", "dq", "view_rgb", "view_K", "view_T_wc", "unroll_action", "unroll_dp",
+               "unroll_dq", "unroll_pos", "unroll_quat", "unroll_valid")
 
 
 def model_batch(batch: Mapping[str, Any]) -> dict:

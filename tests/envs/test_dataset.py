@@ -126,3 +126,34 @@ def test_expect_mismatch(tiny):
         Dataset(tiny, expect={"no_such_key": 1})
     with pytest.raises(DatasetError, match="no manifest"):
         Dataset(tiny / "train")
+
+
+def test_unroll_adds_the_next_pushes(tiny):
+    """unroll=U: each example carries its trajectory's next U-1 pushes, their motion and the poses
+    before them; pushes past the trajectory's end are padding with unroll_valid False."""
+    ds = Dataset(tiny)
+    T = ds.n_steps
+    b = ds.make_batch(np.arange(len(ds)), 2, np.random.default_rng(0), with_view=False, unroll=T)
+    K, O = T - 1, b["obj_pos"].shape[1]
+    for k, shp in (("unroll_action", (K, 4)), ("unroll_dp", (K, O, 3)), ("unroll_dq", (K, O, 4)),
+                   ("unroll_pos", (K, O, 3)), ("unroll_quat", (K, O, 4)), ("unroll_valid", (K,))):
+        assert b[k].shape == (len(ds),) + shp, k
+    for i in range(len(ds)):
+        tr, t = ds.trajectory(int(b["traj"][i])), int(b["step"][i])
+        for j in range(K):
+            s = t + 1 + j
+            if s < T:
+                assert b["unroll_valid"][i, j]
+                np.testing.assert_array_equal(b["unroll_action"][i, j], tr["action"][s])
+                np.testing.assert_array_equal(b["unroll_dp"][i, j], tr["dp"][s])
+                np.testing.assert_array_equal(b["unroll_dq"][i, j], tr["dq"][s])
+                np.testing.assert_array_equal(b["unroll_pos"][i, j], tr["obj_pos"][s])
+                np.testing.assert_array_equal(b["unroll_quat"][i, j], tr["obj_quat"][s])
+            else:
+                assert not b["unroll_valid"][i, j]
+                np.testing.assert_array_equal(b["unroll_action"][i, j], 0.0)
+                np.testing.assert_array_equal(b["unroll_dq"][i, j], np.broadcast_to([1.0, 0, 0, 0], (O, 4)))
+    assert b["unroll_valid"].any() and not b["unroll_valid"].all()
+    assert "unroll_action" not in ds.make_batch([0], 2, np.random.default_rng(0), with_view=False)
+    with pytest.raises(ValueError, match="unroll"):
+        ds.make_batch([0], 2, np.random.default_rng(0), unroll=T + 1)

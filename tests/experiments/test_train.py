@@ -138,3 +138,21 @@ def test_bad_config_values():
     with pytest.raises(ConfigError, match="divisible"):
         cli.parse_args(["--config", os.path.join(REPO, "experiments/configs/tiny.py"),
                         "--config.model.unet3d_channels=(8,16,32)"])
+
+
+def test_unroll_trains_on_teacher_forced_pushes(trained):
+    """train.unroll=2: 'motion' averages eq. 1 over the perceived push and the next one (teacher-forced
+    from the perceived scene); 'motion_first' is the perceived push alone, equal to the loss without unroll."""
+    from gphys_jax import model as ML
+    ds, params = trained["ds"], trained["state"].params
+    b = TL.model_batch(ds.make_batch(np.arange(len(ds)), 2, np.random.default_rng(0), with_view=True, unroll=2))
+    plain = {k: v for k, v in b.items() if not k.startswith("unroll_")}
+    p_u, _ = jax.jit(lambda b: ML.model_losses(params, b, train=False))(b)
+    p_0, _ = jax.jit(lambda b: ML.model_losses(params, b, train=False))(plain)
+    np.testing.assert_allclose(p_u["motion_first"], p_0["motion"], rtol=1e-5)
+    assert np.isfinite(p_u["motion"]) and abs(float(p_u["motion"]) - float(p_0["motion"])) > 1e-6
+    # the CLI's config takes it; a value beyond the data's push steps is a clear error
+    cfg = tiny_config(trained["cfg"].data.path, **{"train.unroll": 2, "train.steps": 2, "eval.final": False})
+    assert cfg.train.unroll == 2
+    with pytest.raises(ConfigError, match="unroll"):
+        T.train(tiny_config(trained["cfg"].data.path, **{"train.unroll": 3}), str(ds.path) + "_nope", progress=False)

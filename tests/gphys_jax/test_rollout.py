@@ -209,3 +209,36 @@ def test_bad_actions_shape_is_a_clear_error():
     params = _params("_test_fake", gain=0.5, yaw=0.3)
     with pytest.raises(ValueError, match="actions"):
         R.rollout(params, _state(), jnp.zeros((4, 3)))
+
+
+@pytest.mark.parametrize("kind", ["_test_fake", "_test_const_pose"])
+def test_teacher_forced_on_the_rollouts_own_poses_is_the_rollout(kind):
+    """teacher_forced given the poses a skip-connection rollout reached predicts what the rollout
+    predicted at those steps (same warped crops, same composition), for a batch of two scenes."""
+    params = (_params(kind, gain=0.5, yaw=0.3) if kind == "_test_fake" else
+              _params(kind, dp=np.array([0.01, 0.0, 0.0]), dq=np.array([1.0, 0.0, 0.0, 0.0])))
+    st = jax.tree.map(lambda a, b: jnp.stack([a, b]), _state(1), _state(2, valid=(True, False)))
+    acts = jnp.stack([ACTIONS, ACTIONS[::-1]])                                    # [B, T, 4]
+    out = jax.jit(R.rollout_batch)(params, st, acts)
+    # the poses before push k (k = 1..T-1) are the rollout's poses after push k-1
+    dp, dq = jax.jit(R.teacher_forced)(params, st, acts[:, 1:], out["pos"][:, :-1], out["quat"][:, :-1])
+    assert dp.shape == (2, ACTIONS.shape[0] - 1, O, 3) and dq.shape == (2, ACTIONS.shape[0] - 1, O, 4)
+    np.testing.assert_allclose(dp, out["dp"][:, 1:], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(dq, out["dq"][:, 1:], rtol=1e-5, atol=1e-6)
+
+
+def test_teacher_forced_crops_follow_the_given_poses():
+    """Other true poses -> other warped crops -> another prediction (the crops feed '_test_fake')."""
+    params = _params("_test_fake", gain=0.5, yaw=0.3)
+    st = jax.tree.map(lambda x: x[None], _state(1))
+    a = ACTIONS[None, :1]
+    q1 = geo.quat_mul(geo.quat_from_yaw(jnp.array([0.7, 0.0])), st.quat)          # object 0 turned 0.7 rad
+    p0, p1 = st.pos[:, None], st.pos.at[:, 0, 0].add(0.1)[:, None]               # object 0 nearer object 1
+    base = R.teacher_forced(params, st, a, p0, st.quat[:, None])[0]
+    assert not np.allclose(R.teacher_forced(params, st, a, p0, q1[:, None])[0], base, atol=1e-6)
+    assert not np.allclose(R.teacher_forced(params, st, a, p1, st.quat[:, None])[0], base, atol=1e-6)
+    # which equals next_crops of the initial crops by the true cumulative rotation, read by the model
+    crops, masks = R.next_crops(st.crops[0], st.masks[0], geo.quat_mul(q1[0], geo.quat_conj(st.quat[0])),
+                                st.pos[0], st.valid[0], jnp.asarray(GRID.voxel_size, jnp.float32))
+    want = M.predict_batch(params, st.replace(quat=q1, crops=crops[None], masks=masks[None]), a[:, 0])[0]
+    np.testing.assert_allclose(R.teacher_forced(params, st, a, p0, q1[:, None])[0][:, 0], want, rtol=1e-5, atol=1e-6)
