@@ -45,14 +45,16 @@ def parse_args(argv=None):
     p.add_argument("--dtypes", default=None, help="comma list of f32 | bf16 (default both; --small: f32)")
     p.add_argument("--steps", type=int, default=None, help="timed steps (default 20; --small: 3)")
     p.add_argument("--warmup", type=int, default=None, help="untimed steps after compiling (default 3; --small: 1)")
+    p.add_argument("--unroll", default="1", help="comma list of train.unroll values (teacher-forced pushes per example)")
     p.add_argument("--data", default="", help="dataset dir: also time the real loader loop")
     p.add_argument("--loader-workers", type=int, default=None, help="default: config.train.loader_workers")
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args(argv)
 
 
-def synthetic_batch(config, B: int, with_view: bool, seed: int) -> dict:
-    """A numpy batch of the loader's layout (docs/ARCHITECTURE.md) at the config's shapes."""
+def synthetic_batch(config, B: int, with_view: bool, seed: int, unroll: int = 1) -> dict:
+    """A numpy batch of the loader's layout (docs/ARCHITECTURE.md) at the config's shapes; with
+    unroll U > 1 also the loader's unroll_* keys for U - 1 further pushes (all valid)."""
     from benchmarks.bench_encoder import look_at
     rng = np.random.default_rng(seed)
     d = config.data
@@ -86,10 +88,18 @@ def synthetic_batch(config, B: int, with_view: bool, seed: int) -> dict:
     if with_view:
         b.update(view_rgb=rng.integers(0, 256, (B, H, W, 3), dtype=np.uint8), view_K=b["K"][:, 0].copy(),
                  view_T_wc=np.stack([cam() for _ in range(B)]))
+    if unroll > 1:
+        k = unroll - 1
+        qk = np.concatenate([np.ones((B, k, O, 1)), rng.normal(0, 0.02, (B, k, O, 3))], -1)
+        b.update(unroll_action=np.repeat(action[:, None], k, 1), unroll_valid=np.ones((B, k), bool),
+                 unroll_dp=rng.normal(0, 0.01, (B, k, O, 3)).astype(np.float32),
+                 unroll_dq=(qk / np.linalg.norm(qk, axis=-1, keepdims=True)).astype(np.float32),
+                 unroll_pos=(pos[:, None] + rng.normal(0, 0.01, (B, k, O, 3))).astype(np.float32),
+                 unroll_quat=np.repeat(quat[:, None], k, 1))
     return b
 
 
-def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed):
+def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed, unroll=1):
     import jax
     from experiments.train import _expect, build_model_config, build_train_config
     from gphys_jax import model as model_lib
@@ -104,7 +114,8 @@ def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed):
     state = train_lib.create_train_state(mcfg, tcfg, seed)
     n_params = model_lib.param_count(state.params.variables)
     step = train_lib.make_train_step(tcfg)
-    staged = [jax.device_put(train_lib.model_batch(synthetic_batch(config, B, with_view, seed + i))) for i in range(2)]
+    staged = [jax.device_put(train_lib.model_batch(synthetic_batch(config, B, with_view, seed + i, unroll)))
+              for i in range(2)]
     t0 = time.perf_counter()
     state, m = step(state, staged[0])
     jax.block_until_ready((state, m))
@@ -123,14 +134,14 @@ def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed):
         state, m = step(state, staged[i % 2])
     jax.block_until_ready((state, m))
     pipe_ms = (time.perf_counter() - t0) * 1e3 / steps
-    row = dict(kind=kind, precision=dtype, batch=B, params=n_params, compile_s=compile_s,
+    row = dict(kind=kind, precision=dtype, batch=B, unroll=unroll, params=n_params, compile_s=compile_s,
                step_ms=statistics.median(ts), pipelined_ms=pipe_ms, examples_per_s=B / pipe_ms * 1e3,
                loss=float(m["loss"]), isfinite=float(m["isfinite"]), step_all=ts)
     if data:
         from envs.dataset import Dataset
         ds = Dataset(data, "train", expect=_expect(config))
         it = train_lib.device_prefetch(ds.batches(B, int(config.train.num_views), rng_seed=seed, shuffle=True,
-                                                  with_view=with_view, workers=workers), 2)
+                                                  with_view=with_view, workers=workers, unroll=unroll), 2)
         for _ in range(max(warmup, 1)):          # fill the loader's and the prefetch queues
             state, m = step(state, next(it))
             jax.device_get(m)
@@ -167,6 +178,7 @@ def main(argv=None):
     config, _ = load_config_file(cfg_path)
     bss = [int(b) for b in (args.batch_sizes or ("2" if args.small else "8,32")).split(",") if b]
     dtypes = [d for d in (args.dtypes or ("f32" if args.small else "f32,bf16")).split(",") if d]
+    unrolls = [int(u) for u in args.unroll.split(",") if u]
     steps = args.steps or (3 if args.small else 20)
     warmup = args.warmup if args.warmup is not None else (1 if args.small else 3)
     workers = args.loader_workers if args.loader_workers is not None else int(config.train.loader_workers)
@@ -180,29 +192,29 @@ def main(argv=None):
             res["skipped"][kind] = f"not registered (MODEL_KINDS has {sorted(MODEL_KINDS)})"
             print(f"  {kind}: skipped, not registered")
             continue
-        for dt in dtypes:
-            for B in bss:
-                try:
-                    r = bench_row(config, kind, dt, B, steps, warmup, args.data, workers, args.seed)
-                except Exception as e:  # noqa: BLE001  (e.g. out of memory at a large batch: record, go on)
-                    r = dict(kind=kind, precision=dt, batch=B, error=repr(e)[:500])
-                    print(f"  {kind} {dt} bs {B}: failed: {e!r}"[:300])
-                else:
-                    print(f"  {kind} {dt} bs {B}: step {r['step_ms']:.1f} ms, pipelined {r['pipelined_ms']:.1f} ms, "
-                          f"{r['examples_per_s']:.1f} ex/s (compile {r['compile_s']:.1f} s)"
-                          + (f", loader {r['loader_wall_ms']:.1f} ms/step, busy {r['busy_frac']:.2f}" if args.data else ""))
-                res["rows"].append(r)
-                _write(args.out, res, False)   # after every row: a run cut by a time limit keeps these
+        for dt, B, U in [(dt, B, U) for dt in dtypes for B in bss for U in unrolls]:
+            tag = f"{kind} {dt} bs {B}" + (f" unroll {U}" if U > 1 else "")
+            try:
+                r = bench_row(config, kind, dt, B, steps, warmup, args.data, workers, args.seed, U)
+            except Exception as e:  # noqa: BLE001  (e.g. out of memory at a large batch: record, go on)
+                r = dict(kind=kind, precision=dt, batch=B, unroll=U, error=repr(e)[:500])
+                print(f"  {tag}: failed: {e!r}"[:300])
+            else:
+                print(f"  {tag}: step {r['step_ms']:.1f} ms, pipelined {r['pipelined_ms']:.1f} ms, "
+                      f"{r['examples_per_s']:.1f} ex/s (compile {r['compile_s']:.1f} s)"
+                      + (f", loader {r['loader_wall_ms']:.1f} ms/step, busy {r['busy_frac']:.2f}" if args.data else ""))
+            res["rows"].append(r)
+            _write(args.out, res, False)   # after every row: a run cut by a time limit keeps these
     print()
-    hdr = f"{'kind':<14} {'prec':<5} {'batch':>5} {'params':>10} {'step ms':>9} {'pipe ms':>9} {'ex/s':>9}"
+    hdr = f"{'kind':<14} {'prec':<5} {'batch':>5} {'unroll':>6} {'params':>10} {'step ms':>9} {'pipe ms':>9} {'ex/s':>9}"
     if args.data:
         hdr += f" {'loader ms':>10} {'busy':>6}"
     print(hdr)
     for r in res["rows"]:
         if "error" in r:
-            print(f"{r['kind']:<14} {r['precision']:<5} {r['batch']:>5} error: {r['error'][:70]}")
+            print(f"{r['kind']:<14} {r['precision']:<5} {r['batch']:>5} {r.get('unroll', 1):>6} error: {r['error'][:70]}")
             continue
-        line = (f"{r['kind']:<14} {r['precision']:<5} {r['batch']:>5} {r['params']:>10,} {r['step_ms']:>9.2f} "
+        line = (f"{r['kind']:<14} {r['precision']:<5} {r['batch']:>5} {r['unroll']:>6} {r['params']:>10,} {r['step_ms']:>9.2f} "
                 f"{r['pipelined_ms']:>9.2f} {r['examples_per_s']:>9.1f}")
         if args.data:
             line += f" {r['loader_wall_ms']:>10.2f} {r['busy_frac']:>6.2f}"

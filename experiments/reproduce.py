@@ -353,7 +353,8 @@ def gpu_processes() -> list[str]:
     return [r.replace(",", "") for r in rows if r.split(",")[0].strip() != str(os.getpid())]
 
 
-def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "train_kinds", "mpc", "mjx")) -> None:
+def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "train_kinds", "train_unroll", "mpc",
+                                           "mjx")) -> None:
     b = os.path.join(out, "bench")
     d1 = os.path.join(out, "data", "paper_1obj")
     small = ["--small"] if sc.get("name") == "smoke" else []
@@ -370,6 +371,8 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
         # the other kinds at one size (--small's 'train' row above already times every kind)
         ("train_kinds", [PY, "benchmarks/bench_train.py", "--kinds", "ours-depth,xyz,2d-multiview",
                          "--batch-sizes", "32", "--dtypes", "f32", "--out", f"{b}/train_kinds.json"]),
+        ("train_unroll", [PY, "benchmarks/bench_train.py", *small, "--kinds", "ours", "--unroll", "1,5",
+                          *([] if small else ["--batch-sizes", "8", "--dtypes", "f32"]), "--out", f"{b}/train_unroll.json"]),
         ("geometry", [PY, "benchmarks/bench_geometry.py", *small, "--out", f"{b}/geometry.json"]),
     ]
     os.makedirs(b, exist_ok=True)
@@ -414,7 +417,7 @@ STAGES = {
     "data1n": lambda o, s: stage_data(o, s, ["paper_1obj", "novel"]),
     "bench": stage_bench,
     "bench_enc": lambda o, s: stage_bench(o, s, ("geometry", "encoder")),
-    "bench_train": lambda o, s: stage_bench(o, s, ("train", "train_kinds")),
+    "bench_train": lambda o, s: stage_bench(o, s, ("train", "train_kinds", "train_unroll")),
     "bench_sim": lambda o, s: stage_bench(o, s, ("mpc", "mjx")),
     "train1": lambda o, s: stage_train(o, s, (1,)),
     "train2": lambda o, s: stage_train(o, s, (2,)),
