@@ -52,7 +52,8 @@ Benchmarks run while the GPU has no other work (generation and control are CPU-b
 share the 16 CPU cores with those jobs.
 
 `scripts/device/` holds these calls as scripts (b1: data1 + bench; t1: the 1-object models, eval and
-control; b3: a short MPC / MJX / throughput fallback; bh: the head study from a carried sim cache).
+control; b3: a short MPC / MJX / throughput fallback; b4: the same with a small paper_1obj set, so the
+throughput comes with the loader's GPU-busy fraction; bh: the head study from a carried sim cache).
 Children share a persistent XLA compilation cache in OUT/jax_cache (set JAX_COMPILATION_CACHE_DIR to move it).
 `--scale smoke` runs the same stages at toy sizes on a CPU (minutes) to check the wiring.
 Every model gets the same number of training trajectories and the same wall-clock training budget
