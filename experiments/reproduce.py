@@ -52,7 +52,7 @@ Benchmarks run while the GPU has no other work (generation and control are CPU-b
 share the 16 CPU cores with those jobs.
 
 `scripts/device/` holds these calls as scripts (b1: data1 + bench; t1: the 1-object models, eval and
-control; b3: a short MPC / MJX / throughput fallback; b4: the same with a small paper_1obj set, so the
+control; b3: a short MPC / MJX / throughput fallback, with N=64 on a small paper_1obj set so the
 throughput comes with the loader's GPU-busy fraction; bh: the head study from a carried sim cache).
 Children share a persistent XLA compilation cache in OUT/jax_cache (set JAX_COMPILATION_CACHE_DIR to move it).
 `--scale smoke` runs the same stages at toy sizes on a CPU (minutes) to check the wiring.
@@ -190,14 +190,14 @@ def _train_cfg(n_obj: int) -> str:
 
 
 def _model_overrides(out: str, sc: dict, n_obj: int, kind: str) -> list[str]:
-    frame = []
-    if sc.get("push_frame"):   # --sizes push_frame=1: ours' head and xyz in the push's frame (not in the paper)
-        frame = {"ours": ["--config.model.dyn_push_frame=True"], "ours-depth": ["--config.model.dyn_push_frame=True"],
+    extra = []                 # options beyond the paper, from --sizes
+    if sc.get("push_frame"):   # push_frame=1: ours' head and xyz in the push's frame
+        extra = {"ours": ["--config.model.dyn_push_frame=True"], "ours-depth": ["--config.model.dyn_push_frame=True"],
                  "xyz": ["--config.model.xyz_push_frame=True"]}.get(kind, [])
-    if int(sc.get("unroll", 1)) > 1 and kind in ("ours", "ours-depth"):
-        frame.append(f"--config.train.unroll={int(sc['unroll'])}")   # teacher-forced unroll (not in the paper)
+    if int(sc.get("unroll", 1)) > 1 and kind in ("ours", "ours-depth"):   # unroll=U: teacher-forced unroll
+        extra.append(f"--config.train.unroll={int(sc['unroll'])}")
     return [f"--config.model.kind={kind}", f"--config.data.path={os.path.join(out, 'data', f'paper_{n_obj}obj')}",
-            f"--config.name=paper_{n_obj}obj_{kind}", *frame, *sc["extra_train"]]
+            f"--config.name=paper_{n_obj}obj_{kind}", *extra, *sc["extra_train"]]
 
 
 def _workdir(out: str, n_obj: int, kind: str) -> str:

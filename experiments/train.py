@@ -321,7 +321,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     stop_at = total if max_steps is None else min(total, int(max_steps))
     B, V = int(config.train.batch_size), int(config.train.num_views)
     with_view = model_cfg.view_prediction and tcfg.w_view > 0 and model_cfg.kind in ("ours", "ours-depth")
-    U = int(config.train.get("unroll", 1))
+    U = int(config.train.unroll)
     if U > train_ds.n_steps:
         raise ConfigError(f"config.train.unroll = {U} > {train_ds.n_steps}, the push steps of {train_ds.path}")
     batches = train_ds.batches(B, V, rng_seed=int(config.seed), shuffle=True, with_view=with_view,

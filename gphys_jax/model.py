@@ -726,14 +726,13 @@ def model_losses(params: Params, batch: Mapping[str, Any], train: bool = True):
     dp, dq = kind.predict(params.variables, cfg, state, jnp.asarray(batch["action"], jnp.float32))
     valid = jnp.asarray(batch["obj_valid"], bool)
     parts = {"motion": L.motion_loss(dp, dq, batch["dp"], batch["dq"], valid)}  # eq. 1
-    if "unroll_action" in batch:
+    if "unroll_action" in batch:   # eq. 1 over the perceived push and the K after it: [B, 1 + K, O]
         dpk, dqk = _rollout.teacher_forced(params, state, batch["unroll_action"], batch["unroll_pos"], batch["unroll_quat"])
+        cat = lambda first, rest: jnp.concatenate([jnp.asarray(first)[:, None], jnp.asarray(rest)], axis=1)
         vk = valid[:, None, :] & jnp.asarray(batch["unroll_valid"], bool)[:, :, None]
-        per0 = L.motion_loss(dp, dq, batch["dp"], batch["dq"], reduce=False)
-        perk = L.motion_loss(dpk, dqk, batch["unroll_dp"], batch["unroll_dq"], reduce=False)
-        w0, wk = valid.astype(jnp.float32), vk.astype(jnp.float32)
         parts["motion_first"] = parts["motion"]
-        parts["motion"] = (jnp.sum(per0 * w0) + jnp.sum(perk * wk)) / jnp.maximum(jnp.sum(w0) + jnp.sum(wk), 1.0)
+        parts["motion"] = L.motion_loss(cat(dp, dpk), cat(dq, dqk), cat(batch["dp"], batch["unroll_dp"]),
+                                        cat(batch["dq"], batch["unroll_dq"]), cat(valid, vk))
     parts.update(kind.aux_losses(cfg, aux, batch))
     return parts, {"dp": dp, "dq": dq, "batch_stats": upd, "aux": aux, "state": state}
 
