@@ -396,7 +396,6 @@ def main(argv=None):
               f"{r['fwdbwd_ms']:>11.2f} {r['examples_per_s']:>9.1f} {rs} {str(r['finite']):>7}")
     if args.out:
         from envs.generate import _write_json_atomic
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         _write_json_atomic(args.out, dict(res, complete=True))   # `complete`: experiments.reproduce skips it
         print(f"wrote {args.out}")
     return res

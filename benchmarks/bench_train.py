@@ -34,6 +34,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from envs.generate import _write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -204,7 +206,8 @@ def main(argv=None):
                       f"{r['examples_per_s']:.1f} ex/s (compile {r['compile_s']:.1f} s)"
                       + (f", loader {r['loader_wall_ms']:.1f} ms/step, busy {r['busy_frac']:.2f}" if args.data else ""))
             res["rows"].append(r)
-            _write(args.out, res, False)   # after every row: a run cut by a time limit keeps these
+            if args.out:   # after every row, `complete` false: a run cut by a time limit keeps these; reproduce reruns it
+                _write_json_atomic(args.out, dict(res, complete=False))
     print()
     hdr = f"{'kind':<14} {'prec':<5} {'batch':>5} {'unroll':>6} {'params':>10} {'step ms':>9} {'pipe ms':>9} {'ex/s':>9}"
     if args.data:
@@ -222,19 +225,9 @@ def main(argv=None):
     for k, why in res["skipped"].items():
         print(f"{k:<14} skipped: {why}")
     if args.out:
-        _write(args.out, res, True)
+        _write_json_atomic(args.out, dict(res, complete=True))
         print(f"wrote {args.out}")
     return res
-
-
-def _write(path, res, complete):
-    """Atomically (a run killed mid-write leaves the previous file, never a truncated one), with
-    `complete` false until every row is in (`experiments.reproduce` reruns an incomplete benchmark);
-    '' = no file."""
-    if path:
-        from envs.generate import _write_json_atomic
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        _write_json_atomic(path, dict(res, complete=complete))
 
 
 if __name__ == "__main__":

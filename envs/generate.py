@@ -240,6 +240,9 @@ def sha256_file(path: str, bufsize: int = 1 << 22) -> str:
 
 
 def _write_json_atomic(path: str, obj) -> None:
+    """JSON to `path` (its folder made if missing) atomically: a run killed mid-write leaves the
+    previous file, never a truncated one."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=1, sort_keys=True)
