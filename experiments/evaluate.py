@@ -23,6 +23,9 @@ error in the starting position. `--boxes detected` crops at the nearest detectio
 sets (novel objects/viewpoints: `novel`; other effectors: `varfinger`) the same way.
 Writes `eval.json` and `eval.md` (tables in the paper's layout beside the paper's numbers) in `--out`
 (default <checkpoint workdir>/eval_<boxes>). `python -m experiments.report` combines several.
+`errors.npz` beside them holds every example's errors (single step; each object's error after each
+push, skip and no skip) with its trajectory, for paired comparisons of two runs on the same test
+set: `python -m experiments.compare A/errors.npz B/errors.npz`.
 """
 from __future__ import annotations
 
@@ -143,7 +146,7 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
     ids = np.arange(n_all)
     if max_examples and max_examples < n_all:
         ids = np.sort(np.random.default_rng([seed, 3]).choice(n_all, max_examples, replace=False))
-    errs = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg")}
+    errs = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg", "traj")}
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "obj_box", "obj_valid")}
     mask_iou, n_gt_mask = 0.0, 0
     size = min(batch_size, len(ids))                          # every batch padded to this: one compilation
@@ -156,6 +159,7 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
         errs["rot_deg"].append(mx.rotation_error_deg(out["dq"], b["dq"])[v])
         errs["zero_trans_mm"].append(mx.translation_error_mm(np.zeros_like(b["dp"]), b["dp"])[v])
         errs["zero_rot_deg"].append(mx.rotation_error_deg(np.broadcast_to(_IDENT, b["dq"].shape), b["dq"])[v])
+        errs["traj"].append(np.broadcast_to(np.asarray(b["traj"])[:, None], v.shape)[v])
         if "det_boxes" in out:
             for k in ("det_boxes", "det_scores", "det_valid"):
                 det[k].append(np.asarray(out[k]))
@@ -166,7 +170,9 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
             if dm["num_gt"]:
                 mask_iou += dm["mask_iou"] * dm["num_gt"]
                 n_gt_mask += dm["num_gt"]
-    res = {k: mx.summarize(np.concatenate(v)) for k, v in errs.items()}
+    per = {k: np.concatenate(v) for k, v in errs.items()}
+    res = {k: mx.summarize(v) for k, v in per.items() if k != "traj"}
+    res["_per_example"] = per                 # for errors.npz (paired comparisons, `experiments.compare`)
     res["num_examples"] = int(len(ids))
     res["num_test_examples"] = int(n_all)
     res["num_views"] = int(num_views)
@@ -248,10 +254,15 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     valid = np.concatenate(gts["valid"])
     gP, gQ = np.concatenate(gts["pos"]), np.concatenate(gts["quat"])
     res = {"pose_model": pose_model, "num_trajectories": int(n), "num_views": int(num_views)}
+    per = {"traj": np.broadcast_to(np.arange(n)[:, None], valid.shape)[valid]}
     for sk in (True, False):
         src = preds[sk] if sk in preds else preds[True]      # pose models: one variant, reported twice
         e = mx.multistep_errors(np.concatenate(src["pos"]), np.concatenate(src["quat"]), gP, gQ, valid)
-        res["skip" if sk else "noskip"] = {"trans_mm": e["trans_mm"], "rot_deg": e["rot_deg"]}
+        name = "skip" if sk else "noskip"
+        res[name] = {"trans_mm": e["trans_mm"], "rot_deg": e["rot_deg"]}
+        per[f"{name}_trans_mm"] = np.swapaxes(e["trans_mm_all"], 1, 2)[valid]        # [n valid objects, T]
+        per[f"{name}_rot_deg"] = np.swapaxes(e["rot_deg_all"], 1, 2)[valid]
+    res["_per_example"] = per
     return res, figs
 
 
@@ -297,6 +308,7 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
                     "views": list(views), "time": time.strftime("%Y-%m-%d %H:%M:%S")},
            "datasets": {}}
     seed = int(config.seed) + 1
+    per_example = {}                           # errors.npz: "{set}|{views}|{single|multi}|{metric}" -> array
     for label, ds in sets.items():
         d = res["datasets"][label] = {"path": os.path.abspath(ds.path), "n_trajectories": ds.n_trajectories,
                                       "n_examples": len(ds), "single_step": {}, "multistep": {}, "detection": {}}
@@ -306,6 +318,7 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
                 continue
             t0 = time.time()
             s = single_step(params, ds, v, bs, seed, max_examples, det_params)
+            per_example.update({f"{label}|{v}|single|{k}": a for k, a in s.pop("_per_example").items()})
             if "detection" in s:
                 d["detection"][str(v)] = s.pop("detection")
             d["single_step"][str(v)] = s
@@ -315,16 +328,21 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
             if multistep:
                 m, figs = multi_step(params, ds, v, bs, seed, max_examples and max(1, max_examples // ds.n_steps),
                                      det_params, n_figure if v == views[0] else 0)
+                per_example.update({f"{label}|{v}|multi|{k}": a for k, a in m.pop("_per_example").items()})
                 d["multistep"][str(v)] = m
                 if figs:
                     d["figure_examples"] = figs
     with open(os.path.join(out, "eval.json"), "w") as f:
         json.dump(res, f, indent=1)
+    np.savez_compressed(os.path.join(out, "errors.npz"), **per_example,
+                        **{"meta|" + k: np.asarray(str(v)) for k, v in res["meta"].items()},
+                        **{f"path|{k}": np.asarray(d["path"]) for k, d in res["datasets"].items()})
     rep = report.build_report([res], out, figures=True, stem="eval")
     res["figures"] = rep["figures"]
     with open(os.path.join(out, "eval.json"), "w") as f:
         json.dump(res, f, indent=1)
-    log(f"wrote {os.path.join(out, 'eval.json')} and eval.md ({len(rep['figures'])} figures)")
+    log(f"wrote {os.path.join(out, 'eval.json')}, errors.npz (per example: `python -m experiments.compare`) "
+        f"and eval.md ({len(rep['figures'])} figures)")
     return res
 
 

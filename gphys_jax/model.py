@@ -89,6 +89,8 @@ class ModelConfig:
     dyn_push_frame: bool = False               # the head works in the push's frame: crop and push turned about
                                                # the object so every push runs along +x, motion turned back
                                                # (`push_frame`; not in the paper; docs/RESULTS.md)
+    rollout_background: bool = False           # rollouts keep the static scene around the objects in the crops
+                                               # (`rollout.background_crops`; eq. 3 drops it; not in the paper)
     dp_scale: float = 0.05                     # metres per unit of the raw translation output
     effector_radius: float = 0.01              # rod capsule radius (envs/arm.py)
     effector_length: float = 0.10              # the effector prism's height above its tip (envs/arm.py)

@@ -41,7 +41,8 @@ from . import model as M
 
 Array = jax.Array
 
-__all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "compose_scene", "ROLLOUT_MODES",
+__all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "background_crops", "compose_scene",
+           "ROLLOUT_MODES",
            "register_rollout_mode", "rollout_mode"]
 
 ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "xyz": "poses",
@@ -77,12 +78,16 @@ def _shifted(vol: Array, shift: Array) -> Array:
     return geo.trilinear(vol, k + shift)
 
 
-def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, voxel: Array):
+def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, voxel: Array,
+               background: Array | None = None):
     """Eqs. 2-4 for one scene: warped objects composed and re-cropped at their positions.
 
     base f32[O, S, S, S, F] (M_0^o, or the last crops for skip=False), masks f32[O, S, S, S] (m^o),
     rot f32[O, 4] (rotation applied to base: cumulative Q, or the last dq), pos f32[O, 3] (p_{t+1}),
     valid bool[O], voxel f32[3] -> (crops f32[O, S, S, S, F], warped masks f32[O, S, S, S]).
+    background f32[O, S, S, S, F] | None: the static scene (`background_crops`) at each p_{t+1},
+    filled in where no object is (not in the paper, `ModelConfig.rollout_background`); None: eq. 4
+    as the paper writes it, zero wherever no object is.
     """
     vm = valid.astype(base.dtype)
     warp = jax.vmap(lambda v, q: rotate_crop(v, q, voxel))
@@ -90,13 +95,39 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
     w = warp(masks[..., None], rot)[..., 0] * vm[:, None, None, None]   # eq. 2
     own = w[..., None] * W                                               # m ⊙ R(M_0^o)
     O = base.shape[0]
-    # crop at p_i of DRAW(own_j, p_j): own_j sampled at k + (p_i - p_j) / voxel (eqs. 3-4 fused)
+    # crop at p_i of DRAW(own_j, p_j): own_j sampled at k + (p_i - p_j) / voxel (eqs. 3-4 fused);
+    # the mask rides along as one more channel (where the other objects are, for the background)
     shift = (pos[:, None, :] - pos[None, :, :]) / voxel                 # [i, j, 3]
-    others = jax.vmap(lambda sh: jax.vmap(_shifted)(own, sh))(shift)    # [i, j, S, S, S, F]
+    both = jnp.concatenate([own, w[..., None]], -1) if background is not None else own
+    others = jax.vmap(lambda sh: jax.vmap(_shifted)(both, sh))(shift)   # [i, j, S, S, S, F(+1)]
     notself = (1.0 - jnp.eye(O, dtype=base.dtype)) * vm[None, :]
     ctx = jnp.einsum("ij,ij...->i...", notself, others)
-    crops = own + (1.0 - w[..., None]) * ctx                             # eq. 4
+    F = base.shape[-1]
+    crops = own + (1.0 - w[..., None]) * ctx[..., :F]                     # eq. 4
+    if background is not None:                                           # where no object is now
+        free = jnp.clip(1.0 - w - ctx[..., F], 0.0, 1.0)
+        crops = crops + free[..., None] * background
     return crops, w
+
+
+def background_crops(memory: Array, masks0: Array, pos0: Array, pos: Array, valid: Array,
+                     grid: geo.GridSpec, crop_scale: float) -> Array:
+    """The scene without its objects, cropped at new object positions (one scene).
+
+    memory f32[X, Y, Z, F] (M), masks0 f32[O, S, S, S] (m^o at the perceived positions), pos0
+    f32[O, 3] (those positions), pos f32[O, 3] (where to crop), valid bool[O] ->
+    f32[O, S, S, S, F]: CROP(M, p_i) ⊙ (1 - sum_j DRAW(m^j, p0_j)), i.e. the table and everything
+    that does not move, with a hole where the objects were. Eq. 3 composes the next scene from the
+    objects alone, so without it the crops a rollout feeds the head after the first push are zero
+    away from the objects while the perceived ones are not (`ModelConfig.rollout_background`).
+    """
+    S = masks0.shape[1]
+    voxel = jnp.asarray(grid.voxel_size, jnp.float32) * crop_scale
+    raw = jax.vmap(lambda p: M._crop_scaled(memory, grid, p, S, crop_scale))(pos)             # [O, S, S, S, F]
+    shift = (pos[:, None, :] - pos0[None, :, :]) / voxel                                     # [i, j, 3]
+    m0 = jax.vmap(lambda sh: jax.vmap(_shifted)(masks0[..., None], sh))(shift)[..., 0]       # [i, j, S, S, S]
+    hole = jnp.einsum("j,ij...->i...", valid.astype(m0.dtype), m0)
+    return raw * jnp.clip(1.0 - hole, 0.0, 1.0)[..., None].astype(raw.dtype)
 
 
 def compose_scene(crops0: Array, masks0: Array, rot: Array, pos: Array, valid: Array, grid: geo.GridSpec) -> Array:
@@ -112,6 +143,15 @@ def compose_scene(crops0: Array, masks0: Array, rot: Array, pos: Array, valid: A
 
 def _identity_like(q):
     return jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0], q.dtype), q.shape)
+
+
+def _backgrounds(params: M.Params, state: M.SceneState, pos: Array):
+    """`background_crops` for a batch of scenes at positions pos f32[B, O, 3] -> f32[B, O, S, S, S, F],
+    or None where the model config does not ask for it (`rollout_background`)."""
+    if not params.config.rollout_background:
+        return None
+    f = functools.partial(background_crops, grid=state.grid, crop_scale=state.crop_scale)
+    return jax.vmap(f)(state.memory, state.masks, state.pos, pos, state.valid).astype(state.crops.dtype)
 
 
 def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: bool = True) -> dict:
@@ -139,10 +179,11 @@ def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: b
             dp, dq = M.predict_batch(params, state.replace(pos=pos, quat=quat, crops=crops, masks=masks), a)
             pos, quat = geo.compose_motion(pos, quat, dp, dq)
             cum = geo.quat_mul(dq, cum)                                  # rotation since t = 0
+            bg = _backgrounds(params, state, pos)
             if skip:
-                crops, masks = nxt(state.crops, state.masks, cum, pos, valid)
+                crops, masks = nxt(state.crops, state.masks, cum, pos, valid, background=bg)
             else:
-                crops, masks = nxt(crops, masks, dq, pos, valid)
+                crops, masks = nxt(crops, masks, dq, pos, valid, background=bg)
             return (pos, quat, cum, crops, masks), (pos, quat, dp, dq)
 
         init = (state.pos, state.quat, _identity_like(state.quat), state.crops, state.masks)
@@ -176,7 +217,7 @@ def teacher_forced(params: M.Params, state: M.SceneState, actions: Array, pos: A
         if features:
             cum = geo.quat_mul(q, geo.quat_conj(state.quat))
             cum = jnp.where(valid[..., None], cum, _identity_like(cum))
-            crops, masks = nxt(state.crops, state.masks, cum, p, valid)
+            crops, masks = nxt(state.crops, state.masks, cum, p, valid, background=_backgrounds(params, state, p))
             st = st.replace(crops=crops, masks=masks)
         return M.predict_batch(params, st, a)
 

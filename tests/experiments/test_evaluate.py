@@ -103,6 +103,17 @@ def test_evaluate_cli_end_to_end(tiny_run, tmp_path):
     assert len(ms["skip"]["trans_mm"]) == ds.n_steps and ms["pose_model"]
     md = (out / "eval.md").read_text()
     assert "Table 2" in md and "position (mm)" in md and "n examples" in md
+    # errors.npz: every example's errors, the same numbers the summaries were made of
+    z = np.load(out / "errors.npz")
+    e1 = z["test|1|single|trans_mm"]
+    assert e1.shape == (n_obj,) and z["test|1|single|traj"].shape == (n_obj,)
+    np.testing.assert_allclose(e1.mean(), s["trans_mm"]["mean"], rtol=1e-9)
+    em = z["test|1|multi|skip_trans_mm"]
+    assert em.shape == (n_obj // ds.n_steps, ds.n_steps)
+    np.testing.assert_allclose(em.mean(0), [c["mean"] for c in ms["skip"]["trans_mm"]], rtol=1e-9)
+    from experiments import compare
+    rows = compare.compare(str(out / "errors.npz"), str(out / "errors.npz"))     # a run against itself
+    assert rows and all(r["diff"] == 0.0 and r["lo"] == 0.0 == r["hi"] for r in rows)
     pngs = sorted(f for f in os.listdir(out) if f.endswith(".png"))
     assert "fig2_test.png" in pngs and "multistep_test_1v.png" in pngs
     for f in pngs:

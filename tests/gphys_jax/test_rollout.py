@@ -242,3 +242,70 @@ def test_teacher_forced_crops_follow_the_given_poses():
                                 st.pos[0], st.valid[0], jnp.asarray(GRID.voxel_size, jnp.float32))
     want = M.predict_batch(params, st.replace(quat=q1, crops=crops[None], masks=masks[None]), a[:, 0])[0]
     np.testing.assert_allclose(R.teacher_forced(params, st, a, p0, q1[:, None])[0][:, 0], want, rtol=1e-5, atol=1e-6)
+
+
+def _cube_grid():
+    return geo.GridSpec((-0.32, -0.32, -0.32), (0.32, 0.32, 0.32), (16, 16, 16))
+
+
+def test_background_at_zero_motion_gives_back_the_perceived_crops():
+    """With the static scene filled in (`rollout_background`), objects that have not moved are
+    re-composed into exactly the crops perceived from the memory (binary masks, whole-voxel
+    positions, overlapping crops); eq. 4 alone leaves zeros wherever no object is."""
+    grid = _cube_grid()
+    vs = np.asarray(grid.voxel_size)
+    rng = np.random.default_rng(3)
+    memory = jnp.asarray(rng.random(grid.shape + (F,), np.float32))
+    c0 = np.asarray(grid.lo) + np.array([7, 7, 8]) * vs
+    pos = jnp.asarray(np.stack([c0, c0 + np.array([3, 1, 0]) * vs]), jnp.float32)   # crops overlap
+    crops = jax.vmap(lambda p: geo.crop(memory, grid, p, (S, S, S)))(pos)
+    masks = np.zeros((2, S, S, S), np.float32)
+    masks[0, 1:3, 2:4, 1:5] = 1.0                                   # object 0 left of object 1
+    masks[1, 3:5, 2:4, 1:5] = 1.0
+    masks = jnp.asarray(masks)
+    valid = jnp.ones((2,), bool)
+    ident = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0]), (2, 4))
+    bg = R.background_crops(memory, masks, pos, pos, valid, grid, 1.0)
+    vox = jnp.asarray(vs, jnp.float32)
+    got, w = _next_crops(crops, masks, ident, pos, valid, vox, background=bg)
+    np.testing.assert_allclose(got, crops, atol=1e-5)
+    plain, _ = _next_crops(crops, masks, ident, pos, valid, vox)
+    assert float(jnp.abs(plain - crops).max()) > 0.1
+
+
+def test_background_crop_of_a_moved_object_has_a_hole_where_it_was():
+    """A constant table (feature c everywhere) and one box-shaped object moved 2 voxels along +x:
+    the background crop at the new position is c except where the object stood (closed form: the
+    mask shifted by 2 voxels), and the re-composed crop is the object there and c around it."""
+    grid = _cube_grid()
+    vs = np.asarray(grid.voxel_size)
+    c = np.array([1.0, 2.0], np.float32)
+    memory = jnp.broadcast_to(jnp.asarray(c), grid.shape + (F,))
+    p0 = np.asarray(grid.lo) + np.array([7, 7, 8]) * vs
+    p1 = p0 + np.array([2, 0, 0]) * vs
+    m = np.zeros((1, S, S, S), np.float32)
+    m[0, 2:4, 1:5, 1:4] = 1.0
+    bg = R.background_crops(memory, jnp.asarray(m), jnp.asarray(p0[None], jnp.float32),
+                            jnp.asarray(p1[None], jnp.float32), jnp.ones((1,), bool), grid, 1.0)
+    hole = np.zeros((S, S, S), np.float32)
+    hole[:S - 2] = m[0, 2:]                      # crop voxel k at p1 is voxel k + 2 of the crop at p0
+    np.testing.assert_allclose(bg[0], (1.0 - hole)[..., None] * c, atol=1e-5)
+    obj = jnp.asarray(np.random.default_rng(0).random((1, S, S, S, F), np.float32))
+    got, w = _next_crops(obj, jnp.asarray(m), jnp.array([[1.0, 0.0, 0.0, 0.0]]), jnp.asarray(p1[None], jnp.float32),
+                         jnp.ones((1,), bool), jnp.asarray(vs, jnp.float32), background=bg)
+    want = m[0][..., None] * np.asarray(obj[0]) + (1.0 - m[0])[..., None] * np.asarray(bg[0])
+    np.testing.assert_allclose(got[0], want, atol=1e-5)
+
+
+@pytest.mark.parametrize("skip", [True, False])
+def test_rollout_background_flag_changes_only_the_crops(skip):
+    """`ModelConfig.rollout_background` feeds the rollout's head other crops (the fake head reads
+    their mean), nothing else: with the flag off the result is the paper's eq. 4."""
+    st = _state(4)
+    st = st.replace(memory=jnp.ones((16, 16, 4, F)))
+    off = _params("_test_fake", gain=0.5, yaw=0.3)
+    on = off.replace(config=__import__("dataclasses").replace(off.config, rollout_background=True))
+    a = jax.jit(functools.partial(R.rollout, skip=skip))(off, st, ACTIONS)
+    b = jax.jit(functools.partial(R.rollout, skip=skip))(on, st, ACTIONS)
+    np.testing.assert_array_equal(a["dp"][0], b["dp"][0])                       # the first push: perceived crops
+    assert not np.allclose(a["dp"][1:], b["dp"][1:], atol=1e-6)

@@ -1,0 +1,128 @@
+"""Paired comparison of two evaluations on the same test examples (`errors.npz` of `experiments.evaluate`).
+
+    python -m experiments.compare RUN_A/eval_gt/errors.npz RUN_B/eval_gt/errors.npz [--out cmp.md]
+    python -m experiments.compare RUN/eval_gt/errors.npz            # no skip vs skip, one run
+
+Two models judged on one test set share its examples, so their difference is measured far more
+tightly than the two means' intervals suggest. For every metric both files hold (single-step
+translation and rotation; multi-step translation after each push, with skip connections and
+without), this prints mean A, mean B, the paired mean difference B - A and its 95% interval from a
+bootstrap over test trajectories (examples of one trajectory are resampled together: they share a
+scene), and the fraction of trajectories where B is better. With one file it compares the run's
+no-skip rollout (B) against its skip rollout (A).
+
+The examples must match: same test set (path), number of views, and example order (the evaluation
+seed picks the views; `experiments.evaluate` uses the config's seed), else an error says which key
+differs.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+from envs.cli import ConfigError
+
+__all__ = ["load", "paired", "compare", "main"]
+
+
+def load(path: str) -> dict:
+    """errors.npz -> {key: array}; ConfigError naming the file if it is missing or not one."""
+    if not os.path.isfile(path):
+        raise ConfigError(f"{path}: no such file (experiments.evaluate writes errors.npz beside eval.json)")
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as e:                                      # noqa: BLE001  (zip/pickle errors vary)
+        raise ConfigError(f"{path}: not an errors.npz ({e})") from None
+
+
+def paired(a, b, traj, n_boot: int = 2000, seed: int = 0) -> dict:
+    """Paired difference of per-example errors a, b f[N] grouped by trajectory ids traj int[N].
+
+    Returns dict(mean_a, mean_b, diff (mean of b - a), lo, hi (95% bootstrap interval of diff,
+    trajectories resampled with replacement), b_better (fraction of trajectories whose mean b < a),
+    n (examples), n_traj)."""
+    a, b, traj = np.asarray(a, np.float64), np.asarray(b, np.float64), np.asarray(traj)
+    ids, inv = np.unique(traj, return_inverse=True)
+    T = len(ids)
+    d_sum = np.bincount(inv, b - a, T)
+    cnt = np.bincount(inv, None, T)
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, T, (n_boot, T))
+    boot = d_sum[pick].sum(1) / cnt[pick].sum(1)
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return dict(mean_a=float(a.mean()), mean_b=float(b.mean()), diff=float((b - a).mean()), lo=float(lo),
+                hi=float(hi), b_better=float(np.mean(d_sum / cnt < 0)), n=int(len(a)), n_traj=int(T))
+
+
+def _rows(A: dict, B: dict | None):
+    """(label, a, b, traj) for every comparable metric."""
+    keys = sorted(k for k in A if k.count("|") == 3 and not k.endswith("|traj"))
+    for k in keys:
+        label, views, kind, metric = k.split("|")
+        traj = A[f"{label}|{views}|{kind}|traj"]
+        if B is None:                                         # one run: no skip (B) vs skip (A)
+            if kind == "multi" and metric.startswith("skip_"):
+                other = k.replace("|skip_", "|noskip_")
+                for t in range(A[k].shape[1]):
+                    yield f"{label} {views}v push {t + 1} {metric[5:]}: skip -> no skip", A[k][:, t], A[other][:, t], traj
+            continue
+        if k not in B or metric.startswith("zero_"):
+            continue
+        tb = B[f"{label}|{views}|{kind}|traj"]
+        if A[k].shape != B[k].shape or not np.array_equal(traj, tb):
+            raise ConfigError(f"{k}: the two evaluations hold different examples ({A[k].shape} vs {B[k].shape}); "
+                              f"evaluate both on the same --data with the same seed and views")
+        if kind == "single":
+            yield f"{label} {views}v single step {metric}", A[k], B[k], traj
+        else:
+            for t in range(A[k].shape[1]):
+                yield f"{label} {views}v push {t + 1} {metric}", A[k][:, t], B[k][:, t], traj
+
+
+def compare(path_a: str, path_b: str | None = None) -> list[dict]:
+    """Rows of paired comparisons (see the module docstring) -> list of dict(metric, **`paired`)."""
+    A = load(path_a)
+    B = load(path_b) if path_b else None
+    if B is not None:
+        for k in A:
+            if k.startswith("path|") and k in B and str(A[k]) != str(B[k]):
+                raise ConfigError(f"{k[5:]}: {path_a} was evaluated on {A[k]}, {path_b} on {B[k]}")
+    return [dict(metric=m, **paired(a, b, t)) for m, a, b, t in _rows(A, B)]
+
+
+def _table(rows, name_a: str, name_b: str) -> str:
+    out = [f"A = {name_a}", f"B = {name_b}", "",
+           "| metric | A | B | B - A | 95% interval | B better (trajectories) | n (trajectories) |",
+           "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['metric']} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | {r['diff']:+.2f} | "
+                   f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {r['b_better']:.2f} | {r['n']} ({r['n_traj']}) |")
+    return "\n".join(out)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("a", help="errors.npz of run A (the reference)")
+    ap.add_argument("b", nargs="?", default=None, help="errors.npz of run B (omit: no skip vs skip of A)")
+    ap.add_argument("--out", default="", help="also write the Markdown table here")
+    args = ap.parse_args(argv)
+    try:
+        rows = compare(args.a, args.b)
+    except ConfigError as e:
+        sys.exit(f"error: {e}")
+    if not rows:
+        sys.exit(f"error: no metric to compare in {args.a}" + (f" and {args.b}" if args.b else ""))
+    md = _table(rows, args.a + (" (skip)" if args.b is None else ""), args.b or args.a + " (no skip)")
+    print(md)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(md + "\n")
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

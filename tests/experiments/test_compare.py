@@ -1,0 +1,66 @@
+"""experiments.compare: paired differences of two evaluations, bootstrap over trajectories."""
+import numpy as np
+import pytest
+import scipy.stats
+
+from envs.cli import ConfigError
+from experiments import compare
+
+
+def _npz(path, single, multi_skip, multi_noskip, traj, data="/data/x"):
+    np.savez(path, **{"test|2|single|trans_mm": single, "test|2|single|traj": traj,
+                      "test|2|multi|skip_trans_mm": multi_skip, "test|2|multi|noskip_trans_mm": multi_noskip,
+                      "test|2|multi|traj": np.unique(traj), "path|test": np.asarray(data)})
+
+
+def test_paired_exact_shift():
+    a = np.arange(12.0)
+    r = compare.paired(a, a - 1.5, np.repeat(np.arange(4), 3))
+    assert r["diff"] == pytest.approx(-1.5) and r["lo"] == pytest.approx(-1.5) and r["hi"] == pytest.approx(-1.5)
+    assert r["b_better"] == 1.0 and r["n"] == 12 and r["n_traj"] == 4
+
+
+def test_paired_interval_matches_a_t_interval_over_trajectories():
+    """Equal examples per trajectory: the bootstrap 95% interval of the mean difference is close
+    to scipy's t interval over the per-trajectory mean differences, and covers the true shift."""
+    rng = np.random.default_rng(0)
+    n_traj, per = 200, 4
+    traj = np.repeat(np.arange(n_traj), per)
+    scene = np.repeat(rng.normal(0, 3, n_traj), per)                  # shared within a trajectory
+    a = 30 + rng.normal(0, 10, traj.size)
+    b = a - 1.0 + scene + rng.normal(0, 2, traj.size)
+    r = compare.paired(a, b, traj, n_boot=4000)
+    d = (b - a).reshape(n_traj, per).mean(1)
+    lo, hi = scipy.stats.t.interval(0.95, n_traj - 1, loc=d.mean(), scale=scipy.stats.sem(d))
+    assert r["lo"] < -1.0 < r["hi"]
+    assert abs((r["hi"] - r["lo"]) / (hi - lo) - 1) < 0.15
+    assert abs(r["lo"] - lo) < 0.1 and abs(r["hi"] - hi) < 0.1
+
+
+def test_compare_two_files_and_one(tmp_path):
+    traj = np.repeat(np.arange(5), 2)
+    ms = np.tile(np.arange(1.0, 4.0), (5, 1)) * 10                          # [5 objects, 3 pushes]
+    _npz(tmp_path / "a.npz", np.full(10, 20.0), ms, ms + 1, traj)
+    _npz(tmp_path / "b.npz", np.full(10, 18.0), ms - 2, ms, traj)
+    rows = {r["metric"]: r for r in compare.compare(str(tmp_path / "a.npz"), str(tmp_path / "b.npz"))}
+    assert rows["test 2v single step trans_mm"]["diff"] == pytest.approx(-2.0)
+    assert rows["test 2v push 3 skip_trans_mm"]["mean_a"] == pytest.approx(30.0)
+    assert rows["test 2v push 3 skip_trans_mm"]["diff"] == pytest.approx(-2.0)
+    one = compare.compare(str(tmp_path / "a.npz"))                              # no skip vs skip
+    assert [r["diff"] for r in one] == pytest.approx([1.0, 1.0, 1.0])
+    compare.main([str(tmp_path / "a.npz"), str(tmp_path / "b.npz"), "--out", str(tmp_path / "c.md")])
+    assert "| test 2v single step trans_mm | 20.00 | 18.00 | -2.00 |" in (tmp_path / "c.md").read_text()
+
+
+def test_compare_refuses_other_examples(tmp_path):
+    traj = np.repeat(np.arange(5), 2)
+    ms = np.ones((5, 3))
+    _npz(tmp_path / "a.npz", np.ones(10), ms, ms, traj)
+    _npz(tmp_path / "b.npz", np.ones(8), ms, ms, traj[:8])
+    with pytest.raises(ConfigError, match="different examples"):
+        compare.compare(str(tmp_path / "a.npz"), str(tmp_path / "b.npz"))
+    _npz(tmp_path / "c.npz", np.ones(10), ms, ms, traj, data="/data/other")
+    with pytest.raises(ConfigError, match="evaluated on"):
+        compare.compare(str(tmp_path / "a.npz"), str(tmp_path / "c.npz"))
+    with pytest.raises(ConfigError, match="no such file"):
+        compare.compare(str(tmp_path / "missing.npz"))
