@@ -43,7 +43,7 @@ import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview' before confi
 from envs import cli
 from envs.cli import ConfigError
 
-__all__ = ["load_checkpoint", "single_step", "multi_step", "evaluate_checkpoint", "main"]
+__all__ = ["load_checkpoint", "single_step", "initial_observation", "multi_step", "evaluate_checkpoint", "main"]
 
 _IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 
@@ -195,6 +195,18 @@ def _points_local(occ, grid, p0, q0, max_points=1500):
     return (world - np.asarray(p0, np.float64)) @ _rot(q0)
 
 
+def initial_observation(ds, a: dict, i: int, num_views: int, seed: int, t: int = 0) -> dict:
+    """What a rollout of trajectory i starts from: its views at time t (default 0; num_views of the
+    set's cameras, drawn from seed and i, the same for every t) and ground truth, one scene, no
+    batch axis. a = ds.trajectory(i) -> dict(rgb u8[V, H, W, 3], depth f32[V, H, W] (m), K f32[V, 3, 3],
+    T_wc f32[V, 4, 4], obj_pos f32[O, 3], obj_quat f32[O, 4], obj_box, obj_occ (at t), obj_valid bool[O])."""
+    v = np.sort(np.random.default_rng([seed, 2, i]).choice(ds.n_cameras, num_views, replace=False))
+    obs = {"rgb": a["rgb"][t, v], "depth": a["depth"][t, v].astype(np.float32) * np.float32(0.001),
+           "K": a["K"][v], "T_wc": a["T_wc"][v], "obj_valid": a["obj_valid"]}
+    obs.update({k: a[k][t] for k in ("obj_pos", "obj_quat", "obj_box", "obj_occ")})
+    return obs
+
+
 def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_trajectories: int = 0,
                det_params=None, n_figure: int = 3) -> dict:
     """Unroll from each test trajectory's t = 0 observation -> per-step summaries and figure examples."""
@@ -217,14 +229,8 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
         for i in ids:
             a = ds.trajectory(i)
             trajs.append(a)
-            v = np.sort(np.random.default_rng([seed, 2, i]).choice(ds.n_cameras, num_views, replace=False))
-            cols["rgb"].append(a["rgb"][0, v])
-            cols["depth"].append(a["depth"][0, v].astype(np.float32) * np.float32(0.001))
-            cols["K"].append(a["K"][v])
-            cols["T_wc"].append(a["T_wc"][v])
-            for k in ("obj_pos", "obj_quat", "obj_box", "obj_occ"):
-                cols[k].append(a[k][0])
-            cols["obj_valid"].append(a["obj_valid"])
+            for k, x in initial_observation(ds, a, i, num_views, seed).items():
+                cols[k].append(x)
             acts.append(a["action"])
             gp.append(a["obj_pos"][1:])
             gq.append(a["obj_quat"][1:])

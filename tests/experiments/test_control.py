@@ -117,6 +117,12 @@ def test_reproduce_push_frame_overrides_build_the_models():
                                     *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
         assert config.train.unroll == (5 if kind in ("ours", "ours-depth") else 1), kind
     assert not any("unroll" in o for o in reproduce._model_overrides("/tmp/r", reproduce.SCALES["paper"], 1, "ours"))
+    # --sizes background=1: the 3D feature kinds' rollouts keep the static scene
+    sc = dict(reproduce.SCALES["paper"], background=1)
+    for kind in reproduce.MODELS:
+        config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
+                                    *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
+        assert train.build_model_config(config).rollout_background == (kind in ("ours", "ours-depth")), kind
 
 
 def test_reproduce_shards_cover_all_episodes():
