@@ -211,13 +211,17 @@ def test_bad_actions_shape_is_a_clear_error():
         R.rollout(params, _state(), jnp.zeros((4, 3)))
 
 
-@pytest.mark.parametrize("kind", ["_test_fake", "_test_const_pose"])
-def test_teacher_forced_on_the_rollouts_own_poses_is_the_rollout(kind):
+@pytest.mark.parametrize("kind,background", [("_test_fake", False), ("_test_fake", True), ("_test_const_pose", False)])
+def test_teacher_forced_on_the_rollouts_own_poses_is_the_rollout(kind, background):
     """teacher_forced given the poses a skip-connection rollout reached predicts what the rollout
-    predicted at those steps (same warped crops, same composition), for a batch of two scenes."""
+    predicted at those steps (same warped crops, same composition, with or without the rollout
+    background), for a batch of two scenes."""
     params = (_params(kind, gain=0.5, yaw=0.3) if kind == "_test_fake" else
               _params(kind, dp=np.array([0.01, 0.0, 0.0]), dq=np.array([1.0, 0.0, 0.0, 0.0])))
-    st = jax.tree.map(lambda a, b: jnp.stack([a, b]), _state(1), _state(2, valid=(True, False)))
+    if background:
+        params = params.replace(config=__import__("dataclasses").replace(params.config, rollout_background=True))
+    mem = lambda s: s.replace(memory=jnp.asarray(np.random.default_rng(s.pos.size).random((16, 16, 4, F)), jnp.float32))
+    st = jax.tree.map(lambda a, b: jnp.stack([a, b]), mem(_state(1)), mem(_state(2, valid=(True, False))))
     acts = jnp.stack([ACTIONS, ACTIONS[::-1]])                                    # [B, T, 4]
     out = jax.jit(R.rollout_batch)(params, st, acts)
     # the poses before push k (k = 1..T-1) are the rollout's poses after push k-1
