@@ -1,7 +1,7 @@
 """Paired comparison of two evaluations on the same test examples (`errors.npz` of `experiments.evaluate`).
 
     python -m experiments.compare RUN_A/eval_gt/errors.npz RUN_B/eval_gt/errors.npz [--out cmp.md]
-    python -m experiments.compare RUN/eval_gt/errors.npz            # no skip vs skip, one run
+    python -m experiments.compare RUN/eval_gt/errors.npz            # one run: no skip (+ background) vs skip
 
 Two models judged on one test set share its examples, so their difference is measured far more
 tightly than the two means' intervals suggest. For every metric both files hold (single-step
@@ -9,7 +9,8 @@ translation and rotation; multi-step translation after each push, with skip conn
 without), this prints mean A, mean B, the paired mean difference B - A and its 95% interval from a
 bootstrap over test trajectories (examples of one trajectory are resampled together: they share a
 scene), and the fraction of trajectories where B is better. With one file it compares the run's
-no-skip rollout (B) against its skip rollout (A).
+no-skip rollout, and its skip rollout with the rollout background where evaluated (B), against its
+skip rollout (A).
 
 The examples must match: same test set (path), number of views, and example order (the evaluation
 seed picks the views; `experiments.evaluate` uses the config's seed), else an error says which key
@@ -64,11 +65,14 @@ def _rows(A: dict, B: dict | None):
     for k in keys:
         label, views, kind, metric = k.split("|")
         traj = A[f"{label}|{views}|{kind}|traj"]
-        if B is None:                                         # one run: no skip (B) vs skip (A)
-            if kind == "multi" and metric.startswith("skip_"):
-                other = k.replace("|skip_", "|noskip_")
-                for t in range(A[k].shape[1]):
-                    yield f"{label} {views}v push {t + 1} {metric[5:]}: skip -> no skip", A[k][:, t], A[other][:, t], traj
+        if B is None:                      # one run: its other rollout variants (B) vs skip (A)
+            if kind == "multi" and metric in ("skip_trans_mm", "skip_rot_deg"):
+                for var, name in (("noskip", "no skip"), ("skip_bg", "skip + background")):
+                    other = k.replace("|skip_", f"|{var}_")
+                    if other in A:
+                        for t in range(A[k].shape[1]):
+                            yield (f"{label} {views}v push {t + 1} {metric[5:]}: skip -> {name}", A[k][:, t],
+                                   A[other][:, t], traj)
             continue
         if k not in B or metric.startswith("zero_"):
             continue

@@ -11,8 +11,9 @@ when asked), jitted per batch:
     and rotation (deg, geodesic) of the predicted (dp, dq), and of zero motion on the same examples;
     mean, std, 95% CI, n -- for each number of views in `--views` (default config.eval.num_views);
   * multi-step: from the t = 0 observation of each test trajectory, `gphys_jax.rollout` over its T
-    actions, with temporal skip connections and without (3D kinds); error of the poses after each
-    push vs the dataset's poses at t = 1..T;
+    actions, with temporal skip connections and without (3D kinds), and with skip connections plus
+    the rollout background (`model.rollout_background`, not in the paper; 3D kinds whose config
+    leaves it off); error of the poses after each push vs the dataset's poses at t = 1..T;
   * detection ('ours', 'ours-depth'): box AP@0.25 / AP@0.5 and mask IoU (`model.detection_metrics`);
   * figures: Figure 2 style overhead footprints of the first `--figures` trajectories and error vs
     unroll step (PNG next to the JSON).
@@ -29,6 +30,7 @@ set: `python -m experiments.compare A/errors.npz B/errors.npz`.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -107,14 +109,20 @@ def _single_fn(params, det_params, batch):
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("skips",))
-def _multi_fn(params, det_params, obs, actions, skips):
+# multi-step variants: name -> (skip connections, rollout background forced on)
+_VARIANTS = {"skip": (True, False), "noskip": (False, False), "skip_bg": (True, True)}
+
+
+@functools.partial(jax.jit, static_argnames=("variants",))
+def _multi_fn(params, det_params, obs, actions, variants):
     from gphys_jax import model as M
     from gphys_jax.rollout import rollout_batch
     if det_params is not None:
         obs = dict(obs, obj_pos=_detected_pos(det_params, obs))
     state, _, _ = M.perceive_batch(params, obs, False, None)
-    return tuple(rollout_batch(params, state, actions, skip=s) for s in skips)
+    bg = params.replace(config=dataclasses.replace(params.config, rollout_background=True))
+    return tuple(rollout_batch(bg if _VARIANTS[v][1] else params, state, actions, skip=_VARIANTS[v][0])
+                 for v in variants)
 
 
 _MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ", "action",
@@ -214,9 +222,10 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     from gphys_jax.rollout import rollout_mode
     cfg = params.config
     pose_model = rollout_mode(cfg.kind) == "poses"
-    skips = (True,) if pose_model else (True, False)
+    # 3D kinds: skip, no skip, and (where the config leaves it off) skip with the rollout background
+    variants = ("skip",) if pose_model else ("skip", "noskip") + (() if cfg.rollout_background else ("skip_bg",))
     n = ds.n_trajectories if not max_trajectories else min(max_trajectories, ds.n_trajectories)
-    preds = {s: {"pos": [], "quat": []} for s in skips}
+    preds = {s: {"pos": [], "quat": []} for s in variants}
     gts = {"pos": [], "quat": [], "valid": []}
     figs = []
     grid = ds.manifest["grid"]
@@ -236,9 +245,9 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
             gq.append(a["obj_quat"][1:])
         obs = {k: np.stack(v) for k, v in cols.items()}
         outs = jax.device_get(_multi_fn(params, det_params, _pad_rows(obs, size),
-                                        _pad_rows(np.stack(acts).astype(np.float32), size), skips))
+                                        _pad_rows(np.stack(acts).astype(np.float32), size), variants))
         outs = [_head(o, len(ids)) for o in outs]
-        for sk, o in zip(skips, outs):
+        for sk, o in zip(variants, outs):
             preds[sk]["pos"].append(np.asarray(o["pos"]))
             preds[sk]["quat"].append(np.asarray(o["quat"]))
         gts["pos"].append(np.stack(gp))
@@ -254,17 +263,15 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
                 "points_local": [_points_local(a["obj_occ"][0, o], grid, a["obj_pos"][0, o], a["obj_quat"][0, o]).tolist()
                                  if a["obj_valid"][o] else [] for o in range(O)],
                 "gt_pos": np.asarray(a["obj_pos"]).tolist(), "gt_quat": np.asarray(a["obj_quat"]).tolist(),
-                "pred": {("skip" if sk else "noskip"): {"pos": np.asarray(o["pos"][j]).tolist(),
-                                                         "quat": np.asarray(o["quat"][j]).tolist()}
-                         for sk, o in zip(skips, outs)}})
+                "pred": {sk: {"pos": np.asarray(o["pos"][j]).tolist(), "quat": np.asarray(o["quat"][j]).tolist()}
+                         for sk, o in zip(variants, outs)}})
     valid = np.concatenate(gts["valid"])
     gP, gQ = np.concatenate(gts["pos"]), np.concatenate(gts["quat"])
     res = {"pose_model": pose_model, "num_trajectories": int(n), "num_views": int(num_views)}
     per = {"traj": np.broadcast_to(np.arange(n)[:, None], valid.shape)[valid]}
-    for sk in (True, False):
-        src = preds[sk] if sk in preds else preds[True]      # pose models: one variant, reported twice
+    for name in ("skip", "noskip") + tuple(k for k in preds if k not in ("skip", "noskip")):
+        src = preds.get(name, preds["skip"])                 # pose models: one variant, reported twice
         e = mx.multistep_errors(np.concatenate(src["pos"]), np.concatenate(src["quat"]), gP, gQ, valid)
-        name = "skip" if sk else "noskip"
         res[name] = {"trans_mm": e["trans_mm"], "rot_deg": e["rot_deg"]}
         per[f"{name}_trans_mm"] = np.swapaxes(e["trans_mm_all"], 1, 2)[valid]        # [n valid objects, T]
         per[f"{name}_rot_deg"] = np.swapaxes(e["rot_deg_all"], 1, 2)[valid]

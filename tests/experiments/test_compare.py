@@ -48,6 +48,11 @@ def test_compare_two_files_and_one(tmp_path):
     assert rows["test 2v push 3 skip_trans_mm"]["diff"] == pytest.approx(-2.0)
     one = compare.compare(str(tmp_path / "a.npz"))                              # no skip vs skip
     assert [r["diff"] for r in one] == pytest.approx([1.0, 1.0, 1.0])
+    z = dict(np.load(tmp_path / "a.npz"))
+    np.savez(tmp_path / "bg.npz", **z, **{"test|2|multi|skip_bg_trans_mm": ms - 3})
+    one = {r["metric"]: r["diff"] for r in compare.compare(str(tmp_path / "bg.npz"))}
+    assert one["test 2v push 2 trans_mm: skip -> skip + background"] == pytest.approx(-3.0)
+    assert one["test 2v push 2 trans_mm: skip -> no skip"] == pytest.approx(1.0) and len(one) == 6
     compare.main([str(tmp_path / "a.npz"), str(tmp_path / "b.npz"), "--out", str(tmp_path / "c.md")])
     assert "| test 2v single step trans_mm | 20.00 | 18.00 | -2.00 |" in (tmp_path / "c.md").read_text()
 

@@ -189,3 +189,29 @@ def test_single_step_pads_the_last_batch_one_compilation(tiny_run):
         assert small[k]["n"] == big[k]["n"]
         np.testing.assert_allclose(small[k]["mean"], big[k]["mean"], rtol=1e-5)
     assert list(ev._pad_rows(np.arange(5, 7), 4)) == [5, 6, 6, 6] and list(ev._pad_rows(np.arange(4), 4)) == [0, 1, 2, 3]
+
+
+def test_multi_step_variants_of_a_3d_kind(tiny_model_data):
+    """A 3D feature kind is unrolled with skip connections, without, and with skip + the rollout
+    background; all three share the first push (and skip = no skip on the second: the first re-crop
+    is the same), and a config with the background on has no separate background variant."""
+    import dataclasses
+
+    from envs import cli
+    from envs.dataset import Dataset
+    from experiments import evaluate as ev
+    from experiments import train
+    from gphys_jax import model as M
+    config, _ = cli.parse_args(["--config", "experiments/configs/tiny.py", f"--config.data.path={tiny_model_data}"])
+    params = M.init_params(train.build_model_config(config), 0)
+    ds = Dataset(str(tiny_model_data), "test")
+    res, _ = ev.multi_step(params, ds, 2, 4, n_figure=0)
+    assert {"skip", "noskip", "skip_bg"} <= set(res) and not res["pose_model"]
+    per = res["_per_example"]
+    for v in ("noskip", "skip_bg"):
+        np.testing.assert_allclose(per[f"{v}_trans_mm"][:, 0], per["skip_trans_mm"][:, 0], rtol=1e-6)
+    np.testing.assert_allclose(per["noskip_trans_mm"][:, 1], per["skip_trans_mm"][:, 1], rtol=1e-5)
+    on = params.replace(config=dataclasses.replace(params.config, rollout_background=True))
+    res_on, _ = ev.multi_step(on, ds, 2, 4, n_figure=0)
+    assert "skip_bg" not in res_on
+    np.testing.assert_allclose(res_on["_per_example"]["skip_trans_mm"], per["skip_bg_trans_mm"], rtol=1e-5)
