@@ -25,6 +25,9 @@ Pure and jit-able (a `lax.scan` over T), vmap-able over candidate action sequenc
   compute, minus the clipping at the scene grid's border and one interpolation, and it holds for
   `crop_scale != 1` where DRAW into the scene grid (crop voxel = scene voxel) does not.
   Invalid (padding) objects neither move nor contribute features.
+  With `ModelConfig.rollout_background` (not in the paper) the static scene is filled in wherever
+  no object is (`background_crops`: the perceived memory with the objects' initial voxels cut out,
+  cropped at p_{t+1}), so the head sees the table around the object as it did when perceiving.
 Pose kinds ('xyz', '2d-multiview'; mode 'poses'): the predicted poses are fed back as the next
 state's poses (for '2d-multiview' that re-projects the patches at the predicted position from the
 initial images, see gphys_jax.baselines); `skip` is ignored.
