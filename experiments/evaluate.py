@@ -304,7 +304,7 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
             raise ConfigError(f"--boxes detected for model kind {cfg.kind!r} needs a detector: "
                               f"--detector WORKDIR --detector-config CONFIG.py (an 'ours' run)")
         det_params, _ = detector
-        det_params = det_params.replace(config=__import__("dataclasses").replace(det_params.config, boxes="detected"))
+        det_params = det_params.replace(config=dataclasses.replace(det_params.config, boxes="detected"))
     views = tuple(int(v) for v in (views or config.eval.num_views))
     bs = int(batch_size or config.eval.batch_size)
     sets = {}
