@@ -95,6 +95,10 @@ def compare(path_a: str, path_b: str | None = None) -> list[dict]:
         for k in A:
             if k.startswith("path|") and k in B and str(A[k]) != str(B[k]):
                 raise ConfigError(f"{k[5:]}: {path_a} was evaluated on {A[k]}, {path_b} on {B[k]}")
+        if "meta|seed" in A and "meta|seed" in B and str(A["meta|seed"]) != str(B["meta|seed"]):
+            raise ConfigError(f"{path_a} was evaluated with seed {A['meta|seed']}, {path_b} with seed {B['meta|seed']}: "
+                              f"the seed picks each example's views, so the examples differ (evaluate both with "
+                              f"the same --config.seed)")
     return [dict(metric=m, **paired(a, b, t)) for m, a, b, t in _rows(A, B)]
 
 

@@ -67,5 +67,10 @@ def test_compare_refuses_other_examples(tmp_path):
     _npz(tmp_path / "c.npz", np.ones(10), ms, ms, traj, data="/data/other")
     with pytest.raises(ConfigError, match="evaluated on"):
         compare.compare(str(tmp_path / "a.npz"), str(tmp_path / "c.npz"))
+    z = dict(np.load(tmp_path / "a.npz"))
+    np.savez(tmp_path / "s0.npz", **z, **{"meta|seed": np.asarray("0")})
+    np.savez(tmp_path / "s1.npz", **z, **{"meta|seed": np.asarray("1")})
+    with pytest.raises(ConfigError, match="seed"):
+        compare.compare(str(tmp_path / "s0.npz"), str(tmp_path / "s1.npz"))
     with pytest.raises(ConfigError, match="no such file"):
         compare.compare(str(tmp_path / "missing.npz"))
