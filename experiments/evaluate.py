@@ -25,7 +25,7 @@ sets (novel objects/viewpoints: `novel`; other effectors: `varfinger`) the same 
 Writes `eval.json` and `eval.md` (tables in the paper's layout beside the paper's numbers) in `--out`
 (default <checkpoint workdir>/eval_<boxes>). `python -m experiments.report` combines several.
 `errors.npz` beside them holds every example's errors (single step; each object's error after each
-push, skip and no skip) with its trajectory, for paired comparisons of two runs on the same test
+push, for every multi-step variant) with its trajectory, for paired comparisons of two runs on the same test
 set: `python -m experiments.compare A/errors.npz B/errors.npz`.
 """
 from __future__ import annotations

@@ -75,8 +75,10 @@ def probe(params, ds, num_views: int, seed: int, max_trajectories: int = 0, batc
     dist, mag = [[] for _ in range(T)], [[] for _ in range(T)]
     for s in range(0, n, batch_size):
         trajs = [(i, ds.trajectory(i)) for i in range(s, min(n, s + batch_size))]
-        obs = [{k: np.stack(x) for k, x in zip(o[0], zip(*[d.values() for d in o]))}
-               for o in [[initial_observation(ds, a, i, num_views, seed, t) for i, a in trajs] for t in range(T)]]
+        obs = []                                                          # per push t: the batch's views at t
+        for t in range(T):
+            scenes = [initial_observation(ds, a, i, num_views, seed, t) for i, a in trajs]
+            obs.append({k: np.stack([sc[k] for sc in scenes]) for k in scenes[0]})
         st0 = _perceive(params, obs[0])
         valid = np.stack([a["obj_valid"] for _, a in trajs])
         q0 = jnp.asarray(obs[0]["obj_quat"])

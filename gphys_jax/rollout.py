@@ -81,6 +81,13 @@ def _shifted(vol: Array, shift: Array) -> Array:
     return geo.trilinear(vol, k + shift)
 
 
+def _cross_shifted(vol: Array, pos_at: Array, pos_from: Array, voxel: Array) -> Array:
+    """CROP at each pos_at[i] of DRAW(vol[j], pos_from[j]), as one trilinear sample per pair (eqs. 3-4
+    fused): vol f32[O, S, S, S, C], pos_at f32[I, 3], pos_from f32[O, 3] -> f32[I, O, S, S, S, C]."""
+    shift = (pos_at[:, None, :] - pos_from[None, :, :]) / voxel          # [i, j, 3] in crop voxels
+    return jax.vmap(lambda sh: jax.vmap(_shifted)(vol, sh))(shift)
+
+
 def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, voxel: Array,
                background: Array | None = None):
     """Eqs. 2-4 for one scene: warped objects composed and re-cropped at their positions.
@@ -100,9 +107,8 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
     O = base.shape[0]
     # crop at p_i of DRAW(own_j, p_j): own_j sampled at k + (p_i - p_j) / voxel (eqs. 3-4 fused);
     # the mask rides along as one more channel (where the other objects are, for the background)
-    shift = (pos[:, None, :] - pos[None, :, :]) / voxel                 # [i, j, 3]
     both = jnp.concatenate([own, w[..., None]], -1) if background is not None else own
-    others = jax.vmap(lambda sh: jax.vmap(_shifted)(both, sh))(shift)   # [i, j, S, S, S, F(+1)]
+    others = _cross_shifted(both, pos, pos, voxel)                       # [i, j, S, S, S, F(+1)]
     notself = (1.0 - jnp.eye(O, dtype=base.dtype)) * vm[None, :]
     ctx = jnp.einsum("ij,ij...->i...", notself, others)
     F = base.shape[-1]
@@ -127,8 +133,7 @@ def background_crops(memory: Array, masks0: Array, pos0: Array, pos: Array, vali
     S = masks0.shape[1]
     voxel = jnp.asarray(grid.voxel_size, jnp.float32) * crop_scale
     raw = jax.vmap(lambda p: M._crop_scaled(memory, grid, p, S, crop_scale))(pos)             # [O, S, S, S, F]
-    shift = (pos[:, None, :] - pos0[None, :, :]) / voxel                                     # [i, j, 3]
-    m0 = jax.vmap(lambda sh: jax.vmap(_shifted)(masks0[..., None], sh))(shift)[..., 0]       # [i, j, S, S, S]
+    m0 = _cross_shifted(masks0[..., None], pos, pos0, voxel)[..., 0]                         # [i, j, S, S, S]
     hole = jnp.einsum("j,ij...->i...", valid.astype(m0.dtype), m0)
     return raw * jnp.clip(1.0 - hole, 0.0, 1.0)[..., None].astype(raw.dtype)
 
