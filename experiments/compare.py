@@ -74,7 +74,7 @@ def _rows(A: dict, B: dict | None):
                             yield (f"{label} {views}v push {t + 1} {metric[5:]}: skip -> {name}", A[k][:, t],
                                    A[other][:, t], traj)
             continue
-        if k not in B or metric.startswith("zero_"):
+        if k not in B or metric.startswith(("zero_", "dp_")):      # baselines and raw vectors
             continue
         tb = B[f"{label}|{views}|{kind}|traj"]
         if A[k].shape != B[k].shape or not np.array_equal(traj, tb):

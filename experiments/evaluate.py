@@ -10,6 +10,8 @@ when asked), jitted per batch:
   * single-step error per example (one valid object in one push step): translation (mm, Euclidean)
     and rotation (deg, geodesic) of the predicted (dp, dq), and of zero motion on the same examples;
     mean, std, 95% CI, n -- for each number of views in `--views` (default config.eval.num_views);
+    and the bias a mean error hides, `metrics.displacement_gain`: how far along the true motion the
+    predicted one goes (1 = right on average; < 1 = motion under-predicted);
   * multi-step: from the t = 0 observation of each test trajectory, `gphys_jax.rollout` over its T
     actions, with temporal skip connections and without (3D kinds), and with skip connections plus
     the rollout background (`model.rollout_background`, not in the paper; 3D kinds whose config
@@ -24,8 +26,9 @@ error in the starting position. `--boxes detected` crops at the nearest detectio
 sets (novel objects/viewpoints: `novel`; other effectors: `varfinger`) the same way.
 Writes `eval.json` and `eval.md` (tables in the paper's layout beside the paper's numbers) in `--out`
 (default <checkpoint workdir>/eval_<boxes>). `python -m experiments.report` combines several.
-`errors.npz` beside them holds every example's errors (single step; each object's error after each
-push, for every multi-step variant) with its trajectory, for paired comparisons of two runs on the same test
+`errors.npz` beside them holds every example's errors (single step, with the predicted and true
+dp in metres as `...|single|dp_pred` / `dp_true`; each object's error after each push, for every
+multi-step variant) with its trajectory, for paired comparisons of two runs on the same test
 set: `python -m experiments.compare A/errors.npz B/errors.npz`.
 """
 from __future__ import annotations
@@ -154,7 +157,7 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
     ids = np.arange(n_all)
     if max_examples and max_examples < n_all:
         ids = np.sort(np.random.default_rng([seed, 3]).choice(n_all, max_examples, replace=False))
-    errs = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg", "traj")}
+    errs = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg", "traj", "dp_pred", "dp_true")}
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "obj_box", "obj_valid")}
     mask_iou, n_gt_mask = 0.0, 0
     size = min(batch_size, len(ids))                          # every batch padded to this: one compilation
@@ -168,6 +171,8 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
         errs["zero_trans_mm"].append(mx.translation_error_mm(np.zeros_like(b["dp"]), b["dp"])[v])
         errs["zero_rot_deg"].append(mx.rotation_error_deg(np.broadcast_to(_IDENT, b["dq"].shape), b["dq"])[v])
         errs["traj"].append(np.broadcast_to(np.asarray(b["traj"])[:, None], v.shape)[v])
+        errs["dp_pred"].append(np.asarray(out["dp"], np.float32)[v])
+        errs["dp_true"].append(np.asarray(b["dp"], np.float32)[v])
         if "det_boxes" in out:
             for k in ("det_boxes", "det_scores", "det_valid"):
                 det[k].append(np.asarray(out[k]))
@@ -179,7 +184,8 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
                 mask_iou += dm["mask_iou"] * dm["num_gt"]
                 n_gt_mask += dm["num_gt"]
     per = {k: np.concatenate(v) for k, v in errs.items()}
-    res = {k: mx.summarize(v) for k, v in per.items() if k != "traj"}
+    res = {k: mx.summarize(v) for k, v in per.items() if k not in ("traj", "dp_pred", "dp_true")}
+    res["gain"] = mx.displacement_gain(per["dp_pred"], per["dp_true"])
     res["_per_example"] = per                 # for errors.npz (paired comparisons, `experiments.compare`)
     res["num_examples"] = int(len(ids))
     res["num_test_examples"] = int(n_all)
@@ -337,7 +343,7 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
             d["single_step"][str(v)] = s
             log(f"{label} {v} views: translation {s['trans_mm']['mean']:.2f} ± {s['trans_mm']['std']:.2f} mm, "
                 f"rotation {s['rot_deg']['mean']:.2f} ± {s['rot_deg']['std']:.2f} deg over {s['trans_mm']['n']} "
-                f"examples ({time.time() - t0:.1f} s)")
+                f"examples; gain along the true motion {s['gain']['gain']:.2f} ({time.time() - t0:.1f} s)")
             if multistep:
                 m, figs = multi_step(params, ds, v, bs, seed, max_examples and max(1, max_examples // ds.n_steps),
                                      det_params, n_figure if v == views[0] else 0)

@@ -194,6 +194,13 @@ def _cell(s, paper=None, digits=2):
     return txt
 
 
+def _gain_cell(g) -> str:
+    """'0.77 (40.3 / 11.3)' from `metrics.displacement_gain`; '—' when absent or no object moved."""
+    if not g or not g.get("n"):
+        return "—"
+    return f"{g['gain']:.2f} ({g['along_mm']:.1f} / {g['across_mm']:.1f})"
+
+
 def _setting(meta, label, views):
     """(table key, row name) of one evaluated setting."""
     boxes = "gt-bbox" if meta["boxes"] == "gt" else "est-bbox"
@@ -239,10 +246,13 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                 cells.setdefault(tab, {}).setdefault(row, {})[meta["kind"]] = {
                     "trans_mm": s["trans_mm"], "rot_deg": s["rot_deg"], "n": s["trans_mm"]["n"],
                     "zero_trans_mm": s.get("zero_trans_mm"), "zero_rot_deg": s.get("zero_rot_deg"),
+                    "gain": s.get("gain"),
                     "checkpoint": meta.get("checkpoint"), "step": meta.get("step")}
     md = ["# Evaluation results", "",
           "Cells: mean ± std over the test examples (one example = one valid object in one push step), "
-          "with the paper's number in brackets; n = number of test examples. Produced by "
+          "with the paper's number in brackets; n = number of test examples; gain = how far along the "
+          "true motion the predicted translation goes, over the objects that moved more than 2 mm (1 = right "
+          "on average, below 1 = under-predicted; `metrics.displacement_gain`). Produced by "
           "`python -m experiments.report`.", ""]
     for tab in ("table1", "table2", "table3", "novel", "other"):
         if tab not in cells:
@@ -256,6 +266,9 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                          (f"— (paper {paper[k][mi]:g})" if k in paper else "—")) for k in kinds]
                 md.append(f"| {row if mi == 0 else ''} | {metric} | " + " | ".join(vals) + " |")
             md.append("| | n examples | " + " | ".join(str(per[k]["n"]) if k in per else "—" for k in kinds) + " |")
+            if any(k in per and (per[k].get("gain") or {}).get("n") for k in kinds):
+                md.append("| | gain along true motion (along / across, mm) | " + " | ".join(
+                    _gain_cell(per[k].get("gain")) if k in per else "—" for k in kinds) + " |")
             zero = next((per[k] for k in kinds if k in per and per[k].get("zero_trans_mm")), None)
             if zero:
                 md.append(f"| | zero motion (mm / deg) | {_cell(zero['zero_trans_mm'])} / {_cell(zero['zero_rot_deg'])} |"

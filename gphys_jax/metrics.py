@@ -4,6 +4,7 @@
     e_deg = rotation_error_deg(q_pred, q_true)          # geodesic angle, degrees, sign-invariant
     s     = summarize(e_mm[valid])                      # {'mean', 'std', 'ci95', 'median', 'n'}
     per_step = multistep_errors(pos_pred, quat_pred, pos_true, quat_true, valid)
+    g     = displacement_gain(dp_pred[valid], dp_true[valid])   # how far along the true motion
 
 These run on host arrays after a jitted evaluation step (the errors are cheap; float64 keeps a
 5-degree rotation at 5.000 degrees where float32 acos near 1 would not).
@@ -15,7 +16,7 @@ import math
 import numpy as np
 
 __all__ = ["translation_error_mm", "rotation_error_deg", "summarize", "mean_std_ci", "multistep_errors",
-           "format_cell"]
+           "displacement_gain", "format_cell"]
 
 
 def translation_error_mm(p_pred, p_true) -> np.ndarray:
@@ -75,6 +76,28 @@ def multistep_errors(pos_pred, quat_pred, pos_true, quat_true, valid) -> dict:
     return {"trans_mm": [summarize(et[:, t][v]) for t in range(T)],
             "rot_deg": [summarize(er[:, t][v]) for t in range(T)],
             "trans_mm_all": et, "rot_deg_all": er}
+
+
+def displacement_gain(dp_pred, dp_true, min_mm: float = 2.0) -> dict:
+    """How far a model moves objects along their true motion: the bias that a mean error hides.
+
+    dp_pred, dp_true f[N, 3] (metres). Over the examples whose true translation exceeds `min_mm`,
+    with u = dp_true / |dp_true|: along = <dp_pred, u>, across = |dp_pred - along u|. Returns
+    {'gain': sum(along) / sum(|dp_true|) (1 = right on average, < 1 = motion under-predicted),
+    'along_mm', 'across_mm', 'true_mm' (means, millimetres), 'n'}; NaNs (n = 0) when no object moved.
+    """
+    p = 1000.0 * np.asarray(dp_pred, np.float64).reshape(-1, 3)
+    t = 1000.0 * np.asarray(dp_true, np.float64).reshape(-1, 3)
+    norm = np.linalg.norm(t, axis=-1)
+    m = norm > min_mm
+    if not m.any():
+        nan = float("nan")
+        return {"gain": nan, "along_mm": nan, "across_mm": nan, "true_mm": nan, "n": 0}
+    u = t[m] / norm[m, None]
+    along = np.sum(p[m] * u, axis=-1)
+    across = np.linalg.norm(p[m] - along[:, None] * u, axis=-1)
+    return {"gain": float(along.sum() / norm[m].sum()), "along_mm": float(along.mean()),
+            "across_mm": float(across.mean()), "true_mm": float(norm[m].mean()), "n": int(m.sum())}
 
 
 def format_cell(s: dict | None, digits: int = 2, spread: str = "std") -> str:

@@ -58,6 +58,25 @@ def test_summaries_and_multistep():
     np.testing.assert_allclose([d["mean"] for d in e["rot_deg"]], 0.0, atol=1e-9)
 
 
+def test_displacement_gain_closed_form():
+    rng = np.random.default_rng(0)
+    t = rng.normal(size=(50, 3))
+    t *= (0.01 + 0.05 * rng.random((50, 1))) / np.linalg.norm(t, axis=1, keepdims=True)   # 1-6 cm
+    side = np.cross(t, rng.normal(size=(50, 3)))                                          # perpendicular
+    side *= 0.003 / np.linalg.norm(side, axis=1, keepdims=True)                           # 3 mm
+    g = mx.displacement_gain(0.5 * t + side, t)
+    assert g["n"] == 50
+    np.testing.assert_allclose(g["gain"], 0.5, atol=1e-9)
+    np.testing.assert_allclose(g["across_mm"], 3.0, atol=1e-9)
+    np.testing.assert_allclose(g["along_mm"], 0.5 * g["true_mm"], atol=1e-9)
+    np.testing.assert_allclose(g["true_mm"], 1000 * np.linalg.norm(t, axis=1).mean(), atol=1e-9)
+    # objects that did not move (under min_mm) are left out; the opposite motion has gain -1
+    still = np.zeros((5, 3)) + 0.001
+    g2 = mx.displacement_gain(np.concatenate([-t, still + 1.0]), np.concatenate([t, still]))
+    assert g2["n"] == 50 and abs(g2["gain"] + 1.0) < 1e-9
+    assert mx.displacement_gain(t, 0 * t)["n"] == 0
+
+
 # ----------------------------------------------------------------------------------------------
 # evaluate CLI end to end
 
@@ -108,6 +127,11 @@ def test_evaluate_cli_end_to_end(tiny_run, tmp_path):
     e1 = z["test|1|single|trans_mm"]
     assert e1.shape == (n_obj,) and z["test|1|single|traj"].shape == (n_obj,)
     np.testing.assert_allclose(e1.mean(), s["trans_mm"]["mean"], rtol=1e-9)
+    dpt, dpp = z["test|1|single|dp_true"], z["test|1|single|dp_pred"]         # the raw vectors (metres)
+    assert dpt.shape == dpp.shape == (n_obj, 3)
+    np.testing.assert_allclose(1000 * np.linalg.norm(dpt, axis=1), z["test|1|single|zero_trans_mm"], rtol=1e-5)
+    np.testing.assert_allclose(1000 * np.linalg.norm(dpp - dpt, axis=1), e1, rtol=1e-4, atol=1e-3)
+    assert s["gain"] == mx.displacement_gain(dpp, dpt) and "gain along true motion" in md
     em = z["test|1|multi|skip_trans_mm"]
     assert em.shape == (n_obj // ds.n_steps, ds.n_steps)
     np.testing.assert_allclose(em.mean(0), [c["mean"] for c in ms["skip"]["trans_mm"]], rtol=1e-9)
