@@ -82,6 +82,8 @@ def default_config():
     t.learning_rate = 1e-3
     t.grad_clip = 0.0
     t.w_motion = 1.0
+    t.translation_loss = "l1"             # eq. 1's translation term: 'l1' (the paper) or 'l2' (not in the paper;
+                                          # docs/RESULTS.md "Why a rollout's error grows linearly")
     t.w_detection = 0.1
     t.w_view = 0.1
     t.log_every = 50
@@ -107,6 +109,8 @@ def validate_config(c) -> None:
         raise ConfigError(f"config.nan_policy = {c.nan_policy!r}: choose 'stop' or 'skip'")
     if c.model.kind not in MODEL_KINDS:
         raise ConfigError(f"config.model.kind = {c.model.kind!r}: choose one of {sorted(MODEL_KINDS)}")
+    if c.train.get("translation_loss", "l1") not in ("l1", "l2"):
+        raise ConfigError(f"config.train.translation_loss = {c.train.translation_loss!r}: choose 'l1' (eq. 1) or 'l2'")
     if c.model.boxes not in ("gt", "detected"):
         raise ConfigError(f"config.model.boxes = {c.model.boxes!r}: choose 'gt' or 'detected'")
     if c.model.norm not in ("group", "batch", "none"):
@@ -162,8 +166,12 @@ def build_model_config(config):
 def build_train_config(config):
     from gphys_jax.train import TrainConfig
     t = config.train
-    return TrainConfig(learning_rate=float(t.learning_rate), grad_clip=float(t.grad_clip),
-                       w_motion=float(t.w_motion), w_detection=float(t.w_detection), w_view=float(t.w_view))
+    try:
+        return TrainConfig(learning_rate=float(t.learning_rate), grad_clip=float(t.grad_clip),
+                           w_motion=float(t.w_motion), w_detection=float(t.w_detection), w_view=float(t.w_view),
+                           translation_loss=str(t.get("translation_loss", "l1")))
+    except ValueError as e:
+        raise ConfigError(f"config.train: {e}") from None
 
 
 def _expect(config) -> dict:

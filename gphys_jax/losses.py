@@ -48,15 +48,28 @@ def _unit(q: Array) -> Array:
 # motion
 
 
+L2_TRANSLATION_SCALE = 50.0   # 1/m: 50 |d|^2 has gradient 1 per coordinate at d = 1 cm, like the L1 term
+
+
 def motion_loss(dp_pred: Array, dq_pred: Array, dp_true: Array, dq_true: Array,
-                valid: Optional[Array] = None, reduce: bool = True) -> Array:
+                valid: Optional[Array] = None, reduce: bool = True, translation: str = "l1") -> Array:
     """Eq. 1 per object, mean over valid objects.
 
     dp_* f32[..., 3] (metres), dq_* f32[..., 4] (unit quaternions), valid bool[...] or None.
-    Returns f32[] (or f32[...] with reduce=False).
+    Returns f32[] (or f32[...] with reduce=False). translation: 'l1' = eq. 1's ||dp - dp*||_1;
+    'l2' (not in the paper) = L2_TRANSLATION_SCALE * ||dp - dp*||_2^2, whose minimiser is the mean
+    motion rather than the per-coordinate median (docs/RESULTS.md: L1-trained models under-predict
+    pushes at quickstart scale).
     """
-    # eq. 1: L = ||dp - dp*||_1 + (1 - <dq, dq*>^2)
-    per = jnp.sum(jnp.abs(dp_pred - dp_true), axis=-1) + (1.0 - jnp.sum(dq_pred * dq_true, axis=-1) ** 2)
+    d = dp_pred - dp_true
+    if translation == "l1":
+        # eq. 1: L = ||dp - dp*||_1 + (1 - <dq, dq*>^2)
+        trans = jnp.sum(jnp.abs(d), axis=-1)
+    elif translation == "l2":
+        trans = L2_TRANSLATION_SCALE * jnp.sum(d * d, axis=-1)
+    else:
+        raise ValueError(f"motion_loss translation must be 'l1' (eq. 1) or 'l2', got {translation!r}")
+    per = trans + (1.0 - jnp.sum(dq_pred * dq_true, axis=-1) ** 2)
     return _reduce(per, valid, reduce)
 
 

@@ -8,7 +8,8 @@
 Data parallel (docs/PARALLEL.md): pass one `mesh = parallel.make_mesh()` to `create_train_state`,
 `make_train_step` and `device_prefetch`; the state is replicated, each batch split over 'data'.
 
-Loss = w_motion * eq. 1 + w_detection * detector losses + w_view * view prediction. The update is
+Loss = w_motion * eq. 1 (its translation term L1 as in the paper, or L2 with `translation_loss`)
++ w_detection * detector losses + w_view * view prediction. The update is
 skipped (parameters and optimiser state kept) when any loss part or the gradient is non-finite;
 `metrics['isfinite']` says so and the caller decides (`nan_policy` 'stop' or 'skip').
 """
@@ -46,7 +47,12 @@ class TrainConfig:
     w_motion: float = 1.0
     w_detection: float = 0.1
     w_view: float = 0.1
+    translation_loss: str = "l1"      # eq. 1's translation term: 'l1' (the paper) or 'l2' (losses.motion_loss)
     batch_keys: tuple = ()            # unused; reserved
+
+    def __post_init__(self):
+        if self.translation_loss not in ("l1", "l2"):
+            raise ValueError(f"TrainConfig.translation_loss must be 'l1' or 'l2', got {self.translation_loss!r}")
 
 
 @struct.dataclass
@@ -121,7 +127,7 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
 
     def loss_fn(p, variables, cfg, batch, rng):
         params = Params({**variables, "params": p}, cfg)
-        parts, out = model_lib.model_losses(params, batch, train=True)
+        parts, out = model_lib.model_losses(params, batch, train=True, translation=tcfg.translation_loss)
         return _total(parts, tcfg), (parts, out["batch_stats"])
 
     def step(state: TrainState, batch):
@@ -174,7 +180,8 @@ def make_eval_step(tcfg: TrainConfig | None = None, detection: bool = False):
             "zero_trans_mm": L.translation_error_mm(jnp.zeros_like(dp), batch["dp"], reduce=False),
             "zero_rot_deg": L.rotation_error_deg(ident, batch["dq"], reduce=False),
             "valid": valid,
-            "loss_motion": L.motion_loss(dp, dq, batch["dp"], batch["dq"], valid),
+            "loss_motion": L.motion_loss(dp, dq, batch["dp"], batch["dq"], valid,
+                                         translation=tcfg.translation_loss if tcfg is not None else "l1"),
         }
         if tcfg is not None:
             for k, v in kind.aux_losses(cfg, aux, batch).items():

@@ -123,6 +123,12 @@ def test_reproduce_push_frame_overrides_build_the_models():
         config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
                                     *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
         assert train.build_model_config(config).rollout_background == (kind in ("ours", "ours-depth")), kind
+    # --sizes l2=1: every model's translation loss squared
+    for sc, want in ((dict(reproduce.SCALES["paper"], l2=1), "l2"), (reproduce.SCALES["paper"], "l1")):
+        for kind in reproduce.MODELS:
+            config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
+                                        *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
+            assert train.build_train_config(config).translation_loss == want, kind
 
 
 def test_reproduce_shards_cover_all_episodes():

@@ -138,3 +138,23 @@ def test_all_kinds_reachable_from_the_training_config():
         assert build_model_config(cfg).kind == kind
     with pytest.raises(cli.ConfigError, match="2d-multiview"):
         cli.parse_args(["--config", "experiments/configs/tiny.py", "--config.model.kind=2d-multivew"])
+
+
+def test_train_step_translation_loss_option():
+    """TrainConfig.translation_loss reaches the step's loss: recomputed in numpy from the model's own
+    predictions at the initial parameters (xyz kind: no detector or view loss)."""
+    from gphys_jax import train as T
+    cfg = M.ModelConfig(kind="xyz", grid=GRID, image_hw=(H, W), num_objects=1)
+    batch = _batch()
+    for tl in ("l1", "l2"):
+        tcfg = T.TrainConfig(translation_loss=tl)
+        state = T.create_train_state(cfg, tcfg, 0)
+        st, _, _ = M.perceive_batch(state.params, batch, False, "gt")
+        dp, dq = (np.asarray(x, np.float64) for x in M.predict_batch(state.params, st, batch["action"]))
+        d = dp - batch["dp"]
+        trans = np.abs(d).sum(-1) if tl == "l1" else 50.0 * (d * d).sum(-1)
+        want = np.mean(trans + 1.0 - np.sum(dq * batch["dq"], -1) ** 2)
+        _, m = T.make_train_step(tcfg)(state, batch)
+        np.testing.assert_allclose(float(m["loss_motion"]), want, rtol=1e-4)
+    with pytest.raises(ValueError, match="translation_loss"):
+        T.TrainConfig(translation_loss="huber")

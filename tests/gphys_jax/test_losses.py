@@ -21,6 +21,19 @@ def test_motion_loss_eq1_translation():
     np.testing.assert_allclose(float(got), 0.01, rtol=1e-5)
 
 
+def test_motion_loss_l2_translation_option():
+    dp_t = jnp.array([[0.02, -0.01, 0.0], [0.0, 0.0, 0.05]])
+    d = jnp.array([[0.01, 0.0, -0.02], [0.003, 0.004, 0.0]])
+    got = L.motion_loss(dp_t + d, jnp.tile(ID, (2, 1)), dp_t, jnp.tile(ID, (2, 1)), translation="l2", reduce=False)
+    np.testing.assert_allclose(np.asarray(got), [50.0 * (1e-4 + 4e-4), 50.0 * 25e-6], rtol=1e-5)
+    # the gradient per coordinate at 1 cm is 1, the L1 term's
+    g = jax.grad(lambda x: L.motion_loss(x, ID[None], jnp.zeros((1, 3)), ID[None], translation="l2"))(
+        jnp.array([[0.01, 0.0, 0.0]]))
+    np.testing.assert_allclose(np.asarray(g), [[1.0, 0.0, 0.0]], atol=1e-6)
+    with pytest.raises(ValueError, match="'l1'.*'l2'"):
+        L.motion_loss(dp_t, jnp.tile(ID, (2, 1)), dp_t, jnp.tile(ID, (2, 1)), translation="huber")
+
+
 def test_motion_loss_sign_invariant_and_rotation_term():
     q = jnp.asarray(wxyz(Rotation.from_euler("xyz", [10, -20, 30], degrees=True)))[None]
     zero = jnp.zeros((1, 3))
