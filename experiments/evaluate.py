@@ -275,7 +275,7 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     gP, gQ = np.concatenate(gts["pos"]), np.concatenate(gts["quat"])
     res = {"pose_model": pose_model, "num_trajectories": int(n), "num_views": int(num_views)}
     per = {"traj": np.broadcast_to(np.arange(n)[:, None], valid.shape)[valid]}
-    for name in ("skip", "noskip") + tuple(k for k in preds if k not in ("skip", "noskip")):
+    for name in ("skip", "noskip", *variants[2:]):            # variants[2:]: skip_bg where evaluated
         src = preds.get(name, preds["skip"])                 # pose models: one variant, reported twice
         e = mx.multistep_errors(np.concatenate(src["pos"]), np.concatenate(src["quat"]), gP, gQ, valid)
         res[name] = {"trans_mm": e["trans_mm"], "rot_deg": e["rot_deg"]}

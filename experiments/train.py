@@ -102,6 +102,7 @@ def default_config():
 
 def validate_config(c) -> None:
     """Range and choice checks shared by the configs (ConfigError, one line)."""
+    from gphys_jax.losses import TRANSLATION_LOSSES
     from gphys_jax.model import MODEL_KINDS
     cli.check_range("seed", c.seed, 0)
     cli.check_range("data.n_objects", c.data.n_objects, 1, 4)
@@ -109,7 +110,7 @@ def validate_config(c) -> None:
         raise ConfigError(f"config.nan_policy = {c.nan_policy!r}: choose 'stop' or 'skip'")
     if c.model.kind not in MODEL_KINDS:
         raise ConfigError(f"config.model.kind = {c.model.kind!r}: choose one of {sorted(MODEL_KINDS)}")
-    if c.train.get("translation_loss", "l1") not in ("l1", "l2"):
+    if c.train.get("translation_loss", "l1") not in TRANSLATION_LOSSES:
         raise ConfigError(f"config.train.translation_loss = {c.train.translation_loss!r}: choose 'l1' (eq. 1) or 'l2'")
     if c.model.boxes not in ("gt", "detected"):
         raise ConfigError(f"config.model.boxes = {c.model.boxes!r}: choose 'gt' or 'detected'")

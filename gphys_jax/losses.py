@@ -48,6 +48,7 @@ def _unit(q: Array) -> Array:
 # motion
 
 
+TRANSLATION_LOSSES = ("l1", "l2")   # motion_loss's `translation`: eq. 1's L1, or squared (not in the paper)
 L2_TRANSLATION_SCALE = 50.0   # 1/m: 50 |d|^2 has gradient 1 per coordinate at d = 1 cm, like the L1 term
 
 

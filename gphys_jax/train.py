@@ -51,7 +51,7 @@ class TrainConfig:
     batch_keys: tuple = ()            # unused; reserved
 
     def __post_init__(self):
-        if self.translation_loss not in ("l1", "l2"):
+        if self.translation_loss not in L.TRANSLATION_LOSSES:
             raise ValueError(f"TrainConfig.translation_loss must be 'l1' or 'l2', got {self.translation_loss!r}")
 
 
