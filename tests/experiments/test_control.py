@@ -50,6 +50,16 @@ def test_config_errors():
         control.main(["--config", "experiments/configs/control_2obj.py", "--config.planner.method=foo"])
 
 
+def test_rollout_chunk_auto_is_chunked_on_a_cpu_only():
+    assert control.rollout_chunk(-1, "cpu") == control.CPU_ROLLOUT_CHUNK
+    assert control.rollout_chunk(-1, "gpu") == 0
+    assert control.rollout_chunk(0, "cpu") == 0 and control.rollout_chunk(256, "gpu") == 256
+    from envs.cli import ConfigError
+    with pytest.raises(ConfigError, match="rollout_chunk"):
+        control.main(["--config", "experiments/configs/control_1obj.py", "--config.model=analytic",
+                      "--config.planner.rollout_chunk=-2"])
+
+
 def test_sharded_episodes_merge_to_the_unsharded_run(tmp_path):
     """Episodes 0-1 run as two processes' shards (first_episode) and merged equal one run of both."""
     base = ["--config", "experiments/configs/control_1obj.py", "--config.model=analytic",

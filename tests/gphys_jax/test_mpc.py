@@ -223,3 +223,20 @@ def test_state_fields_sizes_rings_at_the_planner_mask_threshold():
     assert float(mpc.state_fields(st)[3][0]) == pytest.approx(core, abs=1e-6)   # the default, 0.7
     with pytest.raises(ValueError, match="mask_thresh"):
         mpc.PlannerConfig(mask_thresh=1.0)
+
+
+def test_chunked_scoring_equals_one_vmap():
+    """`rollout_chunk` (lax.map in chunks, to bound memory) scores every candidate as one vmap does,
+    also when the candidate count is not a multiple of the chunk."""
+    st = _state([[0.0, 0.0, 0.025], [0.1, 0.05, 0.025]])
+    p = mpc.analytic_params(jnp.array([R, R]))
+    goal = jnp.array([[0.1, 0.0], [0.2, 0.1]])
+    pos0, _, valid, radius = mpc.state_fields(st, mpc.PlannerConfig())
+    acts = mpc.sample_candidates(jax.random.PRNGKey(3), pos0, valid, radius, goal, 100, 2, mpc.PlannerConfig())
+    full = mpc.score(mpc.analytic_rollout, p, st, acts, goal, mpc.PlannerConfig(rollout_chunk=0))
+    for chunk in (16, 32):
+        part = mpc.score(mpc.analytic_rollout, p, st, acts, goal, mpc.PlannerConfig(rollout_chunk=chunk))
+        np.testing.assert_allclose(np.asarray(part[0]), np.asarray(full[0]), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(part[1]), np.asarray(full[1]), rtol=1e-6, atol=1e-7)
+    # the candidates differ, so equal scores are not trivially equal
+    assert float(jnp.std(full[0])) > 1e-3
