@@ -97,11 +97,12 @@ def main():
         order = sorted(((H, N) for H in hs for N in Ns), key=lambda hn: (hn != (5, 1024), -(hn[0] == 1), hn[1]))
         for H, N in order:
             for method in ("random", "cem") if name == "analytic" else ("random",):
+                chunk = 256 if name == "ours" else 0   # ours: bounds memory at N=4096, H=5 (control on a GPU: all at once)
                 cfg = mpc.PlannerConfig(num_candidates=N, horizon=H, method=method, cem_elites=min(64, N),
-                                        rollout_chunk=256 if name == "ours" else 0)
+                                        rollout_chunk=chunk)
                 fn = lambda i: mpc.plan(rollout, params, state, goal, jax.random.PRNGKey(i), cfg)
                 med, ts = _time(fn, args.repeats)
-                rows.append(dict(model=name, method=method, N=N, H=H, plan_ms=med * 1e3,
+                rows.append(dict(model=name, method=method, N=N, H=H, rollout_chunk=chunk, plan_ms=med * 1e3,
                                  perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
                 print(f"{name:9s} {method:6s} N={N:5d} H={H}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)
