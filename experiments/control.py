@@ -20,6 +20,9 @@ Models (`config.model`, comma-separated to run several on the same episodes):
 Writes OUT/results.json (per episode + per model aggregate), OUT/table4.md (Table 4's layout; --merge
 adds other runs' results.json), and for the first `num_videos` episodes OUT/videos/*.gif (one camera,
 goals marked) and OUT/videos/*_paths.png (overhead object paths).
+
+Memory: `planner.rollout_chunk` = -1 (default) scores the candidates in chunks of CPU_ROLLOUT_CHUNK on a
+CPU (ours over 1,024 candidates in one vmap needs ~11 GB there) and all at once on a GPU.
 """
 from __future__ import annotations
 
