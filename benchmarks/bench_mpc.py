@@ -96,22 +96,25 @@ def main():
         # the headline cell (N=1024, H=5) first, then H=1: under a time limit these rows matter most
         order = sorted(((H, N) for H in hs for N in Ns), key=lambda hn: (hn != (5, 1024), -(hn[0] == 1), hn[1]))
         for H, N in order:
-            for method in ("random", "cem") if name == "analytic" else ("random",):
-                chunk = 256 if name == "ours" else 0   # ours: bounds memory at N=4096, H=5 (control on a GPU: all at once)
+            # ours: chunks of 256 bound memory at N=4096, H=5; the control loop on a GPU scores all candidates at
+            # once (chunk 0), so at N=1024 both are timed (at N <= 256 they are the same computation)
+            chunks = ((0,) if N <= 256 else (256, 0) if N <= 1024 else (256,)) if name == "ours" else (0,)
+            for method, chunk in [(m, c) for m in (("random", "cem") if name == "analytic" else ("random",))
+                                  for c in chunks]:
                 cfg = mpc.PlannerConfig(num_candidates=N, horizon=H, method=method, cem_elites=min(64, N),
                                         rollout_chunk=chunk)
                 fn = lambda i: mpc.plan(rollout, params, state, goal, jax.random.PRNGKey(i), cfg)
                 med, ts = _time(fn, args.repeats)
                 rows.append(dict(model=name, method=method, N=N, H=H, rollout_chunk=chunk, plan_ms=med * 1e3,
                                  perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
-                print(f"{name:9s} {method:6s} N={N:5d} H={H}  plan {med * 1e3:9.2f} ms"
+                print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)
                 if args.out:   # after every row: a run cut off by a time limit keeps what it measured
                     _write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows, complete=False))
-    print("\n| model | method | N | H | plan ms (median) | perceive ms |\n|---|---|---|---|---|---|")
+    print("\n| model | method | N | H | chunk | plan ms (median) | perceive ms |\n|---|---|---|---|---|---|---|")
     for r in rows:
         pm = "-" if r["perceive_ms"] is None else f"{r['perceive_ms']:.1f}"
-        print(f"| {r['model']} | {r['method']} | {r['N']} | {r['H']} | {r['plan_ms']:.2f} | {pm} |")
+        print(f"| {r['model']} | {r['method']} | {r['N']} | {r['H']} | {r['rollout_chunk']} | {r['plan_ms']:.2f} | {pm} |")
     if args.out:
         _write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows, complete=True))
 
