@@ -19,7 +19,10 @@ when asked), jitted per batch:
   * detection ('ours', 'ours-depth'): box AP@0.25 / AP@0.5 and mask IoU (`model.detection_metrics`);
   * figures: Figure 2 style overhead footprints of the first `--figures` trajectories and error vs
     unroll step (PNG next to the JSON).
-Multi-step errors are of absolute poses, so with `--boxes detected` they include the detector's
+The model is the one the checkpoint's run trained: every `config.model` key of its config.json except
+`boxes`, `rollout_background` and `compute_dtype` replaces the `--config`'s (one log line per change;
+`adopt_trained_model`), so a `--config` without the run's overrides (e.g. `model.dyn_push_frame`, which
+changes no parameter shape) cannot silently evaluate another function. Multi-step errors are of absolute poses, so with `--boxes detected` they include the detector's
 error in the starting position. `--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
 '2d-multiview') take the object centres from a detector checkpoint (`--detector` workdir of an
 'ours' run, its config file `--detector-config`). `--extra label=DIR,...` evaluates further test
@@ -48,7 +51,7 @@ import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview' before confi
 from envs import cli
 from envs.cli import ConfigError
 
-__all__ = ["load_checkpoint", "single_step", "initial_observation", "multi_step", "evaluate_checkpoint", "main"]
+__all__ = ["load_checkpoint", "adopt_trained_model", "single_step", "initial_observation", "multi_step", "evaluate_checkpoint", "main"]
 
 _IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 
@@ -63,12 +66,54 @@ def _ckpt_dirs(path: str) -> tuple[str, str]:
     raise ConfigError(f"no checkpoint directory at {path}")
 
 
-def load_checkpoint(config, checkpoint: str, boxes: str | None = None):
-    """Params of the latest checkpoint in `checkpoint` for `config` -> (Params, step)."""
+# model keys an evaluation may set differently from training; every other model key is how the network
+# was trained, and comes from the run's config.json (`adopt_trained_model`)
+EVAL_MODEL_KEYS = ("boxes", "rollout_background", "compute_dtype")
+_GRID_KEYS = ("grid_lo", "voxel_size", "grid_shape")
+
+
+def adopt_trained_model(config, checkpoint: str, log=print) -> list[str]:
+    """Set `config.model` to what the run in `checkpoint` was trained with; returns the keys changed.
+
+    Keys such as `dyn_push_frame` change no parameter shape, so a checkpoint restores under a config
+    that lacks them and the model then runs a function it was never trained as (silently wrong numbers).
+    Every model key of WORKDIR/config.json except EVAL_MODEL_KEYS is copied into `config` (in place),
+    with one log line per change. A run whose scene grid differs from `config.data`'s is a ConfigError
+    (the test set must match the config's grid). Without a config.json nothing changes.
+    """
+    work = _ckpt_dirs(checkpoint)[0]
+    if not os.path.isfile(os.path.join(work, "config.json")):
+        return []
+    saved = config_from_workdir(work)
+    bad = [k for k in _GRID_KEYS if k in saved.get("data", {}) and
+           not np.allclose(np.asarray(saved.data[k], float), np.asarray(config.data[k], float))]
+    if bad:
+        raise ConfigError(f"{checkpoint} was trained on another scene grid than the config's: "
+                          + ", ".join(f"data.{k} {tuple(np.atleast_1d(saved.data[k]))} vs "
+                                      f"{tuple(np.atleast_1d(config.data[k]))}" for k in bad))
+    changed = []
+    for k, v in saved.get("model", {}).items():
+        if k in EVAL_MODEL_KEYS or k not in config.model or config.model[k] == v:
+            continue
+        log(f"model.{k} = {v!r} as trained ({os.path.join(work, 'config.json')}; the config had "
+            f"{config.model[k]!r})")
+        with config.unlocked():
+            config.model[k] = v
+        changed.append(k)
+    return changed
+
+
+def load_checkpoint(config, checkpoint: str, boxes: str | None = None, log=print):
+    """Params of the latest checkpoint in `checkpoint` for `config` -> (Params, step).
+
+    The model keys the run was trained with (its config.json) replace `config`'s (`adopt_trained_model`,
+    in place); `boxes` (None: the config's) and the other EVAL_MODEL_KEYS stay as given.
+    """
     import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview')
     from experiments.checkpoint import CheckpointMismatch, restore_latest
     from experiments.train import build_model_config, build_train_config
     from gphys_jax import train as train_lib
+    adopt_trained_model(config, checkpoint, log)
     if boxes is not None:
         config.model.boxes = boxes
     mcfg = build_model_config(config)
@@ -302,7 +347,7 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
     from envs.dataset import Dataset, DatasetError
     from experiments import report
     from experiments.train import _expect
-    params, step = load_checkpoint(config, checkpoint, boxes)
+    params, step = load_checkpoint(config, checkpoint, boxes, log)
     cfg = params.config
     det_params = None
     if cfg.boxes == "detected" and cfg.kind not in ("ours", "ours-depth"):

@@ -215,6 +215,27 @@ def test_single_step_pads_the_last_batch_one_compilation(tiny_run):
     assert list(ev._pad_rows(np.arange(5, 7), 4)) == [5, 6, 6, 6] and list(ev._pad_rows(np.arange(4), 4)) == [0, 1, 2, 3]
 
 
+def test_checkpoint_brings_the_model_keys_it_was_trained_with(tiny_run):
+    """An evaluation config that differs from the run's config.json in keys that change no parameter
+    shape (xyz_push_frame) or in the kind gets the trained values, one log line each; evaluation-time
+    keys (boxes, rollout_background) stay as given; another scene grid is a one-line error."""
+    from envs import cli
+    from experiments import evaluate as ev
+    data, wd = tiny_run                            # trained as kind xyz, xyz_push_frame False
+    config, _ = cli.parse_args(["--config", "experiments/configs/tiny.py", f"--config.data.path={data}",
+                                "--config.model.xyz_push_frame=True", "--config.model.rollout_background=True"])
+    assert config.model.kind == "ours"
+    lines = []
+    params, step = ev.load_checkpoint(config, str(wd), "gt", log=lines.append)
+    assert step == 2 and params.config.kind == "xyz" and params.config.xyz_push_frame is False
+    assert params.config.rollout_background is True and params.config.boxes == "gt"
+    assert len(lines) == 2 and any("model.kind = 'xyz' as trained" in s for s in lines), lines
+    assert ev.adopt_trained_model(config, str(wd / "checkpoints"), log=lines.append) == []   # now in line
+    config.data.voxel_size = 2 * config.data.voxel_size
+    with pytest.raises(cli.ConfigError, match="another scene grid.*data.voxel_size"):
+        ev.load_checkpoint(config, str(wd))
+
+
 def test_multi_step_variants_of_a_3d_kind(tiny_model_data):
     """A 3D feature kind is unrolled with skip connections, without, and with skip + the rollout
     background; all three share the first push (and skip = no skip on the second: the first re-crop
