@@ -114,7 +114,8 @@ def main():
     print("\n| model | method | N | H | chunk | plan ms (median) | perceive ms |\n|---|---|---|---|---|---|---|")
     for r in rows:
         pm = "-" if r["perceive_ms"] is None else f"{r['perceive_ms']:.1f}"
-        print(f"| {r['model']} | {r['method']} | {r['N']} | {r['H']} | {r['rollout_chunk']} | {r['plan_ms']:.2f} | {pm} |")
+        print(f"| {r['model']} | {r['method']} | {r['N']} | {r['H']} | {r['rollout_chunk']} | {r['plan_ms']:.2f} "
+              f"| {pm} |")
     if args.out:
         _write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows, complete=True))
 

@@ -174,9 +174,23 @@ def check_range(name: str, value, lo=None, hi=None) -> None:
         raise ConfigError(f"config.{name} = {value!r} is out of range {rng}")
 
 
+HELP_FOOTER = ("Config fields: --config FILE.py, then --config.key=value for any field (a typo gets a one-line "
+               "error naming close matches).")
+
+
 def run_main(main, argv=None) -> None:
-    """Run `main(argv)`, turning ConfigError (and ValueError tagged user-facing) into one line."""
+    """Run `main(argv)`, turning ConfigError (and ValueError tagged user-facing) into one line.
+
+    `-h` / `--help` anywhere in argv prints the docstring of `main`'s module (the CLI's usage) and exits 0.
+    """
     argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        mod = sys.modules.get(getattr(main, "__module__", ""), None)
+        doc = (getattr(mod, "__doc__", None) or getattr(main, "__doc__", None) or "").strip()
+        print(doc or "no usage text", end="\n\n")
+        if "--config" in doc:
+            print(HELP_FOOTER)
+        sys.exit(0)
     try:
         main(argv)
     except ConfigError as e:

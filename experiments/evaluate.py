@@ -22,8 +22,9 @@ when asked), jitted per batch:
 The model is the one the checkpoint's run trained: every `config.model` key of its config.json except
 `boxes`, `rollout_background` and `compute_dtype` replaces the `--config`'s (one log line per change;
 `adopt_trained_model`), so a `--config` without the run's overrides (e.g. `model.dyn_push_frame`, which
-changes no parameter shape) cannot silently evaluate another function. Multi-step errors are of absolute poses, so with `--boxes detected` they include the detector's
-error in the starting position. `--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
+changes no parameter shape) cannot silently evaluate another function. Multi-step errors are of
+absolute poses, so with `--boxes detected` they include the detector's error in the starting position.
+`--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
 '2d-multiview') take the object centres from a detector checkpoint (`--detector` workdir of an
 'ours' run, its config file `--detector-config`). `--extra label=DIR,...` evaluates further test
 sets (novel objects/viewpoints: `novel`; other effectors: `varfinger`) the same way.
@@ -51,7 +52,8 @@ import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview' before confi
 from envs import cli
 from envs.cli import ConfigError
 
-__all__ = ["load_checkpoint", "adopt_trained_model", "single_step", "initial_observation", "multi_step", "evaluate_checkpoint", "main"]
+__all__ = ["load_checkpoint", "adopt_trained_model", "single_step", "initial_observation", "multi_step",
+           "evaluate_checkpoint", "main"]
 
 _IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 

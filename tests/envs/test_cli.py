@@ -45,3 +45,22 @@ def test_unknown_flag_and_missing_file(cfg_file):
         cli.parse_args(["--config", cfg_file, "--outt", "x"], extra={"out": None})
     with pytest.raises(cli.ConfigError, match="not found"):
         cli.parse_args(["--config", "/nonexistent.py"])
+
+
+def test_help_prints_the_cli_usage_and_exits_0():
+    """`--help` / `-h` on every entry point print its module docstring (the usage) and exit 0,
+    without parsing the rest (a real subprocess: `python -m` makes the module `__main__`)."""
+    import subprocess
+    import sys
+    for mod, words in (("experiments.train", "python -m experiments.train --config"),
+                       ("experiments.evaluate", "--checkpoint"), ("envs.generate", "--out DIR"),
+                       ("experiments.reproduce", "--stages")):
+        for flag in ("--help", "-h"):
+            p = subprocess.run([sys.executable, "-m", mod, "--bogus", flag], capture_output=True, text=True,
+                               timeout=300)
+            assert p.returncode == 0, (mod, flag, p.stderr[-500:])
+            assert words in p.stdout, (mod, flag, p.stdout[:300])
+    called = []
+    with pytest.raises(SystemExit) as e:
+        cli.run_main(called.append, ["--config", "x.py", "-h"])
+    assert e.value.code == 0 and not called
