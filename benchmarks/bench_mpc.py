@@ -12,6 +12,7 @@ for it. Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import time
 
@@ -99,8 +100,8 @@ def main():
             # ours: chunks of 256 bound memory at N=4096, H=5; the control loop on a GPU scores all candidates at
             # once (chunk 0), so at N=1024 both are timed (at N <= 256 they are the same computation)
             chunks = ((0,) if N <= 256 else (256, 0) if N <= 1024 else (256,)) if name == "ours" else (0,)
-            for method, chunk in [(m, c) for m in (("random", "cem") if name == "analytic" else ("random",))
-                                  for c in chunks]:
+            methods = ("random", "cem") if name == "analytic" else ("random",)
+            for method, chunk in itertools.product(methods, chunks):
                 cfg = mpc.PlannerConfig(num_candidates=N, horizon=H, method=method, cem_elites=min(64, N),
                                         rollout_chunk=chunk)
                 fn = lambda i: mpc.plan(rollout, params, state, goal, jax.random.PRNGKey(i), cfg)

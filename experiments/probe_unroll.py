@@ -116,9 +116,6 @@ def _table(res) -> str:
 
 def main(argv=None) -> None:
     argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
-        return
     try:
         config, ex = cli.parse_args(argv, extra={"checkpoint": None, "data": None, "views": 2,
                                                  "max-trajectories": 0, "out": None})
@@ -146,4 +143,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run_main(main)   # -h / --help: the module docstring
