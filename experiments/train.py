@@ -354,6 +354,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     t_last, n_last = time.time(), 0
     last_good = start
     max_s = float(config.train.get("max_seconds", 0.0))
+    planned_steps = total   # differs from the steps run when train.max_seconds stops the run early
     t_start = None   # the budget starts after the first (compiling) step
 
     def handle(step: int, m) -> None:
@@ -389,7 +390,8 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
             if max_s and t_start is not None and time.time() - t_start > max_s:
                 # A wall-clock budget (experiments.reproduce gives every model the same one): the run
                 # counts as finished at this step, so the final evaluation below still happens.
-                log(f"train.max_seconds={max_s:g} reached at step {step}")
+                log(f"train.max_seconds={max_s:g} reached at step {step} of {total} planned "
+                    f"({100 * step / max(total, 1):.0f}%); --config.train.max_seconds=0 runs them all")
                 total = stop_at = step
                 break
             batch = next(it)
@@ -428,7 +430,8 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
         return {"step": int(state.step)}
     ev = _eval_all(state.params, test_ds, eval_step, config, detection, mesh)
     first = ev[str(config.eval.num_views[0])]
-    final = {"step": int(state.step), "kind": model_cfg.kind, "boxes": model_cfg.boxes,
+    final = {"step": int(state.step), "planned_steps": planned_steps,
+             "kind": model_cfg.kind, "boxes": model_cfg.boxes,
              "trans_mm": first["trans_mm"], "rot_deg": first["rot_deg"],
              "zero_motion_trans_mm": first["zero_trans_mm"], "zero_motion_rot_deg": first["zero_rot_deg"],
              "by_views": ev}

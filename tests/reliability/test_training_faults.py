@@ -305,3 +305,20 @@ def test_inf_in_batch_with_skip_policy_skips_that_update_only(tiny_ref, tmp_path
     # skipped: the parameters entering step 4 are those entering step 3
     assert recs[4]["param_norm"] == recs[3]["param_norm"] and recs[3]["param_norm"] != recs[2]["param_norm"]
     assert _steps_dirs(tmp_path / "w") == [4, 5]   # every 2 steps, plus the forced save at the end
+
+
+def test_max_seconds_stops_early_says_so_and_still_evaluates(tiny_ref, tmp_path):
+    """train.max_seconds (the budget experiments.reproduce gives every model): the run stops after the
+    first step past the budget, the log names the step and the planned total, the final evaluation
+    still runs, and final_metrics.json records both step counts."""
+    from experiments import train as T
+    cfg = _tiny_config(tiny_ref, **{"train.max_seconds": 1e-3, "eval.num_views": (2,)})
+    msgs = []
+    out = T.train(cfg, str(tmp_path / "w"), log=msgs.append, progress=False)
+    planned = STEPS + 10
+    assert 1 <= out["step"] < planned and out["planned_steps"] == planned, out
+    assert any(f"reached at step {out['step']} of {planned} planned" in m for m in msgs), msgs
+    assert np.isfinite(out["trans_mm"]) and np.isfinite(out["zero_motion_trans_mm"])
+    saved = json.load(open(tmp_path / "w" / "final_metrics.json"))
+    assert saved["step"] == out["step"] and saved["planned_steps"] == planned
+    assert _steps_dirs(tmp_path / "w")[-1] == out["step"]   # the last step is checkpointed
