@@ -270,6 +270,10 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
         return Model(name, None, None, lambda scene, obs: _gt_state(scene), per_episode)
     params, perceive_fn, rollout_fn = load_model(checkpoint)
     O = params.config.num_objects
+    hw = tuple(int(x) for x in cfg.image_size)
+    if tuple(params.config.image_hw) != hw:
+        raise cli.ConfigError(f"the model in {checkpoint} was trained on {tuple(params.config.image_hw)} images; "
+                              f"the config renders {hw}: pass --config.image_size={tuple(params.config.image_hw)}")
 
     def perceive(scene, obs):
         pos, quat = scene.object_poses()

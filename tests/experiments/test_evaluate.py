@@ -260,3 +260,28 @@ def test_multi_step_variants_of_a_3d_kind(tiny_model_data):
     res_on, _ = ev.multi_step(on, ds, 2, 4, n_figure=0)
     assert "skip_bg" not in res_on
     np.testing.assert_allclose(res_on["_per_example"]["skip_trans_mm"], per["skip_bg_trans_mm"], rtol=1e-5)
+
+
+def test_control_closed_loop_with_a_trained_checkpoint(tiny_run, tmp_path):
+    """experiments.control loads a train workdir (its config.json and latest Orbax step: load_model),
+    plans with the trained model and executes in MuJoCo; the checkpoints/ folder works as --checkpoint
+    too, and a folder that is not a workdir is a ConfigError naming it."""
+    from envs.cli import ConfigError
+    from experiments import control
+    _, wd = tiny_run
+    params, _, _ = control.load_model(str(wd / "checkpoints"))
+    assert params.config.kind == "xyz"
+    out = tmp_path / "ctl"
+    argv = ["--config", "experiments/configs/control_1obj.py", "--config.model=xyz", "--checkpoint", str(wd),
+            "--config.episodes=1", "--config.num_views=1", "--config.max_steps=2", "--config.num_videos=0",
+            "--config.planner.num_candidates=64", "--config.settle_s=0.2", "--out", str(out), "--no_progress"]
+    hw = tuple(params.config.image_hw)
+    with pytest.raises(ConfigError, match=r"trained on \(%d, %d\) images; the config renders \(40, 40\)" % hw):
+        control.main(argv + ["--config.image_size=(40,40)"])
+    control.main(argv + [f"--config.image_size=({hw[0]},{hw[1]})"])
+    res = json.loads((out / "results.json").read_text())
+    ep = res["episodes"]["xyz"][0]
+    assert res["checkpoint"] == str(wd) and 1 <= ep["steps"] <= 2 and len(ep["plan_s"]) == ep["steps"]
+    assert np.isfinite(ep["final_dist"]) and res["aggregate"]["xyz"]["episodes"] == 1
+    with pytest.raises(ConfigError, match="no config.json"):
+        control.load_model(str(tmp_path))
