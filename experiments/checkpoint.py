@@ -19,7 +19,7 @@ import orbax.checkpoint as ocp
 
 from gphys_jax.train import TrainState
 
-__all__ = ["Checkpointer", "CheckpointMismatch", "restore_latest"]
+__all__ = ["Checkpointer", "CheckpointMismatch", "restore_latest", "run_dirs", "run_config"]
 
 
 class CheckpointMismatch(ValueError):
@@ -128,3 +128,34 @@ def restore_latest(directory: str, template: TrainState) -> Optional[TrainState]
         return ckpt.restore(template)
     finally:
         ckpt.close()
+
+
+def run_dirs(path: str) -> tuple[str, str]:
+    """(workdir, Orbax directory) of a finished experiments.train run given as its workdir (holding
+    config.json and checkpoints/) or as its checkpoints/ folder. For the `--checkpoint` flags of
+    experiments.evaluate and experiments.control; an `envs.cli.ConfigError` if `path` is no folder."""
+    from envs.cli import ConfigError
+    path = os.path.abspath(path)
+    if not os.path.isdir(path):
+        raise ConfigError(f"no checkpoint directory at {path}")
+    if os.path.isdir(os.path.join(path, "checkpoints")) or os.path.isfile(os.path.join(path, "config.json")):
+        return path, os.path.join(path, "checkpoints")
+    return os.path.dirname(path), path
+
+
+def run_config(workdir: str):
+    """The ConfigDict a training run saved as WORKDIR/config.json (JSON lists back to tuples), or None
+    when the workdir has none. `workdir` may also be its checkpoints/ folder (`run_dirs`)."""
+    import json
+
+    import ml_collections
+    path = os.path.join(run_dirs(workdir)[0], "config.json")
+    if not os.path.isfile(path):
+        return None
+
+    def tup(x):
+        if isinstance(x, dict):
+            return {k: tup(v) for k, v in x.items()}
+        return tuple(tup(v) for v in x) if isinstance(x, list) else x
+    with open(path) as f:
+        return ml_collections.ConfigDict(tup(json.load(f)))

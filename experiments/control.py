@@ -188,7 +188,6 @@ def load_model(checkpoint: str):
     experiments.checkpoint.Checkpointer restores the latest step. rollout_fn is gphys_jax.model.rollout
     when it exists, else gphys_jax.mpc.rollout_from_predict(gphys_jax.model.predict) (exact for H = 1).
     """
-    import ml_collections
     from experiments import checkpoint as ck
     from experiments import train as T
     from gphys_jax import model as M
@@ -196,21 +195,17 @@ def load_model(checkpoint: str):
 
     if checkpoint is None or not os.path.isdir(checkpoint):
         raise cli.ConfigError(f"--checkpoint must be a training workdir, got {checkpoint!r}")
-    work = checkpoint
-    if not os.path.isfile(os.path.join(work, "config.json")) and os.path.isfile(
-            os.path.join(os.path.dirname(os.path.abspath(work)), "config.json")):
-        work = os.path.dirname(os.path.abspath(work))
-    cpath = os.path.join(work, "config.json")
-    if not os.path.isfile(cpath):
+    work, ckdir = ck.run_dirs(checkpoint)
+    tconf = ck.run_config(work)
+    if tconf is None:
         raise cli.ConfigError(f"{work} has no config.json (not an experiments.train workdir)")
-    with open(cpath) as f:
-        tconf = ml_collections.ConfigDict(json.load(f))
     mcfg, tcfg = T.build_model_config(tconf), T.build_train_config(tconf)
     # shapes only: a real init runs op by op (slow); the checkpoint fills in every array
     template = jax.eval_shape(lambda: create_train_state(mcfg, tcfg, 0))
-    ckdir = os.path.join(work, "checkpoints")
+    if not os.path.isdir(ckdir):
+        raise cli.ConfigError(f"no checkpoint under {ckdir}")
     try:
-        state = ck.restore_latest(ckdir if os.path.isdir(ckdir) else work, template)
+        state = ck.restore_latest(ckdir, template)
     except ck.CheckpointMismatch as e:
         raise cli.ConfigError(str(e).splitlines()[0]) from None
     if state is None:

@@ -60,12 +60,8 @@ _IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 
 def _ckpt_dirs(path: str) -> tuple[str, str]:
     """(workdir, orbax directory) of `--checkpoint` (a train workdir or its checkpoints/ folder)."""
-    path = os.path.abspath(path)
-    if os.path.isdir(os.path.join(path, "checkpoints")):
-        return path, os.path.join(path, "checkpoints")
-    if os.path.isdir(path):
-        return os.path.dirname(path), path
-    raise ConfigError(f"no checkpoint directory at {path}")
+    from experiments.checkpoint import run_dirs
+    return run_dirs(path)
 
 
 # model keys an evaluation may set differently from training; every other model key is how the network
@@ -123,6 +119,8 @@ def load_checkpoint(config, checkpoint: str, boxes: str | None = None, log=print
     # shapes only: a real init runs op by op (hundreds of small compiles, ~30 s on the CPU)
     template = jax.eval_shape(lambda: train_lib.create_train_state(mcfg, tcfg, int(config.seed)))
     _, d = _ckpt_dirs(checkpoint)
+    if not os.path.isdir(d):
+        raise ConfigError(f"no checkpoint in {d}")
     try:
         got = restore_latest(d, template)
     except CheckpointMismatch as e:
@@ -414,17 +412,11 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
 
 def config_from_workdir(workdir: str):
     """The ConfigDict a training run saved as WORKDIR/config.json (lists back to tuples)."""
-    import ml_collections
-    path = os.path.join(_ckpt_dirs(workdir)[0], "config.json")
-    if not os.path.isfile(path):
+    from experiments.checkpoint import run_config
+    saved = run_config(workdir)
+    if saved is None:
         raise ConfigError(f"no config.json in {workdir}: pass --detector-config CONFIG.py")
-
-    def tup(x):
-        if isinstance(x, dict):
-            return {k: tup(v) for k, v in x.items()}
-        return tuple(tup(v) for v in x) if isinstance(x, list) else x
-    with open(path) as f:
-        return ml_collections.ConfigDict(tup(json.load(f)))
+    return saved
 
 
 def main(argv) -> None:

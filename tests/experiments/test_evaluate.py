@@ -285,3 +285,13 @@ def test_control_closed_loop_with_a_trained_checkpoint(tiny_run, tmp_path):
     assert np.isfinite(ep["final_dist"]) and res["aggregate"]["xyz"]["episodes"] == 1
     with pytest.raises(ConfigError, match="no config.json"):
         control.load_model(str(tmp_path))
+    bare = tmp_path / "bare"   # a workdir whose checkpoints were deleted: says so, creates nothing
+    bare.mkdir()
+    (bare / "config.json").write_text((wd / "config.json").read_text())
+    with pytest.raises(ConfigError, match="no checkpoint under .*bare.checkpoints"):
+        control.load_model(str(bare))
+    from experiments import evaluate
+    from experiments.checkpoint import run_config
+    with pytest.raises(ConfigError, match="no checkpoint in .*bare.checkpoints"):
+        evaluate.load_checkpoint(run_config(str(bare)), str(bare), log=lambda *a: None)
+    assert sorted(os.listdir(bare)) == ["config.json"]
