@@ -16,7 +16,8 @@ Models (`config.model`, comma-separated to run several on the same episodes):
   'analytic'  gphys_jax.mpc.analytic_rollout on the true poses (disc objects): a sanity baseline;
   'mjx'       envs.mjx_push physics on the true poses (simulator in the loop: the upper bound);
   'ours', 'xyz', ...: a trained gphys_jax model from --checkpoint (load_model): perceive on the
-              rendered views (gt boxes: the model config's `boxes`), its rollout.
+              rendered views (gt boxes: the model config's `boxes`), its rollout (with the static scene
+              kept in the crops where it was trained so, or as `planner.rollout_background` = 0/1 says).
 Writes OUT/results.json (per episode + per model aggregate), OUT/table4.md (Table 4's layout; --merge
 adds other runs' results.json), and for the first `num_videos` episodes OUT/videos/*.gif (one camera,
 goals marked) and OUT/videos/*_paths.png (overhead object paths).
@@ -30,6 +31,7 @@ from envs import gl as _gl
 
 _gl.configure_gl()
 
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
@@ -138,6 +140,7 @@ def validate_config(c) -> None:
     cli.check_range("planner.num_candidates", c.planner.num_candidates, 1)
     cli.check_range("planner.horizon", c.planner.horizon, 1)
     cli.check_range("planner.rollout_chunk", c.planner.rollout_chunk, -1)
+    cli.check_range("planner.rollout_background", c.planner.get("rollout_background", -1), -1, 1)
     if not 0.0 < float(c.planner.mask_thresh) < 1.0:
         raise cli.ConfigError(f"config.planner.mask_thresh must be in (0, 1), got {c.planner.mask_thresh}")
     if c.planner.method not in ("random", "cem", "grad"):
@@ -264,6 +267,10 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
             return None, mpc.mjx_rollout(sim)
         return Model(name, None, None, lambda scene, obs: _gt_state(scene), per_episode)
     params, perceive_fn, rollout_fn = load_model(checkpoint)
+    bg = int(cfg.planner.get("rollout_background", -1))
+    if bg >= 0 and bool(bg) != params.config.rollout_background:
+        # an evaluation-time switch (no parameter depends on it), as experiments.evaluate's EVAL_MODEL_KEYS
+        params = params.replace(config=dataclasses.replace(params.config, rollout_background=bool(bg)))
     O = params.config.num_objects
     hw = tuple(int(x) for x in cfg.image_size)
     if tuple(params.config.image_hw) != hw:

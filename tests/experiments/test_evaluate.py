@@ -279,6 +279,14 @@ def test_control_closed_loop_with_a_trained_checkpoint(tiny_run, tmp_path):
     with pytest.raises(ConfigError, match=r"trained on \(%d, %d\) images; the config renders \(40, 40\)" % hw):
         control.main(argv + ["--config.image_size=(40,40)"])
     control.main(argv + [f"--config.image_size=({hw[0]},{hw[1]})"])
+    # planner.rollout_background: -1 keeps the trained setting, 0/1 switch it for the rollouts
+    from envs import cli
+    base = ["--config", "experiments/configs/control_1obj.py", f"--config.image_size=({hw[0]},{hw[1]})"]
+    for flag, want in ((-1, params.config.rollout_background), (1, True), (0, False)):
+        c, _ = cli.parse_args(base + [f"--config.planner.rollout_background={flag}"])
+        assert control.make_model("xyz", c, str(wd)).params.config.rollout_background is want
+    with pytest.raises(ConfigError, match="rollout_background"):
+        cli.parse_args(base + ["--config.planner.rollout_background=2"])
     res = json.loads((out / "results.json").read_text())
     ep = res["episodes"]["xyz"][0]
     assert res["checkpoint"] == str(wd) and 1 <= ep["steps"] <= 2 and len(ep["plan_s"]) == ep["steps"]
