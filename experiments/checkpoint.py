@@ -121,8 +121,10 @@ def restore_latest(directory: str, template: TrainState) -> Optional[TrainState]
     For evaluation and control (a fresh process reading a finished run): `template` may be abstract
     (`jax.eval_shape(create_train_state ...)`), which skips a real initialisation. Same checks as
     `Checkpointer.restore`: CheckpointMismatch for another model config, fall back past a corrupted
-    newest step with a warning.
+    newest step with a warning. A missing `directory` gives None and is not created.
     """
+    if not os.path.isdir(directory):
+        return None
     ckpt = Checkpointer(directory, 0, 1)
     try:
         return ckpt.restore(template)

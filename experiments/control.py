@@ -205,8 +205,6 @@ def load_model(checkpoint: str):
     mcfg, tcfg = T.build_model_config(tconf), T.build_train_config(tconf)
     # shapes only: a real init runs op by op (slow); the checkpoint fills in every array
     template = jax.eval_shape(lambda: create_train_state(mcfg, tcfg, 0))
-    if not os.path.isdir(ckdir):
-        raise cli.ConfigError(f"no checkpoint under {ckdir}")
     try:
         state = ck.restore_latest(ckdir, template)
     except ck.CheckpointMismatch as e:

@@ -79,10 +79,11 @@ def adopt_trained_model(config, checkpoint: str, log=print) -> list[str]:
     with one log line per change. A run whose scene grid differs from `config.data`'s is a ConfigError
     (the test set must match the config's grid). Without a config.json nothing changes.
     """
+    from experiments.checkpoint import run_config
     work = _ckpt_dirs(checkpoint)[0]
-    if not os.path.isfile(os.path.join(work, "config.json")):
+    saved = run_config(work)
+    if saved is None:
         return []
-    saved = config_from_workdir(work)
     bad = [k for k in _GRID_KEYS if k in saved.get("data", {}) and
            not np.allclose(np.asarray(saved.data[k], float), np.asarray(config.data[k], float))]
     if bad:
@@ -119,8 +120,6 @@ def load_checkpoint(config, checkpoint: str, boxes: str | None = None, log=print
     # shapes only: a real init runs op by op (hundreds of small compiles, ~30 s on the CPU)
     template = jax.eval_shape(lambda: train_lib.create_train_state(mcfg, tcfg, int(config.seed)))
     _, d = _ckpt_dirs(checkpoint)
-    if not os.path.isdir(d):
-        raise ConfigError(f"no checkpoint in {d}")
     try:
         got = restore_latest(d, template)
     except CheckpointMismatch as e:
