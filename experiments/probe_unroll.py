@@ -116,22 +116,19 @@ def _table(res) -> str:
 
 def main(argv=None) -> None:
     argv = sys.argv[1:] if argv is None else argv
+    config, ex = cli.parse_args(argv, extra={"checkpoint": None, "data": None, "views": 2,
+                                             "max-trajectories": 0, "out": None})
+    if not ex["checkpoint"] or not ex["data"]:
+        raise ConfigError("needs --checkpoint RUN and --data DIR (a dataset with a test split)")
+    from envs.dataset import Dataset, DatasetError
+    from experiments.evaluate import load_checkpoint
+    from experiments.train import _expect
     try:
-        config, ex = cli.parse_args(argv, extra={"checkpoint": None, "data": None, "views": 2,
-                                                 "max-trajectories": 0, "out": None})
-        if not ex["checkpoint"] or not ex["data"]:
-            raise ConfigError("needs --checkpoint RUN and --data DIR (a dataset with a test split)")
-        from envs.dataset import Dataset, DatasetError
-        from experiments.evaluate import load_checkpoint
-        from experiments.train import _expect
-        try:
-            ds = Dataset(ex["data"], "test", expect=_expect(config))
-        except DatasetError as e:
-            raise ConfigError(f"test set {ex['data']}: {e}") from None
-        params, step = load_checkpoint(config, ex["checkpoint"])
-        res = probe(params, ds, int(ex["views"]), int(config.seed) + 1, int(ex["max-trajectories"]))
-    except ConfigError as e:
-        sys.exit(f"error: {e}")
+        ds = Dataset(ex["data"], "test", expect=_expect(config))
+    except DatasetError as e:
+        raise ConfigError(f"test set {ex['data']}: {e}") from None
+    params, step = load_checkpoint(config, ex["checkpoint"])
+    res = probe(params, ds, int(ex["views"]), int(config.seed) + 1, int(ex["max-trajectories"]))
     res.update(checkpoint=os.path.abspath(ex["checkpoint"]), step=step, data=os.path.abspath(ex["data"]))
     print(f"translation error (mm) of push t's prediction from the true poses before it, {res['n_trajectories']} "
           f"test trajectories, {ex['views']} views, step {step}")

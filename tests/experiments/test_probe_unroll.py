@@ -36,3 +36,13 @@ def test_probe_refuses_pose_models(tiny_model_data):
     params = M.init_params(train.build_model_config(config), 0)
     with pytest.raises(ConfigError, match="3D feature model"):
         probe_unroll.probe(params, Dataset(str(tiny_model_data), "test"), 2, seed=1)
+
+
+def test_probe_cli_without_checkpoint_is_a_usage_error(capsys):
+    """Missing --checkpoint/--data: one line on stderr and exit code 2, as every CLI of the project."""
+    from experiments import probe_unroll
+    with pytest.raises(SystemExit) as e:
+        cli.run_main(probe_unroll.main, ["--config", "experiments/configs/tiny.py"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "needs --checkpoint RUN and --data DIR" in err and "Traceback" not in err
