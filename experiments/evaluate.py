@@ -58,12 +58,6 @@ __all__ = ["load_checkpoint", "adopt_trained_model", "single_step", "initial_obs
 _IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 
 
-def _ckpt_dirs(path: str) -> tuple[str, str]:
-    """(workdir, orbax directory) of `--checkpoint` (a train workdir or its checkpoints/ folder)."""
-    from experiments.checkpoint import run_dirs
-    return run_dirs(path)
-
-
 # model keys an evaluation may set differently from training; every other model key is how the network
 # was trained, and comes from the run's config.json (`adopt_trained_model`)
 EVAL_MODEL_KEYS = ("boxes", "rollout_background", "compute_dtype")
@@ -79,8 +73,8 @@ def adopt_trained_model(config, checkpoint: str, log=print) -> list[str]:
     with one log line per change. A run whose scene grid differs from `config.data`'s is a ConfigError
     (the test set must match the config's grid). Without a config.json nothing changes.
     """
-    from experiments.checkpoint import run_config
-    work = _ckpt_dirs(checkpoint)[0]
+    from experiments.checkpoint import run_config, run_dirs
+    work = run_dirs(checkpoint)[0]
     saved = run_config(work)
     if saved is None:
         return []
@@ -109,7 +103,7 @@ def load_checkpoint(config, checkpoint: str, boxes: str | None = None, log=print
     in place); `boxes` (None: the config's) and the other EVAL_MODEL_KEYS stay as given.
     """
     import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview')
-    from experiments.checkpoint import CheckpointMismatch, restore_latest
+    from experiments.checkpoint import CheckpointMismatch, restore_latest, run_dirs
     from experiments.train import build_model_config, build_train_config
     from gphys_jax import train as train_lib
     adopt_trained_model(config, checkpoint, log)
@@ -119,7 +113,7 @@ def load_checkpoint(config, checkpoint: str, boxes: str | None = None, log=print
     tcfg = build_train_config(config)
     # shapes only: a real init runs op by op (hundreds of small compiles, ~30 s on the CPU)
     template = jax.eval_shape(lambda: train_lib.create_train_state(mcfg, tcfg, int(config.seed)))
-    _, d = _ckpt_dirs(checkpoint)
+    _, d = run_dirs(checkpoint)
     try:
         got = restore_latest(d, template)
     except CheckpointMismatch as e:
@@ -451,7 +445,8 @@ def main(argv) -> None:
         else:  # the detector run's own config.json (written by experiments.train), overrides included
             dcfg = config_from_workdir(ex["detector"])
         detector = load_checkpoint(dcfg, ex["detector"], "detected")
-    workdir, _ = _ckpt_dirs(ex["checkpoint"])
+    from experiments.checkpoint import run_dirs
+    workdir, _ = run_dirs(ex["checkpoint"])
     boxes = ex["boxes"] or config.model.boxes
     out = ex["out"] or os.path.join(workdir, f"eval_{boxes}")
     evaluate_checkpoint(config, ex["checkpoint"], out, data=ex["data"], views=views, boxes=ex["boxes"],
