@@ -66,6 +66,7 @@ def default_config():
     m.dyn_push_vector = False             # True: the push as 4 numbers into the head's dense layer too (not in the paper)
     m.dyn_push_frame = False              # True: the head works in the push's frame (every push along +x; not in the paper)
     m.xyz_push_frame = False              # True: the same for the 'xyz' baseline's inputs
+    m.dyn_mask_input = False              # True: the detector's occupancy probability as one more memory channel (not in the paper)
     m.rollout_background = False          # True: rollouts keep the static scene in the crops (eq. 3 drops it; not in the paper)
     m.view_prediction = True
     m.view_hw = (32, 32)

@@ -89,6 +89,9 @@ class ModelConfig:
     dyn_push_frame: bool = False               # the head works in the push's frame: crop and push turned about
                                                # the object so every push runs along +x, motion turned back
                                                # (`push_frame`; not in the paper; docs/RESULTS.md)
+    dyn_mask_input: bool = False               # the detector's object-occupancy probability (sigmoid of its mask
+                                               # logits, gradient stopped) as one more memory channel, so the
+                                               # head's crops carry it (not in the paper; docs/ARCHITECTURE.md)
     rollout_background: bool = False           # rollouts keep the static scene around the objects in the crops
                                                # (`rollout.background_crops`; eq. 3 drops it; not in the paper)
     dp_scale: float = 0.05                     # metres per unit of the raw translation output
@@ -140,7 +143,7 @@ class Params:
 class SceneState:
     """What `perceive` infers about one scene (leading batch axis inside the library).
 
-    memory  f32[X, Y, Z, F]      scene memory M ('xyz': a dummy f32[1, 1, 1, 1])
+    memory  f32[X, Y, Z, F]      scene memory M (F + 1 channels with `dyn_mask_input`; 'xyz': a dummy f32[1, 1, 1, 1])
     pos     f32[O, 3]            object centres (world, metres)
     quat    f32[O, 4]            object orientations (wxyz; identity for detected objects)
     valid   bool[O]
@@ -306,7 +309,7 @@ class GeometryAwareNet(nn.Module):
     def init_all(self, rgb, depth, K, T_wc, view_valid, train=False):
         m, det, view = self.scene(rgb, depth, K, T_wc, view_valid, K[:, 0], T_wc[:, 0], train)
         S = self.cfg.crop_size
-        crops = jnp.zeros((1, S, S, S, m.shape[-1]), m.dtype)
+        crops = jnp.zeros((1, S, S, S, m.shape[-1] + int(self.cfg.dyn_mask_input)), m.dtype)
         return self.dyn(crops, jnp.zeros((1, S, S, S, 4), m.dtype), jnp.zeros((1, 4), m.dtype))
 
 
@@ -392,6 +395,8 @@ def _ours_perceive(variables, cfg, obs, train=False, boxes=None):
     dboxes, dscores, dvalid = decode_detections(det, cfg)
     dctr = 0.5 * (dboxes[:, :, 0] + dboxes[:, :, 1])
     O = cfg.num_objects
+    if cfg.dyn_mask_input:    # M gets channel F: what the detector thinks is object (crops, rollouts warp it)
+        m = jnp.concatenate([m, jax.lax.stop_gradient(jax.nn.sigmoid(det["mask"]))[..., None]], -1)
     if boxes == "gt":
         pos = jnp.asarray(obs["obj_pos"], jnp.float32)
         quat = jnp.asarray(obs["obj_quat"], jnp.float32)

@@ -406,3 +406,35 @@ def test_xyz_push_frame_is_equivariant_to_yaw(ds):
     assert scale > 1e-3 and e_p < 1e-4 * scale + 1e-7 and e_q < 1e-4, (e_p, e_q, scale)
     e_p0, _, scale0 = err(False)
     assert e_p0 > 0.05 * scale0, (e_p0, scale0)
+
+
+def test_mask_input_option_adds_the_detectors_mask_as_a_channel(ds, params):
+    """`dyn_mask_input`: M gets one more channel, sigmoid of the detector's mask logits; the other F
+    channels are the default model's (same tower weights); the head's first conv takes F + 1 + 4
+    inputs; and no gradient of the predicted motion reaches the mask head through that channel."""
+    mi = M.init_params(tiny_cfg(ds, dyn_mask_input=True), 0)
+    F = params.config.feat
+    k0 = params.variables["params"]["dynamics"]["conv0"]["kernel"]
+    k1 = mi.variables["params"]["dynamics"]["conv0"]["kernel"]
+    assert k1.shape[-2] == k0.shape[-2] + 1
+    v = dict(mi.variables)
+    v["params"] = {**params.variables["params"], "dynamics": mi.variables["params"]["dynamics"]}
+    mi = M.Params(v, mi.config)                                          # default towers, widened head
+    obs, _ = observation(ds, [0, 1])
+    batch = {k: jnp.asarray(x)[None] for k, x in obs.items()}
+    st0, _, _ = M.perceive_batch(params, batch)
+    st1, aux, _ = M.perceive_batch(mi, batch)
+    assert st1.memory.shape[-1] == F + 1 and st1.crops.shape[-1] == F + 1
+    np.testing.assert_allclose(st1.memory[..., :F], st0.memory, atol=1e-6)
+    np.testing.assert_allclose(st1.memory[..., F], jax.nn.sigmoid(aux["det"]["mask"]), atol=1e-6)
+    act = jnp.array([[-0.1, 0.0, 0.0, 0.0]])
+
+    def motion(variables):
+        st, _, _ = M.perceive_batch(M.Params(variables, mi.config), batch)
+        return jnp.sum(M.predict_batch(M.Params(variables, mi.config), st, act)[0])
+
+    g = jax.grad(motion)(mi.variables)["params"]
+    assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g["detector"]))
+    assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g["agg3d"])) > 0.0   # M still learns from it
+    rolled = M.predict(mi, jax.tree.map(lambda x: x[0], st1), act[0])[0]
+    assert bool(jnp.all(jnp.isfinite(rolled)))
