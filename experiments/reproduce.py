@@ -53,6 +53,9 @@ the paper; docs/RESULTS.md "Rollout background"). It changes no single-step numb
 `--sizes l2=1` trains every model with `train.translation_loss=l2` (eq. 1's L1 translation term
 squared, `losses.motion_loss`; not in the paper): at quickstart scale L1-trained models under-predict
 pushes and the L2 ones less so (docs/RESULTS.md "Why a rollout's error grows linearly").
+`--sizes mask_input=1` gives ours and ours-depth `model.dyn_mask_input`: the detector's occupancy
+probability as one more memory channel for the head (not in the paper; at quickstart scale it changed
+nothing, docs/RESULTS.md "Resolution and the detector's mask").
 Control stages run each model's episodes as `control_shards` parallel processes and merge them;
 control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
@@ -89,12 +92,12 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
     "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=120, batch=8, steps=100000, episodes=48, control_shards=6,
-                  push_frame=0, unroll=1, background=0, l2=0,
+                  push_frame=0, unroll=1, background=0, l2=0, mask_input=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=3, control_shards=2,
-                  push_frame=0, unroll=1, background=0, l2=0,
+                  push_frame=0, unroll=1, background=0, l2=0, mask_input=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
@@ -207,6 +210,8 @@ def _model_overrides(out: str, sc: dict, n_obj: int, kind: str) -> list[str]:
         extra.append("--config.model.rollout_background=True")
     if sc.get("l2"):           # l2=1: every model's translation loss squared instead of eq. 1's L1
         extra.append("--config.train.translation_loss=l2")
+    if sc.get("mask_input") and kind in ("ours", "ours-depth"):   # mask_input=1: detector's mask into the head
+        extra.append("--config.model.dyn_mask_input=True")
     return [f"--config.model.kind={kind}", f"--config.data.path={os.path.join(out, 'data', f'paper_{n_obj}obj')}",
             f"--config.name=paper_{n_obj}obj_{kind}", *extra, *sc["extra_train"]]
 

@@ -120,6 +120,12 @@ def test_reproduce_push_frame_overrides_build_the_models():
         assert mc.kind == kind
         assert mc.dyn_push_frame == (flag == "dyn_push_frame") and mc.xyz_push_frame == (flag == "xyz_push_frame")
     assert not any("push_frame" in o for o in reproduce._model_overrides("/tmp/r", reproduce.SCALES["paper"], 1, "ours"))
+    # --sizes mask_input=1: the 3D feature kinds get the detector's mask as a memory channel
+    sc = dict(reproduce.SCALES["paper"], mask_input=1)
+    for kind in reproduce.MODELS:
+        config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
+                                    *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
+        assert train.build_model_config(config).dyn_mask_input == (kind in ("ours", "ours-depth"))
     # --sizes unroll=5: the 3D feature kinds train on teacher-forced unrolls, the pose baselines do not
     sc = dict(reproduce.SCALES["paper"], unroll=5)
     for kind in reproduce.MODELS:
