@@ -54,8 +54,8 @@ the paper; docs/RESULTS.md "Rollout background"). It changes no single-step numb
 squared, `losses.motion_loss`; not in the paper): at quickstart scale L1-trained models under-predict
 pushes and the L2 ones less so (docs/RESULTS.md "Why a rollout's error grows linearly").
 `--sizes mask_input=1` gives ours and ours-depth `model.dyn_mask_input`: the detector's occupancy
-probability as one more memory channel for the head (not in the paper; at quickstart scale it changed
-nothing, docs/RESULTS.md "Resolution and the detector's mask").
+probability as one more memory channel for the head (not in the paper; at quickstart scale with 392
+trajectories it lowered ours' error by 5-8% on 2 seeds, docs/RESULTS.md "Resolution and the detector's mask").
 Control stages run each model's episodes as `control_shards` parallel processes and merge them;
 control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
