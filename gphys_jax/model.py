@@ -270,7 +270,7 @@ class GeometryAwareNet(nn.Module):
 
     def scene(self, rgb, depth, K, T_wc, view_valid, view_K=None, view_T_wc=None, train=False):
         """Figure 1 A-C. rgb f32[B, V, H, W, 3], depth f32[B, V, H, W], K, T_wc, view_valid bool[B, V]
-        -> (M f32[B, X, Y, Z, F], detector dict, predicted view f32[B, h, w, 3] | None)."""
+        -> (M f32[B, X, Y, Z, F] (F + 1 with `dyn_mask_input`), detector dict, predicted view f32[B, h, w, 3] | None)."""
         c, grid = self.cfg, self.cfg.grid
         B, V, H, W = depth.shape
         dt = c.dtype
@@ -299,6 +299,8 @@ class GeometryAwareNet(nn.Module):
             feats = jax.vmap(lambda v, k, t: geo.project_to_view(v, k, t, grid, out_hw, depths,
                                                                  image_hw=(H, W)))(m, view_K, view_T_wc)
             view = self.view_decoder(feats, train)
+        if c.dyn_mask_input:    # M gets channel F: what the detector thinks is object (crops, rollouts warp it)
+            m = jnp.concatenate([m, jax.lax.stop_gradient(jax.nn.sigmoid(det["mask"])).astype(m.dtype)[..., None]], -1)
         return m, det, view
 
     def dyn(self, crops, fields, push=None):
@@ -309,7 +311,7 @@ class GeometryAwareNet(nn.Module):
     def init_all(self, rgb, depth, K, T_wc, view_valid, train=False):
         m, det, view = self.scene(rgb, depth, K, T_wc, view_valid, K[:, 0], T_wc[:, 0], train)
         S = self.cfg.crop_size
-        crops = jnp.zeros((1, S, S, S, m.shape[-1] + int(self.cfg.dyn_mask_input)), m.dtype)
+        crops = jnp.zeros((1, S, S, S, m.shape[-1]), m.dtype)
         return self.dyn(crops, jnp.zeros((1, S, S, S, 4), m.dtype), jnp.zeros((1, 4), m.dtype))
 
 
@@ -395,8 +397,6 @@ def _ours_perceive(variables, cfg, obs, train=False, boxes=None):
     dboxes, dscores, dvalid = decode_detections(det, cfg)
     dctr = 0.5 * (dboxes[:, :, 0] + dboxes[:, :, 1])
     O = cfg.num_objects
-    if cfg.dyn_mask_input:    # M gets channel F: what the detector thinks is object (crops, rollouts warp it)
-        m = jnp.concatenate([m, jax.lax.stop_gradient(jax.nn.sigmoid(det["mask"]))[..., None]], -1)
     if boxes == "gt":
         pos = jnp.asarray(obs["obj_pos"], jnp.float32)
         quat = jnp.asarray(obs["obj_quat"], jnp.float32)

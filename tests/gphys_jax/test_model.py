@@ -436,5 +436,5 @@ def test_mask_input_option_adds_the_detectors_mask_as_a_channel(ds, params):
     g = jax.grad(motion)(mi.variables)["params"]
     assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g["detector"]))
     assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g["agg3d"])) > 0.0   # M still learns from it
-    rolled = M.predict(mi, jax.tree.map(lambda x: x[0], st1), act[0])[0]
-    assert bool(jnp.all(jnp.isfinite(rolled)))
+    dp = M.predict(mi, jax.tree.map(lambda x: x[0], st1), act[0])[0]
+    assert bool(jnp.all(jnp.isfinite(dp)))
