@@ -31,7 +31,6 @@ from envs import gl as _gl
 
 _gl.configure_gl()
 
-import dataclasses  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
@@ -268,7 +267,7 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
     bg = int(cfg.planner.get("rollout_background", -1))
     if bg >= 0 and bool(bg) != params.config.rollout_background:
         # an evaluation-time switch (no parameter depends on it), as experiments.evaluate's EVAL_MODEL_KEYS
-        params = params.replace(config=dataclasses.replace(params.config, rollout_background=bool(bg)))
+        params = params.with_config(rollout_background=bool(bg))
     O = params.config.num_objects
     hw = tuple(int(x) for x in cfg.image_size)
     if tuple(params.config.image_hw) != hw:

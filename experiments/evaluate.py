@@ -37,7 +37,6 @@ set: `python -m experiments.compare A/errors.npz B/errors.npz`.
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import os
@@ -161,7 +160,7 @@ def _multi_fn(params, det_params, obs, actions, variants):
     if det_params is not None:
         obs = dict(obs, obj_pos=_detected_pos(det_params, obs))
     state, _, _ = M.perceive_batch(params, obs, False, None)
-    bg = params.replace(config=dataclasses.replace(params.config, rollout_background=True))
+    bg = params.with_config(rollout_background=True)
     return tuple(rollout_batch(bg if _VARIANTS[v][1] else params, state, actions, skip=_VARIANTS[v][0])
                  for v in variants)
 
@@ -348,7 +347,7 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
             raise ConfigError(f"--boxes detected for model kind {cfg.kind!r} needs a detector: "
                               f"--detector WORKDIR --detector-config CONFIG.py (an 'ours' run)")
         det_params, _ = detector
-        det_params = det_params.replace(config=dataclasses.replace(det_params.config, boxes="detected"))
+        det_params = det_params.with_config(boxes="detected")
     views = tuple(int(v) for v in (views or config.eval.num_views))
     bs = int(batch_size or config.eval.batch_size)
     sets = {}

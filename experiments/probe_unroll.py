@@ -18,7 +18,6 @@ compounds: this isolates what the rollout's inputs cost, push by push.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import sys
@@ -48,7 +47,7 @@ def _step(params, st0, st_t, prev_crops, prev_masks, cum, dq_last, pos, quat, ac
     from gphys_jax import rollout as R
     voxel = R._crop_voxel(st0)
     nxt = jax.vmap(lambda *a, background=None: R.next_crops(*a, voxel, background=background))
-    on = params.replace(config=dataclasses.replace(params.config, rollout_background=True))
+    on = params.with_config(rollout_background=True)
     skip_c, skip_m = nxt(st0.crops, st0.masks, cum, pos, st0.valid)
     bg_c, _ = nxt(st0.crops, st0.masks, cum, pos, st0.valid, background=R._backgrounds(on, st0, pos))
     ns_c, ns_m = nxt(prev_crops, prev_masks, dq_last, pos, st0.valid)

@@ -138,6 +138,12 @@ class Params:
     variables: Any
     config: ModelConfig = struct.field(pytree_node=False)
 
+    def with_config(self, **changes) -> "Params":
+        """The same variables under a config with `changes` applied, e.g.
+        `params.with_config(rollout_background=True)`. Only options that leave the variables'
+        shapes alone make sense here (rollout, box source, compute dtype)."""
+        return self.replace(config=dataclasses.replace(self.config, **changes))
+
 
 @struct.dataclass
 class SceneState:

@@ -240,7 +240,6 @@ def test_multi_step_variants_of_a_3d_kind(tiny_model_data):
     """A 3D feature kind is unrolled with skip connections, without, and with skip + the rollout
     background; all three share the first push (and skip = no skip on the second: the first re-crop
     is the same), and a config with the background on has no separate background variant."""
-    import dataclasses
 
     from envs import cli
     from envs.dataset import Dataset
@@ -256,7 +255,7 @@ def test_multi_step_variants_of_a_3d_kind(tiny_model_data):
     for v in ("noskip", "skip_bg"):
         np.testing.assert_allclose(per[f"{v}_trans_mm"][:, 0], per["skip_trans_mm"][:, 0], rtol=1e-6)
     np.testing.assert_allclose(per["noskip_trans_mm"][:, 1], per["skip_trans_mm"][:, 1], rtol=1e-5)
-    on = params.replace(config=dataclasses.replace(params.config, rollout_background=True))
+    on = params.with_config(rollout_background=True)
     res_on, _ = ev.multi_step(on, ds, 2, 4, n_figure=0)
     assert "skip_bg" not in res_on
     np.testing.assert_allclose(res_on["_per_example"]["skip_trans_mm"], per["skip_bg_trans_mm"], rtol=1e-5)

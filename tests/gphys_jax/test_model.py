@@ -73,6 +73,15 @@ def test_predict_vmaps_over_actions_and_masks_invalid(ds, params):
     np.testing.assert_allclose(dp0, dp[0], atol=1e-6)
 
 
+def test_with_config_changes_only_the_config(params):
+    other = params.with_config(rollout_background=not params.config.rollout_background)
+    assert other.config.rollout_background != params.config.rollout_background
+    assert other.config.grid == params.config.grid and params.config.rollout_background is not None
+    assert other.variables is params.variables
+    with pytest.raises(TypeError):
+        params.with_config(no_such_option=1)
+
+
 def test_bad_observation_names_key_and_shape(ds, params):
     obs, _ = observation(ds, [0, 1])
     bad = dict(obs)

@@ -1,7 +1,6 @@
 """Tests for gphys_jax.rollout: zero motion keeps poses exactly, a known motion accumulates exactly,
 vmap == loop, the skip-connection warp (90-degree yaw == numpy.rot90 of the initial crop), the fused
 eqs. 3-4 against a literal DRAW-then-CROP, and skip vs no-skip blur."""
-import dataclasses
 import functools
 
 import jax
@@ -220,7 +219,7 @@ def test_teacher_forced_on_the_rollouts_own_poses_is_the_rollout(kind, backgroun
     params = (_params(kind, gain=0.5, yaw=0.3) if kind == "_test_fake" else
               _params(kind, dp=np.array([0.01, 0.0, 0.0]), dq=np.array([1.0, 0.0, 0.0, 0.0])))
     if background:
-        params = params.replace(config=dataclasses.replace(params.config, rollout_background=True))
+        params = params.with_config(rollout_background=True)
     mem = lambda s: s.replace(memory=jnp.asarray(np.random.default_rng(s.pos.size).random((16, 16, 4, F)), jnp.float32))
     st = jax.tree.map(lambda a, b: jnp.stack([a, b]), mem(_state(1)), mem(_state(2, valid=(True, False))))
     acts = jnp.stack([ACTIONS, ACTIONS[::-1]])                                    # [B, T, 4]
@@ -309,7 +308,7 @@ def test_rollout_background_flag_changes_only_the_crops(skip):
     st = _state(4)
     st = st.replace(memory=jnp.ones((16, 16, 4, F)))
     off = _params("_test_fake", gain=0.5, yaw=0.3)
-    on = off.replace(config=dataclasses.replace(off.config, rollout_background=True))
+    on = off.with_config(rollout_background=True)
     a = jax.jit(functools.partial(R.rollout, skip=skip))(off, st, ACTIONS)
     b = jax.jit(functools.partial(R.rollout, skip=skip))(on, st, ACTIONS)
     np.testing.assert_array_equal(a["dp"][0], b["dp"][0])                       # the first push: perceived crops
