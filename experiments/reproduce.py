@@ -55,7 +55,8 @@ squared, `losses.motion_loss`; not in the paper): at quickstart scale L1-trained
 pushes and the L2 ones less so (docs/RESULTS.md "Why a rollout's error grows linearly").
 `--sizes mask_input=1` gives ours and ours-depth `model.dyn_mask_input`: the detector's occupancy
 probability as one more memory channel for the head (not in the paper; at quickstart scale with 392
-trajectories it lowered ours' error by 5-8% on 2 seeds, docs/RESULTS.md "Resolution and the detector's mask").
+trajectories it lowered ours' error by 5-8% on 2 seeds and raised it on 2 others, mean -0.3 mm:
+no effect; docs/RESULTS.md "Resolution and the detector's mask").
 Control stages run each model's episodes as `control_shards` parallel processes and merge them;
 control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
