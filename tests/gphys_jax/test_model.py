@@ -431,18 +431,21 @@ def test_mask_input_option_adds_the_detectors_mask_as_a_channel(ds, params):
     mi = M.Params(v, mi.config)                                          # default towers, widened head
     obs, _ = observation(ds, [0, 1])
     batch = {k: jnp.asarray(x)[None] for k, x in obs.items()}
-    st0, _, _ = M.perceive_batch(params, batch)
-    st1, aux, _ = M.perceive_batch(mi, batch)
+    perceive = jax.jit(M.perceive_batch)        # jitted: op-by-op, this test took 2 min on 2 cores
+    st0, _, _ = perceive(params, batch)
+    st1, aux, _ = perceive(mi, batch)
     assert st1.memory.shape[-1] == F + 1 and st1.crops.shape[-1] == F + 1
     np.testing.assert_allclose(st1.memory[..., :F], st0.memory, atol=1e-6)
     np.testing.assert_allclose(st1.memory[..., F], jax.nn.sigmoid(aux["det"]["mask"]), atol=1e-6)
     act = jnp.array([[-0.1, 0.0, 0.0, 0.0]])
 
-    def motion(variables):
-        st, _, _ = M.perceive_batch(M.Params(variables, mi.config), batch)
-        return jnp.sum(M.predict_batch(M.Params(variables, mi.config), st, act)[0])
+    def motion(sub):    # the gradient w.r.t. the detector and the memory's last tower only (half the compile)
+        v = dict(mi.variables)
+        v["params"] = {**mi.variables["params"], **sub}
+        st, _, _ = M.perceive_batch(M.Params(v, mi.config), batch)
+        return jnp.sum(M.predict_batch(M.Params(v, mi.config), st, act)[0])
 
-    g = jax.grad(motion)(mi.variables)["params"]
+    g = jax.jit(jax.grad(motion))({k: mi.variables["params"][k] for k in ("detector", "agg3d")})
     assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g["detector"]))
     assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g["agg3d"])) > 0.0   # M still learns from it
     dp = M.predict(mi, jax.tree.map(lambda x: x[0], st1), act[0])[0]
