@@ -439,11 +439,12 @@ def test_mask_input_option_adds_the_detectors_mask_as_a_channel(ds, params):
     np.testing.assert_allclose(st1.memory[..., F], jax.nn.sigmoid(aux["det"]["mask"]), atol=1e-6)
     act = jnp.array([[-0.1, 0.0, 0.0, 0.0]])
 
-    def motion(sub):    # the gradient w.r.t. the detector and the memory's last tower only (half the compile)
+    def motion(sub):    # the gradient w.r.t. the detector and the aggregate tower only (compile 25 s -> 15 s)
         v = dict(mi.variables)
         v["params"] = {**mi.variables["params"], **sub}
-        st, _, _ = M.perceive_batch(M.Params(v, mi.config), batch)
-        return jnp.sum(M.predict_batch(M.Params(v, mi.config), st, act)[0])
+        p = M.Params(v, mi.config)
+        st, _, _ = M.perceive_batch(p, batch)
+        return jnp.sum(M.predict_batch(p, st, act)[0])
 
     g = jax.jit(jax.grad(motion))({k: mi.variables["params"][k] for k in ("detector", "agg3d")})
     assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g["detector"]))
