@@ -227,9 +227,10 @@ def features(ex: dict, oracle: str | None, n_ids: int, profiles: np.ndarray | No
     current yaw, then its mass (kg) and friction: what a model that sees the shape could know,
     in a form shared across objects.
     """
+    from gphys_jax import model as M
     pos = ex["pos"]
     own = np.concatenate([np.zeros_like(pos[:, :2]), 10.0 * pos[:, 2:]], -1)
-    rel = 10.0 * (ex["action"] - np.concatenate([pos[:, :2], pos[:, :2]], -1))
+    rel = np.asarray(M.push_vector(pos[:, None], ex["action"]))[:, 0]     # xyz's own encoding of the push
     if oracle == "id":
         rel = np.concatenate([rel, np.eye(n_ids, dtype=np.float32)[ex["obj_id"]]], -1)
     elif oracle == "geometry":
