@@ -12,9 +12,11 @@ scene), and the fraction of trajectories where B is better. With one file it com
 no-skip rollout, and its skip rollout with the rollout background where evaluated (B), against its
 skip rollout (A).
 
-The examples must match: same test set (path), number of views, and example order (the evaluation
-seed picks the views; `experiments.evaluate` uses the config's seed), else an error says which key
-differs.
+The examples must match: same test set, number of views, and example order (the evaluation seed
+picks the views; `experiments.evaluate` uses the config's seed), else an error says which key
+differs. Two test-set paths count as the same test set when their pushes are: the same trajectory of
+every example and, to the bit, the same true motion dp* (e.g. one set rendered at 64x64 and again at
+128x128: rendering does not touch the physics); the table then says so.
 """
 from __future__ import annotations
 
@@ -87,14 +89,29 @@ def _rows(A: dict, B: dict | None):
                 yield f"{label} {views}v push {t + 1} {metric}", A[k][:, t], B[k][:, t], traj
 
 
-def compare(path_a: str, path_b: str | None = None) -> list[dict]:
-    """Rows of paired comparisons (see the module docstring) -> list of dict(metric, **`paired`)."""
+def _same_pushes(A: dict, B: dict, label: str) -> bool:
+    """Whether split `label` of A and B holds the same pushes: for every single-step evaluation both
+    hold (at least one), the same trajectory ids and bit-identical true motions dp*."""
+    keys = [k for k in A if k.startswith(f"{label}|") and k.endswith("|single|dp_true") and k in B]
+    return bool(keys) and all(
+        A[k].shape == B[k].shape and np.array_equal(A[k], B[k])
+        and np.array_equal(A[k.replace("|dp_true", "|traj")], B[k.replace("|dp_true", "|traj")]) for k in keys)
+
+
+def compare(path_a: str, path_b: str | None = None, notes: list | None = None) -> list[dict]:
+    """Rows of paired comparisons (see the module docstring) -> list of dict(metric, **`paired`).
+    `notes` (a list), if given, gets one line per test split judged the same by its pushes, not its path."""
     A = load(path_a)
     B = load(path_b) if path_b else None
     if B is not None:
         for k in A:
             if k.startswith("path|") and k in B and str(A[k]) != str(B[k]):
-                raise ConfigError(f"{k[5:]}: {path_a} was evaluated on {A[k]}, {path_b} on {B[k]}")
+                if not _same_pushes(A, B, k[5:]):
+                    raise ConfigError(f"{k[5:]}: {path_a} was evaluated on {A[k]}, {path_b} on {B[k]}, "
+                                      f"and their pushes differ (trajectories or true motions)")
+                if notes is not None:
+                    notes.append(f"{k[5:]}: A on {A[k]}, B on {B[k]}: other paths, the same pushes "
+                                 f"(trajectories and true motions identical)")
         if "meta|seed" in A and "meta|seed" in B and str(A["meta|seed"]) != str(B["meta|seed"]):
             raise ConfigError(f"{path_a} was evaluated with seed {A['meta|seed']}, {path_b} with seed {B['meta|seed']}: "
                               f"the seed picks each example's views, so the examples differ (evaluate both with "
@@ -118,13 +135,16 @@ def main(argv=None) -> None:
     ap.add_argument("b", nargs="?", default=None, help="errors.npz of run B (omit: no skip vs skip of A)")
     ap.add_argument("--out", default="", help="also write the Markdown table here")
     args = ap.parse_args(argv)
+    notes = []
     try:
-        rows = compare(args.a, args.b)
+        rows = compare(args.a, args.b, notes)
     except ConfigError as e:
         sys.exit(f"error: {e}")
     if not rows:
         sys.exit(f"error: no metric to compare in {args.a}" + (f" and {args.b}" if args.b else ""))
     md = _table(rows, args.a + (" (skip)" if args.b is None else ""), args.b or args.a + " (no skip)")
+    if notes:
+        md = "\n".join(notes) + "\n\n" + md
     print(md)
     if args.out:
         with open(args.out, "w") as f:

@@ -69,8 +69,10 @@ def adopt_trained_model(config, checkpoint: str, log=print) -> list[str]:
     Keys such as `dyn_push_frame` change no parameter shape, so a checkpoint restores under a config
     that lacks them and the model then runs a function it was never trained as (silently wrong numbers).
     Every model key of WORKDIR/config.json except EVAL_MODEL_KEYS is copied into `config` (in place),
-    with one log line per change. A run whose scene grid differs from `config.data`'s is a ConfigError
-    (the test set must match the config's grid). Without a config.json nothing changes.
+    with one log line per change; so is `data.image_size` (the test set is then checked against the
+    image size the model was trained on, e.g. a 128x128 run under the 64x64 quickstart config). A run
+    whose scene grid differs from `config.data`'s is a ConfigError (the test set must match the
+    config's grid). Without a config.json nothing changes.
     """
     from experiments.checkpoint import run_config, run_dirs
     work = run_dirs(checkpoint)[0]
@@ -84,6 +86,13 @@ def adopt_trained_model(config, checkpoint: str, log=print) -> list[str]:
                           + ", ".join(f"data.{k} {tuple(np.atleast_1d(saved.data[k]))} vs "
                                       f"{tuple(np.atleast_1d(config.data[k]))}" for k in bad))
     changed = []
+    size = saved.get("data", {}).get("image_size")
+    if size is not None and tuple(size) != tuple(config.data.image_size):
+        log(f"data.image_size = {tuple(size)} as trained ({os.path.join(work, 'config.json')}; the config had "
+            f"{tuple(config.data.image_size)})")
+        with config.unlocked():
+            config.data.image_size = tuple(size)
+        changed.append("image_size")
     for k, v in saved.get("model", {}).items():
         if k in EVAL_MODEL_KEYS or k not in config.model or config.model[k] == v:
             continue

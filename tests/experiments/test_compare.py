@@ -74,3 +74,29 @@ def test_compare_refuses_other_examples(tmp_path):
         compare.compare(str(tmp_path / "s0.npz"), str(tmp_path / "s1.npz"))
     with pytest.raises(ConfigError, match="no such file"):
         compare.compare(str(tmp_path / "missing.npz"))
+
+
+def test_other_paths_with_the_same_pushes_are_one_test_set(tmp_path, capsys):
+    """A test set rendered again (another path, e.g. at 128x128) pairs when every example's trajectory
+    and true motion are bit-identical; one differing dp* or no dp* at all is refused."""
+    traj = np.repeat(np.arange(5), 2)
+    ms = np.ones((5, 3))
+    dp = np.random.default_rng(0).normal(size=(10, 3))
+    off = dp.copy()
+    off[7, 0] += 1e-9
+    for name, data, d, err in (("a", "/data/x", dp, 20.0), ("b", "/data/x_128", dp, 18.0),
+                               ("c", "/data/y", off, 18.0)):
+        _npz(tmp_path / f"{name}.npz", np.full(10, err), ms, ms, traj, data=data)
+        z = dict(np.load(tmp_path / f"{name}.npz"))
+        np.savez(tmp_path / f"{name}.npz", **z, **{"test|2|single|dp_true": d})
+    notes = []
+    rows = {r["metric"]: r for r in compare.compare(str(tmp_path / "a.npz"), str(tmp_path / "b.npz"), notes)}
+    assert rows["test 2v single step trans_mm"]["diff"] == pytest.approx(-2.0)
+    assert len(notes) == 1 and "/data/x_128" in notes[0] and "the same pushes" in notes[0]
+    compare.main([str(tmp_path / "a.npz"), str(tmp_path / "b.npz")])
+    assert "other paths, the same pushes" in capsys.readouterr().out
+    with pytest.raises(ConfigError, match="pushes differ"):
+        compare.compare(str(tmp_path / "a.npz"), str(tmp_path / "c.npz"))
+    _npz(tmp_path / "nodp.npz", np.ones(10), ms, ms, traj, data="/data/x_128")      # no dp_true: path decides
+    with pytest.raises(ConfigError, match="evaluated on"):
+        compare.compare(str(tmp_path / "a.npz"), str(tmp_path / "nodp.npz"))
