@@ -22,7 +22,8 @@ when asked), jitted per batch:
 The model is the one the checkpoint's run trained: every `config.model` key of its config.json except
 `boxes`, `rollout_background` and `compute_dtype` replaces the `--config`'s (one log line per change;
 `adopt_trained_model`), so a `--config` without the run's overrides (e.g. `model.dyn_push_frame`, which
-changes no parameter shape) cannot silently evaluate another function. Multi-step errors are of
+changes no parameter shape) cannot silently evaluate another function; `data.image_size` comes from the
+run too (the test set is checked against it). Multi-step errors are of
 absolute poses, so with `--boxes detected` they include the detector's error in the starting position.
 `--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
 '2d-multiview') take the object centres from a detector checkpoint (`--detector` workdir of an
