@@ -47,17 +47,19 @@ def shared_tmp(tmp_path_factory):
     return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
-def make_tiny(tmp_path_factory):
-    """The `tiny` dataset (envs/configs/tiny.py) made once per session by the generator CLI, under a
-    file lock so that concurrent xdist workers wait for one generation; its stdout in stdout.txt."""
+def make_tiny(tmp_path_factory, name: str = "tiny_ref", overrides: tuple = ()):
+    """The `tiny` dataset (envs/configs/tiny.py, plus `--config.key=value` overrides) made once per
+    session under `name` by the generator CLI, under a file lock so that concurrent xdist workers wait
+    for one generation; its stdout in stdout.txt."""
     root = shared_tmp(tmp_path_factory)
-    out = root / "tiny_ref"
-    with open(root / "tiny_ref.lock", "w") as lock:
+    out = root / name
+    with open(root / f"{name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         m = out / "manifest.json"
         if not (m.exists() and json.loads(m.read_text()).get("complete")):
             p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py",
-                                "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300, cwd=REPO)
+                                "--out", str(out), "--quiet", *overrides],
+                               capture_output=True, text=True, timeout=300, cwd=REPO)
             assert p.returncode == 0, p.stderr
             (out / "stdout.txt").write_text(p.stdout)
     return out
@@ -68,3 +70,11 @@ def tiny_model_data(tmp_path_factory):
     """Path of the `tiny` dataset (envs/configs/tiny.py), generated once per session by the CLI.
     Tests must not modify it (copy it first)."""
     return make_tiny(tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def tiny_three_push_data(tmp_path_factory):
+    """The tiny config with 3 pushes per trajectory and one test trajectory (about 3 s to generate):
+    for what differs only from the third push on (skip vs no-skip rollouts). Read-only, as above."""
+    return make_tiny(tmp_path_factory, "tiny_3push",
+                     ("--config.n_steps=3", "--config.n_trajectories=2", "--config.test_fraction=0.5"))

@@ -1,8 +1,4 @@
 """experiments.probe_unroll on the tiny data with a freshly initialised 'ours' (wiring and invariants)."""
-import os
-import subprocess
-import sys
-
 import jax
 import numpy as np
 import pytest
@@ -10,28 +6,15 @@ import pytest
 from envs import cli
 from envs.cli import ConfigError
 
-REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-
-@pytest.fixture(scope="module")
-def three_push_data(tmp_path_factory):
-    """The tiny config with 3 pushes per trajectory (skip and no skip part only at the third) and one
-    test trajectory: about 3 s to generate."""
-    out = tmp_path_factory.mktemp("tiny3") / "data"
-    p = subprocess.run([sys.executable, "-m", "envs.generate", "--config", "envs/configs/tiny.py", "--out", str(out),
-                        "--quiet", "--config.n_steps=3", "--config.n_trajectories=2", "--config.test_fraction=0.5"],
-                       capture_output=True, text=True, timeout=300, cwd=REPO)
-    assert p.returncode == 0, p.stderr
-    return out
-
-
-def test_probe_runs_and_keeps_the_rollouts_invariants(three_push_data):
+def test_probe_runs_and_keeps_the_rollouts_invariants(tiny_three_push_data):
     from envs.dataset import Dataset
     from experiments import probe_unroll, train
     from gphys_jax import model as M
-    config, _ = cli.parse_args(["--config", "experiments/configs/tiny.py", f"--config.data.path={three_push_data}"])
+    config, _ = cli.parse_args(["--config", "experiments/configs/tiny.py",
+                                f"--config.data.path={tiny_three_push_data}"])
     params = M.init_params(train.build_model_config(config), 0)
-    ds = Dataset(str(three_push_data), "test")
+    ds = Dataset(str(tiny_three_push_data), "test")
     assert ds.n_steps == 3
     res = probe_unroll.probe(params, ds, 2, seed=1, max_trajectories=2, batch_size=2)
     rows = res["pushes"]
@@ -44,7 +27,6 @@ def test_probe_runs_and_keeps_the_rollouts_invariants(three_push_data):
     for r in rows[:2]:
         assert r["crop_dist"] < 1e-6 and r["skip"] == pytest.approx(r["no skip"])
     # push 3: no skip resamples twice, skip once from the initial crops
-    print("crop_dist", [r["crop_dist"] for r in rows])
     assert rows[2]["crop_dist"] > 1e-3
 
 
