@@ -29,7 +29,7 @@ On the device machine (16 cores, one GPU), three 10-minute calls cover it (`--st
   call 3: reproduce --stages eval,control1,control2,control_mjx,report
           (each stage skips what call 2 finished, so this completes whatever it cut off)
 
-`bench` runs its benchmarks in priority order (train, mpc, mjx, encoder, train_kinds, geometry), so a
+`bench` runs its benchmarks in priority order (train, mpc, mjx, encoder, train_kinds, geometry, flops), so a
 call cut at its limit keeps the figures it finished (each writes its JSON after every row, with
 `"complete": false` until it ends); rerunning skips the complete ones and redoes the rest.
 
@@ -372,7 +372,7 @@ def gpu_processes() -> list[str]:
 
 
 def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "train_kinds", "train_unroll", "mpc",
-                                           "mjx")) -> None:
+                                           "mjx", "flops")) -> None:
     b = os.path.join(out, "bench")
     d1 = os.path.join(out, "data", "paper_1obj")
     small = ["--small"] if sc.get("name") == "smoke" else []
@@ -392,6 +392,9 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
         ("train_unroll", [PY, "benchmarks/bench_train.py", *small, "--kinds", "ours", "--unroll", "1,5",
                           *([] if small else ["--batch-sizes", "8", "--dtypes", "f32"]), "--out", f"{b}/train_unroll.json"]),
         ("geometry", [PY, "benchmarks/bench_geometry.py", *small, "--out", f"{b}/geometry.json"]),
+        # FLOPs and, compiled by this machine's backend (the GPU's fusion), each kernel's traffic: no timing
+        ("flops", [PY, "benchmarks/flops.py", *(small or ["--backend", "default"]), "--kinds", "ours", "--fused",
+                   *(["--dtypes", "f32"] if small else []), "--card", "h100", "--out", f"{b}/flops.json"]),
     ]
     os.makedirs(b, exist_ok=True)
     for name, cmd in jobs:

@@ -171,6 +171,6 @@ def test_reproduce_bench_runs_owed_figures_first_and_skips_finished(tmp_path, mo
     (out / "bench" / "mpc.json").write_text('{"complete": false, "rows": []}')   # cut part-way
     reproduce.main(["--out", str(out), "--stages", "bench"])
     names = [os.path.basename(o)[:-5] for _, o, _ in ran]
-    assert names == ["train", "mpc", "encoder", "train_kinds", "train_unroll", "geometry"]
+    assert names == ["train", "mpc", "encoder", "train_kinds", "train_unroll", "geometry", "flops"]
     assert {c for _, _, c in ran} == {str(out / "jax_cache")}
     assert all(os.path.isfile(out / "bench" / f"{n}.context.json") for n in names)

@@ -1,0 +1,96 @@
+"""benchmarks/flops.py: its operation counts against closed forms, XLA's own cost analysis, and the
+one-to-one correspondence of forward and backward multiply-adds."""
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from benchmarks import flops
+from envs.cli import load_config_file
+
+
+def _conv(x, k, s):
+    return jax.lax.conv_general_dilated(x, k, s, "SAME", dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+
+
+X = jax.ShapeDtypeStruct((2, 8, 8, 4, 3), jnp.float32)
+K = jax.ShapeDtypeStruct((3, 3, 3, 3, 5), jnp.float32)
+
+
+def test_same_conv_matches_closed_form_and_xla():
+    f = lambda x, k: _conv(x, k, (1, 1, 1))
+    (op,) = flops.count_ops(jax.make_jaxpr(f)(X, K))
+    # SAME 3-tap, stride 1, n outputs: 3n - 2 (output, tap) pairs land on real input per axis
+    closed = 2 * 2 * 5 * 3 * (3 * 8 - 2) * (3 * 8 - 2) * (3 * 4 - 2)
+    assert op[3] == closed
+    assert op[3] == jax.jit(f).lower(X, K).cost_analysis()["flops"]
+    assert op[4] == 4 * (np.prod(X.shape) + np.prod(K.shape) + 2 * 8 * 8 * 4 * 5)
+
+
+@pytest.mark.parametrize("stride", [(1, 1, 1), (2, 2, 2), (2, 1, 2)])
+def test_backward_convs_do_the_forward_work_once_each(stride):
+    """The input gradient (written as a conv over an lhs-dilated input) and the kernel gradient each
+    need exactly the forward's multiply-adds; counting the dilation holes would give 8x for stride 2."""
+    g = jax.grad(lambda x, k: jnp.sum(_conv(x, k, stride) ** 2), argnums=(0, 1))
+    ops = flops.count_ops(jax.make_jaxpr(g)(X, K))
+    fwd = [o[3] for o in ops if o[0] == "fwd"]
+    bwd = [o[3] for o in ops if o[0] == "bwd"]
+    assert len(fwd) == 1 and len(bwd) == 2
+    assert bwd == [fwd[0], fwd[0]]
+    f = lambda x, k: _conv(x, k, stride)
+    assert fwd[0] == jax.jit(f).lower(X, K).cost_analysis()["flops"]
+
+
+def test_dot_and_scan_multiplicity():
+    a = jax.ShapeDtypeStruct((4, 6, 7), jnp.float32)
+    b = jax.ShapeDtypeStruct((4, 7, 9), jnp.float32)
+    (op,) = flops.count_ops(jax.make_jaxpr(lambda a, b: jnp.einsum("bij,bjk->bik", a, b))(a, b))
+    assert op[3] == 2 * 4 * 6 * 9 * 7
+
+    def scanned(a, b):
+        return jax.lax.scan(lambda c, _: (c, jnp.einsum("bij,bjk->bik", a, b)), 0.0, None, length=5)[1]
+    (op,) = flops.count_ops(jax.make_jaxpr(scanned)(a, b))
+    assert op[5] == 5
+
+
+def test_module_of_name_stacks():
+    assert flops.module_of("transpose(jvp(GeometryAwareNet.scene))/view3d/down0/conv") == ("bwd", "view3d")
+    assert flops.module_of("jvp(GeometryAwareNet.dyn)/dynamics/fc") == ("fwd", "dynamics")
+    assert flops.module_of("") == ("fwd", "(loss, optimizer)")
+    assert flops.module_of("jvp(GeometryAwareNet.scene)") == ("fwd", "scene (glue)")
+
+
+def test_train_step_count_agrees_with_xla_and_attributes_every_module():
+    """On the tiny config: conv + dot FLOPs are nearly all of XLA's whole-step count (the rest is
+    elementwise work), and every trainable module of 'ours' shows up, forward and backward."""
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    config, _ = load_config_file(os.path.join(here, "experiments", "configs", "tiny.py"))
+    r = flops.analyse(config, "ours", "f32", 2, flops.CARDS["h100"])
+    assert 0.9 * r["xla_flops"] < r["conv_dot_flops"] <= r["xla_flops"]
+    seen = {(row["module"], row["phase"]) for row in r["rows"]}
+    for m in ("unet2d", "view3d", "agg3d", "detector", "dynamics"):
+        assert (m, "fwd") in seen and (m, "bwd") in seen, (m, sorted(seen))
+    assert r["roofline_examples_per_s"] == pytest.approx(2 / r["roofline_step_s"])
+
+
+def test_fused_kernel_traffic_matches_xla_on_a_compiled_program():
+    """`fused_bytes` reads a compiled module's kernels (result + operands); its total must agree
+    with XLA's own post-fusion 'bytes accessed' on a small conv net's gradient."""
+    def loss(x, k1, k2):
+        h = jax.nn.relu(_conv(x, k1, (2, 2, 2)))
+        h = h / (1e-3 + jnp.mean(h, axis=(1, 2, 3), keepdims=True))
+        return jnp.sum(_conv(h, k2, (1, 1, 1)) ** 2)
+    x = jax.ShapeDtypeStruct((2, 16, 16, 8, 3), jnp.float32)
+    k1 = jax.ShapeDtypeStruct((3, 3, 3, 3, 8), jnp.float32)
+    k2 = jax.ShapeDtypeStruct((3, 3, 3, 8, 8), jnp.float32)
+    compiled = jax.jit(jax.grad(loss, argnums=(0, 1, 2))).lower(x, k1, k2).compile()
+    ops = flops.fused_bytes(compiled.as_text())
+    ours = sum(o[3] for o in ops)
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    assert len(ops) >= 3
+    assert ours == pytest.approx(ca["bytes accessed"], rel=0.1)
+    # the input gradient alone moves at least the input and its gradient, once each
+    assert ours >= 2 * 4 * np.prod(x.shape)
