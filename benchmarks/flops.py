@@ -31,7 +31,9 @@ Hopper by default) and its HBM bandwidth. The sum over ops is a lower bound on t
 a kernel-per-op execution (fusion can beat it only on the bytes side); batch / bound is an upper
 bound on examples/s. Real small-channel 3D convs run far below both peaks; the point of the table is
 which modules dominate and whether the aim is within reach, not a prediction of the measured figure.
-Card figures are the vendors' data-sheet numbers (SXM parts).
+Card figures are the vendors' data-sheet numbers (SXM parts). Every byte count charges a kernel its
+whole operands, so it is an upper estimate of HBM traffic: caches serve repeated reads (the four
+bilinear corners an unprojection gathers from one feature map, for instance).
 """
 from __future__ import annotations
 
