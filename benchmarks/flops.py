@@ -5,6 +5,7 @@ H100 at all, and which layers stand in the way" before a GPU is at hand.
 
     python benchmarks/flops.py --out flops.json                      # paper_1obj, batch 8, all four kinds
     python benchmarks/flops.py --kinds ours --batch 32 --card h200
+    python benchmarks/flops.py --kinds ours --set model.det_features=16 --fused   # a leaner variant
     python benchmarks/flops.py --small                               # tiny config (seconds)
     python benchmarks/flops.py --kinds ours --fused --backend default # on a GPU: traffic as the GPU fuses it
 
@@ -296,25 +297,35 @@ def main(argv=None):
     p.add_argument("--backend", default="cpu", choices=("cpu", "default"),
                    help="cpu (default: tracing needs no device), or JAX's default backend, so that --fused "
                         "counts the traffic as a GPU compiles the step")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, e.g. --set model.det_features=16 (repeatable)")
     p.add_argument("--out", default="")
     args = p.parse_args(argv)
     if args.backend == "cpu":
         os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax
     import gphys_jax.baselines  # noqa: F401  (registers 2d-multiview)
-    from envs.cli import load_config_file
+    from envs.cli import ConfigError, apply_override, load_config_file
     from envs.generate import _write_json_atomic
     from gphys_jax.model import MODEL_KINDS
 
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")
     config, _ = load_config_file(cfg_path)
+    for kv in args.set:
+        key, eq, val = kv.partition("=")
+        if not eq:
+            raise SystemExit(f"--set wants KEY=VALUE, got {kv!r}")
+        try:
+            apply_override(config, key, val)
+        except ConfigError as e:
+            raise SystemExit(str(e)) from None
     B = args.batch or (2 if args.small else 8)
     card = CARDS[args.card]
     print(f"config {os.path.basename(cfg_path)}: {config.train.num_views} views of {tuple(config.data.image_size)}, "
           f"grid {tuple(config.data.grid_shape)}, batch {B}; roofline on {card['name']} "
           f"(TF32 {card['tf32'] / 1e12:.0f}, BF16 {card['bf16'] / 1e12:.0f} TFLOP/s, HBM {card['hbm'] / 1e12:.2f} TB/s)")
-    res = dict(config=cfg_path, batch=B, card=card, jax=jax.__version__, backend=jax.default_backend(),
+    res = dict(config=cfg_path, overrides=list(args.set), batch=B, card=card, jax=jax.__version__, backend=jax.default_backend(),
                device=str(jax.devices()[0]), results=[])
     for kind in [k for k in args.kinds.split(",") if k]:
         if kind not in MODEL_KINDS:

@@ -94,3 +94,14 @@ def test_fused_kernel_traffic_matches_xla_on_a_compiled_program():
     assert ours == pytest.approx(ca["bytes accessed"], rel=0.1)
     # the input gradient alone moves at least the input and its gradient, once each
     assert ours >= 2 * 4 * np.prod(x.shape)
+
+
+def test_cli_overrides_change_the_count_and_bad_keys_are_named(capsys):
+    base = flops.main(["--small", "--kinds", "ours", "--dtypes", "f32"])["results"][0]
+    lean = flops.main(["--small", "--kinds", "ours", "--dtypes", "f32", "--set", "model.det_features=4"])["results"][0]
+    det = lambda r: sum(x["flops"] for x in r["rows"] if x["module"] == "detector")   # noqa: E731
+    other = lambda r: sum(x["flops"] for x in r["rows"] if x["module"] != "detector")  # noqa: E731
+    assert det(lean) < 0.75 * det(base)
+    assert other(lean) == pytest.approx(other(base))
+    with pytest.raises(SystemExit, match="det_features"):
+        flops.main(["--small", "--kinds", "ours", "--set", "model.det_featurs=4"])
