@@ -222,43 +222,84 @@ def _matching(text: str, i: int) -> int:
     return len(text)
 
 
+def _computations(hlo_text: str) -> tuple[dict, str]:
+    """{computation name: [instruction lines]} of an HLO module's text, and the ENTRY's name."""
+    comps, entry, cur = {}, None, None
+    for ln in hlo_text.splitlines():
+        if ln and not ln[0].isspace() and ln.rstrip().endswith("{") and (ln.startswith("%") or ln.startswith("ENTRY")):
+            head = ln[6:] if ln.startswith("ENTRY ") else ln
+            cur = head.split(" ", 1)[0].lstrip("%")
+            comps[cur] = []
+            if ln.startswith("ENTRY "):
+                entry = cur
+        elif ln.startswith("}"):
+            cur = None
+        elif cur is not None:
+            comps[cur].append(ln.strip())
+    if entry is None:
+        raise ValueError("no ENTRY computation in this HLO text")
+    return comps, entry
+
+
+# ops that run the computations they name rather than being one kernel: counted through their bodies
+_CALLERS = {"call": ("to_apply",), "while": ("condition", "body"), "conditional": ("branch_computations",
+            "true_computation", "false_computation")}
+
+
 def fused_bytes(hlo_text: str) -> list[tuple[str, str, str, int, str]]:
-    """(phase, module, opcode, bytes, op_name) for every kernel of a compiled module's ENTRY computation
-    (`Compiled.as_text()`): its result plus its operands, at their stored shapes, i.e. the HBM traffic
-    of the program as that backend fused it. Ops that move nothing (parameters, constants, tuples,
-    bitcasts) are skipped; a while loop is counted once (the train step has none)."""
-    lines = hlo_text.splitlines()
-    start = next(i for i, ln in enumerate(lines) if ln.startswith("ENTRY "))
-    shapes, out = {}, []
-    for ln in lines[start + 1:]:
-        if ln.startswith("}"):
-            break
-        ln = ln.strip()
-        if ln.startswith("ROOT "):
-            ln = ln[5:]
-        if not ln.startswith("%") or " = " not in ln:
-            continue
-        name, rest = ln[1:].split(" = ", 1)
-        if rest.startswith("("):
-            k = _matching(rest, 0)
-            shape, rest = rest[:k], rest[k:].lstrip()
-        else:
-            shape, _, rest = rest.partition(" ")
-        op = rest[:rest.index("(")] if "(" in rest else rest
-        shapes[name] = _shape_bytes(shape)
-        if op in _FREE_OPS or "(" not in rest:
-            continue
-        i = rest.index("(")
-        operands = re.findall(r"%([\w.\-]+)", rest[i:_matching(rest, i)])
-        nbytes = shapes[name] + sum(shapes.get(o, 0) for o in operands)
-        m = re.search(r'op_name="([^"]*)"', rest)
-        stack = op_name = m.group(1) if m else ""
-        parts = stack.split("/")[1:] if stack.startswith("jit(") else stack.split("/")
-        if parts and "(" not in parts[-1]:
-            parts = parts[:-1]                  # the primitive's own name ends an op_name
-        stack = "/".join(parts)
-        where = module_of(stack) if op_name else ("-", "(no op_name: compiler-made)")
-        out.append(where + (op, nbytes, op_name))
+    """(phase, module, opcode, bytes, op_name) for every kernel of a compiled module
+    (`Compiled.as_text()`): its result plus its operands, at their stored shapes, i.e. the traffic of
+    the program as that backend fused it (an upper estimate: caches serve repeated reads). Kernels are
+    the ENTRY computation's instructions, and those of the computations it runs through `call`
+    (e.g. a GPU's command buffers), `while` and `conditional` (each body counted once, every branch
+    counted). Ops that move nothing (parameters, constants, tuples, bitcasts) are skipped; a
+    custom call's trailing u8 result (a cuDNN / cuBLAS workspace) is not counted as traffic."""
+    comps, entry = _computations(hlo_text)
+    out = []
+
+    def walk(comp: str, depth: int = 0):
+        if depth > 16:
+            raise ValueError(f"HLO computations nested too deep at {comp!r}")
+        shapes = {}
+        for ln in comps.get(comp, ()):
+            if ln.startswith("ROOT "):
+                ln = ln[5:]
+            if not ln.startswith("%") or " = " not in ln:
+                continue
+            name, rest = ln[1:].split(" = ", 1)
+            if rest.startswith("("):
+                k = _matching(rest, 0)
+                shape, rest = rest[:k], rest[k:].lstrip()
+            else:
+                shape, _, rest = rest.partition(" ")
+            op = rest[:rest.index("(")] if "(" in rest else rest
+            nb = _shape_bytes(shape)
+            if op == "custom-call" and shape.startswith("("):
+                last = _SHAPE.findall(shape)[-1:]
+                if last and last[0][0] == "u8":     # the workspace: scratch, not data
+                    nb -= _shape_bytes(f"u8[{last[0][1]}]")
+            shapes[name] = nb
+            if op in _FREE_OPS or "(" not in rest:
+                continue
+            if op in _CALLERS:
+                for attr in _CALLERS[op]:
+                    m = re.search(attr + r"=\{?([^},]+(?:, *%[^},]+)*)\}?", rest)
+                    for sub in re.findall(r"%?([\w.\-]+)", m.group(1)) if m else ():
+                        walk(sub, depth + 1)
+                continue
+            i = rest.index("(")
+            operands = re.findall(r"%([\w.\-]+)", rest[i:_matching(rest, i)])
+            nbytes = shapes[name] + sum(shapes.get(o, 0) for o in operands)
+            m = re.search(r'op_name="([^"]*)"', rest)
+            stack = op_name = m.group(1) if m else ""
+            parts = stack.split("/")[1:] if stack.startswith("jit(") else stack.split("/")
+            if parts and "(" not in parts[-1]:
+                parts = parts[:-1]                  # the primitive's own name ends an op_name
+            stack = "/".join(parts)
+            where = module_of(stack) if op_name else ("-", "(no op_name: compiler-made)")
+            out.append(where + (op, nbytes, op_name))
+
+    walk(entry)
     return out
 
 

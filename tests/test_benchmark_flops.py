@@ -105,3 +105,30 @@ def test_cli_overrides_change_the_count_and_bad_keys_are_named(capsys):
     assert other(lean) == pytest.approx(other(base))
     with pytest.raises(SystemExit, match="det_features"):
         flops.main(["--small", "--kinds", "ours", "--set", "model.det_featurs=4"])
+
+
+GPU_LIKE_HLO = """HloModule jit_f
+
+%command_buffer (p0: f32[4,8], p1: f32[8,8]) -> f32[4,8] {
+  %p0 = f32[4,8]{1,0} parameter(0)
+  %p1 = f32[8,8]{1,0} parameter(1)
+  %cc = (f32[4,8]{1,0}, u8[1024]{0}) custom-call(%p0, %p1), custom_call_target="__cublas$gemm", metadata={op_name="jit(f)/jvp(Net.scene)/view3d/down0/conv/dot_general"}
+  ROOT %gte = f32[4,8]{1,0} get-tuple-element(%cc), index=0
+}
+
+ENTRY %main (a: f32[4,8], b: f32[8,8]) -> f32[4,8] {
+  %a = f32[4,8]{1,0} parameter(0)
+  %b = f32[8,8]{1,0} parameter(1)
+  %f = f32[4,8]{1,0} fusion(%a), kind=kLoop, calls=%fused, metadata={op_name="jit(f)/mul"}
+  ROOT %call = f32[4,8]{1,0} call(%f, %b), to_apply=%command_buffer
+}
+"""
+
+
+def test_fused_bytes_walks_into_called_computations_and_skips_workspaces():
+    """A GPU module runs its kernels inside command-buffer computations reached by `call`; a cuBLAS /
+    cuDNN custom call returns a u8 workspace beside its result. Hand-counted: the fusion moves
+    128 + 128 bytes; the gemm reads 128 + 256 and writes 128 (its 1,024-byte workspace is scratch)."""
+    ops = flops.fused_bytes(GPU_LIKE_HLO)
+    assert [(o[1], o[2], o[3]) for o in ops] == [("(loss, optimizer)", "fusion", 256),
+                                                ("view3d", "custom-call", 512)]
