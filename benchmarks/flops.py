@@ -6,6 +6,7 @@ H100 at all, and which layers stand in the way" before a GPU is at hand.
     python benchmarks/flops.py --out flops.json                      # paper_1obj, batch 8, all four kinds
     python benchmarks/flops.py --kinds ours --batch 32 --card h200
     python benchmarks/flops.py --kinds ours --set model.det_features=16 --fused   # a leaner variant
+    python benchmarks/flops.py --kinds ours --plan 1024x5 --config experiments/configs/paper_2obj.py  # one MPC step
     python benchmarks/flops.py --small                               # tiny config (seconds)
     python benchmarks/flops.py --kinds ours --fused --backend default # on a GPU: traffic as the GPU fuses it
 
@@ -113,7 +114,8 @@ def module_of(name_stack: str) -> tuple[str, str]:
     'transpose(jvp(GeometryAwareNet.scene))/view3d/down0/conv': the first path element after the
     transforms (a Flax submodule). Ops outside any submodule go to the innermost method named in the
     transforms ('scene (glue)': e.g. unprojection), else to the innermost named jitted function
-    ('crop'), else to '(loss, optimizer)'."""
+    ('crop'), else to '(outside modules)': in a train step the loss and the optimizer, in a plan the
+    rollout's warps and scene composition."""
     phase = "bwd" if "transpose(" in name_stack else "fwd"
     parts = [p for p in name_stack.split("/") if p]
     mods = [p for p in parts if "(" not in p and "." not in p]
@@ -123,7 +125,7 @@ def module_of(name_stack: str) -> tuple[str, str]:
     if meth:
         return phase, f"{meth[-1]} (glue)"
     fns = [f for f in re.findall(r"jit\((\w+)\)", name_stack) if not f.startswith("_")]
-    return phase, (fns[-1] if fns else "(loss, optimizer)")
+    return phase, (fns[-1] if fns else "(outside modules)")
 
 
 def count_ops(closed_jaxpr) -> list[tuple[str, str, str, float, float, int]]:
@@ -199,6 +201,53 @@ def analyse(config, kind: str, dtype: str, B: int, card: dict, seed: int = 0) ->
                 roofline_step_s=tot_t, roofline_examples_per_s=B / tot_t if tot_t > 0 else float("inf"),
                 xla_flops=float(xla.get("flops", float("nan"))),
                 xla_bytes_unfused=float(xla.get("bytes accessed", float("nan"))))
+
+
+def analyse_plan(config, kind: str, N: int, H: int, card: dict, seed: int = 0, dtype: str = "f32") -> dict:
+    """Count one MPC planning step (`gphys_jax.mpc.plan`, random shooting, all N candidates at once,
+    `gphys_jax.rollout` over H pushes) for the model `config` builds (`experiments.train`), from the
+    state `perceive` gives on one synthetic observation (shapes only: nothing runs). Perception is not
+    in the count. Returns the same fields as `analyse` (rows by module; roofline bound per step)."""
+    import jax
+    import jax.numpy as jnp
+    from benchmarks.bench_train import synthetic_batch
+    from experiments.train import build_model_config
+    from gphys_jax import mpc, nets
+    from gphys_jax import model as M
+    from gphys_jax.rollout import rollout
+
+    config = config.copy_and_resolve_references()
+    config.model.kind = kind
+    config.model.compute_dtype = "bfloat16" if dtype == "bf16" else "float32"
+    mcfg = build_model_config(config)
+    old = nets.IM2COL_MIN_ELEMENTS
+    nets.IM2COL_MIN_ELEMENTS = 1 << 62
+    try:
+        params = jax.eval_shape(lambda: M.init_params(mcfg, jax.random.key(seed)))
+        b = synthetic_batch(config, 1, False, seed)
+        obs = {k: jax.ShapeDtypeStruct(np.shape(v)[1:], np.asarray(v).dtype) for k, v in b.items()
+               if k in ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box")}
+        state = jax.eval_shape(lambda p, o: jax.tree.map(lambda x: x[0], M.perceive_batch(
+            p, {k: v[None] for k, v in o.items()})[0]), params, obs)
+        O = int(config.data.n_objects)
+        goal = jnp.zeros((O, 2), jnp.float32)
+        pcfg = mpc.PlannerConfig(num_candidates=N, horizon=H, method="random", rollout_chunk=0)
+        cj = jax.make_jaxpr(lambda p, st, k: mpc.plan(rollout, p, st, goal, k, pcfg))(
+            params, state, jax.random.key(0))
+    finally:
+        nets.IM2COL_MIN_ELEMENTS = old
+    per = defaultdict(lambda: dict(flops=0.0, bytes=0.0, n_ops=0, roof_s=0.0))
+    for phase, mod, _prim, fl, by, mult in count_ops(cj):
+        r = per[(mod, phase)]
+        r["flops"] += mult * fl
+        r["bytes"] += mult * by
+        r["n_ops"] += mult
+        r["roof_s"] += mult * roofline_s(fl, by, card, dtype)
+    rows = [dict(module=m, phase=p, **v) for (m, p), v in sorted(per.items(), key=lambda kv: -kv[1]["roof_s"])]
+    tot_t = sum(r["roof_s"] for r in rows)
+    return dict(kind=kind, precision=dtype, N=N, H=H, objects=O, card=card["name"], rows=rows,
+                conv_dot_flops=sum(r["flops"] for r in rows), conv_dot_bytes=sum(r["bytes"] for r in rows),
+                roofline_step_s=tot_t)
 
 
 _DTYPE_BYTES = dict(pred=1, s8=1, u8=1, s16=2, u16=2, f16=2, bf16=2, s32=4, u32=4, f32=4, s64=8, u64=8, f64=8, c64=8)
@@ -338,6 +387,8 @@ def main(argv=None):
     p.add_argument("--backend", default="cpu", choices=("cpu", "default"),
                    help="cpu (default: tracing needs no device), or JAX's default backend, so that --fused "
                         "counts the traffic as a GPU compiles the step")
+    p.add_argument("--plan", default="", metavar="NxH[,NxH...]",
+                   help="count MPC planning steps instead of the train step, e.g. 1024x5,4096x5")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. --set model.det_features=16 (repeatable)")
     p.add_argument("--out", default="")
@@ -368,6 +419,27 @@ def main(argv=None):
           f"(TF32 {card['tf32'] / 1e12:.0f}, BF16 {card['bf16'] / 1e12:.0f} TFLOP/s, HBM {card['hbm'] / 1e12:.2f} TB/s)")
     res = dict(config=cfg_path, overrides=list(args.set), batch=B, card=card, jax=jax.__version__, backend=jax.default_backend(),
                device=str(jax.devices()[0]), results=[])
+    if args.plan:
+        for kind in [k for k in args.kinds.split(",") if k]:
+            for nh in [x for x in args.plan.split(",") if x]:
+                try:
+                    N, H = (int(v) for v in nh.lower().split("x"))
+                except ValueError:
+                    raise SystemExit(f"--plan wants NxH, e.g. 1024x5; got {nh!r}") from None
+                for dt in [d for d in args.dtypes.split(",") if d]:
+                    r = analyse_plan(config, kind, N, H, card, dtype=dt)
+                    res["results"].append(r)
+                    print(f"\n{kind} {dt} plan N={N} H={H} ({r['objects']} object(s)): "
+                          f"{r['conv_dot_flops'] / 1e12:.3f} TFLOP, conv I/O {r['conv_dot_bytes'] / 1e9:.2f} GB; "
+                          f"roofline >= {r['roofline_step_s'] * 1e3:.2f} ms; at 50 TFLOP/s "
+                          f"{r['conv_dot_flops'] / 50e12 * 1e3:.1f} ms")
+                    for row in r["rows"][:6]:
+                        print(f"  {row['module']:<16} {row['phase']:<5} {row['n_ops']:>6} ops "
+                              f"{row['flops'] / 1e9:>10.1f} GFLOP {row['bytes'] / 1e9:>8.2f} GB")
+        if args.out:
+            _write_json_atomic(args.out, dict(res, complete=True))
+            print(f"\nwrote {args.out}")
+        return res
     for kind in [k for k in args.kinds.split(",") if k]:
         if kind not in MODEL_KINDS:
             raise SystemExit(f"unknown kind {kind!r}; kinds: {sorted(MODEL_KINDS)}")
