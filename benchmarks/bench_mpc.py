@@ -4,9 +4,10 @@
     python benchmarks/bench_mpc.py --small --out /tmp/bench_mpc.json    # quick CPU run
 
 Rollouts: gphys_jax.mpc.analytic_rollout (2 objects) and, when gphys_jax.model imports, a freshly
-initialised learned model ('xyz' and 'ours'; gphys_jax.model.rollout if it exists, else
-mpc.rollout_from_predict(model.predict)) on the state `perceive` gives for random views; perception
-is timed separately. `--small`: N in 64/256, the learned 'ours' model at a small config, H = 1 only
+initialised learned model ('xyz', 'ours', and 'ours_s2': ours with `dyn_strides=(2,2,2,1)`, a
+first head conv at stride 2, 8x fewer FLOPs per plan by `benchmarks/flops.py --plan`, timed at
+N = 1,024 only; gphys_jax.model.rollout if it exists, else mpc.rollout_from_predict(model.predict))
+on the state `perceive` gives for random views; perception is timed separately. `--small`: N in 64/256, the learned 'ours' model at a small config, H = 1 only
 for it. Prints a table and writes JSON.
 """
 from __future__ import annotations
@@ -34,10 +35,12 @@ def _time(fn, repeats):
     return statistics.median(ts), ts
 
 
-def _learned(kind, small):
+def _learned(kind, small, dyn_strides=None):
     from gphys_jax import geometry as geo
     from gphys_jax import model as M
     kw = dict(kind=kind, num_objects=2, view_prediction=False)
+    if dyn_strides is not None:
+        kw.update(dyn_strides=tuple(dyn_strides))
     if small or kind == "ours":
         kw.update(image_hw=(64, 64), grid=geo.GridSpec((-0.32, -0.32, -0.02), (0.32, 0.32, 0.14), (32, 32, 8)),
                   unet2d_features=(16, 32, 64), feat2d=16, unet3d_channels=(8, 16, 32), feat_view=16, feat=16)
@@ -70,7 +73,9 @@ def main():
     ap.add_argument("--small", action="store_true")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-learned", action="store_true")
-    ap.add_argument("--models", default="ours,xyz,analytic", help="comma list of ours, xyz, analytic")
+    ap.add_argument("--models", default="ours,ours_s2,xyz,analytic",
+                    help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
+                         "model.dyn_strides=(2,2,2,1), N=1024 only), xyz, analytic")
     args = ap.parse_args()
     Ns = (64, 256) if args.small else (256, 1024, 4096)
     Hs = (1, 5)
@@ -78,15 +83,16 @@ def main():
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
                 "obj_radius": jnp.full(2, 0.04)}
     want = {m for m in args.models.split(",") if m}
-    if want - {"ours", "xyz", "analytic"}:
-        ap.error(f"--models: unknown {sorted(want - {'ours', 'xyz', 'analytic'})}; choose from ours, xyz, analytic")
+    known = {"ours", "ours_s2", "xyz", "analytic"}
+    if want - known:
+        ap.error(f"--models: unknown {sorted(want - known)}; choose from {', '.join(sorted(known))}")
     models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs)
               ] if "analytic" in want else []
     if not args.no_learned:
-        for kind in [k for k in ("xyz", "ours") if k in want]:
+        for kind in [k for k in ("xyz", "ours_s2", "ours") if k in want]:
             try:
-                p, st, ro, tp = _learned(kind, args.small)
-                hs = (1,) if (args.small and kind == "ours") else Hs
+                p, st, ro, tp = _learned(kind.split("_")[0], args.small, (2, 2, 2, 1) if kind == "ours_s2" else None)
+                hs = (1,) if (args.small and kind.startswith("ours")) else Hs
                 models.append((kind, p, st, ro, tp, hs))
             except Exception as e:   # the learned model is optional here
                 print(f"learned model {kind!r} skipped: {type(e).__name__}: {e}")
@@ -95,7 +101,8 @@ def main():
     dev = str(jax.devices()[0])
     for name, params, state, rollout, t_perc, hs in models:
         # the headline cell (N=1024, H=5) first, then H=1: under a time limit these rows matter most
-        order = sorted(((H, N) for H in hs for N in Ns), key=lambda hn: (hn != (5, 1024), -(hn[0] == 1), hn[1]))
+        ns = (min(Ns, key=lambda n: abs(n - 1024)),) if name == "ours_s2" else Ns   # ours_s2: N = 1024 only
+        order = sorted(((H, N) for H in hs for N in ns), key=lambda hn: (hn != (5, 1024), -(hn[0] == 1), hn[1]))
         for H, N in order:
             # ours: chunks of 256 bound memory at N=4096, H=5; the control loop on a GPU scores all candidates at
             # once (chunk 0), so at N=1024 both are timed (at N <= 256 they are the same computation)

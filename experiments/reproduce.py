@@ -57,6 +57,10 @@ pushes and the L2 ones less so (docs/RESULTS.md "Why a rollout's error grows lin
 probability as one more memory channel for the head (not in the paper; at quickstart scale with 392
 trajectories it lowered ours' error by 5-8% on 2 seeds and raised it on 2 others, mean -0.3 mm:
 no effect; docs/RESULTS.md "Resolution and the detector's mask").
+`--sizes head_s2=1` gives ours and ours-depth `model.dyn_strides=(2,2,2,1)`: the dynamics head's
+first conv at stride 2, 7.8x less arithmetic per MPC plan (`benchmarks/flops.py --plan`; the paper
+gives the head's channels, not its strides). At quickstart scale it matched stride 1 in single-step
+translation on 2 seeds (docs/RESULTS.md "The head's first stride").
 Control stages run each model's episodes as `control_shards` parallel processes and merge them;
 control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
@@ -93,12 +97,12 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
     "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=120, batch=8, steps=100000, episodes=48, control_shards=6,
-                  push_frame=0, unroll=1, background=0, l2=0, mask_input=0,
+                  push_frame=0, unroll=1, background=0, l2=0, mask_input=0, head_s2=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=3, control_shards=2,
-                  push_frame=0, unroll=1, background=0, l2=0, mask_input=0,
+                  push_frame=0, unroll=1, background=0, l2=0, mask_input=0, head_s2=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
@@ -213,6 +217,8 @@ def _model_overrides(out: str, sc: dict, n_obj: int, kind: str) -> list[str]:
         extra.append("--config.train.translation_loss=l2")
     if sc.get("mask_input") and kind in ("ours", "ours-depth"):   # mask_input=1: detector's mask into the head
         extra.append("--config.model.dyn_mask_input=True")
+    if sc.get("head_s2") and kind in ("ours", "ours-depth"):   # head_s2=1: the head's first conv at stride 2
+        extra.append("--config.model.dyn_strides=(2,2,2,1)")
     return [f"--config.model.kind={kind}", f"--config.data.path={os.path.join(out, 'data', f'paper_{n_obj}obj')}",
             f"--config.name=paper_{n_obj}obj_{kind}", *extra, *sc["extra_train"]]
 

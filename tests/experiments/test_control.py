@@ -126,6 +126,13 @@ def test_reproduce_push_frame_overrides_build_the_models():
         config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
                                     *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
         assert train.build_model_config(config).dyn_mask_input == (kind in ("ours", "ours-depth"))
+    # --sizes head_s2=1: the 3D feature kinds' head gets a stride-2 first conv
+    sc = dict(reproduce.SCALES["paper"], head_s2=1)
+    for kind in reproduce.MODELS:
+        config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
+                                    *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
+        want = (2, 2, 2, 1) if kind in ("ours", "ours-depth") else (1, 2, 2, 2)
+        assert tuple(train.build_model_config(config).dyn_strides) == want, kind
     # --sizes unroll=5: the 3D feature kinds train on teacher-forced unrolls, the pose baselines do not
     sc = dict(reproduce.SCALES["paper"], unroll=5)
     for kind in reproduce.MODELS:
