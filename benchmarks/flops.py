@@ -1,7 +1,9 @@
-"""Where a training step's work goes: FLOPs and convolution memory traffic per module, and the
-roofline bound they put on examples/s on a given card. Runs on any machine (nothing is executed:
-the step is traced and lowered, not run), so it answers "can this model reach 1,000 ex/s on an
-H100 at all, and which layers stand in the way" before a GPU is at hand.
+"""Where a training step's work goes (or one MPC planning step's, `--plan`): FLOPs and convolution
+memory traffic per module, and the roofline bound they put on examples/s on a given card. Runs on
+any machine (nothing is executed: the step is traced and lowered, not run), so it answers "can this
+model reach 1,000 ex/s on an H100 at all, and which layers stand in the way" before a GPU is at
+hand. `--fused` also compiles the step on this machine's backend and counts every kernel's traffic
+as that backend fused it (`fused_bytes`; on a GPU machine with `--backend default`, the GPU's).
 
     python benchmarks/flops.py --out flops.json                      # paper_1obj, batch 8, all four kinds
     python benchmarks/flops.py --kinds ours --batch 32 --card h200
