@@ -156,6 +156,20 @@ def roofline_s(flops: float, nbytes: float, card: dict, dtype: str) -> float:
     return max(flops / peak, nbytes / card["hbm"])
 
 
+def _module_rows(ops, card: dict, dtype: str) -> tuple[list[dict], float]:
+    """`count_ops` output summed per (module, phase), the op-by-op roofline time included; rows
+    sorted by that time, and the total time."""
+    per = defaultdict(lambda: dict(flops=0.0, bytes=0.0, n_ops=0, roof_s=0.0))
+    for phase, mod, _prim, fl, by, mult in ops:
+        r = per[(mod, phase)]
+        r["flops"] += mult * fl
+        r["bytes"] += mult * by
+        r["n_ops"] += mult
+        r["roof_s"] += mult * roofline_s(fl, by, card, dtype)
+    rows = [dict(module=m, phase=p, **v) for (m, p), v in sorted(per.items(), key=lambda kv: -kv[1]["roof_s"])]
+    return rows, sum(r["roof_s"] for r in rows)
+
+
 def trace_step(config, kind: str, dtype: str, B: int, seed: int = 0):
     """(closed jaxpr, jax Lowered) of the train step `experiments.train` builds for `kind` at batch
     B, with XLA's convolutions; only shapes are made (jax.eval_shape), nothing runs."""
@@ -189,15 +203,7 @@ def analyse(config, kind: str, dtype: str, B: int, card: dict, seed: int = 0) ->
     cj, lowered = trace_step(config, kind, dtype, B, seed)
     xla = lowered.cost_analysis()
     xla = xla[0] if isinstance(xla, (list, tuple)) else (xla or {})
-    per = defaultdict(lambda: dict(flops=0.0, bytes=0.0, n_ops=0, roof_s=0.0))
-    for phase, mod, _prim, fl, by, mult in count_ops(cj):
-        r = per[(mod, phase)]
-        r["flops"] += mult * fl
-        r["bytes"] += mult * by
-        r["n_ops"] += mult
-        r["roof_s"] += mult * roofline_s(fl, by, card, dtype)
-    rows = [dict(module=m, phase=p, **v) for (m, p), v in sorted(per.items(), key=lambda kv: -kv[1]["roof_s"])]
-    tot_t = sum(r["roof_s"] for r in rows)
+    rows, tot_t = _module_rows(count_ops(cj), card, dtype)
     return dict(kind=kind, precision=dtype, batch=B, card=card["name"], rows=rows,
                 conv_dot_flops=sum(r["flops"] for r in rows), conv_dot_bytes=sum(r["bytes"] for r in rows),
                 roofline_step_s=tot_t, roofline_examples_per_s=B / tot_t if tot_t > 0 else float("inf"),
@@ -238,15 +244,7 @@ def analyse_plan(config, kind: str, N: int, H: int, card: dict, seed: int = 0, d
             params, state, jax.random.key(0))
     finally:
         nets.IM2COL_MIN_ELEMENTS = old
-    per = defaultdict(lambda: dict(flops=0.0, bytes=0.0, n_ops=0, roof_s=0.0))
-    for phase, mod, _prim, fl, by, mult in count_ops(cj):
-        r = per[(mod, phase)]
-        r["flops"] += mult * fl
-        r["bytes"] += mult * by
-        r["n_ops"] += mult
-        r["roof_s"] += mult * roofline_s(fl, by, card, dtype)
-    rows = [dict(module=m, phase=p, **v) for (m, p), v in sorted(per.items(), key=lambda kv: -kv[1]["roof_s"])]
-    tot_t = sum(r["roof_s"] for r in rows)
+    rows, tot_t = _module_rows(count_ops(cj), card, dtype)
     return dict(kind=kind, precision=dtype, N=N, H=H, objects=O, card=card["name"], rows=rows,
                 conv_dot_flops=sum(r["flops"] for r in rows), conv_dot_bytes=sum(r["bytes"] for r in rows),
                 roofline_step_s=tot_t)
