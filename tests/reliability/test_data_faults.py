@@ -65,6 +65,12 @@ def _hooked(out, hook, n):
                             env=sub_env())
 
 
+def _manifest_complete(out) -> bool:
+    """Whether the run in `out` had written its final, complete manifest."""
+    mpath = out / "manifest.json"
+    return mpath.exists() and bool(json.loads(mpath.read_text()).get("complete"))
+
+
 def _check_killed_state(out) -> dict:
     """What a reader can see in a killed run's out dir is never partial. Returns a summary."""
     mpath = out / "manifest.json"
@@ -145,7 +151,7 @@ def test_repeated_kills_then_resume_is_identical_per_trajectory(tiny_ref, tmp_pa
         time.sleep(float(delays[0]))
     p.send_signal(signal.SIGKILL)
     p.wait()
-    log.append(("random", float(delays[0]), _check_killed_state(out)))
+    log.append(("random", float(delays[0]), "finished" if _manifest_complete(out) else _check_killed_state(out)))
 
     # 2. inside a shard write: after 7 of the 22 .npy files of the first shard this run writes
     p = _hooked(out, "npy", 7)
@@ -182,7 +188,9 @@ def test_repeated_kills_then_resume_is_identical_per_trajectory(tiny_ref, tmp_pa
     p.send_signal(signal.SIGKILL)
     p.wait()
     if p.returncode == -signal.SIGKILL:
-        log.append(("random", float(delays[1]), _check_killed_state(out)))
+        # the kill may land after the run wrote its complete manifest (in its shutdown): then there
+        # is nothing partial to check, and the final resume below must still reproduce the reference
+        log.append(("random", float(delays[1]), "finished" if _manifest_complete(out) else _check_killed_state(out)))
     p = gen_cli(out)
     so, se = p.communicate(timeout=300)
     assert p.returncode == 0, se
