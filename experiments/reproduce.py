@@ -59,8 +59,9 @@ trajectories it lowered ours' error by 5-8% on 2 seeds and raised it on 2 others
 no effect; docs/RESULTS.md "Resolution and the detector's mask").
 `--sizes head_s2=1` gives ours and ours-depth `model.dyn_strides=(2,2,2,1)`: the dynamics head's
 first conv at stride 2, 7.8x less arithmetic per MPC plan (`benchmarks/flops.py --plan`; the paper
-gives the head's channels, not its strides). At quickstart scale it matched stride 1 in single-step
-translation on 2 seeds (docs/RESULTS.md "The head's first stride").
+gives the head's channels, not its strides). At quickstart scale it was as good as stride 1 in
+translation and 0.3-1.2 deg worse in rotation (2 seeds, 1 and 2 objects; docs/RESULTS.md "The head's
+first stride").
 Control stages run each model's episodes as `control_shards` parallel processes and merge them;
 control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
