@@ -42,6 +42,7 @@ bilinear corners an unprojection gathers from one feature map, for instance).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import sys
@@ -170,45 +171,67 @@ def _module_rows(ops, card: dict, dtype: str) -> tuple[list[dict], float]:
     return rows, sum(r["roof_s"] for r in rows)
 
 
+def _kind_config(config, kind: str, dtype: str):
+    """A copy of `config` for one model kind at one compute dtype ('f32' | 'bf16')."""
+    config = config.copy_and_resolve_references()
+    config.model.kind = kind
+    config.model.compute_dtype = "bfloat16" if dtype == "bf16" else "float32"
+    return config
+
+
+@contextlib.contextmanager
+def _xla_convs():
+    """Trace `nets.conv3d` as XLA's convolutions (what a GPU runs), not the CPU's im2col path."""
+    from gphys_jax import nets
+    old = nets.IM2COL_MIN_ELEMENTS
+    nets.IM2COL_MIN_ELEMENTS = 1 << 62
+    try:
+        yield
+    finally:
+        nets.IM2COL_MIN_ELEMENTS = old
+
+
+def _cost(analysis) -> dict:
+    """XLA's cost analysis as one dict (some JAX versions return a one-element list)."""
+    return analysis[0] if isinstance(analysis, (list, tuple)) else (analysis or {})
+
+
 def trace_step(config, kind: str, dtype: str, B: int, seed: int = 0):
     """(closed jaxpr, jax Lowered) of the train step `experiments.train` builds for `kind` at batch
     B, with XLA's convolutions; only shapes are made (jax.eval_shape), nothing runs."""
     import jax
     from benchmarks.bench_train import synthetic_batch
     from experiments.train import build_model_config, build_train_config
-    from gphys_jax import nets
     from gphys_jax import train as train_lib
 
-    config = config.copy_and_resolve_references()
-    config.model.kind = kind
-    config.model.compute_dtype = "bfloat16" if dtype == "bf16" else "float32"
+    config = _kind_config(config, kind, dtype)
     config.train.batch_size = B
     mcfg, tcfg = build_model_config(config), build_train_config(config)
     with_view = mcfg.view_prediction and tcfg.w_view > 0 and kind in ("ours", "ours-depth")
-    old = nets.IM2COL_MIN_ELEMENTS
-    nets.IM2COL_MIN_ELEMENTS = 1 << 62          # XLA's convs, as on a GPU (not the CPU's im2col)
-    try:
+    with _xla_convs():
         state = jax.eval_shape(lambda: train_lib.create_train_state(mcfg, tcfg, seed))
         step = train_lib.make_train_step(tcfg)
         batch = train_lib.model_batch(synthetic_batch(config, B, with_view, seed))
         batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), batch)
         return jax.make_jaxpr(step)(state, batch), step.lower(state, batch)
-    finally:
-        nets.IM2COL_MIN_ELEMENTS = old
 
 
-def analyse(config, kind: str, dtype: str, B: int, card: dict, seed: int = 0) -> dict:
+def analyse(config, kind: str, dtype: str, B: int, card: dict, seed: int = 0, fused: bool = False,
+            top_n: int = 30) -> dict:
     """Count the train step of one model kind (module doc): per-(module, phase) rows, totals, the
-    op-by-op roofline step time and examples/s bound, and XLA's own whole-step counts."""
+    op-by-op roofline step time and examples/s bound, and XLA's own whole-step counts. With `fused`,
+    also `fused_traffic` of the same lowered step under the key 'fused'."""
     cj, lowered = trace_step(config, kind, dtype, B, seed)
-    xla = lowered.cost_analysis()
-    xla = xla[0] if isinstance(xla, (list, tuple)) else (xla or {})
+    xla = _cost(lowered.cost_analysis())
     rows, tot_t = _module_rows(count_ops(cj), card, dtype)
-    return dict(kind=kind, precision=dtype, batch=B, card=card["name"], rows=rows,
-                conv_dot_flops=sum(r["flops"] for r in rows), conv_dot_bytes=sum(r["bytes"] for r in rows),
-                roofline_step_s=tot_t, roofline_examples_per_s=B / tot_t if tot_t > 0 else float("inf"),
-                xla_flops=float(xla.get("flops", float("nan"))),
-                xla_bytes_unfused=float(xla.get("bytes accessed", float("nan"))))
+    res = dict(kind=kind, precision=dtype, batch=B, card=card["name"], rows=rows,
+               conv_dot_flops=sum(r["flops"] for r in rows), conv_dot_bytes=sum(r["bytes"] for r in rows),
+               roofline_step_s=tot_t, roofline_examples_per_s=B / tot_t if tot_t > 0 else float("inf"),
+               xla_flops=float(xla.get("flops", float("nan"))),
+               xla_bytes_unfused=float(xla.get("bytes accessed", float("nan"))))
+    if fused:
+        res["fused"] = dict(kind=kind, precision=dtype, **fused_traffic(lowered, B, card, top_n))
+    return res
 
 
 def analyse_plan(config, kind: str, N: int, H: int, card: dict, seed: int = 0, dtype: str = "f32") -> dict:
@@ -220,17 +243,13 @@ def analyse_plan(config, kind: str, N: int, H: int, card: dict, seed: int = 0, d
     import jax.numpy as jnp
     from benchmarks.bench_train import synthetic_batch
     from experiments.train import build_model_config
-    from gphys_jax import mpc, nets
+    from gphys_jax import mpc
     from gphys_jax import model as M
     from gphys_jax.rollout import rollout
 
-    config = config.copy_and_resolve_references()
-    config.model.kind = kind
-    config.model.compute_dtype = "bfloat16" if dtype == "bf16" else "float32"
+    config = _kind_config(config, kind, dtype)
     mcfg = build_model_config(config)
-    old = nets.IM2COL_MIN_ELEMENTS
-    nets.IM2COL_MIN_ELEMENTS = 1 << 62
-    try:
+    with _xla_convs():
         params = jax.eval_shape(lambda: M.init_params(mcfg, jax.random.key(seed)))
         b = synthetic_batch(config, 1, False, seed)
         obs = {k: jax.ShapeDtypeStruct(np.shape(v)[1:], np.asarray(v).dtype) for k, v in b.items()
@@ -242,8 +261,6 @@ def analyse_plan(config, kind: str, N: int, H: int, card: dict, seed: int = 0, d
         pcfg = mpc.PlannerConfig(num_candidates=N, horizon=H, method="random", rollout_chunk=0)
         cj = jax.make_jaxpr(lambda p, st, k: mpc.plan(rollout, p, st, goal, k, pcfg))(
             params, state, jax.random.key(0))
-    finally:
-        nets.IM2COL_MIN_ELEMENTS = old
     rows, tot_t = _module_rows(count_ops(cj), card, dtype)
     return dict(kind=kind, precision=dtype, N=N, H=H, objects=O, card=card["name"], rows=rows,
                 conv_dot_flops=sum(r["flops"] for r in rows), conv_dot_bytes=sum(r["bytes"] for r in rows),
@@ -352,11 +369,11 @@ def fused_bytes(hlo_text: str) -> list[tuple[str, str, str, int, str]]:
     return out
 
 
-def analyse_fused(config, kind: str, dtype: str, B: int, card: dict, seed: int = 0, top_n: int = 30) -> dict:
-    """Compile the step on this machine's backend and count its kernels' traffic (`fused_bytes`)
-    per (module, phase); with the total, the time the card's HBM needs just to move it. The fusion
-    is this backend's (CPU here): a GPU fuses differently, so read it as an estimate."""
-    _, lowered = trace_step(config, kind, dtype, B, seed)
+def fused_traffic(lowered, B: int, card: dict, top_n: int = 30) -> dict:
+    """Compile a lowered step (`trace_step`) on this machine's backend and count its kernels' traffic
+    (`fused_bytes`) per (module, phase); with the total, the time the card's HBM needs just to move
+    it, and the `top_n` largest kernels. The fusion is this backend's (CPU here): a GPU fuses
+    differently, so read it as an estimate."""
     compiled = lowered.compile()
     per = defaultdict(lambda: dict(bytes=0, n_kernels=0))
     kernels = fused_bytes(compiled.as_text())
@@ -365,11 +382,10 @@ def analyse_fused(config, kind: str, dtype: str, B: int, card: dict, seed: int =
         per[(mod, phase)]["n_kernels"] += 1
     rows = [dict(module=m, phase=p, **v) for (m, p), v in sorted(per.items(), key=lambda kv: -kv[1]["bytes"])]
     total = sum(r["bytes"] for r in rows)
-    ca = compiled.cost_analysis()
-    ca = ca[0] if isinstance(ca, (list, tuple)) else (ca or {})
+    ca = _cost(compiled.cost_analysis())
     top = [dict(phase=k[0], module=k[1], op=k[2], bytes=k[3], op_name=k[4])
            for k in sorted(kernels, key=lambda k: -k[3])[:top_n]]
-    return dict(kind=kind, precision=dtype, batch=B, rows=rows, fused_bytes=total, top_kernels=top,
+    return dict(batch=B, rows=rows, fused_bytes=total, top_kernels=top,
                 xla_bytes_fused=float(ca.get("bytes accessed", float("nan"))),
                 hbm_step_s=total / card["hbm"], hbm_examples_per_s=B * card["hbm"] / total if total else float("inf"))
 
@@ -444,7 +460,7 @@ def main(argv=None):
         if kind not in MODEL_KINDS:
             raise SystemExit(f"unknown kind {kind!r}; kinds: {sorted(MODEL_KINDS)}")
         for dt in [d for d in args.dtypes.split(",") if d]:
-            r = analyse(config, kind, dt, B, card)
+            r = analyse(config, kind, dt, B, card, fused=args.fused)
             res["results"].append(r)
             print(f"\n{kind} {dt}: conv+dot {r['conv_dot_flops'] / B / 1e9:.2f} GFLOP/example "
                   f"(XLA's whole-step count {r['xla_flops'] / B / 1e9:.2f}), conv+dot I/O "
@@ -457,8 +473,7 @@ def main(argv=None):
                       f"{row['bytes'] / B / 1e6:>8.2f} {ai:>7.1f} {row['roof_s'] * 1e6:>9.1f} "
                       f"{row['roof_s'] / r['roofline_step_s']:>6.1%}")
             if args.fused:
-                fu = analyse_fused(config, kind, dt, B, card)
-                r["fused"] = fu
+                fu = r["fused"]
                 print(f"  after this backend's fusion ({jax.default_backend()}): {fu['fused_bytes'] / B / 1e6:,.1f} MB/example "
                       f"moved (XLA's count {fu['xla_bytes_fused'] / B / 1e6:,.1f}); HBM alone needs "
                       f"{fu['hbm_step_s'] * 1e3:.2f} ms/step -> <= {fu['hbm_examples_per_s']:,.0f} ex/s")

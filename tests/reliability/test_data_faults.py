@@ -65,10 +65,14 @@ def _hooked(out, hook, n):
                             env=sub_env())
 
 
-def _manifest_complete(out) -> bool:
-    """Whether the run in `out` had written its final, complete manifest."""
+def _random_kill_state(out):
+    """After a kill at a random moment: "finished" when the run had already written its complete
+    manifest (the kill landed in its shutdown, nothing partial to check), else `_check_killed_state`.
+    The final resume must reproduce the reference either way."""
     mpath = out / "manifest.json"
-    return mpath.exists() and bool(json.loads(mpath.read_text()).get("complete"))
+    if mpath.exists() and json.loads(mpath.read_text()).get("complete"):
+        return "finished"
+    return _check_killed_state(out)
 
 
 def _check_killed_state(out) -> dict:
@@ -151,7 +155,7 @@ def test_repeated_kills_then_resume_is_identical_per_trajectory(tiny_ref, tmp_pa
         time.sleep(float(delays[0]))
     p.send_signal(signal.SIGKILL)
     p.wait()
-    log.append(("random", float(delays[0]), "finished" if _manifest_complete(out) else _check_killed_state(out)))
+    log.append(("random", float(delays[0]), _random_kill_state(out)))
 
     # 2. inside a shard write: after 7 of the 22 .npy files of the first shard this run writes
     p = _hooked(out, "npy", 7)
@@ -188,9 +192,7 @@ def test_repeated_kills_then_resume_is_identical_per_trajectory(tiny_ref, tmp_pa
     p.send_signal(signal.SIGKILL)
     p.wait()
     if p.returncode == -signal.SIGKILL:
-        # the kill may land after the run wrote its complete manifest (in its shutdown): then there
-        # is nothing partial to check, and the final resume below must still reproduce the reference
-        log.append(("random", float(delays[1]), "finished" if _manifest_complete(out) else _check_killed_state(out)))
+        log.append(("random", float(delays[1]), _random_kill_state(out)))
     p = gen_cli(out)
     so, se = p.communicate(timeout=300)
     assert p.returncode == 0, se
