@@ -315,6 +315,7 @@ def plan(rollout_fn: Callable, params: Any, state: Any, goal: Array, key: Array,
         (elites, elite_cost, costs), _ = jax.lax.scan(it, (elites, elite_cost, costs),
                                                       jax.random.split(k_refine, cfg.cem_iters))
         best_actions, best_cost = elites[0], elite_cost[0]
+        best_final = rollout_fn(params, state, best_actions)["pos"][-1]   # elites keep no finals
     elif cfg.method == "grad":
         K = min(cfg.grad_topk, N)
         neg, idx = jax.lax.top_k(-costs, K)
@@ -340,11 +341,11 @@ def plan(rollout_fn: Callable, params: Any, state: Any, goal: Array, key: Array,
         ra, rc = jax.vmap(refine)(acts[idx], -neg)
         j = jnp.argmin(rc)
         best_actions, best_cost = ra[j], rc[j]
+        best_final = rollout_fn(params, state, best_actions)["pos"][-1]   # refined: not among `finals`
     else:
         j = jnp.argmin(costs)
-        best_actions, best_cost = acts[j], costs[j]
+        best_actions, best_cost, best_final = acts[j], costs[j], finals[j]
 
-    best_final = rollout_fn(params, state, best_actions)["pos"][-1]
     info = dict(best_cost=best_cost, costs=costs, best_actions=best_actions, best_final_pos=best_final,
                 init_best_cost=init_best)
     return best_actions[0], info

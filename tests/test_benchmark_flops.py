@@ -135,18 +135,18 @@ def test_fused_bytes_walks_into_called_computations_and_skips_workspaces():
 
 
 def test_plan_count_is_the_heads_work_times_candidates_and_pushes():
-    """One MPC step's FLOPs: the dynamics head runs once per candidate, push and object, plus once per
-    push and object for the best sequence, which `plan` rolls out again for `info['best_final_pos']`;
-    so the head's FLOPs scale exactly with (N + 1) x H (tiny config, traced only)."""
+    """One MPC step's FLOPs: with random shooting the dynamics head runs once per candidate, push and
+    object (the best sequence's final positions are taken from the population's rollouts, not rolled
+    out again), so the head's FLOPs scale exactly with N x H (tiny config, traced only)."""
     config, _ = load_config_file(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                               "experiments", "configs", "tiny.py"))
     head = lambda r: sum(x["flops"] for x in r["rows"] if x["module"] == "dynamics")   # noqa: E731
     a = flops.analyse_plan(config, "ours", 8, 1, flops.CARDS["h100"])
     b = flops.analyse_plan(config, "ours", 16, 3, flops.CARDS["h100"])
-    assert head(a) > 0 and head(b) == pytest.approx(head(a) * (17 * 3) / (9 * 1))
+    assert head(a) > 0 and head(b) == pytest.approx(head(a) * (16 * 3) / (8 * 1))
     # and per head call it is the training step's forward head count per object-example
     t = flops.analyse(config, "ours", "f32", 2, flops.CARDS["h100"])
     fwd_head = sum(x["flops"] for x in t["rows"] if x["module"] == "dynamics" and x["phase"] == "fwd")
     per_call_train = fwd_head / (2 * int(config.data.n_objects))
-    per_call_plan = head(a) / ((8 + 1) * 1 * a["objects"])
+    per_call_plan = head(a) / (8 * 1 * a["objects"])
     assert per_call_plan == pytest.approx(per_call_train, rel=1e-6)

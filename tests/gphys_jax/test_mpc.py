@@ -240,3 +240,18 @@ def test_chunked_scoring_equals_one_vmap():
         np.testing.assert_allclose(np.asarray(part[1]), np.asarray(full[1]), rtol=1e-6, atol=1e-7)
     # the candidates differ, so equal scores are not trivially equal
     assert float(jnp.std(full[0])) > 1e-3
+
+
+@pytest.mark.parametrize("method", ["random", "cem", "grad"])
+def test_best_final_pos_is_the_best_sequences_rollout(method):
+    """info['best_final_pos'] is the model's prediction for info['best_actions'] (random shooting takes
+    it from the population's rollouts, CEM and grad roll it out again), and its cost is best_cost."""
+    p = mpc.analytic_params(jnp.array([R, R]))
+    st = _state([[0.0, 0.0, 0.025], [0.15, 0.1, 0.025]])
+    goal = jnp.array([[0.12, -0.05], [0.15, 0.1]])
+    cfg = mpc.PlannerConfig(num_candidates=64, horizon=2, method=method)
+    _, info = mpc.plan(mpc.analytic_rollout, p, st, goal, jax.random.PRNGKey(3), cfg)
+    again = mpc.analytic_rollout(p, st, info["best_actions"])["pos"][-1]
+    np.testing.assert_allclose(np.asarray(info["best_final_pos"]), np.asarray(again), atol=1e-6)
+    d = np.linalg.norm(np.asarray(again)[:, :2] - np.asarray(goal), axis=-1).mean()
+    assert float(info["best_cost"]) == pytest.approx(d, abs=1e-5)   # feasible best: cost = distance
