@@ -22,8 +22,8 @@ when asked), jitted per batch:
 The model is the one the checkpoint's run trained: every `config.model` key of its config.json except
 `boxes`, `rollout_background` and `compute_dtype` replaces the `--config`'s (one log line per change;
 `adopt_trained_model`), so a `--config` without the run's overrides (e.g. `model.dyn_push_frame`, which
-changes no parameter shape) cannot silently evaluate another function; `data.image_size` comes from the
-run too (the test set is checked against it). Multi-step errors are of
+changes no parameter shape) cannot silently evaluate another function; `data.image_size` and
+`data.n_objects` come from the run too (the test set is checked against them). Multi-step errors are of
 absolute poses, so with `--boxes detected` they include the detector's error in the starting position.
 `--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
 '2d-multiview') take the object centres from a detector checkpoint (`--detector` workdir of an
@@ -70,8 +70,9 @@ def adopt_trained_model(config, checkpoint: str, log=print) -> list[str]:
     Keys such as `dyn_push_frame` change no parameter shape, so a checkpoint restores under a config
     that lacks them and the model then runs a function it was never trained as (silently wrong numbers).
     Every model key of WORKDIR/config.json except EVAL_MODEL_KEYS is copied into `config` (in place),
-    with one log line per change; so is `data.image_size` (the test set is then checked against the
-    image size the model was trained on, e.g. a 128x128 run under the 64x64 quickstart config). A run
+    with one log line per change; so are `data.image_size` and `data.n_objects` (the test set is then
+    checked against the image size and object count the model was trained on, e.g. a 128x128 run
+    under the 64x64 quickstart config, or a 2-object run under a 1-object config). A run
     whose scene grid differs from `config.data`'s is a ConfigError (the test set must match the
     config's grid). Without a config.json nothing changes.
     """
@@ -87,13 +88,14 @@ def adopt_trained_model(config, checkpoint: str, log=print) -> list[str]:
                           + ", ".join(f"data.{k} {tuple(np.atleast_1d(saved.data[k]))} vs "
                                       f"{tuple(np.atleast_1d(config.data[k]))}" for k in bad))
     changed = []
-    size = saved.get("data", {}).get("image_size")
-    if size is not None and tuple(size) != tuple(config.data.image_size):
-        log(f"data.image_size = {tuple(size)} as trained ({os.path.join(work, 'config.json')}; the config had "
-            f"{tuple(config.data.image_size)})")
-        with config.unlocked():
-            config.data.image_size = tuple(size)
-        changed.append("image_size")
+    for k, norm in (("image_size", tuple), ("n_objects", int)):
+        v = saved.get("data", {}).get(k)
+        if v is not None and k in config.data and norm(v) != norm(config.data[k]):
+            log(f"data.{k} = {norm(v)!r} as trained ({os.path.join(work, 'config.json')}; the config had "
+                f"{norm(config.data[k])!r})")
+            with config.unlocked():
+                config.data[k] = norm(v)
+            changed.append(k)
     for k, v in saved.get("model", {}).items():
         if k in EVAL_MODEL_KEYS or k not in config.model or config.model[k] == v:
             continue

@@ -218,7 +218,7 @@ def test_single_step_pads_the_last_batch_one_compilation(tiny_run):
 def test_checkpoint_brings_the_model_keys_it_was_trained_with(tiny_run):
     """An evaluation config that differs from the run's config.json in keys that change no parameter
     shape (xyz_push_frame) or in the kind gets the trained values, one log line each; evaluation-time
-    keys (boxes, rollout_background) stay as given; so does the image size it was trained on; another
+    keys (boxes, rollout_background) stay as given; so do the image size and object count it was trained on; another
     scene grid is a one-line error."""
     from envs import cli
     from experiments import evaluate as ev
@@ -236,6 +236,10 @@ def test_checkpoint_brings_the_model_keys_it_was_trained_with(tiny_run):
     config.data.image_size = (2 * trained_size[0], 2 * trained_size[1])     # e.g. a 64x64 run, a 128x128 config
     assert ev.adopt_trained_model(config, str(wd), log=lines.append) == ["image_size"]
     assert tuple(config.data.image_size) == trained_size and "data.image_size" in lines[-1], lines[-1]
+    trained_n = int(config.data.n_objects)
+    config.data.n_objects = trained_n + 1                                    # e.g. a 1-object config, a 2-object run
+    assert ev.adopt_trained_model(config, str(wd), log=lines.append) == ["n_objects"]
+    assert config.data.n_objects == trained_n and "data.n_objects" in lines[-1], lines[-1]
     config.data.voxel_size = 2 * config.data.voxel_size
     with pytest.raises(cli.ConfigError, match="another scene grid.*data.voxel_size"):
         ev.load_checkpoint(config, str(wd))
