@@ -150,3 +150,28 @@ def test_plan_count_is_the_heads_work_times_candidates_and_pushes():
     per_call_train = fwd_head / (2 * int(config.data.n_objects))
     per_call_plan = head(a) / (8 * 1 * a["objects"])
     assert per_call_plan == pytest.approx(per_call_train, rel=1e-6)
+
+
+def test_bf16_train_step_has_no_bf16_scatter_add():
+    """Every scatter-add in ours' bf16 train step (the transposes of the unprojection, crop and view
+    projection gathers) accumulates in float32, while its convolutions stay bf16: bf16 scatter-adds
+    made the bf16 backward 2x slower than f32's on an H200 (benchmarks/RESULTS.md, 2026-12-19).
+    Tiny config, traced only."""
+    config, _ = load_config_file(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                              "experiments", "configs", "tiny.py"))
+    jaxpr, _ = flops.trace_step(config, "ours", "bf16", 2)
+    found = {"scatter-add": [], "conv_general_dilated": []}
+
+    def walk(j):
+        for e in j.eqns:
+            if e.primitive.name in found:
+                found[e.primitive.name].append(str(e.invars[0].aval.dtype))
+            for p in e.params.values():
+                for sub in (p if isinstance(p, (list, tuple)) else [p]):
+                    inner = getattr(sub, "jaxpr", None)
+                    if inner is not None:
+                        walk(getattr(inner, "jaxpr", inner))
+
+    walk(jaxpr.jaxpr)
+    assert found["scatter-add"] and set(found["scatter-add"]) == {"float32"}, found["scatter-add"]
+    assert set(found["conv_general_dilated"]) == {"bfloat16"}, set(found["conv_general_dilated"])

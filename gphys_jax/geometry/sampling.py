@@ -3,6 +3,10 @@
 Each is an explicit corner gather over a flattened `[N, C]` table, so one gather fetches all
 channels of a corner (DESIGN.md: never `jax.scipy.ndimage.map_coordinates`, one channel at a time).
 Weights are computed and accumulated in float32 (at least); the result has the input's dtype.
+The corners are gathered from the table at that compute dtype too (a bf16 table is cast once), so
+the gathers' transposes in a backward pass are float32 scatter-adds: a bf16 scatter-add is a 16-bit
+atomic read-modify-write per update on a GPU, and with tens of voxels landing on each feature pixel
+the bf16 train step's backward ran 2x slower than f32's (H200, 2026-12-19, benchmarks/RESULTS.md).
 """
 from __future__ import annotations
 
@@ -40,7 +44,7 @@ def trilinear(vol, coords):
     w1 = c - f
     w0 = 1.0 - w1
     i0 = f.astype(jnp.int32)
-    flat = vol.reshape(X * Y * Z, C)
+    flat = vol.reshape(X * Y * Z, C).astype(cdt)          # gather (and scatter-add its gradient) in cdt
     out = jnp.zeros((c.shape[0], C), cdt)
     for dx in (0, 1):
         ix = i0[:, 0] + dx
@@ -56,7 +60,7 @@ def trilinear(vol, coords):
                 valid = vy & (iz >= 0) & (iz < Z) & finite
                 lin = (jnp.clip(ix, 0, X - 1) * Y + jnp.clip(iy, 0, Y - 1)) * Z + jnp.clip(iz, 0, Z - 1)
                 wgt = jnp.where(valid, wx * wy * wz, 0.0)
-                out = out + jnp.take(flat, lin, axis=0, mode="clip").astype(cdt) * wgt[:, None]
+                out = out + jnp.take(flat, lin, axis=0, mode="clip") * wgt[:, None]
     return out.astype(vol.dtype).reshape(batch + (C,))
 
 
@@ -79,7 +83,7 @@ def bilinear_image(img, uv):
     x0f, y0f = jnp.floor(x), jnp.floor(y)
     wx1, wy1 = x - x0f, y - y0f
     x0, y0 = x0f.astype(jnp.int32), y0f.astype(jnp.int32)
-    flat = img.reshape(H * W, C)
+    flat = img.reshape(H * W, C).astype(cdt)              # gather (and scatter-add its gradient) in cdt
     out = jnp.zeros((p.shape[0], C), cdt)
     for dy in (0, 1):
         iy = jnp.clip(y0 + dy, 0, H - 1)
@@ -88,7 +92,7 @@ def bilinear_image(img, uv):
             ix = jnp.clip(x0 + dx, 0, W - 1)
             wx = wx1 if dx else 1.0 - wx1
             wgt = jnp.where(inside, wx * wy, 0.0)
-            out = out + jnp.take(flat, iy * W + ix, axis=0, mode="clip").astype(cdt) * wgt[:, None]
+            out = out + jnp.take(flat, iy * W + ix, axis=0, mode="clip") * wgt[:, None]
     return out.astype(img.dtype).reshape(batch + (C,))
 
 

@@ -115,6 +115,47 @@ def test_trilinear_bf16_close_to_f32():
     np.testing.assert_allclose(np.asarray(out, np.float32), g.trilinear(vol, pts), atol=5e-2)
 
 
+
+def _scatter_add_dtypes(jaxpr):
+    out = []
+    for e in jaxpr.eqns:
+        if e.primitive.name == "scatter-add":
+            out.append(e.invars[0].aval.dtype)
+        for p in e.params.values():
+            for sub in (p if isinstance(p, (list, tuple)) else [p]):
+                j = getattr(sub, "jaxpr", None)
+                if j is not None:
+                    out += _scatter_add_dtypes(getattr(j, "jaxpr", j))
+    return out
+
+
+@pytest.mark.parametrize("which", ["trilinear", "bilinear_image"])
+def test_bf16_sampling_gradient_accumulates_in_f32(which):
+    """A bf16 table's gradient comes from float32 scatter-adds (16-bit atomics are a GPU slow path)
+    and equals the float32 gradient (of the bf16-rounded table) rounded to bf16: each table entry
+    sums many weighted contributions, which in bf16 would lose low bits at every add."""
+    rng = np.random.default_rng(4)
+    if which == "trilinear":
+        table = rng.normal(size=(5, 5, 5, 3)).astype(np.float32)
+        pts = rng.uniform(-0.5, 4.5, size=(2000, 3)).astype(np.float32)      # ~16 samples per voxel
+    else:
+        table = rng.normal(size=(6, 8, 3)).astype(np.float32)
+        pts = rng.uniform(0, 1, size=(2000, 2)).astype(np.float32) * np.array([8, 6], np.float32)
+    fn = getattr(g, which)
+    cot = rng.normal(size=(2000, 3)).astype(np.float32)
+    loss = lambda t: jnp.sum(fn(t, pts).astype(jnp.float32) * cot)       # noqa: E731
+    tb = jnp.asarray(table, jnp.bfloat16)
+    dtypes = _scatter_add_dtypes(jax.make_jaxpr(jax.grad(loss))(tb).jaxpr)
+    assert dtypes and all(d == jnp.float32 for d in dtypes), dtypes
+    gb = jax.grad(loss)(tb)
+    assert gb.dtype == jnp.bfloat16
+    # reference: float32 throughout, from the same bf16-rounded table and cotangent (the bf16 output's
+    # cotangent is bf16), so the only difference left is the final rounding of each entry to bf16
+    cot_b = np.asarray(jnp.asarray(cot, jnp.bfloat16), np.float32)
+    ref = np.asarray(jax.grad(lambda t: jnp.sum(fn(t, pts) * cot_b))(jnp.asarray(tb, jnp.float32)))
+    np.testing.assert_allclose(np.asarray(gb, np.float32), ref, rtol=2 ** -8, atol=1e-6 * np.abs(ref).max())
+
+
 # ----------------------------------------------------------------------------- cameras
 def test_project_closed_form_and_round_trip():
     K = intrinsics(48, 64, 45.0)
