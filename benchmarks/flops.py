@@ -131,23 +131,29 @@ def module_of(name_stack: str) -> tuple[str, str]:
     return phase, (fns[-1] if fns else "(outside modules)")
 
 
+def equations(closed_jaxpr):
+    """(equation, multiplicity) for every equation of a closed jaxpr and, recursively, of its
+    sub-programs (`_sub_jaxprs`: an equation inside a scan body of length n has multiplicity n)."""
+    def walk(jaxpr, mult):
+        for e in jaxpr.eqns:
+            yield e, mult
+            for sub, m in _sub_jaxprs(e):
+                yield from walk(sub, mult * m)
+
+    yield from walk(closed_jaxpr.jaxpr, 1)
+
+
 def count_ops(closed_jaxpr) -> list[tuple[str, str, str, float, float, int]]:
     """One (phase, module, primitive, flops, bytes, multiplicity) per conv / dot op of a closed
     jaxpr, recursively (an op inside a scan body of length n has multiplicity n)."""
     out = []
-
-    def walk(jaxpr, mult):
-        for e in jaxpr.eqns:
-            name = e.primitive.name
-            if name in ("conv_general_dilated", "dot_general"):
-                shapes = [v.aval.shape for v in e.invars] + [e.outvars[0].aval.shape]
-                item = np.dtype(e.outvars[0].aval.dtype).itemsize
-                fl, by = (conv_cost if name.startswith("conv") else dot_cost)(*shapes, e.params, item)
-                out.append(module_of(str(e.source_info.name_stack)) + (name, fl, by, mult))
-            for sub, m in _sub_jaxprs(e):
-                walk(sub, mult * m)
-
-    walk(closed_jaxpr.jaxpr, 1)
+    for e, mult in equations(closed_jaxpr):
+        name = e.primitive.name
+        if name in ("conv_general_dilated", "dot_general"):
+            shapes = [v.aval.shape for v in e.invars] + [e.outvars[0].aval.shape]
+            item = np.dtype(e.outvars[0].aval.dtype).itemsize
+            fl, by = (conv_cost if name.startswith("conv") else dot_cost)(*shapes, e.params, item)
+            out.append(module_of(str(e.source_info.name_stack)) + (name, fl, by, mult))
     return out
 
 

@@ -161,17 +161,8 @@ def test_bf16_train_step_has_no_bf16_scatter_add():
                                               "experiments", "configs", "tiny.py"))
     jaxpr, _ = flops.trace_step(config, "ours", "bf16", 2)
     found = {"scatter-add": [], "conv_general_dilated": []}
-
-    def walk(j):
-        for e in j.eqns:
-            if e.primitive.name in found:
-                found[e.primitive.name].append(str(e.invars[0].aval.dtype))
-            for p in e.params.values():
-                for sub in (p if isinstance(p, (list, tuple)) else [p]):
-                    inner = getattr(sub, "jaxpr", None)
-                    if inner is not None:
-                        walk(getattr(inner, "jaxpr", inner))
-
-    walk(jaxpr.jaxpr)
+    for e, _ in flops.equations(jaxpr):
+        if e.primitive.name in found:
+            found[e.primitive.name].append(str(e.invars[0].aval.dtype))
     assert found["scatter-add"] and set(found["scatter-add"]) == {"float32"}, found["scatter-add"]
     assert set(found["conv_general_dilated"]) == {"bfloat16"}, set(found["conv_general_dilated"])

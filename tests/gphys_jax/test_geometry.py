@@ -8,6 +8,7 @@ from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
 
 import gphys_jax.geometry as g
+from benchmarks import flops
 from test_geometry_helpers import (intrinsics, look_at, np_bilinear_clamped, np_project, np_trilinear_point,
                                    py_greedy_nms)
 
@@ -116,19 +117,6 @@ def test_trilinear_bf16_close_to_f32():
 
 
 
-def _scatter_add_dtypes(jaxpr):
-    out = []
-    for e in jaxpr.eqns:
-        if e.primitive.name == "scatter-add":
-            out.append(e.invars[0].aval.dtype)
-        for p in e.params.values():
-            for sub in (p if isinstance(p, (list, tuple)) else [p]):
-                j = getattr(sub, "jaxpr", None)
-                if j is not None:
-                    out += _scatter_add_dtypes(getattr(j, "jaxpr", j))
-    return out
-
-
 @pytest.mark.parametrize("which", ["trilinear", "bilinear_image"])
 def test_bf16_sampling_gradient_accumulates_in_f32(which):
     """A bf16 table's gradient comes from float32 scatter-adds (16-bit atomics are a GPU slow path)
@@ -145,7 +133,8 @@ def test_bf16_sampling_gradient_accumulates_in_f32(which):
     cot = rng.normal(size=(2000, 3)).astype(np.float32)
     loss = lambda t: jnp.sum(fn(t, pts).astype(jnp.float32) * cot)       # noqa: E731
     tb = jnp.asarray(table, jnp.bfloat16)
-    dtypes = _scatter_add_dtypes(jax.make_jaxpr(jax.grad(loss))(tb).jaxpr)
+    dtypes = [e.invars[0].aval.dtype for e, _ in flops.equations(jax.make_jaxpr(jax.grad(loss))(tb))
+              if e.primitive.name == "scatter-add"]
     assert dtypes and all(d == jnp.float32 for d in dtypes), dtypes
     gb = jax.grad(loss)(tb)
     assert gb.dtype == jnp.bfloat16
