@@ -83,19 +83,22 @@ def main():
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
                 "obj_radius": jnp.full(2, 0.04)}
     want = {m for m in args.models.split(",") if m}
-    known = {"ours", "ours_s2", "xyz", "analytic"}
+    learned = {"xyz": ("xyz", None), "ours_s2": ("ours", (2, 2, 2, 1)), "ours": ("ours", None)}  # name: kind, strides
+    known = {*learned, "analytic"}
     if want - known:
         ap.error(f"--models: unknown {sorted(want - known)}; choose from {', '.join(sorted(known))}")
     models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs)
               ] if "analytic" in want else []
     if not args.no_learned:
-        for kind in [k for k in ("xyz", "ours_s2", "ours") if k in want]:
+        for name, (kind, strides) in learned.items():
+            if name not in want:
+                continue
             try:
-                p, st, ro, tp = _learned(kind.split("_")[0], args.small, (2, 2, 2, 1) if kind == "ours_s2" else None)
-                hs = (1,) if (args.small and kind.startswith("ours")) else Hs
-                models.append((kind, p, st, ro, tp, hs))
+                p, st, ro, tp = _learned(kind, args.small, strides)
+                hs = (1,) if (args.small and kind == "ours") else Hs
+                models.append((name, p, st, ro, tp, hs))
             except Exception as e:   # the learned model is optional here
-                print(f"learned model {kind!r} skipped: {type(e).__name__}: {e}")
+                print(f"learned model {name!r} skipped: {type(e).__name__}: {e}")
     models = models[::-1]   # learned models first: under a time limit their rows matter most
     rows = []
     dev = str(jax.devices()[0])
