@@ -6,7 +6,7 @@
 Rollouts: gphys_jax.mpc.analytic_rollout (2 objects) and, when gphys_jax.model imports, a freshly
 initialised learned model ('xyz', 'ours', and 'ours_s2': ours with `dyn_strides=(2,2,2,1)`, a
 first head conv at stride 2, 8x fewer FLOPs per plan by `benchmarks/flops.py --plan`, timed at
-N = 1,024 only; gphys_jax.model.rollout if it exists, else mpc.rollout_from_predict(model.predict))
+N = 1,024 only; 'ours_bf16' and 'ours_s2_bf16': the same two in bfloat16 compute, N = 1,024 only; gphys_jax.model.rollout if it exists, else mpc.rollout_from_predict(model.predict))
 on the state `perceive` gives for random views; perception is timed separately. `--small`: N in
 64/256, the learned 'ours' model at a small config, H = 1 only for it. Prints a table and writes JSON.
 """
@@ -35,10 +35,10 @@ def _time(fn, repeats):
     return statistics.median(ts), ts
 
 
-def _learned(kind, small, dyn_strides=None):
+def _learned(kind, small, dyn_strides=None, compute_dtype="float32"):
     from gphys_jax import geometry as geo
     from gphys_jax import model as M
-    kw = dict(kind=kind, num_objects=2, view_prediction=False)
+    kw = dict(kind=kind, num_objects=2, view_prediction=False, compute_dtype=compute_dtype)
     if dyn_strides is not None:
         kw.update(dyn_strides=tuple(dyn_strides))
     if small or kind == "ours":
@@ -73,9 +73,10 @@ def main():
     ap.add_argument("--small", action="store_true")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-learned", action="store_true")
-    ap.add_argument("--models", default="ours,ours_s2,xyz,analytic",
+    ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
-                         "model.dyn_strides=(2,2,2,1), N=1024 only), xyz, analytic")
+                         "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
+                         "model.compute_dtype='bfloat16', N=1024 only), xyz, analytic")
     args = ap.parse_args()
     Ns = (64, 256) if args.small else (256, 1024, 4096)
     Hs = (1, 5)
@@ -83,18 +84,21 @@ def main():
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
                 "obj_radius": jnp.full(2, 0.04)}
     want = {m for m in args.models.split(",") if m}
-    learned = {"xyz": ("xyz", None), "ours_s2": ("ours", (2, 2, 2, 1)), "ours": ("ours", None)}  # name: kind, strides
+    # name: kind, head strides (None: the config's), compute dtype
+    learned = {"xyz": ("xyz", None, "float32"), "ours_s2_bf16": ("ours", (2, 2, 2, 1), "bfloat16"),
+               "ours_bf16": ("ours", None, "bfloat16"), "ours_s2": ("ours", (2, 2, 2, 1), "float32"),
+               "ours": ("ours", None, "float32")}
     known = {*learned, "analytic"}
     if want - known:
         ap.error(f"--models: unknown {sorted(want - known)}; choose from {', '.join(sorted(known))}")
     models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs)
               ] if "analytic" in want else []
     if not args.no_learned:
-        for name, (kind, strides) in learned.items():
+        for name, (kind, strides, dtype) in learned.items():
             if name not in want:
                 continue
             try:
-                p, st, ro, tp = _learned(kind, args.small, strides)
+                p, st, ro, tp = _learned(kind, args.small, strides, dtype)
                 hs = (1,) if (args.small and kind == "ours") else Hs
                 models.append((name, p, st, ro, tp, hs))
             except Exception as e:   # the learned model is optional here
@@ -104,7 +108,7 @@ def main():
     dev = str(jax.devices()[0])
     for name, params, state, rollout, t_perc, hs in models:
         # the headline cell (N=1024, H=5) first, then H=1: under a time limit these rows matter most
-        ns = (min(Ns, key=lambda n: abs(n - 1024)),) if name == "ours_s2" else Ns   # ours_s2: N = 1024 only
+        ns = (min(Ns, key=lambda n: abs(n - 1024)),) if name.startswith("ours_") else Ns   # variants: N = 1024 only
         order = sorted(((H, N) for H in hs for N in ns), key=lambda hn: (hn != (5, 1024), -(hn[0] == 1), hn[1]))
         for H, N in order:
             # ours: chunks of 256 bound memory at N=4096, H=5; the control loop on a GPU scores all candidates at
