@@ -16,6 +16,9 @@ Per row (kind, compute dtype, batch size), on synthetic batches of the loader's 
   pipelined_ms   mean step time of --steps steps dispatched back to back, one block at the end: the
                  pure device step time (what the GPU needs per step)
   examples_per_s batch / pipelined_ms
+With --eval, f32 rows also time evaluation: experiments.evaluate's jitted single-step function
+(perceive + predict, no gradient; gt boxes) on the same synthetic batch with config.eval.num_views[0]
+views, dispatched back to back: eval_pipelined_ms, eval_examples_per_s (and eval_compile_s).
 With --data DIR (an envs.generate dataset of the config's shape), also the loop experiments.train runs:
 Dataset.batches (--loader-workers threads) -> train.device_prefetch(2) -> step -> device_get(previous metrics),
   loader_wall_ms wall time per step, and busy_frac = pipelined_ms / loader_wall_ms (1 = the loader
@@ -51,6 +54,7 @@ def parse_args(argv=None):
     p.add_argument("--data", default="", help="dataset dir: also time the real loader loop")
     p.add_argument("--loader-workers", type=int, default=None, help="default: config.train.loader_workers")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval", action="store_true", help="f32 rows: also time evaluation's forward pass (ex/s)")
     return p.parse_args(argv)
 
 
@@ -101,7 +105,31 @@ def synthetic_batch(config, B: int, with_view: bool, seed: int, unroll: int = 1)
     return b
 
 
-def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed, unroll=1):
+def bench_eval(config, params, B: int, steps: int, warmup: int, seed: int) -> dict:
+    """Evaluation throughput: experiments.evaluate._single_fn (what `experiments.evaluate` jits per batch of
+    its single-step pass, gt boxes) on one synthetic batch of B examples with config.eval.num_views[0] views."""
+    import jax
+    from experiments import evaluate as ev
+    config = config.copy_and_resolve_references()
+    config.train.num_views = int(tuple(config.eval.num_views)[0])
+    b = synthetic_batch(config, B, False, seed + 7)
+    batch = jax.device_put({k: b[k] for k in ev._MODEL_KEYS})
+    t0 = time.perf_counter()
+    jax.block_until_ready(ev._single_fn(params, None, batch))
+    compile_s = time.perf_counter() - t0
+    for _ in range(warmup):
+        out = ev._single_fn(params, None, batch)
+    jax.block_until_ready(out)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        out = ev._single_fn(params, None, batch)
+    jax.block_until_ready(out)
+    ms = (time.perf_counter() - t0) * 1e3 / steps
+    return dict(eval_views=config.train.num_views, eval_compile_s=compile_s, eval_pipelined_ms=ms,
+                eval_examples_per_s=B / ms * 1e3)
+
+
+def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed, unroll=1, with_eval=False):
     import jax
     from experiments.train import _expect, build_model_config, build_train_config
     from gphys_jax import model as model_lib
@@ -139,6 +167,8 @@ def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed, unroll
     row = dict(kind=kind, precision=dtype, batch=B, unroll=unroll, params=n_params, compile_s=compile_s,
                step_ms=statistics.median(ts), pipelined_ms=pipe_ms, examples_per_s=B / pipe_ms * 1e3,
                loss=float(m["loss"]), isfinite=float(m["isfinite"]), step_all=ts)
+    if with_eval and dtype == "f32":
+        row.update(bench_eval(config, state.params, B, steps, warmup, seed))
     if data:
         from envs.dataset import Dataset
         ds = Dataset(data, "train", expect=_expect(config))
@@ -197,14 +227,15 @@ def main(argv=None):
         for dt, B, U in [(dt, B, U) for dt in dtypes for B in bss for U in unrolls]:
             tag = f"{kind} {dt} bs {B}" + (f" unroll {U}" if U > 1 else "")
             try:
-                r = bench_row(config, kind, dt, B, steps, warmup, args.data, workers, args.seed, U)
+                r = bench_row(config, kind, dt, B, steps, warmup, args.data, workers, args.seed, U, args.eval)
             except Exception as e:  # noqa: BLE001  (e.g. out of memory at a large batch: record, go on)
                 r = dict(kind=kind, precision=dt, batch=B, unroll=U, error=repr(e)[:500])
                 print(f"  {tag}: failed: {e!r}"[:300])
             else:
                 print(f"  {tag}: step {r['step_ms']:.1f} ms, pipelined {r['pipelined_ms']:.1f} ms, "
                       f"{r['examples_per_s']:.1f} ex/s (compile {r['compile_s']:.1f} s)"
-                      + (f", loader {r['loader_wall_ms']:.1f} ms/step, busy {r['busy_frac']:.2f}" if args.data else ""))
+                      + (f", loader {r['loader_wall_ms']:.1f} ms/step, busy {r['busy_frac']:.2f}" if args.data else "")
+                      + (f", eval {r['eval_examples_per_s']:.1f} ex/s" if "eval_examples_per_s" in r else ""))
             res["rows"].append(r)
             if args.out:   # after every row, `complete` false: a run cut by a time limit keeps these; reproduce reruns it
                 _write_json_atomic(args.out, dict(res, complete=False))
@@ -212,6 +243,8 @@ def main(argv=None):
     hdr = f"{'kind':<14} {'prec':<5} {'batch':>5} {'unroll':>6} {'params':>10} {'step ms':>9} {'pipe ms':>9} {'ex/s':>9}"
     if args.data:
         hdr += f" {'loader ms':>10} {'busy':>6}"
+    if args.eval:
+        hdr += f" {'eval ex/s':>10}"
     print(hdr)
     for r in res["rows"]:
         if "error" in r:
@@ -221,6 +254,8 @@ def main(argv=None):
                 f"{r['pipelined_ms']:>9.2f} {r['examples_per_s']:>9.1f}")
         if args.data:
             line += f" {r['loader_wall_ms']:>10.2f} {r['busy_frac']:>6.2f}"
+        if args.eval:
+            line += f" {r['eval_examples_per_s']:>10.1f}" if "eval_examples_per_s" in r else f" {'-':>10}"
         print(line)
     for k, why in res["skipped"].items():
         print(f"{k:<14} skipped: {why}")

@@ -12,9 +12,9 @@ step() {  # step NAME MAXSECONDS cmd...: run with min(MAX, time left - 5) and lo
   timeout $l "$@" > $OUT/$n.log 2>&1; echo "== $n rc $? in $(( $(date +%s) - s )) s"; tail -${TAILN:-30} $OUT/$n.log
 }
 step data1 150 $R --stages data1
-step train 170 python3 benchmarks/bench_train.py --kinds ours --batch-sizes 8,32 --data $D --out $OUT/train.json
+step train 200 python3 benchmarks/bench_train.py --eval --kinds ours --batch-sizes 8,32 --data $D --out $OUT/train.json
 step mpc 140 python3 benchmarks/bench_mpc.py --repeats 3 --out $OUT/mpc.json
 step encoder 120 python3 benchmarks/bench_encoder.py --torch-variants default --out $OUT/encoder.json
-step train_kinds 150 python3 benchmarks/bench_train.py --kinds ours-depth,xyz,2d-multiview --batch-sizes 32 --dtypes f32 --data $D --out $OUT/train_kinds.json
+step train_kinds 150 python3 benchmarks/bench_train.py --eval --kinds ours-depth,xyz,2d-multiview --batch-sizes 32 --dtypes f32 --data $D --out $OUT/train_kinds.json
 step flops 100 python3 benchmarks/flops.py --backend default --kinds ours --fused --card h100 --out $OUT/flops.json
 echo "b2 took $(( $(date +%s) - t0 )) s"
