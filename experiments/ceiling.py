@@ -229,7 +229,7 @@ def features(ex: dict, oracle: str | None, n_ids: int, profiles: np.ndarray | No
     """
     from gphys_jax import model as M
     pos = ex["pos"]
-    own = np.concatenate([np.zeros_like(pos[:, :2]), 10.0 * pos[:, 2:]], -1)
+    own = np.asarray(M.xyz_own_features(pos))
     rel = np.asarray(M.push_vector(pos[:, None], ex["action"]))[:, 0]     # xyz's own encoding of the push
     if oracle == "id":
         rel = np.concatenate([rel, np.eye(n_ids, dtype=np.float32)[ex["obj_id"]]], -1)

@@ -561,6 +561,12 @@ def _xyz_perceive(variables, cfg, obs, train=False, boxes=None):
     return state, {}, None
 
 
+def xyz_own_features(pos):
+    """The xyz kind's own-object input: pos f32[..., 3] (metres) -> f32[..., 3] = (0, 0, 10 z): the height
+    in decimetres; x and y are left out, so the motion it predicts is translation-invariant."""
+    return jnp.concatenate([jnp.zeros_like(pos[..., :2]), 10.0 * pos[..., 2:]], -1)
+
+
 def _xyz_predict(variables, cfg, state, action):
     """Inputs in decimetres and relative to the object (translation-invariant): the object's height and
     orientation, the push start/end relative to its centre, the nearest other valid object's relative
@@ -574,7 +580,7 @@ def _xyz_predict(variables, cfg, state, action):
         turn = lambda v: geo.quat_rotate(qz, v)                                 # noqa: E731
         quat = geo.quat_mul(qz, quat)
     rel_a = push_vector(pos, action)                                                           # [B, O, 4]
-    own = jnp.concatenate([jnp.zeros_like(pos[..., :2]), 10.0 * pos[..., 2:]], -1)
+    own = xyz_own_features(pos)
     neigh = None
     if cfg.xyz_neighbour:
         d2 = jnp.sum((pos[:, :, None] - pos[:, None]) ** 2, -1)
