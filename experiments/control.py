@@ -17,7 +17,9 @@ Models (`config.model`, comma-separated to run several on the same episodes):
   'mjx'       envs.mjx_push physics on the true poses (simulator in the loop: the upper bound);
   'ours', 'xyz', ...: a trained gphys_jax model from --checkpoint (load_model): perceive on the
               rendered views (gt boxes: the model config's `boxes`), its rollout (with the static scene
-              kept in the crops where it was trained so, or as `planner.rollout_background` = 0/1 says).
+              kept in the crops where it was trained so, or as `planner.rollout_background` = 0/1 says),
+              in the compute dtype it was trained with or `planner.compute_dtype` (e.g. bfloat16 for an
+              f32-trained model: docs/RESULTS.md "bf16 inference of an f32-trained model").
 Writes OUT/results.json (per episode + per model aggregate), OUT/table4.md (Table 4's layout; --merge
 adds other runs' results.json), and for the first `num_videos` episodes OUT/videos/*.gif (one camera,
 goals marked) and OUT/videos/*_paths.png (overhead object paths).
@@ -140,6 +142,9 @@ def validate_config(c) -> None:
     cli.check_range("planner.horizon", c.planner.horizon, 1)
     cli.check_range("planner.rollout_chunk", c.planner.rollout_chunk, -1)
     cli.check_range("planner.rollout_background", c.planner.get("rollout_background", -1), -1, 1)
+    if c.planner.get("compute_dtype", "") not in ("", "float32", "bfloat16"):
+        raise cli.ConfigError(f"config.planner.compute_dtype must be '' (as trained), float32 or bfloat16, "
+                              f"got {c.planner.compute_dtype!r}")
     if not 0.0 < float(c.planner.mask_thresh) < 1.0:
         raise cli.ConfigError(f"config.planner.mask_thresh must be in (0, 1), got {c.planner.mask_thresh}")
     if c.planner.method not in ("random", "cem", "grad"):
@@ -245,6 +250,19 @@ def _gt_state(scene):
             "obj_valid": jnp.ones(len(pos), bool), "obj_radius": jnp.asarray(ring)}
 
 
+def planner_model_overrides(params, planner):
+    """A trained model's params with the planner config's evaluation-time switches applied (no parameter
+    depends on them, as experiments.evaluate's EVAL_MODEL_KEYS): `rollout_background` -1 (as trained) / 0 / 1,
+    `compute_dtype` '' (as trained) / 'float32' / 'bfloat16' (the weights stay f32; compute is cast)."""
+    bg = int(planner.get("rollout_background", -1))
+    if bg >= 0 and bool(bg) != params.config.rollout_background:
+        params = params.with_config(rollout_background=bool(bg))
+    dt = str(planner.get("compute_dtype", ""))
+    if dt and dt != params.config.compute_dtype:
+        params = params.with_config(compute_dtype=dt)
+    return params
+
+
 def make_model(name: str, cfg, checkpoint=None) -> Model:
     if name == "analytic":
         def per_episode(scene):
@@ -264,10 +282,7 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
             return None, mpc.mjx_rollout(sim)
         return Model(name, None, None, lambda scene, obs: _gt_state(scene), per_episode)
     params, perceive_fn, rollout_fn = load_model(checkpoint)
-    bg = int(cfg.planner.get("rollout_background", -1))
-    if bg >= 0 and bool(bg) != params.config.rollout_background:
-        # an evaluation-time switch (no parameter depends on it), as experiments.evaluate's EVAL_MODEL_KEYS
-        params = params.with_config(rollout_background=bool(bg))
+    params = planner_model_overrides(params, cfg.planner)
     O = params.config.num_objects
     hw = tuple(int(x) for x in cfg.image_size)
     if tuple(params.config.image_hw) != hw:

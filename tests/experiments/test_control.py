@@ -50,6 +50,23 @@ def test_config_errors():
         control.main(["--config", "experiments/configs/control_2obj.py", "--config.planner.method=foo"])
 
 
+def test_planner_compute_dtype_switch():
+    import jax
+    import ml_collections
+    from envs.cli import ConfigError
+    from gphys_jax import model as M
+    params = M.init_params(M.ModelConfig(kind="xyz", num_objects=1), jax.random.PRNGKey(0))
+    p = ml_collections.ConfigDict(dict(rollout_background=-1, compute_dtype="bfloat16"))
+    bf = control.planner_model_overrides(params, p)
+    assert bf.config.compute_dtype == "bfloat16" and params.config.compute_dtype == "float32"
+    assert jax.tree.leaves(bf.variables)[0].dtype == jax.numpy.float32        # the weights are not cast
+    p.compute_dtype = ""
+    assert control.planner_model_overrides(params, p).config.compute_dtype == "float32"   # as trained
+    with pytest.raises(ConfigError, match="compute_dtype"):
+        control.main(["--config", "experiments/configs/control_1obj.py", "--config.model=analytic",
+                      "--config.planner.compute_dtype=float16"])
+
+
 def test_rollout_chunk_auto_is_chunked_on_a_cpu_only():
     assert control.rollout_chunk(-1, "cpu") == control.CPU_ROLLOUT_CHUNK
     assert control.rollout_chunk(-1, "gpu") == 0
