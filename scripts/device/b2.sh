@@ -1,5 +1,6 @@
 # one call of the whole speed record on one card, each benchmark alone on the GPU, JSON straight to $OUT:
-# paper_1obj (256 trajectories), ours' training f32/bf16 (the bf16 re-time), MPC latency, encoder JAX vs PyTorch,
+# paper_1obj (256 trajectories), ours' training f32/bf16 (the bf16 re-time) and eval, MPC latency, conv channel
+# padding, encoder JAX vs PyTorch,
 # the other kinds' training, then the fused FLOP/traffic count. T = seconds for the whole call.
 source scripts/device/common.sh
 T=${T:-560}; t0=$(date +%s); left() { echo $(( T - ($(date +%s) - t0) )); }
@@ -14,6 +15,7 @@ step() {  # step NAME MAXSECONDS cmd...: run with min(MAX, time left - 5) and lo
 step data1 150 $R --stages data1
 step train 200 python3 benchmarks/bench_train.py --eval --kinds ours --batch-sizes 8,32 --data $D --out $OUT/train.json
 step mpc 140 python3 benchmarks/bench_mpc.py --repeats 3 --out $OUT/mpc.json
+step conv 60 python3 benchmarks/bench_conv.py --out $OUT/conv.json
 step encoder 120 python3 benchmarks/bench_encoder.py --torch-variants default --out $OUT/encoder.json
 step train_kinds 150 python3 benchmarks/bench_train.py --eval --kinds ours-depth,xyz,2d-multiview --batch-sizes 32 --dtypes f32 --data $D --out $OUT/train_kinds.json
 step flops 100 python3 benchmarks/flops.py --backend default --kinds ours --fused --card h100 --out $OUT/flops.json

@@ -1,0 +1,102 @@
+"""Do odd input-channel counts cost the model's 3D convolutions their tensor-core kernels?
+
+    python benchmarks/bench_conv.py --out /tmp/bench_conv.json          # GPU: the model's shapes
+    python benchmarks/bench_conv.py --small --out /tmp/bench_conv.json  # quick CPU run (tiny shapes)
+
+The model's convs with input channels that are not a multiple of 8: the dynamics head's first conv
+(F + 4 = 36 channels with the paper config's F = 32; 20 with bench_mpc's F = 16; 16^3 crops, stride 1,
+inference over N = 2,048 crops = 1,024 candidates x 2 objects, as in one MPC step) and the first
+conv of both 3D towers (F2 + 1 = 33 channels: features + occupancy or + seen; 64x64x16, batch 24 =
+8 examples x 3 views for view3d; forward + backward, as in training). Each is timed as is and with
+its input zero-padded to the next multiple of 8 and of 16 (kernel zero-padded to match: the same
+numbers), in f32 and bf16, `nets.conv3d` impl 'xla' (cuDNN on a GPU), jitted, median of --n runs
+after a warm-up. The pad is inside the timed function. Prints a table; writes JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from envs.generate import _write_json_atomic  # noqa: E402
+from gphys_jax.nets import conv3d  # noqa: E402
+
+
+def _time(fn, args, n):
+    jax.block_until_ready(fn(*args))
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(ts)
+
+
+def _padded(c_in, to):
+    return c_in if to == 0 else -(-c_in // to) * to
+
+
+def case_fn(c_pad, stride, grad):
+    def fwd(x, k):
+        c = x.shape[-1]
+        if c_pad > c:
+            x = jnp.pad(x, ((0, 0),) * 4 + ((0, c_pad - c),))
+            k = jnp.pad(k, ((0, 0),) * 3 + ((0, c_pad - c), (0, 0)))
+        return conv3d(x, k, (stride,) * 3, "xla")
+    if not grad:
+        return jax.jit(fwd)
+    return jax.jit(jax.grad(lambda x, k: jnp.sum(fwd(x, k).astype(jnp.float32) ** 2), argnums=(0, 1)))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--small", action="store_true")
+    ap.add_argument("--n", type=int, default=10)
+    args = ap.parse_args()
+    if args.small:
+        cases = [("head conv0, F=32", (64, 8, 8, 8), 36, 32, 1, False),
+                 ("tower conv0", (2, 16, 16, 4), 33, 8, 1, True)]
+    else:
+        cases = [("head conv0, F=32 (paper config)", (2048, 16, 16, 16), 36, 32, 1, False),
+                 ("head conv0, F=16 (bench_mpc)", (2048, 16, 16, 16), 20, 32, 1, False),
+                 ("tower conv0 (view3d / agg3d)", (24, 64, 64, 16), 33, 8, 1, True)]
+    dev = str(jax.devices()[0])
+    rows = []
+    key = jax.random.PRNGKey(0)
+    for name, shape, c_in, c_out, stride, grad in cases:
+        for dt in (jnp.float32, jnp.bfloat16):
+            x = jax.random.normal(key, shape + (c_in,), dt)
+            k = (jax.random.normal(key, (3, 3, 3, c_in, c_out)) * 0.05).astype(dt)
+            base = None
+            for to in (0, 8, 16):
+                cp = _padded(c_in, to)
+                if to == 16 and cp == _padded(c_in, 8):
+                    continue                     # padding to 16 is the same as to 8 here
+                ms = _time(case_fn(cp, stride, grad), (x, k), args.n)
+                base = ms if to == 0 else base
+                rows.append(dict(case=name, shape=list(shape), c_in=c_in, c_padded=cp, c_out=c_out, stride=stride,
+                                 phase="fwd+bwd" if grad else "fwd", dtype=jnp.dtype(dt).name, ms=ms,
+                                 speedup=base / ms, device=dev))
+                print(f"{name:34s} {jnp.dtype(dt).name:8s} C {c_in:3d} -> {cp:3d}: {ms:9.3f} ms "
+                      f"({base / ms:.2f}x)", flush=True)
+                if args.out:
+                    _write_json_atomic(args.out, dict(device=dev, rows=rows, complete=False))
+    print("\n| case | phase | dtype | C in | padded to | ms | speed-up |\n|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['case']} | {r['phase']} | {r['dtype']} | {r['c_in']} | {r['c_padded']} | {r['ms']:.3f} "
+              f"| {r['speedup']:.2f}x |")
+    if args.out:
+        _write_json_atomic(args.out, dict(device=dev, rows=rows, complete=True))
+
+
+if __name__ == "__main__":
+    main()
