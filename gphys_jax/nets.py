@@ -25,7 +25,7 @@ import flax.linen as nn
 Array = jax.Array
 
 __all__ = [
-    "conv3d", "Conv3D", "IM2COL_MIN_ELEMENTS", "IM2COL_MAX_ELEMENTS",
+    "conv3d", "Conv3D", "IM2COL_MIN_ELEMENTS", "IM2COL_MAX_ELEMENTS", "XLA_PAD_CHANNELS",
     "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
     "UNet2D", "Encoder2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
     "MultiView2DNet", "motion_from_raw", "MotionOutput",
@@ -37,6 +37,7 @@ __all__ = [
 
 IM2COL_MAX_ELEMENTS = 1 << 28     # patch tensor above this (1 GiB in f32): lax.conv even on the CPU
 IM2COL_MIN_ELEMENTS = 1 << 20     # and below this: small convs are not slow in XLA, and im2col compiles slower
+XLA_PAD_CHANNELS = 0              # > 0: impl 'xla' zero-pads input channels to a multiple of this (benchmarks/bench_conv.py)
 
 
 def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: str = "auto") -> Array:
@@ -56,6 +57,9 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
     small convs stay on XLA: ours' quickstart train step (batch 4, 2 views, 32x32x8) took 2.53 s with
     XLA's convs (compile 39 s), 1.05 s with im2col everywhere (compile 104 s) and 1.04 s at the
     2^20 threshold (compile 62 s). 2D convolutions are not slow there and stay `nn.Conv`.
+    With `XLA_PAD_CHANNELS` = k > 0 (read at trace time; 0 by default), impl 'xla' zero-pads the input's
+    channels and the kernel's input axis to a multiple of k first: the same numbers, a shape that
+    tensor-core kernels take (the model's odd counts: 33 = features + occupancy, 36 = F + action).
     """
     if impl not in ("auto", "xla", "im2col"):
         raise ValueError(f"conv3d impl must be 'auto', 'xla' or 'im2col', got {impl!r}")
@@ -73,6 +77,10 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
         fits = IM2COL_MIN_ELEMENTS <= n <= IM2COL_MAX_ELEMENTS
         impl = "im2col" if jax.default_backend() == "cpu" and fits else "xla"
     if impl == "xla":
+        if XLA_PAD_CHANNELS > 0 and C % XLA_PAD_CHANNELS:
+            cp = -(-C // XLA_PAD_CHANNELS) * XLA_PAD_CHANNELS
+            x = jnp.pad(x, ((0, 0),) * 4 + ((0, cp - C),))
+            kernel = jnp.pad(kernel, ((0, 0),) * 3 + ((0, cp - C), (0, 0)))
         return jax.lax.conv_general_dilated(x, kernel, strides, "SAME",
                                             dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
     if ks == (1, 1, 1) and strides == (1, 1, 1):

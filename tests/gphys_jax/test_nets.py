@@ -362,3 +362,21 @@ def test_conv3d_auto_uses_im2col_for_large_convs_on_the_cpu():
     assert jax.default_backend() == "cpu"
     assert "conv_general_dilated" in prims((1, 8, 8, 8, 4))                     # 3,456 patch elements: XLA
     assert "conv_general_dilated" not in prims((8, 32, 32, 16, 8))              # 1.8M: im2col
+
+
+def test_conv3d_channel_padding_is_the_same_conv(monkeypatch):
+    """XLA_PAD_CHANNELS: the input and kernel zero-padded to a multiple of 8 channels give lax.conv's numbers
+    and gradients (with respect to the unpadded input and kernel), and the padded conv is what runs."""
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 6, 5, 4, 5))
+    k = jax.random.normal(jax.random.PRNGKey(2), (3, 3, 3, 5, 7))
+    ref = lambda x, k: jax.lax.conv_general_dilated(x, k, (2, 1, 2), "SAME",  # noqa: E731
+                                                    dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+    loss = lambda f: lambda x, k: jnp.sum(jnp.sin(f(x, k)))  # noqa: E731
+    monkeypatch.setattr(N, "XLA_PAD_CHANNELS", 8)
+    ours = lambda x, k: N.conv3d(x, k, (2, 1, 2), "xla")  # noqa: E731
+    conv = [e for e in jax.make_jaxpr(ours)(x, k).eqns if e.primitive.name == "conv_general_dilated"]
+    assert [v.aval.shape[-1] for v in conv[0].invars] == [8, 7]                # C 5 -> 8; kernel [.., 8, 7]
+    np.testing.assert_allclose(ours(x, k), ref(x, k), atol=1e-5, rtol=1e-5)
+    for a, b in zip(jax.grad(loss(ours), argnums=(0, 1))(x, k), jax.grad(loss(ref), argnums=(0, 1))(x, k)):
+        assert a.shape == b.shape                                               # float32 summation order
+        np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-4)
