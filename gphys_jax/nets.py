@@ -100,6 +100,12 @@ class Conv3D(nn.Module):
     (kernel f32[kx, ky, kz, C, features] lecun-normal, bias f32[features] zeros), so params and
     checkpoints of either load into the other and `init` draws the same values.
     f32[B, X, Y, Z, C] -> f32[B, X', Y', Z', features] (X' = ceil(X / stride), ...).
+
+    `extra` f32[B, X, Y, Z, E] (optional): the conv of concat([x, extra], -1), computed as
+    conv(x, kernel[..., :C, :]) + conv(extra, kernel[..., C:, :]) with one kernel of C + E input
+    channels (the same params as the concatenated call). The same numbers; under `vmap`, a part whose
+    input is not batched (the object crop shared by all MPC candidates at a rollout's first push) is
+    computed once instead of once per candidate.
     """
     features: int
     kernel_size: Sequence[int] = (3, 3, 3)
@@ -110,14 +116,23 @@ class Conv3D(nn.Module):
     impl: str = "auto"
 
     @nn.compact
-    def __call__(self, x: Array) -> Array:
+    def __call__(self, x: Array, extra: Optional[Array] = None) -> Array:
         ks = tuple(self.kernel_size)
         if x.ndim != 5 or len(ks) != 3:
             raise ValueError(f"Conv3D wants f32[B, X, Y, Z, C] and a 3D kernel, got {x.shape} and {ks}")
-        kernel = self.param("kernel", self.kernel_init, ks + (x.shape[-1], self.features), jnp.float32)
+        if extra is not None and (extra.ndim != 5 or extra.shape[:4] != x.shape[:4]):
+            raise ValueError(f"Conv3D: extra must be f32[B, X, Y, Z, E] beside x {x.shape}, got {extra.shape}")
+        c = x.shape[-1]
+        c_all = c + (0 if extra is None else extra.shape[-1])
+        kernel = self.param("kernel", self.kernel_init, ks + (c_all, self.features), jnp.float32)
         bias = self.param("bias", self.bias_init, (self.features,), jnp.float32) if self.use_bias else None
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias)
-        y = conv3d(x, kernel, self.strides, self.impl)
+        if extra is None:
+            x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias)
+            y = conv3d(x, kernel, self.strides, self.impl)
+        else:
+            x, extra, kernel, bias = nn.dtypes.promote_dtype(x, extra, kernel, bias)
+            y = (conv3d(x, kernel[..., :c, :], self.strides, self.impl)
+                 + conv3d(extra, kernel[..., c:, :], self.strides, self.impl))
         return y if bias is None else y + bias
 
 
@@ -380,11 +395,13 @@ class DynamicsHead(nn.Module):
                  vec: Optional[Array] = None) -> Tuple[Array, Array]:
         if crop.ndim != 5:
             raise ValueError(f"DynamicsHead wants crop f32[B, X, Y, Z, C], got shape {crop.shape}")
-        x = crop if action is None else jnp.concatenate([crop, action.astype(crop.dtype)], axis=-1)
         if len(self.conv_channels) != len(self.conv_strides):
             raise ValueError("DynamicsHead: conv_channels and conv_strides differ in length")
+        x = crop
         for l, (c, s) in enumerate(zip(self.conv_channels, self.conv_strides)):
-            x = nn.relu(Conv3D(c, (3, 3, 3), strides=(s,) * 3, name=f"conv{l}")(x))
+            conv = Conv3D(c, (3, 3, 3), strides=(s,) * 3, name=f"conv{l}")
+            # the first conv sees [crop, action] (split: Conv3D's `extra`, the same numbers and params)
+            x = nn.relu(conv(x, action.astype(x.dtype)) if l == 0 and action is not None else conv(x))
         x = x.reshape(x.shape[0], -1)
         if vec is not None:
             if vec.ndim != 2 or vec.shape[0] != x.shape[0]:

@@ -4,8 +4,12 @@
     out['pos'] f32[T, O, 3], out['quat'] f32[T, O, 4]   poses AFTER each push
     out['dp'] f32[T, O, 3], out['dq'] f32[T, O, 4]      the per-step predicted motions
 
-Pure and jit-able (a `lax.scan` over T), vmap-able over candidate action sequences:
-`jax.vmap(rollout, in_axes=(None, None, 0))(params, state, actions f32[N, T, 4])`.
+Pure and jit-able (a `lax.scan` over T; for 3D feature kinds the first push is taken before the scan),
+vmap-able over candidate action sequences:
+`jax.vmap(rollout, in_axes=(None, None, 0))(params, state, actions f32[N, T, 4])`. Under that vmap the
+first push's crops are the perceived ones, shared by all candidates, so the dynamics head's first conv
+over them (`nets.Conv3D`'s split form: crop part + action part) runs once, not N times: 2.7x fewer
+FLOPs for an H = 1 plan of ours, 13% fewer at H = 5 (`benchmarks/flops.py --plan`).
 `rollout_batch` is the same over a leading batch of scenes.
 
 3D feature kinds ('ours', 'ours-depth'; `ROLLOUT_MODES[kind] == 'features'`), per step t:
@@ -195,7 +199,11 @@ def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: b
             return (pos, quat, cum, crops, masks), (pos, quat, dp, dq)
 
         init = (state.pos, state.quat, _identity_like(state.quat), state.crops, state.masks)
-        _, (P, Q, DP, DQ) = jax.lax.scan(step, init, jnp.swapaxes(actions, 0, 1))
+        # the first push outside the scan: its crops are the perceived ones, not yet per-candidate, so
+        # under a vmap over candidate actions (MPC) the head's crop half of its first conv runs once
+        carry, first = step(init, actions[:, 0])
+        _, rest = jax.lax.scan(step, carry, jnp.swapaxes(actions[:, 1:], 0, 1))
+        P, Q, DP, DQ = (jnp.concatenate([f[None], r], 0) for f, r in zip(first, rest))
     sw = lambda x: jnp.swapaxes(x, 0, 1)
     return {"pos": sw(P), "quat": sw(Q), "dp": sw(DP), "dq": sw(DQ)}
 

@@ -135,21 +135,28 @@ def test_fused_bytes_walks_into_called_computations_and_skips_workspaces():
 
 
 def test_plan_count_is_the_heads_work_times_candidates_and_pushes():
-    """One MPC step's FLOPs: with random shooting the dynamics head runs once per candidate, push and
-    object (the best sequence's final positions are taken from the population's rollouts, not rolled
-    out again), so the head's FLOPs scale exactly with N x H (tiny config, traced only)."""
+    """One MPC step's FLOPs (random shooting, tiny config, traced only). The best sequence's final positions
+    come from the population's rollouts (nothing is rolled out again), and at the first push the head's
+    first conv over the perceived crops (F channels) runs once per object for all N candidates
+    (`nets.Conv3D`'s split form under the rollout's vmap); everything else runs once per candidate, push
+    and object. So head(N, H) = O c + N O (H full - c), with full = the training step's forward head
+    count per object-example and c = that conv's closed-form count (flops.py counts in-bounds taps only)."""
     config, _ = load_config_file(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                               "experiments", "configs", "tiny.py"))
     head = lambda r: sum(x["flops"] for x in r["rows"] if x["module"] == "dynamics")   # noqa: E731
-    a = flops.analyse_plan(config, "ours", 8, 1, flops.CARDS["h100"])
-    b = flops.analyse_plan(config, "ours", 16, 3, flops.CARDS["h100"])
-    assert head(a) > 0 and head(b) == pytest.approx(head(a) * (16 * 3) / (8 * 1))
-    # and per head call it is the training step's forward head count per object-example
     t = flops.analyse(config, "ours", "f32", 2, flops.CARDS["h100"])
     fwd_head = sum(x["flops"] for x in t["rows"] if x["module"] == "dynamics" and x["phase"] == "fwd")
-    per_call_train = fwd_head / (2 * int(config.data.n_objects))
-    per_call_plan = head(a) / (8 * 1 * a["objects"])
-    assert per_call_plan == pytest.approx(per_call_train, rel=1e-6)
+    full = fwd_head / (2 * int(config.data.n_objects))
+    m = config.model
+    S = int(m.crop_size)
+    assert tuple(m.dyn_strides)[0] == 1
+    # crop part of the first conv: 2 x F x C0 FLOPs per in-bounds tap; 'SAME' 3-taps on S voxels: 3S - 2
+    c = 2 * int(m.feat) * int(m.dyn_channels[0]) * (3 * S - 2) ** 3
+    for N, H in ((8, 1), (16, 1), (16, 3)):
+        r = flops.analyse_plan(config, "ours", N, H, flops.CARDS["h100"])
+        O = r["objects"]
+        assert head(r) == pytest.approx(O * c + N * O * (H * full - c), rel=1e-6), (N, H)
+    assert 0 < c < full
 
 
 def test_bf16_train_step_has_no_bf16_scatter_add():

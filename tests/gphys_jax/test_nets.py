@@ -380,3 +380,21 @@ def test_conv3d_channel_padding_is_the_same_conv(monkeypatch):
     for a, b in zip(jax.grad(loss(ours), argnums=(0, 1))(x, k), jax.grad(loss(ref), argnums=(0, 1))(x, k)):
         assert a.shape == b.shape                                               # float32 summation order
         np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_conv3d_extra_input_is_the_concatenated_conv():
+    """Conv3D(x, extra): the params of Conv3D(concat([x, extra])) (same names, shapes, init draws) and its
+    outputs and gradients."""
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 6, 6, 6, 5))
+    e = jax.random.normal(jax.random.PRNGKey(2), (2, 6, 6, 6, 3))
+    m = N.Conv3D(7, strides=(2, 2, 2), impl="xla")
+    cat = jnp.concatenate([x, e], -1)
+    p_cat, p_split = m.init(jax.random.PRNGKey(3), cat), m.init(jax.random.PRNGKey(3), x, e)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p_cat), jax.tree.leaves(p_split)))
+    np.testing.assert_allclose(m.apply(p_cat, x, e), m.apply(p_cat, cat), atol=1e-5, rtol=1e-5)
+    g1 = jax.grad(lambda p: jnp.sum(jnp.sin(m.apply(p, x, e))))(p_cat)
+    g2 = jax.grad(lambda p: jnp.sum(jnp.sin(m.apply(p, cat))))(p_cat)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)):
+        np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="extra"):
+        m.apply(p_cat, x, e[:, :4])

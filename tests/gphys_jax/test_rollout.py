@@ -313,3 +313,26 @@ def test_rollout_background_flag_changes_only_the_crops(skip):
     b = jax.jit(functools.partial(R.rollout, skip=skip))(on, st, ACTIONS)
     np.testing.assert_array_equal(a["dp"][0], b["dp"][0])                       # the first push: perceived crops
     assert not np.allclose(a["dp"][1:], b["dp"][1:], atol=1e-6)
+
+
+def test_first_push_crop_conv_is_shared_by_all_candidates():
+    """Under a vmap over N candidate action sequences (MPC), the head's first conv over the perceived crops
+    (F input channels) runs once for the O objects, not N x O times; its action part (4 channels) per
+    candidate. Only at the first push: later crops are warped per candidate."""
+    from benchmarks.flops import equations
+    cfg = M.ModelConfig(kind="ours", grid=GRID, image_hw=(32, 32), num_objects=O, crop_size=S, feat=F,
+                        dyn_channels=(6, 4, 8, 8), dyn_hidden=16, view_prediction=False)   # 6: no other conv has it
+    from gphys_jax import nets
+    head = nets.DynamicsHead(cfg.dyn_channels, cfg.dyn_strides, cfg.dyn_hidden, cfg.dp_scale)
+    v = head.init(jax.random.PRNGKey(0), jnp.zeros((1, S, S, S, F)), jnp.zeros((1, S, S, S, 4)))
+    params = M.Params({"params": {"dynamics": v["params"]}}, cfg)
+    N, T = 6, 3
+    cands = jnp.broadcast_to(ACTIONS[:T], (N, T, 4))
+    jaxpr = jax.make_jaxpr(jax.vmap(R.rollout, in_axes=(None, None, 0)))(params, _state(), cands)
+    convs = [(e.invars[0].aval.shape, mult) for e, mult in equations(jaxpr)
+             if e.primitive.name == "conv_general_dilated" and e.invars[1].aval.shape[:3] == (3, 3, 3)
+             and e.invars[1].aval.shape[-1] == cfg.dyn_channels[0]]
+    crop_part = sorted((s[0], m) for s, m in convs if s[-1] == F)
+    action_part = sorted((s[0], m) for s, m in convs if s[-1] == 4)
+    assert crop_part == [(O, 1), (N * O, T - 1)], crop_part       # first push: once; later pushes: per candidate
+    assert action_part == [(N * O, 1), (N * O, T - 1)], action_part
