@@ -9,48 +9,34 @@ inference over N = 2,048 crops = 1,024 candidates x 2 objects, as in one MPC ste
 conv of both 3D towers (F2 + 1 = 33 channels: features + occupancy or + seen; 64x64x16, batch 24 =
 8 examples x 3 views for view3d; forward + backward, as in training). Each is timed as is and with
 its input zero-padded to the next multiple of 8 and of 16 (kernel zero-padded to match: the same
-numbers), in f32 and bf16, `nets.conv3d` impl 'xla' (cuDNN on a GPU), jitted, median of --n runs
-after a warm-up. The pad is inside the timed function. Prints a table; writes JSON.
+numbers: `nets.XLA_PAD_CHANNELS`, the switch b2.sh then turns on end to end), in f32 and bf16,
+`nets.conv3d` impl 'xla' (cuDNN on a GPU), jitted, median of --n runs after a warm-up. The pad is inside
+the timed function. Prints a table; writes JSON.
 """
 from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from benchmarks.bench_geometry import _time  # noqa: E402  (median seconds after compile + warm-up)
 from envs.generate import _write_json_atomic  # noqa: E402
-from gphys_jax.nets import conv3d  # noqa: E402
-
-
-def _time(fn, args, n):
-    jax.block_until_ready(fn(*args))
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(ts)
+from gphys_jax import nets  # noqa: E402
 
 
 def _padded(c_in, to):
     return c_in if to == 0 else -(-c_in // to) * to
 
 
-def case_fn(c_pad, stride, grad):
-    def fwd(x, k):
-        c = x.shape[-1]
-        if c_pad > c:
-            x = jnp.pad(x, ((0, 0),) * 4 + ((0, c_pad - c),))
-            k = jnp.pad(k, ((0, 0),) * 3 + ((0, c_pad - c), (0, 0)))
-        return conv3d(x, k, (stride,) * 3, "xla")
+def case_fn(stride, grad):
+    """The conv as the model runs it (`nets.conv3d`, impl 'xla'), jitted; it pads by `nets.XLA_PAD_CHANNELS`
+    when first called (traced)."""
+    fwd = lambda x, k: nets.conv3d(x, k, (stride,) * 3, "xla")  # noqa: E731
     if not grad:
         return jax.jit(fwd)
     return jax.jit(jax.grad(lambda x, k: jnp.sum(fwd(x, k).astype(jnp.float32) ** 2), argnums=(0, 1)))
@@ -81,7 +67,11 @@ def main():
                 cp = _padded(c_in, to)
                 if to == 16 and cp == _padded(c_in, 8):
                     continue                     # padding to 16 is the same as to 8 here
-                ms = _time(case_fn(cp, stride, grad), (x, k), args.n)
+                nets.XLA_PAD_CHANNELS = to       # read when _time's first call traces the conv
+                try:
+                    ms = _time(case_fn(stride, grad), (x, k), args.n) * 1e3
+                finally:
+                    nets.XLA_PAD_CHANNELS = 0
                 base = ms if to == 0 else base
                 rows.append(dict(case=name, shape=list(shape), c_in=c_in, c_padded=cp, c_out=c_out, stride=stride,
                                  phase="fwd+bwd" if grad else "fwd", dtype=jnp.dtype(dt).name, ms=ms,
