@@ -6,7 +6,8 @@
 Rollouts: gphys_jax.mpc.analytic_rollout (2 objects) and, when gphys_jax.model imports, a freshly
 initialised learned model ('xyz', 'ours', and 'ours_s2': ours with `dyn_strides=(2,2,2,1)`, a
 first head conv at stride 2, 8x fewer FLOPs per plan by `benchmarks/flops.py --plan`, timed at
-N = 1,024 only; 'ours_bf16' and 'ours_s2_bf16': the same two in bfloat16 compute, N = 1,024 only; gphys_jax.model.rollout if it exists, else mpc.rollout_from_predict(model.predict))
+N = 1,024 only; 'ours_bf16' and 'ours_s2_bf16': the same two in bfloat16 compute, N = 1,024 only;
+gphys_jax.model.rollout if it exists, else mpc.rollout_from_predict(model.predict))
 on the state `perceive` gives for random views; perception is timed separately. `--small`: N in
 64/256, the learned 'ours' model at a small config, H = 1 only for it. Prints a table and writes JSON.
 """
