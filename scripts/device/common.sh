@@ -13,11 +13,18 @@ export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
 R="python3 -m experiments.reproduce --out /tmp/repro"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a $OUT/gpu.txt
 python3 -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a $OUT/gpu.txt
+# The device tool returns at most 8 files from $OUT (16 MiB each): pack the run's small result files (JSON, logs,
+# tables, figures, videos, the datasets' manifests; no data, checkpoints or XLA cache) into ONE tarball,
+# $OUT/repro.tgz; where that would pass 15 MiB, the videos are left out. Unpack here with tar xzf.
 pack() {
-  mkdir -p $OUT/repro
-  (cd /tmp/repro 2>/dev/null && find . -path ./data -prune -o -path ./jax_cache -prune -o -path '*/checkpoints' -prune -o -type f \
-     \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.log' -o -name '*.png' -o -name '*.gif' -o -name '*.mp4' -o -name '*.txt' -o -name '*.csv' \) -size -8M -print \
-     | while read f; do mkdir -p "$OUT/repro/$(dirname "$f")"; cp "$f" "$OUT/repro/$f"; done)
-  (cd /tmp/repro/data 2>/dev/null && for d in */; do [ -f "$d/manifest.json" ] && mkdir -p $OUT/repro/data/$d && cp $d/manifest.json $OUT/repro/data/$d/; done)
+  [ -d /tmp/repro ] || return 0
+  (cd /tmp/repro && { find . -path ./data -prune -o -path ./jax_cache -prune -o -path '*/checkpoints' -prune -o -type f \
+     \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.log' -o -name '*.png' -o -name '*.gif' -o -name '*.mp4' \
+        -o -name '*.txt' -o -name '*.csv' \) -size -8M -print; find ./data -maxdepth 2 -name manifest.json 2>/dev/null; } > /tmp/pack.list
+   tar czf $OUT/repro.tgz -T /tmp/pack.list
+   if [ $(stat -c %s $OUT/repro.tgz) -gt 15728640 ]; then
+     grep -v -e '\.gif$' -e '\.mp4$' /tmp/pack.list > /tmp/pack.small; tar czf $OUT/repro.tgz -T /tmp/pack.small
+     echo "pack: videos left out (the tarball would pass 15 MiB)"; fi
+   echo "pack: $(wc -l < /tmp/pack.list) files, $(du -h $OUT/repro.tgz | cut -f1) in \$OUT/repro.tgz")
   true
 }
