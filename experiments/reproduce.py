@@ -62,6 +62,11 @@ first conv at stride 2, 7.8x less arithmetic per MPC plan (`benchmarks/flops.py 
 gives the head's channels, not its strides). At quickstart scale it was as good as stride 1 in
 translation and 0.3-1.2 deg worse in rotation (2 seeds, 1 and 2 objects; docs/RESULTS.md "The head's
 first stride").
+`--sizes bf16=1` trains (and evaluates) ours and ours-depth in bf16 compute (`model.compute_dtype`; params,
+losses and Adam stay f32): on the H200 of 2026-12-20 ours trained at 829 ex/s in bf16 against 592 in f32
+(batch 32, benchmarks/RESULTS.md), so the same seconds give it about 1.4x the steps. At quickstart scale a
+bf16-trained ours was as good as f32 (docs/RESULTS.md "bf16 compute, trained"), and an f32-trained one ran
+in bf16 to within 0.08 mm. The pose baselines are small and stay f32.
 Control stages run each model's episodes as `control_shards` parallel processes and merge them;
 control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
@@ -100,12 +105,12 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
     "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=120, batch=8, steps=100000, episodes=48, control_shards=6,
-                  push_frame=0, unroll=1, background=0, l2=0, mask_input=0, head_s2=0,
+                  push_frame=0, unroll=1, background=0, l2=0, mask_input=0, head_s2=0, bf16=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=3, control_shards=2,
-                  push_frame=0, unroll=1, background=0, l2=0, mask_input=0, head_s2=0,
+                  push_frame=0, unroll=1, background=0, l2=0, mask_input=0, head_s2=0, bf16=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
@@ -222,6 +227,8 @@ def _model_overrides(out: str, sc: dict, n_obj: int, kind: str) -> list[str]:
         extra.append("--config.model.dyn_mask_input=True")
     if sc.get("head_s2") and kind in ("ours", "ours-depth"):   # head_s2=1: the head's first conv at stride 2
         extra.append("--config.model.dyn_strides=(2,2,2,1)")
+    if sc.get("bf16") and kind in ("ours", "ours-depth"):   # bf16=1: bf16 compute (params, losses, Adam stay f32)
+        extra.append("--config.model.compute_dtype=bfloat16")
     return [f"--config.model.kind={kind}", f"--config.data.path={os.path.join(out, 'data', f'paper_{n_obj}obj')}",
             f"--config.name=paper_{n_obj}obj_{kind}", *extra, *sc["extra_train"]]
 

@@ -186,24 +186,30 @@ def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: b
         voxel = _crop_voxel(state)
         nxt = jax.vmap(functools.partial(next_crops, voxel=voxel))
 
-        def step(carry, a):
+        def step(carry, a, crop_next=True):
             pos, quat, cum, crops, masks = carry
             dp, dq = M.predict_batch(params, state.replace(pos=pos, quat=quat, crops=crops, masks=masks), a)
             pos, quat = geo.compose_motion(pos, quat, dp, dq)
             cum = geo.quat_mul(dq, cum)                                  # rotation since t = 0
-            bg = _backgrounds(params, state, pos)
-            if skip:
-                crops, masks = nxt(state.crops, state.masks, cum, pos, valid, background=bg)
-            else:
-                crops, masks = nxt(crops, masks, dq, pos, valid, background=bg)
+            if crop_next:                                                # not after the last push
+                bg = _backgrounds(params, state, pos)
+                if skip:
+                    crops, masks = nxt(state.crops, state.masks, cum, pos, valid, background=bg)
+                else:
+                    crops, masks = nxt(crops, masks, dq, pos, valid, background=bg)
             return (pos, quat, cum, crops, masks), (pos, quat, dp, dq)
 
         init = (state.pos, state.quat, _identity_like(state.quat), state.crops, state.masks)
         # the first push outside the scan: its crops are the perceived ones, not yet per-candidate, so
-        # under a vmap over candidate actions (MPC) the head's crop half of its first conv runs once
-        carry, first = step(init, actions[:, 0])
-        _, rest = jax.lax.scan(step, carry, jnp.swapaxes(actions[:, 1:], 0, 1))
-        P, Q, DP, DQ = (jnp.concatenate([f[None], r], 0) for f, r in zip(first, rest))
+        # under a vmap over candidate actions (MPC) the head's crop half of its first conv runs once;
+        # with one push (MPC's default horizon) there is no scan and no next crops to compose
+        T = actions.shape[1]
+        carry, first = step(init, actions[:, 0], crop_next=T > 1)
+        if T > 1:
+            _, rest = jax.lax.scan(step, carry, jnp.swapaxes(actions[:, 1:], 0, 1))
+            P, Q, DP, DQ = (jnp.concatenate([f[None], r], 0) for f, r in zip(first, rest))
+        else:
+            P, Q, DP, DQ = (f[None] for f in first)
     sw = lambda x: jnp.swapaxes(x, 0, 1)
     return {"pos": sw(P), "quat": sw(Q), "dp": sw(DP), "dq": sw(DQ)}
 

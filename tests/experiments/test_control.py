@@ -150,6 +150,14 @@ def test_reproduce_push_frame_overrides_build_the_models():
                                     *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
         want = (2, 2, 2, 1) if kind in ("ours", "ours-depth") else (1, 2, 2, 2)
         assert tuple(train.build_model_config(config).dyn_strides) == want, kind
+    # --sizes bf16=1: the 3D feature kinds compute in bf16, the pose baselines stay f32
+    sc = dict(reproduce.SCALES["paper"], bf16=1)
+    for kind in reproduce.MODELS:
+        config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
+                                    *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
+        want = "bfloat16" if kind in ("ours", "ours-depth") else "float32"
+        assert train.build_model_config(config).compute_dtype == want, kind
+    assert not any("compute_dtype" in o for o in reproduce._model_overrides("/tmp/r", reproduce.SCALES["paper"], 1, "ours"))
     # --sizes unroll=5: the 3D feature kinds train on teacher-forced unrolls, the pose baselines do not
     sc = dict(reproduce.SCALES["paper"], unroll=5)
     for kind in reproduce.MODELS:

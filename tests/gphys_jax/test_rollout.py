@@ -336,3 +336,20 @@ def test_first_push_crop_conv_is_shared_by_all_candidates():
     action_part = sorted((s[0], m) for s, m in convs if s[-1] == 4)
     assert crop_part == [(O, 1), (N * O, T - 1)], crop_part       # first push: once; later pushes: per candidate
     assert action_part == [(N * O, 1), (N * O, T - 1)], action_part
+
+
+def test_one_push_rollout_composes_no_next_crops():
+    """With one push (MPC's default horizon) the rollout is the first step alone: no scan, and none of
+    `next_crops`' gathers (their crops would never be read); its output equals the first step of a
+    longer rollout of the same push."""
+    cfg = M.ModelConfig(kind="_test_fake", grid=GRID, image_hw=(32, 32), num_objects=O, crop_size=S, feat=F)
+    params = M.Params(_fake_init(cfg, None), cfg)
+    st = _state()
+    from benchmarks.flops import equations       # every equation, nested ones (scan bodies, pjit) too
+    prims = lambda T: {e.primitive.name for e, _ in equations(jax.make_jaxpr(R.rollout)(params, st, ACTIONS[:T]))}
+    assert "scan" not in prims(1) and "gather" not in prims(1), prims(1)
+    assert {"scan", "gather"} <= prims(3)
+    one, three = R.rollout(params, st, ACTIONS[:1]), R.rollout(params, st, ACTIONS[:3])
+    for k in one:
+        assert one[k].shape[0] == 1
+        np.testing.assert_allclose(one[k], three[k][:1], rtol=1e-6, atol=1e-7)
