@@ -38,6 +38,7 @@ step data1 90 $R --stages data1
 step train_bf16 180 python3 benchmarks/bench_train.py --kinds ours --batch-sizes 32 --dtypes bf16 --data $D --out /tmp/b2/train_bf16.json
 step mpc 200 python3 benchmarks/bench_mpc.py --repeats 3 --models ours,ours_s2,ours_bf16 --out /tmp/b2/mpc.json
 step train_f32 180 python3 benchmarks/bench_train.py --eval --kinds ours --batch-sizes 32 --dtypes f32 --data $D --out /tmp/b2/train_f32.json
+step train_bf16_b64 180 python3 benchmarks/bench_train.py --kinds ours --batch-sizes 64 --dtypes bf16 --data $D --out /tmp/b2/train_bf16_b64.json
 step train_pad8 180 python3 benchmarks/bench_train.py --kinds ours --batch-sizes 32 --dtypes bf16,f32 --pad-channels 8 --data $D --out /tmp/b2/train_pad8.json
 step encoder 170 python3 benchmarks/bench_encoder.py --torch-variants default --out /tmp/b2/encoder.json
 step train_kinds 170 python3 benchmarks/bench_train.py --eval --kinds ours-depth,xyz,2d-multiview --batch-sizes 32 --dtypes f32 --data $D --out /tmp/b2/train_kinds.json
