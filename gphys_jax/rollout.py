@@ -201,15 +201,19 @@ def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: b
 
         init = (state.pos, state.quat, _identity_like(state.quat), state.crops, state.masks)
         # the first push outside the scan: its crops are the perceived ones, not yet per-candidate, so
-        # under a vmap over candidate actions (MPC) the head's crop half of its first conv runs once;
-        # with one push (MPC's default horizon) there is no scan and no next crops to compose
+        # under a vmap over candidate actions (MPC) the head's crop half of its first conv runs once.
+        # The last push outside it too: nothing reads the crops after it, so they are not composed
+        # (with one push, MPC's default horizon, there is no scan and no composition at all)
         T = actions.shape[1]
         carry, first = step(init, actions[:, 0], crop_next=T > 1)
+        outs = [jax.tree_util.tree_map(lambda x: x[None], first)]
+        if T > 2:
+            carry, rest = jax.lax.scan(step, carry, jnp.swapaxes(actions[:, 1:T - 1], 0, 1))
+            outs.append(rest)
         if T > 1:
-            _, rest = jax.lax.scan(step, carry, jnp.swapaxes(actions[:, 1:], 0, 1))
-            P, Q, DP, DQ = (jnp.concatenate([f[None], r], 0) for f, r in zip(first, rest))
-        else:
-            P, Q, DP, DQ = (f[None] for f in first)
+            _, last = step(carry, actions[:, T - 1], crop_next=False)
+            outs.append(jax.tree_util.tree_map(lambda x: x[None], last))
+        P, Q, DP, DQ = (jnp.concatenate(parts, 0) for parts in zip(*outs))
     sw = lambda x: jnp.swapaxes(x, 0, 1)
     return {"pos": sw(P), "quat": sw(Q), "dp": sw(DP), "dq": sw(DQ)}
 

@@ -332,16 +332,20 @@ def test_first_push_crop_conv_is_shared_by_all_candidates():
     convs = [(e.invars[0].aval.shape, mult) for e, mult in equations(jaxpr)
              if e.primitive.name == "conv_general_dilated" and e.invars[1].aval.shape[:3] == (3, 3, 3)
              and e.invars[1].aval.shape[-1] == cfg.dyn_channels[0]]
-    crop_part = sorted((s[0], m) for s, m in convs if s[-1] == F)
-    action_part = sorted((s[0], m) for s, m in convs if s[-1] == 4)
-    assert crop_part == [(O, 1), (N * O, T - 1)], crop_part       # first push: once; later pushes: per candidate
-    assert action_part == [(N * O, 1), (N * O, T - 1)], action_part
+    def runs(c):                                                  # batch -> times run (scan bodies count T - 2)
+        out = {}
+        for s, m in convs:
+            if s[-1] == c:
+                out[s[0]] = out.get(s[0], 0) + m
+        return out
+    assert runs(F) == {O: 1, N * O: T - 1}, runs(F)               # first push: once; later pushes: per candidate
+    assert runs(4) == {N * O: T}, runs(4)
 
 
 def test_one_push_rollout_composes_no_next_crops():
     """With one push (MPC's default horizon) the rollout is the first step alone: no scan, and none of
     `next_crops`' gathers (their crops would never be read); its output equals the first step of a
-    longer rollout of the same push."""
+    longer rollout of the same push. After the last push of a longer rollout no crops are composed."""
     cfg = M.ModelConfig(kind="_test_fake", grid=GRID, image_hw=(32, 32), num_objects=O, crop_size=S, feat=F)
     params = M.Params(_fake_init(cfg, None), cfg)
     st = _state()
@@ -349,6 +353,18 @@ def test_one_push_rollout_composes_no_next_crops():
     prims = lambda T: {e.primitive.name for e, _ in equations(jax.make_jaxpr(R.rollout)(params, st, ACTIONS[:T]))}
     assert "scan" not in prims(1) and "gather" not in prims(1), prims(1)
     assert {"scan", "gather"} <= prims(3)
+    # T pushes compose T - 1 sets of next crops (none after the last push): count next_crops' calls
+    calls = []
+    orig = R.next_crops
+    try:
+        R.next_crops = lambda *a, **k: (calls.append(1), orig(*a, **k))[1]
+        for T in (1, 2, 3, 5):
+            calls.clear()
+            jax.clear_caches()                                    # rollout's inner jit would not retrace
+            jax.make_jaxpr(R.rollout)(params, st, jnp.resize(ACTIONS, (T, 4)))
+            assert len(calls) == min(T - 1, 2), (T, len(calls))   # traced: after the first push, in the scan body
+    finally:
+        R.next_crops = orig
     one, three = R.rollout(params, st, ACTIONS[:1]), R.rollout(params, st, ACTIONS[:3])
     for k in one:
         assert one[k].shape[0] == 1
