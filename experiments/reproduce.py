@@ -64,9 +64,10 @@ translation and 0.3-1.2 deg worse in rotation (2 seeds, 1 and 2 objects; docs/RE
 first stride").
 `--sizes bf16=1` trains (and evaluates) ours and ours-depth in bf16 compute (`model.compute_dtype`; params,
 losses and Adam stay f32): on the H200 of 2026-12-20 ours trained at 829 ex/s in bf16 against 592 in f32
-(batch 32, benchmarks/RESULTS.md), so the same seconds give it about 1.4x the steps. At quickstart scale a
-bf16-trained ours was as good as f32 (docs/RESULTS.md "bf16 compute, trained"), and an f32-trained one ran
-in bf16 to within 0.08 mm. The pose baselines are small and stay f32.
+(batch 32, benchmarks/RESULTS.md), so the same seconds give it about 1.4x the steps. Off by default: at
+quickstart scale, over 3 seeds, bf16-trained ours was 1.3 mm worse on one push and 20 mm worse after five
+than f32 (not significant at 3 seeds; docs/RESULTS.md "bf16 compute, trained: three seeds"). The pose
+baselines are small and stay f32.
 Control stages run each model's episodes as `control_shards` parallel processes and merge them;
 control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
 Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
