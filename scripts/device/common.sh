@@ -28,3 +28,48 @@ pack() {
    echo "pack: $(wc -l < /tmp/pack.list) files, $(du -h $OUT/repro.tgz | cut -f1) in \$OUT/repro.tgz")
   true
 }
+
+# Benchmark steps under one time budget (b2.sh, b4.sh): the calling script sets T (seconds for the whole call) and
+# t0=$(date +%s). `step NAME MAXSECONDS cmd...` runs cmd with min(MAX, time left - 5), its log in /tmp/b2/NAME.log
+# (the benchmark is to write /tmp/b2/NAME.json, partial JSON too: the benchmarks write after every row), a
+# NAME.context.json listing the other GPU processes; then every step's JSON so far is merged into $OUT/b2.json and
+# the logs into $OUT/b2.log (the device tool returns at most 8 files). A step that finished (rc 0) is skipped by a
+# later call while the machine is still warm (/tmp/b2done).
+left() { echo $(( T - ($(date +%s) - t0) )); }
+collect() {
+  python3 - <<'PY'
+import glob, json, os
+out = {}
+for f in sorted(glob.glob("/tmp/b2/*.json")):
+    try:
+        out[os.path.basename(f)[:-5]] = json.load(open(f))
+    except ValueError as e:
+        out[os.path.basename(f)[:-5]] = {"unreadable": str(e)}
+json.dump(out, open(os.environ["OUT"] + "/b2.json", "w"), indent=1)
+PY
+  for f in /tmp/b2/*.log; do echo "##### $f"; grep -v cuda_timer "$f"; done > $OUT/b2.log 2>/dev/null
+}
+step() {
+  local n=$1 m=$2; shift 2; local l=$(( $(left) - 5 )); [ $l -gt $m ] && l=$m
+  mkdir -p /tmp/b2done /tmp/b2
+  [ -f /tmp/b2done/$n ] && { echo "== $n: done in an earlier call"; return; }
+  [ $l -lt 20 ] && { echo "== $n: skipped, $l s left"; return; }
+  python3 -c "import json,time; from experiments.reproduce import gpu_processes; json.dump(dict(other_gpu_processes=gpu_processes(), started=time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())), open('/tmp/b2/$n.context.json','w'))"
+  local s=$(date +%s); echo "== $n (limit $l s)"
+  timeout $l "$@" > /tmp/b2/$n.log 2>&1; local rc=$?
+  echo "== $n rc $rc in $(( $(date +%s) - s )) s"; grep -v cuda_timer /tmp/b2/$n.log | tail -${TAILN:-14}
+  [ $rc -eq 0 ] && touch /tmp/b2done/$n
+  collect
+}
+
+# Tables for N objects (t1.sh: 1, t2.sh: 2) in one call of T seconds with sizes S: dataN, trainN, then controlN
+# beside evalN (waited for by pid: t1.sh's earlier `pgrep -f 'stages control1'` matched its own bash -c and waited
+# until the time limit), then the stages named after N (t2: control_mjx) and the report; every stage resumes from
+# what an earlier call left on disk; the results come back as $OUT/repro.tgz (pack).
+tables() {
+  local n=$1; shift; local t0=$(date +%s)
+  timeout $T bash -c "$R --sizes $S --stages data$n && $R --sizes $S --stages train$n && { $R --sizes $S --stages control$n > /tmp/repro_control$n.out 2>&1 & c=\$!; $R --sizes $S --stages eval$n; wait \$c;$(for x in "$@"; do printf ' %s --sizes %s --stages %s;' "$R" "$S" "$x"; done) $R --sizes $S --stages report; }" 2>&1 | tail -80
+  tail -30 /tmp/repro_control$n.out
+  echo "tables $n took $(( $(date +%s) - t0 )) s"
+  pack
+}
