@@ -342,7 +342,7 @@ def test_first_push_crop_conv_is_shared_by_all_candidates():
     assert runs(4) == {N * O: T}, runs(4)
 
 
-def test_one_push_rollout_composes_no_next_crops():
+def test_one_push_rollout_composes_no_next_crops(monkeypatch):
     """With one push (MPC's default horizon) the rollout is the first step alone: no scan, and none of
     `next_crops`' gathers (their crops would never be read); its output equals the first step of a
     longer rollout of the same push. After the last push of a longer rollout no crops are composed."""
@@ -356,15 +356,13 @@ def test_one_push_rollout_composes_no_next_crops():
     # T pushes compose T - 1 sets of next crops (none after the last push): count next_crops' calls
     calls = []
     orig = R.next_crops
-    try:
-        R.next_crops = lambda *a, **k: (calls.append(1), orig(*a, **k))[1]
-        for T in (1, 2, 3, 5):
-            calls.clear()
-            jax.clear_caches()                                    # rollout's inner jit would not retrace
-            jax.make_jaxpr(R.rollout)(params, st, jnp.resize(ACTIONS, (T, 4)))
-            assert len(calls) == min(T - 1, 2), (T, len(calls))   # traced: after the first push, in the scan body
-    finally:
-        R.next_crops = orig
+    monkeypatch.setattr(R, "next_crops", lambda *a, **k: (calls.append(1), orig(*a, **k))[1])
+    for T in (1, 2, 3, 5):
+        calls.clear()
+        jax.clear_caches()                                        # rollout's inner jit would not retrace
+        jax.make_jaxpr(R.rollout)(params, st, jnp.resize(ACTIONS, (T, 4)))
+        assert len(calls) == min(T - 1, 2), (T, len(calls))       # traced: after the first push, in the scan body
+    monkeypatch.undo()
     one, three = R.rollout(params, st, ACTIONS[:1]), R.rollout(params, st, ACTIONS[:3])
     for k in one:
         assert one[k].shape[0] == 1
