@@ -274,14 +274,17 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                 md.append(f"| | zero motion (mm / deg) | {_cell(zero['zero_trans_mm'])} / {_cell(zero['zero_rot_deg'])} |"
                           + " |" * (len(kinds) - 1))
         md.append("")
-    # multi-step
+    # multi-step and Figure 2 are per test set; 1- and 2-object evaluations both call theirs 'test', so
+    # when the results mix object counts each set is keyed (and its files named) with its count: test_1obj
+    mixed = len({r["meta"]["n_objects"] for r in results}) > 1
+    set_key = lambda meta, label: f"{label}_{meta['n_objects']}obj" if mixed else label
     ms_json: dict = {}
     figs = []
     for r in results:
         meta = r["meta"]
         for label, d in r["datasets"].items():
             for views, m in d.get("multistep", {}).items():
-                ms_json.setdefault(f"{label}/{views}/{meta['boxes']}", {})[meta["kind"]] = m
+                ms_json.setdefault(f"{set_key(meta, label)}/{views}/{meta['boxes']}", {})[meta["kind"]] = m
     if ms_json:
         md += ["## Multi-step prediction error per unroll step (section 4.2)", "",
                "From the initial observation of each test trajectory; poses after each push vs ground truth. "
@@ -317,7 +320,7 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
         for r in results:
             for label, d in r["datasets"].items():
                 for ex in d.get("figure_examples", []):
-                    by_set.setdefault(label, {}).setdefault(ex["traj"], []).append((r["meta"]["kind"], r["meta"]["boxes"], ex))
+                    by_set.setdefault(set_key(r["meta"], label), {}).setdefault(ex["traj"], []).append((r["meta"]["kind"], r["meta"]["boxes"], ex))
         for label, per_traj in sorted(by_set.items()):
             # several models: the trajectory most of them have; one model: its first few trajectories
             order = sorted(per_traj, key=lambda t: (-len(per_traj[t]), t))
@@ -341,10 +344,12 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
     det = [(r["meta"], label, v, s) for r in results for label, d in r["datasets"].items()
            for v, s in d.get("detection", {}).items()]
     if det:
-        md += ["## 3D detection", "", "| Model | Set | Views | AP@0.25 | AP@0.5 | mask IoU | n gt objects |",
-               "|---|---|---|---|---|---|---|"]
-        for meta, label, v, s in det:
-            md.append(f"| {KIND_LABEL.get(meta['kind'], meta['kind'])} | {label} | {v} | {s.get('ap@0.25', float('nan')):.3f} | "
+        md += ["## 3D detection", "", "| Model | Objects | Set | Views | evaluation | AP@0.25 | AP@0.5 | mask IoU | n gt objects |",
+               "|---|---|---|---|---|---|---|---|---|"]
+        for meta, label, v, s in sorted(det, key=lambda x: (x[0]["n_objects"], _kinds(results).index(x[0]["kind"]),
+                                                              x[1], -int(x[2]), x[0]["boxes"])):
+            md.append(f"| {KIND_LABEL.get(meta['kind'], meta['kind'])} | {meta['n_objects']} | {label} | {v} | "
+                      f"{meta['boxes']} boxes | {s.get('ap@0.25', float('nan')):.3f} | "
                       f"{s.get('ap@0.5', float('nan')):.3f} | {s.get('mask_iou', float('nan')):.3f} | {s.get('num_gt', 0)} |")
         md.append("")
     md += ["## Evaluations", "", "| Model | boxes | objects | checkpoint | step |", "|---|---|---|---|---|"]

@@ -75,7 +75,8 @@ share the 16 CPU cores with those jobs.
 
 `scripts/device/` holds these calls as scripts (b1: data1 + bench; b2: data1 + the whole speed record in
 priority order, every benchmark's JSON merged into $OUT/b2.json, steps already done skipped on a warm machine; t1: the
-1-object models, eval and control; t2: the same for 2 objects, then the MJX bound; b3: a short MPC / MJX / throughput fallback, with N=64 on a small paper_1obj set so the
+1-object models, eval and control; t2: the same for 2 objects, then the MJX bound; b5: after t1 and t2 on the same
+warm machine, the speed record issue 8 asks for (training ex/s per model, eval ex/s, MPC, JAX vs PyTorch); b3: a short MPC / MJX / throughput fallback, with N=64 on a small paper_1obj set so the
 throughput comes with the loader's GPU-busy fraction; bh: the head study from a carried sim cache). The device tool
 returns at most 8 files, so b1, b3, t1 and t2 pack OUT's results into one tarball, $OUT/repro.tgz (`common.sh`'s pack).
 Children share a persistent XLA compilation cache in OUT/jax_cache (set JAX_COMPILATION_CACHE_DIR to move it).

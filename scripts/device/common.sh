@@ -29,7 +29,7 @@ pack() {
   true
 }
 
-# Benchmark steps under one time budget (b2.sh, b4.sh): the calling script sets T (seconds for the whole call) and
+# Benchmark steps under one time budget (b2.sh, b4.sh, b5.sh): the calling script sets T (seconds for the whole call) and
 # t0=$(date +%s). `step NAME MAXSECONDS cmd...` runs cmd with min(MAX, time left - 5), its log in /tmp/b2/NAME.log
 # (the benchmark is to write /tmp/b2/NAME.json, partial JSON too: the benchmarks write after every row), a
 # NAME.context.json listing the other GPU processes; then every step's JSON so far is merged into $OUT/b2.json and
@@ -67,8 +67,9 @@ step() {
 # until the time limit), then the stages named after N (t2: control_mjx) and the report; every stage resumes from
 # what an earlier call left on disk; the results come back as $OUT/repro.tgz (pack).
 tables() {
-  local n=$1; shift; local t0=$(date +%s)
-  timeout $T bash -c "$R --sizes $S --stages data$n && $R --sizes $S --stages train$n && { $R --sizes $S --stages control$n > /tmp/repro_control$n.out 2>&1 & c=\$!; $R --sizes $S --stages eval$n; wait \$c;$(for x in "$@"; do printf ' %s --sizes %s --stages %s;' "$R" "$S" "$x"; done) $R --sizes $S --stages report; }" 2>&1 | tail -80
+  local n=$1; shift; local t0=$(date +%s); local d=data$n
+  [ $n = 1 ] && d=data1n   # with the novel-object set, so eval1 evaluates it (2026-12-20's t1 ran before data2 made it)
+  timeout $T bash -c "$R --sizes $S --stages $d && $R --sizes $S --stages train$n && { $R --sizes $S --stages control$n > /tmp/repro_control$n.out 2>&1 & c=\$!; $R --sizes $S --stages eval$n; wait \$c;$(for x in "$@"; do printf ' %s --sizes %s --stages %s;' "$R" "$S" "$x"; done) $R --sizes $S --stages report; }" 2>&1 | tail -80
   tail -30 /tmp/repro_control$n.out
   echo "tables $n took $(( $(date +%s) - t0 )) s"
   pack

@@ -153,6 +153,23 @@ def test_evaluate_cli_end_to_end(tiny_run, tmp_path):
     rmd = (tmp_path / "rep" / "results.md").read_text()
     assert "| XYZ | 2D-multiview |" in rmd.replace("Setting | Metric | ", "")
     assert (tmp_path / "rep" / "fig2_test.png").exists()
+    # 1- and 2-object evaluations both name their set 'test': each keeps its own multi-step table and figures
+    # (the 2026-12-20 GPU report showed the 1-object curves replaced by the 2-object ones)
+    two = json.loads((out / "eval.json").read_text())
+    n0 = two["meta"]["n_objects"]
+    n1 = two["meta"]["n_objects"] = 3 - n0 if n0 in (1, 2) else 1
+    for c in two["datasets"]["test"]["multistep"]["1"]["skip"]["trans_mm"]:
+        c["mean"] = 777.0
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "eval.json").write_text(json.dumps(two))
+    report.main(["--results", str(out), str(tmp_path / "c"), "--out", str(tmp_path / "rep2")])
+    rmd = (tmp_path / "rep2" / "results.md").read_text()
+    orig = rmd.split(f"### test_{n0}obj: 1 view")[1].split("###")[0]
+    changed = rmd.split(f"### test_{n1}obj: 1 view")[1].split("###")[0]
+    assert "777.00" in changed and "777.00" not in orig
+    for f in (f"multistep_test_{n0}obj_1v.png", f"multistep_test_{n1}obj_1v.png", f"fig2_test_{n0}obj.png",
+              f"fig2_test_{n1}obj.png"):
+        assert (tmp_path / "rep2" / f).exists(), f
 
 
 def test_evaluate_cli_bad_input_is_one_line(tiny_run):
@@ -311,3 +328,20 @@ def test_control_closed_loop_with_a_trained_checkpoint(tiny_run, tmp_path):
     with pytest.raises(ConfigError, match="no checkpoint in .*bare.checkpoints"):
         evaluate.load_checkpoint(run_config(str(bare)), str(bare), log=lambda *a: None)
     assert sorted(os.listdir(bare)) == ["config.json"]
+
+
+def test_report_detection_rows_name_objects_and_boxes(tmp_path):
+    """The detection table tells a 1-object from a 2-object set and a gt-box from a detected-box evaluation."""
+    from experiments import report
+    stat = lambda m: {"mean": m, "std": 1.0, "ci95": 0.5, "median": m, "n": 10}
+    def res(n_obj, boxes, ap):
+        return {"meta": {"kind": "ours", "boxes": boxes, "n_objects": n_obj, "step": 1},
+                "datasets": {"test": {"single_step": {"3": {"trans_mm": stat(20.0), "rot_deg": stat(5.0)}},
+                                      "detection": {"3": {"num_gt": 10 * n_obj, "ap@0.25": ap, "ap@0.5": ap / 2,
+                                                          "mask_iou": 0.5}}}}}
+    report.build_report([res(2, "gt", 0.9), res(1, "detected", 0.8), res(1, "gt", 0.7)], str(tmp_path), figures=False)
+    det = (tmp_path / "results.md").read_text().split("## 3D detection")[1].split("## ")[0]
+    rows = [r for r in det.splitlines() if r.startswith("| ours")]
+    assert rows == ["| ours | 1 | test | 3 | detected boxes | 0.800 | 0.400 | 0.500 | 10 |",
+                    "| ours | 1 | test | 3 | gt boxes | 0.700 | 0.350 | 0.500 | 10 |",
+                    "| ours | 2 | test | 3 | gt boxes | 0.900 | 0.450 | 0.500 | 20 |"]
