@@ -15,12 +15,13 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee -a $O
 python3 -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a $OUT/gpu.txt
 # The device tool returns at most 8 files from $OUT (16 MiB each): pack the run's small result files (JSON, logs,
 # tables, figures, videos, the datasets' manifests; no data, checkpoints or XLA cache) into ONE tarball,
-# $OUT/repro.tgz; where that would pass 15 MiB, the videos are left out. Unpack here with tar xzf.
+# $OUT/repro.tgz, with evaluate's per-example errors.npz (for experiments.compare's paired intervals); where
+# that would pass 15 MiB, the videos are left out. Unpack here with tar xzf.
 pack() {
   [ -d /tmp/repro ] || return 0
   (cd /tmp/repro && { find . -path ./data -prune -o -path ./jax_cache -prune -o -path '*/checkpoints' -prune -o -type f \
      \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' -o -name '*.log' -o -name '*.png' -o -name '*.gif' -o -name '*.mp4' \
-        -o -name '*.txt' -o -name '*.csv' \) -size -8M -print; find ./data -maxdepth 2 -name manifest.json 2>/dev/null; } > /tmp/pack.list
+        -o -name '*.txt' -o -name '*.csv' -o -name 'errors.npz' \) -size -8M -print; find ./data -maxdepth 2 -name manifest.json 2>/dev/null; } > /tmp/pack.list
    tar czf $OUT/repro.tgz -T /tmp/pack.list
    if [ $(stat -c %s $OUT/repro.tgz) -gt 15728640 ]; then
      grep -v -e '\.gif$' -e '\.mp4$' /tmp/pack.list > /tmp/pack.small; tar czf $OUT/repro.tgz -T /tmp/pack.small
