@@ -112,6 +112,11 @@ def _sub_jaxprs(eqn):
                 yield x, mult
 
 
+# path elements of a compiled op_name that are control flow, not modules ('.../while/body/closed_call/...')
+_CONTROL = {"while", "body", "cond", "closed_call", "core_call", "remat", "checkpoint", "scan", "pjit", "custom_jvp_call",
+            "custom_vjp_call", "custom_vjp_call_jaxpr"}
+
+
 def module_of(name_stack: str) -> tuple[str, str]:
     """('fwd' | 'bwd', module) from a name stack such as
     'transpose(jvp(GeometryAwareNet.scene))/view3d/down0/conv': the first path element after the
@@ -120,7 +125,7 @@ def module_of(name_stack: str) -> tuple[str, str]:
     ('crop'), else to '(outside modules)': in a train step the loss and the optimizer, in a plan the
     rollout's warps and scene composition."""
     phase = "bwd" if "transpose(" in name_stack else "fwd"
-    parts = [p for p in name_stack.split("/") if p]
+    parts = [p for p in name_stack.split("/") if p and p not in _CONTROL and not re.fullmatch(r"branch_\d+", p)]
     mods = [p for p in parts if "(" not in p and "." not in p]
     if mods:
         return phase, mods[0]
@@ -318,8 +323,9 @@ _CALLERS = {"call": ("to_apply",), "while": ("condition", "body"), "conditional"
             "true_computation", "false_computation")}
 
 
-def fused_bytes(hlo_text: str) -> list[tuple[str, str, str, int, str]]:
-    """(phase, module, opcode, bytes, op_name) for every kernel of a compiled module
+def fused_bytes(hlo_text: str, with_names: bool = False) -> list[tuple]:
+    """(phase, module, opcode, bytes, op_name) for every kernel of a compiled module (with `with_names`,
+    the kernel's HLO instruction name first: what a profiler trace calls it, `profile_step.py`)
     (`Compiled.as_text()`): its result plus its operands, at their stored shapes, i.e. the traffic of
     the program as that backend fused it (an upper estimate: caches serve repeated reads). Kernels are
     the ENTRY computation's instructions, and those of the computations it runs through `call`
@@ -369,7 +375,7 @@ def fused_bytes(hlo_text: str) -> list[tuple[str, str, str, int, str]]:
                 parts = parts[:-1]                  # the primitive's own name ends an op_name
             stack = "/".join(parts)
             where = module_of(stack) if op_name else ("-", "(no op_name: compiler-made)")
-            out.append(where + (op, nbytes, op_name))
+            out.append(((name,) if with_names else ()) + where + (op, nbytes, op_name))
 
     walk(entry)
     return out

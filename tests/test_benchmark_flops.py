@@ -60,6 +60,10 @@ def test_module_of_name_stacks():
     assert flops.module_of("jvp(GeometryAwareNet.dyn)/dynamics/fc") == ("fwd", "dynamics")
     assert flops.module_of("") == ("fwd", "(outside modules)")
     assert flops.module_of("jvp(GeometryAwareNet.scene)") == ("fwd", "scene (glue)")
+    # compiled op_names carry control flow: a scan's body is still the module inside it
+    assert flops.module_of("jit(plan)/vmap()/while/body/closed_call/GeometryAwareNet.dyn/dynamics/conv3") == \
+        ("fwd", "dynamics")
+    assert flops.module_of("jit(plan)/vmap()/while/body/closed_call/vmap()") == ("fwd", "plan")
 
 
 def test_train_step_count_agrees_with_xla_and_attributes_every_module():

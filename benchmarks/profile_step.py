@@ -1,0 +1,295 @@
+"""Where a training step's (or one MPC plan's) *measured* time goes, by module: a profiler trace of the
+compiled step, each kernel's time joined to the Flax module that made it.
+
+    python benchmarks/profile_step.py --out prof.json                          # ours, paper_1obj, batch 32, f32
+    python benchmarks/profile_step.py --dtype bf16 --out prof_bf16.json
+    python benchmarks/profile_step.py --plan 1024x5 --out prof_plan.json       # bench_mpc's ours, 2 objects
+    python benchmarks/profile_step.py --small                                  # CPU smoke run (seconds)
+
+`flops.py` counts what a step must do; this measures what it did. Method:
+- The step is compiled once (`jit(...).lower(...).compile()`): for training, `gphys_jax.train.make_train_step` on
+  `bench_train.synthetic_batch`; for `--plan NxH`, `gphys_jax.mpc.plan` (random shooting, all N candidates at
+  once) with `bench_mpc`'s model and state.
+- That compiled object is run `--warmup` times, then `--steps` times under `jax.profiler.trace`, and the trace's
+  `*.trace.json.gz` (Chrome trace format) is read back.
+- Each kernel event names its HLO instruction (`args.hlo_op`). `flops.fused_bytes` maps the instruction to its
+  op_name metadata, hence to a module (`flops.module_of`: unet2d, view3d, agg3d, detector, view_decoder,
+  dynamics, ..., forward or backward), and to the bytes its operands and result occupy.
+- Times are *self* times (an event's duration less the events nested in it on the same thread, e.g. a while
+  loop's body), so nothing is counted twice.
+- On a GPU, only the device's tracks count, and the 'XLA Ops' line is preferred where the trace has one.
+  On a CPU the host's op events count.
+
+By default `--xla_gpu_enable_command_buffer=` is added to XLA_FLAGS before JAX starts. Kernels run inside a CUDA
+graph can lose their per-op attribution in the trace (openxla/xprof#3070); `--keep-command-buffers` leaves the
+default alone. The wall time per step is timed outside the trace with the same flags, and printed beside the
+kernels' sum, so the cost of turning command buffers off shows.
+
+Prints a table per module (ms per step, share of kernel time) and the `--top` most expensive kernels with
+their achieved GB/s (bytes / time: near the card's HBM bandwidth means memory-bound). Writes JSON with
+`--out`. Nothing here is a pass/fail figure: it tells where to look.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import gzip
+import json
+import os
+import sys
+import tempfile
+import time
+from collections import defaultdict
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=None, help="experiments config (default paper_1obj; --small: tiny)")
+    p.add_argument("--kind", default="ours")
+    p.add_argument("--batch", type=int, default=None, help="training batch (default 32; --small: 2)")
+    p.add_argument("--dtype", default="f32", choices=("f32", "bf16"))
+    p.add_argument("--plan", default="", metavar="NxH", help="profile one MPC plan of N candidates x H pushes instead")
+    p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--top", type=int, default=25, help="kernels listed")
+    p.add_argument("--small", action="store_true", help="tiny config / small model (a CPU smoke run)")
+    p.add_argument("--keep-command-buffers", action="store_true",
+                   help="leave XLA's GPU command buffers on (per-kernel attribution may be lost)")
+    p.add_argument("--trace-dir", default="", help="keep the raw trace here (default: a temporary directory)")
+    p.add_argument("--out", default="")
+    a = p.parse_args(argv)
+    if a.plan:
+        try:
+            a.plan_n, a.plan_h = (int(x) for x in a.plan.lower().split("x"))
+        except ValueError:
+            p.error(f"--plan takes NxH, e.g. 1024x5, not {a.plan!r}")
+    return a
+
+
+# ---------------------------------------------------------------------------------------------- trace parsing
+def load_trace(trace_dir: str) -> dict:
+    """The newest `*.trace.json.gz` under a `jax.profiler.trace` directory, as a dict."""
+    files = sorted(glob.glob(os.path.join(trace_dir, "plugins", "profile", "*", "*.trace.json.gz")), key=os.path.getmtime)
+    if not files:
+        raise FileNotFoundError(f"no *.trace.json.gz under {trace_dir}/plugins/profile: did the profiler run?")
+    with gzip.open(files[-1], "rb") as f:
+        return json.load(f)
+
+
+def _self_times(events: list[dict]) -> list[tuple[dict, float]]:
+    """(event, self time in us) for complete events: each event's duration minus that of the events directly
+    nested in it on the same (pid, tid) track."""
+    out = []
+    by_track = defaultdict(list)
+    for e in events:
+        by_track[(e["pid"], e["tid"])].append(e)
+    for evs in by_track.values():
+        evs.sort(key=lambda e: (float(e["ts"]), -float(e.get("dur", 0))))
+        stack: list[list] = []            # [event, end, child time]
+        done = []
+        for e in evs:
+            ts, end = float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0))
+            while stack and ts >= stack[-1][1] - 1e-9:
+                done.append(stack.pop())
+            if stack:
+                stack[-1][2] += float(e.get("dur", 0))
+            stack.append([e, end, 0.0])
+        done += stack
+        out += [(e, max(float(e.get("dur", 0)) - child, 0.0)) for e, _end, child in done]
+    return out
+
+
+def op_events(trace: dict, hlo_module: str = "") -> tuple[list[tuple[str, float]], str]:
+    """((HLO op name, self time us), ...) of the program's kernels in a Chrome-format trace, and where they came
+    from ('device' or 'host'). Device (GPU/TPU) tracks are used when the trace has any; within them the 'XLA Ops'
+    line when present (one event per HLO op), else every event that names an `hlo_op`. `hlo_module`, when
+    given, keeps only events of that module (`args.hlo_module`, e.g. 'jit_train_step')."""
+    ev = trace.get("traceEvents", [])
+    procs = {e["pid"]: e.get("args", {}).get("name", "") for e in ev if e.get("ph") == "M" and e.get("name") == "process_name"}
+    threads = {(e["pid"], e["tid"]): e.get("args", {}).get("name", "") for e in ev
+               if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    dev = {p for p, n in procs.items() if "/device:" in n}
+    xs = [e for e in ev if e.get("ph") == "X" and (e["pid"] in dev if dev else True)]
+    source = "device" if dev else "host"
+    ops_line = {k for k, n in threads.items() if n == "XLA Ops" and k[0] in dev}
+    if ops_line:
+        xs = [e for e in xs if (e["pid"], e["tid"]) in ops_line]
+        name = lambda e: e.get("args", {}).get("hlo_op") or e["name"]
+    else:
+        xs = [e for e in xs if e.get("args", {}).get("hlo_op")]
+        name = lambda e: e["args"]["hlo_op"]
+    if dev and not xs:   # device tracks without op names: the kernels under their own (e.g. CUDA) names
+        xs = [e for e in ev if e.get("ph") == "X" and e["pid"] in dev and threads.get((e["pid"], e["tid"])) != "XLA Modules"]
+        name = lambda e: e["name"]
+        source = "device (kernel names only)"
+    if hlo_module:
+        xs = [e for e in xs if e.get("args", {}).get("hlo_module", hlo_module) == hlo_module]
+    return [(name(e), t) for e, t in _self_times(xs)], source
+
+
+def trace_layout(trace: dict, n: int = 12) -> dict:
+    """Process and thread names, and the arg keys of a few complete events per track: what a trace held,
+    kept in the JSON so a run on a new backend can be checked against `op_events`' assumptions."""
+    ev = trace.get("traceEvents", [])
+    procs = {e["pid"]: e.get("args", {}).get("name", "") for e in ev if e.get("ph") == "M" and e.get("name") == "process_name"}
+    threads = {(e["pid"], e["tid"]): e.get("args", {}).get("name", "") for e in ev
+               if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    tracks = defaultdict(lambda: dict(n=0, arg_keys=set(), names=[]))
+    for e in ev:
+        if e.get("ph") != "X":
+            continue
+        t = tracks[(procs.get(e["pid"], str(e["pid"])), threads.get((e["pid"], e["tid"]), str(e["tid"])))]
+        t["n"] += 1
+        t["arg_keys"] |= set(e.get("args", {}))
+        if len(t["names"]) < 3:
+            t["names"].append(e["name"][:80])
+    top = sorted(tracks.items(), key=lambda kv: -kv[1]["n"])[:n]
+    return dict(processes=sorted(set(procs.values())),
+                tracks=[dict(process=p, thread=t, n=v["n"], arg_keys=sorted(v["arg_keys"]), names=v["names"])
+                        for (p, t), v in top])
+
+
+def attribute(ops: list[tuple[str, float]], kernels: dict, n_runs: int, top: int = 25) -> dict:
+    """Per-module and per-kernel time (ms per run) from `op_events`' (name, self us) and `kernels` =
+    {instruction name: (phase, module, opcode, bytes, op_name)} (`flops.fused_bytes(..., with_names=True)`)."""
+    per_k = defaultdict(float)
+    for n, t in ops:
+        per_k[n] += t
+    total = sum(per_k.values())
+    per_m = defaultdict(lambda: dict(ms=0.0, n_kernels=0, bytes=0))
+    rows = []
+    matched = 0.0
+    for n, t in per_k.items():
+        phase, mod, op, nb, op_name = kernels.get(n, ("-", "(unmatched)", "?", 0, ""))
+        if n in kernels:
+            matched += t
+        ms = t / 1e3 / n_runs
+        r = per_m[(mod, phase)]
+        r["ms"] += ms
+        r["n_kernels"] += 1
+        r["bytes"] += nb
+        rows.append(dict(kernel=n, module=mod, phase=phase, op=op, ms=ms, bytes=nb,
+                         gb_s=(nb / (ms * 1e-3) / 1e9) if ms > 0 else 0.0, op_name=op_name))
+    mods = [dict(module=m, phase=p, share=(v["ms"] * 1e3 * n_runs / total) if total else 0.0, **v)
+            for (m, p), v in sorted(per_m.items(), key=lambda kv: -kv[1]["ms"])]
+    rows.sort(key=lambda r: -r["ms"])
+    return dict(kernel_ms_per_run=total / 1e3 / n_runs, matched_share=matched / total if total else 0.0,
+                n_kernel_names=len(per_k), modules=mods, top_kernels=rows[:top])
+
+
+# ---------------------------------------------------------------------------------------------- the programs
+def _train_program(args):
+    """(compiled step, args tuple, run(args) -> args for the next run, label)."""
+    import jax
+    from benchmarks.bench_train import synthetic_batch
+    from envs.cli import load_config_file
+    from experiments.train import build_model_config, build_train_config
+    from gphys_jax import train as train_lib
+
+    import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview')
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")
+    config, _ = load_config_file(cfg_path)
+    config.model.kind = args.kind
+    config.model.compute_dtype = "bfloat16" if args.dtype == "bf16" else "float32"
+    B = args.batch or (2 if args.small else 32)
+    config.train.batch_size = B
+    mcfg, tcfg = build_model_config(config), build_train_config(config)
+    with_view = mcfg.view_prediction and tcfg.w_view > 0 and args.kind in ("ours", "ours-depth")
+    state = train_lib.create_train_state(mcfg, tcfg, 0)
+    batch = jax.device_put(train_lib.model_batch(synthetic_batch(config, B, with_view, 0)))
+    compiled = train_lib.make_train_step(tcfg).lower(state, batch).compile()
+
+    def run(a):
+        st, m = compiled(*a)
+        return (st, a[1]), (st, m)
+    return compiled, (state, batch), run, f"train {args.kind} {args.dtype} batch {B} ({os.path.basename(cfg_path)})"
+
+
+def _plan_program(args):
+    import jax
+    import jax.numpy as jnp
+    from benchmarks.bench_mpc import _learned
+    from gphys_jax import mpc
+
+    dtype = "bfloat16" if args.dtype == "bf16" else "float32"
+    params, state, rollout, _ = _learned(args.kind, args.small, None, dtype)
+    goal = jnp.array([[-0.1, -0.1], [0.05, 0.2]])
+    pcfg = mpc.PlannerConfig(num_candidates=args.plan_n, horizon=args.plan_h, method="random", rollout_chunk=0)
+    fn = jax.jit(lambda p, st, k: mpc.plan(rollout, p, st, goal, k, pcfg))
+    key = jax.random.PRNGKey(0)
+    compiled = fn.lower(params, state, key).compile()
+
+    def run(a):
+        out = compiled(*a)
+        return a, out
+    return compiled, (params, state, key), run, f"plan {args.kind} {args.dtype} N={args.plan_n} H={args.plan_h}"
+
+
+def profile(args) -> dict:
+    import jax
+    from benchmarks.flops import fused_bytes
+
+    compiled, a, run, label = (_plan_program if args.plan else _train_program)(args)
+    kernels = {k[0]: k[1:] for k in fused_bytes(compiled.as_text(), with_names=True)}
+    steps = args.steps or (2 if args.small else 5)
+    for _ in range(args.warmup):
+        a, out = run(a)
+    jax.block_until_ready(out)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        a, out = run(a)
+    jax.block_until_ready(out)
+    wall_ms = (time.perf_counter() - t0) * 1e3 / steps
+    tdir = args.trace_dir or tempfile.mkdtemp(prefix="gphys_prof_")
+    with jax.profiler.trace(tdir):
+        for _ in range(steps):
+            a, out = run(a)
+        jax.block_until_ready(out)
+    trace = load_trace(tdir)
+    ops, source = op_events(trace)
+    res = attribute(ops, kernels, steps, args.top)
+    res["trace_layout"] = trace_layout(trace)
+    res.update(label=label, device=str(jax.devices()[0]), jax=jax.__version__, source=source, steps=steps,
+               wall_ms_per_run=wall_ms, xla_flags=os.environ.get("XLA_FLAGS", ""), trace_dir=tdir,
+               n_compiled_kernels=len(kernels))
+    return res
+
+
+def print_report(r: dict) -> None:
+    print(f"{r['label']} on {r['device']} (JAX {r['jax']}; {r['source']} events, {r['steps']} runs)")
+    print(f"wall {r['wall_ms_per_run']:.2f} ms per run (outside the trace); kernels {r['kernel_ms_per_run']:.2f} ms; "
+          f"{100 * r['matched_share']:.1f}% of kernel time joined to a compiled instruction "
+          f"({r['n_kernel_names']} names seen, {r['n_compiled_kernels']} compiled)")
+    print(f"\n{'module':28s} {'phase':5s} {'ms/run':>9s} {'share':>7s} {'kernels':>8s} {'MB':>10s}")
+    for m in r["modules"]:
+        print(f"{m['module'][:28]:28s} {m['phase']:5s} {m['ms']:9.3f} {100 * m['share']:6.1f}% {m['n_kernels']:8d} "
+              f"{m['bytes'] / 1e6:10.1f}")
+    print(f"\n{'kernel':32s} {'module':18s} {'ph':3s} {'op':14s} {'ms/run':>8s} {'MB':>8s} {'GB/s':>7s}  op_name")
+    for k in r["top_kernels"]:
+        print(f"{k['kernel'][:32]:32s} {k['module'][:18]:18s} {k['phase'][:3]:3s} {k['op'][:14]:14s} {k['ms']:8.3f} "
+              f"{k['bytes'] / 1e6:8.1f} {k['gb_s']:7.0f}  {k['op_name'][-70:]}")
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    if args.small:
+        os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    if not args.keep_command_buffers and "xla_gpu_enable_command_buffer" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_gpu_enable_command_buffer=").strip()
+    r = profile(args)
+    print_report(r)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(r, f, indent=1)
+        print(f"wrote {args.out}")
+    return r
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""benchmarks/profile_step.py: the trace reader on hand-made traces laid out as a GPU's and a CPU's, and one real
+profiled train step on the CPU, every kernel joined to the module that made it."""
+import os
+
+from benchmarks import profile_step as ps
+
+
+def _meta(pid, tid, pname, tname):
+    return [dict(ph="M", name="process_name", pid=pid, tid=0, args=dict(name=pname)),
+            dict(ph="M", name="thread_name", pid=pid, tid=tid, args=dict(name=tname))]
+
+
+def _x(pid, tid, name, ts, dur, **args):
+    return dict(ph="X", pid=pid, tid=tid, name=name, ts=ts, dur=dur, args=args)
+
+
+def test_gpu_layout_uses_xla_ops_line_with_self_times():
+    """Device tracks only; the 'XLA Ops' line rather than the stream's kernels (the same work twice); a while
+    op's time less the ops nested in it; host events ignored."""
+    ev = (_meta(1, 10, "/host:CPU", "python") + _meta(2, 20, "/device:GPU:0 (pid 2)", "XLA Ops")
+          + [dict(ph="M", name="thread_name", pid=2, tid=21, args=dict(name="Stream #13(Compute)")),
+             dict(ph="M", name="thread_name", pid=2, tid=22, args=dict(name="XLA Modules"))])
+    ev += [_x(1, 10, "fusion.1", 0, 500, hlo_op="fusion.1"),                       # host: ignored
+           _x(2, 22, "jit_step(1)", 0, 100),                                        # the module span
+           _x(2, 20, "fusion.1", 0, 10, hlo_op="fusion.1", hlo_module="jit_step"),
+           _x(2, 20, "while.3", 10, 50, hlo_op="while.3", hlo_module="jit_step"),
+           _x(2, 20, "convolution.2", 15, 30, hlo_op="convolution.2", hlo_module="jit_step"),   # inside the while
+           _x(2, 20, "fusion.1", 70, 10, hlo_op="fusion.1", hlo_module="jit_step"),
+           _x(2, 21, "sm90_xmma_fprop", 15, 30, hlo_op="convolution.2", hlo_module="jit_step")]
+    ops, source = ps.op_events(dict(traceEvents=ev))
+    assert source == "device"
+    got = {}
+    for n, t in ops:
+        got[n] = got.get(n, 0) + t
+    assert got == {"fusion.1": 20.0, "while.3": 20.0, "convolution.2": 30.0}
+    kernels = {"fusion.1": ("fwd", "unet2d", "fusion", 4_000_000, "jit(step)/unet2d/x"),
+               "convolution.2": ("bwd", "detector", "custom-call", 2_000_000, "transpose(...)/detector/c")}
+    r = ps.attribute(ops, kernels, n_runs=2)
+    assert abs(r["kernel_ms_per_run"] - 0.035) < 1e-12          # 70 us over 2 runs
+    assert abs(r["matched_share"] - 50 / 70) < 1e-12            # while.3 is not a compiled kernel here
+    mods = {(m["module"], m["phase"]): m for m in r["modules"]}
+    assert abs(mods[("detector", "bwd")]["ms"] - 0.015) < 1e-12 and abs(mods[("unet2d", "fwd")]["share"] - 20 / 70) < 1e-12
+    top = r["top_kernels"][0]
+    assert top["kernel"] == "convolution.2" and abs(top["gb_s"] - 2e6 / 15e-6 / 1e9) < 1e-9   # 2 MB in 15 us
+
+
+def test_device_tracks_without_op_names_fall_back_to_kernel_names():
+    ev = _meta(2, 21, "/device:GPU:0", "Stream #7") + [_x(2, 21, "ampere_sgemm", 0, 8), _x(2, 21, "ampere_sgemm", 9, 4)]
+    ops, source = ps.op_events(dict(traceEvents=ev))
+    assert source.startswith("device") and sorted(ops) == [("ampere_sgemm", 4.0), ("ampere_sgemm", 8.0)]
+
+
+def test_profiled_cpu_train_step_is_attributed_to_modules(tmp_path, monkeypatch):
+    for var in ("XLA_FLAGS", "JAX_PLATFORMS"):      # main() adds to them: keep that out of later tests' subprocesses
+        monkeypatch.setenv(var, os.environ.get(var, ""))
+    r = ps.main(["--small", "--steps", "1", "--warmup", "1", "--top", "5", "--out", str(tmp_path / "p.json")])
+    assert r["source"] == "host" and r["kernel_ms_per_run"] > 0 and r["matched_share"] > 0.9
+    mods = {m["module"] for m in r["modules"] if m["ms"] > 0}
+    assert {"unet2d", "view3d", "agg3d", "detector", "dynamics"} <= mods, mods
+    assert (tmp_path / "p.json").stat().st_size > 1000 and r["trace_layout"]["tracks"]
