@@ -7,7 +7,7 @@ step data1 90 $R --stages data1
 step train_f32 150 python3 benchmarks/bench_train.py --eval --kinds ours --batch-sizes 32 --dtypes f32 --data $D --out /tmp/b2/train_f32.json
 step train_kinds 150 python3 benchmarks/bench_train.py --eval --kinds ours-depth,xyz,2d-multiview --batch-sizes 32 --dtypes f32 --data $D --out /tmp/b2/train_kinds.json
 step mpc 150 python3 benchmarks/bench_mpc.py --repeats 3 --models ours,ours_s2 --out /tmp/b2/mpc.json
-step encoder 120 python3 benchmarks/bench_encoder.py --torch-variants default --out /tmp/b2/encoder.json
+step encoder 170 python3 benchmarks/bench_encoder.py --torch-variants default --out /tmp/b2/encoder.json
 step train_bf16 150 python3 benchmarks/bench_train.py --kinds ours --batch-sizes 32 --dtypes bf16 --data $D --out /tmp/b2/train_bf16.json
 cp $D/manifest.json $OUT/data1_manifest.json 2>/dev/null
 echo "b5 took $(( $(date +%s) - t0 )) s"
