@@ -1,5 +1,6 @@
 # The speed record issue 8 asks for (training ex/s per model, evaluation ex/s, MPC latency, JAX vs PyTorch), on a
-# machine that has just run t1/t2 (data1 is on disk), in the order that completes it first; then b2's extras.
+# machine that has just run t1/t2 (data1 is on disk), in the order that completes it first. Its steps share b2.sh's
+# names, so a b2.sh call on the same warm machine skips them (b5's mpc step lacks b2's ours_bf16 row).
 source scripts/device/common.sh
 T=${T:-555}; t0=$(date +%s)
 D=/tmp/repro/data/paper_1obj
