@@ -17,8 +17,9 @@ compiled step, each kernel's time joined to the Flax module that made it.
   dynamics, ..., forward or backward), and to the bytes its operands and result occupy.
 - Times are *self* times (an event's duration less the events nested in it on the same thread, e.g. a while
   loop's body), so nothing is counted twice.
-- On a GPU, only the device's tracks count, and the 'XLA Ops' line is preferred where the trace has one.
-  On a CPU the host's op events count.
+- On a GPU, only the device's tracks count: the kernels on its streams, which name their HLO op; the 'XLA Ops'
+  summary line where they do not (`op_events`). On a CPU the host's op events count. `trace_layout` in the JSON
+  records what the trace held, so a new backend's layout can be checked.
 
 By default `--xla_gpu_enable_command_buffer=` is added to XLA_FLAGS before JAX starts. Kernels run inside a CUDA
 graph can lose their per-op attribution in the trace (openxla/xprof#3070); `--keep-command-buffers` leaves the
@@ -103,32 +104,41 @@ def _self_times(events: list[dict]) -> list[tuple[dict, float]]:
     return out
 
 
+_SUMMARY_LINES = ("XLA Modules", "XLA Ops", "Steps", "Framework Name Scope", "Framework Ops", "Source code")
+
+
 def op_events(trace: dict, hlo_module: str = "") -> tuple[list[tuple[str, float]], str]:
     """((HLO op name, self time us), ...) of the program's kernels in a Chrome-format trace, and where they came
-    from ('device' or 'host'). Device (GPU/TPU) tracks are used when the trace has any; within them the 'XLA Ops'
-    line when present (one event per HLO op), else every event that names an `hlo_op`. `hlo_module`, when
-    given, keeps only events of that module (`args.hlo_module`, e.g. 'jit_train_step')."""
+    from. Device (GPU/TPU) tracks are used when the trace has any, in this order of preference:
+      1. kernel events on the stream lines that name their `hlo_op` ('device');
+      2. the 'XLA Ops' summary line, one event per HLO op, named by `hlo_op` or by the event's own name up to
+         its first space ('device XLA Ops');
+      3. every device event under its own (e.g. CUDA kernel) name, joined to nothing ('device (kernel names
+         only)').
+    Summary lines (XLA Modules, XLA Ops, Steps, framework scopes) are never summed with the kernels, so no work
+    is counted twice. Without device tracks, the host's op events that name an `hlo_op` ('host': a CPU run).
+    `hlo_module`, when given, keeps only that module's events (`args.hlo_module`, e.g. 'jit_train_step')."""
     ev = trace.get("traceEvents", [])
     procs = {e["pid"]: e.get("args", {}).get("name", "") for e in ev if e.get("ph") == "M" and e.get("name") == "process_name"}
     threads = {(e["pid"], e["tid"]): e.get("args", {}).get("name", "") for e in ev
                if e.get("ph") == "M" and e.get("name") == "thread_name"}
     dev = {p for p, n in procs.items() if "/device:" in n}
+    line = lambda e: threads.get((e["pid"], e["tid"]), "")
     xs = [e for e in ev if e.get("ph") == "X" and (e["pid"] in dev if dev else True)]
-    source = "device" if dev else "host"
-    ops_line = {k for k, n in threads.items() if n == "XLA Ops" and k[0] in dev}
-    if ops_line:
-        xs = [e for e in xs if (e["pid"], e["tid"]) in ops_line]
-        name = lambda e: e.get("args", {}).get("hlo_op") or e["name"]
-    else:
-        xs = [e for e in xs if e.get("args", {}).get("hlo_op")]
-        name = lambda e: e["args"]["hlo_op"]
-    if dev and not xs:   # device tracks without op names: the kernels under their own (e.g. CUDA) names
-        xs = [e for e in ev if e.get("ph") == "X" and e["pid"] in dev and threads.get((e["pid"], e["tid"])) != "XLA Modules"]
-        name = lambda e: e["name"]
-        source = "device (kernel names only)"
     if hlo_module:
         xs = [e for e in xs if e.get("args", {}).get("hlo_module", hlo_module) == hlo_module]
-    return [(name(e), t) for e, t in _self_times(xs)], source
+    if not dev:
+        picked = [e for e in xs if e.get("args", {}).get("hlo_op")]
+        return [(e["args"]["hlo_op"], t) for e, t in _self_times(picked)], "host"
+    kernels = [e for e in xs if line(e) not in _SUMMARY_LINES and e.get("args", {}).get("hlo_op")]
+    if kernels:
+        return [(e["args"]["hlo_op"], t) for e, t in _self_times(kernels)], "device"
+    ops_line = [e for e in xs if line(e) == "XLA Ops"]
+    if ops_line:
+        name = lambda e: e.get("args", {}).get("hlo_op") or e["name"].lstrip("%").split(" ")[0]
+        return [(name(e), t) for e, t in _self_times(ops_line)], "device XLA Ops"
+    rest = [e for e in xs if line(e) not in _SUMMARY_LINES]
+    return [(e["name"], t) for e, t in _self_times(rest)], "device (kernel names only)"
 
 
 def trace_layout(trace: dict, n: int = 12) -> dict:

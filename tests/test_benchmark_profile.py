@@ -14,34 +14,53 @@ def _x(pid, tid, name, ts, dur, **args):
     return dict(ph="X", pid=pid, tid=tid, name=name, ts=ts, dur=dur, args=args)
 
 
-def test_gpu_layout_uses_xla_ops_line_with_self_times():
-    """Device tracks only; the 'XLA Ops' line rather than the stream's kernels (the same work twice); a while
-    op's time less the ops nested in it; host events ignored."""
-    ev = (_meta(1, 10, "/host:CPU", "python") + _meta(2, 20, "/device:GPU:0 (pid 2)", "XLA Ops")
-          + [dict(ph="M", name="thread_name", pid=2, tid=21, args=dict(name="Stream #13(Compute)")),
-             dict(ph="M", name="thread_name", pid=2, tid=22, args=dict(name="XLA Modules"))])
-    ev += [_x(1, 10, "fusion.1", 0, 500, hlo_op="fusion.1"),                       # host: ignored
-           _x(2, 22, "jit_step(1)", 0, 100),                                        # the module span
-           _x(2, 20, "fusion.1", 0, 10, hlo_op="fusion.1", hlo_module="jit_step"),
-           _x(2, 20, "while.3", 10, 50, hlo_op="while.3", hlo_module="jit_step"),
-           _x(2, 20, "convolution.2", 15, 30, hlo_op="convolution.2", hlo_module="jit_step"),   # inside the while
-           _x(2, 20, "fusion.1", 70, 10, hlo_op="fusion.1", hlo_module="jit_step"),
-           _x(2, 21, "sm90_xmma_fprop", 15, 30, hlo_op="convolution.2", hlo_module="jit_step")]
+def _gpu_meta():
+    return (_meta(1, 10, "/host:CPU", "python") + _meta(2, 20, "/device:GPU:0 (pid 2)", "XLA Ops")
+            + [dict(ph="M", name="thread_name", pid=2, tid=21, args=dict(name="Stream #13(Compute)")),
+               dict(ph="M", name="thread_name", pid=2, tid=22, args=dict(name="XLA Modules"))])
+
+
+def test_gpu_layout_counts_stream_kernels_once():
+    """Device tracks only: the stream's kernels (two kernels of one cuDNN conv add up), not the 'XLA Ops' and
+    'XLA Modules' lines that summarise the same work; host events ignored."""
+    ev = _gpu_meta() + [
+        _x(1, 10, "fusion.1", 0, 500, hlo_op="fusion.1"),                                      # host: ignored
+        _x(2, 22, "jit_step(1)", 0, 100),
+        _x(2, 20, "fusion.1", 0, 10, hlo_op="fusion.1", hlo_module="jit_step"),               # summary line
+        _x(2, 21, "loop_fusion_kernel", 0, 10, hlo_op="fusion.1", hlo_module="jit_step"),
+        _x(2, 21, "sm90_xmma_fprop", 15, 20, hlo_op="convolution.2", hlo_module="jit_step"),
+        _x(2, 21, "cudnn_reduce", 35, 10, hlo_op="convolution.2", hlo_module="jit_step")]
     ops, source = ps.op_events(dict(traceEvents=ev))
     assert source == "device"
     got = {}
     for n, t in ops:
         got[n] = got.get(n, 0) + t
-    assert got == {"fusion.1": 20.0, "while.3": 20.0, "convolution.2": 30.0}
+    assert got == {"fusion.1": 10.0, "convolution.2": 30.0}
     kernels = {"fusion.1": ("fwd", "unet2d", "fusion", 4_000_000, "jit(step)/unet2d/x"),
                "convolution.2": ("bwd", "detector", "custom-call", 2_000_000, "transpose(...)/detector/c")}
     r = ps.attribute(ops, kernels, n_runs=2)
-    assert abs(r["kernel_ms_per_run"] - 0.035) < 1e-12          # 70 us over 2 runs
-    assert abs(r["matched_share"] - 50 / 70) < 1e-12            # while.3 is not a compiled kernel here
+    assert abs(r["kernel_ms_per_run"] - 0.020) < 1e-12 and r["matched_share"] == 1.0      # 40 us over 2 runs
     mods = {(m["module"], m["phase"]): m for m in r["modules"]}
-    assert abs(mods[("detector", "bwd")]["ms"] - 0.015) < 1e-12 and abs(mods[("unet2d", "fwd")]["share"] - 20 / 70) < 1e-12
+    assert abs(mods[("detector", "bwd")]["ms"] - 0.015) < 1e-12 and abs(mods[("unet2d", "fwd")]["share"] - 0.25) < 1e-12
     top = r["top_kernels"][0]
     assert top["kernel"] == "convolution.2" and abs(top["gb_s"] - 2e6 / 15e-6 / 1e9) < 1e-9   # 2 MB in 15 us
+
+
+def test_gpu_xla_ops_line_alone_gives_self_times():
+    """Only the 'XLA Ops' line names ops: a while op's time less the ops nested in it; names without hlo_op
+    args taken up to the first space."""
+    ev = _gpu_meta() + [
+        _x(2, 20, "fusion.1", 0, 10, hlo_op="fusion.1"),
+        _x(2, 20, "while.3", 10, 50, hlo_op="while.3"),
+        _x(2, 20, "%convolution.2 = f32[8] custom-call(...)", 15, 30),       # inside the while
+        _x(2, 21, "sm90_xmma_fprop", 15, 30)]                                 # a kernel that names no op
+    ops, source = ps.op_events(dict(traceEvents=ev))
+    got = {}
+    for n, t in ops:
+        got[n] = got.get(n, 0) + t
+    assert source == "device XLA Ops" and got == {"fusion.1": 10.0, "while.3": 20.0, "convolution.2": 30.0}
+    r = ps.attribute(ops, {"convolution.2": ("fwd", "dynamics", "custom-call", 0, "")}, n_runs=1)
+    assert abs(r["matched_share"] - 0.5) < 1e-12
 
 
 def test_device_tracks_without_op_names_fall_back_to_kernel_names():
