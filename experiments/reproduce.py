@@ -5,8 +5,8 @@
 Stages (each skips what an earlier run already left complete on disk, so a stage killed at its time
 limit picks up where it stopped; run them in the order listed, several per call):
 
-  data1   generate paper_1obj                         (envs.generate, all cores)
-  data2   generate paper_2obj, varfinger, novel       (test sets: other effectors, novel objects + views)
+  data1   generate paper_1obj and test_1obj           (envs.generate, all cores)
+  data2   generate paper_2obj, test_2obj, varfinger, novel  (test sets: other effectors, novel objects + views)
   bench   GPU benchmarks: geometry, encoder JAX vs PyTorch, train-step throughput, MPC latency, MJX
   train1  train ours, ours-depth, xyz, 2d-multiview on paper_1obj  (same data, same wall-clock budget)
   train2  the same four on paper_2obj
@@ -106,12 +106,12 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, train_s=120, batch=8, steps=100000, episodes=48, control_shards=6,
+    "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, t1=96, t2=48, train_s=120, batch=8, steps=100000, episodes=48, control_shards=6,
                   push_frame=0, unroll=1, background=0, l2=0, mask_input=0, head_s2=0, bf16=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
-    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, train_s=25, batch=2, steps=60, episodes=3, control_shards=2,
+    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, train_s=25, batch=2, steps=60, episodes=3, control_shards=2,
                   push_frame=0, unroll=1, background=0, l2=0, mask_input=0, head_s2=0, bf16=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
@@ -125,11 +125,18 @@ SCALES = {
                                "--config.model.dyn_hidden=32", "--config.model.view_features=(16,8)")),
 }
 
-DATASETS = {  # name -> (generator config, size key)
-    "paper_1obj": ("envs/configs/paper_1obj.py", "n1"),
-    "paper_2obj": ("envs/configs/paper_2obj.py", "n2"),
-    "varfinger": ("envs/configs/varfinger.py", "n_var"),
-    "novel": ("envs/configs/novel.py", "n_novel"),
+# Tables 1-3 and the multi-step errors are measured on test_1obj / test_2obj where they exist: held-out sets of
+# t1 / t2 trajectories from the training sets' generator with another seed, all of them test. The training sets'
+# own 10% test split (26 trajectories at n1=256: 130 examples, a 95% interval of about +-2.8 mm on 2026-12-20)
+# stays the training runs' own final evaluation; t1=0 / t2=0 evaluate on it instead.
+HELDOUT = ("--config.test_fraction=1.0", "--config.seed=1")
+DATASETS = {  # name -> (generator config, size key, extra generator arguments)
+    "paper_1obj": ("envs/configs/paper_1obj.py", "n1", ()),
+    "paper_2obj": ("envs/configs/paper_2obj.py", "n2", ()),
+    "test_1obj": ("envs/configs/paper_1obj.py", "t1", HELDOUT),
+    "test_2obj": ("envs/configs/paper_2obj.py", "t2", HELDOUT),
+    "varfinger": ("envs/configs/varfinger.py", "n_var", ()),
+    "novel": ("envs/configs/novel.py", "n_novel", ()),
 }
 
 
@@ -200,13 +207,16 @@ def _complete_dataset(path: str) -> bool:
 
 def stage_data(out: str, sc: dict, names, workers: int | None = None) -> None:
     for name in names:
-        gen_cfg, key = DATASETS[name]
+        gen_cfg, key, extra = DATASETS[name]
         path = os.path.join(out, "data", name)
+        if not int(sc.get(key, 0)):
+            print(f"data {name}: {key}=0, not made")
+            continue
         if _complete_dataset(path):
             print(f"data {name}: complete, skipped")
             continue
         _run([PY, "-m", "envs.generate", "--config", gen_cfg, "--out", path, "--workers", str(workers or sc["workers"]),
-              f"--config.n_trajectories={sc[key]}", *sc["extra_gen"]],
+              f"--config.n_trajectories={sc[key]}", *extra, *sc["extra_gen"]],
              os.path.join(out, "logs", f"gen_{name}.log"))
 
 
@@ -274,18 +284,20 @@ def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
         if not os.path.isfile(os.path.join(_workdir(out, n_obj, kind), "final_metrics.json")):
             print(f"eval {n_obj}obj {kind}: not trained, skipped")
             continue
-        extra = []
+        held = os.path.join(out, "data", f"test_{n_obj}obj")     # the held-out set, where made (DATASETS)
+        extra = ["--data", held] if _complete_dataset(held) else []
         if n_obj == 1 and _complete_dataset(os.path.join(out, "data", "novel")):
-            extra = ["--extra", f"novel={os.path.join(out, 'data', 'novel')}"]
+            extra += ["--extra", f"novel={os.path.join(out, 'data', 'novel')}"]
         if n_obj == 2 and _complete_dataset(os.path.join(out, "data", "varfinger")):
-            extra = ["--extra", f"varfinger={os.path.join(out, 'data', 'varfinger')}"]
+            extra += ["--extra", f"varfinger={os.path.join(out, 'data', 'varfinger')}"]
         jobs.append(_eval_job(out, sc, n_obj, kind, "gt", ["--views", views, "--boxes", "gt", *extra]))
         if n_obj == 1:  # Table 3: detected boxes (the pose baselines take centres from ours' detector)
             det = [] if kind in ("ours", "ours-depth") else ["--detector", _workdir(out, 1, "ours")]
             if det and not os.path.isfile(os.path.join(_workdir(out, 1, "ours"), "final_metrics.json")):
                 continue
+            data = ["--data", held] if _complete_dataset(held) else []
             jobs.append(_eval_job(out, sc, n_obj, kind, "detected",
-                                  ["--views", views.split(",")[0], "--boxes", "detected", "--multistep=false", *det]))
+                                  ["--views", views.split(",")[0], "--boxes", "detected", "--multistep=false", *det, *data]))
     _run_many([j for j in jobs if j is not None])
 
 
@@ -451,9 +463,9 @@ def stage_report(out: str, sc: dict) -> None:
 
 
 STAGES = {
-    "data1": lambda o, s: stage_data(o, s, ["paper_1obj"]),
-    "data2": lambda o, s: stage_data(o, s, ["paper_2obj", "varfinger", "novel"]),
-    "data1n": lambda o, s: stage_data(o, s, ["paper_1obj", "novel"]),
+    "data1": lambda o, s: stage_data(o, s, ["paper_1obj", "test_1obj"]),
+    "data2": lambda o, s: stage_data(o, s, ["paper_2obj", "test_2obj", "varfinger", "novel"]),
+    "data1n": lambda o, s: stage_data(o, s, ["paper_1obj", "test_1obj", "novel"]),
     "bench": stage_bench,
     "bench_enc": lambda o, s: stage_bench(o, s, ("geometry", "encoder")),
     "bench_train": lambda o, s: stage_bench(o, s, ("train", "train_kinds", "train_unroll")),

@@ -206,3 +206,39 @@ def test_reproduce_bench_runs_owed_figures_first_and_skips_finished(tmp_path, mo
     assert names == ["train", "mpc", "encoder", "train_kinds", "train_unroll", "geometry", "flops"]
     assert {c for _, _, c in ran} == {str(out / "jax_cache")}
     assert all(os.path.isfile(out / "bench" / f"{n}.context.json") for n in names)
+
+
+def test_reproduce_evaluates_on_the_heldout_sets_where_made(tmp_path, monkeypatch):
+    """Tables 1-3 and the multi-step errors run on data/test_Nobj (a held-out set of t1/t2 trajectories, all test,
+    from the training set's generator with another seed) once it is complete, and on the training set's own test
+    split before; a size of 0 makes no set."""
+    import json as _json
+    from experiments import reproduce
+    out = tmp_path / "repro"
+    for kind in reproduce.MODELS:
+        for n in (1, 2):
+            (out / "runs" / f"{n}obj_{kind}").mkdir(parents=True)
+            (out / "runs" / f"{n}obj_{kind}" / "final_metrics.json").write_text("{}")
+    jobs = []
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, gpu_share=True: jobs.extend(js))
+    sc = reproduce.SCALES["paper"]
+    reproduce.stage_eval(str(out), sc, (1, 2))
+    assert len(jobs) == 12 and not any("--data" in cmd for cmd, _ in jobs)
+    for n in (1, 2):
+        (out / "data" / f"test_{n}obj").mkdir(parents=True)
+        (out / "data" / f"test_{n}obj" / "manifest.json").write_text(_json.dumps({"complete": True}))
+    jobs.clear()
+    reproduce.stage_eval(str(out), sc, (1, 2))
+    assert len(jobs) == 12
+    for cmd, _log in jobs:
+        n = 1 if "paper_1obj.py" in " ".join(cmd) else 2
+        assert cmd[cmd.index("--data") + 1] == str(out / "data" / f"test_{n}obj"), cmd
+    # the generator: held-out sets are all test and seeded apart from the training sets; size 0 makes none
+    ran = []
+    monkeypatch.setattr(reproduce, "_run", lambda cmd, log, env=None, timeout=None: ran.append(cmd))
+    reproduce.stage_data(str(tmp_path / "fresh"), sc, ["paper_1obj", "test_1obj"])
+    assert "--config.test_fraction=1.0" not in ran[0] and "--config.n_trajectories=256" in ran[0]
+    assert {"--config.test_fraction=1.0", "--config.seed=1", "--config.n_trajectories=96"} <= set(ran[1])
+    ran.clear()
+    reproduce.stage_data(str(tmp_path / "fresh"), dict(sc, t1=0), ["test_1obj"])
+    assert ran == []
