@@ -26,6 +26,9 @@ from envs.generate import _write_json_atomic  # atomic: a killed run never leave
 from gphys_jax import mpc
 
 
+GOAL = ((-0.1, -0.1), (0.05, 0.2))   # the goal xy of each of the two objects in every timed plan
+
+
 def _time(fn, repeats):
     jax.block_until_ready(fn(0))          # compile
     ts = []
@@ -87,7 +90,7 @@ def main():
         from gphys_jax import nets
         nets.XLA_PAD_CHANNELS = args.pad_channels
     Hs = (1, 5)
-    goal = jnp.array([[-0.1, -0.1], [0.05, 0.2]])
+    goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
                 "obj_radius": jnp.full(2, 0.04)}
     want = {m for m in args.models.split(",") if m}

@@ -107,7 +107,16 @@ def _self_times(events: list[dict]) -> list[tuple[dict, float]]:
 _SUMMARY_LINES = ("XLA Modules", "XLA Ops", "Steps", "Framework Name Scope", "Framework Ops", "Source code")
 
 
-def op_events(trace: dict, hlo_module: str = "") -> tuple[list[tuple[str, float]], str]:
+def _track_names(trace: dict) -> tuple[dict, dict]:
+    """({pid: process name}, {(pid, tid): thread name}) from a Chrome-format trace's metadata events."""
+    ev = trace.get("traceEvents", [])
+    procs = {e["pid"]: e.get("args", {}).get("name", "") for e in ev if e.get("ph") == "M" and e.get("name") == "process_name"}
+    threads = {(e["pid"], e["tid"]): e.get("args", {}).get("name", "") for e in ev
+               if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    return procs, threads
+
+
+def op_events(trace: dict) -> tuple[list[tuple[str, float]], str]:
     """((HLO op name, self time us), ...) of the program's kernels in a Chrome-format trace, and where they came
     from. Device (GPU/TPU) tracks are used when the trace has any, in this order of preference:
       1. kernel events on the stream lines that name their `hlo_op` ('device');
@@ -116,17 +125,12 @@ def op_events(trace: dict, hlo_module: str = "") -> tuple[list[tuple[str, float]
       3. every device event under its own (e.g. CUDA kernel) name, joined to nothing ('device (kernel names
          only)').
     Summary lines (XLA Modules, XLA Ops, Steps, framework scopes) are never summed with the kernels, so no work
-    is counted twice. Without device tracks, the host's op events that name an `hlo_op` ('host': a CPU run).
-    `hlo_module`, when given, keeps only that module's events (`args.hlo_module`, e.g. 'jit_train_step')."""
+    is counted twice. Without device tracks, the host's op events that name an `hlo_op` ('host': a CPU run)."""
     ev = trace.get("traceEvents", [])
-    procs = {e["pid"]: e.get("args", {}).get("name", "") for e in ev if e.get("ph") == "M" and e.get("name") == "process_name"}
-    threads = {(e["pid"], e["tid"]): e.get("args", {}).get("name", "") for e in ev
-               if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    procs, threads = _track_names(trace)
     dev = {p for p, n in procs.items() if "/device:" in n}
     line = lambda e: threads.get((e["pid"], e["tid"]), "")
     xs = [e for e in ev if e.get("ph") == "X" and (e["pid"] in dev if dev else True)]
-    if hlo_module:
-        xs = [e for e in xs if e.get("args", {}).get("hlo_module", hlo_module) == hlo_module]
     if not dev:
         picked = [e for e in xs if e.get("args", {}).get("hlo_op")]
         return [(e["args"]["hlo_op"], t) for e, t in _self_times(picked)], "host"
@@ -145,9 +149,7 @@ def trace_layout(trace: dict, n: int = 12) -> dict:
     """Process and thread names, and the arg keys of a few complete events per track: what a trace held,
     kept in the JSON so a run on a new backend can be checked against `op_events`' assumptions."""
     ev = trace.get("traceEvents", [])
-    procs = {e["pid"]: e.get("args", {}).get("name", "") for e in ev if e.get("ph") == "M" and e.get("name") == "process_name"}
-    threads = {(e["pid"], e["tid"]): e.get("args", {}).get("name", "") for e in ev
-               if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    procs, threads = _track_names(trace)
     tracks = defaultdict(lambda: dict(n=0, arg_keys=set(), names=[]))
     for e in ev:
         if e.get("ph") != "X":
@@ -196,6 +198,7 @@ def _train_program(args):
     """(compiled step, args tuple, run(args) -> args for the next run, label)."""
     import jax
     from benchmarks.bench_train import synthetic_batch
+    from benchmarks.flops import _kind_config
     from envs.cli import load_config_file
     from experiments.train import build_model_config, build_train_config
     from gphys_jax import train as train_lib
@@ -203,9 +206,7 @@ def _train_program(args):
     import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview')
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")
-    config, _ = load_config_file(cfg_path)
-    config.model.kind = args.kind
-    config.model.compute_dtype = "bfloat16" if args.dtype == "bf16" else "float32"
+    config = _kind_config(load_config_file(cfg_path)[0], args.kind, args.dtype)
     B = args.batch or (2 if args.small else 32)
     config.train.batch_size = B
     mcfg, tcfg = build_model_config(config), build_train_config(config)
@@ -223,12 +224,12 @@ def _train_program(args):
 def _plan_program(args):
     import jax
     import jax.numpy as jnp
-    from benchmarks.bench_mpc import _learned
+    from benchmarks.bench_mpc import GOAL, _learned
     from gphys_jax import mpc
 
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
     params, state, rollout, _ = _learned(args.kind, args.small, None, dtype)
-    goal = jnp.array([[-0.1, -0.1], [0.05, 0.2]])
+    goal = jnp.asarray(GOAL)
     pcfg = mpc.PlannerConfig(num_candidates=args.plan_n, horizon=args.plan_h, method="random", rollout_chunk=0)
     fn = jax.jit(lambda p, st, k: mpc.plan(rollout, p, st, goal, k, pcfg))
     key = jax.random.PRNGKey(0)

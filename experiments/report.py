@@ -346,7 +346,7 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
     if det:
         md += ["## 3D detection", "", "| Model | Objects | Set | Views | evaluation | AP@0.25 | AP@0.5 | mask IoU | n gt objects |",
                "|---|---|---|---|---|---|---|---|---|"]
-        for meta, label, v, s in sorted(det, key=lambda x: (x[0]["n_objects"], _kinds(results).index(x[0]["kind"]),
+        for meta, label, v, s in sorted(det, key=lambda x: (x[0]["n_objects"], kinds.index(x[0]["kind"]),
                                                               x[1], -int(x[2]), x[0]["boxes"])):
             md.append(f"| {KIND_LABEL.get(meta['kind'], meta['kind'])} | {meta['n_objects']} | {label} | {v} | "
                       f"{meta['boxes']} boxes | {s.get('ap@0.25', float('nan')):.3f} | "

@@ -285,7 +285,8 @@ def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
             print(f"eval {n_obj}obj {kind}: not trained, skipped")
             continue
         held = os.path.join(out, "data", f"test_{n_obj}obj")     # the held-out set, where made (DATASETS)
-        extra = ["--data", held] if _complete_dataset(held) else []
+        data = ["--data", held] if _complete_dataset(held) else []
+        extra = list(data)
         if n_obj == 1 and _complete_dataset(os.path.join(out, "data", "novel")):
             extra += ["--extra", f"novel={os.path.join(out, 'data', 'novel')}"]
         if n_obj == 2 and _complete_dataset(os.path.join(out, "data", "varfinger")):
@@ -295,7 +296,6 @@ def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
             det = [] if kind in ("ours", "ours-depth") else ["--detector", _workdir(out, 1, "ours")]
             if det and not os.path.isfile(os.path.join(_workdir(out, 1, "ours"), "final_metrics.json")):
                 continue
-            data = ["--data", held] if _complete_dataset(held) else []
             jobs.append(_eval_job(out, sc, n_obj, kind, "detected",
                                   ["--views", views.split(",")[0], "--boxes", "detected", "--multistep=false", *det, *data]))
     _run_many([j for j in jobs if j is not None])
