@@ -7,7 +7,7 @@ Rollouts: gphys_jax.mpc.analytic_rollout (2 objects) and, when gphys_jax.model i
 initialised learned model ('xyz', 'ours', and 'ours_s2': ours with `dyn_strides=(2,2,2,1)`, a
 first head conv at stride 2, 8x fewer FLOPs per plan by `benchmarks/flops.py --plan`, timed at
 N = 1,024 only; 'ours_bf16' and 'ours_s2_bf16': the same two in bfloat16 compute, N = 1,024 only;
-gphys_jax.model.rollout if it exists, else mpc.rollout_from_predict(model.predict))
+all rolled out by `gphys_jax.rollout`, the planner's, which warps the initial crops by the cumulative motion)
 on the state `perceive` gives for random views; perception is timed separately. `--small`: N in
 64/256, the learned 'ours' model at a small config, H = 1 only for it. Prints a table and writes JSON.
 """
@@ -67,7 +67,7 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32"):
     perc = lambda i: M.perceive(params, obs)
     t_perc, _ = _time(perc, 3)
     state = M.perceive(params, obs)
-    rollout = getattr(M, "rollout", None) or mpc.rollout_from_predict(M.predict)
+    from gphys_jax.rollout import rollout
     return params, state, rollout, t_perc
 
 

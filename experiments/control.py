@@ -192,8 +192,8 @@ def load_model(checkpoint: str):
 
     `checkpoint`: the workdir (config.json + checkpoints/) or its checkpoints/ folder. The model config is
     rebuilt from config.json (experiments.train.build_model_config), a fresh TrainState is the template,
-    experiments.checkpoint.Checkpointer restores the latest step. rollout_fn is gphys_jax.model.rollout
-    when it exists, else gphys_jax.mpc.rollout_from_predict(gphys_jax.model.predict) (exact for H = 1).
+    experiments.checkpoint.Checkpointer restores the latest step. rollout_fn is `gphys_jax.rollout` (every
+    kind; 3D feature kinds warp the initial crops by the cumulative motion, the paper's skip connections).
     """
     from experiments import checkpoint as ck
     from experiments import train as T
@@ -215,10 +215,8 @@ def load_model(checkpoint: str):
         raise cli.ConfigError(str(e).splitlines()[0]) from None
     if state is None:
         raise cli.ConfigError(f"no checkpoint under {ckdir}")
-    params = state.params
-    rollout = getattr(M, "rollout", None)
-    rollout_fn = rollout if rollout is not None else mpc.rollout_from_predict(M.predict)
-    return params, M.perceive, rollout_fn
+    from gphys_jax.rollout import rollout
+    return state.params, M.perceive, rollout
 
 
 class Model:

@@ -294,8 +294,10 @@ def test_control_closed_loop_with_a_trained_checkpoint(tiny_run, tmp_path):
     from envs.cli import ConfigError
     from experiments import control
     _, wd = tiny_run
-    params, _, _ = control.load_model(str(wd / "checkpoints"))
+    params, _, rollout_fn = control.load_model(str(wd / "checkpoints"))
     assert params.config.kind == "xyz"
+    from gphys_jax.rollout import rollout
+    assert rollout_fn is rollout   # the skip-connection rollout for H > 1, not a one-step chain
     out = tmp_path / "ctl"
     argv = ["--config", "experiments/configs/control_1obj.py", "--config.model=xyz", "--checkpoint", str(wd),
             "--config.episodes=1", "--config.num_views=1", "--config.max_steps=2", "--config.num_videos=0",

@@ -1,0 +1,30 @@
+"""bench_mpc times the planner with the rollout the closed loop uses (gphys_jax.rollout)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import bench_mpc
+from gphys_jax import mpc
+from gphys_jax import model as M
+from gphys_jax.rollout import rollout
+
+
+def test_bench_mpc_rolls_out_with_warped_crops():
+    """Its learned model's rollout is gphys_jax.rollout: after the first push the crops are the initial ones
+    warped by the cumulative motion, so a 3-push rollout differs from chaining `predict` on the perceived
+    crops (what bench_mpc timed until 2026-12-20, when `gphys_jax.model.rollout` no longer existed)."""
+    params, state, fn, _ = bench_mpc._learned("ours", True)
+    assert fn is rollout
+    # a freshly initialised head predicts almost no motion; make it move (2 cm and a turn) and see its crops
+    v = jax.tree.map(lambda x: x, params.variables)
+    raw = v["params"]["dynamics"]["head"]["raw"]
+    raw["kernel"] = jax.random.normal(jax.random.PRNGKey(1), raw["kernel"].shape) * 0.5
+    raw["bias"] = jnp.array([0.4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3])
+    params = params.replace(variables=v)
+    # the bench's random views give an all-zero memory at the objects; give the crops some content
+    state = state.replace(crops=jax.random.normal(jax.random.PRNGKey(2), state.crops.shape))
+    acts = jnp.asarray(np.random.default_rng(0).uniform(-0.15, 0.15, (3, 4)), jnp.float32)
+    ours = fn(params, state, acts)
+    chained = mpc.rollout_from_predict(M.predict)(params, state, acts)
+    np.testing.assert_allclose(ours["pos"][0], chained["pos"][0], atol=1e-5)   # the first push: same crops
+    assert float(jnp.abs(ours["pos"][1:] - chained["pos"][1:]).max()) > 1e-5
