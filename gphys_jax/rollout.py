@@ -42,6 +42,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import geometry as geo
 from . import model as M
@@ -112,10 +113,14 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
     # crop at p_i of DRAW(own_j, p_j): own_j sampled at k + (p_i - p_j) / voxel (eqs. 3-4 fused);
     # the mask rides along as one more channel (where the other objects are, for the background)
     both = jnp.concatenate([own, w[..., None]], -1) if background is not None else own
-    others = _cross_shifted(both, pos, pos, voxel)                       # [i, j, S, S, S, F(+1)]
-    notself = (1.0 - jnp.eye(O, dtype=base.dtype)) * vm[None, :]
-    ctx = jnp.einsum("ij,ij...->i...", notself, others)
     F = base.shape[-1]
+    if O == 1:                                                           # no neighbour
+        ctx = jnp.zeros_like(both[0:1])
+    else:   # the O (O - 1) pairs i != j only: the diagonal's samples were multiplied by zero
+        nb = np.array([[j for j in range(O) if j != i] for i in range(O)], np.int32)   # [O, O-1], static
+        shift = (pos[:, None, :] - pos[nb]) / voxel                      # [i, k, 3] in crop voxels
+        others = jax.vmap(jax.vmap(_shifted))(both[nb], shift)           # [i, k, S, S, S, F(+1)]
+        ctx = jnp.einsum("ik,ik...->i...", vm[nb], others)
     crops = own + (1.0 - w[..., None]) * ctx[..., :F]                     # eq. 4
     if background is not None:                                           # where no object is now
         free = jnp.clip(1.0 - w - ctx[..., F], 0.0, 1.0)

@@ -205,6 +205,35 @@ def test_fused_eq4_equals_literal_draw_then_crop():
                                    grid, pos[0], (S, S, S)), atol=1e-5)
 
 
+
+def test_fused_eq4_three_objects_one_invalid_and_one_alone():
+    """With 3 objects (the neighbours of each are the other two, an invalid one drawn nowhere) and with 1
+    (no neighbour: the crop is the object alone), next_crops equals the literal DRAW-then-CROP sum."""
+    grid = geo.GridSpec((-0.32, -0.32, -0.32), (0.32, 0.32, 0.32), (16, 16, 16))
+    rng = np.random.default_rng(6)
+    vs = np.asarray(grid.voxel_size)
+    vox = jnp.asarray(vs, jnp.float32)
+    c0 = np.asarray(grid.lo) + np.array([7, 7, 8]) * vs
+    base = jnp.asarray(rng.random((3, S, S, S, F), np.float32))
+    masks = jnp.asarray((rng.random((3, S, S, S)) > 0.4).astype(np.float32))
+    rot = geo.quat_from_yaw(jnp.asarray([0.7, -0.4, 1.1]))
+    pos = jnp.asarray(np.stack([c0, c0 + np.array([2, 1, 0]) * vs, c0 + np.array([-1, -2, 0]) * vs]), jnp.float32)
+    valid = jnp.asarray([True, True, False])
+    crops, w = _next_crops(base, masks, rot, pos, valid, vox)
+    W = jax.vmap(lambda v, q: R.rotate_crop(v, q, vox))(base, rot)
+    assert float(jnp.abs(w[2]).max()) == 0.0
+    for i in range(3):
+        scene = jnp.zeros(grid.shape + (F,))
+        for j in range(3):
+            if j != i and bool(valid[j]):
+                scene = geo.draw(scene, w[j][..., None] * W[j], grid, pos[j])
+        ctx = geo.crop(scene, grid, pos[i], (S, S, S))
+        want = w[i][..., None] * W[i] + (1 - w[i][..., None]) * ctx
+        np.testing.assert_allclose(crops[i], want, atol=1e-5)
+    one, w1 = _next_crops(base[:1], masks[:1], rot[:1], pos[:1], valid[:1], vox)
+    np.testing.assert_allclose(one[0], w1[0][..., None] * W[0], atol=1e-6)
+
+
 def test_bad_actions_shape_is_a_clear_error():
     params = _params("_test_fake", gain=0.5, yaw=0.3)
     with pytest.raises(ValueError, match="actions"):
