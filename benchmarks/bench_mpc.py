@@ -3,17 +3,21 @@
     python benchmarks/bench_mpc.py --out /tmp/bench_mpc.json            # N in 256/1024/4096, H in 1/5
     python benchmarks/bench_mpc.py --small --out /tmp/bench_mpc.json    # quick CPU run
 
-Rollouts: gphys_jax.mpc.analytic_rollout (2 objects) and, when gphys_jax.model imports, a freshly
-initialised learned model ('xyz', 'ours', and 'ours_s2': ours with `dyn_strides=(2,2,2,1)`, a
-first head conv at stride 2, 8x fewer FLOPs per plan by `benchmarks/flops.py --plan`, timed at
-N = 1,024 only; 'ours_bf16' and 'ours_s2_bf16': the same two in bfloat16 compute, N = 1,024 only;
-all rolled out by `gphys_jax.rollout`, the planner's, which warps the initial crops by the cumulative motion)
-on the state `perceive` gives for random views; perception is timed separately. `--small`: N in
+Rollouts: gphys_jax.mpc.analytic_rollout (2 objects) and freshly initialised learned models: 'ours' is
+the model experiments/configs/paper_2obj.py trains (128x128 views, F = 32 memory channels, the head's
+strides (1, 2, 2, 2)); 'ours_s2' the same with `dyn_strides=(2,2,2,1)`, a first head conv at stride 2
+(8x fewer FLOPs per plan by `benchmarks/flops.py --plan`); 'ours_bf16' and 'ours_s2_bf16' the same two in
+bfloat16 compute (variants timed at N = 1,024 only); 'xyz'. Every learned model is rolled out by
+`gphys_jax.rollout`, the closed loop's, which warps the initial crops by the cumulative motion after
+each push (the paper's skip connections). Until 2026-12-20 (third session) it chained `predict` on the
+perceived crops instead, and 'ours' had F = 16: its H = 5 rows before then are not the planner's cost.
+The state is what `perceive` gives for random views; perception is timed separately. `--small`: N in
 64/256, the learned 'ours' model at a small config, H = 1 only for it. Prints a table and writes JSON.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import statistics
 import time
@@ -26,6 +30,7 @@ from envs.generate import _write_json_atomic  # atomic: a killed run never leave
 from gphys_jax import mpc
 
 
+PAPER_CONFIG = "experiments/configs/paper_2obj.py"
 GOAL = ((-0.1, -0.1), (0.05, 0.2))   # the goal xy of each of the two objects in every timed plan
 
 
@@ -45,11 +50,15 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32"):
     kw = dict(kind=kind, num_objects=2, view_prediction=False, compute_dtype=compute_dtype)
     if dyn_strides is not None:
         kw.update(dyn_strides=tuple(dyn_strides))
-    if small or kind == "ours":
+    if small:
         kw.update(image_hw=(64, 64), grid=geo.GridSpec((-0.32, -0.32, -0.02), (0.32, 0.32, 0.14), (32, 32, 8)),
-                  unet2d_features=(16, 32, 64), feat2d=16, unet3d_channels=(8, 16, 32), feat_view=16, feat=16)
-        if small:
-            kw.update(crop_size=8, dyn_channels=(16, 16, 32, 32), dyn_hidden=64)
+                  unet2d_features=(16, 32, 64), feat2d=16, unet3d_channels=(8, 16, 32), feat_view=16, feat=16,
+                  crop_size=8, dyn_channels=(16, 16, 32, 32), dyn_hidden=64)
+    elif kind == "ours":   # the model experiments/configs/paper_2obj.py trains (F = 32, the paper's head)
+        from envs.cli import load_config_file
+        from experiments.train import build_model_config
+        pc = build_model_config(load_config_file(PAPER_CONFIG)[0])
+        kw = {**{f.name: getattr(pc, f.name) for f in dataclasses.fields(pc)}, **kw}
     cfg = M.ModelConfig(**kw)
     params = M.init_params(cfg, jax.random.PRNGKey(0))
     H, W = cfg.image_hw
