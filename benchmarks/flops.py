@@ -113,7 +113,7 @@ def _sub_jaxprs(eqn):
 
 
 # path elements of a compiled op_name that are control flow, not modules ('.../while/body/closed_call/...')
-_CONTROL = {"while", "body", "cond", "closed_call", "core_call", "remat", "checkpoint", "scan", "pjit", "custom_jvp_call",
+_CONTROL = {"while", "body", "cond", "closed_call", "core_call", "eval_jaxpr", "remat", "checkpoint", "scan", "pjit", "custom_jvp_call",
             "custom_vjp_call", "custom_vjp_call_jaxpr"}
 
 

@@ -47,8 +47,12 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
 
     impl 'xla': that lax call (cuDNN on a GPU). 'im2col': the kx*ky*kz shifted, strided views of the
     padded input concatenated on the channel axis, then one matmul with the flattened kernel.
-    'auto' (default; decided at trace time from `jax.default_backend()`, so a program jitted onto
-    CPU devices of a GPU machine keeps 'xla'): 'im2col' on the CPU backend when its patch tensor has between
+    'auto' (default): a 1^3 kernel of stride 1 is a matmul over the channel axis on every backend. Why: on a
+    2026-12-20 H200 (`benchmarks/profile_step.py`, ours' bf16 train step, batch 32) cuDNN ran the per-view
+    tower's 1^3 output conv (41 -> 32 channels over 96 x 64x64x16 voxels, 0.9 GB in and out) in 1.79 ms
+    forward (0.51 ms in f32); the data alone needs about 0.2 ms. Other kernels: decided at trace time from
+    `jax.default_backend()` (so a program jitted onto CPU devices of a GPU machine keeps 'xla'): 'im2col' on
+    the CPU backend when its patch tensor has between
     IM2COL_MIN_ELEMENTS and IM2COL_MAX_ELEMENTS elements, else 'xla'. Why: XLA's CPU 3D convolution
     is slow; on this project's 2-core CPU (JAX 0.9.2, fwd+bwd) im2col took 0.54 s vs 8.1 s for
     32 -> 32 channels, stride 2, batch 64 at 16^3 (ours' dynamics head), 0.57 vs 8.8 s for 16 -> 16,
@@ -72,6 +76,9 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
         tot = max((o - 1) * st + k - n, 0)
         pads.append((tot // 2, tot - tot // 2))
         outs.append(o)
+    pointwise = ks == (1, 1, 1) and strides == (1, 1, 1)
+    if impl == "auto" and pointwise:   # a 1^3 conv is a matmul over channels, on every backend
+        return x @ kernel.reshape(C, -1)
     if impl == "auto":
         n = B * outs[0] * outs[1] * outs[2] * ks[0] * ks[1] * ks[2] * C
         fits = IM2COL_MIN_ELEMENTS <= n <= IM2COL_MAX_ELEMENTS
@@ -83,7 +90,7 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
             kernel = jnp.pad(kernel, ((0, 0),) * 3 + ((0, cp - C), (0, 0)))
         return jax.lax.conv_general_dilated(x, kernel, strides, "SAME",
                                             dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
-    if ks == (1, 1, 1) and strides == (1, 1, 1):
+    if pointwise:
         return x @ kernel.reshape(C, -1)
     xp = jnp.pad(x, ((0, 0), *pads, (0, 0)))
     cols = [jax.lax.slice(xp, (0, a, b, c, 0),

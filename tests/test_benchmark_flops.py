@@ -64,6 +64,9 @@ def test_module_of_name_stacks():
     assert flops.module_of("jit(plan)/vmap()/while/body/closed_call/GeometryAwareNet.dyn/dynamics/conv3") == \
         ("fwd", "dynamics")
     assert flops.module_of("jit(plan)/vmap()/while/body/closed_call/vmap()") == ("fwd", "plan")
+    # as a 2026-12-20 H200 trace of a plan named its head's convs
+    assert flops.module_of("jit(<lambda>)/jit(plan)/vmap()/while/body/eval_jaxpr/GeometryAwareNet.dyn/dynamics/conv0/"
+                           "conv_general_dilated") == ("fwd", "dynamics")
 
 
 def test_train_step_count_agrees_with_xla_and_attributes_every_module():

@@ -364,6 +364,21 @@ def test_conv3d_auto_uses_im2col_for_large_convs_on_the_cpu():
     assert "conv_general_dilated" not in prims((8, 32, 32, 16, 8))              # 1.8M: im2col
 
 
+
+def test_conv3d_auto_runs_a_pointwise_kernel_as_a_matmul_on_every_backend():
+    """A 1^3 stride-1 kernel under 'auto' is a dot over channels (no convolution in the jaxpr), with the
+    numbers and the gradients of XLA's convolution; a 1^3 kernel of stride 2 stays a convolution."""
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(2, 8, 8, 4, 41)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(1, 1, 1, 41, 32)) * 0.1, jnp.float32)
+    jaxpr = str(jax.make_jaxpr(lambda a, b: N.conv3d(a, b))(x, k))
+    assert "conv_general_dilated" not in jaxpr and "dot_general" in jaxpr
+    np.testing.assert_allclose(N.conv3d(x, k), N.conv3d(x, k, impl="xla"), rtol=1e-5, atol=1e-5)
+    loss = lambda impl: lambda a, b: jnp.sum(jnp.sin(N.conv3d(a, b, impl=impl)))
+    for g, want in zip(jax.grad(loss("auto"), (0, 1))(x, k), jax.grad(loss("xla"), (0, 1))(x, k)):
+        np.testing.assert_allclose(g, want, rtol=1e-4, atol=1e-4)
+    assert "conv_general_dilated" in str(jax.make_jaxpr(lambda a, b: N.conv3d(a, b, (2, 2, 2)))(x, k))
+
 def test_conv3d_channel_padding_is_the_same_conv(monkeypatch):
     """XLA_PAD_CHANNELS: the input and kernel zero-padded to a multiple of 8 channels give lax.conv's numbers
     and gradients (with respect to the unpadded input and kernel), and the padded conv is what runs."""
