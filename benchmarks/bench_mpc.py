@@ -116,12 +116,9 @@ def main():
         for name, (kind, strides, dtype) in learned.items():
             if name not in want:
                 continue
-            try:
-                p, st, ro, tp = _learned(kind, args.small, strides, dtype)
-                hs = (1,) if (args.small and kind == "ours") else Hs
-                models.append((name, p, st, ro, tp, hs))
-            except Exception as e:   # the learned model is optional here
-                print(f"learned model {name!r} skipped: {type(e).__name__}: {e}")
+            p, st, ro, tp = _learned(kind, args.small, strides, dtype)
+            hs = (1,) if (args.small and kind == "ours") else Hs
+            models.append((name, p, st, ro, tp, hs))
     models = models[::-1]   # learned models first: under a time limit their rows matter most
     rows = []
     dev = str(jax.devices()[0])
