@@ -178,7 +178,7 @@ def planner_config_from(cfg, model: str) -> mpc.PlannerConfig:
         cem_elites=min(int(p.cem_elites), n), grad_topk=int(p.grad_topk), grad_steps=int(p.grad_steps),
         grad_lr=float(p.grad_lr), travel_range=tuple(p.travel_range), ring_margin=float(p.ring_margin),
         lateral_fraction=float(p.lateral_fraction), goal_dir_prob=float(p.goal_dir_prob),
-        goal_dir_std=float(p.goal_dir_std), rollout_chunk=rollout_chunk(p.rollout_chunk),
+        goal_dir_std=float(p.goal_dir_std), rollout_chunk=rollout_chunk(p.rollout_chunk), step_cost=str(p.step_cost),
         support=bool(p.support), support_slack=float(p.support_slack), mask_thresh=float(p.mask_thresh),
         reach_center=tuple(float(x) for x in _arm.ARM_BASE_POS[:2]), reach_radius=tuple(p.reach_radius))
 

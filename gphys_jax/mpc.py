@@ -70,10 +70,14 @@ class PlannerConfig:
     support: bool = True                # refined first pushes must stay where the sampler puts pushes
     support_slack: float = 0.01         # m of slack on the sampler's lateral / start / travel ranges
     rollout_chunk: int = 0              # >0: lax.map the rollouts in chunks of this many (memory)
+    step_cost: str = "final"            # 'final': the goal distance after the last push (the paper);
+                                        # 'every': its mean over the H pushes (rewards progress early)
 
     def __post_init__(self):
         if self.method not in ("random", "cem", "grad"):
             raise ValueError(f"PlannerConfig.method must be 'random', 'cem' or 'grad', got {self.method!r}")
+        if self.step_cost not in ("final", "every"):
+            raise ValueError(f"PlannerConfig.step_cost must be 'final' or 'every', got {self.step_cost!r}")
         if not 0.0 < self.mask_thresh < 1.0:
             raise ValueError(f"PlannerConfig.mask_thresh must be in (0, 1), got {self.mask_thresh}")
         if self.num_candidates < 1 or self.horizon < 1:
@@ -259,19 +263,28 @@ def is_success(final_pos, goal, valid, thresh: float = 0.05):
 def score(rollout_fn: Callable, params, state, actions: Array, goal: Array, cfg: PlannerConfig, fields=None):
     """Roll out actions f32[N, H, 4] (one vmapped call) -> (cost f32[N], final pos f32[N, O, 3]).
 
+    cost: `goal_distance` after the last push (`cfg.step_cost` 'final'), or its mean over the H pushes
+    ('every'), plus `cfg.infeasible_cost` for infeasible sequences.
     fields: `state_fields(state, cfg)` if the caller already has them (the planner scores one state
     many times; the radii from masks cost a connected-component pass per object).
     """
     pos0, _, valid, radius = state_fields(state, cfg) if fields is None else fields
-    one = lambda a: rollout_fn(params, state, a)["pos"][-1]
-    if cfg.rollout_chunk and actions.shape[0] > cfg.rollout_chunk:
-        final = jax.lax.map(one, actions, batch_size=cfg.rollout_chunk)
+    if cfg.step_cost == "every":
+        one = lambda a: rollout_fn(params, state, a)["pos"]                              # [H, O, 3]
     else:
-        final = jax.vmap(one)(actions)
+        one = lambda a: rollout_fn(params, state, a)["pos"][-1]
+    if cfg.rollout_chunk and actions.shape[0] > cfg.rollout_chunk:
+        pos = jax.lax.map(one, actions, batch_size=cfg.rollout_chunk)
+    else:
+        pos = jax.vmap(one)(actions)
     ok = jax.vmap(lambda a: feasible(a, pos0, valid, radius, cfg))(actions)
     if cfg.support:
         ok &= jax.vmap(lambda a: in_support(a[0], pos0, valid, radius, cfg))(actions)
-    cost = goal_distance(final, goal, valid) + jnp.where(ok, 0.0, cfg.infeasible_cost)
+    if cfg.step_cost == "every":
+        dist, final = goal_distance(pos, goal, valid).mean(-1), pos[:, -1]
+    else:
+        dist, final = goal_distance(pos, goal, valid), pos
+    cost = dist + jnp.where(ok, 0.0, cfg.infeasible_cost)
     return cost, final
 
 

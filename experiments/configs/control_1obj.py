@@ -32,6 +32,7 @@ def base():
     p = ml_collections.ConfigDict()
     p.num_candidates = 1024
     p.horizon = 1
+    p.step_cost = "final"          # final | every: goal distance after the last push, or its mean over the pushes
     p.method = "random"             # random | cem | grad
     p.cem_iters = 3
     p.cem_elites = 64

@@ -242,6 +242,34 @@ def test_chunked_scoring_equals_one_vmap():
     assert float(jnp.std(full[0])) > 1e-3
 
 
+
+def test_step_cost_every_is_the_mean_goal_distance_over_the_pushes():
+    """step_cost 'every' scores a sequence by its mean goal distance over the H pushes, computed here by
+    hand from the rollout's own positions and numpy; 'final' by the last; both return the last positions,
+    and chunked scoring agrees. A bad value is a clear error."""
+    st = _state([[0.0, 0.0, 0.025], [0.1, 0.05, 0.025]])
+    p = mpc.analytic_params(jnp.array([R, R]))
+    goal = jnp.array([[0.1, 0.0], [0.2, 0.1]])
+    pos0, _, valid, radius = mpc.state_fields(st, mpc.PlannerConfig())
+    acts = mpc.sample_candidates(jax.random.PRNGKey(4), pos0, valid, radius, goal, 40, 3, mpc.PlannerConfig())
+    pos = np.stack([np.asarray(mpc.analytic_rollout(p, st, a)["pos"]) for a in acts])        # [N, H, O, 3]
+    d = np.linalg.norm(pos[..., :2] - np.asarray(goal)[None, None], axis=-1).mean(-1)        # [N, H]
+    cfg_f, cfg_e = mpc.PlannerConfig(support=False), mpc.PlannerConfig(support=False, step_cost="every")
+    ok = np.asarray(jax.vmap(lambda a: mpc.feasible(a, pos0, valid, radius, cfg_f))(acts))
+    pen = np.where(ok, 0.0, cfg_f.infeasible_cost)
+    cf, ff = mpc.score(mpc.analytic_rollout, p, st, acts, goal, cfg_f)
+    ce, fe = mpc.score(mpc.analytic_rollout, p, st, acts, goal, cfg_e)
+    np.testing.assert_allclose(np.asarray(cf), d[:, -1] + pen, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ce), d.mean(1) + pen, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(fe), pos[:, -1], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ff), pos[:, -1], atol=1e-6)
+    assert np.abs(d.mean(1) - d[:, -1]).max() > 1e-3          # the two costs do differ here
+    chunked = mpc.score(mpc.analytic_rollout, p, st, acts, goal,
+                        mpc.PlannerConfig(support=False, step_cost="every", rollout_chunk=16))
+    np.testing.assert_allclose(np.asarray(chunked[0]), np.asarray(ce), rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="step_cost"):
+        mpc.PlannerConfig(step_cost="sum")
+
 @pytest.mark.parametrize("method", ["random", "cem", "grad"])
 def test_best_final_pos_is_the_best_sequences_rollout(method):
     """info['best_final_pos'] is the model's prediction for info['best_actions'] (random shooting takes
