@@ -269,10 +269,7 @@ def score(rollout_fn: Callable, params, state, actions: Array, goal: Array, cfg:
     many times; the radii from masks cost a connected-component pass per object).
     """
     pos0, _, valid, radius = state_fields(state, cfg) if fields is None else fields
-    if cfg.step_cost == "every":
-        one = lambda a: rollout_fn(params, state, a)["pos"]                              # [H, O, 3]
-    else:
-        one = lambda a: rollout_fn(params, state, a)["pos"][-1]
+    one = lambda a: rollout_fn(params, state, a)["pos"]                                  # [H, O, 3]
     if cfg.rollout_chunk and actions.shape[0] > cfg.rollout_chunk:
         pos = jax.lax.map(one, actions, batch_size=cfg.rollout_chunk)
     else:
@@ -280,12 +277,9 @@ def score(rollout_fn: Callable, params, state, actions: Array, goal: Array, cfg:
     ok = jax.vmap(lambda a: feasible(a, pos0, valid, radius, cfg))(actions)
     if cfg.support:
         ok &= jax.vmap(lambda a: in_support(a[0], pos0, valid, radius, cfg))(actions)
-    if cfg.step_cost == "every":
-        dist, final = goal_distance(pos, goal, valid).mean(-1), pos[:, -1]
-    else:
-        dist, final = goal_distance(pos, goal, valid), pos
-    cost = dist + jnp.where(ok, 0.0, cfg.infeasible_cost)
-    return cost, final
+    dist = goal_distance(pos, goal, valid)                                               # [N, H]
+    dist = dist.mean(-1) if cfg.step_cost == "every" else dist[:, -1]
+    return dist + jnp.where(ok, 0.0, cfg.infeasible_cost), pos[:, -1]
 
 
 # ----------------------------------------------------------------------------------------------
