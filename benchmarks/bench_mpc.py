@@ -89,15 +89,17 @@ def main():
     ap.add_argument("--candidates", default="", help="comma list of N (default 256,1024,4096; --small: 64,256)")
     ap.add_argument("--pad-channels", type=int, default=0,
                     help="set gphys_jax.nets.XLA_PAD_CHANNELS (3D conv inputs zero-padded to a multiple of it)")
+    ap.add_argument("--conv-impl", default="xla", choices=("xla", "fold"),
+                    help="set gphys_jax.nets.GPU_CONV_IMPL (how 'auto' runs 3^3 convs off the CPU)")
     ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
                          "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
                          "model.compute_dtype='bfloat16', N=1024 only), xyz, analytic")
     args = ap.parse_args()
     Ns = tuple(int(n) for n in args.candidates.split(",") if n) or ((64, 256) if args.small else (256, 1024, 4096))
-    if args.pad_channels:
-        from gphys_jax import nets
-        nets.XLA_PAD_CHANNELS = args.pad_channels
+    from gphys_jax import nets
+    nets.XLA_PAD_CHANNELS = args.pad_channels
+    nets.GPU_CONV_IMPL = args.conv_impl
     Hs = (1, 5)
     goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
@@ -137,7 +139,7 @@ def main():
                 fn = lambda i: mpc.plan(rollout, params, state, goal, jax.random.PRNGKey(i), cfg)
                 med, ts = _time(fn, args.repeats)
                 rows.append(dict(model=name, method=method, N=N, H=H, rollout_chunk=chunk, plan_ms=med * 1e3,
-                                 pad_channels=args.pad_channels,
+                                 pad_channels=args.pad_channels, conv_impl=args.conv_impl,
                                  perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
                 print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)

@@ -56,6 +56,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pad-channels", type=int, default=0,
                    help="set gphys_jax.nets.XLA_PAD_CHANNELS (3D conv inputs zero-padded to a multiple of it)")
+    p.add_argument("--conv-impl", default="xla", choices=("xla", "fold"),
+                   help="set gphys_jax.nets.GPU_CONV_IMPL (how 'auto' runs 3^3 convs off the CPU)")
     p.add_argument("--eval", action="store_true", help="f32 rows: also time evaluation's forward pass (ex/s)")
     return p.parse_args(argv)
 
@@ -203,6 +205,7 @@ def main(argv=None):
     from gphys_jax import nets
     from gphys_jax.model import MODEL_KINDS
     nets.XLA_PAD_CHANNELS = args.pad_channels
+    nets.GPU_CONV_IMPL = args.conv_impl
     for mod in ("gphys_jax.baselines",):      # registers further kinds ('2d-multiview') on import
         try:
             __import__(mod)
@@ -219,7 +222,7 @@ def main(argv=None):
     warmup = args.warmup if args.warmup is not None else (1 if args.small else 3)
     workers = args.loader_workers if args.loader_workers is not None else int(config.train.loader_workers)
     res = {"config": cfg_path, "jax": jax.__version__, "device": str(jax.devices()[0]), "steps": steps,
-           "warmup": warmup, "data": args.data or None, "pad_channels": args.pad_channels, "rows": [], "skipped": {}}
+           "warmup": warmup, "data": args.data or None, "pad_channels": args.pad_channels, "conv_impl": args.conv_impl, "rows": [], "skipped": {}}
     print(f"config {os.path.basename(cfg_path)}: {config.train.num_views} views of {tuple(config.data.image_size)}, "
           f"grid {tuple(config.data.grid_shape)}, {config.data.n_objects} object(s); JAX {jax.__version__} on "
           f"{jax.devices()[0]}")

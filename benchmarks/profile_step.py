@@ -60,6 +60,8 @@ def parse_args(argv=None):
     p.add_argument("--small", action="store_true", help="tiny config / small model (a CPU smoke run)")
     p.add_argument("--keep-command-buffers", action="store_true",
                    help="leave XLA's GPU command buffers on (per-kernel attribution may be lost)")
+    p.add_argument("--conv-impl", default="xla", choices=("xla", "fold"),
+                   help="set gphys_jax.nets.GPU_CONV_IMPL (how 'auto' runs 3^3 convs off the CPU)")
     p.add_argument("--trace-dir", default="", help="keep the raw trace here (default: a temporary directory)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
@@ -244,7 +246,9 @@ def _plan_program(args):
 def profile(args) -> dict:
     import jax
     from benchmarks.flops import fused_bytes
+    from gphys_jax import nets
 
+    nets.GPU_CONV_IMPL = args.conv_impl
     compiled, a, run, label = (_plan_program if args.plan else _train_program)(args)
     kernels = {k[0]: k[1:] for k in fused_bytes(compiled.as_text(), with_names=True)}
     steps = args.steps or (2 if args.small else 5)
@@ -265,7 +269,7 @@ def profile(args) -> dict:
     ops, source = op_events(trace)
     res = attribute(ops, kernels, steps, args.top)
     res["trace_layout"] = trace_layout(trace)
-    res.update(label=label, device=str(jax.devices()[0]), jax=jax.__version__, source=source, steps=steps,
+    res.update(label=label, conv_impl=args.conv_impl, device=str(jax.devices()[0]), jax=jax.__version__, source=source, steps=steps,
                wall_ms_per_run=wall_ms, xla_flags=os.environ.get("XLA_FLAGS", ""), trace_dir=tdir,
                n_compiled_kernels=len(kernels))
     return res

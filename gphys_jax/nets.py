@@ -25,7 +25,7 @@ import flax.linen as nn
 Array = jax.Array
 
 __all__ = [
-    "conv3d", "Conv3D", "IM2COL_MIN_ELEMENTS", "IM2COL_MAX_ELEMENTS", "XLA_PAD_CHANNELS",
+    "conv3d", "Conv3D", "IM2COL_MIN_ELEMENTS", "IM2COL_MAX_ELEMENTS", "XLA_PAD_CHANNELS", "GPU_CONV_IMPL",
     "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
     "UNet2D", "Encoder2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
     "MultiView2DNet", "motion_from_raw", "MotionOutput",
@@ -38,6 +38,8 @@ __all__ = [
 IM2COL_MAX_ELEMENTS = 1 << 28     # patch tensor above this (1 GiB in f32): lax.conv even on the CPU
 IM2COL_MIN_ELEMENTS = 1 << 20     # and below this: small convs are not slow in XLA, and im2col compiles slower
 XLA_PAD_CHANNELS = 0              # > 0: impl 'xla' zero-pads input channels to a multiple of this (benchmarks/bench_conv.py)
+GPU_CONV_IMPL = "xla"             # what 'auto' picks off the CPU for kernels other than 1^3: 'xla' or 'fold' (bench_conv.py --impls)
+_IMPLS = ("auto", "xla", "im2col", "fold")
 
 
 def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: str = "auto") -> Array:
@@ -61,12 +63,19 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
     small convs stay on XLA: ours' quickstart train step (batch 4, 2 views, 32x32x8) took 2.53 s with
     XLA's convs (compile 39 s), 1.05 s with im2col everywhere (compile 104 s) and 1.04 s at the
     2^20 threshold (compile 62 s). 2D convolutions are not slow there and stay `nn.Conv`.
+    impl 'fold': the x axis folded into the batch: the kx strided x-slices of the x-padded input stacked on the
+    channel axis (f32[B * X', Y, Z, kx * C], kx / sx times the input), then one 2D convolution over (y, z)
+    with the kernel as f32[ky, kz, kx * C, F] (cuDNN's 2D kernels instead of its 3D ones on a GPU). The same
+    numbers up to summation order. 'auto' picks it off the CPU (for kernels other than 1^3) when
+    `GPU_CONV_IMPL` (read at trace time) is 'fold'.
     With `XLA_PAD_CHANNELS` = k > 0 (read at trace time; 0 by default), impl 'xla' zero-pads the input's
     channels and the kernel's input axis to a multiple of k first: the same numbers, a shape that
     tensor-core kernels take (the model's odd counts: 33 = features + occupancy, 36 = F + action).
     """
-    if impl not in ("auto", "xla", "im2col"):
-        raise ValueError(f"conv3d impl must be 'auto', 'xla' or 'im2col', got {impl!r}")
+    if impl not in _IMPLS:
+        raise ValueError(f"conv3d impl must be one of {_IMPLS}, got {impl!r}")
+    if x.ndim != 5 or kernel.ndim != 5 or kernel.shape[3] != x.shape[-1]:
+        raise ValueError(f"conv3d wants x [B, X, Y, Z, C] and kernel [kx, ky, kz, C, F], got {x.shape} and {kernel.shape}")
     strides = tuple(int(s) for s in strides)
     ks = kernel.shape[:3]
     B, C = x.shape[0], x.shape[-1]
@@ -82,7 +91,14 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
     if impl == "auto":
         n = B * outs[0] * outs[1] * outs[2] * ks[0] * ks[1] * ks[2] * C
         fits = IM2COL_MIN_ELEMENTS <= n <= IM2COL_MAX_ELEMENTS
-        impl = "im2col" if jax.default_backend() == "cpu" and fits else "xla"
+        if jax.default_backend() == "cpu":
+            impl = "im2col" if fits else "xla"
+        elif GPU_CONV_IMPL in ("xla", "fold"):
+            impl = GPU_CONV_IMPL
+        else:
+            raise ValueError(f"nets.GPU_CONV_IMPL must be 'xla' or 'fold', got {GPU_CONV_IMPL!r}")
+    if impl == "fold":
+        return _conv3d_fold(x, kernel, strides, pads, outs)
     if impl == "xla":
         if XLA_PAD_CHANNELS > 0 and C % XLA_PAD_CHANNELS:
             cp = -(-C // XLA_PAD_CHANNELS) * XLA_PAD_CHANNELS
@@ -98,6 +114,21 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
                            c + (outs[2] - 1) * strides[2] + 1, C), (1, *strides, 1))
             for a in range(ks[0]) for b in range(ks[1]) for c in range(ks[2])]
     return jnp.concatenate(cols, axis=-1) @ kernel.reshape(-1, kernel.shape[-1])
+
+
+def _conv3d_fold(x: Array, kernel: Array, strides: Tuple[int, ...], pads, outs) -> Array:
+    """conv3d impl 'fold' (see there): x f32[B, X, Y, Z, C], kernel f32[kx, ky, kz, C, F], 'SAME' `pads` and
+    output sizes `outs` per axis -> f32[B, X', Y', Z', F]."""
+    B, _, Y, Z, C = x.shape
+    kx, ky, kz, _, F = kernel.shape
+    sx, xo = strides[0], outs[0]
+    xp = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
+    cols = [jax.lax.slice_in_dim(xp, a, a + (xo - 1) * sx + 1, sx, axis=1) for a in range(kx)]
+    xs = (cols[0] if kx == 1 else jnp.concatenate(cols, axis=-1)).reshape(B * xo, Y, Z, kx * C)
+    k2 = jnp.transpose(kernel, (1, 2, 0, 3, 4)).reshape(ky, kz, kx * C, F)   # input channel a * C + c
+    y = jax.lax.conv_general_dilated(xs, k2, strides[1:], [pads[1], pads[2]],
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return y.reshape(B, xo, outs[1], outs[2], F)
 
 
 class Conv3D(nn.Module):

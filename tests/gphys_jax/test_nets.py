@@ -335,16 +335,17 @@ def test_dynamics_head_fc_norm_adds_only_the_norm():
 
 
 @pytest.mark.parametrize("shape,kernel,strides", [((2, 5, 7, 3, 4), 3, (1, 1, 1)), ((2, 5, 7, 3, 4), 3, (2, 2, 2)),
-                                                  ((1, 9, 6, 4, 3), 3, (2, 1, 2)), ((2, 4, 4, 4, 3), 1, (1, 1, 1))])
+                                                  ((1, 9, 6, 4, 3), 3, (2, 1, 2)), ((2, 4, 4, 4, 3), 1, (1, 1, 1)),
+                                                  ((1, 7, 6, 5, 2), 3, (2, 2, 1)), ((2, 6, 4, 4, 3), 1, (2, 1, 1))])
 def test_conv3d_im2col_is_lax_conv(shape, kernel, strides):
-    """`Conv3D` (im2col and xla) against flax's own nn.Conv: same init draws, outputs and gradients."""
+    """`Conv3D` (im2col, xla and fold) against flax's own nn.Conv: same init draws, outputs and gradients."""
     import flax.linen as nn
     x = jax.random.normal(jax.random.PRNGKey(1), shape)
     ref = nn.Conv(6, (kernel,) * 3, strides=strides, padding="SAME")
     pr = ref.init(jax.random.PRNGKey(3), x)
     loss = lambda m: lambda p, x: jnp.sum(jnp.sin(m.apply(p, x)))  # noqa: E731
     g_ref = jax.grad(loss(ref), argnums=(0, 1))(pr, x)
-    for impl in ("im2col", "xla"):
+    for impl in ("im2col", "xla", "fold"):
         m = N.Conv3D(6, (kernel,) * 3, strides=strides, impl=impl)
         pm = m.init(jax.random.PRNGKey(3), x)
         assert jax.tree.structure(pm) == jax.tree.structure(pr)
@@ -363,6 +364,20 @@ def test_conv3d_auto_uses_im2col_for_large_convs_on_the_cpu():
     assert "conv_general_dilated" in prims((1, 8, 8, 8, 4))                     # 3,456 patch elements: XLA
     assert "conv_general_dilated" not in prims((8, 32, 32, 16, 8))              # 1.8M: im2col
 
+
+
+def test_conv3d_auto_follows_gpu_conv_impl_off_the_cpu(monkeypatch):
+    """Off the CPU backend, 'auto' runs a 3^3 kernel as `GPU_CONV_IMPL` says: 'xla' one 3D convolution,
+    'fold' one 2D convolution over (y, z) with kx * C input channels; a bad value is an error."""
+    monkeypatch.setattr(N.jax, "default_backend", lambda: "gpu")
+    convs = lambda: [e for e in jax.make_jaxpr(lambda x, k: N.conv3d(x, k, (2, 1, 2)))(  # noqa: E731
+        jnp.zeros((2, 8, 8, 8, 5)), jnp.zeros((3, 3, 3, 5, 8))).eqns if e.primitive.name == "conv_general_dilated"]
+    assert [e.invars[0].aval.shape for e in convs()] == [(2, 8, 8, 8, 5)]
+    monkeypatch.setattr(N, "GPU_CONV_IMPL", "fold")
+    assert [(e.invars[0].aval.shape, e.invars[1].aval.shape) for e in convs()] == [((8, 8, 8, 15), (3, 3, 15, 8))]
+    monkeypatch.setattr(N, "GPU_CONV_IMPL", "cudnn")
+    with pytest.raises(ValueError, match="GPU_CONV_IMPL"):
+        convs()
 
 
 def test_conv3d_auto_runs_a_pointwise_kernel_as_a_matmul_on_every_backend():
