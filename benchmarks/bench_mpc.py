@@ -89,8 +89,9 @@ def main():
     ap.add_argument("--candidates", default="", help="comma list of N (default 256,1024,4096; --small: 64,256)")
     ap.add_argument("--pad-channels", type=int, default=0,
                     help="set gphys_jax.nets.XLA_PAD_CHANNELS (3D conv inputs zero-padded to a multiple of it)")
-    ap.add_argument("--conv-impl", default="xla", choices=("xla", "fold"),
-                    help="set gphys_jax.nets.GPU_CONV_IMPL (how 'auto' runs 3^3 convs off the CPU)")
+    ap.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
+                    help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
+                   "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
     ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
                          "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
@@ -99,7 +100,7 @@ def main():
     Ns = tuple(int(n) for n in args.candidates.split(",") if n) or ((64, 256) if args.small else (256, 1024, 4096))
     from gphys_jax import nets
     nets.XLA_PAD_CHANNELS = args.pad_channels
-    nets.GPU_CONV_IMPL = args.conv_impl
+    nets.set_gpu_conv_impl(args.conv_impl)
     Hs = (1, 5)
     goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),

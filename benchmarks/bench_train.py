@@ -56,8 +56,9 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pad-channels", type=int, default=0,
                    help="set gphys_jax.nets.XLA_PAD_CHANNELS (3D conv inputs zero-padded to a multiple of it)")
-    p.add_argument("--conv-impl", default="xla", choices=("xla", "fold"),
-                   help="set gphys_jax.nets.GPU_CONV_IMPL (how 'auto' runs 3^3 convs off the CPU)")
+    p.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
+                   help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
+                   "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
     p.add_argument("--eval", action="store_true", help="f32 rows: also time evaluation's forward pass (ex/s)")
     return p.parse_args(argv)
 
@@ -205,7 +206,7 @@ def main(argv=None):
     from gphys_jax import nets
     from gphys_jax.model import MODEL_KINDS
     nets.XLA_PAD_CHANNELS = args.pad_channels
-    nets.GPU_CONV_IMPL = args.conv_impl
+    nets.set_gpu_conv_impl(args.conv_impl)
     for mod in ("gphys_jax.baselines",):      # registers further kinds ('2d-multiview') on import
         try:
             __import__(mod)

@@ -60,8 +60,9 @@ def parse_args(argv=None):
     p.add_argument("--small", action="store_true", help="tiny config / small model (a CPU smoke run)")
     p.add_argument("--keep-command-buffers", action="store_true",
                    help="leave XLA's GPU command buffers on (per-kernel attribution may be lost)")
-    p.add_argument("--conv-impl", default="xla", choices=("xla", "fold"),
-                   help="set gphys_jax.nets.GPU_CONV_IMPL (how 'auto' runs 3^3 convs off the CPU)")
+    p.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
+                   help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
+                   "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
     p.add_argument("--trace-dir", default="", help="keep the raw trace here (default: a temporary directory)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
@@ -248,7 +249,7 @@ def profile(args) -> dict:
     from benchmarks.flops import fused_bytes
     from gphys_jax import nets
 
-    nets.GPU_CONV_IMPL = args.conv_impl
+    nets.set_gpu_conv_impl(args.conv_impl)
     compiled, a, run, label = (_plan_program if args.plan else _train_program)(args)
     kernels = {k[0]: k[1:] for k in fused_bytes(compiled.as_text(), with_names=True)}
     steps = args.steps or (2 if args.small else 5)

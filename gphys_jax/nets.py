@@ -26,6 +26,7 @@ Array = jax.Array
 
 __all__ = [
     "conv3d", "Conv3D", "IM2COL_MIN_ELEMENTS", "IM2COL_MAX_ELEMENTS", "XLA_PAD_CHANNELS", "GPU_CONV_IMPL",
+    "FOLD_MIN_FEATURES", "set_gpu_conv_impl",
     "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
     "UNet2D", "Encoder2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
     "MultiView2DNet", "motion_from_raw", "MotionOutput",
@@ -38,7 +39,8 @@ __all__ = [
 IM2COL_MAX_ELEMENTS = 1 << 28     # patch tensor above this (1 GiB in f32): lax.conv even on the CPU
 IM2COL_MIN_ELEMENTS = 1 << 20     # and below this: small convs are not slow in XLA, and im2col compiles slower
 XLA_PAD_CHANNELS = 0              # > 0: impl 'xla' zero-pads input channels to a multiple of this (benchmarks/bench_conv.py)
-GPU_CONV_IMPL = "xla"             # what 'auto' picks off the CPU for kernels other than 1^3: 'xla' or 'fold' (bench_conv.py --impls)
+GPU_CONV_IMPL = "fold"            # what 'auto' picks off the CPU for kernels other than 1^3: 'fold' or 'xla' (bench_conv.py --impls)
+FOLD_MIN_FEATURES = 16            # ... and 'fold' only for convs with at least this many output channels ('xla' below it)
 _IMPLS = ("auto", "xla", "im2col", "fold")
 
 
@@ -66,8 +68,16 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
     impl 'fold': the x axis folded into the batch: the kx strided x-slices of the x-padded input stacked on the
     channel axis (f32[B * X', Y, Z, kx * C], kx / sx times the input), then one 2D convolution over (y, z)
     with the kernel as f32[ky, kz, kx * C, F] (cuDNN's 2D kernels instead of its 3D ones on a GPU). The same
-    numbers up to summation order. 'auto' picks it off the CPU (for kernels other than 1^3) when
-    `GPU_CONV_IMPL` (read at trace time) is 'fold'.
+    numbers up to summation order. Off the CPU, 'auto' runs kernels other than 1^3 as `GPU_CONV_IMPL` says
+    (read at trace time): 'fold' (default) for F >= `FOLD_MIN_FEATURES` output channels and 'xla' below it, or
+    'xla' for all. Why: on a 2026-12-21 H100 (`benchmarks/bench_conv.py --impls`, the paper models' 3^3 conv
+    shapes) 'fold' beat cuDNN's 3D conv at every shape with F >= 16: fwd + bwd 1.55x (f32) and 1.52x (bf16) for
+    the detector trunk (32 -> 32 at 64x64x16, batch 32), 2.6x / 1.8x for the tower's up3 conv, 1.4-1.6x for the
+    MPC head's strided convs, 1.0-1.1x for its first conv over 2,048 crops. At the towers' first conv
+    (33 -> 8, stride 2) it tied alone (0.97x) and lost inside the model: ours' bf16 train step spent 5.0 ms
+    in the fusion that built its stacked input out of the unprojection (`benchmarks/profile_step.py`).
+    End to end, all convs folded: ours' train step at batch 32 went from 817.7 to 905.4 ex/s in bf16, and
+    the 1,024 x 5 MPC plan (paper_2obj, f32) from 70.6 to 56.3 ms.
     With `XLA_PAD_CHANNELS` = k > 0 (read at trace time; 0 by default), impl 'xla' zero-pads the input's
     channels and the kernel's input axis to a multiple of k first: the same numbers, a shape that
     tensor-core kernels take (the model's odd counts: 33 = features + occupancy, 36 = F + action).
@@ -93,8 +103,10 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
         fits = IM2COL_MIN_ELEMENTS <= n <= IM2COL_MAX_ELEMENTS
         if jax.default_backend() == "cpu":
             impl = "im2col" if fits else "xla"
-        elif GPU_CONV_IMPL in ("xla", "fold"):
-            impl = GPU_CONV_IMPL
+        elif GPU_CONV_IMPL == "fold":
+            impl = "fold" if kernel.shape[-1] >= FOLD_MIN_FEATURES else "xla"
+        elif GPU_CONV_IMPL == "xla":
+            impl = "xla"
         else:
             raise ValueError(f"nets.GPU_CONV_IMPL must be 'xla' or 'fold', got {GPU_CONV_IMPL!r}")
     if impl == "fold":
@@ -114,6 +126,16 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
                            c + (outs[2] - 1) * strides[2] + 1, C), (1, *strides, 1))
             for a in range(ks[0]) for b in range(ks[1]) for c in range(ks[2])]
     return jnp.concatenate(cols, axis=-1) @ kernel.reshape(-1, kernel.shape[-1])
+
+
+def set_gpu_conv_impl(name: str) -> None:
+    """Benchmark switch: 'fold' (the default rule), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla' (cuDNN's 3D
+    convs everywhere): sets `GPU_CONV_IMPL` and `FOLD_MIN_FEATURES`, read when a program is traced."""
+    global GPU_CONV_IMPL, FOLD_MIN_FEATURES
+    if name not in ("fold", "fold-all", "xla"):
+        raise ValueError(f"GPU conv impl must be 'fold', 'fold-all' or 'xla', got {name!r}")
+    GPU_CONV_IMPL = "xla" if name == "xla" else "fold"
+    FOLD_MIN_FEATURES = 0 if name == "fold-all" else 16
 
 
 def _conv3d_fold(x: Array, kernel: Array, strides: Tuple[int, ...], pads, outs) -> Array:
@@ -479,12 +501,57 @@ class Detector3D(nn.Module):
             raise ValueError(f"Detector3D wants f32[B, X, Y, Z, F], got shape {m.shape}")
         x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, name="trunk0")(m, train)
         x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, name="trunk1")(x, train)
-        k1 = (1, 1, 1)
-        heat = Conv3D(1, k1, bias_init=nn.initializers.constant(-2.19), name="heatmap")(x)[..., 0]
-        size = Conv3D(3, k1, name="size")(x)
-        offset = Conv3D(3, k1, name="offset")(x)
-        mask = Conv3D(1, k1, name="mask")(x)[..., 0]
-        return {"heatmap": heat, "size": size, "offset": offset, "mask": mask}
+        # The four 1^3 heads (Conv3D's params, names and init draws) as ONE matmul to 8 channels, its bias
+        # gradient summed over wide rows (`_bias_add`). Why: on a 2026-12-21 H100 profile of ours' bf16 train
+        # step (batch 32) the offset head's bias gradient alone, a sum over 2M voxels x 3 channels, took 1.2 ms
+        # (97 GB/s).
+        c = x.shape[-1]
+        heads = (("heatmap", 1, nn.initializers.constant(-2.19)), ("size", 3, nn.initializers.zeros_init()),
+                 ("offset", 3, nn.initializers.zeros_init()), ("mask", 1, nn.initializers.zeros_init()))
+        kb = [_ConvParams(f, (1, 1, 1), bias_init=init, name=name)(c) for name, f, init in heads]
+        kernel = jnp.concatenate([k.reshape(c, -1) for k, _ in kb], axis=-1)       # f32[C, 8]
+        bias = jnp.concatenate([b for _, b in kb])
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias)
+        y = _bias_add(x @ kernel, bias)
+        return {"heatmap": y[..., 0], "size": y[..., 1:4], "offset": y[..., 4:7], "mask": y[..., 7]}
+
+
+class _ConvParams(nn.Module):
+    """Declares `Conv3D`'s parameters (same names, shapes, initialisers, creation order) and returns them:
+    (kernel f32[kx, ky, kz, C, features], bias f32[features]) for C input channels."""
+    features: int
+    kernel_size: Sequence[int] = (1, 1, 1)
+    bias_init: nn.initializers.Initializer = nn.initializers.zeros_init()
+
+    @nn.compact
+    def __call__(self, c: int) -> Tuple[Array, Array]:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), tuple(self.kernel_size) + (c, self.features),
+                            jnp.float32)
+        return kernel, self.param("bias", self.bias_init, (self.features,), jnp.float32)
+
+
+@jax.custom_vjp
+def _bias_add(y: Array, b: Array) -> Array:
+    """y f32[..., F] + b f32[F]; the gradient of b is summed over rows of up to 1,024 values (R voxels x F
+    channels, R a power of 2 dividing the voxel count) and then over R, not down one narrow column per channel."""
+    return y + b
+
+
+def _bias_add_fwd(y, b):
+    return y + b, None
+
+
+def _bias_add_bwd(_, g):
+    F = g.shape[-1]
+    n = g.size // F
+    r = 1
+    while r * 2 * F <= 1024 and n % (r * 2) == 0:
+        r *= 2
+    db = jnp.sum(g.reshape(n // r, r * F).astype(jnp.float32), axis=0).reshape(r, F).sum(0)
+    return g, db.astype(g.dtype)       # b has y's dtype (promote_dtype)
+
+
+_bias_add.defvjp(_bias_add_fwd, _bias_add_bwd)
 
 
 # ----------------------------------------------------------------------------------------------

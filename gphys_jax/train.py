@@ -113,6 +113,19 @@ def _total(parts, tcfg):
     return sum(w[k] * parts[k] for k in LOSS_PARTS if k in parts and w[k] != 0)
 
 
+def tree_norm(tree) -> jax.Array:
+    """The global L2 norm of a pytree of arrays (f32[]), as `optax.tree.norm`, computed over ONE vector of all
+    leaves (cast to f32) so the compiled step has one reduction kernel for it, not one per leaf. Why: ours'
+    paper_1obj step has 122 parameter arrays and three such norms in its metrics; a 2026-12-21 H100 profile
+    (`benchmarks/profile_step.py`, bf16, batch 32) found 445 tiny kernels outside the model (0.48 ms of
+    kernel time) in a step whose GPU sat idle for 25% of its wall time between kernels."""
+    leaves = jax.tree.leaves(tree)
+    if not leaves:
+        return jnp.zeros((), jnp.float32)
+    flat = jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in leaves])
+    return jnp.sqrt(jnp.sum(flat * flat))
+
+
 def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
     """-> jitted `step(state, batch) -> (state, metrics)`, the state donated.
 
@@ -137,7 +150,7 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
             variables["params"], variables, cfg, batch, rng)
         updates, opt_state = opt.update(grads, state.opt_state, variables["params"])
         new_p = optax.apply_updates(variables["params"], updates)
-        gnorm = optax.tree.norm(grads)
+        gnorm = tree_norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
         new_vars = dict(variables, params=keep(new_p, variables["params"]))
@@ -145,8 +158,8 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
             new_vars["batch_stats"] = keep(new_bs, variables["batch_stats"])
         new_state = TrainState(state.step + 1, Params(new_vars, cfg), keep(opt_state, state.opt_state),
                                state.rng)
-        metrics = {"loss": loss, "grad_norm": gnorm, "param_norm": optax.tree.norm(variables["params"]),
-                   "update_norm": optax.tree.norm(updates), "isfinite": finite.astype(jnp.float32)}
+        metrics = {"loss": loss, "grad_norm": gnorm, "param_norm": tree_norm(variables["params"]),
+                   "update_norm": tree_norm(updates), "isfinite": finite.astype(jnp.float32)}
         metrics.update({f"loss_{k}": v for k, v in parts.items()})
         metrics.update({f"finite_{k}": jnp.isfinite(v).astype(jnp.float32) for k, v in parts.items()})
         return new_state, metrics

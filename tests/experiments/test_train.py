@@ -156,3 +156,20 @@ def test_unroll_trains_on_teacher_forced_pushes(trained):
     assert cfg.train.unroll == 2
     with pytest.raises(ConfigError, match="unroll"):
         T.train(tiny_config(trained["cfg"].data.path, **{"train.unroll": 3}), str(ds.path) + "_nope", progress=False)
+
+
+def test_tree_norm_is_optax_tree_norm():
+    """`gphys_jax.train.tree_norm` (one concatenated vector) against numpy in float64 (f32 and bf16 leaves,
+    nested containers) and optax's per-leaf global norm (f32 leaves); an empty tree is 0."""
+    import jax.numpy as jnp
+    import optax
+    rng = np.random.default_rng(0)
+    tree = {"a": jnp.asarray(rng.normal(size=(3, 4)), jnp.float32),
+            "b": [jnp.asarray(rng.normal(size=(5,)), jnp.bfloat16), jnp.asarray(rng.normal(size=(2, 2, 2)))],
+            "c": jnp.asarray(7.0)}
+    want = np.sqrt(sum(np.sum(np.asarray(x, np.float64) ** 2) for x in jax.tree.leaves(tree)))
+    assert TL.tree_norm(tree).dtype == jnp.float32
+    np.testing.assert_allclose(TL.tree_norm(tree), want, rtol=1e-6)
+    f32 = {"a": tree["a"], "b": tree["b"][1]}      # optax sums a bf16 leaf's squares in bf16 (3e-5 off here)
+    np.testing.assert_allclose(TL.tree_norm(f32), optax.tree.norm(f32), rtol=1e-6)
+    assert float(TL.tree_norm({})) == 0.0

@@ -367,17 +367,21 @@ def test_conv3d_auto_uses_im2col_for_large_convs_on_the_cpu():
 
 
 def test_conv3d_auto_follows_gpu_conv_impl_off_the_cpu(monkeypatch):
-    """Off the CPU backend, 'auto' runs a 3^3 kernel as `GPU_CONV_IMPL` says: 'xla' one 3D convolution,
-    'fold' one 2D convolution over (y, z) with kx * C input channels; a bad value is an error."""
+    """Off the CPU backend, 'auto' runs a 3^3 kernel as `GPU_CONV_IMPL` says: 'fold' (the default) one 2D
+    convolution over (y, z) with kx * C input channels when F >= FOLD_MIN_FEATURES, else one 3D convolution;
+    'xla' always the 3D one; a bad value is an error."""
     monkeypatch.setattr(N.jax, "default_backend", lambda: "gpu")
-    convs = lambda: [e for e in jax.make_jaxpr(lambda x, k: N.conv3d(x, k, (2, 1, 2)))(  # noqa: E731
-        jnp.zeros((2, 8, 8, 8, 5)), jnp.zeros((3, 3, 3, 5, 8))).eqns if e.primitive.name == "conv_general_dilated"]
-    assert [e.invars[0].aval.shape for e in convs()] == [(2, 8, 8, 8, 5)]
-    monkeypatch.setattr(N, "GPU_CONV_IMPL", "fold")
-    assert [(e.invars[0].aval.shape, e.invars[1].aval.shape) for e in convs()] == [((8, 8, 8, 15), (3, 3, 15, 8))]
+    convs = lambda F: [e for e in jax.make_jaxpr(lambda x, k: N.conv3d(x, k, (2, 1, 2)))(  # noqa: E731
+        jnp.zeros((2, 8, 8, 8, 5)), jnp.zeros((3, 3, 3, 5, F))).eqns if e.primitive.name == "conv_general_dilated"]
+    shapes = lambda F: [(e.invars[0].aval.shape, e.invars[1].aval.shape) for e in convs(F)]  # noqa: E731
+    assert N.GPU_CONV_IMPL == "fold" and N.FOLD_MIN_FEATURES == 16
+    assert shapes(16) == [((8, 8, 8, 15), (3, 3, 15, 16))]
+    assert shapes(8) == [((2, 8, 8, 8, 5), (3, 3, 3, 5, 8))]
+    monkeypatch.setattr(N, "GPU_CONV_IMPL", "xla")
+    assert shapes(16) == [((2, 8, 8, 8, 5), (3, 3, 3, 5, 16))]
     monkeypatch.setattr(N, "GPU_CONV_IMPL", "cudnn")
     with pytest.raises(ValueError, match="GPU_CONV_IMPL"):
-        convs()
+        convs(16)
 
 
 def test_conv3d_auto_runs_a_pointwise_kernel_as_a_matmul_on_every_backend():
@@ -428,3 +432,36 @@ def test_conv3d_extra_input_is_the_concatenated_conv():
         np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-4)
     with pytest.raises(ValueError, match="extra"):
         m.apply(p_cat, x, e[:, :4])
+
+
+def test_detector_heads_as_one_matmul_are_four_convs():
+    """Detector3D runs its four 1^3 heads as one matmul with a custom bias gradient: the same param tree, init
+    draws, outputs and gradients as four separate `Conv3D` heads (the layout before 2026-12-21), and the
+    bias gradient is the plain sum over voxels (a voxel count with no power-of-2 factor too)."""
+    import flax.linen as nn
+
+    class FourHeads(nn.Module):
+        @nn.compact
+        def __call__(self, m):
+            x = N._ConvNormRelu(6, (3, 3, 3), 1, "group", name="trunk0")(m)
+            x = N._ConvNormRelu(6, (3, 3, 3), 1, "group", name="trunk1")(x)
+            k1 = (1, 1, 1)
+            return {"heatmap": N.Conv3D(1, k1, bias_init=nn.initializers.constant(-2.19), name="heatmap")(x)[..., 0],
+                    "size": N.Conv3D(3, k1, name="size")(x), "offset": N.Conv3D(3, k1, name="offset")(x),
+                    "mask": N.Conv3D(1, k1, name="mask")(x)[..., 0]}
+
+    for shape in [(2, 8, 8, 4, 5), (1, 3, 5, 3, 5)]:
+        x = jax.random.normal(jax.random.PRNGKey(1), shape)
+        ours, ref = N.Detector3D(features=6), FourHeads()
+        p = ours.init(jax.random.PRNGKey(3), x)
+        p_ref = ref.init(jax.random.PRNGKey(3), x)
+        assert jax.tree.structure(p) == jax.tree.structure(p_ref)
+        assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(p_ref)))
+        got, want = ours.apply(p, x), ref.apply(p, x)
+        for k in want:
+            np.testing.assert_allclose(got[k], want[k], rtol=1e-5, atol=1e-5)
+        loss = lambda m: lambda p, x: sum(jnp.sum(jnp.sin(v) * (i + 1))  # noqa: E731
+                                          for i, v in enumerate(jax.tree.leaves(m.apply(p, x))))
+        g, g_ref = jax.grad(loss(ours), (0, 1))(p, x), jax.grad(loss(ref), (0, 1))(p, x)
+        for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.max(np.abs(b))))
