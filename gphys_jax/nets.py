@@ -25,7 +25,7 @@ import flax.linen as nn
 Array = jax.Array
 
 __all__ = [
-    "conv3d", "Conv3D", "IM2COL_MIN_ELEMENTS", "IM2COL_MAX_ELEMENTS", "XLA_PAD_CHANNELS", "GPU_CONV_IMPL",
+    "conv3d", "Conv3D", "XLA_PAD_CHANNELS", "CPU_CONV_IMPL", "GPU_CONV_IMPL",
     "FOLD_MIN_FEATURES", "set_gpu_conv_impl",
     "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
     "UNet2D", "Encoder2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
@@ -34,13 +34,12 @@ __all__ = [
 
 
 # ----------------------------------------------------------------------------------------------
-# 3D convolution (fast on the CPU too)
+# 3D convolution (as 2D convolutions where that is faster)
 
-IM2COL_MAX_ELEMENTS = 1 << 28     # patch tensor above this (1 GiB in f32): lax.conv even on the CPU
-IM2COL_MIN_ELEMENTS = 1 << 20     # and below this: small convs are not slow in XLA, and im2col compiles slower
 XLA_PAD_CHANNELS = 0              # > 0: impl 'xla' zero-pads input channels to a multiple of this (benchmarks/bench_conv.py)
-GPU_CONV_IMPL = "fold"            # what 'auto' picks off the CPU for kernels other than 1^3: 'fold' or 'xla' (bench_conv.py --impls)
-FOLD_MIN_FEATURES = 16            # ... and 'fold' only for convs with at least this many output channels ('xla' below it)
+CPU_CONV_IMPL = "fold"            # what 'auto' picks on the CPU backend for kernels other than 1^3: 'fold' or 'xla'
+GPU_CONV_IMPL = "fold"            # ... and off the CPU: 'fold' or 'xla' (bench_conv.py --impls)
+FOLD_MIN_FEATURES = 16            # off the CPU, 'fold' only for convs with at least this many output channels ('xla' below)
 _IMPLS = ("auto", "xla", "im2col", "fold")
 
 
@@ -51,33 +50,31 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
 
     impl 'xla': that lax call (cuDNN on a GPU). 'im2col': the kx*ky*kz shifted, strided views of the
     padded input concatenated on the channel axis, then one matmul with the flattened kernel.
-    'auto' (default): a 1^3 kernel of stride 1 is a matmul over the channel axis on every backend. Why: on a
-    2026-12-20 H200 (`benchmarks/profile_step.py`, ours' bf16 train step, batch 32) cuDNN ran the per-view
-    tower's 1^3 output conv (41 -> 32 channels over 96 x 64x64x16 voxels, 0.9 GB in and out) in 1.79 ms
-    forward (0.51 ms in f32); the data alone needs about 0.2 ms. Other kernels: decided at trace time from
-    `jax.default_backend()` (so a program jitted onto CPU devices of a GPU machine keeps 'xla'): 'im2col' on
-    the CPU backend when its patch tensor has between
-    IM2COL_MIN_ELEMENTS and IM2COL_MAX_ELEMENTS elements, else 'xla'. Why: XLA's CPU 3D convolution
-    is slow; on this project's 2-core CPU (JAX 0.9.2, fwd+bwd) im2col took 0.54 s vs 8.1 s for
-    32 -> 32 channels, stride 2, batch 64 at 16^3 (ours' dynamics head), 0.57 vs 8.8 s for 16 -> 16,
-    stride 2, batch 8 at 64x64x16, and 0.93 vs 4.4 s for 8 -> 64, stride 1, batch 24 at 32x32x8 (a
-    sub-pixel up-sampling conv). It compiles slower (1.3 s vs 0.5 s for one conv's gradient), so
-    small convs stay on XLA: ours' quickstart train step (batch 4, 2 views, 32x32x8) took 2.53 s with
-    XLA's convs (compile 39 s), 1.05 s with im2col everywhere (compile 104 s) and 1.04 s at the
-    2^20 threshold (compile 62 s). 2D convolutions are not slow there and stay `nn.Conv`.
     impl 'fold': the x axis folded into the batch: the kx strided x-slices of the x-padded input stacked on the
     channel axis (f32[B * X', Y, Z, kx * C], kx / sx times the input), then one 2D convolution over (y, z)
-    with the kernel as f32[ky, kz, kx * C, F] (cuDNN's 2D kernels instead of its 3D ones on a GPU). The same
-    numbers up to summation order. Off the CPU, 'auto' runs kernels other than 1^3 as `GPU_CONV_IMPL` says
-    (read at trace time): 'fold' (default) for F >= `FOLD_MIN_FEATURES` output channels and 'xla' below it, or
-    'xla' for all. Why: on a 2026-12-21 H100 (`benchmarks/bench_conv.py --impls`, the paper models' 3^3 conv
-    shapes) 'fold' beat cuDNN's 3D conv at every shape with F >= 16: fwd + bwd 1.55x (f32) and 1.52x (bf16) for
-    the detector trunk (32 -> 32 at 64x64x16, batch 32), 2.6x / 1.8x for the tower's up3 conv, 1.4-1.6x for the
-    MPC head's strided convs, 1.0-1.1x for its first conv over 2,048 crops. At the towers' first conv
-    (33 -> 8, stride 2) it tied alone (0.97x) and lost inside the model: ours' bf16 train step spent 5.0 ms
-    in the fusion that built its stacked input out of the unprojection (`benchmarks/profile_step.py`).
-    End to end, all convs folded: ours' train step at batch 32 went from 817.7 to 905.4 ex/s in bf16, and
-    the 1,024 x 5 MPC plan (paper_2obj, f32) from 70.6 to 56.3 ms.
+    with the kernel as f32[ky, kz, kx * C, F]: the backend's 2D convolution instead of its 3D one. The same
+    numbers up to summation order.
+    'auto' (default), decided at trace time from `jax.default_backend()` (so a program jitted onto CPU
+    devices of a GPU machine follows the CPU rule):
+    - A 1^3 kernel of stride 1 is a matmul over the channel axis, on every backend. Why: on a 2026-12-20
+      H200 (`benchmarks/profile_step.py`, ours' bf16 train step, batch 32) cuDNN ran the per-view tower's 1^3
+      output conv (41 -> 32 channels over 96 x 64x64x16 voxels, 0.9 GB in and out) in 1.79 ms forward
+      (0.51 ms in f32); the data alone needs about 0.2 ms.
+    - On the CPU backend, other kernels follow `CPU_CONV_IMPL`: 'fold' (default) or 'xla'. Why: XLA's CPU 3D
+      convolution is slow and its 2D one is not. On this project's 2-core CPU (2026-12-21, JAX 0.9.2) folding
+      every conv took ours' quickstart train step (batch 4, 2 views, 32x32x8) from 550-688 ms to 273-275 ms
+      (compile 33-35 s either way), a 256-candidate MPC plan from 301 to 80 ms and `perceive` from 70 to
+      22 ms. The rule before, im2col for convs whose patch tensor had 2^20-2^28 elements and XLA's conv
+      below, had itself been 2.4x faster than XLA's convs alone (2026-12-17).
+    - Off the CPU, `GPU_CONV_IMPL`: 'fold' (default) for F >= `FOLD_MIN_FEATURES` output channels and 'xla'
+      below it, or 'xla' for all. Why: on a 2026-12-21 H100 (`benchmarks/bench_conv.py --impls`, the paper
+      models' 3^3 conv shapes) 'fold' beat cuDNN's 3D conv at every shape with F >= 16: fwd + bwd 1.55x (f32)
+      and 1.52x (bf16) for the detector trunk (32 -> 32 at 64x64x16, batch 32), 2.6x / 1.8x for the tower's
+      up3 conv, 1.4-1.6x for the MPC head's strided convs, 1.0-1.1x for its first conv over 2,048 crops. At
+      the towers' first conv (33 -> 8, stride 2) it tied alone (0.97x) and lost inside the model: ours' bf16
+      train step spent 5.0 ms in the fusion that built its stacked input out of the unprojection
+      (`benchmarks/profile_step.py`). End to end, all convs folded: ours' train step at batch 32 went from
+      817.7 to 905.4 ex/s in bf16, and the 1,024 x 5 MPC plan (paper_2obj, f32) from 70.6 to 56.3 ms.
     With `XLA_PAD_CHANNELS` = k > 0 (read at trace time; 0 by default), impl 'xla' zero-pads the input's
     channels and the kernel's input axis to a multiple of k first: the same numbers, a shape that
     tensor-core kernels take (the model's odd counts: 33 = features + occupancy, 36 = F + action).
@@ -99,10 +96,10 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
     if impl == "auto" and pointwise:   # a 1^3 conv is a matmul over channels, on every backend
         return x @ kernel.reshape(C, -1)
     if impl == "auto":
-        n = B * outs[0] * outs[1] * outs[2] * ks[0] * ks[1] * ks[2] * C
-        fits = IM2COL_MIN_ELEMENTS <= n <= IM2COL_MAX_ELEMENTS
         if jax.default_backend() == "cpu":
-            impl = "im2col" if fits else "xla"
+            if CPU_CONV_IMPL not in ("xla", "fold"):
+                raise ValueError(f"nets.CPU_CONV_IMPL must be 'xla' or 'fold', got {CPU_CONV_IMPL!r}")
+            impl = CPU_CONV_IMPL
         elif GPU_CONV_IMPL == "fold":
             impl = "fold" if kernel.shape[-1] >= FOLD_MIN_FEATURES else "xla"
         elif GPU_CONV_IMPL == "xla":

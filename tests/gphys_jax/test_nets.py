@@ -357,13 +357,19 @@ def test_conv3d_im2col_is_lax_conv(shape, kernel, strides):
         N.conv3d(x, pr["params"]["kernel"], strides, impl="fft")
 
 
-def test_conv3d_auto_uses_im2col_for_large_convs_on_the_cpu():
-    prims = lambda shape: {e.primitive.name for e in jax.make_jaxpr(  # noqa: E731
-        lambda x, k: N.conv3d(x, k, (2, 2, 2)))(jnp.zeros(shape), jnp.zeros((3, 3, 3, shape[-1], 8))).eqns}
-    assert jax.default_backend() == "cpu"
-    assert "conv_general_dilated" in prims((1, 8, 8, 8, 4))                     # 3,456 patch elements: XLA
-    assert "conv_general_dilated" not in prims((8, 32, 32, 16, 8))              # 1.8M: im2col
-
+def test_conv3d_auto_folds_on_the_cpu(monkeypatch):
+    """On the CPU backend 'auto' runs a 3^3 kernel as `CPU_CONV_IMPL` says: 'fold' (default) one 2D convolution
+    with kx * C input channels, 'xla' one 3D convolution; a bad value is an error."""
+    convs = lambda: [(e.invars[0].aval.shape, e.invars[1].aval.shape) for e in jax.make_jaxpr(  # noqa: E731
+        lambda x, k: N.conv3d(x, k, (2, 2, 2)))(jnp.zeros((1, 8, 8, 8, 4)), jnp.zeros((3, 3, 3, 4, 8))).eqns
+        if e.primitive.name == "conv_general_dilated"]
+    assert jax.default_backend() == "cpu" and N.CPU_CONV_IMPL == "fold"
+    assert convs() == [((4, 8, 8, 12), (3, 3, 12, 8))]
+    monkeypatch.setattr(N, "CPU_CONV_IMPL", "xla")
+    assert convs() == [((1, 8, 8, 8, 4), (3, 3, 3, 4, 8))]
+    monkeypatch.setattr(N, "CPU_CONV_IMPL", "im2col")
+    with pytest.raises(ValueError, match="CPU_CONV_IMPL"):
+        convs()
 
 
 def test_conv3d_auto_follows_gpu_conv_impl_off_the_cpu(monkeypatch):
