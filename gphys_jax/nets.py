@@ -39,7 +39,8 @@ __all__ = [
 XLA_PAD_CHANNELS = 0              # > 0: impl 'xla' zero-pads input channels to a multiple of this (benchmarks/bench_conv.py)
 CPU_CONV_IMPL = "fold"            # what 'auto' picks on the CPU backend for kernels other than 1^3: 'fold' or 'xla'
 GPU_CONV_IMPL = "fold"            # ... and off the CPU: 'fold' or 'xla' (bench_conv.py --impls)
-FOLD_MIN_FEATURES = 16            # off the CPU, 'fold' only for convs with at least this many output channels ('xla' below)
+_FOLD_MIN_DEFAULT = 16
+FOLD_MIN_FEATURES = _FOLD_MIN_DEFAULT  # off the CPU, 'fold' only for convs with at least this many output channels ('xla' below)
 _IMPLS = ("auto", "xla", "im2col", "fold")
 
 
@@ -132,7 +133,7 @@ def set_gpu_conv_impl(name: str) -> None:
     if name not in ("fold", "fold-all", "xla"):
         raise ValueError(f"GPU conv impl must be 'fold', 'fold-all' or 'xla', got {name!r}")
     GPU_CONV_IMPL = "xla" if name == "xla" else "fold"
-    FOLD_MIN_FEATURES = 0 if name == "fold-all" else 16
+    FOLD_MIN_FEATURES = 0 if name == "fold-all" else _FOLD_MIN_DEFAULT
 
 
 def _conv3d_fold(x: Array, kernel: Array, strides: Tuple[int, ...], pads, outs) -> Array:
