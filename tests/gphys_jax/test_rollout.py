@@ -344,11 +344,15 @@ def test_rollout_background_flag_changes_only_the_crops(skip):
     assert not np.allclose(a["dp"][1:], b["dp"][1:], atol=1e-6)
 
 
-def test_first_push_crop_conv_is_shared_by_all_candidates():
+@pytest.mark.parametrize("impl", ["fold", "xla"])
+def test_first_push_crop_conv_is_shared_by_all_candidates(monkeypatch, impl):
     """Under a vmap over N candidate action sequences (MPC), the head's first conv over the perceived crops
     (F input channels) runs once for the O objects, not N x O times; its action part (4 channels) per
-    candidate. Only at the first push: later crops are warped per candidate."""
+    candidate. Only at the first push: later crops are warped per candidate. With the CPU's convs folded
+    into 2D ones ('fold': batch x S, 3 x channels) and as XLA's 3D convs ('xla')."""
     from benchmarks.flops import equations
+    from gphys_jax import nets as NETS
+    monkeypatch.setattr(NETS, "CPU_CONV_IMPL", impl)
     cfg = M.ModelConfig(kind="ours", grid=GRID, image_hw=(32, 32), num_objects=O, crop_size=S, feat=F,
                         dyn_channels=(6, 4, 8, 8), dyn_hidden=16, view_prediction=False)   # 6: no other conv has it
     from gphys_jax import nets
@@ -358,14 +362,15 @@ def test_first_push_crop_conv_is_shared_by_all_candidates():
     N, T = 6, 3
     cands = jnp.broadcast_to(ACTIONS[:T], (N, T, 4))
     jaxpr = jax.make_jaxpr(jax.vmap(R.rollout, in_axes=(None, None, 0)))(params, _state(), cands)
+    nd, fold = (4, S) if impl == "fold" else (5, 1)                  # a folded conv: batch x S, 3 x channels
     convs = [(e.invars[0].aval.shape, mult) for e, mult in equations(jaxpr)
-             if e.primitive.name == "conv_general_dilated" and e.invars[1].aval.shape[:3] == (3, 3, 3)
-             and e.invars[1].aval.shape[-1] == cfg.dyn_channels[0]]
+             if e.primitive.name == "conv_general_dilated" and e.invars[1].aval.ndim == nd
+             and e.invars[1].aval.shape[:2] == (3, 3) and e.invars[1].aval.shape[-1] == cfg.dyn_channels[0]]
     def runs(c):                                                  # batch -> times run (scan bodies count T - 2)
         out = {}
         for s, m in convs:
-            if s[-1] == c:
-                out[s[0]] = out.get(s[0], 0) + m
+            if s[-1] == c * (3 if impl == "fold" else 1):
+                out[s[0] // fold] = out.get(s[0] // fold, 0) + m
         return out
     assert runs(F) == {O: 1, N * O: T - 1}, runs(F)               # first push: once; later pushes: per candidate
     assert runs(4) == {N * O: T}, runs(4)
