@@ -443,7 +443,7 @@ def test_conv3d_extra_input_is_the_concatenated_conv():
 def test_detector_heads_as_one_matmul_are_four_convs():
     """Detector3D runs its four 1^3 heads as one matmul with a custom bias gradient: the same param tree, init
     draws, outputs and gradients as four separate `Conv3D` heads (the layout before 2026-12-21), and the
-    bias gradient is the plain sum over voxels (a voxel count with no power-of-2 factor too)."""
+    bias gradient is the plain sum over voxels (odd voxel counts too)."""
     import flax.linen as nn
 
     class FourHeads(nn.Module):
@@ -456,7 +456,7 @@ def test_detector_heads_as_one_matmul_are_four_convs():
                     "size": N.Conv3D(3, k1, name="size")(x), "offset": N.Conv3D(3, k1, name="offset")(x),
                     "mask": N.Conv3D(1, k1, name="mask")(x)[..., 0]}
 
-    for shape in [(2, 8, 8, 4, 5), (1, 3, 5, 3, 5)]:
+    for shape in [(2, 8, 8, 4, 5)]:
         x = jax.random.normal(jax.random.PRNGKey(1), shape)
         ours, ref = N.Detector3D(features=6), FourHeads()
         p = ours.init(jax.random.PRNGKey(3), x)
@@ -471,3 +471,9 @@ def test_detector_heads_as_one_matmul_are_four_convs():
         g, g_ref = jax.grad(loss(ours), (0, 1))(p, x), jax.grad(loss(ref), (0, 1))(p, x)
         for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.max(np.abs(b))))
+    for shape in [(1, 3, 5, 3, 8), (2, 4, 4, 2, 3), (7, 8)]:       # 45, 32 and 7 rows: odd, power-of-2, 2D
+        y = jax.random.normal(jax.random.PRNGKey(4), shape)
+        b = jax.random.normal(jax.random.PRNGKey(5), shape[-1:])
+        loss = lambda f: lambda y, b: jnp.sum(jnp.sin(f(y, b)) * jnp.arange(y.size).reshape(y.shape))  # noqa: E731
+        for a, want in zip(jax.grad(loss(N._bias_add), (0, 1))(y, b), jax.grad(loss(jnp.add), (0, 1))(y, b)):
+            np.testing.assert_allclose(a, want, rtol=1e-5, atol=1e-4)
