@@ -41,10 +41,11 @@ def _padded(c_in, to):
     return c_in if to == 0 else -(-c_in // to) * to
 
 
-def case_fn(stride, grad):
-    """The conv as the model runs it (`nets.conv3d`, impl 'xla'), jitted; it pads by `nets.XLA_PAD_CHANNELS`
-    when first called (traced)."""
-    fwd = lambda x, k: nets.conv3d(x, k, (stride,) * 3, "xla")  # noqa: E731
+def case_fn(stride, grad, impl="xla"):
+    """The conv as the model runs it (`nets.conv3d` with `impl`, default 'xla'), jitted; impl 'xla' pads by
+    `nets.XLA_PAD_CHANNELS` when first called (traced); with `grad`, the gradient of a sum of squares with
+    respect to input and kernel (forward + backward)."""
+    fwd = lambda x, k: nets.conv3d(x, k, (stride,) * 3, impl)  # noqa: E731
     if not grad:
         return jax.jit(fwd)
     return jax.jit(jax.grad(lambda x, k: jnp.sum(fwd(x, k).astype(jnp.float32) ** 2), argnums=(0, 1)))
@@ -66,22 +67,6 @@ MODEL_CASES = [
 SMALL_CASES = [("tower down0", (2, 16, 16, 4, 33), 8, 2, True), ("head conv0", (64, 8, 8, 8, 36), 32, 1, False)]
 
 
-def impl_fn(impl, stride, grad):
-    """`nets.conv3d` with `impl` ('xla', 'xla8' = 'xla' padded to 8 channels, 'fold'), jitted; with `grad`, the
-    gradient of a sum of squares with respect to input and kernel (forward + backward)."""
-    name = "xla" if impl == "xla8" else impl
-
-    def fwd(x, k):
-        old, nets.XLA_PAD_CHANNELS = nets.XLA_PAD_CHANNELS, 8 if impl == "xla8" else 0
-        try:
-            return nets.conv3d(x, k, (stride,) * 3, name)
-        finally:
-            nets.XLA_PAD_CHANNELS = old
-    if not grad:
-        return jax.jit(fwd)
-    return jax.jit(jax.grad(lambda x, k: jnp.sum(fwd(x, k).astype(jnp.float32) ** 2), argnums=(0, 1)))
-
-
 def run_impls(impls, cases, n, out, dev):
     rows = []
     key = jax.random.PRNGKey(0)
@@ -96,11 +81,14 @@ def run_impls(impls, cases, n, out, dev):
             for impl in impls:
                 if impl == "xla8" and c_in % 8 == 0:
                     continue
+                nets.XLA_PAD_CHANNELS = 8 if impl == "xla8" else 0   # read when _time's first call traces the conv
                 try:
-                    ms = _time(impl_fn(impl, stride, grad), (x, k), n) * 1e3
+                    ms = _time(case_fn(stride, grad, "xla" if impl == "xla8" else impl), (x, k), n) * 1e3
                 except Exception as e:  # noqa: BLE001  (an impl that fails to compile is a row, not the end)
                     print(f"{name:36s} {jnp.dtype(dt).name:8s} {impl:5s}: failed: {str(e).splitlines()[0][:120]}")
                     continue
+                finally:
+                    nets.XLA_PAD_CHANNELS = 0
                 base = ms if base is None else base
                 rows.append(dict(case=name, shape=list(shape), c_in=c_in, c_out=c_out, stride=stride, impl=impl,
                                  phase="fwd+bwd" if grad else "fwd", dtype=jnp.dtype(dt).name, ms=ms,

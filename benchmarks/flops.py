@@ -14,7 +14,7 @@ as that backend fused it (`fused_bytes`; on a GPU machine with `--backend defaul
 
 Method. The step is exactly `gphys_jax.train.make_train_step` on `bench_train.synthetic_batch`
 (the model and loss `experiments.train` builds from the config), traced with XLA's own convolutions
-(`nets.conv3d` impl 'xla', cuDNN's 3D convs; the CPU's folded 2D convs are switched off). Every
+(`nets.conv3d` impl 'xla', XLA's 3D convs; the folded 2D convs 'auto' picks are switched off). Every
 `conv_general_dilated` and `dot_general` in its jaxpr (forward, and the transposes that form the
 backward pass) is counted:
   flops   2 x the multiply-adds that touch real input: for each spatial axis, the (output, tap)
@@ -192,15 +192,16 @@ def _kind_config(config, kind: str, dtype: str):
 
 @contextlib.contextmanager
 def _xla_convs():
-    """Trace `nets.conv3d` as XLA's 3D convolutions (one conv op per 3D conv, named as such), not the CPU's
-    folded 2D convs (the same FLOPs)."""
+    """Trace `nets.conv3d` as XLA's 3D convolutions (one conv op per 3D conv, named as such) on every backend,
+    not as the folded 2D convs that 'auto' picks on the CPU and, for F >= 16, on a GPU (their explicit x
+    padding would count taps on padding as work)."""
     from gphys_jax import nets
-    old = nets.CPU_CONV_IMPL
-    nets.CPU_CONV_IMPL = "xla"
+    old = nets.CPU_CONV_IMPL, nets.GPU_CONV_IMPL
+    nets.CPU_CONV_IMPL = nets.GPU_CONV_IMPL = "xla"
     try:
         yield
     finally:
-        nets.CPU_CONV_IMPL = old
+        nets.CPU_CONV_IMPL, nets.GPU_CONV_IMPL = old
 
 
 def _cost(analysis) -> dict:
