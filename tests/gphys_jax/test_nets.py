@@ -456,21 +456,20 @@ def test_detector_heads_as_one_matmul_are_four_convs():
                     "size": N.Conv3D(3, k1, name="size")(x), "offset": N.Conv3D(3, k1, name="offset")(x),
                     "mask": N.Conv3D(1, k1, name="mask")(x)[..., 0]}
 
-    for shape in [(2, 8, 8, 4, 5)]:
-        x = jax.random.normal(jax.random.PRNGKey(1), shape)
-        ours, ref = N.Detector3D(features=6), FourHeads()
-        p = ours.init(jax.random.PRNGKey(3), x)
-        p_ref = ref.init(jax.random.PRNGKey(3), x)
-        assert jax.tree.structure(p) == jax.tree.structure(p_ref)
-        assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(p_ref)))
-        got, want = ours.apply(p, x), ref.apply(p, x)
-        for k in want:
-            np.testing.assert_allclose(got[k], want[k], rtol=1e-5, atol=1e-5)
-        loss = lambda m: lambda p, x: sum(jnp.sum(jnp.sin(v) * (i + 1))  # noqa: E731
-                                          for i, v in enumerate(jax.tree.leaves(m.apply(p, x))))
-        g, g_ref = jax.grad(loss(ours), (0, 1))(p, x), jax.grad(loss(ref), (0, 1))(p, x)
-        for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
-            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.max(np.abs(b))))
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 8, 8, 4, 5))
+    ours, ref = N.Detector3D(features=6), FourHeads()
+    p = ours.init(jax.random.PRNGKey(3), x)
+    p_ref = ref.init(jax.random.PRNGKey(3), x)
+    assert jax.tree.structure(p) == jax.tree.structure(p_ref)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(p_ref)))
+    got, want = ours.apply(p, x), ref.apply(p, x)
+    for k in want:
+        np.testing.assert_allclose(got[k], want[k], rtol=1e-5, atol=1e-5)
+    loss = lambda m: lambda p, x: sum(jnp.sum(jnp.sin(v) * (i + 1))  # noqa: E731
+                                      for i, v in enumerate(jax.tree.leaves(m.apply(p, x))))
+    g, g_ref = jax.grad(loss(ours), (0, 1))(p, x), jax.grad(loss(ref), (0, 1))(p, x)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.max(np.abs(b))))
     for shape in [(1, 3, 5, 3, 8), (2, 4, 4, 2, 3), (7, 8)]:       # 45, 32 and 7 rows: odd, power-of-2, 2D
         y = jax.random.normal(jax.random.PRNGKey(4), shape)
         b = jax.random.normal(jax.random.PRNGKey(5), shape[-1:])
