@@ -54,6 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--batch", type=int, default=None, help="training batch (default 32; --small: 2)")
     p.add_argument("--dtype", default="f32", choices=("f32", "bf16"))
     p.add_argument("--plan", default="", metavar="NxH", help="profile one MPC plan of N candidates x H pushes instead")
+    p.add_argument("--dyn-strides", default="", metavar="S,S,S,S",
+                   help="--plan only: the dynamics head's conv strides (e.g. 2,2,2,1: bench_mpc's ours_s2)")
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--top", type=int, default=25, help="kernels listed")
@@ -71,6 +73,12 @@ def parse_args(argv=None):
             a.plan_n, a.plan_h = (int(x) for x in a.plan.lower().split("x"))
         except ValueError:
             p.error(f"--plan takes NxH, e.g. 1024x5, not {a.plan!r}")
+    try:
+        a.dyn_strides = tuple(int(x) for x in a.dyn_strides.split(",")) if a.dyn_strides else None
+    except ValueError:
+        p.error(f"--dyn-strides takes comma-separated ints, e.g. 2,2,2,1, not {a.dyn_strides!r}")
+    if a.dyn_strides and not a.plan:
+        p.error("--dyn-strides applies to --plan only")
     return a
 
 
@@ -231,7 +239,7 @@ def _plan_program(args):
     from gphys_jax import mpc
 
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
-    params, state, rollout, _ = _learned(args.kind, args.small, None, dtype)
+    params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype)
     goal = jnp.asarray(GOAL)
     pcfg = mpc.PlannerConfig(num_candidates=args.plan_n, horizon=args.plan_h, method="random", rollout_chunk=0)
     fn = jax.jit(lambda p, st, k: mpc.plan(rollout, p, st, goal, k, pcfg))
@@ -241,7 +249,8 @@ def _plan_program(args):
     def run(a):
         out = compiled(*a)
         return a, out
-    return compiled, (params, state, key), run, f"plan {args.kind} {args.dtype} N={args.plan_n} H={args.plan_h}"
+    return compiled, (params, state, key), run, f"plan {args.kind} {args.dtype} N={args.plan_n} H={args.plan_h}" + (
+        f" dyn_strides={args.dyn_strides}" if args.dyn_strides else "")
 
 
 def profile(args) -> dict:
