@@ -24,11 +24,10 @@ FLOPs for an H = 1 plan of ours, 13% fewer at H = 5 (`benchmarks/flops.py --plan
      skip=False (the naive ablation): the same with the previous step's crop C_t, mask m_t and the
      last step's rotation dq_t instead of M_0, m^o and Q_{t+1}, so interpolation blur and context
      errors accumulate step after step.
-  Eqs. 3 and 4 are fused: CROP(DRAW(w^j W^j, p_j), p_i) is evaluated as w^j W^j at crop coordinates
-  shifted by (p_i - p_j) / crop voxel, with m^j and M_0^j read once at the composed rotation-and-shift
-  (`_rotated_shifted`), which is what DRAW then CROP compute, minus the clipping at the scene grid's
-  border and one interpolation, and it holds for `crop_scale != 1` where DRAW into the scene grid
-  (crop voxel = scene voxel) does not.
+  Eqs. 3 and 4 are fused: CROP(DRAW(x, p_j), p_i) is evaluated as one trilinear sample of x at
+  crop coordinates shifted by (p_i - p_j) / crop voxel (`_shifted`), which is what DRAW then CROP
+  compute, minus the clipping at the scene grid's border and one interpolation, and it holds for
+  `crop_scale != 1` where DRAW into the scene grid (crop voxel = scene voxel) does not.
   Invalid (padding) objects neither move nor contribute features.
   With `ModelConfig.rollout_background` (not in the paper) the static scene is filled in wherever
   no object is (`background_crops`: the perceived memory with the objects' initial voxels cut out,
@@ -94,24 +93,6 @@ def _cross_shifted(vol: Array, pos_at: Array, pos_from: Array, voxel: Array) -> 
     return jax.vmap(lambda sh: jax.vmap(_shifted)(vol, sh))(shift)
 
 
-def _rotated_shifted(vol: Array, quat: Array, voxel: Array, shift: Array) -> Array:
-    """_shifted(rotate_crop(vol, quat, voxel), shift) in ONE interpolation: vol read at the composed rigid
-    transform, vol f32[S, S, S, C], quat f32[4], voxel f32[3], shift f32[3] (crop voxels) -> f32[S, S, S, C].
-    output(k) = vol(c + R^T (k + shift - c)) in metric offsets (as `rotate_crop`), times the box fade of
-    k + shift: 1 inside the rotated crop's box [0, S - 1]^3, linear to 0 one voxel outside it, as the
-    zero padding of the two-step form fades (the rotated crop exists only inside its box). For whole-voxel
-    shifts it equals the two-step form exactly; otherwise it skips the second resampling's blur."""
-    S = vol.shape[:3]
-    n = jnp.asarray(S, jnp.float32)
-    c = (n - 1.0) / 2.0
-    axes = [jnp.arange(m, dtype=jnp.float32) for m in S]
-    k = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), -1) + shift      # [S, S, S, 3]
-    src = (((k - c) * voxel) @ geo.quat_to_mat(quat)) / voxel + c        # row form of R^T off
-    box = jnp.prod(jnp.clip(jnp.minimum(k + 1.0, n - k), 0.0, 1.0), -1)
-    out = geo.trilinear(vol, src)
-    return out * box[..., None].astype(out.dtype)
-
-
 def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, voxel: Array,
                background: Array | None = None):
     """Eqs. 2-4 for one scene: warped objects composed and re-cropped at their positions.
@@ -129,22 +110,20 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
     w = warp(masks[..., None], rot)[..., 0] * vm[:, None, None, None]   # eq. 2
     own = w[..., None] * W                                               # m ⊙ R(M_0^o)
     O = base.shape[0]
-    # crop at p_i of DRAW(own_j, p_j) = own_j sampled at k + (p_i - p_j) / voxel (eqs. 3-4 fused), read
-    # straight from base_j and m_j at the composed transform (`_rotated_shifted`): no per-candidate own_j
-    # is resampled, and under MPC's vmap base (M_0) is shared by every candidate
+    # crop at p_i of DRAW(own_j, p_j): own_j sampled at k + (p_i - p_j) / voxel (eqs. 3-4 fused);
+    # the mask rides along as one more channel (where the other objects are, for the background)
+    both = jnp.concatenate([own, w[..., None]], -1) if background is not None else own
+    F = base.shape[-1]
     if O == 1:                                                           # no neighbour
-        ctx, ctx_w = jnp.zeros_like(own), jnp.zeros_like(w)
+        ctx = jnp.zeros_like(both[0:1])
     else:   # the O (O - 1) pairs i != j only: the diagonal's samples were multiplied by zero
         nb = np.array([[j for j in range(O) if j != i] for i in range(O)], np.int32)   # [O, O-1], static
         shift = (pos[:, None, :] - pos[nb]) / voxel                      # [i, k, 3] in crop voxels
-        pair = jax.vmap(jax.vmap(lambda v, q, sh: _rotated_shifted(v, q, voxel, sh)))
-        Wn = pair(base[nb], rot[nb], shift)                              # [i, k, S, S, S, F]
-        wn = pair(masks[nb][..., None], rot[nb], shift)[..., 0] * vm[nb][..., None, None, None]
-        ctx = jnp.einsum("ik...,ik...f->i...f", wn, Wn)                  # sum_j w_j W_j (shifted)
-        ctx_w = wn.sum(1)                                                # where the other objects are
-    crops = own + (1.0 - w[..., None]) * ctx                             # eq. 4
+        others = jax.vmap(jax.vmap(_shifted))(both[nb], shift)           # [i, k, S, S, S, F(+1)]
+        ctx = jnp.einsum("ik,ik...->i...", vm[nb], others)
+    crops = own + (1.0 - w[..., None]) * ctx[..., :F]                     # eq. 4
     if background is not None:                                           # where no object is now
-        free = jnp.clip(1.0 - w - ctx_w, 0.0, 1.0)
+        free = jnp.clip(1.0 - w - ctx[..., F], 0.0, 1.0)
         crops = crops + free[..., None] * background
     return crops, w
 

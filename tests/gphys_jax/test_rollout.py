@@ -206,39 +206,6 @@ def test_fused_eq4_equals_literal_draw_then_crop():
 
 
 
-def test_rotated_shifted_is_the_composed_rigid_transform_at_fractional_shifts():
-    """One interpolation at the composed transform (`_rotated_shifted`, the neighbour term of eq. 4)
-    against the closed form: for a field affine in the voxel coordinates trilinear sampling is exact,
-    so away from the crop's border both it and the two-step form (rotate, then shift) equal the field
-    at c + R^T (k + shift - c), for a yaw and a shift of fractions of a voxel, anisotropic voxels."""
-    n = 12
-    vox = jnp.asarray([0.01, 0.01, 0.015], jnp.float32)
-    k = np.stack(np.meshgrid(*[np.arange(n, dtype=np.float64)] * 3, indexing="ij"), -1)
-    A = np.array([[0.3, -0.2], [0.1, 0.5], [-0.4, 0.2]])                  # 2 channels, affine in k
-    b = np.array([0.7, -0.1])
-    vol = jnp.asarray(k @ A + b, jnp.float32)
-    q = geo.quat_from_yaw(jnp.asarray(0.35))
-    shift = np.array([0.3, -1.6, 0.25])
-    got = np.asarray(R._rotated_shifted(vol, q, vox, jnp.asarray(shift, jnp.float32)))
-    two = np.asarray(R._shifted(R.rotate_crop(vol, q, vox), jnp.asarray(shift, jnp.float32)))
-    c = (n - 1) / 2.0
-    Rm = np.asarray(geo.quat_to_mat(q), np.float64)
-    v = np.asarray(vox, np.float64)
-    src = (((k + shift - c) * v) @ Rm) / v + c
-    want = src @ A + b
-    inner = np.all((src >= 1) & (src <= n - 2), -1) & np.all((k + shift >= 1) & (k + shift <= n - 2), -1)
-    # the two-step form's second sample reads the rotated crop, whose own corners read outside vol
-    src2 = np.stack([(((np.floor(k + shift) + d - c) * v) @ Rm) / v + c
-                     for d in np.stack(np.meshgrid(*[[0, 1]] * 3, indexing="ij"), -1).reshape(-1, 3)], 0)
-    inner2 = inner & np.all((src2 >= 0) & (src2 <= n - 1), (0, -1))
-    assert inner.sum() > 200 and inner2.sum() > 100
-    np.testing.assert_allclose(got[inner], want[inner], atol=2e-5)
-    np.testing.assert_allclose(two[inner2], want[inner2], atol=2e-5)
-    # outside the rotated crop's box (k + shift more than a voxel out) nothing is read
-    out = np.any((k + shift <= -1) | (k + shift >= n), -1)
-    assert out.sum() > 0 and np.abs(got[out]).max() == 0.0
-
-
 def test_fused_eq4_three_objects_one_invalid_and_one_alone():
     """With 3 objects (the neighbours of each are the other two, an invalid one drawn nowhere) and with 1
     (no neighbour: the crop is the object alone), next_crops equals the literal DRAW-then-CROP sum."""
