@@ -50,11 +50,25 @@ from . import model as M
 Array = jax.Array
 
 __all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "background_crops", "compose_scene",
-           "ROLLOUT_MODES",
+           "ROLLOUT_MODES", "COMPOSE_DTYPE", "set_compose_dtype",
            "register_rollout_mode", "rollout_mode"]
 
 ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "xyz": "poses",
                                  "2d-multiview": "poses"}
+
+# What dtype eqs. 2-4 (warps, composition) store the crops in, read at trace time: 'float32' (default: the
+# perceived crops' dtype) or 'compute' (the model's `compute_dtype`, so a bf16 model composes bf16 crops;
+# trilinear still weighs and sums in f32). An MPC speed experiment (`benchmarks/bench_mpc.py --compose-dtype`),
+# not yet timed on a GPU; f32 models are the same either way.
+COMPOSE_DTYPE = "float32"
+
+
+def set_compose_dtype(value: str) -> None:
+    """Set `COMPOSE_DTYPE` ('float32' or 'compute'); bad values are a ValueError."""
+    global COMPOSE_DTYPE
+    if value not in ("float32", "compute"):
+        raise ValueError(f"compose dtype must be 'float32' or 'compute', got {value!r}")
+    COMPOSE_DTYPE = value
 
 
 def register_rollout_mode(kind: str, mode: str) -> None:
@@ -190,6 +204,9 @@ def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: b
     else:
         voxel = _crop_voxel(state)
         nxt = jax.vmap(functools.partial(next_crops, voxel=voxel))
+        if COMPOSE_DTYPE == "compute" and jnp.dtype(cfg.dtype) != state.crops.dtype:
+            state = state.replace(crops=state.crops.astype(cfg.dtype), masks=state.masks.astype(cfg.dtype),
+                                  memory=state.memory.astype(cfg.dtype))
 
         def step(carry, a, crop_next=True):
             pos, quat, cum, crops, masks = carry

@@ -401,3 +401,36 @@ def test_one_push_rollout_composes_no_next_crops(monkeypatch):
     for k in one:
         assert one[k].shape[0] == 1
         np.testing.assert_allclose(one[k], three[k][:1], rtol=1e-6, atol=1e-7)
+
+
+def test_compose_dtype_compute_composes_a_bf16_models_crops_in_bf16(monkeypatch):
+    """`set_compose_dtype('compute')`: a bf16 model's rollout composes (and its head reads) bf16 crops,
+    and its poses stay within bf16 rounding of the f32 composition; f32 models are untouched. Bad values
+    are errors."""
+    seen = []
+
+    def spy(variables, cfg, state, action):
+        seen.append(state.crops.dtype)
+        return _fake_predict(variables, cfg, state, action)
+
+    monkeypatch.setitem(M.MODEL_KINDS, "_test_spy", M.ModelKind(_fake_init, _none, spy, lambda *a: {}, ()))
+    monkeypatch.setitem(R.ROLLOUT_MODES, "_test_spy", "features")
+    p32 = _params("_test_spy", gain=0.5, yaw=0.3)
+    p16 = p32.with_config(compute_dtype="bfloat16")
+    st = _state(7)
+    ref = R.rollout(p16, st, ACTIONS)
+    assert set(seen) == {jnp.dtype(jnp.float32)}
+    monkeypatch.setattr(R, "COMPOSE_DTYPE", "float32")
+    R.set_compose_dtype("compute")
+    seen.clear()
+    got = R.rollout(p16, st, ACTIONS)
+    assert set(seen) == {jnp.dtype(jnp.bfloat16)}
+    np.testing.assert_allclose(got["pos"], ref["pos"], atol=2e-4)
+    np.testing.assert_allclose(got["quat"], ref["quat"], atol=1e-5)
+    assert float(jnp.abs(got["pos"] - ref["pos"]).max()) > 0.0      # the crops really were rounded
+    seen.clear()
+    f32 = R.rollout(p32, st, ACTIONS)
+    assert set(seen) == {jnp.dtype(jnp.float32)}
+    np.testing.assert_array_equal(f32["pos"], R.rollout(p32.with_config(), st, ACTIONS)["pos"])
+    with pytest.raises(ValueError, match="compose dtype"):
+        R.set_compose_dtype("bf16")
