@@ -75,7 +75,10 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
       the towers' first conv (33 -> 8, stride 2) it tied alone (0.97x) and lost inside the model: ours' bf16
       train step spent 5.0 ms in the fusion that built its stacked input out of the unprojection
       (`benchmarks/profile_step.py`). End to end, all convs folded: ours' train step at batch 32 went from
-      817.7 to 905.4 ex/s in bf16, and the 1,024 x 5 MPC plan (paper_2obj, f32) from 70.6 to 56.3 ms.
+      817.7 to 905.4 ex/s in bf16, and the 1,024 x 5 MPC plan (paper_2obj, f32) from 70.6 to 56.3 ms. With this
+      F >= 16 rule (and two smaller changes, not timed apart) the bf16 step ran at 999.8-1,022.6 ex/s loader-fed
+      on an H100 in four runs; for the stride-2 MPC head in bf16, cuDNN's 3D convs were 22% slower (27.96 ms
+      against 23.0-23.2).
     With `XLA_PAD_CHANNELS` = k > 0 (read at trace time; 0 by default), impl 'xla' zero-pads the input's
     channels and the kernel's input axis to a multiple of k first: the same numbers, a shape that
     tensor-core kernels take (the model's odd counts: 33 = features + occupancy, 36 = F + action).

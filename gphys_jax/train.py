@@ -118,7 +118,8 @@ def tree_norm(tree) -> jax.Array:
     leaves (cast to f32) so the compiled step has one reduction kernel for it, not one per leaf. Why: ours'
     paper_1obj step has 122 parameter arrays and three such norms in its metrics; a 2026-12-21 H100 profile
     (`benchmarks/profile_step.py`, bf16, batch 32) found 445 tiny kernels outside the model (0.48 ms of
-    kernel time) in a step whose GPU sat idle for 25% of its wall time between kernels."""
+    kernel time) in a step whose GPU sat idle for 25% of its wall time between kernels. With this and two other
+    changes the step ran 12-13% faster (same card kind, benchmarks/RESULTS.md); they were not timed one by one."""
     leaves = jax.tree.leaves(tree)
     if not leaves:
         return jnp.zeros((), jnp.float32)
