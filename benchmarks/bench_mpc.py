@@ -95,6 +95,8 @@ def main():
     ap.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
                     help="gphys_jax.rollout.COMPOSE_DTYPE: the dtype the rollout warps and composes crops in "
                          "('compute': the model's compute dtype, bf16 for the *_bf16 models)")
+    ap.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
+                    help="gphys_jax.rollout.SHIFT_IMPL: how eq. 4's neighbour term samples a translated crop")
     ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
                          "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
@@ -106,6 +108,7 @@ def main():
     nets.set_gpu_conv_impl(args.conv_impl)
     from gphys_jax import rollout as rollout_lib
     rollout_lib.set_compose_dtype(args.compose_dtype)
+    rollout_lib.set_shift_impl(args.shift_impl)
     Hs = (1, 5)
     goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
@@ -146,7 +149,7 @@ def main():
                 med, ts = _time(fn, args.repeats)
                 rows.append(dict(model=name, method=method, N=N, H=H, rollout_chunk=chunk, plan_ms=med * 1e3,
                                  pad_channels=args.pad_channels, conv_impl=args.conv_impl,
-                                 compose_dtype=args.compose_dtype,
+                                 compose_dtype=args.compose_dtype, shift_impl=args.shift_impl,
                                  perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
                 print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)

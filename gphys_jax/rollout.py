@@ -50,7 +50,7 @@ from . import model as M
 Array = jax.Array
 
 __all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "background_crops", "compose_scene",
-           "ROLLOUT_MODES", "COMPOSE_DTYPE", "set_compose_dtype",
+           "ROLLOUT_MODES", "COMPOSE_DTYPE", "set_compose_dtype", "SHIFT_IMPL", "set_shift_impl",
            "register_rollout_mode", "rollout_mode"]
 
 ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "xyz": "poses",
@@ -100,11 +100,55 @@ def _shifted(vol: Array, shift: Array) -> Array:
     return geo.trilinear(vol, k + shift)
 
 
+def _shifted_window(vol: Array, shift: Array) -> Array:
+    """`_shifted` without a per-voxel gather: a translation's trilinear corner weights are the same at every
+    voxel, so the result is one whole-voxel window of the zero-padded vol (a dynamic slice of (S + 1)^3 voxels
+    at floor(shift)) blended along each axis with the fraction of the shift. f32[S, S, S, C], f32[3] ->
+    f32[S, S, S, C]; the same numbers as `_shifted` up to rounding (zero padding outside, zero for a
+    non-finite shift), weighed in f32 at least."""
+    S = vol.shape[:3]
+    n = jnp.asarray(S, jnp.float32)
+    cdt = jnp.promote_types(vol.dtype, jnp.float32)
+    shift = jnp.asarray(shift, jnp.float32)
+    shift = jnp.where(jnp.all(jnp.isfinite(shift)), shift, -(n + 1.0))   # non-finite: a window of padding
+    shift = jnp.clip(shift, -(n + 1.0), n)            # beyond that every corner is padding already
+    f = jnp.floor(shift)
+    t = (shift - f).astype(cdt)
+    pad = jnp.pad(vol, [(m + 1, m + 1) for m in S] + [(0, 0)])
+    start = (f.astype(jnp.int32) + jnp.asarray(S, jnp.int32) + 1)
+    win = jax.lax.dynamic_slice(pad, (start[0], start[1], start[2], 0), tuple(m + 1 for m in S) + (vol.shape[3],))
+    win = win.astype(cdt)
+    for a in range(3):                                # lerp along x, then y, then z
+        lo = jax.lax.slice_in_dim(win, 0, S[a], axis=a)
+        hi = jax.lax.slice_in_dim(win, 1, S[a] + 1, axis=a)
+        win = lo + t[a] * (hi - lo)
+    return win.astype(vol.dtype)
+
+
+# How eq. 4's neighbour term (and `background_crops`) samples a crop at a translation, read at trace time:
+# 'gather' (default, `_shifted`: trilinear, one gather per voxel and corner) or 'window' (`_shifted_window`:
+# one dynamic window and three lerps, no per-voxel indices). The same numbers; 'window' is an MPC speed
+# experiment (`benchmarks/bench_mpc.py --shift-impl`), not yet timed on a GPU.
+SHIFT_IMPL = "gather"
+
+
+def set_shift_impl(value: str) -> None:
+    """Set `SHIFT_IMPL` ('gather' or 'window'); bad values are a ValueError."""
+    global SHIFT_IMPL
+    if value not in ("gather", "window"):
+        raise ValueError(f"shift impl must be 'gather' or 'window', got {value!r}")
+    SHIFT_IMPL = value
+
+
+def _shift_fn():
+    return _shifted_window if SHIFT_IMPL == "window" else _shifted
+
+
 def _cross_shifted(vol: Array, pos_at: Array, pos_from: Array, voxel: Array) -> Array:
     """CROP at each pos_at[i] of DRAW(vol[j], pos_from[j]), as one trilinear sample per pair (eqs. 3-4
     fused): vol f32[O, S, S, S, C], pos_at f32[I, 3], pos_from f32[O, 3] -> f32[I, O, S, S, S, C]."""
     shift = (pos_at[:, None, :] - pos_from[None, :, :]) / voxel          # [i, j, 3] in crop voxels
-    return jax.vmap(lambda sh: jax.vmap(_shifted)(vol, sh))(shift)
+    return jax.vmap(lambda sh: jax.vmap(_shift_fn())(vol, sh))(shift)
 
 
 def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, voxel: Array,
@@ -133,7 +177,7 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
     else:   # the O (O - 1) pairs i != j only: the diagonal's samples were multiplied by zero
         nb = np.array([[j for j in range(O) if j != i] for i in range(O)], np.int32)   # [O, O-1], static
         shift = (pos[:, None, :] - pos[nb]) / voxel                      # [i, k, 3] in crop voxels
-        others = jax.vmap(jax.vmap(_shifted))(both[nb], shift)           # [i, k, S, S, S, F(+1)]
+        others = jax.vmap(jax.vmap(_shift_fn()))(both[nb], shift)        # [i, k, S, S, S, F(+1)]
         ctx = jnp.einsum("ik,ik...->i...", vm[nb], others)
     crops = own + (1.0 - w[..., None]) * ctx[..., :F]                     # eq. 4
     if background is not None:                                           # where no object is now

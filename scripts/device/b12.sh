@@ -1,9 +1,15 @@
-# Issue 7's next lever (after 2026-12-21's b9-b11, benchmarks/RESULTS.md "H200 and H100, 2026-12-21 (second session)"):
-# the bf16 models' rollout composing its crops in bf16 (`bench_mpc.py --compose-dtype compute`) against f32 composition
-# (the default), both on the same machine. Any card; about 4 min with compiles.
+# Issue 7's next levers (after 2026-12-21's b9-b11, benchmarks/RESULTS.md "H200 and H100, 2026-12-21 (second session)"),
+# each against the default on the same machine, for the bf16 models at N = 1,024 (H = 1 and 5):
+# - mpc_base: the defaults (f32 composition, per-voxel gather for the neighbour term);
+# - mpc_cbf16: `--compose-dtype compute`, a bf16 model's crops warped and composed in bf16;
+# - mpc_window: `--shift-impl window`, the neighbour term as one dynamic window and three lerps;
+# - mpc_both: both. Any card; about 5 min with compiles.
 source scripts/device/common.sh
-T=${T:-400}; t0=$(date +%s)
+T=${T:-420}; t0=$(date +%s)
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
-step mpc_c32 150 python3 benchmarks/bench_mpc.py --repeats 5 --models ours_bf16,ours_s2_bf16 --candidates 1024 --out /tmp/b2/mpc_c32.json
-step mpc_cbf16 150 python3 benchmarks/bench_mpc.py --repeats 5 --models ours_bf16,ours_s2_bf16 --candidates 1024 --compose-dtype compute --out /tmp/b2/mpc_cbf16.json
+M="python3 benchmarks/bench_mpc.py --repeats 5 --models ours_bf16,ours_s2_bf16 --candidates 1024"
+step mpc_base 120 $M --out /tmp/b2/mpc_base.json
+step mpc_cbf16 120 $M --compose-dtype compute --out /tmp/b2/mpc_cbf16.json
+step mpc_window 120 $M --shift-impl window --out /tmp/b2/mpc_window.json
+step mpc_both 120 $M --compose-dtype compute --shift-impl window --out /tmp/b2/mpc_both.json
 echo "b12 took $(( $(date +%s) - t0 )) s"

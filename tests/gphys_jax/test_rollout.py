@@ -434,3 +434,50 @@ def test_compose_dtype_compute_composes_a_bf16_models_crops_in_bf16(monkeypatch)
     np.testing.assert_array_equal(f32["pos"], R.rollout(p32.with_config(), st, ACTIONS)["pos"])
     with pytest.raises(ValueError, match="compose dtype"):
         R.set_compose_dtype("bf16")
+
+
+@pytest.mark.parametrize("shift", [(0.3, -1.6, 0.25), (-5.5, 6.9, 4.99), (2.0, 0.0, -3.0), (7.2, 0.0, 0.0),
+                                   (-8.1, 0.5, 0.5), (100.0, -1e9, 3.0)])
+def test_shifted_window_is_scipys_linear_sampling(shift):
+    """`_shifted_window` (one dynamic window, three lerps) against scipy's order-1 `map_coordinates` with zero
+    padding, per channel, for fractional, whole, beyond-the-crop and huge shifts; and against `_shifted`."""
+    from scipy.ndimage import map_coordinates
+    vol = np.random.default_rng(0).random((6, 7, 5, 3)).astype(np.float32)
+    sh = np.asarray(shift, np.float32)
+    got = np.asarray(R._shifted_window(jnp.asarray(vol), jnp.asarray(sh)))
+    k = np.stack(np.meshgrid(*[np.arange(n) for n in vol.shape[:3]], indexing="ij"), -1) + sh.astype(np.float64)
+    want = np.stack([map_coordinates(vol[..., c].astype(np.float64), k.reshape(-1, 3).T, order=1,
+                                     mode="grid-constant", cval=0.0).reshape(vol.shape[:3]) for c in range(3)], -1)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    np.testing.assert_allclose(got, np.asarray(R._shifted(jnp.asarray(vol), jnp.asarray(sh))), atol=1e-6)
+
+
+def test_shift_impl_window_gives_the_same_crops_and_rollout(monkeypatch):
+    """`set_shift_impl('window')`: next_crops (fractional offsets, 2 objects, with a background) and a rollout
+    equal the default 'gather' form; the gradient in the crops too. Bad values are errors; a non-finite shift
+    samples zero, as trilinear does."""
+    rng = np.random.default_rng(9)
+    base = jnp.asarray(rng.random((2, S, S, S, F), np.float32))
+    masks = jnp.asarray(rng.random((2, S, S, S)), jnp.float32)
+    bg = jnp.asarray(rng.random((2, S, S, S, F), np.float32))
+    rot = geo.quat_from_yaw(jnp.asarray([0.4, -0.9]))
+    pos = jnp.asarray([[0.013, -0.021, 0.04], [0.071, 0.018, 0.035]], jnp.float32)
+    vox = jnp.asarray(GRID.voxel_size, jnp.float32)
+    valid = jnp.ones((2,), bool)
+    loss = lambda b: (R.next_crops(b, masks, rot, pos, valid, vox, background=bg)[0] ** 2).sum()
+    monkeypatch.setattr(R, "SHIFT_IMPL", "gather")
+    ref, ref_w = R.next_crops(base, masks, rot, pos, valid, vox, background=bg)
+    ref_g = jax.grad(loss)(base)
+    ref_ro = R.rollout(_params("_test_fake", gain=0.5, yaw=0.3), _state(3), ACTIONS)
+    R.set_shift_impl("window")
+    got, got_w = R.next_crops(base, masks, rot, pos, valid, vox, background=bg)
+    assert float(jnp.abs(got - R.next_crops(base, masks, rot, pos, valid, vox)[0]).max()) > 0.01   # bg matters
+    np.testing.assert_allclose(got, ref, atol=1e-5)
+    np.testing.assert_array_equal(got_w, ref_w)
+    np.testing.assert_allclose(jax.grad(loss)(base), ref_g, atol=1e-4)
+    ro = R.rollout(_params("_test_fake", gain=0.5, yaw=0.3), _state(3), ACTIONS)
+    for k in ("pos", "quat"):
+        np.testing.assert_allclose(ro[k], ref_ro[k], atol=1e-6)
+    assert float(jnp.abs(R._shifted_window(base[0], jnp.asarray([jnp.nan, 0.0, 0.0]))).max()) == 0.0
+    with pytest.raises(ValueError, match="shift impl"):
+        R.set_shift_impl("dynamic")
