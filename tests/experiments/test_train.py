@@ -93,8 +93,10 @@ def test_loss_decreases_over_100_steps(trained):
 
 def test_model_learns_translation_below_zero_motion(trained):
     """tiny has 6 training examples: after ~200 steps the 3D model must fit their motion far better
-    than predicting no motion (a learned outcome, measured on the training split)."""
-    _run(trained, 150)
+    than predicting no motion (a learned outcome, measured on the training split). It trains to step 251
+    whatever ran before it on this worker (under `-n 2` without `--dist loadfile` the 100-step test may not
+    have)."""
+    _run(trained, max(0, 251 - int(jax.device_get(trained["state"].step))))
     ev = TL.make_eval_step()
     res = T.evaluate(trained["state"].params, trained["ds"], ev, num_views=2, batch_size=2)
     ratio = res["trans_mm"] / res["zero_trans_mm"]
