@@ -56,6 +56,10 @@ def parse_args(argv=None):
     p.add_argument("--plan", default="", metavar="NxH", help="profile one MPC plan of N candidates x H pushes instead")
     p.add_argument("--dyn-strides", default="", metavar="S,S,S,S",
                    help="--plan only: the dynamics head's conv strides (e.g. 2,2,2,1: bench_mpc's ours_s2)")
+    p.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
+                   help="--plan: gphys_jax.rollout.COMPOSE_DTYPE (as bench_mpc.py --compose-dtype)")
+    p.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
+                   help="--plan: gphys_jax.rollout.SHIFT_IMPL (as bench_mpc.py --shift-impl)")
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--top", type=int, default=25, help="kernels listed")
@@ -77,8 +81,8 @@ def parse_args(argv=None):
         a.dyn_strides = tuple(int(x) for x in a.dyn_strides.split(",")) if a.dyn_strides else None
     except ValueError:
         p.error(f"--dyn-strides takes comma-separated ints, e.g. 2,2,2,1, not {a.dyn_strides!r}")
-    if a.dyn_strides and not a.plan:
-        p.error("--dyn-strides applies to --plan only")
+    if (a.dyn_strides or a.compose_dtype != "float32" or a.shift_impl != "gather") and not a.plan:
+        p.error("--dyn-strides, --compose-dtype and --shift-impl apply to --plan only")
     return a
 
 
@@ -238,6 +242,9 @@ def _plan_program(args):
     from benchmarks.bench_mpc import GOAL, _learned
     from gphys_jax import mpc
 
+    from gphys_jax import rollout as rollout_lib
+    rollout_lib.set_compose_dtype(args.compose_dtype)
+    rollout_lib.set_shift_impl(args.shift_impl)
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
     params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype)
     goal = jnp.asarray(GOAL)
@@ -250,7 +257,9 @@ def _plan_program(args):
         out = compiled(*a)
         return a, out
     return compiled, (params, state, key), run, f"plan {args.kind} {args.dtype} N={args.plan_n} H={args.plan_h}" + (
-        f" dyn_strides={args.dyn_strides}" if args.dyn_strides else "")
+        f" dyn_strides={args.dyn_strides}" if args.dyn_strides else "") + (
+        f" compose={args.compose_dtype}" if args.compose_dtype != "float32" else "") + (
+        f" shift={args.shift_impl}" if args.shift_impl != "gather" else "")
 
 
 def profile(args) -> dict:
