@@ -68,7 +68,9 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32"):
     T = np.eye(4, dtype=np.float32)
     T[:3, 3] = [0.0, -0.7, 0.8]
     c, s = np.cos(np.deg2rad(40)), np.sin(np.deg2rad(40))
-    T[:3, :3] = np.array([[1, 0, 0], [0, s, c], [0, -c, s]], np.float32)   # looking down at the table from -y
+    # OpenGL camera axes (docs/ARCHITECTURE.md): columns right, up, back; it looks along +y and 40 deg down, at
+    # the table from -y (until 2026-12-21 this was the transpose, a camera looking away, so memory and crops were 0)
+    T[:3, :3] = np.array([[1, 0, 0], [0, s, -c], [0, c, s]], np.float32)
     obs = dict(rgb=rng.integers(0, 255, (1, H, W, 3), dtype=np.uint8),
                depth=rng.uniform(0.6, 1.2, (1, H, W)).astype(np.float32), K=K[None], T_wc=T[None],
                obj_pos=np.array([[0.05, 0.0, 0.025], [-0.1, 0.1, 0.025]], np.float32),

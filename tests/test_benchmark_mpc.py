@@ -21,8 +21,9 @@ def test_bench_mpc_rolls_out_with_warped_crops():
     raw["kernel"] = jax.random.normal(jax.random.PRNGKey(1), raw["kernel"].shape) * 0.5
     raw["bias"] = jnp.array([0.4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3])
     params = params.replace(variables=v)
-    # the bench's random views give an all-zero memory at the objects; give the crops some content
-    state = state.replace(crops=jax.random.normal(jax.random.PRNGKey(2), state.crops.shape))
+    # the bench's random view sees the table: both objects' perceived crops have content (until 2026-12-21 its
+    # camera looked away from the table, the memory was all zero and this test put random crops in)
+    assert float(jnp.abs(state.crops).mean(axis=(1, 2, 3, 4)).min()) > 0.05
     acts = jnp.asarray(np.random.default_rng(0).uniform(-0.15, 0.15, (3, 4)), jnp.float32)
     ours = fn(params, state, acts)
     chained = mpc.rollout_from_predict(M.predict)(params, state, acts)
