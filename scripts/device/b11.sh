@@ -6,8 +6,7 @@
 source scripts/device/common.sh
 T=${T:-560}; t0=$(date +%s)
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
-D=/tmp/b6/paper_1obj
-step data_small 45 python3 -m envs.generate --config envs/configs/paper_1obj.py --out $D --workers 16 --config.n_trajectories=48 --quiet
+data_small
 step mpc_fused 170 python3 benchmarks/bench_mpc.py --repeats 5 --models ours,ours_bf16,ours_s2_bf16 --candidates 1024 --out /tmp/b2/mpc_fused.json
 CB=--xla_gpu_enable_command_buffer=+CONVOLUTION
 if XLA_FLAGS=$CB python3 -c "import jax; jax.numpy.ones(1).block_until_ready()" > /tmp/cbprobe.log 2>&1; then

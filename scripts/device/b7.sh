@@ -10,8 +10,7 @@
 source scripts/device/common.sh
 T=${T:-290}; t0=$(date +%s)
 if nvidia-smi --query-gpu=name --format=csv,noheader | grep -q H100; then
-  D=/tmp/b6/paper_1obj
-  step data_small 40 python3 -m envs.generate --config envs/configs/paper_1obj.py --out $D --workers 16 --config.n_trajectories=48 --quiet
+  data_small 40
   step train_bf16 80 python3 benchmarks/bench_train.py --kinds ours --batch-sizes 32 --dtypes bf16 --steps 10 --warmup 2 --data $D --out /tmp/b2/train_bf16.json
   step train_f32 60 python3 benchmarks/bench_train.py --kinds ours --batch-sizes 32 --dtypes f32 --steps 10 --warmup 2 --data $D --out /tmp/b2/train_f32.json
   step mpc 90 python3 benchmarks/bench_mpc.py --repeats 3 --models ours,ours_s2 --candidates 1024 --out /tmp/b2/mpc.json

@@ -9,8 +9,7 @@
 source scripts/device/common.sh
 T=${T:-560}; t0=$(date +%s)
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
-D=/tmp/b6/paper_1obj
-step data_small 45 python3 -m envs.generate --config envs/configs/paper_1obj.py --out $D --workers 16 --config.n_trajectories=48 --quiet
+data_small
 step train 240 python3 benchmarks/bench_train.py --kinds ours --batch-sizes 32 --dtypes bf16,f32 --steps 10 --warmup 2 --data $D --out /tmp/b2/train.json
 step mpc1024 150 python3 benchmarks/bench_mpc.py --repeats 3 --models ours,ours_s2,ours_bf16,ours_s2_bf16 --candidates 1024 --out /tmp/b2/mpc1024.json
 step profile_bf16 100 python3 benchmarks/profile_step.py --dtype bf16 --out /tmp/b2/profile_bf16.json

@@ -63,6 +63,14 @@ step() {
   collect
 }
 
+# The small paper_1obj set (48 trajectories) that the loader-fed training rows read (b7, b9-b11), generated into
+# $D by a step named data_small: `data_small [LIMIT]` (default 45 s; a finished one is skipped like any step).
+D=/tmp/b6/paper_1obj
+data_small() {
+  step data_small ${1:-45} python3 -m envs.generate --config envs/configs/paper_1obj.py --out $D --workers 16 \
+    --config.n_trajectories=48 --quiet
+}
+
 # Tables for N objects (t1.sh: 1, t2.sh: 2) in one call of T seconds with sizes S: dataN, trainN, then controlN
 # beside evalN (waited for by pid: t1.sh's earlier `pgrep -f 'stages control1'` matched its own bash -c and waited
 # until the time limit), then the stages named after N (t2: control_mjx) and the report; every stage resumes from
