@@ -109,8 +109,7 @@ def main():
     nets.XLA_PAD_CHANNELS = args.pad_channels
     nets.set_gpu_conv_impl(args.conv_impl)
     from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_compose_dtype(args.compose_dtype)
-    rollout_lib.set_shift_impl(args.shift_impl)
+    rollout_lib.set_options(compose_dtype=args.compose_dtype, shift_impl=args.shift_impl)
     Hs = (1, 5)
     goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),

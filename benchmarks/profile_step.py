@@ -243,8 +243,7 @@ def _plan_program(args):
     from gphys_jax import mpc
 
     from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_compose_dtype(args.compose_dtype)
-    rollout_lib.set_shift_impl(args.shift_impl)
+    rollout_lib.set_options(compose_dtype=args.compose_dtype, shift_impl=args.shift_impl)
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
     params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype)
     goal = jnp.asarray(GOAL)
@@ -256,10 +255,11 @@ def _plan_program(args):
     def run(a):
         out = compiled(*a)
         return a, out
-    return compiled, (params, state, key), run, f"plan {args.kind} {args.dtype} N={args.plan_n} H={args.plan_h}" + (
-        f" dyn_strides={args.dyn_strides}" if args.dyn_strides else "") + (
-        f" compose={args.compose_dtype}" if args.compose_dtype != "float32" else "") + (
-        f" shift={args.shift_impl}" if args.shift_impl != "gather" else "")
+    label = [f"plan {args.kind} {args.dtype} N={args.plan_n} H={args.plan_h}"]
+    label += [f"dyn_strides={args.dyn_strides}"] if args.dyn_strides else []
+    label += [f"compose={args.compose_dtype}"] if args.compose_dtype != "float32" else []
+    label += [f"shift={args.shift_impl}"] if args.shift_impl != "gather" else []
+    return compiled, (params, state, key), run, " ".join(label)
 
 
 def profile(args) -> dict:

@@ -50,25 +50,34 @@ from . import model as M
 Array = jax.Array
 
 __all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "background_crops", "compose_scene",
-           "ROLLOUT_MODES", "COMPOSE_DTYPE", "set_compose_dtype", "SHIFT_IMPL", "set_shift_impl",
+           "ROLLOUT_MODES", "COMPOSE_DTYPE", "SHIFT_IMPL", "set_options",
            "register_rollout_mode", "rollout_mode"]
 
 ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "xyz": "poses",
                                  "2d-multiview": "poses"}
 
-# What dtype eqs. 2-4 (warps, composition) store the crops in, read at trace time: 'float32' (default: the
-# perceived crops' dtype) or 'compute' (the model's `compute_dtype`, so a bf16 model composes bf16 crops;
-# trilinear still weighs and sums in f32). An MPC speed experiment (`benchmarks/bench_mpc.py --compose-dtype`),
-# not yet timed on a GPU; f32 models are the same either way.
+# Two MPC speed experiments, read at trace time, off by default and not yet timed on a GPU
+# (`benchmarks/bench_mpc.py --compose-dtype / --shift-impl`; set both with `set_options`):
+# COMPOSE_DTYPE, the dtype eqs. 2-4 (warps, composition) store the crops in: 'float32' (default: the perceived
+# crops' dtype) or 'compute' (the model's `compute_dtype`, so a bf16 model composes bf16 crops; trilinear still
+# weighs and sums in f32). f32 models are the same either way.
 COMPOSE_DTYPE = "float32"
+# SHIFT_IMPL, how eq. 4's neighbour term (and `background_crops`) samples a crop at a translation: 'gather'
+# (default, `_shifted`: trilinear, one gather per voxel and corner) or 'window' (`_shifted_window`: one dynamic
+# window and three lerps, no per-voxel indices). The same numbers.
+SHIFT_IMPL = "gather"
+_OPTION_VALUES = {"compose dtype": ("float32", "compute"), "shift impl": ("gather", "window")}
 
 
-def set_compose_dtype(value: str) -> None:
-    """Set `COMPOSE_DTYPE` ('float32' or 'compute'); bad values are a ValueError."""
-    global COMPOSE_DTYPE
-    if value not in ("float32", "compute"):
-        raise ValueError(f"compose dtype must be 'float32' or 'compute', got {value!r}")
-    COMPOSE_DTYPE = value
+def set_options(compose_dtype: str | None = None, shift_impl: str | None = None) -> None:
+    """Set `COMPOSE_DTYPE` and / or `SHIFT_IMPL` (None: leave it as it is); a bad value is a ValueError, and
+    then neither is set."""
+    global COMPOSE_DTYPE, SHIFT_IMPL
+    for name, value in (("compose dtype", compose_dtype), ("shift impl", shift_impl)):
+        if value is not None and value not in _OPTION_VALUES[name]:
+            raise ValueError(f"{name} must be one of {_OPTION_VALUES[name]}, got {value!r}")
+    COMPOSE_DTYPE = COMPOSE_DTYPE if compose_dtype is None else compose_dtype
+    SHIFT_IMPL = SHIFT_IMPL if shift_impl is None else shift_impl
 
 
 def register_rollout_mode(kind: str, mode: str) -> None:
@@ -115,7 +124,7 @@ def _shifted_window(vol: Array, shift: Array) -> Array:
     f = jnp.floor(shift)
     t = (shift - f).astype(cdt)
     pad = jnp.pad(vol, [(m + 1, m + 1) for m in S] + [(0, 0)])
-    start = (f.astype(jnp.int32) + jnp.asarray(S, jnp.int32) + 1)
+    start = f.astype(jnp.int32) + jnp.asarray(S, jnp.int32) + 1
     win = jax.lax.dynamic_slice(pad, (start[0], start[1], start[2], 0), tuple(m + 1 for m in S) + (vol.shape[3],))
     win = win.astype(cdt)
     for a in range(3):                                # lerp along x, then y, then z
@@ -123,21 +132,6 @@ def _shifted_window(vol: Array, shift: Array) -> Array:
         hi = jax.lax.slice_in_dim(win, 1, S[a] + 1, axis=a)
         win = lo + t[a] * (hi - lo)
     return win.astype(vol.dtype)
-
-
-# How eq. 4's neighbour term (and `background_crops`) samples a crop at a translation, read at trace time:
-# 'gather' (default, `_shifted`: trilinear, one gather per voxel and corner) or 'window' (`_shifted_window`:
-# one dynamic window and three lerps, no per-voxel indices). The same numbers; 'window' is an MPC speed
-# experiment (`benchmarks/bench_mpc.py --shift-impl`), not yet timed on a GPU.
-SHIFT_IMPL = "gather"
-
-
-def set_shift_impl(value: str) -> None:
-    """Set `SHIFT_IMPL` ('gather' or 'window'); bad values are a ValueError."""
-    global SHIFT_IMPL
-    if value not in ("gather", "window"):
-        raise ValueError(f"shift impl must be 'gather' or 'window', got {value!r}")
-    SHIFT_IMPL = value
 
 
 def _shift_fn():

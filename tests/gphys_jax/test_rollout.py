@@ -404,7 +404,7 @@ def test_one_push_rollout_composes_no_next_crops(monkeypatch):
 
 
 def test_compose_dtype_compute_composes_a_bf16_models_crops_in_bf16(monkeypatch):
-    """`set_compose_dtype('compute')`: a bf16 model's rollout composes (and its head reads) bf16 crops,
+    """`set_options(compose_dtype='compute')`: a bf16 model's rollout composes (and its head reads) bf16 crops,
     and its poses stay within bf16 rounding of the f32 composition; f32 models are untouched. Bad values
     are errors."""
     seen = []
@@ -421,7 +421,7 @@ def test_compose_dtype_compute_composes_a_bf16_models_crops_in_bf16(monkeypatch)
     ref = R.rollout(p16, st, ACTIONS)
     assert set(seen) == {jnp.dtype(jnp.float32)}
     monkeypatch.setattr(R, "COMPOSE_DTYPE", "float32")
-    R.set_compose_dtype("compute")
+    R.set_options(compose_dtype="compute")
     seen.clear()
     got = R.rollout(p16, st, ACTIONS)
     assert set(seen) == {jnp.dtype(jnp.bfloat16)}
@@ -433,7 +433,7 @@ def test_compose_dtype_compute_composes_a_bf16_models_crops_in_bf16(monkeypatch)
     assert set(seen) == {jnp.dtype(jnp.float32)}
     np.testing.assert_array_equal(f32["pos"], R.rollout(p32.with_config(), st, ACTIONS)["pos"])
     with pytest.raises(ValueError, match="compose dtype"):
-        R.set_compose_dtype("bf16")
+        R.set_options(compose_dtype="bf16")
 
 
 @pytest.mark.parametrize("shift", [(0.3, -1.6, 0.25), (-5.5, 6.9, 4.99), (2.0, 0.0, -3.0), (7.2, 0.0, 0.0),
@@ -453,7 +453,7 @@ def test_shifted_window_is_scipys_linear_sampling(shift):
 
 
 def test_shift_impl_window_gives_the_same_crops_and_rollout(monkeypatch):
-    """`set_shift_impl('window')`: next_crops (fractional offsets, 2 objects, with a background) and a rollout
+    """`set_options(shift_impl='window')`: next_crops (fractional offsets, 2 objects, with a background) and a rollout
     equal the default 'gather' form; the gradient in the crops too. Bad values are errors; a non-finite shift
     samples zero, as trilinear does."""
     rng = np.random.default_rng(9)
@@ -469,7 +469,7 @@ def test_shift_impl_window_gives_the_same_crops_and_rollout(monkeypatch):
     ref, ref_w = R.next_crops(base, masks, rot, pos, valid, vox, background=bg)
     ref_g = jax.grad(loss)(base)
     ref_ro = R.rollout(_params("_test_fake", gain=0.5, yaw=0.3), _state(3), ACTIONS)
-    R.set_shift_impl("window")
+    R.set_options(shift_impl="window")
     got, got_w = R.next_crops(base, masks, rot, pos, valid, vox, background=bg)
     assert float(jnp.abs(got - R.next_crops(base, masks, rot, pos, valid, vox)[0]).max()) > 0.01   # bg matters
     np.testing.assert_allclose(got, ref, atol=1e-5)
@@ -480,4 +480,4 @@ def test_shift_impl_window_gives_the_same_crops_and_rollout(monkeypatch):
         np.testing.assert_allclose(ro[k], ref_ro[k], atol=1e-6)
     assert float(jnp.abs(R._shifted_window(base[0], jnp.asarray([jnp.nan, 0.0, 0.0]))).max()) == 0.0
     with pytest.raises(ValueError, match="shift impl"):
-        R.set_shift_impl("dynamic")
+        R.set_options(shift_impl="dynamic")
