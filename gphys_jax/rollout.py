@@ -138,11 +138,21 @@ def _shift_fn():
     return _shifted_window if SHIFT_IMPL == "window" else _shifted
 
 
-def _cross_shifted(vol: Array, pos_at: Array, pos_from: Array, voxel: Array) -> Array:
+def _others(O: int) -> np.ndarray:
+    """The static pairs i != j: int32[O, O - 1], row i lists every object but i."""
+    return np.array([[j for j in range(O) if j != i] for i in range(O)], np.int32)
+
+
+def _cross_shifted(vol: Array, pos_at: Array, pos_from: Array, voxel: Array,
+                   pairs: np.ndarray | None = None) -> Array:
     """CROP at each pos_at[i] of DRAW(vol[j], pos_from[j]), as one trilinear sample per pair (eqs. 3-4
-    fused): vol f32[O, S, S, S, C], pos_at f32[I, 3], pos_from f32[O, 3] -> f32[I, O, S, S, S, C]."""
-    shift = (pos_at[:, None, :] - pos_from[None, :, :]) / voxel          # [i, j, 3] in crop voxels
-    return jax.vmap(lambda sh: jax.vmap(_shift_fn())(vol, sh))(shift)
+    fused): vol f32[O, S, S, S, C], pos_at f32[I, 3], pos_from f32[O, 3] -> f32[I, O, S, S, S, C].
+    pairs int32[I, K] (static, e.g. `_others`): only the pairs (i, pairs[i, k]) -> f32[I, K, S, S, S, C]."""
+    if pairs is None:                                                    # every pair: vol is shared
+        shift = (pos_at[:, None, :] - pos_from[None, :, :]) / voxel      # [i, j, 3] in crop voxels
+        return jax.vmap(lambda sh: jax.vmap(_shift_fn())(vol, sh))(shift)
+    shift = (pos_at[:, None, :] - pos_from[pairs]) / voxel               # [i, k, 3]
+    return jax.vmap(jax.vmap(_shift_fn()))(vol[pairs], shift)
 
 
 def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, voxel: Array,
@@ -169,9 +179,8 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
     if O == 1:                                                           # no neighbour
         ctx = jnp.zeros_like(both[0:1])
     else:   # the O (O - 1) pairs i != j only: the diagonal's samples were multiplied by zero
-        nb = np.array([[j for j in range(O) if j != i] for i in range(O)], np.int32)   # [O, O-1], static
-        shift = (pos[:, None, :] - pos[nb]) / voxel                      # [i, k, 3] in crop voxels
-        others = jax.vmap(jax.vmap(_shift_fn()))(both[nb], shift)        # [i, k, S, S, S, F(+1)]
+        nb = _others(O)                                                  # [O, O-1], static
+        others = _cross_shifted(both, pos, pos, voxel, nb)               # [i, k, S, S, S, F(+1)]
         ctx = jnp.einsum("ik,ik...->i...", vm[nb], others)
     crops = own + (1.0 - w[..., None]) * ctx[..., :F]                     # eq. 4
     if background is not None:                                           # where no object is now
