@@ -44,10 +44,11 @@ def _time(fn, repeats):
     return statistics.median(ts), ts
 
 
-def _learned(kind, small, dyn_strides=None, compute_dtype="float32"):
+def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dtype="float32"):
     from gphys_jax import geometry as geo
     from gphys_jax import model as M
-    kw = dict(kind=kind, num_objects=2, view_prediction=False, compute_dtype=compute_dtype)
+    kw = dict(kind=kind, num_objects=2, view_prediction=False, compute_dtype=compute_dtype,
+              rollout_compose_dtype=compose_dtype)
     if dyn_strides is not None:
         kw.update(dyn_strides=tuple(dyn_strides))
     if small:
@@ -95,7 +96,7 @@ def main():
                     help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
                    "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
     ap.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
-                    help="gphys_jax.rollout.COMPOSE_DTYPE: the dtype the rollout warps and composes crops in "
+                    help="model.rollout_compose_dtype: the dtype the rollout warps and composes crops in "
                          "('compute': the model's compute dtype, bf16 for the *_bf16 models)")
     ap.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
                     help="gphys_jax.rollout.SHIFT_IMPL: how eq. 4's neighbour term samples a translated crop")
@@ -109,7 +110,7 @@ def main():
     nets.XLA_PAD_CHANNELS = args.pad_channels
     nets.set_gpu_conv_impl(args.conv_impl)
     from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_options(compose_dtype=args.compose_dtype, shift_impl=args.shift_impl)
+    rollout_lib.set_options(shift_impl=args.shift_impl)
     Hs = (1, 5)
     goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
@@ -128,7 +129,7 @@ def main():
         for name, (kind, strides, dtype) in learned.items():
             if name not in want:
                 continue
-            p, st, ro, tp = _learned(kind, args.small, strides, dtype)
+            p, st, ro, tp = _learned(kind, args.small, strides, dtype, args.compose_dtype)
             hs = (1,) if (args.small and kind == "ours") else Hs
             models.append((name, p, st, ro, tp, hs))
     models = models[::-1]   # learned models first: under a time limit their rows matter most

@@ -57,7 +57,7 @@ def parse_args(argv=None):
     p.add_argument("--dyn-strides", default="", metavar="S,S,S,S",
                    help="--plan only: the dynamics head's conv strides (e.g. 2,2,2,1: bench_mpc's ours_s2)")
     p.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
-                   help="--plan: gphys_jax.rollout.COMPOSE_DTYPE (as bench_mpc.py --compose-dtype)")
+                   help="--plan: model.rollout_compose_dtype (as bench_mpc.py --compose-dtype)")
     p.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
                    help="--plan: gphys_jax.rollout.SHIFT_IMPL (as bench_mpc.py --shift-impl)")
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
@@ -243,9 +243,9 @@ def _plan_program(args):
     from gphys_jax import mpc
 
     from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_options(compose_dtype=args.compose_dtype, shift_impl=args.shift_impl)
+    rollout_lib.set_options(shift_impl=args.shift_impl)
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
-    params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype)
+    params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype, args.compose_dtype)
     goal = jnp.asarray(GOAL)
     pcfg = mpc.PlannerConfig(num_candidates=args.plan_n, horizon=args.plan_h, method="random", rollout_chunk=0)
     fn = jax.jit(lambda p, st, k: mpc.plan(rollout, p, st, goal, k, pcfg))

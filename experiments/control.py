@@ -19,7 +19,8 @@ Models (`config.model`, comma-separated to run several on the same episodes):
               rendered views (gt boxes: the model config's `boxes`), its rollout (with the static scene
               kept in the crops where it was trained so, or as `planner.rollout_background` = 0/1 says),
               in the compute dtype it was trained with or `planner.compute_dtype` (e.g. bfloat16 for an
-              f32-trained model: docs/RESULTS.md "bf16 inference of an f32-trained model").
+              f32-trained model: docs/RESULTS.md "bf16 inference of an f32-trained model"), and with its
+              rollout's crops composed in f32 or, `planner.rollout_compose_dtype` = 'compute', in that dtype.
 Writes OUT/results.json (per episode + per model aggregate), OUT/table4.md (Table 4's layout; --merge
 adds other runs' results.json), and for the first `num_videos` episodes OUT/videos/*.gif (one camera,
 goals marked) and OUT/videos/*_paths.png (overhead object paths).
@@ -145,6 +146,9 @@ def validate_config(c) -> None:
     if c.planner.get("compute_dtype", "") not in ("", "float32", "bfloat16"):
         raise cli.ConfigError(f"config.planner.compute_dtype must be '' (as trained), float32 or bfloat16, "
                               f"got {c.planner.compute_dtype!r}")
+    if c.planner.get("rollout_compose_dtype", "") not in ("", "float32", "compute"):
+        raise cli.ConfigError(f"config.planner.rollout_compose_dtype must be '' (as trained), float32 or compute, "
+                              f"got {c.planner.rollout_compose_dtype!r}")
     if not 0.0 < float(c.planner.mask_thresh) < 1.0:
         raise cli.ConfigError(f"config.planner.mask_thresh must be in (0, 1), got {c.planner.mask_thresh}")
     if c.planner.method not in ("random", "cem", "grad"):
@@ -251,13 +255,17 @@ def _gt_state(scene):
 def planner_model_overrides(params, planner):
     """A trained model's params with the planner config's evaluation-time switches applied (no parameter
     depends on them, as experiments.evaluate's EVAL_MODEL_KEYS): `rollout_background` -1 (as trained) / 0 / 1,
-    `compute_dtype` '' (as trained) / 'float32' / 'bfloat16' (the weights stay f32; compute is cast)."""
+    `compute_dtype` '' (as trained) / 'float32' / 'bfloat16' (the weights stay f32; compute is cast),
+    `rollout_compose_dtype` '' (as trained) / 'float32' / 'compute'."""
     bg = int(planner.get("rollout_background", -1))
     if bg >= 0 and bool(bg) != params.config.rollout_background:
         params = params.with_config(rollout_background=bool(bg))
     dt = str(planner.get("compute_dtype", ""))
     if dt and dt != params.config.compute_dtype:
         params = params.with_config(compute_dtype=dt)
+    cd = str(planner.get("rollout_compose_dtype", ""))
+    if cd and cd != params.config.rollout_compose_dtype:
+        params = params.with_config(rollout_compose_dtype=cd)
     return params
 
 

@@ -20,7 +20,7 @@ when asked), jitted per batch:
   * figures: Figure 2 style overhead footprints of the first `--figures` trajectories and error vs
     unroll step (PNG next to the JSON).
 The model is the one the checkpoint's run trained: every `config.model` key of its config.json except
-`boxes`, `rollout_background` and `compute_dtype` replaces the `--config`'s (one log line per change;
+`boxes`, `rollout_background`, `compute_dtype` and `rollout_compose_dtype` replaces the `--config`'s (one log line per change;
 `adopt_trained_model`), so a `--config` without the run's overrides (e.g. `model.dyn_push_frame`, which
 changes no parameter shape) cannot silently evaluate another function; `data.image_size` and
 `data.n_objects` come from the run too (the test set is checked against them). Multi-step errors are of
@@ -60,7 +60,7 @@ _IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 
 # model keys an evaluation may set differently from training; every other model key is how the network
 # was trained, and comes from the run's config.json (`adopt_trained_model`)
-EVAL_MODEL_KEYS = ("boxes", "rollout_background", "compute_dtype")
+EVAL_MODEL_KEYS = ("boxes", "rollout_background", "compute_dtype", "rollout_compose_dtype")
 _GRID_KEYS = ("grid_lo", "voxel_size", "grid_shape")
 
 

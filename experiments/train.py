@@ -73,6 +73,7 @@ def default_config():
     m.view_planes = 16
     m.view_features = (64, 32)
     m.compute_dtype = "float32"           # 'float32' | 'bfloat16'
+    m.rollout_compose_dtype = "float32"   # 'float32' | 'compute': rollouts warp and compose crops in the compute dtype
     t = c.train = ml_collections.ConfigDict()
     t.steps = 20000
     t.max_seconds = 0.0                   # >0: stop after this much training wall time (after compile), then evaluate
@@ -119,6 +120,9 @@ def validate_config(c) -> None:
         raise ConfigError(f"config.model.norm = {c.model.norm!r}: choose 'group', 'batch' or 'none'")
     if c.model.compute_dtype not in ("float32", "bfloat16"):
         raise ConfigError(f"config.model.compute_dtype = {c.model.compute_dtype!r}: 'float32' or 'bfloat16'")
+    if c.model.get("rollout_compose_dtype", "float32") not in ("float32", "compute"):
+        raise ConfigError(f"config.model.rollout_compose_dtype = {c.model.rollout_compose_dtype!r}: "
+                          f"'float32' or 'compute'")
     cli.check_range("model.crop_size", c.model.crop_size, 2, 64)
     cli.check_range("model.crop_scale", c.model.crop_scale, 0.1, 8.0)
     cli.check_range("train.steps", c.train.steps, 1)

@@ -111,6 +111,10 @@ class ModelConfig:
     xyz_neighbour: bool = True
     xyz_push_frame: bool = False               # 'xyz' in the push's frame, as `dyn_push_frame` for ours (not in the paper)
     compute_dtype: str = "float32"             # 'float32' | 'bfloat16' (params and losses stay f32)
+    rollout_compose_dtype: str = "float32"     # the dtype a rollout's warps and composition (eqs. 2-4) keep the
+                                               # crops in: 'float32' (the perceived crops') or 'compute' (the
+                                               # compute dtype: a bf16 model composes bf16 crops; an MPC speed
+                                               # option, `gphys_jax.rollout`). No parameter depends on it.
 
     def __post_init__(self):
         for k in ("image_hw", "unet2d_features", "unet3d_channels", "dyn_channels", "dyn_strides",
@@ -122,6 +126,8 @@ class ModelConfig:
             raise ValueError(f"boxes must be 'gt' or 'detected', got {self.boxes!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.rollout_compose_dtype not in ("float32", "compute"):
+            raise ValueError(f"rollout_compose_dtype must be 'float32' or 'compute', got {self.rollout_compose_dtype!r}")
 
     @property
     def dtype(self):
@@ -141,7 +147,7 @@ class Params:
     def with_config(self, **changes) -> "Params":
         """The same variables under a config with `changes` applied, e.g.
         `params.with_config(rollout_background=True)`. Only options that leave the variables'
-        shapes alone make sense here (rollout, box source, compute dtype)."""
+        shapes alone make sense here (rollout, box source, compute dtype, rollout compose dtype)."""
         return self.replace(config=dataclasses.replace(self.config, **changes))
 
 

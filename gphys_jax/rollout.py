@@ -50,33 +50,28 @@ from . import model as M
 Array = jax.Array
 
 __all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "background_crops", "compose_scene",
-           "ROLLOUT_MODES", "COMPOSE_DTYPE", "SHIFT_IMPL", "set_options",
+           "ROLLOUT_MODES", "SHIFT_IMPL", "set_options",
            "register_rollout_mode", "rollout_mode"]
 
 ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "xyz": "poses",
                                  "2d-multiview": "poses"}
 
-# Two MPC speed experiments, read at trace time, off by default and not yet timed on a GPU
-# (`benchmarks/bench_mpc.py --compose-dtype / --shift-impl`; set both with `set_options`):
-# COMPOSE_DTYPE, the dtype eqs. 2-4 (warps, composition) store the crops in: 'float32' (default: the perceived
-# crops' dtype) or 'compute' (the model's `compute_dtype`, so a bf16 model composes bf16 crops; trilinear still
-# weighs and sums in f32). f32 models are the same either way.
-COMPOSE_DTYPE = "float32"
+# An MPC speed experiment, read at trace time, off by default and not yet timed on a GPU
+# (`benchmarks/bench_mpc.py --shift-impl`, `set_options`). The other one changes numbers, so it is a model
+# config key, `ModelConfig.rollout_compose_dtype` ('compute': a bf16 model warps and composes bf16 crops).
 # SHIFT_IMPL, how eq. 4's neighbour term (and `background_crops`) samples a crop at a translation: 'gather'
 # (default, `_shifted`: trilinear, one gather per voxel and corner) or 'window' (`_shifted_window`: one dynamic
 # window and three lerps, no per-voxel indices). The same numbers.
 SHIFT_IMPL = "gather"
-_OPTION_VALUES = {"compose dtype": ("float32", "compute"), "shift impl": ("gather", "window")}
+_SHIFT_IMPLS = ("gather", "window")
 
 
-def set_options(compose_dtype: str | None = None, shift_impl: str | None = None) -> None:
-    """Set `COMPOSE_DTYPE` and / or `SHIFT_IMPL` (None: leave it as it is); a bad value is a ValueError, and
-    then neither is set."""
-    global COMPOSE_DTYPE, SHIFT_IMPL
-    for name, value in (("compose dtype", compose_dtype), ("shift impl", shift_impl)):
-        if value is not None and value not in _OPTION_VALUES[name]:
-            raise ValueError(f"{name} must be one of {_OPTION_VALUES[name]}, got {value!r}")
-    COMPOSE_DTYPE = COMPOSE_DTYPE if compose_dtype is None else compose_dtype
+def set_options(shift_impl: str | None = None) -> None:
+    """Set `SHIFT_IMPL` (None: leave it as it is); a bad value is a ValueError. Functions jitted before the
+    call keep the implementation they were traced with."""
+    global SHIFT_IMPL
+    if shift_impl is not None and shift_impl not in _SHIFT_IMPLS:
+        raise ValueError(f"shift impl must be one of {_SHIFT_IMPLS}, got {shift_impl!r}")
     SHIFT_IMPL = SHIFT_IMPL if shift_impl is None else shift_impl
 
 
@@ -251,7 +246,7 @@ def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: b
     else:
         voxel = _crop_voxel(state)
         nxt = jax.vmap(functools.partial(next_crops, voxel=voxel))
-        if COMPOSE_DTYPE == "compute" and jnp.dtype(cfg.dtype) != state.crops.dtype:
+        if cfg.rollout_compose_dtype == "compute" and jnp.dtype(cfg.dtype) != state.crops.dtype:
             state = state.replace(crops=state.crops.astype(cfg.dtype), masks=state.masks.astype(cfg.dtype),
                                   memory=state.memory.astype(cfg.dtype))
 

@@ -50,6 +50,7 @@ def base():
     p.rollout_chunk = -1            # -1: auto (CPU_ROLLOUT_CHUNK on a CPU, all at once on a GPU); 0: all at once
     p.rollout_background = -1       # trained models' rollouts keep the static scene: -1 as trained, 0 no, 1 yes
     p.compute_dtype = ""            # trained models' perception and rollouts: "" as trained, or float32 / bfloat16
+    p.rollout_compose_dtype = ""    # their rollouts' crop composition: "" as trained, float32, or compute (the compute dtype)
     p.reach_radius = (0.17, 0.69)
     c.planner = p
     push = ml_collections.ConfigDict()   # envs.push.PushConfig fields

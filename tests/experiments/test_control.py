@@ -65,6 +65,13 @@ def test_planner_compute_dtype_switch():
     with pytest.raises(ConfigError, match="compute_dtype"):
         control.main(["--config", "experiments/configs/control_1obj.py", "--config.model=analytic",
                       "--config.planner.compute_dtype=float16"])
+    p.rollout_compose_dtype = "compute"                                       # bf16 crop composition
+    assert control.planner_model_overrides(params, p).config.rollout_compose_dtype == "compute"
+    p.rollout_compose_dtype = ""
+    assert control.planner_model_overrides(params, p).config.rollout_compose_dtype == "float32"   # as trained
+    with pytest.raises(ConfigError, match="rollout_compose_dtype"):
+        control.main(["--config", "experiments/configs/control_1obj.py", "--config.model=analytic",
+                      "--config.planner.rollout_compose_dtype=bf16"])
 
 
 def test_rollout_chunk_auto_is_chunked_on_a_cpu_only():

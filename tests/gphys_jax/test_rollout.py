@@ -404,8 +404,8 @@ def test_one_push_rollout_composes_no_next_crops(monkeypatch):
 
 
 def test_compose_dtype_compute_composes_a_bf16_models_crops_in_bf16(monkeypatch):
-    """`set_options(compose_dtype='compute')`: a bf16 model's rollout composes (and its head reads) bf16 crops,
-    and its poses stay within bf16 rounding of the f32 composition; f32 models are untouched. Bad values
+    """`ModelConfig.rollout_compose_dtype='compute'`: a bf16 model's rollout composes (and its head reads) bf16
+    crops, and its poses stay within bf16 rounding of the f32 composition; f32 models are untouched. Bad values
     are errors."""
     seen = []
 
@@ -420,20 +420,18 @@ def test_compose_dtype_compute_composes_a_bf16_models_crops_in_bf16(monkeypatch)
     st = _state(7)
     ref = R.rollout(p16, st, ACTIONS)
     assert set(seen) == {jnp.dtype(jnp.float32)}
-    monkeypatch.setattr(R, "COMPOSE_DTYPE", "float32")
-    R.set_options(compose_dtype="compute")
     seen.clear()
-    got = R.rollout(p16, st, ACTIONS)
+    got = R.rollout(p16.with_config(rollout_compose_dtype="compute"), st, ACTIONS)
     assert set(seen) == {jnp.dtype(jnp.bfloat16)}
     np.testing.assert_allclose(got["pos"], ref["pos"], atol=2e-4)
     np.testing.assert_allclose(got["quat"], ref["quat"], atol=1e-5)
     assert float(jnp.abs(got["pos"] - ref["pos"]).max()) > 0.0      # the crops really were rounded
     seen.clear()
-    f32 = R.rollout(p32, st, ACTIONS)
+    f32 = R.rollout(p32.with_config(rollout_compose_dtype="compute"), st, ACTIONS)
     assert set(seen) == {jnp.dtype(jnp.float32)}
-    np.testing.assert_array_equal(f32["pos"], R.rollout(p32.with_config(), st, ACTIONS)["pos"])
-    with pytest.raises(ValueError, match="compose dtype"):
-        R.set_options(compose_dtype="bf16")
+    np.testing.assert_array_equal(f32["pos"], R.rollout(p32, st, ACTIONS)["pos"])
+    with pytest.raises(ValueError, match="rollout_compose_dtype"):
+        p32.with_config(rollout_compose_dtype="bf16")
 
 
 @pytest.mark.parametrize("shift", [(0.3, -1.6, 0.25), (-5.5, 6.9, 4.99), (2.0, 0.0, -3.0), (7.2, 0.0, 0.0),
