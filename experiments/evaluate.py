@@ -20,8 +20,8 @@ when asked), jitted per batch:
   * figures: Figure 2 style overhead footprints of the first `--figures` trajectories and error vs
     unroll step (PNG next to the JSON).
 The model is the one the checkpoint's run trained: every `config.model` key of its config.json except
-`boxes`, `rollout_background`, `compute_dtype` and `rollout_compose_dtype` replaces the `--config`'s (one log line per change;
-`adopt_trained_model`), so a `--config` without the run's overrides (e.g. `model.dyn_push_frame`, which
+`boxes`, `rollout_background`, `compute_dtype` and `rollout_compose_dtype` replaces the `--config`'s
+(one log line per change; `adopt_trained_model`), so a `--config` without the run's overrides (e.g. `model.dyn_push_frame`, which
 changes no parameter shape) cannot silently evaluate another function; `data.image_size` and
 `data.n_objects` come from the run too (the test set is checked against them). Multi-step errors are of
 absolute poses, so with `--boxes detected` they include the detector's error in the starting position.
