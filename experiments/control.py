@@ -48,6 +48,7 @@ from envs import cli  # noqa: E402
 from envs import push as _push  # noqa: E402
 from envs import scene as _scene  # noqa: E402
 from gphys_jax import mpc  # noqa: E402
+from gphys_jax.model import ROLLOUT_COMPOSE_DTYPES  # noqa: E402
 
 __all__ = ["wilson_interval", "validate_config", "sample_goals", "project_points", "draw_marker", "planner_config_from",
            "load_model", "make_model", "run_episode", "run", "merge_results", "write_table4", "main", "REFERENCE_MODELS"]
@@ -146,9 +147,9 @@ def validate_config(c) -> None:
     if c.planner.get("compute_dtype", "") not in ("", "float32", "bfloat16"):
         raise cli.ConfigError(f"config.planner.compute_dtype must be '' (as trained), float32 or bfloat16, "
                               f"got {c.planner.compute_dtype!r}")
-    if c.planner.get("rollout_compose_dtype", "") not in ("", "float32", "compute"):
-        raise cli.ConfigError(f"config.planner.rollout_compose_dtype must be '' (as trained), float32 or compute, "
-                              f"got {c.planner.rollout_compose_dtype!r}")
+    if c.planner.get("rollout_compose_dtype", "") not in ("",) + ROLLOUT_COMPOSE_DTYPES:
+        raise cli.ConfigError(f"config.planner.rollout_compose_dtype must be '' (as trained) or one of "
+                              f"{ROLLOUT_COMPOSE_DTYPES}, got {c.planner.rollout_compose_dtype!r}")
     if not 0.0 < float(c.planner.mask_thresh) < 1.0:
         raise cli.ConfigError(f"config.planner.mask_thresh must be in (0, 1), got {c.planner.mask_thresh}")
     if c.planner.method not in ("random", "cem", "grad"):

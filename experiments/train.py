@@ -105,7 +105,7 @@ def default_config():
 def validate_config(c) -> None:
     """Range and choice checks shared by the configs (ConfigError, one line)."""
     from gphys_jax.losses import TRANSLATION_LOSSES
-    from gphys_jax.model import MODEL_KINDS
+    from gphys_jax.model import MODEL_KINDS, ROLLOUT_COMPOSE_DTYPES
     cli.check_range("seed", c.seed, 0)
     cli.check_range("data.n_objects", c.data.n_objects, 1, 4)
     if c.nan_policy not in ("stop", "skip"):
@@ -120,9 +120,9 @@ def validate_config(c) -> None:
         raise ConfigError(f"config.model.norm = {c.model.norm!r}: choose 'group', 'batch' or 'none'")
     if c.model.compute_dtype not in ("float32", "bfloat16"):
         raise ConfigError(f"config.model.compute_dtype = {c.model.compute_dtype!r}: 'float32' or 'bfloat16'")
-    if c.model.get("rollout_compose_dtype", "float32") not in ("float32", "compute"):
+    if c.model.get("rollout_compose_dtype", "float32") not in ROLLOUT_COMPOSE_DTYPES:
         raise ConfigError(f"config.model.rollout_compose_dtype = {c.model.rollout_compose_dtype!r}: "
-                          f"'float32' or 'compute'")
+                          f"one of {ROLLOUT_COMPOSE_DTYPES}")
     cli.check_range("model.crop_size", c.model.crop_size, 2, 64)
     cli.check_range("model.crop_scale", c.model.crop_scale, 0.1, 8.0)
     cli.check_range("train.steps", c.train.steps, 1)

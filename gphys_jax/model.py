@@ -59,6 +59,9 @@ __all__ = ["ModelConfig", "Params", "SceneState", "ModelKind", "MODEL_KINDS", "r
 # configuration and state
 
 
+ROLLOUT_COMPOSE_DTYPES = ("float32", "compute")   # `ModelConfig.rollout_compose_dtype`'s values
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """Static model configuration (hashable: it rides in `Params` as a non-pytree field)."""
@@ -126,8 +129,9 @@ class ModelConfig:
             raise ValueError(f"boxes must be 'gt' or 'detected', got {self.boxes!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
-        if self.rollout_compose_dtype not in ("float32", "compute"):
-            raise ValueError(f"rollout_compose_dtype must be 'float32' or 'compute', got {self.rollout_compose_dtype!r}")
+        if self.rollout_compose_dtype not in ROLLOUT_COMPOSE_DTYPES:
+            raise ValueError(f"rollout_compose_dtype must be one of {ROLLOUT_COMPOSE_DTYPES}, "
+                             f"got {self.rollout_compose_dtype!r}")
 
     @property
     def dtype(self):

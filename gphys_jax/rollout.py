@@ -57,8 +57,8 @@ ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "
                                  "2d-multiview": "poses"}
 
 # An MPC speed experiment, read at trace time, off by default and not yet timed on a GPU
-# (`benchmarks/bench_mpc.py --shift-impl`, `set_options`). The other one changes numbers, so it is a model
-# config key, `ModelConfig.rollout_compose_dtype` ('compute': a bf16 model warps and composes bf16 crops).
+# (`benchmarks/bench_mpc.py --shift-impl`, `set_options`). Its companion, bf16 composition, changes numbers,
+# so it is a model config key instead: `ModelConfig.rollout_compose_dtype`.
 # SHIFT_IMPL, how eq. 4's neighbour term (and `background_crops`) samples a crop at a translation: 'gather'
 # (default, `_shifted`: trilinear, one gather per voxel and corner) or 'window' (`_shifted_window`: one dynamic
 # window and three lerps, no per-voxel indices). The same numbers.
