@@ -7,8 +7,8 @@
 source scripts/device/common.sh
 T=${T:-480}; t0=$(date +%s)
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
-M="python3 benchmarks/bench_mpc.py --repeats 5 --models ours_bf16,ours_s2_bf16 --candidates 1024"
-# ONLY="base both": these steps alone, in that order (a short call); default: all five
+M="python3 benchmarks/bench_mpc.py --repeats 5 --models ${MODELS:-ours_bf16,ours_s2_bf16} --candidates 1024"
+# ONLY="base both": these steps alone, in that order (a short call); default: all five. MODELS=ours_s2_bf16: one model
 for s in ${ONLY:-base cbf16 window both prof}; do case $s in
   base) step mpc_base 120 $M --out /tmp/b2/mpc_base.json;;
   cbf16) step mpc_cbf16 120 $M --compose-dtype compute --out /tmp/b2/mpc_cbf16.json;;
