@@ -6,19 +6,15 @@
 # evaluated with true boxes on test_2obj (3 views, then 1; evaluation seed 0 for every run, so all four share
 # their examples) and `experiments.compare` for s1 vs s2 at each seed. Results come back as $OUT/repro.tgz.
 #   T=560 bash scripts/device/t3.sh        (carry .whl and .gl; about 8 min on an H100 or H200)
-# EXTRA_GEN / EXTRA_TRAIN: more generator / train-and-evaluate arguments (e.g. reproduce's smoke sizes, for a CPU check).
+# For a CPU check of the wiring: SCALE=smoke (reproduce's toy generator sizes) and EXTRA_TRAIN = more train-and-evaluate
+# arguments (reproduce's smoke extra_train), with small N2, T2 and TRAIN_S.
 source scripts/device/common.sh
 T=${T:-560}; N2=${N2:-160}; T2=${T2:-48}; TRAIN_S=${TRAIN_S:-150}; t0=$(date +%s)
 O=/tmp/repro; mkdir -p $O/logs $O/cmp
 export JAX_COMPILATION_CACHE_DIR=$O/jax_cache
-gen() {  # gen NAME N extra...
-  local n=$1 k=$2; shift 2
-  python3 -c "import json,sys; sys.exit(0 if json.load(open('$O/data/$n/manifest.json')).get('complete') else 1)" 2>/dev/null \
-    && { echo "data $n: complete"; return 0; }
-  python3 -m envs.generate --config envs/configs/paper_2obj.py --out $O/data/$n --workers 16 \
-    --config.n_trajectories=$k --quiet "$@" $EXTRA_GEN > $O/logs/gen_$n.log 2>&1 || { tail -20 $O/logs/gen_$n.log; return 1; }
-}
-gen paper_2obj $N2 && gen test_2obj $T2 --config.test_fraction=1.0 --config.seed=1 || exit 1
+# the data through reproduce's own stage (its datasets, held-out seed and resume check), without varfinger and novel
+$R --scale ${SCALE:-paper} --sizes n2=$N2,t2=$T2,n_var=0,n_novel=0 --stages data2 > $O/logs/data2.log 2>&1 \
+  || { tail -20 $O/logs/data2.log; exit 1; }
 echo "data: $(( $(date +%s) - t0 )) s"
 runs=""
 for s in 1 2; do for seed in 0 1; do
