@@ -35,6 +35,8 @@ def main(n: int, cpu_dirs: list[str]) -> None:
     for e in by["mjx"]["episodes"]["mjx"]:
         e["device"] = by["mjx"]["device"]
     m = merge_results([by["mjx"], *cpu], out)
+    # a shard stopped after its last wanted episode reads incomplete; what counts is that every episode ours ran is here
+    m["complete"] = sorted(e["episode"] for e in m["episodes"]["mjx"]) == sorted(e["episode"] for e in by["ours"]["episodes"]["ours"])
     print(write_table4(os.path.join(out, "table4.md"), [by["ours"], by["xyz"], m]))
     # no path of this machine in the committed JSON
     m.update(out=out, shards=[f"docs/gpu_2026-12-20/control/{n}obj_mjx (episodes 0-2, GPU)", *cpu_dirs], checkpoint=None,
