@@ -15,9 +15,7 @@ import json
 import os
 import sys
 
-import numpy as np
-
-from experiments.control import merge_results, write_table4
+from experiments.control import _aggregate, merge_results, write_table4
 
 
 def main(n: int, cpu_dirs: list[str]) -> None:
@@ -30,7 +28,8 @@ def main(n: int, cpu_dirs: list[str]) -> None:
     cpu = [json.load(open(os.path.join(d, "results.json"))) for d in cpu_dirs]
     for r in cpu:
         for e in r["episodes"]["mjx"]:
-            e.pop("video", None), e.pop("paths_png", None)
+            e.pop("video", None)
+            e.pop("paths_png", None)
             e["device"] = r["device"]
     for e in by["mjx"]["episodes"]["mjx"]:
         e["device"] = by["mjx"]["device"]
@@ -52,13 +51,13 @@ def main(n: int, cpu_dirs: list[str]) -> None:
         only_m = [i for i in ids if eps["mjx"][i]["success"] and not eps[a][i]["success"]]
         only_a = [i for i in ids if eps[a][i]["success"] and not eps["mjx"][i]["success"]]
         print(f"{a}: episodes only mjx won {only_m}; only {a} won {only_a}")
-    for k in ("ours", "xyz", "mjx"):
-        d, s = [eps[k][i]["final_dist"] for i in ids], [eps[k][i]["steps"] for i in ids]
-        print(f"{k}: success {sum(eps[k][i]['success'] for i in ids)}/{len(ids)}, mean final {100 * np.mean(d):.2f} cm, "
-              f"mean pushes {np.mean(s):.2f}, failures {[(i, eps[k][i]['failure']) for i in ids if eps[k][i]['failure']]}")
+    for k in ("ours", "xyz", "mjx"):   # over the paired episodes only (ours and xyz ran more where MJX did not finish)
+        a = _aggregate([eps[k][i] for i in ids])
+        print(f"{k}: success {a['successes']}/{a['episodes']}, mean final {100 * a['mean_final_dist']:.2f} cm, "
+              f"mean pushes {a['mean_steps']:.2f}, failures {[(i, eps[k][i]['failure']) for i in ids if eps[k][i]['failure']]}")
     for dev in sorted({e["device"] for e in eps["mjx"].values()}):
-        p = [x for i in ids if eps["mjx"][i]["device"] == dev for x in eps["mjx"][i]["plan_s"]]
-        print(f"mjx plan per step on {dev}: median {np.median(p):.2f} s over {len(p)} steps")
+        a = _aggregate([eps["mjx"][i] for i in ids if eps["mjx"][i]["device"] == dev])
+        print(f"mjx plan per step on {dev}: median {a['plan_s_median']:.2f} s over {a['episodes']} episodes")
 
 
 if __name__ == "__main__":
