@@ -479,3 +479,52 @@ def test_shift_impl_window_gives_the_same_crops_and_rollout(monkeypatch):
     assert float(jnp.abs(R._shifted_window(base[0], jnp.asarray([jnp.nan, 0.0, 0.0]))).max()) == 0.0
     with pytest.raises(ValueError, match="shift impl"):
         R.set_options(shift_impl="dynamic")
+
+
+def test_joint_warp_and_unroll_give_the_same_crops_and_rollout(monkeypatch):
+    """`set_options(warp_impl='joint')` (crop and mask warped as one sample) gives next_crops' crops and masks of
+    the default two samples, with and without a background; `set_options(unroll=True)` (no scan) gives the
+    scanned rollout of a real 'ours' head, with both options and skip connections on and off. Bad values are
+    errors."""
+    rng = np.random.default_rng(11)
+    base = jnp.asarray(rng.random((2, S, S, S, F), np.float32))
+    masks = jnp.asarray(rng.random((2, S, S, S)), jnp.float32)
+    bg = jnp.asarray(rng.random((2, S, S, S, F), np.float32))
+    rot = geo.quat_from_yaw(jnp.asarray([0.7, -0.4]))
+    pos = jnp.asarray([[0.011, -0.02, 0.04], [0.06, 0.025, 0.035]], jnp.float32)
+    vox = jnp.asarray(GRID.voxel_size, jnp.float32)
+    valid = jnp.asarray([True, True])
+    from gphys_jax import nets
+    cfg = M.ModelConfig(kind="ours", grid=GRID, image_hw=(32, 32), num_objects=O, crop_size=S, feat=F,
+                        dyn_channels=(4, 4, 8, 8), dyn_hidden=16, view_prediction=False)
+    head = nets.DynamicsHead(cfg.dyn_channels, cfg.dyn_strides, cfg.dyn_hidden, cfg.dp_scale)
+    v = head.init(jax.random.PRNGKey(3), jnp.zeros((1, S, S, S, F)), jnp.zeros((1, S, S, S, 4)))
+    v = jax.tree_util.tree_map_with_path(                      # motions of centimetres, not microns
+        lambda path, x: 1000.0 * x if "raw" in jax.tree_util.keystr(path) else x, v)
+    params = M.Params({"params": {"dynamics": v["params"]}}, cfg)
+    st = _state(5)
+    ref = {b: R.next_crops(base, masks, rot, pos, valid, vox, background=bg if b else None) for b in (0, 1)}
+    ref_ro = {s: R.rollout(params, st, ACTIONS, skip=s) for s in (True, False)}
+    assert float(jnp.abs(ref_ro[True]["pos"][-1] - st.pos).max()) > 1e-3           # the head moves the objects
+    R.set_options(warp_impl="joint")
+    try:
+        for b in (0, 1):
+            got = R.next_crops(base, masks, rot, pos, valid, vox, background=bg if b else None)
+            np.testing.assert_allclose(got[0], ref[b][0], atol=1e-6)
+            np.testing.assert_allclose(got[1], ref[b][1], atol=1e-6)
+        for unroll in (False, True):
+            R.set_options(unroll=unroll)
+            if unroll:
+                from benchmarks.flops import equations
+                prims = {e.primitive.name for e, _ in equations(jax.make_jaxpr(R.rollout)(params, st, ACTIONS))}
+                assert "scan" not in prims and "while" not in prims, prims
+            for s in (True, False):
+                ro = jax.jit(functools.partial(R.rollout, skip=s))(params, st, ACTIONS)
+                for k in ("pos", "quat", "dp", "dq"):
+                    np.testing.assert_allclose(ro[k], ref_ro[s][k], atol=1e-5)
+    finally:
+        R.set_options(warp_impl="separate", unroll=False)
+    with pytest.raises(ValueError, match="warp impl"):
+        R.set_options(warp_impl="fused")
+    with pytest.raises(ValueError, match="unroll"):
+        R.set_options(unroll=1)
