@@ -164,6 +164,40 @@ def op_events(trace: dict) -> tuple[list[tuple[str, float]], str]:
     return [(e["name"], t) for e, t in _self_times(rest)], "device (kernel names only)"
 
 
+def idle_gaps(trace: dict, n_runs: int, top: int = 12) -> dict:
+    """Where the device waits: the union of its kernel events (device tracks, summary lines excluded) against
+    the span from the first kernel's start to the last one's end, and the idle gaps between consecutive busy
+    intervals, summed by (op before, op after) and listed largest first (ms per run). Gaps between runs count
+    too: they are the host's dispatch when the runs are pipelined. {} without device tracks."""
+    ev = trace.get("traceEvents", [])
+    procs, threads = _track_names(trace)
+    dev = {p for p, n in procs.items() if "/device:" in n}
+    if not dev:
+        return {}
+    xs = sorted((float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0)),
+                 e.get("args", {}).get("hlo_op") or e["name"]) for e in ev
+                if e.get("ph") == "X" and e["pid"] in dev and threads.get((e["pid"], e["tid"]), "") not in _SUMMARY_LINES)
+    if not xs:
+        return {}
+    busy, gaps = 0.0, defaultdict(lambda: [0.0, 0])
+    cur_s, cur_e, cur_op = xs[0]
+    for ts, end, op in xs[1:]:
+        if ts > cur_e:                                        # a gap: close the busy interval
+            busy += cur_e - cur_s
+            g = gaps[(cur_op, op)]
+            g[0] += ts - cur_e
+            g[1] += 1
+            cur_s, cur_e, cur_op = ts, end, op
+        elif end > cur_e:
+            cur_e, cur_op = end, op
+    busy += cur_e - cur_s
+    span = cur_e - xs[0][0]
+    rows = sorted(gaps.items(), key=lambda kv: -kv[1][0])[:top]
+    return dict(span_ms_per_run=span / 1e3 / n_runs, busy_ms_per_run=busy / 1e3 / n_runs,
+                idle_ms_per_run=(span - busy) / 1e3 / n_runs, n_gaps=sum(g[1] for g in gaps.values()),
+                top_gaps=[dict(before=b, after=a, ms_per_run=g[0] / 1e3 / n_runs, count=g[1]) for (b, a), g in rows])
+
+
 def trace_layout(trace: dict, n: int = 12) -> dict:
     """Process and thread names, and the arg keys of a few complete events per track: what a trace held,
     kept in the JSON so a run on a new backend can be checked against `op_events`' assumptions."""
@@ -294,6 +328,7 @@ def profile(args) -> dict:
     ops, source = op_events(trace)
     res = attribute(ops, kernels, steps, args.top)
     res["trace_layout"] = trace_layout(trace)
+    res["idle"] = idle_gaps(trace, steps)
     res.update(label=label, conv_impl=args.conv_impl, device=str(jax.devices()[0]), jax=jax.__version__, source=source, steps=steps,
                wall_ms_per_run=wall_ms, xla_flags=os.environ.get("XLA_FLAGS", ""), trace_dir=tdir,
                n_compiled_kernels=len(kernels))
@@ -309,6 +344,12 @@ def print_report(r: dict) -> None:
     for m in r["modules"]:
         print(f"{m['module'][:28]:28s} {m['phase']:5s} {m['ms']:9.3f} {100 * m['share']:6.1f}% {m['n_kernels']:8d} "
               f"{m['bytes'] / 1e6:10.1f}")
+    idle = r.get("idle") or {}
+    if idle:
+        print(f"device span {idle['span_ms_per_run']:.2f} ms per run, busy {idle['busy_ms_per_run']:.2f}, idle "
+              f"{idle['idle_ms_per_run']:.2f} in {idle['n_gaps']} gaps; largest (ms per run, count, before -> after):")
+        for g in idle["top_gaps"]:
+            print(f"  {g['ms_per_run']:7.3f} {g['count']:5d}  {g['before'][:40]} -> {g['after'][:40]}")
     print(f"\n{'kernel':32s} {'module':18s} {'ph':3s} {'op':14s} {'ms/run':>8s} {'MB':>8s} {'GB/s':>7s}  op_name")
     for k in r["top_kernels"]:
         print(f"{k['kernel'][:32]:32s} {k['module'][:18]:18s} {k['phase'][:3]:3s} {k['op'][:14]:14s} {k['ms']:8.3f} "

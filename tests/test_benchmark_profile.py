@@ -46,6 +46,28 @@ def test_gpu_layout_counts_stream_kernels_once():
     assert top["kernel"] == "convolution.2" and abs(top["gb_s"] - 2e6 / 15e-6 / 1e9) < 1e-9   # 2 MB in 15 us
 
 
+def test_idle_gaps_are_the_span_less_the_union_of_kernels():
+    """`idle_gaps`: overlapping kernels (two streams) count once, summary lines and host events not at all; each
+    gap is charged to the ops either side of it, largest first, per run."""
+    ev = _gpu_meta() + [dict(ph="M", name="thread_name", pid=2, tid=23, args=dict(name="Stream #14(Compute)"))] + [
+        _x(1, 10, "host", 0, 500),
+        _x(2, 20, "fusion.1", 0, 200, hlo_op="fusion.1"),                                    # summary line
+        _x(2, 21, "k", 0, 10, hlo_op="fusion.1"),
+        _x(2, 21, "k", 15, 20, hlo_op="convolution.2"),
+        _x(2, 21, "k", 35, 10, hlo_op="convolution.2"),
+        _x(2, 21, "k", 60, 10, hlo_op="fusion.1"),
+        _x(2, 23, "k", 62, 18, hlo_op="fusion.3"),
+        _x(2, 21, "k", 81, 4, hlo_op="fusion.1")]
+    r = ps.idle_gaps(dict(traceEvents=ev), n_runs=2)
+    # busy [0, 10] [15, 45] [60, 80] [81, 85]: 10 + 30 + 20 + 4 = 64 of a span of 85
+    assert abs(r["span_ms_per_run"] - 0.0425) < 1e-12 and abs(r["busy_ms_per_run"] - 0.032) < 1e-12
+    assert abs(r["idle_ms_per_run"] - 0.0105) < 1e-12 and r["n_gaps"] == 3
+    got = [(g["before"], g["after"], round(g["ms_per_run"] * 1e3, 9), g["count"]) for g in r["top_gaps"]]
+    assert got == [("convolution.2", "fusion.1", 7.5, 1), ("fusion.1", "convolution.2", 2.5, 1),
+                   ("fusion.3", "fusion.1", 0.5, 1)], got
+    assert ps.idle_gaps(dict(traceEvents=_meta(1, 10, "/host:CPU", "python")), n_runs=1) == {}
+
+
 def test_gpu_xla_ops_line_alone_gives_self_times():
     """Only the 'XLA Ops' line names ops: a while op's time less the ops nested in it; names without hlo_op
     args taken up to the first space."""
