@@ -104,6 +104,8 @@ def main():
                     help="gphys_jax.rollout.WARP_IMPL: eq. 2's crop and mask warped as two samples or one")
     ap.add_argument("--unroll", action="store_true",
                     help="gphys_jax.rollout.UNROLL: the rollout's middle pushes as a Python loop, not a lax.scan")
+    ap.add_argument("--join-action", action="store_true",
+                    help="gphys_jax.rollout.JOIN_ACTION: after the first push, one first head conv over crops + action")
     ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
                          "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
@@ -114,7 +116,8 @@ def main():
     nets.XLA_PAD_CHANNELS = args.pad_channels
     nets.set_gpu_conv_impl(args.conv_impl)
     from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_options(shift_impl=args.shift_impl, warp_impl=args.warp_impl, unroll=args.unroll)
+    rollout_lib.set_options(shift_impl=args.shift_impl, warp_impl=args.warp_impl, unroll=args.unroll,
+                            join_action=args.join_action)
     Hs = (1, 5)
     goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
@@ -156,7 +159,7 @@ def main():
                 rows.append(dict(model=name, method=method, N=N, H=H, rollout_chunk=chunk, plan_ms=med * 1e3,
                                  pad_channels=args.pad_channels, conv_impl=args.conv_impl,
                                  compose_dtype=args.compose_dtype, shift_impl=args.shift_impl,
-                                 warp_impl=args.warp_impl, unroll=args.unroll,
+                                 warp_impl=args.warp_impl, unroll=args.unroll, join_action=args.join_action,
                                  perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
                 print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)

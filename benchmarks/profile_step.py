@@ -63,6 +63,8 @@ def parse_args(argv=None):
     p.add_argument("--warp-impl", default="separate", choices=("separate", "joint"),
                    help="--plan: gphys_jax.rollout.WARP_IMPL (as bench_mpc.py --warp-impl)")
     p.add_argument("--unroll", action="store_true", help="--plan: gphys_jax.rollout.UNROLL (as bench_mpc.py --unroll)")
+    p.add_argument("--join-action", action="store_true",
+                   help="--plan: gphys_jax.rollout.JOIN_ACTION (as bench_mpc.py --join-action)")
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--top", type=int, default=25, help="kernels listed")
@@ -85,8 +87,9 @@ def parse_args(argv=None):
     except ValueError:
         p.error(f"--dyn-strides takes comma-separated ints, e.g. 2,2,2,1, not {a.dyn_strides!r}")
     if (a.dyn_strides or a.compose_dtype != "float32" or a.shift_impl != "gather" or a.warp_impl != "separate"
-            or a.unroll) and not a.plan:
-        p.error("--dyn-strides, --compose-dtype, --shift-impl, --warp-impl and --unroll apply to --plan only")
+            or a.unroll or a.join_action) and not a.plan:
+        p.error("--dyn-strides, --compose-dtype, --shift-impl, --warp-impl, --unroll and --join-action apply to "
+                "--plan only")
     return a
 
 
@@ -126,6 +129,26 @@ def _self_times(events: list[dict]) -> list[tuple[dict, float]]:
 _SUMMARY_LINES = ("XLA Modules", "XLA Ops", "Steps", "Framework Name Scope", "Framework Ops", "Source code")
 
 
+def _stream_times(events: list[dict]) -> list[tuple[dict, float]]:
+    """(event, time in us) for kernels on device stream tracks, where events do not nest but can overlap (a
+    kernel launched before the last one ends, e.g. by programmatic dependent launch on an H100): each event gets
+    the part of its interval not already covered by an earlier-starting event of its track, so a track's times
+    sum to the union of its intervals. (`_self_times` would take an overlapped kernel for a child and subtract
+    it: the H100 plan profile of 2026-12-22 summed 11.9 ms of kernels in 19.0 ms of busy device.)"""
+    out = []
+    by_track = defaultdict(list)
+    for e in events:
+        by_track[(e["pid"], e["tid"])].append(e)
+    for evs in by_track.values():
+        evs.sort(key=lambda e: (float(e["ts"]), -float(e.get("dur", 0))))
+        cover = float("-inf")
+        for e in evs:
+            ts, end = float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0))
+            out.append((e, max(end - max(ts, cover), 0.0)))
+            cover = max(cover, end)
+    return out
+
+
 def _track_names(trace: dict) -> tuple[dict, dict]:
     """({pid: process name}, {(pid, tid): thread name}) from a Chrome-format trace's metadata events."""
     ev = trace.get("traceEvents", [])
@@ -155,7 +178,7 @@ def op_events(trace: dict) -> tuple[list[tuple[str, float]], str]:
         return [(e["args"]["hlo_op"], t) for e, t in _self_times(picked)], "host"
     kernels = [e for e in xs if line(e) not in _SUMMARY_LINES and e.get("args", {}).get("hlo_op")]
     if kernels:
-        return [(e["args"]["hlo_op"], t) for e, t in _self_times(kernels)], "device"
+        return [(e["args"]["hlo_op"], t) for e, t in _stream_times(kernels)], "device"
     ops_line = [e for e in xs if line(e) == "XLA Ops"]
     if ops_line:
         name = lambda e: e.get("args", {}).get("hlo_op") or e["name"].lstrip("%").split(" ")[0]
@@ -174,11 +197,18 @@ def idle_gaps(trace: dict, n_runs: int, top: int = 12) -> dict:
     dev = {p for p, n in procs.items() if "/device:" in n}
     if not dev:
         return {}
+    dx = [e for e in ev if e.get("ph") == "X" and e["pid"] in dev
+          and threads.get((e["pid"], e["tid"]), "") not in _SUMMARY_LINES]
     xs = sorted((float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0)),
-                 e.get("args", {}).get("hlo_op") or e["name"]) for e in ev
-                if e.get("ph") == "X" and e["pid"] in dev and threads.get((e["pid"], e["tid"]), "") not in _SUMMARY_LINES)
+                 e.get("args", {}).get("hlo_op") or e["name"]) for e in dx)
     if not xs:
         return {}
+    other = defaultdict(lambda: [0.0, 0])                     # device work `op_events` cannot name (no hlo_op)
+    for e in dx:
+        if not e.get("args", {}).get("hlo_op"):
+            o = other[e["name"]]
+            o[0] += float(e.get("dur", 0))
+            o[1] += 1
     busy, gaps = 0.0, defaultdict(lambda: [0.0, 0])
     cur_s, cur_e, cur_op = xs[0]
     for ts, end, op in xs[1:]:
@@ -195,7 +225,9 @@ def idle_gaps(trace: dict, n_runs: int, top: int = 12) -> dict:
     rows = sorted(gaps.items(), key=lambda kv: -kv[1][0])[:top]
     return dict(span_ms_per_run=span / 1e3 / n_runs, busy_ms_per_run=busy / 1e3 / n_runs,
                 idle_ms_per_run=(span - busy) / 1e3 / n_runs, n_gaps=sum(g[1] for g in gaps.values()),
-                top_gaps=[dict(before=b, after=a, ms_per_run=g[0] / 1e3 / n_runs, count=g[1]) for (b, a), g in rows])
+                top_gaps=[dict(before=b, after=a, ms_per_run=g[0] / 1e3 / n_runs, count=g[1]) for (b, a), g in rows],
+                no_hlo_op=[dict(name=k, ms_per_run=v[0] / 1e3 / n_runs, count=v[1])
+                           for k, v in sorted(other.items(), key=lambda kv: -kv[1][0])[:top]])
 
 
 def trace_layout(trace: dict, n: int = 12) -> dict:
@@ -281,7 +313,8 @@ def _plan_program(args):
     from gphys_jax import mpc
 
     from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_options(shift_impl=args.shift_impl, warp_impl=args.warp_impl, unroll=args.unroll)
+    rollout_lib.set_options(shift_impl=args.shift_impl, warp_impl=args.warp_impl, unroll=args.unroll,
+                            join_action=args.join_action)
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
     params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype, args.compose_dtype)
     goal = jnp.asarray(GOAL)
@@ -299,6 +332,7 @@ def _plan_program(args):
     label += [f"shift={args.shift_impl}"] if args.shift_impl != "gather" else []
     label += [f"warp={args.warp_impl}"] if args.warp_impl != "separate" else []
     label += ["unroll"] if args.unroll else []
+    label += ["join-action"] if args.join_action else []
     return compiled, (params, state, key), run, " ".join(label)
 
 
@@ -350,6 +384,10 @@ def print_report(r: dict) -> None:
               f"{idle['idle_ms_per_run']:.2f} in {idle['n_gaps']} gaps; largest (ms per run, count, before -> after):")
         for g in idle["top_gaps"]:
             print(f"  {g['ms_per_run']:7.3f} {g['count']:5d}  {g['before'][:40]} -> {g['after'][:40]}")
+        if idle.get("no_hlo_op"):
+            print("device events without an hlo_op (not in the kernel table; ms per run, count, name):")
+            for g in idle["no_hlo_op"]:
+                print(f"  {g['ms_per_run']:7.3f} {g['count']:5d}  {g['name'][:90]}")
     print(f"\n{'kernel':32s} {'module':18s} {'ph':3s} {'op':14s} {'ms/run':>8s} {'MB':>8s} {'GB/s':>7s}  op_name")
     for k in r["top_kernels"]:
         print(f"{k['kernel'][:32]:32s} {k['module'][:18]:18s} {k['phase'][:3]:3s} {k['op'][:14]:14s} {k['ms']:8.3f} "

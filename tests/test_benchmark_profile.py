@@ -57,15 +57,33 @@ def test_idle_gaps_are_the_span_less_the_union_of_kernels():
         _x(2, 21, "k", 35, 10, hlo_op="convolution.2"),
         _x(2, 21, "k", 60, 10, hlo_op="fusion.1"),
         _x(2, 23, "k", 62, 18, hlo_op="fusion.3"),
-        _x(2, 21, "k", 81, 4, hlo_op="fusion.1")]
+        _x(2, 21, "MemcpyD2D", 81, 4)]
     r = ps.idle_gaps(dict(traceEvents=ev), n_runs=2)
+    assert r["no_hlo_op"] == [dict(name="MemcpyD2D", ms_per_run=0.002, count=1)]
     # busy [0, 10] [15, 45] [60, 80] [81, 85]: 10 + 30 + 20 + 4 = 64 of a span of 85
     assert abs(r["span_ms_per_run"] - 0.0425) < 1e-12 and abs(r["busy_ms_per_run"] - 0.032) < 1e-12
     assert abs(r["idle_ms_per_run"] - 0.0105) < 1e-12 and r["n_gaps"] == 3
     got = [(g["before"], g["after"], round(g["ms_per_run"] * 1e3, 9), g["count"]) for g in r["top_gaps"]]
     assert got == [("convolution.2", "fusion.1", 7.5, 1), ("fusion.1", "convolution.2", 2.5, 1),
-                   ("fusion.3", "fusion.1", 0.5, 1)], got
+                   ("fusion.3", "MemcpyD2D", 0.5, 1)], got
     assert ps.idle_gaps(dict(traceEvents=_meta(1, 10, "/host:CPU", "python")), n_runs=1) == {}
+
+
+def test_overlapping_stream_kernels_share_the_union():
+    """Kernels on a stream that overlap (an early launch) are not nested: the overlap goes to the earlier one,
+    and the times sum to the union of the intervals, not less."""
+    ev = _gpu_meta() + [
+        _x(2, 21, "a", 0, 100, hlo_op="fusion.1"),
+        _x(2, 21, "b", 90, 50, hlo_op="convolution.2"),          # starts 10 us before fusion.1 ends
+        _x(2, 21, "c", 100, 20, hlo_op="fusion.3"),              # inside convolution.2's interval
+        _x(2, 21, "d", 200, 10, hlo_op="fusion.1")]
+    ops, source = ps.op_events(dict(traceEvents=ev))
+    got = {}
+    for n, t in ops:
+        got[n] = got.get(n, 0) + t
+    assert source == "device" and got == {"fusion.1": 110.0, "convolution.2": 40.0, "fusion.3": 0.0}, got
+    r = ps.idle_gaps(dict(traceEvents=ev), n_runs=1)
+    assert abs(r["busy_ms_per_run"] * 1e3 - sum(got.values())) < 1e-9
 
 
 def test_gpu_xla_ops_line_alone_gives_self_times():
