@@ -63,8 +63,6 @@ def parse_args(argv=None):
     p.add_argument("--warp-impl", default="separate", choices=("separate", "joint"),
                    help="--plan: gphys_jax.rollout.WARP_IMPL (as bench_mpc.py --warp-impl)")
     p.add_argument("--unroll", action="store_true", help="--plan: gphys_jax.rollout.UNROLL (as bench_mpc.py --unroll)")
-    p.add_argument("--join-action", action="store_true",
-                   help="--plan: gphys_jax.rollout.JOIN_ACTION (as bench_mpc.py --join-action)")
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--top", type=int, default=25, help="kernels listed")
@@ -87,9 +85,8 @@ def parse_args(argv=None):
     except ValueError:
         p.error(f"--dyn-strides takes comma-separated ints, e.g. 2,2,2,1, not {a.dyn_strides!r}")
     if (a.dyn_strides or a.compose_dtype != "float32" or a.shift_impl != "gather" or a.warp_impl != "separate"
-            or a.unroll or a.join_action) and not a.plan:
-        p.error("--dyn-strides, --compose-dtype, --shift-impl, --warp-impl, --unroll and --join-action apply to "
-                "--plan only")
+            or a.unroll) and not a.plan:
+        p.error("--dyn-strides, --compose-dtype, --shift-impl, --warp-impl and --unroll apply to --plan only")
     return a
 
 
@@ -313,8 +310,7 @@ def _plan_program(args):
     from gphys_jax import mpc
 
     from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_options(shift_impl=args.shift_impl, warp_impl=args.warp_impl, unroll=args.unroll,
-                            join_action=args.join_action)
+    rollout_lib.set_options(shift_impl=args.shift_impl, warp_impl=args.warp_impl, unroll=args.unroll)
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
     params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype, args.compose_dtype)
     goal = jnp.asarray(GOAL)
@@ -332,7 +328,6 @@ def _plan_program(args):
     label += [f"shift={args.shift_impl}"] if args.shift_impl != "gather" else []
     label += [f"warp={args.warp_impl}"] if args.warp_impl != "separate" else []
     label += ["unroll"] if args.unroll else []
-    label += ["join-action"] if args.join_action else []
     return compiled, (params, state, key), run, " ".join(label)
 
 

@@ -25,7 +25,7 @@ import flax.linen as nn
 Array = jax.Array
 
 __all__ = [
-    "conv3d", "Conv3D", "XLA_PAD_CHANNELS", "CPU_CONV_IMPL", "GPU_CONV_IMPL",
+    "conv3d", "Conv3D", "XLA_PAD_CHANNELS", "CPU_CONV_IMPL", "GPU_CONV_IMPL", "EXTRA_CONV_IMPL",
     "FOLD_MIN_FEATURES", "set_gpu_conv_impl",
     "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
     "UNet2D", "Encoder2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
@@ -42,28 +42,10 @@ GPU_CONV_IMPL = "fold"            # ... and off the CPU: 'fold' or 'xla' (bench_
 _FOLD_MIN_DEFAULT = 16
 FOLD_MIN_FEATURES = _FOLD_MIN_DEFAULT  # off the CPU, 'fold' only for convs with at least this many output channels ('xla' below)
 _IMPLS = ("auto", "xla", "im2col", "fold")
-# Conv3D's `extra` input: computed as a second conv (False, default) or joined to x as more input channels of one
-# conv (True). The same numbers. The split pays when x is shared by a vmap's members and extra is not (a
-# rollout's first push under MPC's candidate vmap); where both are batched, one conv of C + E channels does the
-# work of two. Read at trace time: set it with `joined_extra()` around the calls to trace (gphys_jax.rollout).
-_JOIN_EXTRA = False
-
-
-class joined_extra:
-    """Context manager: Conv3D calls traced inside it join `extra` to x (one conv, `_JOIN_EXTRA`)."""
-
-    def __init__(self, on: bool = True):
-        self.on = on
-
-    def __enter__(self):
-        global _JOIN_EXTRA
-        self._prev, _JOIN_EXTRA = _JOIN_EXTRA, self.on
-        return self
-
-    def __exit__(self, *exc):
-        global _JOIN_EXTRA
-        _JOIN_EXTRA = self._prev
-        return False
+# the impl of Conv3D's `extra` part (the dynamics head's 4 action channels) where the conv's own is 'auto':
+# 'auto' (default: as the conv) or any of _IMPLS (an MPC speed experiment, `benchmarks/bench_mpc.py
+# --extra-conv-impl`: folded, 4 channels become 12, which cuDNN's 2D convs take slowly). Read at trace time.
+EXTRA_CONV_IMPL = "auto"
 
 
 def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: str = "auto") -> Array:
@@ -214,11 +196,9 @@ class Conv3D(nn.Module):
             y = conv3d(x, kernel, self.strides, self.impl)
         else:
             x, extra, kernel, bias = nn.dtypes.promote_dtype(x, extra, kernel, bias)
-            if _JOIN_EXTRA:
-                y = conv3d(jnp.concatenate([x, extra], -1), kernel, self.strides, self.impl)
-            else:
-                y = (conv3d(x, kernel[..., :c, :], self.strides, self.impl)
-                     + conv3d(extra, kernel[..., c:, :], self.strides, self.impl))
+            ximpl = EXTRA_CONV_IMPL if self.impl == "auto" else self.impl
+            y = (conv3d(x, kernel[..., :c, :], self.strides, self.impl)
+                 + conv3d(extra, kernel[..., c:, :], self.strides, ximpl))
         return y if bias is None else y + bias
 
 

@@ -46,13 +46,11 @@ import numpy as np
 
 from . import geometry as geo
 from . import model as M
-from . import nets
 
 Array = jax.Array
 
 __all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "background_crops", "compose_scene",
-           "ROLLOUT_MODES", "SHIFT_IMPL", "WARP_IMPL", "UNROLL", "JOIN_ACTION",
-           "set_options",
+           "ROLLOUT_MODES", "SHIFT_IMPL", "WARP_IMPL", "UNROLL", "set_options",
            "register_rollout_mode", "rollout_mode"]
 
 ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "xyz": "poses",
@@ -75,16 +73,12 @@ _WARP_IMPLS = ("separate", "joint")
 # (one straight-line program: no while loop, and XLA may fuse one push's composition into the next push's
 # head). The same numbers; longer compiles.
 UNROLL = False
-# JOIN_ACTION: from the second push on (where each candidate has its own crops), the head's first conv sees the
-# crops and the action channels as one input (`nets.joined_extra`) instead of two convs. The same numbers.
-JOIN_ACTION = False
 
 
-def set_options(shift_impl: str | None = None, warp_impl: str | None = None, unroll: bool | None = None,
-                join_action: bool | None = None) -> None:
-    """Set `SHIFT_IMPL`, `WARP_IMPL`, `UNROLL` and `JOIN_ACTION` (None: leave it as it is); a bad value is a
-    ValueError. Functions jitted before the call keep the implementation they were traced with."""
-    global SHIFT_IMPL, WARP_IMPL, UNROLL, JOIN_ACTION
+def set_options(shift_impl: str | None = None, warp_impl: str | None = None, unroll: bool | None = None) -> None:
+    """Set `SHIFT_IMPL`, `WARP_IMPL` and `UNROLL` (None: leave it as it is); a bad value is a ValueError.
+    Functions jitted before the call keep the implementation they were traced with."""
+    global SHIFT_IMPL, WARP_IMPL, UNROLL
     if shift_impl is not None and shift_impl not in _SHIFT_IMPLS:
         raise ValueError(f"shift impl must be one of {_SHIFT_IMPLS}, got {shift_impl!r}")
     if warp_impl is not None and warp_impl not in _WARP_IMPLS:
@@ -93,10 +87,7 @@ def set_options(shift_impl: str | None = None, warp_impl: str | None = None, unr
         raise ValueError(f"unroll must be a bool, got {unroll!r}")
     SHIFT_IMPL = SHIFT_IMPL if shift_impl is None else shift_impl
     WARP_IMPL = WARP_IMPL if warp_impl is None else warp_impl
-    if join_action is not None and not isinstance(join_action, bool):
-        raise ValueError(f"join_action must be a bool, got {join_action!r}")
     UNROLL = UNROLL if unroll is None else unroll
-    JOIN_ACTION = JOIN_ACTION if join_action is None else join_action
 
 
 def register_rollout_mode(kind: str, mode: str) -> None:
@@ -300,18 +291,17 @@ def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: b
         T = actions.shape[1]
         carry, first = step(init, actions[:, 0], crop_next=T > 1)
         outs = [jax.tree_util.tree_map(lambda x: x[None], first)]
-        with nets.joined_extra(JOIN_ACTION):                             # the crops are per candidate now
-            if T > 2:
-                if UNROLL:
-                    for t in range(1, T - 1):
-                        carry, o = step(carry, actions[:, t])
-                        outs.append(jax.tree_util.tree_map(lambda x: x[None], o))
-                else:
-                    carry, rest = jax.lax.scan(step, carry, jnp.swapaxes(actions[:, 1:T - 1], 0, 1))
-                    outs.append(rest)
-            if T > 1:
-                _, last = step(carry, actions[:, T - 1], crop_next=False)
-                outs.append(jax.tree_util.tree_map(lambda x: x[None], last))
+        if T > 2:
+            if UNROLL:
+                for t in range(1, T - 1):
+                    carry, o = step(carry, actions[:, t])
+                    outs.append(jax.tree_util.tree_map(lambda x: x[None], o))
+            else:
+                carry, rest = jax.lax.scan(step, carry, jnp.swapaxes(actions[:, 1:T - 1], 0, 1))
+                outs.append(rest)
+        if T > 1:
+            _, last = step(carry, actions[:, T - 1], crop_next=False)
+            outs.append(jax.tree_util.tree_map(lambda x: x[None], last))
         P, Q, DP, DQ = (jnp.concatenate(parts, 0) for parts in zip(*outs))
     sw = lambda x: jnp.swapaxes(x, 0, 1)
     return {"pos": sw(P), "quat": sw(Q), "dp": sw(DP), "dq": sw(DQ)}

@@ -440,6 +440,27 @@ def test_conv3d_extra_input_is_the_concatenated_conv():
         m.apply(p_cat, x, e[:, :4])
 
 
+@pytest.mark.parametrize("ximpl", ["xla", "im2col", "fold"])
+def test_conv3d_extra_conv_impl_gives_the_same_numbers(monkeypatch, ximpl):
+    """`EXTRA_CONV_IMPL`: an 'auto' Conv3D's extra part run by another formulation (as bench_mpc's
+    --extra-conv-impl) gives the concatenated conv; a Conv3D with its own impl ignores it."""
+    x = jax.random.normal(jax.random.PRNGKey(4), (2, 6, 6, 6, 5))
+    e = jax.random.normal(jax.random.PRNGKey(5), (2, 6, 6, 6, 4))
+    cat = jnp.concatenate([x, e], -1)
+    m = N.Conv3D(7, strides=(2, 2, 2))
+    p = m.init(jax.random.PRNGKey(6), cat)
+    ref = N.Conv3D(7, strides=(2, 2, 2), impl="xla").apply(p, cat)
+    seen = []
+    orig = N.conv3d
+    monkeypatch.setattr(N, "conv3d", lambda *a: (seen.append(a[3]), orig(*a))[1])
+    monkeypatch.setattr(N, "EXTRA_CONV_IMPL", ximpl)
+    np.testing.assert_allclose(m.apply(p, x, e), ref, atol=1e-5, rtol=1e-5)
+    assert seen == ["auto", ximpl], seen
+    seen.clear()
+    N.Conv3D(7, strides=(2, 2, 2), impl="xla").apply(p, x, e)
+    assert seen == ["xla", "xla"], seen
+
+
 def test_detector_heads_as_one_matmul_are_four_convs():
     """Detector3D runs its four 1^3 heads as one matmul with a custom bias gradient: the same param tree, init
     draws, outputs and gradients as four separate `Conv3D` heads (the layout before 2026-12-21), and the

@@ -483,9 +483,8 @@ def test_shift_impl_window_gives_the_same_crops_and_rollout(monkeypatch):
 
 def test_joint_warp_and_unroll_give_the_same_crops_and_rollout(monkeypatch):
     """`set_options(warp_impl='joint')` (crop and mask warped as one sample) gives next_crops' crops and masks of
-    the default two samples, with and without a background; `set_options(unroll=True)` (no scan) and
-    `join_action=True` (one first conv of crops + action channels after the first push) give the default rollout
-    of a real 'ours' head, with skip connections on and off. Bad values are errors."""
+    the default two samples, with and without a background; `set_options(unroll=True)` (no scan) gives the
+    scanned rollout of a real 'ours' head, with both options and skip connections on and off. Bad values are errors."""
     rng = np.random.default_rng(11)
     base = jnp.asarray(rng.random((2, S, S, S, F), np.float32))
     masks = jnp.asarray(rng.random((2, S, S, S)), jnp.float32)
@@ -513,24 +512,17 @@ def test_joint_warp_and_unroll_give_the_same_crops_and_rollout(monkeypatch):
             np.testing.assert_allclose(got[0], ref[b][0], atol=1e-6)
             np.testing.assert_allclose(got[1], ref[b][1], atol=1e-6)
         from benchmarks.flops import equations
-        for unroll, join in ((False, False), (True, False), (False, True), (True, True)):
-            R.set_options(unroll=unroll, join_action=join)
+        for unroll in (False, True):
+            R.set_options(unroll=unroll)
             jax.clear_caches()                                    # make_jaxpr would reuse the last trace
-            eqs = [e for e, _ in equations(jax.make_jaxpr(R.rollout)(params, st, ACTIONS))]
-            prims = {e.primitive.name for e in eqs}
+            prims = {e.primitive.name for e, _ in equations(jax.make_jaxpr(R.rollout)(params, st, ACTIONS))}
             assert ("scan" in prims) != unroll, prims
-            # the head's first conv: its kernel's input channels (folded on the CPU: 3 x), F and 4 apart, or F + 4
-            c0 = sorted({e.invars[1].aval.shape[-2] // 3 for e in eqs if e.primitive.name == "conv_general_dilated"
-                         and e.invars[1].aval.shape[-1] == cfg.dyn_channels[0] and e.invars[1].aval.shape[0] == 3})
-            assert c0 == sorted({4, F} | ({F + 4} if join else set())), c0          # the first push is split either way
             for s in (True, False):
                 ro = jax.jit(functools.partial(R.rollout, skip=s))(params, st, ACTIONS)
                 for k in ("pos", "quat", "dp", "dq"):
                     np.testing.assert_allclose(ro[k], ref_ro[s][k], atol=1e-5)
     finally:
-        R.set_options(warp_impl="separate", unroll=False, join_action=False)
-    with pytest.raises(ValueError, match="join_action"):
-        R.set_options(join_action="yes")
+        R.set_options(warp_impl="separate", unroll=False)
     with pytest.raises(ValueError, match="warp impl"):
         R.set_options(warp_impl="fused")
     with pytest.raises(ValueError, match="unroll"):
