@@ -100,8 +100,9 @@ def main():
                          "('compute': the model's compute dtype, bf16 for the *_bf16 models)")
     ap.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
                     help="gphys_jax.rollout.SHIFT_IMPL: how eq. 4's neighbour term samples a translated crop")
-    ap.add_argument("--extra-conv-impl", default="auto", choices=("auto", "fold", "xla", "im2col"),
-                    help="gphys_jax.nets.EXTRA_CONV_IMPL: how the head's first conv treats the 4 action channels")
+    ap.add_argument("--split-conv-impls", default="auto,auto", metavar="CROP,ACTION",
+                    help="gphys_jax.nets.SPLIT_CONV_IMPLS: the impls (auto, fold, xla, im2col) of the head's first "
+                         "conv's crop part and action part")
     ap.add_argument("--warp-impl", default="separate", choices=("separate", "joint"),
                     help="gphys_jax.rollout.WARP_IMPL: eq. 2's crop and mask warped as two samples or one")
     ap.add_argument("--unroll", action="store_true",
@@ -115,7 +116,9 @@ def main():
     from gphys_jax import nets
     nets.XLA_PAD_CHANNELS = args.pad_channels
     nets.set_gpu_conv_impl(args.conv_impl)
-    nets.EXTRA_CONV_IMPL = args.extra_conv_impl
+    nets.SPLIT_CONV_IMPLS = tuple(args.split_conv_impls.split(","))
+    if len(nets.SPLIT_CONV_IMPLS) != 2 or not set(nets.SPLIT_CONV_IMPLS) <= {"auto", "fold", "xla", "im2col"}:
+        ap.error(f"--split-conv-impls takes two of auto, fold, xla, im2col, e.g. xla,auto; not {args.split_conv_impls!r}")
     from gphys_jax import rollout as rollout_lib
     rollout_lib.set_options(shift_impl=args.shift_impl, warp_impl=args.warp_impl, unroll=args.unroll)
     Hs = (1, 5)
@@ -160,7 +163,7 @@ def main():
                                  pad_channels=args.pad_channels, conv_impl=args.conv_impl,
                                  compose_dtype=args.compose_dtype, shift_impl=args.shift_impl,
                                  warp_impl=args.warp_impl, unroll=args.unroll,
-                                 extra_conv_impl=args.extra_conv_impl,
+                                 split_conv_impls=args.split_conv_impls,
                                  perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
                 print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)

@@ -1,16 +1,17 @@
-# After b15 (2026-12-22, third session; its --join-action was 48% slower and is gone): the head's first conv runs its
-# 4 action channels as a separate folded conv (12 channels, 0.385 ms a push at 470 GB/s). Each row for ours_s2_bf16,
-# N = 1,024, on one machine, with bf16 composition, the joint warp and unroll: mpc_cju (the baseline), mpc_x_im2col
-# and mpc_x_xla (`--extra-conv-impl`); then prof_x, the profile with the faster of the two if it beat the baseline.
+# After b15 (2026-12-22, third session; its --join-action was 48% slower and is gone) and b16's first form (the action
+# part im2col 22.17 / xla 21.95 against 21.06 ms): the head's first conv's crop part (32 channels) is folded, and
+# building the folded input costs 0.855 ms a push. Each row for ours_s2_bf16, N = 1,024, on one machine, with bf16
+# composition, the joint warp and unroll: mpc_cju (the baseline), mpc_s_xla (`--split-conv-impls xla,auto`: cuDNN's
+# 3D conv reads the crops as they are) and mpc_s_im2col (im2col,auto).
 source scripts/device/common.sh
 T=${T:-240}; t0=$(date +%s)
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 O="--compose-dtype compute --warp-impl joint --unroll"
 M="python3 benchmarks/bench_mpc.py --repeats 9 --models ours_s2_bf16 --candidates 1024 $O"
-for s in ${ONLY:-cju im2col xla}; do case $s in
+for s in ${ONLY:-cju xla im2col}; do case $s in
   cju) step mpc_cju 100 $M --out /tmp/b2/mpc_cju.json;;
-  im2col) step mpc_x_im2col 100 $M --extra-conv-impl im2col --out /tmp/b2/mpc_x_im2col.json;;
-  xla) step mpc_x_xla 100 $M --extra-conv-impl xla --out /tmp/b2/mpc_x_xla.json;;
-  *) echo "b16: unknown step $s (cju im2col xla)"; exit 2;;
+  xla) step mpc_s_xla 100 $M --split-conv-impls xla,auto --out /tmp/b2/mpc_s_xla.json;;
+  im2col) step mpc_s_im2col 100 $M --split-conv-impls im2col,auto --out /tmp/b2/mpc_s_im2col.json;;
+  *) echo "b16: unknown step $s (cju xla im2col)"; exit 2;;
 esac; done
 echo "b16 took $(( $(date +%s) - t0 )) s"

@@ -440,10 +440,10 @@ def test_conv3d_extra_input_is_the_concatenated_conv():
         m.apply(p_cat, x, e[:, :4])
 
 
-@pytest.mark.parametrize("ximpl", ["xla", "im2col", "fold"])
-def test_conv3d_extra_conv_impl_gives_the_same_numbers(monkeypatch, ximpl):
-    """`EXTRA_CONV_IMPL`: an 'auto' Conv3D's extra part run by another formulation (as bench_mpc's
-    --extra-conv-impl) gives the concatenated conv; a Conv3D with its own impl ignores it."""
+@pytest.mark.parametrize("impls", [("xla", "auto"), ("auto", "im2col"), ("fold", "xla")])
+def test_conv3d_split_conv_impls_give_the_same_numbers(monkeypatch, impls):
+    """`SPLIT_CONV_IMPLS`: an 'auto' Conv3D's two parts run by other formulations (as bench_mpc's
+    --split-conv-impls) give the concatenated conv; a Conv3D with its own impl ignores them."""
     x = jax.random.normal(jax.random.PRNGKey(4), (2, 6, 6, 6, 5))
     e = jax.random.normal(jax.random.PRNGKey(5), (2, 6, 6, 6, 4))
     cat = jnp.concatenate([x, e], -1)
@@ -453,9 +453,9 @@ def test_conv3d_extra_conv_impl_gives_the_same_numbers(monkeypatch, ximpl):
     seen = []
     orig = N.conv3d
     monkeypatch.setattr(N, "conv3d", lambda *a: (seen.append(a[3]), orig(*a))[1])
-    monkeypatch.setattr(N, "EXTRA_CONV_IMPL", ximpl)
+    monkeypatch.setattr(N, "SPLIT_CONV_IMPLS", impls)
     np.testing.assert_allclose(m.apply(p, x, e), ref, atol=1e-5, rtol=1e-5)
-    assert seen == ["auto", ximpl], seen
+    assert seen == list(impls), seen
     seen.clear()
     N.Conv3D(7, strides=(2, 2, 2), impl="xla").apply(p, x, e)
     assert seen == ["xla", "xla"], seen
