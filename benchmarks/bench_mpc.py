@@ -100,13 +100,6 @@ def main():
                          "('compute': the model's compute dtype, bf16 for the *_bf16 models)")
     ap.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
                     help="gphys_jax.rollout.SHIFT_IMPL: how eq. 4's neighbour term samples a translated crop")
-    ap.add_argument("--split-conv-impls", default="auto,auto", metavar="CROP,ACTION",
-                    help="gphys_jax.nets.SPLIT_CONV_IMPLS: the impls (auto, fold, xla, im2col) of the head's first "
-                         "conv's crop part and action part")
-    ap.add_argument("--warp-impl", default="separate", choices=("separate", "joint"),
-                    help="gphys_jax.rollout.WARP_IMPL: eq. 2's crop and mask warped as two samples or one")
-    ap.add_argument("--unroll", action="store_true",
-                    help="gphys_jax.rollout.UNROLL: the rollout's middle pushes as a Python loop, not a lax.scan")
     ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
                          "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
@@ -116,11 +109,8 @@ def main():
     from gphys_jax import nets
     nets.XLA_PAD_CHANNELS = args.pad_channels
     nets.set_gpu_conv_impl(args.conv_impl)
-    nets.SPLIT_CONV_IMPLS = tuple(args.split_conv_impls.split(","))
-    if len(nets.SPLIT_CONV_IMPLS) != 2 or not set(nets.SPLIT_CONV_IMPLS) <= {"auto", "fold", "xla", "im2col"}:
-        ap.error(f"--split-conv-impls takes two of auto, fold, xla, im2col, e.g. xla,auto; not {args.split_conv_impls!r}")
     from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_options(shift_impl=args.shift_impl, warp_impl=args.warp_impl, unroll=args.unroll)
+    rollout_lib.set_options(shift_impl=args.shift_impl)
     Hs = (1, 5)
     goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
@@ -162,8 +152,6 @@ def main():
                 rows.append(dict(model=name, method=method, N=N, H=H, rollout_chunk=chunk, plan_ms=med * 1e3,
                                  pad_channels=args.pad_channels, conv_impl=args.conv_impl,
                                  compose_dtype=args.compose_dtype, shift_impl=args.shift_impl,
-                                 warp_impl=args.warp_impl, unroll=args.unroll,
-                                 split_conv_impls=args.split_conv_impls,
                                  perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
                 print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)

@@ -60,9 +60,6 @@ def parse_args(argv=None):
                    help="--plan: model.rollout_compose_dtype (as bench_mpc.py --compose-dtype)")
     p.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
                    help="--plan: gphys_jax.rollout.SHIFT_IMPL (as bench_mpc.py --shift-impl)")
-    p.add_argument("--warp-impl", default="separate", choices=("separate", "joint"),
-                   help="--plan: gphys_jax.rollout.WARP_IMPL (as bench_mpc.py --warp-impl)")
-    p.add_argument("--unroll", action="store_true", help="--plan: gphys_jax.rollout.UNROLL (as bench_mpc.py --unroll)")
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--top", type=int, default=25, help="kernels listed")
@@ -84,9 +81,8 @@ def parse_args(argv=None):
         a.dyn_strides = tuple(int(x) for x in a.dyn_strides.split(",")) if a.dyn_strides else None
     except ValueError:
         p.error(f"--dyn-strides takes comma-separated ints, e.g. 2,2,2,1, not {a.dyn_strides!r}")
-    if (a.dyn_strides or a.compose_dtype != "float32" or a.shift_impl != "gather" or a.warp_impl != "separate"
-            or a.unroll) and not a.plan:
-        p.error("--dyn-strides, --compose-dtype, --shift-impl, --warp-impl and --unroll apply to --plan only")
+    if (a.dyn_strides or a.compose_dtype != "float32" or a.shift_impl != "gather") and not a.plan:
+        p.error("--dyn-strides, --compose-dtype and --shift-impl apply to --plan only")
     return a
 
 
@@ -310,7 +306,7 @@ def _plan_program(args):
     from gphys_jax import mpc
 
     from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_options(shift_impl=args.shift_impl, warp_impl=args.warp_impl, unroll=args.unroll)
+    rollout_lib.set_options(shift_impl=args.shift_impl)
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
     params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype, args.compose_dtype)
     goal = jnp.asarray(GOAL)
@@ -326,8 +322,6 @@ def _plan_program(args):
     label += [f"dyn_strides={args.dyn_strides}"] if args.dyn_strides else []
     label += [f"compose={args.compose_dtype}"] if args.compose_dtype != "float32" else []
     label += [f"shift={args.shift_impl}"] if args.shift_impl != "gather" else []
-    label += [f"warp={args.warp_impl}"] if args.warp_impl != "separate" else []
-    label += ["unroll"] if args.unroll else []
     return compiled, (params, state, key), run, " ".join(label)
 
 

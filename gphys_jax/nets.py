@@ -25,7 +25,7 @@ import flax.linen as nn
 Array = jax.Array
 
 __all__ = [
-    "conv3d", "Conv3D", "XLA_PAD_CHANNELS", "CPU_CONV_IMPL", "GPU_CONV_IMPL", "SPLIT_CONV_IMPLS",
+    "conv3d", "Conv3D", "XLA_PAD_CHANNELS", "CPU_CONV_IMPL", "GPU_CONV_IMPL",
     "FOLD_MIN_FEATURES", "set_gpu_conv_impl",
     "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
     "UNet2D", "Encoder2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
@@ -42,10 +42,6 @@ GPU_CONV_IMPL = "fold"            # ... and off the CPU: 'fold' or 'xla' (bench_
 _FOLD_MIN_DEFAULT = 16
 FOLD_MIN_FEATURES = _FOLD_MIN_DEFAULT  # off the CPU, 'fold' only for convs with at least this many output channels ('xla' below)
 _IMPLS = ("auto", "xla", "im2col", "fold")
-# the impls of the two parts of a Conv3D called with `extra` (the dynamics head's first conv: crop channels, and
-# the 4 action channels) where the conv's own is 'auto': 'auto' (default: as the conv) or any of _IMPLS. An MPC
-# speed experiment (`benchmarks/bench_mpc.py --split-conv-impls`). Read at trace time.
-SPLIT_CONV_IMPLS = ("auto", "auto")
 
 
 def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: str = "auto") -> Array:
@@ -196,9 +192,8 @@ class Conv3D(nn.Module):
             y = conv3d(x, kernel, self.strides, self.impl)
         else:
             x, extra, kernel, bias = nn.dtypes.promote_dtype(x, extra, kernel, bias)
-            mi, ei = SPLIT_CONV_IMPLS if self.impl == "auto" else (self.impl, self.impl)
-            y = (conv3d(x, kernel[..., :c, :], self.strides, mi)
-                 + conv3d(extra, kernel[..., c:, :], self.strides, ei))
+            y = (conv3d(x, kernel[..., :c, :], self.strides, self.impl)
+                 + conv3d(extra, kernel[..., c:, :], self.strides, self.impl))
         return y if bias is None else y + bias
 
 

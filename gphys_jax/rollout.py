@@ -50,7 +50,7 @@ from . import model as M
 Array = jax.Array
 
 __all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "background_crops", "compose_scene",
-           "ROLLOUT_MODES", "SHIFT_IMPL", "WARP_IMPL", "UNROLL", "set_options",
+           "ROLLOUT_MODES", "SHIFT_IMPL", "set_options",
            "register_rollout_mode", "rollout_mode"]
 
 ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "xyz": "poses",
@@ -64,30 +64,15 @@ ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "
 # window and three lerps, no per-voxel indices). The same numbers.
 SHIFT_IMPL = "gather"
 _SHIFT_IMPLS = ("gather", "window")
-# WARP_IMPL, how eq. 2 warps a crop and its mask: 'separate' (default: two trilinear samples, F channels and 1)
-# or 'joint' (the mask as channel F + 1 of one sample, so the coordinates, weights and corner indices are
-# computed once). The same numbers.
-WARP_IMPL = "separate"
-_WARP_IMPLS = ("separate", "joint")
-# UNROLL: `rollout` with the pushes between the first and the last as a Python loop instead of a `lax.scan`
-# (one straight-line program: no while loop, and XLA may fuse one push's composition into the next push's
-# head). The same numbers; longer compiles.
-UNROLL = False
 
 
-def set_options(shift_impl: str | None = None, warp_impl: str | None = None, unroll: bool | None = None) -> None:
-    """Set `SHIFT_IMPL`, `WARP_IMPL` and `UNROLL` (None: leave it as it is); a bad value is a ValueError.
-    Functions jitted before the call keep the implementation they were traced with."""
-    global SHIFT_IMPL, WARP_IMPL, UNROLL
+def set_options(shift_impl: str | None = None) -> None:
+    """Set `SHIFT_IMPL` (None: leave it as it is); a bad value is a ValueError. Functions jitted before the
+    call keep the implementation they were traced with."""
+    global SHIFT_IMPL
     if shift_impl is not None and shift_impl not in _SHIFT_IMPLS:
         raise ValueError(f"shift impl must be one of {_SHIFT_IMPLS}, got {shift_impl!r}")
-    if warp_impl is not None and warp_impl not in _WARP_IMPLS:
-        raise ValueError(f"warp impl must be one of {_WARP_IMPLS}, got {warp_impl!r}")
-    if unroll is not None and not isinstance(unroll, bool):
-        raise ValueError(f"unroll must be a bool, got {unroll!r}")
     SHIFT_IMPL = SHIFT_IMPL if shift_impl is None else shift_impl
-    WARP_IMPL = WARP_IMPL if warp_impl is None else warp_impl
-    UNROLL = UNROLL if unroll is None else unroll
 
 
 def register_rollout_mode(kind: str, mode: str) -> None:
@@ -178,13 +163,8 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
     """
     vm = valid.astype(base.dtype)
     warp = jax.vmap(lambda v, q: rotate_crop(v, q, voxel))
-    if WARP_IMPL == "joint":                                             # one sample of [M_0^o, m^o]
-        F = base.shape[-1]
-        Ww = warp(jnp.concatenate([base, masks[..., None].astype(base.dtype)], -1), rot)
-        W, w = Ww[..., :F], Ww[..., F].astype(masks.dtype) * vm[:, None, None, None]
-    else:
-        W = warp(base, rot)                                              # R(M_0^o, Q)
-        w = warp(masks[..., None], rot)[..., 0] * vm[:, None, None, None]   # eq. 2
+    W = warp(base, rot)                                                  # R(M_0^o, Q)
+    w = warp(masks[..., None], rot)[..., 0] * vm[:, None, None, None]   # eq. 2
     own = w[..., None] * W                                               # m ⊙ R(M_0^o)
     O = base.shape[0]
     # crop at p_i of DRAW(own_j, p_j): own_j sampled at k + (p_i - p_j) / voxel (eqs. 3-4 fused);
@@ -292,13 +272,8 @@ def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: b
         carry, first = step(init, actions[:, 0], crop_next=T > 1)
         outs = [jax.tree_util.tree_map(lambda x: x[None], first)]
         if T > 2:
-            if UNROLL:
-                for t in range(1, T - 1):
-                    carry, o = step(carry, actions[:, t])
-                    outs.append(jax.tree_util.tree_map(lambda x: x[None], o))
-            else:
-                carry, rest = jax.lax.scan(step, carry, jnp.swapaxes(actions[:, 1:T - 1], 0, 1))
-                outs.append(rest)
+            carry, rest = jax.lax.scan(step, carry, jnp.swapaxes(actions[:, 1:T - 1], 0, 1))
+            outs.append(rest)
         if T > 1:
             _, last = step(carry, actions[:, T - 1], crop_next=False)
             outs.append(jax.tree_util.tree_map(lambda x: x[None], last))

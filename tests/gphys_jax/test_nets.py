@@ -440,27 +440,6 @@ def test_conv3d_extra_input_is_the_concatenated_conv():
         m.apply(p_cat, x, e[:, :4])
 
 
-@pytest.mark.parametrize("impls", [("xla", "auto"), ("auto", "im2col"), ("fold", "xla")])
-def test_conv3d_split_conv_impls_give_the_same_numbers(monkeypatch, impls):
-    """`SPLIT_CONV_IMPLS`: an 'auto' Conv3D's two parts run by other formulations (as bench_mpc's
-    --split-conv-impls) give the concatenated conv; a Conv3D with its own impl ignores them."""
-    x = jax.random.normal(jax.random.PRNGKey(4), (2, 6, 6, 6, 5))
-    e = jax.random.normal(jax.random.PRNGKey(5), (2, 6, 6, 6, 4))
-    cat = jnp.concatenate([x, e], -1)
-    m = N.Conv3D(7, strides=(2, 2, 2))
-    p = m.init(jax.random.PRNGKey(6), cat)
-    ref = N.Conv3D(7, strides=(2, 2, 2), impl="xla").apply(p, cat)
-    seen = []
-    orig = N.conv3d
-    monkeypatch.setattr(N, "conv3d", lambda *a: (seen.append(a[3]), orig(*a))[1])
-    monkeypatch.setattr(N, "SPLIT_CONV_IMPLS", impls)
-    np.testing.assert_allclose(m.apply(p, x, e), ref, atol=1e-5, rtol=1e-5)
-    assert seen == list(impls), seen
-    seen.clear()
-    N.Conv3D(7, strides=(2, 2, 2), impl="xla").apply(p, x, e)
-    assert seen == ["xla", "xla"], seen
-
-
 def test_detector_heads_as_one_matmul_are_four_convs():
     """Detector3D runs its four 1^3 heads as one matmul with a custom bias gradient: the same param tree, init
     draws, outputs and gradients as four separate `Conv3D` heads (the layout before 2026-12-21), and the
