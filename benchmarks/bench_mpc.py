@@ -95,6 +95,8 @@ def main():
     ap.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
                     help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
                    "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
+    ap.add_argument("--fold-s2", default="stack", choices=("stack", "pair"),
+                    help="gphys_jax.nets.FOLD_S2: how a folded conv lays out a stride-2 x axis")
     ap.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
                     help="model.rollout_compose_dtype: the dtype the rollout warps and composes crops in "
                          "('compute': the model's compute dtype, bf16 for the *_bf16 models)")
@@ -109,6 +111,7 @@ def main():
     from gphys_jax import nets
     nets.XLA_PAD_CHANNELS = args.pad_channels
     nets.set_gpu_conv_impl(args.conv_impl)
+    nets.FOLD_S2 = args.fold_s2
     from gphys_jax import rollout as rollout_lib
     rollout_lib.set_options(shift_impl=args.shift_impl)
     Hs = (1, 5)
@@ -151,7 +154,7 @@ def main():
                 med, ts = _time(fn, args.repeats)
                 rows.append(dict(model=name, method=method, N=N, H=H, rollout_chunk=chunk, plan_ms=med * 1e3,
                                  pad_channels=args.pad_channels, conv_impl=args.conv_impl,
-                                 compose_dtype=args.compose_dtype, shift_impl=args.shift_impl,
+                                 compose_dtype=args.compose_dtype, shift_impl=args.shift_impl, fold_s2=args.fold_s2,
                                  perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
                 print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)

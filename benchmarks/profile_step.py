@@ -60,6 +60,8 @@ def parse_args(argv=None):
                    help="--plan: model.rollout_compose_dtype (as bench_mpc.py --compose-dtype)")
     p.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
                    help="--plan: gphys_jax.rollout.SHIFT_IMPL (as bench_mpc.py --shift-impl)")
+    p.add_argument("--fold-s2", default="stack", choices=("stack", "pair"),
+                   help="gphys_jax.nets.FOLD_S2 (as bench_mpc.py --fold-s2)")
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--top", type=int, default=25, help="kernels listed")
@@ -331,6 +333,7 @@ def profile(args) -> dict:
     from gphys_jax import nets
 
     nets.set_gpu_conv_impl(args.conv_impl)
+    nets.FOLD_S2 = args.fold_s2
     compiled, a, run, label = (_plan_program if args.plan else _train_program)(args)
     kernels = {k[0]: k[1:] for k in fused_bytes(compiled.as_text(), with_names=True)}
     steps = args.steps or (2 if args.small else 5)
@@ -352,7 +355,7 @@ def profile(args) -> dict:
     res = attribute(ops, kernels, steps, args.top)
     res["trace_layout"] = trace_layout(trace)
     res["idle"] = idle_gaps(trace, steps)
-    res.update(label=label, conv_impl=args.conv_impl, device=str(jax.devices()[0]), jax=jax.__version__, source=source, steps=steps,
+    res.update(label=label, conv_impl=args.conv_impl, fold_s2=args.fold_s2, device=str(jax.devices()[0]), jax=jax.__version__, source=source, steps=steps,
                wall_ms_per_run=wall_ms, xla_flags=os.environ.get("XLA_FLAGS", ""), trace_dir=tdir,
                n_compiled_kernels=len(kernels))
     return res

@@ -25,7 +25,7 @@ import flax.linen as nn
 Array = jax.Array
 
 __all__ = [
-    "conv3d", "Conv3D", "XLA_PAD_CHANNELS", "CPU_CONV_IMPL", "GPU_CONV_IMPL",
+    "conv3d", "Conv3D", "XLA_PAD_CHANNELS", "CPU_CONV_IMPL", "GPU_CONV_IMPL", "FOLD_S2",
     "FOLD_MIN_FEATURES", "set_gpu_conv_impl",
     "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
     "UNet2D", "Encoder2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
@@ -42,6 +42,11 @@ GPU_CONV_IMPL = "fold"            # ... and off the CPU: 'fold' or 'xla' (bench_
 _FOLD_MIN_DEFAULT = 16
 FOLD_MIN_FEATURES = _FOLD_MIN_DEFAULT  # off the CPU, 'fold' only for convs with at least this many output channels ('xla' below)
 _IMPLS = ("auto", "xla", "im2col", "fold")
+# How impl 'fold' lays out a 3-tap, stride-2 x axis of even length: 'stack' (default: the 3 strided x-slices stacked
+# on the channel axis, 1.5x the input) or 'pair' (`_conv3d_fold_pair`: the x axis split into pairs moved onto the
+# channel axis, 1x, with the third tap as more output channels). An MPC speed experiment
+# (`benchmarks/bench_mpc.py --fold-s2`), read at trace time. The same numbers up to summation order.
+FOLD_S2 = "stack"
 
 
 def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: str = "auto") -> Array:
@@ -142,9 +147,13 @@ def set_gpu_conv_impl(name: str) -> None:
 def _conv3d_fold(x: Array, kernel: Array, strides: Tuple[int, ...], pads, outs) -> Array:
     """conv3d impl 'fold' (see there): x f32[B, X, Y, Z, C], kernel f32[kx, ky, kz, C, F], 'SAME' `pads` and
     output sizes `outs` per axis -> f32[B, X', Y', Z', F]."""
-    B, _, Y, Z, C = x.shape
+    B, X, Y, Z, C = x.shape
     kx, ky, kz, _, F = kernel.shape
     sx, xo = strides[0], outs[0]
+    if FOLD_S2 == "pair" and kx == 3 and sx == 2 and X % 2 == 0 and tuple(pads[0]) == (0, 1):
+        return _conv3d_fold_pair(x, kernel, strides, pads, outs)
+    if FOLD_S2 not in ("stack", "pair"):
+        raise ValueError(f"nets.FOLD_S2 must be 'stack' or 'pair', got {FOLD_S2!r}")
     xp = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
     cols = [jax.lax.slice_in_dim(xp, a, a + (xo - 1) * sx + 1, sx, axis=1) for a in range(kx)]
     xs = (cols[0] if kx == 1 else jnp.concatenate(cols, axis=-1)).reshape(B * xo, Y, Z, kx * C)
@@ -152,6 +161,25 @@ def _conv3d_fold(x: Array, kernel: Array, strides: Tuple[int, ...], pads, outs) 
     y = jax.lax.conv_general_dilated(xs, k2, strides[1:], [pads[1], pads[2]],
                                      dimension_numbers=("NHWC", "HWIO", "NHWC"))
     return y.reshape(B, xo, outs[1], outs[2], F)
+
+
+def _conv3d_fold_pair(x: Array, kernel: Array, strides: Tuple[int, ...], pads, outs) -> Array:
+    """`_conv3d_fold` for a 3-tap x axis of even length X at stride 2 ('SAME': output o reads x = 2o, 2o + 1 and
+    2o + 2, the last zero past the end), without the 1.5x stacked copy: x's pairs (2o, 2o + 1) become 2C channels
+    of one 2D input (a transpose, 1x), and one 2D conv gives 2F channels: taps 0 and 1 of pair o, and tap 2 read
+    from pair o + 1's first half, added one output slice down. f32[B, X, Y, Z, C], kernel f32[3, ky, kz, C, F]
+    -> f32[B, X / 2, Y', Z', F]."""
+    B, X, Y, Z, C = x.shape
+    _, ky, kz, _, F = kernel.shape
+    xo = X // 2
+    x2 = x.reshape(B, xo, 2, Y, Z, C).transpose(0, 1, 3, 4, 2, 5).reshape(B * xo, Y, Z, 2 * C)   # channel p * C + c
+    k01 = jnp.transpose(kernel[:2], (1, 2, 0, 3, 4)).reshape(ky, kz, 2 * C, F)
+    k2 = jnp.concatenate([kernel[2], jnp.zeros_like(kernel[2])], axis=2)                        # pair o + 1, p = 0
+    y = jax.lax.conv_general_dilated(x2, jnp.concatenate([k01, k2], -1), strides[1:], [pads[1], pads[2]],
+                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    y = y.reshape(B, xo, outs[1], outs[2], 2 * F)
+    nxt = jnp.pad(y[:, 1:, :, :, F:], ((0, 0), (0, 1), (0, 0), (0, 0), (0, 0)))
+    return y[..., :F] + nxt
 
 
 class Conv3D(nn.Module):

@@ -357,6 +357,30 @@ def test_conv3d_im2col_is_lax_conv(shape, kernel, strides):
         N.conv3d(x, pr["params"]["kernel"], strides, impl="fft")
 
 
+@pytest.mark.parametrize("shape,strides", [((2, 8, 6, 5, 3), (2, 2, 2)), ((1, 6, 7, 4, 2), (2, 1, 1)),
+                                           ((2, 16, 4, 4, 5), (2, 2, 1)), ((1, 7, 6, 5, 2), (2, 2, 1))])
+def test_conv3d_fold_pair_is_lax_conv(monkeypatch, shape, strides):
+    """`FOLD_S2='pair'`: impl 'fold' with the stride-2 x axis as channel pairs gives lax's 3D conv and its
+    gradients (an odd x length falls back to the stacked fold); a bad value is an error."""
+    x = jax.random.normal(jax.random.PRNGKey(7), shape)
+    k = jax.random.normal(jax.random.PRNGKey(8), (3, 3, 3, shape[-1], 4))
+    ref = lambda x, k: jax.lax.conv_general_dilated(x, k, strides, "SAME", dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+    loss = lambda f: lambda x, k: jnp.sum(jnp.sin(f(x, k)))  # noqa: E731
+    monkeypatch.setattr(N, "FOLD_S2", "pair")
+    seen = []
+    orig = N._conv3d_fold_pair
+    monkeypatch.setattr(N, "_conv3d_fold_pair", lambda *a: (seen.append(1), orig(*a))[1])
+    got = N.conv3d(x, k, strides, impl="fold")
+    assert bool(seen) == (shape[1] % 2 == 0)
+    np.testing.assert_allclose(got, ref(x, k), atol=1e-4, rtol=1e-5)
+    fold = lambda x, k: N.conv3d(x, k, strides, impl="fold")  # noqa: E731
+    for a, b in zip(jax.grad(loss(fold), argnums=(0, 1))(x, k), jax.grad(loss(ref), argnums=(0, 1))(x, k)):
+        np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-4)
+    monkeypatch.setattr(N, "FOLD_S2", "pairs")
+    with pytest.raises(ValueError, match="FOLD_S2"):
+        N.conv3d(jnp.zeros((1, 5, 4, 4, 2)), k[..., :2, :], strides, impl="fold")
+
+
 def test_conv3d_auto_folds_on_the_cpu(monkeypatch):
     """On the CPU backend 'auto' runs a 3^3 kernel as `CPU_CONV_IMPL` says: 'fold' (default) one 2D convolution
     with kx * C input channels, 'xla' one 3D convolution; a bad value is an error."""
