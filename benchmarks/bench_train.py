@@ -59,6 +59,8 @@ def parse_args(argv=None):
     p.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
                    help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
                    "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
+    p.add_argument("--fold-s2", default="stack", choices=("stack", "pair"),
+                   help="gphys_jax.nets.FOLD_S2: how a folded conv lays out a stride-2 x axis")
     p.add_argument("--eval", action="store_true", help="f32 rows: also time evaluation's forward pass (ex/s)")
     return p.parse_args(argv)
 
@@ -207,6 +209,7 @@ def main(argv=None):
     from gphys_jax.model import MODEL_KINDS
     nets.XLA_PAD_CHANNELS = args.pad_channels
     nets.set_gpu_conv_impl(args.conv_impl)
+    nets.FOLD_S2 = args.fold_s2
     for mod in ("gphys_jax.baselines",):      # registers further kinds ('2d-multiview') on import
         try:
             __import__(mod)
@@ -223,7 +226,7 @@ def main(argv=None):
     warmup = args.warmup if args.warmup is not None else (1 if args.small else 3)
     workers = args.loader_workers if args.loader_workers is not None else int(config.train.loader_workers)
     res = {"config": cfg_path, "jax": jax.__version__, "device": str(jax.devices()[0]), "steps": steps,
-           "warmup": warmup, "data": args.data or None, "pad_channels": args.pad_channels, "conv_impl": args.conv_impl, "rows": [], "skipped": {}}
+           "warmup": warmup, "data": args.data or None, "pad_channels": args.pad_channels, "conv_impl": args.conv_impl, "fold_s2": args.fold_s2, "rows": [], "skipped": {}}
     print(f"config {os.path.basename(cfg_path)}: {config.train.num_views} views of {tuple(config.data.image_size)}, "
           f"grid {tuple(config.data.grid_shape)}, {config.data.n_objects} object(s); JAX {jax.__version__} on "
           f"{jax.devices()[0]}")
