@@ -95,7 +95,7 @@ def main():
     ap.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
                     help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
                    "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
-    ap.add_argument("--fold-s2", default="stack", choices=("stack", "pair"),
+    ap.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
                     help="gphys_jax.nets.FOLD_S2: how a folded conv lays out a stride-2 x axis")
     ap.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
                     help="model.rollout_compose_dtype: the dtype the rollout warps and composes crops in "

@@ -59,7 +59,7 @@ def parse_args(argv=None):
     p.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
                    help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
                    "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
-    p.add_argument("--fold-s2", default="stack", choices=("stack", "pair"),
+    p.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
                    help="gphys_jax.nets.FOLD_S2: how a folded conv lays out a stride-2 x axis")
     p.add_argument("--eval", action="store_true", help="f32 rows: also time evaluation's forward pass (ex/s)")
     return p.parse_args(argv)

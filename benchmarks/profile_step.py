@@ -60,7 +60,7 @@ def parse_args(argv=None):
                    help="--plan: model.rollout_compose_dtype (as bench_mpc.py --compose-dtype)")
     p.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
                    help="--plan: gphys_jax.rollout.SHIFT_IMPL (as bench_mpc.py --shift-impl)")
-    p.add_argument("--fold-s2", default="stack", choices=("stack", "pair"),
+    p.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
                    help="gphys_jax.nets.FOLD_S2 (as bench_mpc.py --fold-s2)")
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
     p.add_argument("--warmup", type=int, default=2)

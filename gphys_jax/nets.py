@@ -42,11 +42,15 @@ GPU_CONV_IMPL = "fold"            # ... and off the CPU: 'fold' or 'xla' (bench_
 _FOLD_MIN_DEFAULT = 16
 FOLD_MIN_FEATURES = _FOLD_MIN_DEFAULT  # off the CPU, 'fold' only for convs with at least this many output channels ('xla' below)
 _IMPLS = ("auto", "xla", "im2col", "fold")
-# How impl 'fold' lays out a 3-tap, stride-2 x axis of even length: 'stack' (default: the 3 strided x-slices stacked
-# on the channel axis, 1.5x the input) or 'pair' (`_conv3d_fold_pair`: the x axis split into pairs moved onto the
-# channel axis, 1x, with the third tap as more output channels). An MPC speed experiment
-# (`benchmarks/bench_mpc.py --fold-s2`), read at trace time. The same numbers up to summation order.
-FOLD_S2 = "stack"
+# How impl 'fold' lays out a 3-tap, stride-2 x axis of even length: 'stack' (the 3 strided x-slices stacked on the
+# channel axis, 1.5x the input), 'pair' (`_conv3d_fold_pair`: the x axis split into pairs moved onto the channel
+# axis, 1x, with the third tap as more output channels) or 'auto' (default: 'stack' on the CPU backend, 'pair'
+# off it). Read at trace time (`benchmarks/bench_mpc.py --fold-s2`). The same numbers up to summation order.
+# Why: on an H100 (2026-12-22, benchmarks/RESULTS.md) 'pair' took the 1,024 x 5 MPC plan of the stride-2 bf16 head
+# from 21.30 to 17.00 ms and left ours' bf16 train step as it was (1,010 against 1,014 ex/s, synthetic batches);
+# on the 2-core CPU its forward pass is 1.3-1.8x faster and its backward 1.1-1.8x slower, so training there keeps
+# 'stack'.
+FOLD_S2 = "auto"
 
 
 def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: str = "auto") -> Array:
@@ -150,10 +154,11 @@ def _conv3d_fold(x: Array, kernel: Array, strides: Tuple[int, ...], pads, outs) 
     B, X, Y, Z, C = x.shape
     kx, ky, kz, _, F = kernel.shape
     sx, xo = strides[0], outs[0]
-    if FOLD_S2 == "pair" and kx == 3 and sx == 2 and X % 2 == 0 and tuple(pads[0]) == (0, 1):
+    if FOLD_S2 not in ("auto", "stack", "pair"):
+        raise ValueError(f"nets.FOLD_S2 must be 'auto', 'stack' or 'pair', got {FOLD_S2!r}")
+    mode = FOLD_S2 if FOLD_S2 != "auto" else ("stack" if jax.default_backend() == "cpu" else "pair")
+    if mode == "pair" and kx == 3 and sx == 2 and X % 2 == 0 and tuple(pads[0]) == (0, 1):
         return _conv3d_fold_pair(x, kernel, strides, pads, outs)
-    if FOLD_S2 not in ("stack", "pair"):
-        raise ValueError(f"nets.FOLD_S2 must be 'stack' or 'pair', got {FOLD_S2!r}")
     xp = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
     cols = [jax.lax.slice_in_dim(xp, a, a + (xo - 1) * sx + 1, sx, axis=1) for a in range(kx)]
     xs = (cols[0] if kx == 1 else jnp.concatenate(cols, axis=-1)).reshape(B * xo, Y, Z, kx * C)

@@ -376,6 +376,11 @@ def test_conv3d_fold_pair_is_lax_conv(monkeypatch, shape, strides):
     fold = lambda x, k: N.conv3d(x, k, strides, impl="fold")  # noqa: E731
     for a, b in zip(jax.grad(loss(fold), argnums=(0, 1))(x, k), jax.grad(loss(ref), argnums=(0, 1))(x, k)):
         np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-4)
+    monkeypatch.setattr(N.jax, "default_backend", lambda: "cpu")
+    monkeypatch.setattr(N, "FOLD_S2", "auto")                   # 'stack' on the CPU
+    seen.clear()
+    np.testing.assert_allclose(N.conv3d(x, k, strides, impl="fold"), ref(x, k), atol=1e-4, rtol=1e-5)
+    assert not seen
     monkeypatch.setattr(N, "FOLD_S2", "pairs")
     with pytest.raises(ValueError, match="FOLD_S2"):
         N.conv3d(jnp.zeros((1, 5, 4, 4, 2)), k[..., :2, :], strides, impl="fold")
@@ -404,8 +409,11 @@ def test_conv3d_auto_follows_gpu_conv_impl_off_the_cpu(monkeypatch):
     convs = lambda F: [e for e in jax.make_jaxpr(lambda x, k: N.conv3d(x, k, (2, 1, 2)))(  # noqa: E731
         jnp.zeros((2, 8, 8, 8, 5)), jnp.zeros((3, 3, 3, 5, F))).eqns if e.primitive.name == "conv_general_dilated"]
     shapes = lambda F: [(e.invars[0].aval.shape, e.invars[1].aval.shape) for e in convs(F)]  # noqa: E731
-    assert N.GPU_CONV_IMPL == "fold" and N.FOLD_MIN_FEATURES == 16
-    assert shapes(16) == [((8, 8, 8, 15), (3, 3, 15, 16))]
+    assert N.GPU_CONV_IMPL == "fold" and N.FOLD_MIN_FEATURES == 16 and N.FOLD_S2 == "auto"
+    assert shapes(16) == [((8, 8, 8, 10), (3, 3, 10, 32))]      # off the CPU, x's pairs as channels (FOLD_S2)
+    monkeypatch.setattr(N, "FOLD_S2", "stack")
+    assert shapes(16) == [((8, 8, 8, 15), (3, 3, 15, 16))]      # the 3 strided slices stacked
+    monkeypatch.setattr(N, "FOLD_S2", "auto")
     assert shapes(8) == [((2, 8, 8, 8, 5), (3, 3, 3, 5, 8))]
     monkeypatch.setattr(N, "GPU_CONV_IMPL", "xla")
     assert shapes(16) == [((2, 8, 8, 8, 5), (3, 3, 3, 5, 16))]
