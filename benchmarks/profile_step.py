@@ -98,15 +98,19 @@ def load_trace(trace_dir: str) -> dict:
         return json.load(f)
 
 
+def _by_track(events: list[dict]) -> list[list[dict]]:
+    """Complete events grouped by (pid, tid) track, each track's sorted by start (the longer first at a tie)."""
+    by_track = defaultdict(list)
+    for e in events:
+        by_track[(e["pid"], e["tid"])].append(e)
+    return [sorted(evs, key=lambda e: (float(e["ts"]), -float(e.get("dur", 0)))) for evs in by_track.values()]
+
+
 def _self_times(events: list[dict]) -> list[tuple[dict, float]]:
     """(event, self time in us) for complete events: each event's duration minus that of the events directly
     nested in it on the same (pid, tid) track."""
     out = []
-    by_track = defaultdict(list)
-    for e in events:
-        by_track[(e["pid"], e["tid"])].append(e)
-    for evs in by_track.values():
-        evs.sort(key=lambda e: (float(e["ts"]), -float(e.get("dur", 0))))
+    for evs in _by_track(events):
         stack: list[list] = []            # [event, end, child time]
         done = []
         for e in evs:
@@ -131,11 +135,7 @@ def _stream_times(events: list[dict]) -> list[tuple[dict, float]]:
     sum to the union of its intervals. (`_self_times` would take an overlapped kernel for a child and subtract
     it: the H100 plan profile of 2026-12-22 summed 11.9 ms of kernels in 19.0 ms of busy device.)"""
     out = []
-    by_track = defaultdict(list)
-    for e in events:
-        by_track[(e["pid"], e["tid"])].append(e)
-    for evs in by_track.values():
-        evs.sort(key=lambda e: (float(e["ts"]), -float(e.get("dur", 0))))
+    for evs in _by_track(events):
         cover = float("-inf")
         for e in evs:
             ts, end = float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0))
@@ -153,6 +153,15 @@ def _track_names(trace: dict) -> tuple[dict, dict]:
     return procs, threads
 
 
+def _device_events(trace: dict):
+    """(complete events on the trace's device tracks, or None when it has none; a function giving an event's
+    thread name)."""
+    procs, threads = _track_names(trace)
+    dev = {p for p, n in procs.items() if "/device:" in n}
+    xs = [e for e in trace.get("traceEvents", []) if e.get("ph") == "X" and e["pid"] in dev] if dev else None
+    return xs, lambda e: threads.get((e["pid"], e["tid"]), "")
+
+
 def op_events(trace: dict) -> tuple[list[tuple[str, float]], str]:
     """((HLO op name, self time us), ...) of the program's kernels in a Chrome-format trace, and where they came
     from. Device (GPU/TPU) tracks are used when the trace has any, in this order of preference:
@@ -163,13 +172,9 @@ def op_events(trace: dict) -> tuple[list[tuple[str, float]], str]:
          only)').
     Summary lines (XLA Modules, XLA Ops, Steps, framework scopes) are never summed with the kernels, so no work
     is counted twice. Without device tracks, the host's op events that name an `hlo_op` ('host': a CPU run)."""
-    ev = trace.get("traceEvents", [])
-    procs, threads = _track_names(trace)
-    dev = {p for p, n in procs.items() if "/device:" in n}
-    line = lambda e: threads.get((e["pid"], e["tid"]), "")
-    xs = [e for e in ev if e.get("ph") == "X" and (e["pid"] in dev if dev else True)]
-    if not dev:
-        picked = [e for e in xs if e.get("args", {}).get("hlo_op")]
+    xs, line = _device_events(trace)
+    if xs is None:
+        picked = [e for e in trace.get("traceEvents", []) if e.get("ph") == "X" and e.get("args", {}).get("hlo_op")]
         return [(e["args"]["hlo_op"], t) for e, t in _self_times(picked)], "host"
     kernels = [e for e in xs if line(e) not in _SUMMARY_LINES and e.get("args", {}).get("hlo_op")]
     if kernels:
@@ -187,13 +192,10 @@ def idle_gaps(trace: dict, n_runs: int, top: int = 12) -> dict:
     the span from the first kernel's start to the last one's end, and the idle gaps between consecutive busy
     intervals, summed by (op before, op after) and listed largest first (ms per run). Gaps between runs count
     too: they are the host's dispatch when the runs are pipelined. {} without device tracks."""
-    ev = trace.get("traceEvents", [])
-    procs, threads = _track_names(trace)
-    dev = {p for p, n in procs.items() if "/device:" in n}
-    if not dev:
+    xs, line = _device_events(trace)
+    if xs is None:
         return {}
-    dx = [e for e in ev if e.get("ph") == "X" and e["pid"] in dev
-          and threads.get((e["pid"], e["tid"]), "") not in _SUMMARY_LINES]
+    dx = [e for e in xs if line(e) not in _SUMMARY_LINES]
     xs = sorted((float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0)),
                  e.get("args", {}).get("hlo_op") or e["name"]) for e in dx)
     if not xs:
