@@ -19,7 +19,8 @@ import orbax.checkpoint as ocp
 
 from gphys_jax.train import TrainState
 
-__all__ = ["Checkpointer", "CheckpointMismatch", "restore_latest", "run_dirs", "run_config"]
+__all__ = ["Checkpointer", "CheckpointMismatch", "restore_latest", "run_dirs", "run_config", "has_checkpoint",
+           "BEST"]
 
 
 class CheckpointMismatch(ValueError):
@@ -132,16 +133,27 @@ def restore_latest(directory: str, template: TrainState) -> Optional[TrainState]
         ckpt.close()
 
 
+BEST = "best"   # WORKDIR/best: the validation-selected checkpoint (`experiments.train`, `eval.select`)
+
+
+def has_checkpoint(directory: str) -> bool:
+    """Whether `directory` holds at least one Orbax step (a folder named by an integer)."""
+    return os.path.isdir(directory) and any(d.isdigit() for d in os.listdir(directory))
+
+
 def run_dirs(path: str) -> tuple[str, str]:
     """(workdir, Orbax directory) of a finished experiments.train run given as its workdir (holding
-    config.json and checkpoints/) or as its checkpoints/ folder. For the `--checkpoint` flags of
-    experiments.evaluate and experiments.control; an `envs.cli.ConfigError` if `path` is no folder."""
+    config.json and checkpoints/) or as one of its checkpoint folders. For the `--checkpoint` flags of
+    experiments.evaluate and experiments.control: a workdir gives its validation-selected checkpoint
+    (WORKDIR/best) where training kept one, else its latest (WORKDIR/checkpoints); a folder given
+    directly is used as it is. An `envs.cli.ConfigError` if `path` is no folder."""
     from envs.cli import ConfigError
     path = os.path.abspath(path)
     if not os.path.isdir(path):
         raise ConfigError(f"no checkpoint directory at {path}")
     if os.path.isdir(os.path.join(path, "checkpoints")) or os.path.isfile(os.path.join(path, "config.json")):
-        return path, os.path.join(path, "checkpoints")
+        best = os.path.join(path, BEST)
+        return path, best if has_checkpoint(best) else os.path.join(path, "checkpoints")
     return os.path.dirname(path), path
 
 

@@ -5,9 +5,13 @@
 Loads (or, where `config.data.auto_generate`, first generates) the dataset, checks it matches the
 config, trains with one donated jitted step per batch (device prefetch, tqdm bar; each batch split
 over all devices, every host's once `jax.distributed.initialize()` ran: docs/PARALLEL.md), writes
-`config.json`, `metrics.jsonl` and TensorBoard events in the workdir, evaluates on the held-out split
-every `eval.every` steps (translation mm / rotation deg, and the zero-motion baseline on the same
-examples), checkpoints with Orbax (resumes from the latest on restart), stops on a non-finite loss
+`config.json`, `metrics.jsonl` and TensorBoard events in the workdir, evaluates on the dataset's own
+held-out split (the validation split: no test set of a table is ever used here) every `eval.every`
+steps (translation mm / rotation deg, and the zero-motion baseline on the same examples), keeps the
+checkpoint of lowest validation error in WORKDIR/best (`eval.select`; `selection.json` holds the
+record) and stops once it has not improved for `train.patience` evaluations, checkpoints with Orbax
+(resumes from the latest on restart; `train.chunk_seconds` leaves a run part-done on purpose, for
+machines lent by the call), stops on a non-finite loss
 (`nan_policy='stop'`, naming the step and loss part; the last good checkpoint stays) or skips such
 updates (`'skip'`), and writes `final_metrics.json`. The logic lives in functions tests import.
 """
@@ -66,6 +70,7 @@ def default_config():
     m.dyn_push_vector = False             # True: the push as 4 numbers into the head's dense layer too (not in the paper)
     m.dyn_push_frame = False              # True: the head works in the push's frame (every push along +x; not in the paper)
     m.xyz_push_frame = False              # True: the same for the 'xyz' baseline's inputs
+    m.mv_push_frame = False               # True: the same for '2d-multiview' (its camera poses and push turned)
     m.dyn_mask_input = False              # True: the detector's occupancy probability as one more memory channel (not in the paper)
     m.rollout_background = False          # True: rollouts keep the static scene in the crops (eq. 3 drops it; not in the paper)
     m.view_prediction = True
@@ -77,6 +82,10 @@ def default_config():
     t = c.train = ml_collections.ConfigDict()
     t.steps = 20000
     t.max_seconds = 0.0                   # >0: stop after this much training wall time (after compile), then evaluate
+    t.chunk_seconds = 0.0                 # >0: leave after this much training wall time in this process, checkpointed
+                                          # and unfinished (no final evaluation): the next run resumes it
+    t.patience = 0                        # >0: stop once this many validation evaluations in a row (eval.every
+                                          # apart) found no new lowest error; the selected checkpoint is kept
     t.batch_size = 8
     t.num_views = 3
     t.unroll = 1                          # >1: also train on the next unroll-1 pushes, teacher-forced from the
@@ -96,6 +105,8 @@ def default_config():
     e.batch_size = 8
     e.max_batches = 0                      # 0 = the whole test split
     e.final = True                         # evaluate at the end and write final_metrics.json
+    e.select = True                        # keep the checkpoint of lowest validation translation error (at
+                                           # eval.num_views[0]) in WORKDIR/best; evaluate/control load it
     k = c.checkpoint = ml_collections.ConfigDict()
     k.every = 1000
     k.keep = 3
@@ -127,6 +138,10 @@ def validate_config(c) -> None:
     cli.check_range("model.crop_scale", c.model.crop_scale, 0.1, 8.0)
     cli.check_range("train.steps", c.train.steps, 1)
     cli.check_range("train.max_seconds", c.train.max_seconds, 0.0)
+    cli.check_range("train.chunk_seconds", c.train.get("chunk_seconds", 0.0), 0.0)
+    cli.check_range("train.patience", c.train.get("patience", 0), 0)
+    if c.train.get("patience", 0) and not c.eval.every:
+        raise ConfigError("config.train.patience needs validation evaluations: set --config.eval.every=N (N > 0)")
     cli.check_range("train.batch_size", c.train.batch_size, 1)
     cli.check_range("train.num_views", c.train.num_views, 1, 27)
     cli.check_range("train.unroll", c.train.unroll, 1, 20)
@@ -281,6 +296,37 @@ def _eval_all(params, test_ds, eval_step, config, detection, mesh=None):
     return out
 
 
+def _load_selection(workdir: str, start: int) -> dict:
+    """The validation record of a run (WORKDIR/selection.json) as of step `start` (evaluations after the
+    checkpoint a run resumes from are dropped: that part of the run is done again)."""
+    sel = {"best_step": None, "best_trans_mm": float("inf"), "best_rot_deg": float("nan"), "since_best": 0,
+           "history": []}
+    path = os.path.join(workdir, "selection.json")
+    if os.path.isfile(path):
+        with open(path) as f:
+            hist = [h for h in json.load(f).get("history", []) if h[0] <= start]
+        for h in hist:
+            _select(sel, *h)
+    return sel
+
+
+def _select(sel: dict, step: int, trans_mm: float, rot_deg: float) -> bool:
+    """Record one validation evaluation in `sel`; True when it is the new lowest translation error."""
+    sel["history"].append([int(step), float(trans_mm), float(rot_deg)])
+    if trans_mm < sel["best_trans_mm"]:
+        sel.update(best_step=int(step), best_trans_mm=float(trans_mm), best_rot_deg=float(rot_deg), since_best=0)
+        return True
+    sel["since_best"] += 1
+    return False
+
+
+def _save_selection(workdir: str, sel: dict) -> None:
+    path = os.path.join(workdir, "selection.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(sel, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
 def make_mesh(config):
     """The data-parallel mesh over every device; ConfigError unless train.batch_size divides over it."""
     from gphys_jax import parallel
@@ -301,7 +347,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
-    from experiments.checkpoint import Checkpointer
+    from experiments.checkpoint import BEST, Checkpointer
     from gphys_jax import model as model_lib
     from gphys_jax import parallel
     from gphys_jax import train as train_lib
@@ -327,6 +373,10 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     if mesh.size > 1:
         log(f"data parallel: batch {int(config.train.batch_size)} split over {mesh.size} devices "
             f"({jax.process_count()} process(es))")
+    select = bool(config.eval.get("select", True)) and int(config.eval.every) > 0
+    best_ckpt = Checkpointer(os.path.join(workdir, BEST), 0, 1) if select else None
+    sel = _load_selection(workdir, int(state.step))
+    patience = int(config.train.get("patience", 0))
     step_fn = train_lib.make_train_step(tcfg, mesh)
     detection = model_cfg.kind in ("ours", "ours-depth")
     eval_step = train_lib.make_eval_step(tcfg, detection=detection)
@@ -359,6 +409,8 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     t_last, n_last = time.time(), 0
     last_good = start
     max_s = float(config.train.get("max_seconds", 0.0))
+    chunk_s = float(config.train.get("chunk_seconds", 0.0))
+    stopped = "steps"
     planned_steps = total   # differs from the steps run when train.max_seconds stops the run early
     t_start = None   # the budget starts after the first (compiling) step
 
@@ -398,6 +450,12 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
                 log(f"train.max_seconds={max_s:g} reached at step {step} of {total} planned "
                     f"({100 * step / max(total, 1):.0f}%); --config.train.max_seconds=0 runs them all")
                 total = stop_at = step
+                stopped = "max_seconds"
+                break
+            if chunk_s and t_start is not None and time.time() - t_start > chunk_s:
+                log(f"train.chunk_seconds={chunk_s:g} reached at step {step} of {total}: checkpointed, "
+                    f"run the same command again to resume")
+                stopped = "chunk"
                 break
             batch = next(it)
             state, m = step_fn(state, batch)
@@ -411,7 +469,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
             if pending is not None:
                 handle(*pending)
             pending = (step, m)
-            evaluate_now = config.eval.every and step % int(config.eval.every) == 0 and step < total
+            evaluate_now = config.eval.every and step % int(config.eval.every) == 0 and (step < total or select)
             save_now = ckpt.save_every > 0 and step % ckpt.save_every == 0
             if evaluate_now or save_now or step == stop_at:
                 handle(*pending)
@@ -420,6 +478,20 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
                 ev = _eval_all(state.params, test_ds, eval_step, config, detection, mesh)
                 for v, r in ev.items():
                     write({"step": step, **{f"eval_{v}v/{k}": x for k, x in _scalars(r).items()}})
+                if select and step == last_good:
+                    first = ev[str(config.eval.num_views[0])]
+                    if _select(sel, step, first["trans_mm"], first["rot_deg"]):
+                        best_ckpt.maybe_save(state, force=True)
+                    ckpt.maybe_save(state, force=True)   # resuming never re-runs an evaluation already counted
+                    _save_selection(workdir, sel)
+                    log(f"validation step {step}: {first['trans_mm']:.2f} mm, {first['rot_deg']:.2f} deg "
+                        f"(best {sel['best_trans_mm']:.2f} mm at step {sel['best_step']}, "
+                        f"{sel['since_best']} evaluation(s) since)")
+                    if patience and sel["since_best"] >= patience:
+                        log(f"train.patience={patience}: no new lowest validation error for {patience} "
+                            f"evaluations; stopping at step {step}, keeping step {sel['best_step']}")
+                        total = stop_at = step
+                        stopped = "patience"
             if save_now and step == last_good:
                 ckpt.maybe_save(state)
         if pending is not None:
@@ -432,17 +504,27 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
         writer.close()
         ckpt.close()
     if int(state.step) < total or not config.eval.final:
+        if best_ckpt is not None:
+            best_ckpt.close()
         return {"step": int(state.step)}
-    ev = _eval_all(state.params, test_ds, eval_step, config, detection, mesh)
+    params, best_step = state.params, int(state.step)
+    if best_ckpt is not None:
+        restored = best_ckpt.restore(state)
+        best_ckpt.close()
+        if restored is not None:
+            params, best_step = restored.params, int(restored.step)
+    ev = _eval_all(params, test_ds, eval_step, config, detection, mesh)
     first = ev[str(config.eval.num_views[0])]
-    final = {"step": int(state.step), "planned_steps": planned_steps,
+    final = {"step": best_step, "steps_run": int(state.step), "planned_steps": planned_steps, "stopped": stopped,
+             "selected_on": "validation" if select else "last",
+             "validation_history": sel["history"] if select else [],
              "kind": model_cfg.kind, "boxes": model_cfg.boxes,
              "trans_mm": first["trans_mm"], "rot_deg": first["rot_deg"],
              "zero_motion_trans_mm": first["zero_trans_mm"], "zero_motion_rot_deg": first["zero_rot_deg"],
              "by_views": ev}
     with open(os.path.join(workdir, "final_metrics.json"), "w") as f:
         json.dump(final, f, indent=2)
-    log(f"held-out (views={config.eval.num_views[0]}): translation {final['trans_mm']:.2f} mm "
+    log(f"validation split, step {best_step} of {int(state.step)} (views={config.eval.num_views[0]}): translation {final['trans_mm']:.2f} mm "
         f"(zero motion {final['zero_motion_trans_mm']:.2f}), rotation {final['rot_deg']:.2f} deg "
         f"(zero motion {final['zero_motion_rot_deg']:.2f})")
     return final

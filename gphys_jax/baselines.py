@@ -12,7 +12,8 @@ The dense layer fixes the number of view slots (`MV_VIEWS` = 3, the paper's trai
 observation with fewer views fills the slots cyclically (1 view: that view three times; 2 views:
 v0, v1, v0), padding views (`view_valid` False) are replaced by valid ones the same way, more views
 than slots use the first `MV_VIEWS`. The action enters relative to the object's centre, in
-decimetres (translation-invariant, as in the 'xyz' baseline); the camera pose is absolute.
+decimetres (translation-invariant, as in the 'xyz' baseline); the camera pose is absolute, or with
+`mv_push_frame` that of the scene turned about the object so that the push runs along +x.
 
 State (`SceneState`, per scene): `memory` holds the observation itself, packed per view as
 f32[V, 26 + H*W*4] = (K 9, T_wc 16, view_valid 1, RGB-D H*W*4) (`pack_views` / `unpack_views`), so that
@@ -37,7 +38,7 @@ from . import nets
 Array = jax.Array
 
 __all__ = ["MV_VIEWS", "patch_size", "extract_patches", "pack_views", "unpack_views", "view_slots",
-           "MultiViewKind"]
+           "turn_poses", "MultiViewKind"]
 
 MV_VIEWS = 3          # view slots of the dense layer (the paper trains with three views)
 _CAM = 26             # packed floats per view before the image: K 9, T_wc 16, view_valid 1
@@ -139,17 +140,39 @@ def _slot_poses(cfg, state):
     return jax.vmap(lambda t, v: t[view_slots(v)])(T, vv)              # [B, MV_VIEWS, 4, 4]
 
 
+def turn_poses(T_wc: Array, center: Array, yaw: Array) -> Array:
+    """Camera poses of a scene turned by `yaw` about the vertical axis through `center`: T_wc f32[..., 4, 4],
+    center f32[..., 3], yaw f32[...] -> f32[..., 4, 4] (A @ T_wc, A the turn as a rigid transform)."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    z, o = jnp.zeros_like(c), jnp.ones_like(c)
+    R = jnp.stack([jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1), jnp.stack([z, z, o], -1)], -2)
+    t = center - jnp.einsum("...ij,...j->...i", R, center)
+    A = jnp.concatenate([jnp.concatenate([R, t[..., None]], -1),
+                         jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0]), R.shape[:-2] + (1, 4))], -2)
+    return A @ T_wc
+
+
 def _predict(variables, cfg, state, action):
     B, O = state.pos.shape[:2]
     patches = _patches(cfg, state)                                       # [B, O, S, P, P, 4]
     P = patches.shape[3]
     poses = jnp.broadcast_to(_slot_poses(cfg, state)[:, None], (B, O, MV_VIEWS, 4, 4))
     xy = state.pos[..., :2]
-    rel_a = 10.0 * (action[:, None, :] - jnp.concatenate([xy, xy], -1))   # [B, O, 4], decimetres
+    if cfg.mv_push_frame:
+        # The scene turned about each object's vertical axis so that its push runs along +x: the same
+        # images, seen by cameras turned by minus the push's yaw (exact: physics on a level table is
+        # the same under any yaw), the push turned likewise, the motion turned back.
+        yaw, action = M.push_frame(state.pos, action)                   # f32[B], f32[B, O, 4]
+        ctr = jnp.broadcast_to(state.pos[:, :, None], (B, O, MV_VIEWS, 3))
+        poses = turn_poses(poses, ctr, jnp.broadcast_to(-yaw[:, None, None], (B, O, MV_VIEWS)))
+    a = action if action.ndim == 3 else action[:, None, :]
+    rel_a = 10.0 * (a - jnp.concatenate([xy, xy], -1))                  # [B, O, 4], decimetres
     (dp, dq), _ = M._apply(_net(cfg), variables, cfg, patches.reshape(B * O, MV_VIEWS, P, P, 4).astype(cfg.dtype),
                            rel_a.reshape(B * O, 4), poses.reshape(B * O, MV_VIEWS, 4, 4))
-    return M._mask_invalid(dp.reshape(B, O, 3).astype(jnp.float32), dq.reshape(B, O, 4).astype(jnp.float32),
-                           state.valid)
+    dp, dq = dp.reshape(B, O, 3).astype(jnp.float32), dq.reshape(B, O, 4).astype(jnp.float32)
+    if cfg.mv_push_frame:
+        dp, dq = M.from_push_frame(dp, dq, yaw[:, None])
+    return M._mask_invalid(dp, dq, state.valid)
 
 
 MultiViewKind = M.ModelKind(_init, _perceive, _predict, lambda cfg, aux, batch: {}, ("rgb", "depth", "K", "T_wc"))

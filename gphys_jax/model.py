@@ -96,7 +96,7 @@ class ModelConfig:
                                                # logits, gradient stopped) as one more memory channel, so the
                                                # head's crops carry it (not in the paper; docs/ARCHITECTURE.md)
     rollout_background: bool = False           # rollouts keep the static scene around the objects in the crops
-                                               # (`rollout.background_crops`; eq. 3 drops it; not in the paper)
+                                               # (`unroll.background_crops`; eq. 3 drops it; not in the paper)
     dp_scale: float = 0.05                     # metres per unit of the raw translation output
     effector_radius: float = 0.01              # rod capsule radius (envs/arm.py)
     effector_length: float = 0.10              # the effector prism's height above its tip (envs/arm.py)
@@ -113,6 +113,8 @@ class ModelConfig:
     xyz_hidden: tuple = (32, 32, 32, 32)
     xyz_neighbour: bool = True
     xyz_push_frame: bool = False               # 'xyz' in the push's frame, as `dyn_push_frame` for ours (not in the paper)
+    mv_push_frame: bool = False                # '2d-multiview' in the push's frame: camera poses and push turned
+                                               # about the object (`baselines.turn_poses`; not in the paper)
     compute_dtype: str = "float32"             # 'float32' | 'bfloat16' (params and losses stay f32)
     rollout_compose_dtype: str = "float32"     # the dtype a rollout's warps and composition (eqs. 2-4) keep the
                                                # crops in: 'float32' (the perceived crops') or 'compute' (the
@@ -747,7 +749,7 @@ def model_losses(params: Params, batch: Mapping[str, Any], train: bool = True, t
     Returns (parts dict name -> f32[], outputs dict(dp, dq, batch_stats, aux, state)). 'motion' is
     eq. 1 over valid objects; 'detection' and 'view' where the kind has them. With the loader's
     `unroll_*` keys (`Dataset.batches(unroll=U)`), 'motion' is eq. 1 over the perceived push and
-    the U - 1 teacher-forced pushes after it together (`rollout.teacher_forced`), 'motion_first'
+    the U - 1 teacher-forced pushes after it together (`unroll.teacher_forced`), 'motion_first'
     that of the perceived push alone.
     """
     cfg = params.config
@@ -757,7 +759,7 @@ def model_losses(params: Params, batch: Mapping[str, Any], train: bool = True, t
     valid = jnp.asarray(batch["obj_valid"], bool)
     parts = {"motion": L.motion_loss(dp, dq, batch["dp"], batch["dq"], valid, translation=translation)}  # eq. 1
     if "unroll_action" in batch:   # eq. 1 over the perceived push and the K after it: [B, 1 + K, O]
-        dpk, dqk = _rollout.teacher_forced(params, state, batch["unroll_action"], batch["unroll_pos"], batch["unroll_quat"])
+        dpk, dqk = _unroll.teacher_forced(params, state, batch["unroll_action"], batch["unroll_pos"], batch["unroll_quat"])
         cat = lambda first, rest: jnp.concatenate([jnp.asarray(first)[:, None], jnp.asarray(rest)], axis=1)
         vk = valid[:, None, :] & jnp.asarray(batch["unroll_valid"], bool)[:, :, None]
         parts["motion_first"] = parts["motion"]
@@ -866,4 +868,4 @@ def detection_metrics(pred_boxes, pred_scores, pred_valid, gt_boxes, gt_valid, p
     return out
 
 from . import baselines as _baselines  # noqa: E402,F401  (registers the 2d-multiview kind)
-from . import rollout as _rollout      # noqa: E402  (model_losses' teacher-forced unroll; rollout imports this module)
+from . import unroll as _unroll        # noqa: E402  (model_losses' teacher-forced unroll; unroll imports this module)

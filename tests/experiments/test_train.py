@@ -175,3 +175,35 @@ def test_tree_norm_is_optax_tree_norm():
     f32 = {"a": tree["a"], "b": tree["b"][1]}      # optax sums a bf16 leaf's squares in bf16 (3e-5 off here)
     np.testing.assert_allclose(TL.tree_norm(f32), optax.tree.norm(f32), rtol=1e-6)
     assert float(TL.tree_norm({})) == 0.0
+
+
+def test_validation_selection_and_patience(data, tmp_path):
+    """With a zero learning rate every validation error is the same, so the first evaluation stays the
+    best one: patience 1 stops at the second, and the kept checkpoint and final metrics are the first's."""
+    from experiments.checkpoint import BEST, restore_latest, run_dirs
+    cfg = tiny_config(data, **{"train.learning_rate": 0.0, "train.steps": 40, "eval.every": 5,
+                               "train.patience": 1, "checkpoint.every": 5})
+    wd = str(tmp_path / "run")
+    final = T.train(cfg, wd, progress=False, log=lambda *a: None)
+    assert final["stopped"] == "patience" and final["steps_run"] == 10 and final["step"] == 5
+    hist = final["validation_history"]
+    assert [h[0] for h in hist] == [5, 10] and hist[0][1] == pytest.approx(hist[1][1])
+    work, ckdir = run_dirs(wd)
+    assert ckdir == os.path.join(wd, BEST)
+    template = TL.create_train_state(T.build_model_config(cfg), T.build_train_config(cfg), 0)
+    assert int(restore_latest(ckdir, template).step) == 5
+
+
+def test_selection_keeps_the_lowest_validation_error(data, tmp_path):
+    """A real (learning) run: the kept checkpoint is the evaluation of lowest recorded error."""
+    cfg = tiny_config(data, **{"train.steps": 20, "eval.every": 5, "checkpoint.every": 5})
+    final = T.train(cfg, str(tmp_path / "run"), progress=False, log=lambda *a: None)
+    hist = np.asarray(final["validation_history"])
+    assert len(hist) == 4 and final["stopped"] == "steps"
+    assert final["step"] == int(hist[np.argmin(hist[:, 1]), 0])
+    assert final["trans_mm"] == pytest.approx(hist[:, 1].min(), rel=1e-4)
+
+
+def test_patience_needs_evaluations(data):
+    with pytest.raises(ConfigError, match="eval.every"):
+        tiny_config(data, **{"train.patience": 3})
