@@ -79,7 +79,7 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dty
     perc = lambda i: M.perceive(params, obs)
     t_perc, _ = _time(perc, 3)
     state = M.perceive(params, obs)
-    from gphys_jax.rollout import rollout
+    from gphys_jax.unroll import rollout
     return params, state, rollout, t_perc
 
 
@@ -101,7 +101,7 @@ def main():
                     help="model.rollout_compose_dtype: the dtype the rollout warps and composes crops in "
                          "('compute': the model's compute dtype, bf16 for the *_bf16 models)")
     ap.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
-                    help="gphys_jax.rollout.SHIFT_IMPL: how eq. 4's neighbour term samples a translated crop")
+                    help="gphys_jax.unroll.SHIFT_IMPL: how eq. 4's neighbour term samples a translated crop")
     ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
                          "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
@@ -112,8 +112,8 @@ def main():
     nets.XLA_PAD_CHANNELS = args.pad_channels
     nets.set_gpu_conv_impl(args.conv_impl)
     nets.FOLD_S2 = args.fold_s2
-    from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_options(shift_impl=args.shift_impl)
+    from gphys_jax import unroll as unroll_lib
+    unroll_lib.set_options(shift_impl=args.shift_impl)
     Hs = (1, 5)
     goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),

@@ -258,7 +258,7 @@ def analyse_plan(config, kind: str, N: int, H: int, card: dict, seed: int = 0, d
     from experiments.train import build_model_config
     from gphys_jax import mpc
     from gphys_jax import model as M
-    from gphys_jax.rollout import rollout
+    from gphys_jax.unroll import rollout
 
     config = _kind_config(config, kind, dtype)
     mcfg = build_model_config(config)

@@ -59,7 +59,7 @@ def parse_args(argv=None):
     p.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
                    help="--plan: model.rollout_compose_dtype (as bench_mpc.py --compose-dtype)")
     p.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
-                   help="--plan: gphys_jax.rollout.SHIFT_IMPL (as bench_mpc.py --shift-impl)")
+                   help="--plan: gphys_jax.unroll.SHIFT_IMPL (as bench_mpc.py --shift-impl)")
     p.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
                    help="gphys_jax.nets.FOLD_S2 (as bench_mpc.py --fold-s2)")
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
@@ -309,8 +309,8 @@ def _plan_program(args):
     from benchmarks.bench_mpc import GOAL, _learned
     from gphys_jax import mpc
 
-    from gphys_jax import rollout as rollout_lib
-    rollout_lib.set_options(shift_impl=args.shift_impl)
+    from gphys_jax import unroll as unroll_lib
+    unroll_lib.set_options(shift_impl=args.shift_impl)
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
     params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype, args.compose_dtype)
     goal = jnp.asarray(GOAL)

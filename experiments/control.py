@@ -220,7 +220,7 @@ def load_model(checkpoint: str):
         raise cli.ConfigError(str(e).splitlines()[0]) from None
     if state is None:
         raise cli.ConfigError(f"no checkpoint under {ckdir}")
-    from gphys_jax.rollout import rollout
+    from gphys_jax.unroll import rollout
     return state.params, M.perceive, rollout
 
 

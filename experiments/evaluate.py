@@ -168,7 +168,7 @@ _VARIANTS = {"skip": (True, False), "noskip": (False, False), "skip_bg": (True, 
 @functools.partial(jax.jit, static_argnames=("variants",))
 def _multi_fn(params, det_params, obs, actions, variants):
     from gphys_jax import model as M
-    from gphys_jax.rollout import rollout_batch
+    from gphys_jax.unroll import rollout_batch
     if det_params is not None:
         obs = dict(obs, obj_pos=_detected_pos(det_params, obs))
     state, _, _ = M.perceive_batch(params, obs, False, None)
@@ -274,7 +274,7 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
                det_params=None, n_figure: int = 3) -> dict:
     """Unroll from each test trajectory's t = 0 observation -> per-step summaries and figure examples."""
     from gphys_jax import metrics as mx
-    from gphys_jax.rollout import rollout_mode
+    from gphys_jax.unroll import rollout_mode
     cfg = params.config
     pose_model = rollout_mode(cfg.kind) == "poses"
     # 3D kinds: skip, no skip, and (where the config leaves it off) skip with the rollout background

@@ -44,7 +44,7 @@ def _perceive(params, obs):
 def _step(params, st0, st_t, prev_crops, prev_masks, cum, dq_last, pos, quat, action):
     """One push t for a batch of scenes: (dp per variant, next no-skip crops/masks, crop distance)."""
     from gphys_jax import model as M
-    from gphys_jax import rollout as R
+    from gphys_jax import unroll as R
     voxel = R._crop_voxel(st0)
     nxt = jax.vmap(lambda *a, background=None: R.next_crops(*a, voxel, background=background))
     on = params.with_config(rollout_background=True)
@@ -65,7 +65,7 @@ def probe(params, ds, num_views: int, seed: int, max_trajectories: int = 0, batc
     kind ('ours', 'ours-depth'); ds: envs.dataset.Dataset (a test split)."""
     from experiments.evaluate import initial_observation
     from gphys_jax import geometry as geo
-    from gphys_jax.rollout import rollout_mode
+    from gphys_jax.unroll import rollout_mode
     if rollout_mode(params.config.kind) != "features":
         raise ConfigError(f"probe_unroll needs a 3D feature model ('ours', 'ours-depth'), got {params.config.kind!r}")
     n = ds.n_trajectories if not max_trajectories else min(max_trajectories, ds.n_trajectories)

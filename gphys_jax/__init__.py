@@ -7,14 +7,16 @@
     out = gphys_jax.rollout(params, state, actions)     # actions f32[T, 4] -> out['pos'] f32[T, O, 3], ...
     action, info = gphys_jax.plan(gphys_jax.rollout, params, state, goal, key, gphys_jax.PlannerConfig())
 
-Names resolve lazily (importing the package does not import flax or build anything).
+Names resolve lazily (importing the package does not import flax or build anything). The rollout lives
+in the submodule `gphys_jax.unroll`: no submodule shares a name with a public function, since importing
+`gphys_jax.NAME` as a module would rebind `gphys_jax.NAME` to that module.
 """
 import importlib
 
 _EXPORTS = {
     "perceive": "model", "predict": "model", "init_params": "model", "ModelConfig": "model",
     "Params": "model", "SceneState": "model", "MODEL_KINDS": "model", "register_kind": "model",
-    "rollout": "rollout", "rollout_batch": "rollout",
+    "rollout": "unroll", "rollout_batch": "unroll",
     "plan": "mpc", "PlannerConfig": "mpc",
     "TrainState": "train", "make_train_step": "train", "make_eval_step": "train",
 }

@@ -6,7 +6,7 @@ import numpy as np
 from benchmarks import bench_mpc
 from gphys_jax import mpc
 from gphys_jax import model as M
-from gphys_jax.rollout import rollout
+from gphys_jax.unroll import rollout
 
 
 def test_bench_mpc_rolls_out_with_warped_crops():

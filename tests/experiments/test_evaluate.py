@@ -296,7 +296,7 @@ def test_control_closed_loop_with_a_trained_checkpoint(tiny_run, tmp_path):
     _, wd = tiny_run
     params, _, rollout_fn = control.load_model(str(wd / "checkpoints"))
     assert params.config.kind == "xyz"
-    from gphys_jax.rollout import rollout
+    from gphys_jax.unroll import rollout
     assert rollout_fn is rollout   # the skip-connection rollout for H > 1, not a one-step chain
     out = tmp_path / "ctl"
     argv = ["--config", "experiments/configs/control_1obj.py", "--config.model=xyz", "--checkpoint", str(wd),

@@ -345,7 +345,7 @@ def test_push_frame_model_is_equivariant_to_yaw(ds, params):
     the predicted motion by the same 90 degrees (exactly: a lattice rotation); the default head is not."""
     from scipy.spatial.transform import Rotation as Rot
 
-    from gphys_jax.rollout import rotate_crop
+    from gphys_jax.unroll import rotate_crop
 
     obs, _ = observation(ds, [0, 1])
     st = M.perceive(params, obs)
@@ -375,7 +375,7 @@ def test_push_frame_model_is_equivariant_to_yaw(ds, params):
     err_p, err_q, scale = turned(pf)
     assert scale > 1e-3 and err_p < 1e-4 * scale and err_q < 1e-4, (err_p, err_q, scale)
     # and it rolls out vmapped over candidates (the planner's call); step 1 is predict's motion
-    from gphys_jax.rollout import rollout
+    from gphys_jax.unroll import rollout
     cands = jnp.stack([jnp.stack([a, a]), jnp.stack([a2, a])])
     out = jax.jit(jax.vmap(rollout, in_axes=(None, None, 0)))(pf, st, cands)
     assert out["dp"].shape == (2, 2, st.pos.shape[0], 3) and bool(jnp.all(jnp.isfinite(out["dp"])))

@@ -1,4 +1,4 @@
-"""Tests for gphys_jax.rollout: zero motion keeps poses exactly, a known motion accumulates exactly,
+"""Tests for gphys_jax.unroll (the rollout): zero motion keeps poses exactly, a known motion accumulates exactly,
 vmap == loop, the skip-connection warp (90-degree yaw == numpy.rot90 of the initial crop), the fused
 eqs. 3-4 against a literal DRAW-then-CROP, and skip vs no-skip blur."""
 import functools
@@ -10,7 +10,7 @@ import pytest
 
 from gphys_jax import geometry as geo
 from gphys_jax import model as M
-from gphys_jax import rollout as R
+from gphys_jax import unroll as R
 
 _next_crops = jax.jit(R.next_crops)
 
