@@ -359,6 +359,10 @@ class UNet2D(nn.Module):
     the matching encoder level each time, so unprojection works on a smaller map (128^2 -> 64^2 at
     s = 2). A final 1x1 conv (no norm, no activation) gives `out_features` channels.
     Cin is anything (4 for RGB-D, 1 for depth only). H, W must be divisible by 2^(len(features)-1).
+    Sampling grid: each stride-2 'SAME' conv (even input size) pads one pixel after the end only, so output
+    pixel i of level l is centred on input pixel s*i + s - 1 (s = 2^l), not on the s x s block's centre;
+    `geometry.unproject` rescales K to that grid (`geometry.strided_intrinsics`), and
+    tests/gphys_jax/test_unproject_alignment.py ties the two together.
     """
     features: Sequence[int] = (32, 64, 128)
     out_features: int = 32

@@ -3,7 +3,7 @@ sampling, the 3D spatial transformer, CROP / DRAW (eqs. 2-4), and 3D boxes. Conv
 docs/ARCHITECTURE.md (wxyz quaternions, cameras look along -z, channels-last [X, Y, Z, C])."""
 from .boxes import box_iou_3d, box_iou_matrix, box_volume, nms_3d
 from .cameras import (backproject, camera_to_world, depth_to_points, intrinsics_from_fovy, pixel_grid,
-                      project, scale_intrinsics, world_to_camera)
+                      project, scale_intrinsics, strided_intrinsics, world_to_camera)
 from .grids import DEFAULT_GRID, GridSpec, voxel_to_world, world_to_voxel
 from .quaternions import (check_quat, checked_quats, compose_motion, inverse_motion, mat_to_quat,
                           quat_angle_deg, quat_canonical, quat_conj, quat_from_axis_angle, quat_from_yaw,

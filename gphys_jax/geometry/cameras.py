@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["pixel_grid", "project", "backproject", "depth_to_points", "scale_intrinsics",
-           "intrinsics_from_fovy", "world_to_camera", "camera_to_world"]
+__all__ = ["pixel_grid", "project", "backproject", "depth_to_points", "scale_intrinsics", "strided_intrinsics",
+           "tower_stride", "intrinsics_from_fovy", "world_to_camera", "camera_to_world"]
 
 # z <= this (metres, along the view axis) is treated as behind the camera by `project` callers.
 MIN_DEPTH = 1e-6
@@ -54,12 +54,49 @@ def scale_intrinsics(K, from_hw: tuple[int, int], to_hw: tuple[int, int]):
     """K for an image of size `from_hw` -> K for the same camera sampled at `to_hw` (e.g. a feature map).
 
     Continuous pixel coordinates scale with the image edges (0 and W map to 0 and W'), so pixel
-    centres stay at +0.5 at both resolutions. f32[..., 3, 3] -> f32[..., 3, 3].
+    centres stay at +0.5 at both resolutions: the grid of block pooling and depth-to-space up-sampling.
+    A strided conv tower's feature map is on another grid (`strided_intrinsics`).
+    f32[..., 3, 3] -> f32[..., 3, 3].
     """
     K = jnp.asarray(K)
     sy, sx = to_hw[0] / from_hw[0], to_hw[1] / from_hw[1]
     s = jnp.array([[sx], [sy], [1.0]], K.dtype)
     return K * s
+
+
+def tower_stride(from_hw: tuple[int, int], to_hw: tuple[int, int]) -> tuple[int, int]:
+    """(sy, sx): the integer power-of-2 factors by which `to_hw` divides `from_hw`; ValueError otherwise."""
+    out = []
+    for n, m in zip(tuple(from_hw), tuple(to_hw)):
+        s = n // m if m > 0 else 0
+        if m <= 0 or s * m != n or s & (s - 1):
+            raise ValueError(f"a feature map of {tuple(to_hw)} over an image of {tuple(from_hw)}: each image size "
+                             f"must be the feature size times a power of 2 (a tower of stride-2 convs)")
+        out.append(s)
+    return tuple(out)
+
+
+def strided_intrinsics(K, from_hw: tuple[int, int], to_hw: tuple[int, int]):
+    """K for an image of size `from_hw` -> K for the feature map that a tower of stride-2 3x3 'SAME' convs
+    (`nets.UNet2D`) computes from it, of size `to_hw` = from_hw / s (s a power of 2 per axis).
+
+    A stride-2 'SAME' conv of an odd kernel on an even size pads only after the end, so its output pixel i
+    is centred on input pixel 2i + 1; after log2(s) of them, feature pixel i is centred on image pixel
+    s*i + s - 1. In continuous coordinates (pixel centres at +0.5 at both resolutions)
+    u_image = s * u_feature + (s - 1) / 2, so cx' = (cx - (s - 1)/2) / s and fx' = fx / s.
+    `scale_intrinsics` (u_image = s * u_feature, edges aligned) is the grid of block pooling or
+    depth-to-space up-sampling; for a conv tower it is (s - 1)/2 image pixels off.
+    Why describe the convs' grid instead of moving it: no padding of a 3-tap stride-2 conv centres an output
+    on the edge-aligned 2i + 1 (a pixel boundary, integer taps sit on pixel centres 2i + 0.5 or 2i + 1.5);
+    that needs an even kernel, i.e. other weights. A different K costs nothing at run time and leaves the
+    towers, their conv impls and their parameters as they are.
+    f32[..., 3, 3] -> f32[..., 3, 3].
+    """
+    K = jnp.asarray(K)
+    sy, sx = tower_stride(from_hw, to_hw)
+    r2 = K[..., 2, :]
+    rows = [(K[..., 0, :] - (sx - 1) / 2.0 * r2) / sx, (K[..., 1, :] - (sy - 1) / 2.0 * r2) / sy, r2]
+    return jnp.stack(rows, axis=-2).astype(K.dtype)
 
 
 def world_to_camera(T_wc, pts):

@@ -46,10 +46,11 @@ def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None =
 
     feats f32[V, h, w, C], K f32[V, 3, 3], T_wc f32[V, 4, 4] -> f32[V, X, Y, Z, C].
     Every voxel centre is projected into each view and that view's feature map is bilinearly sampled
-    there (`bilinear_image`: edge-clamped inside the image rectangle); voxels that project outside
-    the image or lie behind the camera (z <= 1e-6 m) get zero. `K` is for an image of size
-    `image_hw` (H, W); if the feature map (h, w) is smaller (a strided 2D tower), K is rescaled with
-    `scale_intrinsics`, which keeps image edges aligned. `image_hw=None` means K is already for (h, w).
+    there (`bilinear_image`: edge-clamped); voxels that project outside the image rectangle or lie
+    behind the camera (z <= 1e-6 m) get zero. `K` is for an image of size `image_hw` (H, W), and
+    feats is what a tower of stride-2 'SAME' convs (`nets.UNet2D` at output stride s = H / h, a power
+    of 2) made of that image: K is rescaled to the convs' sampling grid with `strided_intrinsics`
+    (feature pixel i centred on image pixel s*i + s - 1). `image_hw=None` means K is already for (h, w).
     Differentiable in feats (and in K, T_wc almost everywhere).
     """
     feats = jnp.asarray(feats)
@@ -57,13 +58,20 @@ def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None =
     V, h, w, _ = feats.shape
     _expect("unproject K", K, (V, 3, 3))
     _expect("unproject T_wc", T_wc, (V, 4, 4))
+    sy, sx = (1, 1) if image_hw is None else cameras.tower_stride(image_hw, (h, w))
     pts = grid.centres(jnp.promote_types(K.dtype, jnp.float32))
+    # The image rectangle [0, W] x [0, H] in feature-map coordinates: shifted by (s - 1) / 2s against the
+    # feature map's own [0, w] x [0, h] (its last pixel is centred on the image's last pixel).
+    lo = jnp.array([-(sx - 1) / (2.0 * sx), -(sy - 1) / (2.0 * sy)], pts.dtype)
+    hi = jnp.array([w, h], pts.dtype) + lo
 
     def one(f, k, t):
-        k = _feature_K(k, (h, w), image_hw)
+        if image_hw is not None:
+            k = cameras.strided_intrinsics(k, tuple(image_hw), (h, w))
         uv, z = cameras.project(k, t, pts)
-        out = bilinear_image(f, uv)
-        return jnp.where((z > cameras.MIN_DEPTH)[..., None], out, jnp.zeros((), out.dtype))
+        inside = (z > cameras.MIN_DEPTH) & jnp.all((uv >= lo) & (uv <= hi), axis=-1)
+        out = bilinear_image(f, jnp.clip(uv, 0.0, jnp.array([w, h], uv.dtype)))
+        return jnp.where(inside[..., None], out, jnp.zeros((), out.dtype))
 
     return jax.vmap(one)(feats, K, T_wc)
 
@@ -109,7 +117,9 @@ def project_to_view(vox, K, T_wc, grid: GridSpec, out_hw: tuple[int, int], depth
     vox f32[X, Y, Z, C], K f32[3, 3], T_wc f32[4, 4], depths f32[D] (planar depths, metres)
     -> f32[H', W', D, C] with (H', W') = out_hw. Output [i, j, k] is the trilinear sample
     (zero outside the grid) at the world point of pixel centre (j + 0.5, i + 0.5) at planar depth
-    depths[k]. K is for `image_hw` (default: out_hw) and is rescaled to out_hw.
+    depths[k]. K is for `image_hw` (default: out_hw) and is rescaled to out_hw with `scale_intrinsics`
+    (edges aligned): the grid of the view decoder's depth-to-space up-sampling and of its mean-pooled
+    target, not that of a strided conv (`unproject`).
     """
     vox, depths = jnp.asarray(vox), jnp.asarray(depths)
     _expect("project_to_view vox", vox, tuple(grid.shape) + (None,))

@@ -206,11 +206,22 @@ def test_unproject_matches_numpy_loop():
                 ref[(v,) + idx] = np_bilinear_clamped(feats[v], u, vv)
     assert np.abs(ref).sum() > 0 and (ref == 0).any()  # some voxels in view, some out
     np.testing.assert_allclose(out, ref, atol=1e-4)
-    # half-resolution features with K for the full 12x10 image
+    # half-resolution features of a stride-2 'SAME' conv (feature pixel i centred on image pixel 2i + 1),
+    # with K for the full 12x10 image: masked by the image's rectangle, sampled at ((u - 0.5) / 2, (v - 0.5) / 2)
     Kf = K.copy()
     Kf[:, :2] *= 2.0
-    out2 = g.unproject(feats, Kf, T, TINY, image_hw=(12, 10))
-    np.testing.assert_allclose(out2, out, atol=1e-4)
+    Kf[:, 0, 2] += 1.0
+    Kf[:, 1, 2] -= 0.5
+    out2 = np.asarray(g.unproject(feats, Kf, T, TINY, image_hw=(12, 10)))
+    ref2 = np.zeros_like(ref)
+    for v in range(2):
+        for idx in np.ndindex(4, 3, 2):
+            u, vv, z = np_project(Kf[v], T[v], centres[idx])
+            if z > 0 and 0 <= u <= 10 and 0 <= vv <= 12:
+                ref2[(v,) + idx] = np_bilinear_clamped(feats[v], np.clip((u - 0.5) / 2, 0, 5),
+                                                       np.clip((vv - 0.5) / 2, 0, 6))
+    assert np.abs(ref2).sum() > 0 and (ref2 == 0).any() and not np.allclose(ref2, ref, atol=1e-2)
+    np.testing.assert_allclose(out2, ref2, atol=1e-4)
     # a camera looking away from the grid sees nothing (no wrap-around from behind the camera)
     away = np.stack([look_at([0.6, 0.2, 0.4], [1.2, 0.4, 0.7])] * 2).astype(np.float32)
     assert np.all(np.asarray(g.unproject(feats, K, away, TINY)) == 0)
