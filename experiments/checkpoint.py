@@ -5,6 +5,17 @@ mid-save leaves the previous checkpoint intact. A checkpoint is the pytree
 `{'step', 'params' (flax variables), 'opt_state', 'rng'}`; the static model config lives in the
 workdir's config.json. Restoring into a state of another config raises `CheckpointMismatch` naming
 the parameters whose shapes differ.
+
+A run moves between machines as parts of bounded size (the GPU machines return files of at most
+16 MiB), `export_parts` / `import_parts`:
+
+    python -m experiments.checkpoint export RUN_WORKDIR DEST [--part-mib 16]
+    python -m experiments.checkpoint import DEST RUN_WORKDIR
+
+The export holds the run's small files (config.json, selection.json, metrics.jsonl) and its latest and
+validation-selected Orbax steps, as one tar split into `NAME.partNNN` files and `NAME.parts.json`
+(sizes and sha256 of every part); import checks every part before it writes anything, so a missing or
+damaged part is an error and the run folder is left as it was. Training resumes from the imported run.
 """
 from __future__ import annotations
 
@@ -19,8 +30,10 @@ import orbax.checkpoint as ocp
 
 from gphys_jax.train import TrainState
 
+_RUN_FILES = ("config.json", "selection.json", "metrics.jsonl")
+
 __all__ = ["Checkpointer", "CheckpointMismatch", "restore_latest", "run_dirs", "run_config", "has_checkpoint",
-           "BEST"]
+           "BEST", "export_parts", "import_parts", "main"]
 
 
 class CheckpointMismatch(ValueError):
@@ -173,3 +186,118 @@ def run_config(workdir: str):
         return tuple(tup(v) for v in x) if isinstance(x, list) else x
     with open(path) as f:
         return ml_collections.ConfigDict(tup(json.load(f)))
+
+
+def _latest_step_dir(directory: str) -> Optional[str]:
+    steps = sorted(int(d) for d in os.listdir(directory) if d.isdigit()) if os.path.isdir(directory) else []
+    return os.path.join(directory, str(steps[-1])) if steps else None
+
+
+def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | None = None) -> list[str]:
+    """Write run `workdir` (its small files, latest checkpoint and validation-selected one) to `dest` as
+    tar parts of at most `part_mib` MiB plus a NAME.parts.json manifest; returns the paths written."""
+    import hashlib
+    import io
+    import json
+    import tarfile
+    from envs.cli import ConfigError
+    workdir = os.path.abspath(workdir)
+    latest = _latest_step_dir(os.path.join(workdir, "checkpoints"))
+    if latest is None:
+        raise ConfigError(f"{workdir}: no checkpoint to export (expected {workdir}/checkpoints/<step>)")
+    name = name or os.path.basename(workdir.rstrip("/"))
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        for f in _RUN_FILES:
+            if os.path.isfile(os.path.join(workdir, f)):
+                tar.add(os.path.join(workdir, f), f)
+        tar.add(latest, os.path.relpath(latest, workdir))
+        best = _latest_step_dir(os.path.join(workdir, BEST))
+        if best is not None:
+            tar.add(best, os.path.relpath(best, workdir))
+    data = buf.getvalue()
+    size = max(1, int(part_mib * 2 ** 20))
+    os.makedirs(dest, exist_ok=True)
+    parts, paths = [], []
+    for i in range(0, len(data), size):
+        chunk = data[i:i + size]
+        p = os.path.join(dest, f"{name}.part{i // size:03d}")
+        with open(p, "wb") as f:
+            f.write(chunk)
+        parts.append({"file": os.path.basename(p), "bytes": len(chunk), "sha256": hashlib.sha256(chunk).hexdigest()})
+        paths.append(p)
+    man = os.path.join(dest, f"{name}.parts.json")
+    with open(man + ".tmp", "w") as f:
+        json.dump({"name": name, "bytes": len(data), "parts": parts}, f, indent=1)
+    os.replace(man + ".tmp", man)
+    return paths + [man]
+
+
+def import_parts(src: str, workdir: str, name: str | None = None) -> str:
+    """Rebuild a run exported by `export_parts` from `src` into `workdir` (created; existing files of the
+    same names replaced). Every part's size and sha256 are checked first. Returns `workdir`."""
+    import hashlib
+    import io
+    import json
+    import shutil
+    import tarfile
+    from envs.cli import ConfigError
+    mans = [f for f in os.listdir(src) if f.endswith(".parts.json")] if os.path.isdir(src) else []
+    if name is not None:
+        mans = [f for f in mans if f == f"{name}.parts.json"]
+    if len(mans) != 1:
+        raise ConfigError(f"{src}: expected one *.parts.json of an exported run"
+                          + (f" named {name}" if name else "") + f", found {len(mans)}")
+    with open(os.path.join(src, mans[0])) as f:
+        man = json.load(f)
+    chunks = []
+    for part in man["parts"]:
+        p = os.path.join(src, part["file"])
+        if not os.path.isfile(p):
+            raise ConfigError(f"{p}: missing part of {man['name']}")
+        with open(p, "rb") as f:
+            b = f.read()
+        if len(b) != part["bytes"] or hashlib.sha256(b).hexdigest() != part["sha256"]:
+            raise ConfigError(f"{p}: damaged part of {man['name']} (size or sha256 differs from the manifest)")
+        chunks.append(b)
+    with tarfile.open(fileobj=io.BytesIO(b"".join(chunks)), mode="r") as tar:
+        members = tar.getmembers()
+        for m in members:
+            if m.name.startswith(("/", "..")) or ".." in m.name.split("/"):
+                raise ConfigError(f"{src}: unsafe path {m.name!r} in {man['name']}")
+        os.makedirs(workdir, exist_ok=True)
+        for top in {m.name.split("/")[0] + "/" + m.name.split("/")[1] for m in members if m.name.count("/") >= 1}:
+            shutil.rmtree(os.path.join(workdir, top), ignore_errors=True)   # a step folder is replaced whole
+        tar.extractall(workdir, filter="data")
+    return workdir
+
+
+def main(argv=None) -> None:
+    import argparse
+    import sys
+    from envs.cli import ConfigError
+    ap = argparse.ArgumentParser(prog="python -m experiments.checkpoint",
+                                 description="Move a training run between machines in parts of bounded size.")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("export", help="RUN_WORKDIR DEST: write the run as parts")
+    e.add_argument("workdir")
+    e.add_argument("dest")
+    e.add_argument("--part-mib", type=float, default=16.0)
+    i = sub.add_parser("import", help="SRC RUN_WORKDIR: rebuild the run from its parts")
+    i.add_argument("src")
+    i.add_argument("workdir")
+    i.add_argument("--name", default=None)
+    a = ap.parse_args(argv)
+    try:
+        if a.cmd == "export":
+            for p in export_parts(a.workdir, a.dest, a.part_mib):
+                print(p)
+        else:
+            print(f"imported into {import_parts(a.src, a.workdir, a.name)}")
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -28,7 +28,7 @@ import numpy as np
 
 from envs.cli import ConfigError
 
-__all__ = ["load", "paired", "compare", "main"]
+__all__ = ["load", "seed_mean", "paired", "compare", "compare_groups", "main"]
 
 
 def load(path: str) -> dict:
@@ -116,6 +116,31 @@ def compare(path_a: str, path_b: str | None = None, notes: list | None = None) -
             raise ConfigError(f"{path_a} was evaluated with seed {A['meta|seed']}, {path_b} with seed {B['meta|seed']}: "
                               f"the seed picks each example's views, so the examples differ (evaluate both with "
                               f"the same --config.seed)")
+    return [dict(metric=m, **paired(a, b, t)) for m, a, b, t in _rows(A, B)]
+
+
+def seed_mean(paths: list[str]) -> dict:
+    """Several evaluations of one model trained with different seeds, on the same examples -> one
+    errors dict whose every per-example error is the mean over the seeds (so a paired comparison of
+    two such means judges the models, not one lucky seed). Non-error keys come from the first file;
+    a ConfigError if the files hold different examples."""
+    runs = [load(p) for p in paths]
+    if not runs:
+        raise ConfigError("seed_mean: no evaluations given")
+    out = dict(runs[0])
+    for k, v in runs[0].items():
+        if k.count("|") != 3 or k.endswith("|traj") or k.split("|")[3].startswith(("zero_", "dp_")):
+            continue
+        if any(k not in r or r[k].shape != v.shape for r in runs[1:]):
+            raise ConfigError(f"{k}: the evaluations of {paths} hold different examples")
+        out[k] = np.mean([r[k] for r in runs], axis=0)
+    return out
+
+
+def compare_groups(paths_a: list[str], paths_b: list[str]) -> list[dict]:
+    """`compare` for two models with several training seeds each: each model's per-example errors are
+    averaged over its seeds (`seed_mean`), then compared paired, trajectories resampled."""
+    A, B = seed_mean(paths_a), seed_mean(paths_b)
     return [dict(metric=m, **paired(a, b, t)) for m, a, b, t in _rows(A, B)]
 
 

@@ -98,20 +98,29 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 from envs import cli
 from envs.cli import ConfigError
 
 PY = sys.executable
 MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
+# Each kind's push-frame flag (the paper configs turn them all on); the paper's world-frame form of a kind
+# is its variant "<kind>_world". ours-depth is trained in the default frame only.
+FRAME_FLAG = {"ours": "dyn_push_frame", "ours-depth": "dyn_push_frame", "xyz": "xyz_push_frame",
+              "2d-multiview": "mv_push_frame"}
+WORLD_KINDS = ("ours", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=256, n2=160, n_var=32, n_novel=32, t1=96, t2=48, train_s=120, batch=8, steps=100000, episodes=48, control_shards=6,
+    "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, train_s=0, chunk_s=0, batch=8, steps=40000,
+                  eval_every=1000, patience=5, seeds=2, frames=2, episodes=50, control_shards=6,
                   push_frame=0, unroll=1, background=0, l2=0, mask_input=0, head_s2=0, bf16=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
-    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, train_s=25, batch=2, steps=60, episodes=3, control_shards=2,
+    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, train_s=25, chunk_s=0, batch=2, steps=60,
+                  eval_every=20, patience=2, seeds=1, frames=1, episodes=3, control_shards=2,
                   push_frame=0, unroll=1, background=0, l2=0, mask_input=0, head_s2=0, bf16=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
@@ -224,11 +233,25 @@ def _train_cfg(n_obj: int) -> str:
     return f"experiments/configs/paper_{n_obj}obj.py"
 
 
-def _model_overrides(out: str, sc: dict, n_obj: int, kind: str) -> list[str]:
-    extra = []                 # options beyond the paper, from --sizes
-    if sc.get("push_frame"):   # push_frame=1: ours' head and xyz in the push's frame
-        extra = {"ours": ["--config.model.dyn_push_frame=True"], "ours-depth": ["--config.model.dyn_push_frame=True"],
-                 "xyz": ["--config.model.xyz_push_frame=True"]}.get(kind, [])
+def variants(sc: dict, only: str = "") -> list[tuple[str, str, int]]:
+    """The trained models of a scale: (variant, kind, seed) for every kind, its world-frame form where
+    `frames` = 2 ("<kind>_world", WORLD_KINDS), and seeds 0..seeds-1. `only` (comma-separated variant
+    names, e.g. "ours,xyz_world") keeps those."""
+    names = [n for k in MODELS for n in ([k] + ([f"{k}_world"] if int(sc.get("frames", 1)) > 1 and k in WORLD_KINDS
+                                              else []))]
+    keep = [x for x in only.split(",") if x]
+    bad = sorted(set(keep) - set(names))
+    if bad:
+        raise ConfigError(f"--models: unknown variant(s) {', '.join(bad)}; variants: {','.join(names)}")
+    names = [n for n in names if not keep or n in keep]
+    return [(n, n[:-len("_world")] if n.endswith("_world") else n, s)
+            for n in names for s in range(int(sc.get("seeds", 1)))]
+
+
+def _model_overrides(out: str, sc: dict, n_obj: int, kind: str, world: bool = False) -> list[str]:
+    extra = []                 # the paper's world-frame head, and options beyond the paper, from --sizes
+    if world:                  # the paper configs work in the push's frame; "<kind>_world" is the paper's form
+        extra.append(f"--config.model.{FRAME_FLAG[kind]}=False")
     if int(sc.get("unroll", 1)) > 1 and kind in ("ours", "ours-depth"):   # unroll=U: teacher-forced unroll
         extra.append(f"--config.train.unroll={int(sc['unroll'])}")
     if sc.get("background") and kind in ("ours", "ours-depth"):   # background=1: rollouts keep the static scene
@@ -241,63 +264,80 @@ def _model_overrides(out: str, sc: dict, n_obj: int, kind: str) -> list[str]:
         extra.append("--config.model.dyn_strides=(2,2,2,1)")
     if sc.get("bf16") and kind in ("ours", "ours-depth"):   # bf16=1: bf16 compute (params, losses, Adam stay f32)
         extra.append("--config.model.compute_dtype=bfloat16")
+    name = f"{kind}_world" if world else kind
     return [f"--config.model.kind={kind}", f"--config.data.path={os.path.join(out, 'data', f'paper_{n_obj}obj')}",
-            f"--config.name=paper_{n_obj}obj_{kind}", *extra, *sc["extra_train"]]
+            f"--config.name=paper_{n_obj}obj_{name}", *extra, *sc["extra_train"]]
 
 
-def _workdir(out: str, n_obj: int, kind: str) -> str:
-    return os.path.join(out, "runs", f"{n_obj}obj_{kind}")
+def _workdir(out: str, n_obj: int, variant: str, seed: int = 0) -> str:
+    return os.path.join(out, "runs", f"{n_obj}obj_{variant}_s{seed}")
 
 
-def stage_train(out: str, sc: dict, n_objs=(1,), models=MODELS) -> None:
-    """All pending models (of the given settings) train at once on the GPU, each for the same wall-clock
-    budget; they share the GPU, so each gets a fraction of it (the same for every model of a setting)."""
+def _trained(out: str, n_obj: int, variant: str, seed: int = 0) -> bool:
+    return os.path.isfile(os.path.join(_workdir(out, n_obj, variant, seed), "final_metrics.json"))
+
+
+def stage_train(out: str, sc: dict, n_objs=(1,)) -> None:
+    """All pending models (of the given settings) train at once on the GPU, each until its validation
+    error has not fallen for `patience` evaluations (`eval_every` steps apart) or `steps`, keeping its
+    best checkpoint (`experiments.train`'s `eval.select`). `chunk_s` > 0 leaves every run checkpointed
+    after that many seconds (the next call resumes it); `train_s` > 0 ends every run after that many
+    seconds instead, with its best checkpoint so far (a budget cap: final_metrics.json says how it ended)."""
     jobs = []
-    for n_obj, kind in [(n, k) for n in n_objs for k in models]:
-        wd = _workdir(out, n_obj, kind)
-        if os.path.isfile(os.path.join(wd, "final_metrics.json")):
-            print(f"train {n_obj}obj {kind}: done, skipped")
-            continue
-        jobs.append(([PY, "-m", "experiments.train", "--config", _train_cfg(n_obj), "--workdir", wd,
-                      *_model_overrides(out, sc, n_obj, kind), f"--config.train.max_seconds={sc['train_s']}",
-                      f"--config.train.steps={sc['steps']}", f"--config.train.batch_size={sc['batch']}",
-                      "--config.eval.every=0", "--config.checkpoint.every=500", "--config.train.loader_workers=2"],
-                     os.path.join(out, "logs", f"train_{n_obj}obj_{kind}.log")))
+    for n_obj in n_objs:
+        for variant, kind, seed in variants(sc, sc.get("only", "")):
+            wd = _workdir(out, n_obj, variant, seed)
+            if _trained(out, n_obj, variant, seed):
+                print(f"train {n_obj}obj {variant} seed {seed}: done, skipped")
+                continue
+            jobs.append(([PY, "-m", "experiments.train", "--config", _train_cfg(n_obj), "--workdir", wd,
+                          *_model_overrides(out, sc, n_obj, kind, variant != kind), f"--config.seed={seed}",
+                          f"--config.train.max_seconds={sc['train_s']}", f"--config.train.chunk_seconds={sc['chunk_s']}",
+                          f"--config.train.steps={sc['steps']}", f"--config.train.batch_size={sc['batch']}",
+                          f"--config.eval.every={sc['eval_every']}", f"--config.train.patience={sc['patience']}",
+                          "--config.eval.num_views=(3,)" if sc.get("name") != "smoke" else "--config.eval.num_views=(2,)",
+                          f"--config.checkpoint.every={sc['eval_every']}", "--config.checkpoint.keep=2",
+                          "--config.train.loader_workers=2"],
+                         os.path.join(out, "logs", f"train_{n_obj}obj_{variant}_s{seed}.log")))
     _run_many(jobs)
 
 
-def _eval_job(out: str, sc: dict, n_obj: int, kind: str, tag: str, args: list[str]):
-    dest = os.path.join(out, "eval", f"{n_obj}obj_{kind}_{tag}")
+def _eval_job(out: str, sc: dict, n_obj: int, variant: str, kind: str, seed: int, tag: str, args: list[str]):
+    dest = os.path.join(out, "eval", f"{n_obj}obj_{variant}_s{seed}_{tag}")
     if os.path.isfile(os.path.join(dest, "eval.json")):
         print(f"eval {dest}: done, skipped")
         return None
-    return ([PY, "-m", "experiments.evaluate", "--config", _train_cfg(n_obj), *_model_overrides(out, sc, n_obj, kind),
-             "--checkpoint", _workdir(out, n_obj, kind), "--out", dest, "--batch-size", str(sc["eval_batch"]), *args],
-            os.path.join(out, "logs", f"eval_{n_obj}obj_{kind}_{tag}.log"))
+    # no --config.seed: every model is evaluated with the same views of the same examples (paired)
+    return ([PY, "-m", "experiments.evaluate", "--config", _train_cfg(n_obj),
+             *_model_overrides(out, sc, n_obj, kind, variant != kind),
+             "--checkpoint", _workdir(out, n_obj, variant, seed), "--out", dest, "--batch-size", str(sc["eval_batch"]),
+             *args], os.path.join(out, "logs", f"eval_{n_obj}obj_{variant}_s{seed}_{tag}.log"))
 
 
 def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
     """Every evaluation (of the given settings) at once (they share the GPU; each is one jitted pass)."""
     views = "2,1" if sc.get("name") == "smoke" else "3,1"
     jobs = []
-    for n_obj, kind in [(n, k) for n in n_objs for k in MODELS]:
-        if not os.path.isfile(os.path.join(_workdir(out, n_obj, kind), "final_metrics.json")):
-            print(f"eval {n_obj}obj {kind}: not trained, skipped")
-            continue
-        held = os.path.join(out, "data", f"test_{n_obj}obj")     # the held-out set, where made (DATASETS)
-        data = ["--data", held] if _complete_dataset(held) else []
-        extra = list(data)
-        if n_obj == 1 and _complete_dataset(os.path.join(out, "data", "novel")):
-            extra += ["--extra", f"novel={os.path.join(out, 'data', 'novel')}"]
-        if n_obj == 2 and _complete_dataset(os.path.join(out, "data", "varfinger")):
-            extra += ["--extra", f"varfinger={os.path.join(out, 'data', 'varfinger')}"]
-        jobs.append(_eval_job(out, sc, n_obj, kind, "gt", ["--views", views, "--boxes", "gt", *extra]))
-        if n_obj == 1:  # Table 3: detected boxes (the pose baselines take centres from ours' detector)
-            det = [] if kind in ("ours", "ours-depth") else ["--detector", _workdir(out, 1, "ours")]
-            if det and not os.path.isfile(os.path.join(_workdir(out, 1, "ours"), "final_metrics.json")):
+    for n_obj in n_objs:
+        for variant, kind, seed in variants(sc, sc.get("only", "")):
+            if not _trained(out, n_obj, variant, seed):
+                print(f"eval {n_obj}obj {variant} seed {seed}: not trained, skipped")
                 continue
-            jobs.append(_eval_job(out, sc, n_obj, kind, "detected",
-                                  ["--views", views.split(",")[0], "--boxes", "detected", "--multistep=false", *det, *data]))
+            held = os.path.join(out, "data", f"test_{n_obj}obj")     # the held-out set, where made (DATASETS)
+            data = ["--data", held] if _complete_dataset(held) else []
+            extra = list(data)
+            if n_obj == 1 and _complete_dataset(os.path.join(out, "data", "novel")):
+                extra += ["--extra", f"novel={os.path.join(out, 'data', 'novel')}"]
+            if n_obj == 2 and _complete_dataset(os.path.join(out, "data", "varfinger")):
+                extra += ["--extra", f"varfinger={os.path.join(out, 'data', 'varfinger')}"]
+            jobs.append(_eval_job(out, sc, n_obj, variant, kind, seed, "gt", ["--views", views, "--boxes", "gt", *extra]))
+            if n_obj == 1:  # Table 3: detected boxes (the pose baselines take centres from ours' detector, same seed)
+                det = [] if kind in ("ours", "ours-depth") else ["--detector", _workdir(out, 1, "ours", seed)]
+                if det and not _trained(out, 1, "ours", seed):
+                    continue
+                jobs.append(_eval_job(out, sc, n_obj, variant, kind, seed, "detected",
+                                      ["--views", views.split(",")[0], "--boxes", "detected", "--multistep=false",
+                                       *det, *data]))
     _run_many([j for j in jobs if j is not None])
 
 
@@ -442,6 +482,88 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
             print(f"bench {name} FAILED: {str(e).splitlines()[0]}", flush=True)
 
 
+# (reference A, model B) pairs of the tables: B - A < 0 means B is better
+PAIRS = (("xyz", "ours"), ("2d-multiview", "ours"), ("ours-depth", "ours"), ("xyz", "ours-depth"),
+         ("ours_world", "ours"), ("xyz_world", "xyz"), ("2d-multiview_world", "2d-multiview"),
+         ("xyz_world", "ours_world"), ("xyz", "2d-multiview"))
+
+
+def _errors(out: str, n_obj: int, variant: str, tag: str) -> list[str]:
+    """errors.npz of every seed of `variant` evaluated with `tag` (gt | detected)."""
+    d = os.path.join(out, "eval")
+    if not os.path.isdir(d):
+        return []
+    pre = f"{n_obj}obj_{variant}_s"
+    return sorted(os.path.join(d, x, "errors.npz") for x in os.listdir(d)
+                  if x.startswith(pre) and x.endswith(f"_{tag}") and x[len(pre):-len(tag) - 1].isdigit()
+                  and os.path.isfile(os.path.join(d, x, "errors.npz")))
+
+
+def _keep_metric(m: str) -> bool:
+    return ("single step" in m and ("trans_mm" in m or "rot_deg" in m)) or ("push 5" in m and "trans_mm" in m)
+
+
+def tables(out: str, n_obj: int) -> str:
+    """Markdown of the trained models at one object count: steps each needed, each variant's mean error
+    per seed, and the paired 95% intervals of PAIRS (errors averaged over seeds, `compare.compare_groups`);
+    written to OUT/report/tables_<n>obj.md (and .json)."""
+    from experiments.compare import compare_groups, load, paired, seed_mean, _rows
+    lines, rows_json = [f"# {n_obj} object(s): held-out test sets", ""], {}
+    runs = os.path.join(out, "runs")
+    names = sorted({d[len(f"{n_obj}obj_"):].rsplit("_s", 1)[0] for d in os.listdir(runs)
+                    if d.startswith(f"{n_obj}obj_")}) if os.path.isdir(runs) else []
+    lines += ["## Training (validation-selected checkpoints)", "",
+              "| model | seed | selected step | steps run | ended by | validation mm |", "|---|---|---|---|---|---|"]
+    for v in names:
+        for seed in range(16):
+            f = os.path.join(_workdir(out, n_obj, v, seed), "final_metrics.json")
+            if os.path.isfile(f):
+                with open(f) as fh:
+                    fm = json.load(fh)
+                lines.append(f"| {v} | {seed} | {fm['step']} | {fm.get('steps_run', fm['step'])} | "
+                             f"{fm.get('stopped', '?')} | {fm['trans_mm']:.2f} |")
+    for tag in ("gt", "detected"):
+        have = {v: _errors(out, n_obj, v, tag) for v in names}
+        have = {v: p for v, p in have.items() if p}
+        if not have:
+            continue
+        lines += ["", f"## Boxes: {tag}", "", "| model | metric | per seed | mean |", "|---|---|---|---|"]
+        for v, paths in have.items():
+            per = [load(p) for p in paths]
+            for k in sorted(per[0]):
+                if k.count("|") == 3 and k.split("|")[2] == "single" and k.split("|")[3] in ("trans_mm", "rot_deg"):
+                    ms = [float(np.mean(r[k])) for r in per if k in r]
+                    lines.append(f"| {v} | {k} | {', '.join(f'{m:.2f}' for m in ms)} | {np.mean(ms):.2f} |")
+        lines += ["", "| A | B | metric | A | B | B / A | B - A | 95% interval | seeds |", "|---|---|---|---|---|---|---|---|---|"]
+        for a, b in PAIRS:
+            if a in have and b in have:
+                for r in compare_groups(have[a], have[b]):
+                    if _keep_metric(r["metric"]):
+                        rows_json.setdefault(tag, []).append(dict(a=a, b=b, **r))
+                        lines.append(f"| {a} | {b} | {r['metric']} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | "
+                                     f"{r['mean_b'] / r['mean_a']:.2f} | {r['diff']:+.2f} | "
+                                     f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {len(have[a])}, {len(have[b])} |")
+        if tag == "gt":   # eqs. 2-4's temporal skip connections against feeding the crops back
+            for v in ("ours", "ours-depth", "ours_world"):
+                if v in have:
+                    A = seed_mean(have[v])
+                    for m, x, y, t in _rows(A, None):
+                        if "no skip" in m and "trans_mm" in m:
+                            r = paired(x, y, t)
+                            rows_json.setdefault("skip", []).append(dict(model=v, metric=m, **r))
+                            lines.append(f"| {v} skip | {v} no skip | {m} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | "
+                                         f"{r['mean_b'] / r['mean_a']:.2f} | {r['diff']:+.2f} | "
+                                         f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {len(have[v])} |")
+    text = "\n".join(lines) + "\n"
+    dest = os.path.join(out, "report")
+    os.makedirs(dest, exist_ok=True)
+    with open(os.path.join(dest, f"tables_{n_obj}obj.md"), "w") as f:
+        f.write(text)
+    with open(os.path.join(dest, f"tables_{n_obj}obj.json"), "w") as f:
+        json.dump(rows_json, f, indent=1)
+    return text
+
+
 def stage_report(out: str, sc: dict) -> None:
     evals = sorted(os.path.join(out, "eval", d) for d in os.listdir(os.path.join(out, "eval"))
                    if os.path.isfile(os.path.join(out, "eval", d, "eval.json"))) if os.path.isdir(
@@ -460,6 +582,7 @@ def stage_report(out: str, sc: dict) -> None:
         json.dump(finals, f, indent=2)
     for n_obj in (1, 2):
         control_table(out, n_obj)
+        tables(out, n_obj)
 
 
 STAGES = {
@@ -481,15 +604,17 @@ STAGES = {
     "control2": lambda o, s: stage_control(o, s, (2,), ("ours", "xyz")),
     "control_mjx": lambda o, s: stage_control(o, s, (1, 2), ("mjx",)),
     "report": stage_report,
+    "tables": lambda o, s: [print(tables(o, n)) for n in (1, 2)],
 }
 
 
 def main(argv) -> None:
-    args = {"out": "runs/repro", "stages": ",".join(STAGES), "scale": "paper", "sizes": ""}
+    args = {"out": "runs/repro", "stages": ",".join(STAGES), "scale": "paper", "sizes": "", "models": ""}
     it = iter(argv)
     for a in it:
         if not a.startswith("--") or a[2:].split("=")[0] not in args:
-            raise ConfigError(f"unknown argument {a!r}; use --out DIR --stages a,b --scale paper|smoke --sizes k=v,...")
+            raise ConfigError(f"unknown argument {a!r}; use --out DIR --stages a,b --scale paper|smoke --sizes k=v,... "
+                              f"--models v1,v2")
         k, _, v = a[2:].partition("=")
         args[k] = v or next(it, "")
     if args["scale"] not in SCALES:
@@ -498,7 +623,7 @@ def main(argv) -> None:
     for s in stages:
         if s not in STAGES:
             raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(STAGES)}")
-    sc = dict(SCALES[args["scale"]], name=args["scale"])
+    sc = dict(SCALES[args["scale"]], name=args["scale"], only=args["models"])
     int_sizes = [n for n, x in sc.items() if isinstance(x, int) and not isinstance(x, bool)]
     for kv in [x for x in args["sizes"].split(",") if x]:   # e.g. --sizes train_s=90,episodes=24
         k, _, v = kv.partition("=")
@@ -508,6 +633,7 @@ def main(argv) -> None:
             sc[k] = int(v)
         except ValueError:
             raise ConfigError(f"--sizes: {k}={v!r} is not an integer") from None
+    variants(sc, sc["only"])   # an unknown --models name fails here, before any stage runs
     out = args["out"]
     os.makedirs(out, exist_ok=True)
     # every child shares one persistent XLA cache: a stage rerun after a cut, or a later call on the same

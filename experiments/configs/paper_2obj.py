@@ -17,9 +17,17 @@ def get_config():
     c.data.generator_config = "envs/configs/paper_2obj.py"
     c.data.n_objects = 2
     c.model.crop_scale = 1.5
-    c.model.action_gain = 4.0   # action fields vs memory channels (measured on quickstart: 0.76x -> 0.50x)
-    c.train.steps = 30000
+    c.model.action_gain = 4.0   # action fields vs memory channels (docs/RESULTS.md)
+    # Every kind works in the push's frame (each push turned to run along +x, the motion turned back:
+    # exact on a level table). The paper's world-frame forms: --config.model.dyn_push_frame=False (ours,
+    # ours-depth), xyz_push_frame=False (xyz), mv_push_frame=False (2d-multiview).
+    c.model.dyn_push_frame = True
+    c.model.xyz_push_frame = True
+    c.model.mv_push_frame = True
+    c.train.steps = 40000      # an upper bound: validation decides when to stop
     c.train.batch_size = 8
+    c.train.patience = 5        # stop once 5 validation evaluations in a row found no new best
+    c.eval.every = 1000         # validation (the dataset's own test split); the best checkpoint is kept
     c.train.num_views = 3
     c.eval.num_views = (3, 1)
     return c

@@ -191,7 +191,27 @@ def test_validation_selection_and_patience(data, tmp_path):
     work, ckdir = run_dirs(wd)
     assert ckdir == os.path.join(wd, BEST)
     template = TL.create_train_state(T.build_model_config(cfg), T.build_train_config(cfg), 0)
-    assert int(restore_latest(ckdir, template).step) == 5
+    best = restore_latest(ckdir, template)
+    assert int(best.step) == 5
+
+    # the run moves between machines in parts: bounded size, checked, the same arrays back
+    from experiments.checkpoint import export_parts, import_parts
+    paths = export_parts(wd, str(tmp_path / "parts"), part_mib=0.25)
+    parts = [p for p in paths if ".part" in p and not p.endswith(".json")]
+    assert len(parts) >= 2 and all(os.path.getsize(p) <= 0.25 * 2 ** 20 for p in parts)
+    moved = import_parts(str(tmp_path / "parts"), str(tmp_path / "moved"))
+    assert run_dirs(moved)[1] == os.path.join(moved, BEST)
+    back = restore_latest(run_dirs(moved)[1], template)
+    for x, y in zip(jax.tree.leaves(best.params.variables), jax.tree.leaves(back.params.variables)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert int(restore_latest(os.path.join(moved, "checkpoints"), template).step) == 10
+    with open(parts[1], "r+b") as f:                   # one flipped byte: refused before anything is written
+        b = f.read(1)
+        f.seek(0)
+        f.write(bytes([b[0] ^ 1]))
+    with pytest.raises(ConfigError, match="damaged part"):
+        import_parts(str(tmp_path / "parts"), str(tmp_path / "moved2"))
+    assert not os.path.exists(tmp_path / "moved2")
 
 
 def test_selection_keeps_the_lowest_validation_error(data, tmp_path):
