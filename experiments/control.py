@@ -2,8 +2,12 @@
 
     python -m experiments.control --config experiments/configs/control_1obj.py --config.model=analytic --out /tmp/ctl1
     python -m experiments.control --config experiments/configs/control_2obj.py --config.model=analytic,mjx --out /tmp/ctl2
-    python -m experiments.control --config experiments/configs/control_1obj.py --config.model=ours --checkpoint WORKDIR
+    python -m experiments.control --config experiments/configs/control_1obj.py --checkpoint WORKDIR
     python -m experiments.control --config experiments/configs/control_2obj.py --out /tmp/ctl2 --merge /tmp/ctl1
+
+With --checkpoint, the checkpoint's own kind runs (its config.json) and labels the results; a
+`--config.model` that names another learned kind is an error (`resolve_models`). Without it, the
+config's reference model runs ('analytic' by default). The output folder is printed at the start and the end.
 
 Per episode (seed (config.seed, episode)): a fresh scene (envs.scene.build_scene), random goals 10-25 cm
 from the objects (inside the workspace and reachable), 1 or 3 random cameras of the 27. Each step renders
@@ -51,7 +55,7 @@ from gphys_jax import mpc  # noqa: E402
 from gphys_jax.model import ROLLOUT_COMPOSE_DTYPES  # noqa: E402
 
 __all__ = ["wilson_interval", "validate_config", "sample_goals", "project_points", "draw_marker", "planner_config_from",
-           "load_model", "make_model", "run_episode", "run", "merge_results", "write_table4", "main", "REFERENCE_MODELS"]
+           "override_flag", "checkpoint_kind", "resolve_models", "load_model", "make_model", "run_episode", "run", "merge_results", "write_table4", "main", "REFERENCE_MODELS"]
 
 REFERENCE_MODELS = ("analytic", "mjx")
 
@@ -188,8 +192,63 @@ def planner_config_from(cfg, model: str) -> mpc.PlannerConfig:
         reach_center=tuple(float(x) for x in _arm.ARM_BASE_POS[:2]), reach_radius=tuple(p.reach_radius))
 
 
+def override_flag(key: str, value) -> str:
+    """`--config.KEY=VALUE` as a command-line word that pastes into bash as is: tuples without spaces,
+    quoted where the shell would read a character (e.g. the parentheses of a tuple)."""
+    import shlex
+    if isinstance(value, (tuple, list)):
+        value = "(" + ",".join(str(v) for v in value) + ("," if len(value) == 1 else "") + ")"
+    return shlex.quote(f"--config.{key}={value}")
+
+
 # ----------------------------------------------------------------------------------------------
 # models
+
+
+def checkpoint_kind(checkpoint: str) -> str:
+    """The model kind ('ours', 'xyz', ...) an experiments.train workdir (or its checkpoint folder) was
+    trained as, from its config.json; a ConfigError when it has none."""
+    from experiments import checkpoint as ck
+    if checkpoint is None or not os.path.isdir(checkpoint):
+        raise cli.ConfigError(f"--checkpoint must be a training workdir, got {checkpoint!r}")
+    work, _ = ck.run_dirs(checkpoint)
+    tconf = ck.run_config(work)
+    if tconf is None:
+        raise cli.ConfigError(f"{work} has no config.json (not an experiments.train workdir)")
+    return str(tconf.model.kind)
+
+
+def resolve_models(cfg, checkpoint: str | None, explicit: bool) -> list[str]:
+    """The model names to run -> list[str], set into `cfg.model` (comma-separated).
+
+    With a checkpoint, its own kind runs and labels the results: `config.model` given on the command
+    line (`explicit`) may name it and reference models; a learned kind other than the checkpoint's is
+    a ConfigError naming both, as is a list of reference models only (the checkpoint would go unused).
+    Without `explicit`, the config file's choice is replaced by the checkpoint's kind. Without a
+    checkpoint, only reference models (REFERENCE_MODELS) can run.
+    """
+    names = [m.strip() for m in str(cfg.model).split(",") if m.strip()]
+    if checkpoint is None:
+        for m in names:
+            if m not in REFERENCE_MODELS:
+                raise cli.ConfigError(f"model {m!r} needs --checkpoint DIR (reference models: {', '.join(REFERENCE_MODELS)})")
+        return names
+    kind = checkpoint_kind(checkpoint)
+    if explicit:
+        learned = [m for m in names if m not in REFERENCE_MODELS]
+        for m in learned:
+            if m != kind:
+                raise cli.ConfigError(f"--config.model names {m!r} but {checkpoint} holds a {kind!r} model: "
+                                      f"drop --config.model or pass {override_flag('model', kind)}")
+        if not learned:
+            raise cli.ConfigError(f"--config.model={cfg.model} runs no learned model, so --checkpoint {checkpoint} "
+                                  f"would go unused: pass {override_flag('model', ','.join(names + [kind]))} "
+                                  f"or drop --checkpoint")
+    else:
+        names = [kind]
+    with cfg.unlocked():
+        cfg.model = ",".join(names)
+    return names
 
 
 def load_model(checkpoint: str):
@@ -289,12 +348,14 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
             return None, mpc.mjx_rollout(sim)
         return Model(name, None, None, lambda scene, obs: _gt_state(scene), per_episode)
     params, perceive_fn, rollout_fn = load_model(checkpoint)
+    if params.config.kind != name:
+        raise cli.ConfigError(f"model {name!r} asked for, but {checkpoint} holds a {params.config.kind!r} model")
     params = planner_model_overrides(params, cfg.planner)
     O = params.config.num_objects
     hw = tuple(int(x) for x in cfg.image_size)
     if tuple(params.config.image_hw) != hw:
         raise cli.ConfigError(f"the model in {checkpoint} was trained on {tuple(params.config.image_hw)} images; "
-                              f"the config renders {hw}: pass --config.image_size={tuple(params.config.image_hw)}")
+                              f"the config renders {hw}: pass {override_flag('image_size', params.config.image_hw)}")
 
     def perceive(scene, obs):
         pos, quat = scene.object_poses()
@@ -584,11 +645,13 @@ def merge_results(parts: list[dict], out: str) -> dict:
 def main(argv=None):
     cfg, extra = cli.parse_args(argv if argv is not None else [], {"out": None, "checkpoint": None, "merge": None,
                                                                    "no_progress": False})
-    for m in str(cfg.model).split(","):
-        m = m.strip()
-        if m not in REFERENCE_MODELS and extra["checkpoint"] is None:
-            raise cli.ConfigError(f"model {m!r} needs --checkpoint DIR (reference models: {', '.join(REFERENCE_MODELS)})")
+    argv = list(argv if argv is not None else [])
+    explicit = any(a == "--config.model" or a.startswith("--config.model=") for a in argv)
+    names = resolve_models(cfg, extra["checkpoint"], explicit)
     out = extra["out"] or os.path.join("runs", f"control_{cfg.n_objects}obj")
+    src = f"learned: {extra['checkpoint']}" if extra["checkpoint"] else "reference, no --checkpoint"
+    print(f"control: models {', '.join(names)} ({src}); {cfg.episodes} episodes, {cfg.n_objects} object(s); "
+          f"writing to {os.path.abspath(out)}", flush=True)
     res = run(cfg, out, extra["checkpoint"], progress=not extra["no_progress"])
     results = [res]
     for d in (extra["merge"] or "").split(","):
@@ -603,6 +666,7 @@ def main(argv=None):
         print(f"{name}: success {a['successes']}/{a['episodes']} = {a['success_rate']:.2f} "
               f"[{a['wilson95'][0]:.2f}, {a['wilson95'][1]:.2f}], final dist {a['mean_final_dist'] * 100:.1f} cm, "
               f"plan {a['plan_s_median'] * 1e3:.1f} ms/step")
+    print(f"control: wrote {os.path.join(os.path.abspath(out), 'results.json')} and table4.md")
 
 
 if __name__ == "__main__":

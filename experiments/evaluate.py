@@ -3,7 +3,7 @@
     python -m experiments.evaluate --config experiments/configs/paper_1obj.py --checkpoint runs/paper_1obj \\
         [--data DIR] [--out DIR] [--views 3,1] [--boxes gt|detected] [--extra novel=data/novel,...]
         [--detector WORKDIR [--detector-config CFG.py]] [--max-examples N] [--batch-size B] [--figures 3]
-        [--multistep=false]
+        [--multistep=false] [--no_progress]
 
 Over the WHOLE test split of `--data` (default `config.data.path`; `--max-examples` subsamples only
 when asked), jitted per batch:
@@ -198,8 +198,11 @@ def _head(tree, n: int):
 
 
 def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_examples: int = 0,
-                det_params=None) -> dict:
-    """Per-example single-step errors over the test split -> summaries (+ detection metrics)."""
+                det_params=None, progress: bool = False) -> dict:
+    """Per-example single-step errors over the test split -> summaries (+ detection metrics);
+    `progress`: a tqdm bar over the batches."""
+    from tqdm import tqdm
+
     from gphys_jax import metrics as mx
     from gphys_jax import model as M
     n_all = len(ds)
@@ -210,7 +213,9 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "obj_box", "obj_valid")}
     mask_iou, n_gt_mask = 0.0, 0
     size = min(batch_size, len(ids))                          # every batch padded to this: one compilation
-    for bi, s in enumerate(range(0, len(ids), batch_size)):
+    starts = range(0, len(ids), batch_size)
+    for bi, s in enumerate(tqdm(starts, desc=f"single step, {num_views} views", disable=not progress,
+                                dynamic_ncols=True, leave=False)):
         b = ds.make_batch(ids[s:s + batch_size], num_views, np.random.default_rng([seed, 1, bi]), with_view=False)
         n = len(b["dp"])
         out = _head(jax.device_get(_single_fn(params, det_params, _pad_rows({k: b[k] for k in _MODEL_KEYS}, size))), n)
@@ -271,8 +276,11 @@ def initial_observation(ds, a: dict, i: int, num_views: int, seed: int, t: int =
 
 
 def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_trajectories: int = 0,
-               det_params=None, n_figure: int = 3) -> dict:
-    """Unroll from each test trajectory's t = 0 observation -> per-step summaries and figure examples."""
+               det_params=None, n_figure: int = 3, progress: bool = False) -> dict:
+    """Unroll from each test trajectory's t = 0 observation -> per-step summaries and figure examples;
+    `progress`: a tqdm bar over the batches."""
+    from tqdm import tqdm
+
     from gphys_jax import metrics as mx
     from gphys_jax.unroll import rollout_mode
     cfg = params.config
@@ -285,7 +293,8 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     figs = []
     grid = ds.manifest["grid"]
     size = min(batch_size, n)                                 # every batch padded to this: one compilation
-    for s in range(0, n, batch_size):
+    for s in tqdm(range(0, n, batch_size), desc=f"multi-step, {num_views} views", disable=not progress,
+                  dynamic_ncols=True, leave=False):
         ids = range(s, min(n, s + batch_size))
         cols = {k: [] for k in ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ")}
         acts, gp, gq = [], [], []
@@ -346,8 +355,11 @@ def _dataset_label(ds) -> str:
 def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = None, views=None,
                         boxes: str | None = None, extra: dict | None = None, batch_size: int = 0,
                         max_examples: int = 0, n_figure: int = 3, detector=None, multistep: bool = True,
-                        log=print) -> dict:
-    """The library behind the CLI: evaluate, write eval.json + eval.md + PNGs in `out`, return the results."""
+                        log=print, progress: bool = True) -> dict:
+    """The library behind the CLI: evaluate, write eval.json + eval.md + PNGs in `out`, return the results.
+
+    A number of views in `views` above a test set's cameras is a ConfigError (before any evaluation);
+    `progress`: tqdm bars over each evaluation's batches."""
     from envs.dataset import Dataset, DatasetError
     from experiments import report
     from experiments.train import _expect
@@ -370,6 +382,10 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
         except DatasetError as e:
             raise ConfigError(f"test set {path}: {e}") from None
         sets[label or _dataset_label(ds)] = ds
+    for label, ds in sets.items():
+        if max(views) > ds.n_cameras:
+            raise ConfigError(f"--views {max(views)}: the {label} set {ds.path} has {ds.n_cameras} cameras "
+                              f"(ask for 1 to {ds.n_cameras})")
     os.makedirs(out, exist_ok=True)
     res = {"meta": {"kind": cfg.kind, "boxes": cfg.boxes, "n_objects": cfg.num_objects, "config_name": config.name,
                     "checkpoint": os.path.abspath(checkpoint), "step": step, "seed": int(config.seed),
@@ -381,11 +397,8 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
         d = res["datasets"][label] = {"path": os.path.abspath(ds.path), "n_trajectories": ds.n_trajectories,
                                       "n_examples": len(ds), "single_step": {}, "multistep": {}, "detection": {}}
         for v in views:
-            if v > ds.n_cameras:
-                log(f"{label}: skipping {v} views (the set has {ds.n_cameras} cameras)")
-                continue
             t0 = time.time()
-            s = single_step(params, ds, v, bs, seed, max_examples, det_params)
+            s = single_step(params, ds, v, bs, seed, max_examples, det_params, progress)
             per_example.update({f"{label}|{v}|single|{k}": a for k, a in s.pop("_per_example").items()})
             if "detection" in s:
                 d["detection"][str(v)] = s.pop("detection")
@@ -395,7 +408,7 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
                 f"examples; gain along the true motion {s['gain']['gain']:.2f} ({time.time() - t0:.1f} s)")
             if multistep:
                 m, figs = multi_step(params, ds, v, bs, seed, max_examples and max(1, max_examples // ds.n_steps),
-                                     det_params, n_figure if v == views[0] else 0)
+                                     det_params, n_figure if v == views[0] else 0, progress)
                 per_example.update({f"{label}|{v}|multi|{k}": a for k, a in m.pop("_per_example").items()})
                 d["multistep"][str(v)] = m
                 if figs:
@@ -427,7 +440,7 @@ def main(argv) -> None:
     config, ex = cli.parse_args(argv, extra={"checkpoint": None, "data": None, "out": None, "views": None,
                                              "boxes": None, "extra": None, "batch-size": 0, "max-examples": 0,
                                              "figures": 3, "detector": None, "detector-config": None,
-                                             "multistep": True})
+                                             "multistep": True, "no_progress": False})
     if not ex["checkpoint"]:
         raise ConfigError("missing --checkpoint DIR (a training workdir or its checkpoints/ folder)")
     if ex["boxes"] not in (None, "gt", "detected"):
@@ -462,7 +475,8 @@ def main(argv) -> None:
     out = ex["out"] or os.path.join(workdir, f"eval_{boxes}")
     evaluate_checkpoint(config, ex["checkpoint"], out, data=ex["data"], views=views, boxes=ex["boxes"],
                         extra=extra, batch_size=int(ex["batch-size"]), max_examples=int(ex["max-examples"]),
-                        n_figure=int(ex["figures"]), detector=detector, multistep=bool(ex["multistep"]))
+                        n_figure=int(ex["figures"]), detector=detector, multistep=bool(ex["multistep"]),
+                        progress=not ex["no_progress"])
 
 
 if __name__ == "__main__":

@@ -6,12 +6,12 @@
 2. trains the quickstart 'ours' model (experiments/configs/quickstart.py) with Orbax checkpoints;
 3. evaluates it on the held-out split against the zero-motion baseline (single step, 2 and 1 views;
    multi-step with and without temporal skip connections) and writes tables and figures to
-   `<workdir>/eval_gt/` (eval.md, eval.json, PNGs).
+   `<workdir>/eval_gt/` (eval.md, eval.json, PNGs); the line it ends with is eval.md's headline number
+   (single-step translation error, 2 views) beside zero motion's.
 Running it again resumes or skips what is already done.
 """
 from __future__ import annotations
 
-import json
 import os
 import sys
 
@@ -30,16 +30,24 @@ def main(argv) -> None:
     final_path = os.path.join(workdir, "final_metrics.json")
     if os.path.isfile(final_path):
         print(f"quickstart: {workdir} already trained (delete it to retrain)")
-        with open(final_path) as f:
-            final = json.load(f)
     else:
-        final = train.train(config, workdir)
+        train.train(config, workdir)
     out = os.path.join(workdir, "eval_gt")
-    evaluate.evaluate_checkpoint(config, workdir, out, views=list(config.eval.num_views), boxes="gt",
-                                 n_figure=2)
-    print(f"\nquickstart done: held-out single-step translation error {final['trans_mm']:.2f} mm "
-          f"(zero-motion baseline {final['zero_motion_trans_mm']:.2f} mm), rotation {final['rot_deg']:.2f} deg "
-          f"(zero motion {final['zero_motion_rot_deg']:.2f}).\nTables and figures: {out}/eval.md")
+    print(f"quickstart: evaluating {workdir}; tables and figures go to {out}", flush=True)
+    res = evaluate.evaluate_checkpoint(config, workdir, out, views=list(config.eval.num_views), boxes="gt",
+                                       n_figure=2)
+    print("\n" + headline(res, out))
+
+
+def headline(res: dict, out: str) -> str:
+    """The quickstart's one number: the first test set's single-step translation error at the first
+    number of views, as eval.md in `out` tables it (the same rounding), beside zero motion's."""
+    label, d = next(iter(res["datasets"].items()))
+    v = str(res["meta"]["views"][0])
+    s = d["single_step"][v]
+    return (f"quickstart done: single-step translation error {s['trans_mm']['mean']:.2f} mm against "
+            f"{s['zero_trans_mm']['mean']:.2f} mm for zero motion ({label} set, {v} views, "
+            f"{s['trans_mm']['n']} examples): {os.path.join(out, 'eval.md')}")
 
 
 if __name__ == "__main__":

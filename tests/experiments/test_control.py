@@ -24,13 +24,16 @@ def test_project_points_centre():
     assert ok.all()
 
 
-def test_one_episode_closed_loop_writes_results(tmp_path):
+def test_one_episode_closed_loop_writes_results(tmp_path, capsys):
     out = str(tmp_path / "ctl")
     argv = ["--config", "experiments/configs/control_1obj.py", "--config.model=analytic", "--config.episodes=1",
             "--config.image_size=(64,64)", "--config.num_views=1", "--config.max_steps=3",
             "--config.num_videos=1", "--config.planner.num_candidates=128", "--config.settle_s=0.2",
             "--out", out, "--no_progress"]
     control.main(argv)
+    printed = capsys.readouterr().out.splitlines()
+    assert f"writing to {out}" in printed[0] and "analytic (reference, no --checkpoint)" in printed[0]
+    assert printed[-1] == f"control: wrote {os.path.join(out, 'results.json')} and table4.md"
     res = json.load(open(os.path.join(out, "results.json")))
     agg = res["aggregate"]["analytic"]
     assert agg["episodes"] == 1 and 0.0 <= agg["success_rate"] <= 1.0
@@ -48,6 +51,64 @@ def test_config_errors():
         control.main(["--config", "experiments/configs/control_1obj.py", "--config.model=ours"])   # no checkpoint
     with pytest.raises(ConfigError):
         control.main(["--config", "experiments/configs/control_2obj.py", "--config.planner.method=foo"])
+
+
+def _fake_workdir(path, kind):
+    """A folder with the config.json an experiments.train run of `kind` writes (enough for the model
+    choice; no checkpoint)."""
+    os.makedirs(path)
+    json.dump({"model": {"kind": kind}, "data": {"image_size": [64, 64]}}, open(os.path.join(path, "config.json"), "w"))
+    return str(path)
+
+
+def _pasted(fix: str) -> list[str]:
+    """A suggested fix as bash reads it: a syntax error fails (bash -n), else the words bash passes on."""
+    import shlex
+    import subprocess
+    p = subprocess.run(["bash", "-n", "-c", f"python -m experiments.control {fix}"], capture_output=True, text=True)
+    assert p.returncode == 0, (fix, p.stderr)
+    return shlex.split(fix)
+
+
+def test_checkpoint_runs_its_own_kind_and_disagreeing_models_are_errors(tmp_path):
+    from envs import cli
+    from envs.cli import ConfigError
+    wd = _fake_workdir(tmp_path / "xyz_run", "xyz")
+    base = ["--config", "experiments/configs/control_1obj.py"]
+    cfg, _ = cli.parse_args(base)
+    assert cfg.model == "analytic"                                  # the config file's default ...
+    assert control.resolve_models(cfg, wd, explicit=False) == ["xyz"] and cfg.model == "xyz"   # ... yields
+    cfg, _ = cli.parse_args(base + ["--config.model=analytic,xyz"])
+    assert control.resolve_models(cfg, wd, explicit=True) == ["analytic", "xyz"]
+    cfg, _ = cli.parse_args(base)
+    assert control.resolve_models(cfg, None, explicit=False) == ["analytic"]      # no checkpoint: reference
+    cfg, _ = cli.parse_args(base + ["--config.model=ours"])
+    with pytest.raises(ConfigError, match=r"names 'ours' but .*xyz_run holds a 'xyz' model") as e:
+        control.resolve_models(cfg, wd, explicit=True)
+    fix = str(e.value).split("pass ")[1]
+    c2, _ = cli.parse_args(base + _pasted(fix))
+    assert control.resolve_models(c2, wd, explicit=True) == ["xyz"]
+    cfg, _ = cli.parse_args(base + ["--config.model=analytic"])
+    with pytest.raises(ConfigError, match="would go unused") as e:
+        control.resolve_models(cfg, wd, explicit=True)
+    fix = str(e.value).split("pass ")[1].split(" or drop")[0]
+    c2, _ = cli.parse_args(base + _pasted(fix))
+    assert control.resolve_models(c2, wd, explicit=True) == ["analytic", "xyz"]
+    with pytest.raises(ConfigError, match="names 'ours' but"):                   # main checks before any episode
+        control.main(base + ["--config.model=ours", "--checkpoint", wd, "--out", str(tmp_path / "o")])
+    assert not os.path.exists(tmp_path / "o")
+
+
+def test_suggested_overrides_paste_into_bash():
+    from envs import cli
+    flag = control.override_flag("image_size", (64, 64))
+    c, _ = cli.parse_args(["--config", "experiments/configs/control_1obj.py", *_pasted(flag)])
+    assert tuple(c.image_size) == (64, 64)
+    assert _pasted(control.override_flag("model", "xyz")) == ["--config.model=xyz"]
+    import subprocess
+    bad = subprocess.run(["bash", "-n", "-c", "python -m experiments.control --config.image_size=(64, 64)"],
+                         capture_output=True, text=True)
+    assert bad.returncode != 0                                      # what the old hint printed
 
 
 def test_planner_compute_dtype_switch():

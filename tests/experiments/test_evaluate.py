@@ -179,6 +179,33 @@ def test_evaluate_cli_bad_input_is_one_line(tiny_run):
     assert p.returncode == 2 and "--boxes" in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run(base, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "--checkpoint" in p.stderr
+    from envs.dataset import Dataset
+    n_cam = Dataset(str(data), "test").n_cameras
+    p = subprocess.run(base + [f"--config.data.path={data}", "--checkpoint", str(wd), "--views", f"{n_cam + 1},1",
+                               "--out", str(wd / "eval_too_many_views")], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and f"--views {n_cam + 1}: the test set" in err[0] and f"has {n_cam} cameras" in err[0], err
+    assert not (wd / "eval_too_many_views").exists()
+
+
+def test_quickstart_headline_is_the_number_eval_md_shows(tiny_run, tmp_path, capsys):
+    """The quickstart's last line is eval.md's single-step translation error (first set, first views,
+    the same rounding); evaluation draws a progress bar per evaluation."""
+    from envs import cli
+    from experiments import evaluate as ev
+    from experiments import quickstart
+    data, wd = tiny_run
+    config, _ = cli.parse_args(["--config", "experiments/configs/tiny.py", f"--config.data.path={data}"])
+    out = tmp_path / "eval"
+    res = ev.evaluate_checkpoint(config, str(wd), str(out), views=[1], multistep=False, n_figure=0,
+                                 log=lambda *a: None, progress=True)
+    assert "single step, 1 views" in capsys.readouterr().err                     # the tqdm bar
+    line = quickstart.headline(res, str(out))
+    mean = res["datasets"]["test"]["single_step"]["1"]["trans_mm"]["mean"]
+    assert f"translation error {mean:.2f} mm" in line and line.endswith(str(out / "eval.md"))
+    row = next(r for r in (out / "eval.md").read_text().splitlines() if "position (mm)" in r)
+    assert f"{mean:.2f} ±" in row, row
 
 
 def test_paper_numbers_and_settings():
