@@ -69,7 +69,8 @@ def _rows(A: dict, B: dict | None):
         traj = A[f"{label}|{views}|{kind}|traj"]
         if B is None:                      # one run: its other rollout variants (B) vs skip (A)
             if kind == "multi" and metric in ("skip_trans_mm", "skip_rot_deg"):
-                for var, name in (("noskip", "no skip"), ("skip_bg", "skip + background")):
+                for var, name in (("noskip", "no skip"), ("skip_bg", "skip + background"),
+                                  ("skip_gtmask", "skip, gt masks")):
                     other = k.replace("|skip_", f"|{var}_")
                     if other in A:
                         for t in range(A[k].shape[1]):

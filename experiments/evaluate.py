@@ -3,7 +3,7 @@
     python -m experiments.evaluate --config experiments/configs/paper_1obj.py --checkpoint runs/paper_1obj \\
         [--data DIR] [--out DIR] [--views 3,1] [--boxes gt|detected] [--extra novel=data/novel,...]
         [--detector WORKDIR [--detector-config CFG.py]] [--max-examples N] [--batch-size B] [--figures 3]
-        [--multistep=false] [--no_progress]
+        [--multistep=false] [--gt-masks=false] [--no_progress]
 
 Over the WHOLE test split of `--data` (default `config.data.path`; `--max-examples` subsamples only
 when asked), jitted per batch:
@@ -15,7 +15,9 @@ when asked), jitted per batch:
   * multi-step: from the t = 0 observation of each test trajectory, `gphys_jax.rollout` over its T
     actions, with temporal skip connections and without (3D kinds), and with skip connections plus
     the rollout background (`model.rollout_background`, not in the paper; 3D kinds whose config
-    leaves it off); error of the poses after each push vs the dataset's poses at t = 1..T;
+    leaves it off); eq. 4's object masks are the detector's, and (3D kinds, unless `--gt-masks=false`)
+    'skip_gtmask' is the ablation with ground-truth occupancy masks; error of the poses after each
+    push vs the dataset's poses at t = 1..T;
   * detection ('ours', 'ours-depth'): box AP@0.25 / AP@0.5 and mask IoU (`model.detection_metrics`);
   * figures: Figure 2 style overhead footprints of the first `--figures` trajectories and error vs
     unroll step (PNG next to the JSON).
@@ -161,8 +163,11 @@ def _single_fn(params, det_params, batch):
     return out
 
 
-# multi-step variants: name -> (skip connections, rollout background forced on)
-_VARIANTS = {"skip": (True, False), "noskip": (False, False), "skip_bg": (True, True)}
+# multi-step variants: name -> (skip connections, rollout background forced on, ground-truth masks).
+# Eq. 4's object masks m are the detector's (perceived without `obj_occ`), as the paper's system has
+# them; 'skip_gtmask' is the ablation with the true occupancy cropped at each object instead.
+_VARIANTS = {"skip": (True, False, False), "noskip": (False, False, False), "skip_bg": (True, True, False),
+             "skip_gtmask": (True, False, True)}
 
 
 @functools.partial(jax.jit, static_argnames=("variants",))
@@ -171,9 +176,11 @@ def _multi_fn(params, det_params, obs, actions, variants):
     from gphys_jax.unroll import rollout_batch
     if det_params is not None:
         obs = dict(obs, obj_pos=_detected_pos(det_params, obs))
-    state, _, _ = M.perceive_batch(params, obs, False, None)
+    state, _, _ = M.perceive_batch(params, {k: v for k, v in obs.items() if k != "obj_occ"}, False, None)
+    gt = M.perceive_batch(params, obs, False, None)[0] if any(_VARIANTS[v][2] for v in variants) else None
     bg = params.with_config(rollout_background=True)
-    return tuple(rollout_batch(bg if _VARIANTS[v][1] else params, state, actions, skip=_VARIANTS[v][0])
+    return tuple(rollout_batch(bg if _VARIANTS[v][1] else params, gt if _VARIANTS[v][2] else state, actions,
+                               skip=_VARIANTS[v][0])
                  for v in variants)
 
 
@@ -276,8 +283,12 @@ def initial_observation(ds, a: dict, i: int, num_views: int, seed: int, t: int =
 
 
 def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_trajectories: int = 0,
-               det_params=None, n_figure: int = 3, progress: bool = False) -> dict:
-    """Unroll from each test trajectory's t = 0 observation -> per-step summaries and figure examples;
+               det_params=None, n_figure: int = 3, progress: bool = False, gt_masks: bool = True) -> dict:
+    """Unroll from each test trajectory's t = 0 observation -> per-step summaries and figure examples.
+
+    3D feature kinds: with skip connections ('skip'), without ('noskip'), with the rollout background
+    ('skip_bg', where the config leaves it off), all with the detector's masks in eq. 4; `gt_masks`
+    adds 'skip_gtmask', the same as 'skip' with ground-truth occupancy masks (the ablation).
     `progress`: a tqdm bar over the batches."""
     from tqdm import tqdm
 
@@ -286,7 +297,8 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     cfg = params.config
     pose_model = rollout_mode(cfg.kind) == "poses"
     # 3D kinds: skip, no skip, and (where the config leaves it off) skip with the rollout background
-    variants = ("skip",) if pose_model else ("skip", "noskip") + (() if cfg.rollout_background else ("skip_bg",))
+    variants = ("skip",) if pose_model else (("skip", "noskip") + (() if cfg.rollout_background else ("skip_bg",))
+                                             + (("skip_gtmask",) if gt_masks else ()))
     n = ds.n_trajectories if not max_trajectories else min(max_trajectories, ds.n_trajectories)
     preds = {s: {"pos": [], "quat": []} for s in variants}
     gts = {"pos": [], "quat": [], "valid": []}
@@ -333,7 +345,7 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     gP, gQ = np.concatenate(gts["pos"]), np.concatenate(gts["quat"])
     res = {"pose_model": pose_model, "num_trajectories": int(n), "num_views": int(num_views)}
     per = {"traj": np.broadcast_to(np.arange(n)[:, None], valid.shape)[valid]}
-    for name in ("skip", "noskip", *variants[2:]):            # variants[2:]: skip_bg where evaluated
+    for name in ("skip", "noskip", *variants[2:]):            # variants[2:]: skip_bg, skip_gtmask where evaluated
         src = preds.get(name, preds["skip"])                 # pose models: one variant, reported twice
         e = mx.multistep_errors(np.concatenate(src["pos"]), np.concatenate(src["quat"]), gP, gQ, valid)
         res[name] = {"trans_mm": e["trans_mm"], "rot_deg": e["rot_deg"]}
@@ -355,11 +367,12 @@ def _dataset_label(ds) -> str:
 def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = None, views=None,
                         boxes: str | None = None, extra: dict | None = None, batch_size: int = 0,
                         max_examples: int = 0, n_figure: int = 3, detector=None, multistep: bool = True,
-                        log=print, progress: bool = True) -> dict:
+                        log=print, progress: bool = True, gt_masks: bool = True) -> dict:
     """The library behind the CLI: evaluate, write eval.json + eval.md + PNGs in `out`, return the results.
 
     A number of views in `views` above a test set's cameras is a ConfigError (before any evaluation);
-    `progress`: tqdm bars over each evaluation's batches."""
+    `progress`: tqdm bars over each evaluation's batches; `gt_masks`: the multi-step ablation with
+    ground-truth masks (`multi_step`)."""
     from envs.dataset import Dataset, DatasetError
     from experiments import report
     from experiments.train import _expect
@@ -408,7 +421,7 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
                 f"examples; gain along the true motion {s['gain']['gain']:.2f} ({time.time() - t0:.1f} s)")
             if multistep:
                 m, figs = multi_step(params, ds, v, bs, seed, max_examples and max(1, max_examples // ds.n_steps),
-                                     det_params, n_figure if v == views[0] else 0, progress)
+                                     det_params, n_figure if v == views[0] else 0, progress, gt_masks)
                 per_example.update({f"{label}|{v}|multi|{k}": a for k, a in m.pop("_per_example").items()})
                 d["multistep"][str(v)] = m
                 if figs:
@@ -440,7 +453,7 @@ def main(argv) -> None:
     config, ex = cli.parse_args(argv, extra={"checkpoint": None, "data": None, "out": None, "views": None,
                                              "boxes": None, "extra": None, "batch-size": 0, "max-examples": 0,
                                              "figures": 3, "detector": None, "detector-config": None,
-                                             "multistep": True, "no_progress": False})
+                                             "multistep": True, "gt-masks": True, "no_progress": False})
     if not ex["checkpoint"]:
         raise ConfigError("missing --checkpoint DIR (a training workdir or its checkpoints/ folder)")
     if ex["boxes"] not in (None, "gt", "detected"):
@@ -476,7 +489,7 @@ def main(argv) -> None:
     evaluate_checkpoint(config, ex["checkpoint"], out, data=ex["data"], views=views, boxes=ex["boxes"],
                         extra=extra, batch_size=int(ex["batch-size"]), max_examples=int(ex["max-examples"]),
                         n_figure=int(ex["figures"]), detector=detector, multistep=bool(ex["multistep"]),
-                        progress=not ex["no_progress"])
+                        progress=not ex["no_progress"], gt_masks=bool(ex["gt-masks"]))
 
 
 if __name__ == "__main__":

@@ -290,7 +290,9 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                "From the initial observation of each test trajectory; poses after each push vs ground truth. "
                "'skip' = temporal skip connections (eqs. 2-4), 'no skip' = re-crop the last prediction, "
                "'skip + background' = skip with the static scene kept in the crops (`rollout_background`, "
-               "not in the paper); the pose models (XYZ, 2D-multiview) feed poses back and have one variant.", ""]
+               "not in the paper); eq. 4's object masks are the detector's, and 'skip, gt masks' is the "
+               "ablation with the true occupancy instead; the pose models (XYZ, 2D-multiview) feed poses back "
+               "and have one variant.", ""]
         for key, per in sorted(ms_json.items()):
             T = max(len(v["skip"]["trans_mm"]) for v in per.values())
             lab, nv, bx = key.split("/")
@@ -298,12 +300,13 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                    "|---|---|" + "---|" * T]
             curves = []
             for k in [k for k in kinds if k in per]:
-                for var in ("skip", "noskip", "skip_bg"):
+                for var in ("skip", "noskip", "skip_bg", "skip_gtmask"):
                     if var not in per[k] or (var != "skip" and per[k].get("pose_model")):
                         continue
                     name = KIND_LABEL.get(k, k) + ("" if per[k].get("pose_model") else
                                                    {"skip": " (skip)", "noskip": " (no skip)",
-                                                    "skip_bg": " (skip + background)"}[var])
+                                                    "skip_bg": " (skip + background)",
+                                                    "skip_gtmask": " (skip, gt masks)"}[var])
                     for metric, mk in (("mm", "trans_mm"), ("deg", "rot_deg")):
                         md.append(f"| {name} | {metric} | " + " | ".join(_cell(s) for s in per[k][var][mk]) + " |")
                     curves.append({"label": name, "trans": per[k][var]["trans_mm"], "rot": per[k][var]["rot_deg"],

@@ -290,9 +290,11 @@ def test_checkpoint_brings_the_model_keys_it_was_trained_with(tiny_run):
 
 
 def test_multi_step_variants_of_a_3d_kind(tiny_model_data):
-    """A 3D feature kind is unrolled with skip connections, without, and with skip + the rollout
-    background; all three share the first push (and skip = no skip on the second: the first re-crop
-    is the same), and a config with the background on has no separate background variant."""
+    """A 3D feature kind is unrolled with skip connections, without, with skip + the rollout
+    background, and with skip and ground-truth masks; all share the first push (and skip = no skip
+    on the second: the first re-crop is the same); eq. 4's masks are the detector's unless the
+    ablation says otherwise (the gt-mask rollout is a separate perception with obj_occ, and differs
+    from the second push on); a config with the background on has no separate background variant."""
 
     from envs import cli
     from envs.dataset import Dataset
@@ -303,11 +305,23 @@ def test_multi_step_variants_of_a_3d_kind(tiny_model_data):
     params = M.init_params(train.build_model_config(config), 0)
     ds = Dataset(str(tiny_model_data), "test")
     res, _ = ev.multi_step(params, ds, 2, 4, n_figure=0)
-    assert {"skip", "noskip", "skip_bg"} <= set(res) and not res["pose_model"]
+    assert {"skip", "noskip", "skip_bg", "skip_gtmask"} <= set(res) and not res["pose_model"]
     per = res["_per_example"]
-    for v in ("noskip", "skip_bg"):
+    for v in ("noskip", "skip_bg", "skip_gtmask"):
         np.testing.assert_allclose(per[f"{v}_trans_mm"][:, 0], per["skip_trans_mm"][:, 0], rtol=1e-6)
     np.testing.assert_allclose(per["noskip_trans_mm"][:, 1], per["skip_trans_mm"][:, 1], rtol=1e-5)
+    assert np.abs(per["skip_gtmask_trans_mm"][:, 1] - per["skip_trans_mm"][:, 1]).max() > 1e-4   # masks matter
+    # the detector's masks: the ground-truth occupancy (emptied here) changes only the ablation's rollout
+    a = ds.trajectory(0)
+    obs = {k: v[None] for k, v in ev.initial_observation(ds, a, 0, 2, 0).items()}
+    acts = np.asarray(a["action"], np.float32)[None]
+    variants = ("skip", "noskip", "skip_bg", "skip_gtmask")
+    real = ev._multi_fn(params, None, obs, acts, variants)
+    empty = ev._multi_fn(params, None, dict(obs, obj_occ=np.zeros_like(obs["obj_occ"])), acts, variants)
+    for v, r, e in zip(variants, real, empty):
+        same = np.array_equal(np.asarray(r["pos"]), np.asarray(e["pos"]))
+        assert same == (v != "skip_gtmask"), v
+    assert "skip_gtmask" not in ev.multi_step(params, ds, 2, 4, n_figure=0, gt_masks=False)[0]
     on = params.with_config(rollout_background=True)
     res_on, _ = ev.multi_step(on, ds, 2, 4, n_figure=0)
     assert "skip_bg" not in res_on
@@ -368,6 +382,14 @@ def test_report_detection_rows_name_objects_and_boxes(tmp_path):
                 "datasets": {"test": {"single_step": {"3": {"trans_mm": stat(20.0), "rot_deg": stat(5.0)}},
                                       "detection": {"3": {"num_gt": 10 * n_obj, "ap@0.25": ap, "ap@0.5": ap / 2,
                                                           "mask_iou": 0.5}}}}}
+    ms = lambda m: {"trans_mm": [stat(m), stat(m + 1)], "rot_deg": [stat(1.0), stat(2.0)]}
+    with_ms = res(1, "gt", 0.7)
+    with_ms["datasets"]["test"]["multistep"] = {"3": {"pose_model": False, "skip": ms(10.0), "noskip": ms(11.0),
+                                                      "skip_gtmask": ms(8.0)}}
+    report.build_report([with_ms], str(tmp_path / "ms"), figures=False)
+    md = (tmp_path / "ms" / "results.md").read_text()
+    assert "| ours (skip) | mm | 10.00 ± 1.00 | 11.00 ± 1.00 |" in md
+    assert "| ours (skip, gt masks) | mm | 8.00 ± 1.00 | 9.00 ± 1.00 |" in md
     report.build_report([res(2, "gt", 0.9), res(1, "detected", 0.8), res(1, "gt", 0.7)], str(tmp_path), figures=False)
     det = (tmp_path / "results.md").read_text().split("## 3D detection")[1].split("## ")[0]
     rows = [r for r in det.splitlines() if r.startswith("| ours")]
