@@ -58,6 +58,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.shard_size = 16
     c.max_attempts = 50
     c.n_objects = 1
+    c.objects = ""                 # '' = the 31 built-in objects; else a folder of mesh files (docs/OBJECTS.md)
     c.object_pool = "train"        # 'train' | 'novel' | 'all' | comma-separated names
     c.effector = "rod"
     c.effectors = ()               # non-empty: each trajectory draws its effector from these
@@ -90,7 +91,6 @@ def base_config() -> ml_collections.ConfigDict:
 
 def validate_config(c) -> None:
     from envs import arm as _arm
-    from envs import objects as _objects
 
     check_range("seed", c.seed, 0)
     check_range("n_trajectories", c.n_trajectories, 1)
@@ -124,11 +124,11 @@ def validate_config(c) -> None:
         raise ConfigError("config.grid_lo and config.grid_shape must have 3 entries")
     for s in c.grid_shape:
         check_range("grid_shape", s, 1, 512)
-    pool = c.object_pool
-    if pool not in ("train", "novel", "all"):
-        for n in str(pool).split(","):
-            if n.strip() and n.strip() not in _objects.OBJECT_NAMES:
-                raise ConfigError(f"config.object_pool: unknown object {n.strip()!r}")
+    oset = load_object_set(c)
+    try:
+        oset.pool(str(c.object_pool))
+    except ValueError as e:
+        raise ConfigError(f"config.object_pool: {e}") from None
     p = c.push
     check_range("push.push_height", p.push_height, 0.002, 0.1)
     check_range("push.speed", p.speed, 1e-3, 100.0)
@@ -136,6 +136,24 @@ def validate_config(c) -> None:
     if len(p.travel_range) != 2 or not 0 <= p.travel_range[0] <= p.travel_range[1]:
         raise ConfigError(f"config.push.travel_range must be (lo, hi) with 0 <= lo <= hi, got {p.travel_range!r}")
     check_range("push.lateral_fraction", p.lateral_fraction, 0.0, 1.0)
+
+
+def load_object_set(c, log=None):
+    """The config's ``envs.objects.ObjectSet``; a folder that cannot be used raises ConfigError (one line)."""
+    from envs import objects as _objects
+
+    try:
+        return _objects.object_set(c.get("objects", ""), log=log)
+    except ValueError as e:
+        raise ConfigError(f"config.objects: {e}") from None
+
+
+def objects_manifest(oset) -> dict:
+    """The manifest's ``objects`` entry: where the set came from, its names (``obj_id`` indexes them),
+    what was left out and why, and the set's fingerprint."""
+    return {"source": oset.source, "names": list(oset.names), "train": list(oset.train),
+            "novel": list(oset.novel), "excluded": {n: r for n, r in oset.excluded},
+            "fingerprint": oset.fingerprint}
 
 
 def grid_hi(c):
@@ -364,13 +382,20 @@ def _manifest(cfg, shard_metas: dict, complete: bool, extra: dict | None = None)
 
 
 def _same_config(a: dict, b: dict) -> bool:
+    # a manifest written before config.objects existed holds the built-in set
+    a, b = ({"objects": "", **x} for x in (a, b))
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
 def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) -> dict:
     """Generate (or resume) the dataset of ``cfg`` into ``out``; returns the final manifest."""
     t0 = time.time()
-    os.makedirs(out, exist_ok=True)
+    # the object set is imported and checked before anything is written: a folder that cannot be
+    # used leaves no half-made dataset behind
+    oset = load_object_set(cfg, log=log)
+    for name, reason in oset.excluded:
+        log(f"objects: left out {name}: {reason}")
+    objects_entry = objects_manifest(oset)
     mpath = os.path.join(out, "manifest.json")
     if os.path.exists(mpath):
         try:
@@ -381,6 +406,11 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
         if old is not None and not _same_config(old.get("config", {}), config_json(cfg)):
             raise ConfigError(f"{out} holds a dataset made with another config (manifest.json); "
                               f"use a new --out or delete it")
+        old_fp = (old or {}).get("objects", {}).get("fingerprint", "builtin")
+        if old is not None and old_fp != oset.fingerprint:
+            raise ConfigError(f"{out} was made from other object files than {oset.source} now holds "
+                              f"(fingerprint {old_fp[:12]} != {oset.fingerprint[:12]}); use a new --out")
+    os.makedirs(out, exist_ok=True)
     plan = plan_shards(cfg)
     metas: dict = {}
     todo = []
@@ -401,7 +431,7 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
     n_skip = len(plan) - len(todo)
     if n_skip:
         log(f"resume: {n_skip} of {len(plan)} shards already complete")
-    _write_json_atomic(mpath, _manifest(cfg, metas, complete=False))
+    _write_json_atomic(mpath, _manifest(cfg, metas, complete=False, extra={"objects": objects_entry}))
 
     owner = {}
     for split, num, ind in todo:
@@ -435,7 +465,7 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
                 results = [buf[(split, num)][j] for j in ind]
                 del buf[(split, num)]
                 metas[(split, num)] = write_shard(os.path.join(out, split), num, ind, results)
-                _write_json_atomic(mpath, _manifest(cfg, metas, complete=False))
+                _write_json_atomic(mpath, _manifest(cfg, metas, complete=False, extra={"objects": objects_entry}))
     finally:
         if bar is not None:
             bar.close()
@@ -443,9 +473,10 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
             pool.terminate()
             pool.join()
     wall = time.time() - t0
-    man = _manifest(cfg, metas, complete=True, extra={"last_run": {"wall_s": wall, "workers": int(workers),
-                                                                  "generated_shards": len(todo),
-                                                                  "skipped_shards": n_skip}})
+    man = _manifest(cfg, metas, complete=True, extra={"objects": objects_entry,
+                                                      "last_run": {"wall_s": wall, "workers": int(workers),
+                                                                   "generated_shards": len(todo),
+                                                                   "skipped_shards": n_skip}})
     _write_json_atomic(mpath, man)
     return man
 

@@ -63,6 +63,11 @@ Usage::
 Split (fixed by name): ``NOVEL_OBJECTS`` = ``hex`` + instance 4 of each procedural category
 (``camera4``, ``mug4``, ``bowl4``, ``bed4``) are held out for generalisation; the other 26 are
 ``TRAIN_OBJECTS``.
+
+Object sets: scenes draw their objects from an :class:`ObjectSet` (names, a train/novel split, one
+asset per name). ``BUILTIN`` is the 31 objects above; ``object_set(DIR)`` imports a folder of mesh
+files (``envs.mesh_import``, docs/OBJECTS.md). Scenes, pushes, generation and the per-object checks
+see only the set, whichever it is.
 """
 
 from __future__ import annotations
@@ -71,6 +76,7 @@ import dataclasses
 import difflib
 import functools
 import math
+from typing import Callable
 
 import manifold3d as m3
 import mujoco
@@ -80,7 +86,7 @@ import trimesh
 __all__ = [
     "OBJECT_NAMES", "MIT_PUSH_OBJECTS", "SHAPENET_LIKE_OBJECTS", "TRAIN_OBJECTS", "NOVEL_OBJECTS",
     "CATEGORIES", "DENSITY", "FRICTION", "DEFAULT_MIT_HEIGHT", "ObjectAsset", "get_object",
-    "add_object", "body_inertia", "occupancy", "quat_to_mat",
+    "add_object", "body_inertia", "occupancy", "quat_to_mat", "ObjectSet", "BUILTIN", "object_set",
 ]
 
 DENSITY = 800.0  # kg/m^3, plastic-like (see module docstring)
@@ -562,3 +568,70 @@ def occupancy(asset: ObjectAsset, pos, quat, lo, voxel_size, shape, supersample:
     frac = inside.reshape(n[0], s, n[1], s, n[2], s).mean(axis=(1, 3, 5))
     out[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]] = frac
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Object sets
+# ----------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ObjectSet:
+    """The objects a scene may hold: names (stable order; a dataset's ``obj_id`` indexes it), a
+    train/novel split, and one cached ObjectAsset per name.
+
+    source: ``'builtin'`` or the absolute path of an imported folder. excluded: ((name, reason), ...)
+    of the folder's objects that failed import or a check and were left out. fingerprint: sha256 (hex)
+    of everything the assets depend on (for the built-in set, its name), recorded in manifests so a
+    resumed dataset cannot mix two versions of a folder.
+    """
+
+    source: str
+    names: tuple[str, ...]
+    train: tuple[str, ...]
+    novel: tuple[str, ...]
+    loader: Callable[[str, float | None], ObjectAsset] = dataclasses.field(repr=False)
+    excluded: tuple[tuple[str, str], ...] = ()
+    fingerprint: str = ""
+    reports: dict = dataclasses.field(default_factory=dict, repr=False)  # name -> import report (dict)
+
+    def get(self, name: str, height: float | None = None) -> ObjectAsset:
+        """The asset `name` (cached). `height` is the MIT Push extrusion height of the built-in set;
+        imported objects ignore it. Unknown names raise ValueError naming close matches."""
+        if name not in self.names:
+            close = difflib.get_close_matches(str(name), self.names, n=5, cutoff=0.4)
+            left_out = dict(self.excluded)
+            why = f" (left out: {left_out[name]})" if name in left_out else ""
+            raise ValueError(f"unknown object {name!r} in object set {self.source}{why}; "
+                             f"close matches: {close or 'none'}")
+        return self.loader(name, height)
+
+    def pool(self, spec) -> tuple[str, ...]:
+        """Names of a pool spec: 'train' | 'novel' | 'all' | comma-separated names (or a sequence of
+        names). Raises ValueError for an empty pool or an unknown name."""
+        if isinstance(spec, str) and spec in ("train", "novel", "all"):
+            out = {"train": self.train, "novel": self.novel, "all": self.names}[spec]
+            if not out:
+                raise ValueError(f"object pool {spec!r} of object set {self.source} is empty "
+                                 f"(give objects a 'split' in their sidecar, or use 'all')")
+            return tuple(out)
+        names = [s.strip() for s in spec.split(",")] if isinstance(spec, str) else [str(s) for s in spec]
+        names = tuple(n for n in names if n)
+        if not names:
+            raise ValueError("object pool is empty")
+        for n in names:
+            if n not in self.names:
+                self.get(n)  # raises with close matches
+        return names
+
+
+BUILTIN = ObjectSet(source="builtin", names=OBJECT_NAMES, train=TRAIN_OBJECTS, novel=NOVEL_OBJECTS,
+                    loader=get_object, fingerprint="builtin")
+
+
+def object_set(objects: str | None = "", cache_dir: str | None = None, log=None) -> ObjectSet:
+    """The object set of a config's ``objects`` key: '' or None -> BUILTIN; else a folder of mesh files
+    imported (and checked) by ``envs.mesh_import.load_folder`` (cached per process and on disk)."""
+    if not objects:
+        return BUILTIN
+    from envs import mesh_import
+    return mesh_import.load_folder(objects, cache_dir=cache_dir, log=log)

@@ -53,7 +53,7 @@ from envs import scene as _scene  # noqa: E402
 __all__ = [
     "PushConfig", "PushResult", "Rejected", "REJECT_REASONS", "EFFECTOR_RADIUS", "sample_action",
     "execute_push", "simulate_trajectory", "relative_motion", "quat_mul", "quat_conj",
-    "scene_config_from", "push_config_from", "footprint",
+    "scene_config_from", "push_config_from", "footprint", "object_set_from",
 ]
 
 REJECT_REASONS = ("left_workspace", "tipped", "penetration", "too_fast", "arm_tracking", "no_action")
@@ -420,20 +420,21 @@ def push_config_from(cfg) -> PushConfig:
     return PushConfig(**kw)
 
 
-def _object_pool(cfg):
-    pool = cfg.get("object_pool", "train")
-    if pool == "train":
-        return tuple(_objects.TRAIN_OBJECTS)
-    if pool == "novel":
-        return tuple(_objects.NOVEL_OBJECTS)
-    if pool == "all":
-        return tuple(_objects.OBJECT_NAMES)
-    return tuple(s.strip() for s in str(pool).split(",") if s.strip())
+def object_set_from(cfg):
+    """The ``envs.objects.ObjectSet`` of a generator config (its ``objects`` key; '' = built-in)."""
+    return _objects.object_set(cfg.get("objects", ""))
+
+
+def _object_pool(cfg, oset=None):
+    oset = object_set_from(cfg) if oset is None else oset
+    return oset.pool(str(cfg.get("object_pool", "train")))
 
 
 def scene_config_from(cfg, effector: str) -> _scene.SceneConfig:
+    """SceneConfig of a generator config, for one trajectory's effector."""
+    oset = object_set_from(cfg)
     return _scene.SceneConfig(
-        n_objects=int(cfg.n_objects), object_pool=_object_pool(cfg), effector=effector,
+        n_objects=int(cfg.n_objects), object_pool=_object_pool(cfg, oset), object_set=oset, effector=effector,
         image_size=tuple(int(x) for x in cfg.image_size), camera_ids=tuple(int(c) for c in cfg.camera_ids),
         extra_cameras=tuple(tuple(float(v) for v in c) for c in cfg.extra_cameras),
         max_objects=max(4, int(cfg.n_objects)))
@@ -503,7 +504,7 @@ def simulate_trajectory(cfg, seed, render: bool = True) -> dict:
         obj_pos=np.stack([f[1]["obj_pos"] for f in frames]).astype(np.float32),
         obj_quat=np.stack([f[1]["obj_quat"] for f in frames]).astype(np.float32),
         obj_valid=np.ones(O, bool),
-        obj_id=np.array([_objects.OBJECT_NAMES.index(n) for n in scene.object_names], np.int16),
+        obj_id=np.array([_scene._object_set(scene.config).names.index(n) for n in scene.object_names], np.int16),
         action=np.stack([r.action for r in results]).astype(np.float32),
         tip_path=np.stack([r.tip_path for r in results]).astype(np.float32),
         dp=np.stack([r.dp for r in results]).astype(np.float32),

@@ -69,8 +69,9 @@ class SceneConfig:
     """What a scene is made of. Every random choice comes from the ``rng`` given to build_scene.
 
     n_objects:       number of objects (1..max_objects).
+    object_set:      the ``envs.objects.ObjectSet`` names resolve in; None = ``envs.objects.BUILTIN``.
     object_pool:     names to draw objects from (without replacement when the pool is large
-                     enough, else with); default ``envs.objects.TRAIN_OBJECTS``.
+                     enough, else with); default the set's train split (``envs.objects.TRAIN_OBJECTS``).
     object_names:    fixed object names (overrides the pool draw); length must be n_objects.
     mit_height:      extrusion height of the MIT Push objects, passed to
                      ``envs.objects.get_object(name, height=...)``; None = library default (0.05 m).
@@ -111,6 +112,7 @@ class SceneConfig:
     reach_height: float = 0.02
     max_tries: int = 1000
     max_objects: int = 4
+    object_set: object = None  # envs.objects.ObjectSet | None
 
 
 def camera_placement(azimuth_deg: float, elevation_deg: float, distance: float,
@@ -258,7 +260,8 @@ def _validate(cfg: SceneConfig) -> tuple[str, ...]:
                                 ("value_range", cfg.value_range, 1.0)):
         if not 0.0 <= lo <= hi <= bound:
             raise ValueError(f"{nm} must satisfy 0 <= lo <= hi <= 1, got {(lo, hi)!r}")
-    known = set(_objects.OBJECT_NAMES)
+    oset = _object_set(cfg)
+    known = set(oset.names)
     if cfg.object_names is not None:
         names = tuple(cfg.object_names)
         if len(names) != cfg.n_objects:
@@ -266,13 +269,20 @@ def _validate(cfg: SceneConfig) -> tuple[str, ...]:
         for n in names:
             if n not in known:
                 raise ValueError(f"unknown object name {n!r}; known: {sorted(known)}")
-    pool = tuple(cfg.object_pool) if cfg.object_pool is not None else tuple(_objects.TRAIN_OBJECTS)
+    pool = tuple(cfg.object_pool) if cfg.object_pool is not None else tuple(oset.train)
     if not pool:
         raise ValueError("object_pool is empty")
     for n in pool:
         if n not in known:
             raise ValueError(f"unknown object name {n!r} in object_pool; known: {sorted(known)}")
     return pool
+
+
+def _object_set(cfg: SceneConfig):
+    oset = _objects.BUILTIN if cfg.object_set is None else cfg.object_set
+    if not isinstance(oset, _objects.ObjectSet):
+        raise ValueError(f"object_set must be an envs.objects.ObjectSet or None, got {type(oset).__name__}")
+    return oset
 
 
 def _sample_colors(rng: np.random.Generator, cfg: SceneConfig, n: int,
@@ -343,7 +353,8 @@ def build_scene(cfg: SceneConfig, rng: np.random.Generator) -> Scene:
         replace = len(pool) < cfg.n_objects
         idx = rng.choice(len(pool), size=cfg.n_objects, replace=replace)
         names = tuple(pool[int(i)] for i in idx)
-    assets = tuple(_objects.get_object(n, height=cfg.mit_height) for n in names)
+    oset = _object_set(cfg)
+    assets = tuple(oset.get(n, height=cfg.mit_height) for n in names)
 
     # ---- spec ----------------------------------------------------------------------------------
     spec = mujoco.MjSpec()

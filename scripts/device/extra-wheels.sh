@@ -1,12 +1,12 @@
 # Python 3.12 wheels the device machine lacks beyond the shared prep's list (mujoco, mjx, trimesh, ...):
-# the object library's geometry packages and the TensorBoard writer, at pyproject.toml's pins, into .whl/.
+# the object library's geometry packages (coacd: imported meshes' convex decomposition) and the TensorBoard writer, at pyproject.toml's pins, into .whl/.
 # Run from the repository root after the shared device prep, before the first device call:
 #   bash scripts/device/extra-wheels.sh
 # (2026-12-19: without manifold3d the first call's data stage failed at `import manifold3d`.)
 set -euo pipefail
 pins=$(python3 - <<'PY'
 import re
-want = ("manifold3d", "shapely", "mapbox-earcut", "tensorboardX")
+want = ("manifold3d", "shapely", "mapbox-earcut", "tensorboardX", "coacd")
 txt = open("pyproject.toml").read()
 print(" ".join(m.group(1) for w in want for m in [re.search(r'"(%s==[^"]+)"' % re.escape(w), txt)] if m))
 PY
