@@ -86,6 +86,9 @@ MAX_PIECES = 24       # convex pieces per object (module docstring says why)
 CONVEX_VOLUME_RATIO = 0.99   # decomposition 'auto': volume / hull volume at or above this is convex
 COACD_TIMEOUT_S = 600.0
 IMPORT_VERSION = 1    # bump when import or checks change what they compute: old cache entries are ignored
+_UNIT_NAMES = {"m": "m", "meter": "m", "meters": "m", "metre": "m", "metres": "m", "cm": "cm",
+               "centimeter": "cm", "centimeters": "cm", "mm": "mm", "millimeter": "mm", "millimeters": "mm",
+               "in": "in", "inch": "in", "inches": "in"}  # trimesh's unit names -> ours
 _UP = {"+z": (0, 0, 1), "-z": (0, 0, -1), "+y": (0, 1, 0), "-y": (0, -1, 0), "+x": (1, 0, 0), "-x": (-1, 0, 0)}
 _SPLITS = ("train", "novel")
 _DECOMPOSITIONS = ("auto", "coacd", "hull", "vhacd")
@@ -225,7 +228,7 @@ def _read(path: str, name: str) -> tuple[trimesh.Trimesh, str | None]:
         raise ImportFailure(name, f"unreadable mesh file ({msg[:160]})") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise ImportFailure(name, "the file holds no triangles")
-    units = getattr(loaded, "units", None)
+    units = _UNIT_NAMES.get(str(getattr(loaded, "units", None) or "").lower())
     if path.lower().endswith((".glb", ".gltf")):
         units = units or "m"  # the glTF spec: metres
     return loaded, units
@@ -257,7 +260,7 @@ def _repair(mesh: trimesh.Trimesh, name: str, notes: list) -> trimesh.Trimesh:
         raise ImportFailure(name, f"zero volume: the mesh is flat (extents {np.round(ext, 6).tolist()})")
     if not mesh.is_watertight:
         open_before = _open_edges(mesh)
-        trimesh.repair.fill_holes(mesh)
+        mesh = _fill_holes(mesh)
         if not mesh.is_watertight:
             raise ImportFailure(name, f"not watertight: {_open_edges(mesh)} open edges after filling holes "
                                       f"({open_before} before); export a closed mesh")
@@ -270,6 +273,38 @@ def _repair(mesh: trimesh.Trimesh, name: str, notes: list) -> trimesh.Trimesh:
     if not mesh.volume > 1e-6 * float(np.prod(mesh.extents)):
         raise ImportFailure(name, f"zero volume ({mesh.volume:.3g} in a {np.round(mesh.extents, 6).tolist()} box)")
     return mesh
+
+
+def _fill_holes(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Each closed loop of boundary edges capped by a fan around its centroid (a repaired copy; the
+    mesh unchanged where a boundary vertex has more than one open edge leaving it)."""
+    f = np.asarray(mesh.faces, np.int64)
+    directed = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    key = np.sort(directed, axis=1)
+    _, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    boundary = directed[count[inv.reshape(-1)] == 1]
+    nxt: dict[int, int] = {}
+    for a, b in boundary:
+        if int(a) in nxt:
+            return mesh
+        nxt[int(a)] = int(b)
+    verts = [np.asarray(mesh.vertices, float)]
+    faces = [f]
+    n = len(mesh.vertices)
+    while nxt:
+        start, loop = next(iter(nxt)), []
+        a = start
+        while a in nxt:
+            b = nxt.pop(a)
+            loop.append((a, b))
+            a = b
+        if a != start:  # an open chain: cannot cap
+            return mesh
+        ids = np.array([e[0] for e in loop])
+        verts.append(mesh.vertices[ids].mean(0, keepdims=True))
+        faces.append(np.array([[b, a, n] for a, b in loop], np.int64))
+        n += 1
+    return trimesh.Trimesh(np.concatenate(verts), np.concatenate(faces), process=True)
 
 
 def _open_edges(mesh: trimesh.Trimesh) -> int:
