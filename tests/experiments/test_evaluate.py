@@ -340,7 +340,7 @@ def test_control_closed_loop_with_a_trained_checkpoint(tiny_run, tmp_path):
     from gphys_jax.unroll import rollout
     assert rollout_fn is rollout   # the skip-connection rollout for H > 1, not a one-step chain
     out = tmp_path / "ctl"
-    argv = ["--config", "experiments/configs/control_1obj.py", "--config.model=xyz", "--checkpoint", str(wd),
+    argv = ["--config", "experiments/configs/control_1obj.py", "--checkpoint", str(wd),   # runs its kind, xyz
             "--config.episodes=1", "--config.num_views=1", "--config.max_steps=2", "--config.num_videos=0",
             "--config.planner.num_candidates=64", "--config.settle_s=0.2", "--out", str(out), "--no_progress"]
     hw = tuple(params.config.image_hw)
