@@ -26,7 +26,7 @@ obj_quat           f32[N, T+1, O, 4]          (w, x, y, z)
 obj_box            f32[N, T+1, O, 2, 3]       world AABB (lo, hi) of the posed visual mesh
 obj_occ            u8[N, T+1, O, X, Y, Z]     occupancy fraction x 255 on the config's grid
 obj_valid          bool[N, O]                 object slot is used
-obj_id             i16[N, O]                  index into envs.objects.OBJECT_NAMES
+obj_id             i16[N, O]                  index into manifest['objects']['names']
 action             f32[N, T, 4]               (x0, y0, x1, y1), envs/push.py
 tip_path           f32[N, T, P, 3]            effector tip positions along the push (uniform in time)
 dp                 f32[N, T, O, 3]            p_{t+1} - p_t

@@ -14,6 +14,12 @@ per array + ``meta.json`` with sha256 checksums; layout in ``envs/dataset.py``),
 ``shard_XXXXX.tmp-<pid>/`` and renamed into place when complete. ``DIR/manifest.json`` is rewritten
 atomically after every shard and marked ``"complete": true`` at the end.
 
+Objects: ``config.objects`` = '' draws from the 31 built-in objects; a folder path imports its mesh
+files first (``envs.mesh_import``: units, rest face, CoACD decomposition cached on disk, per-object
+checks), before anything is written, and leaves out, with a logged reason, each object that fails.
+``manifest.json`` records the set under ``objects`` (names that ``obj_id`` indexes, what was left out,
+a fingerprint of the files); docs/OBJECTS.md.
+
 Resume: rerun the same command. Complete shards (present, meta valid, checksums match) are kept,
 ``*.tmp-*`` leftovers removed, the rest generated; the result is identical to an uninterrupted
 run. An out dir made with another config or seed is refused.

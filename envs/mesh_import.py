@@ -72,7 +72,7 @@ __all__ = [
     "MESH_EXTENSIONS", "SIDECAR_KEYS", "UNITS", "MAX_EXTENT_XY", "MAX_HEIGHT", "MIN_EXTENT", "MAX_PIECES",
     "CONVEX_VOLUME_RATIO", "IMPORT_VERSION", "ImportFailure", "ImportOptions", "read_options", "guess_units",
     "import_mesh", "decompose", "check_asset", "load_folder", "default_cache_dir", "collision_iou",
-    "compare_decompositions",
+    "compare_decompositions", "write_example_folder", "scene_figure",
 ]
 
 MESH_EXTENSIONS = (".obj", ".stl", ".ply", ".glb", ".gltf", ".off")
@@ -806,6 +806,68 @@ def compare_decompositions(asset, methods=("hull", "vhacd", "coacd"), max_pieces
     return rows
 
 
+def write_example_folder(folder: str) -> list[str]:
+    """Write a small example object folder (the files a user might bring): built-in objects exported
+    as OBJ, STL (in millimetres), PLY and GLB (y-up, as glTF says), a torus and an L-shaped bracket
+    made with trimesh, and one sidecar. Returns the paths written."""
+    os.makedirs(folder, exist_ok=True)
+    out = []
+
+    def put(mesh, name, scale=1.0, y_up=False, sidecar=None):
+        m = mesh.copy()
+        m.apply_scale(scale)
+        if y_up:
+            m.apply_transform(trimesh.transformations.rotation_matrix(-math.pi / 2, [1, 0, 0]))
+        path = os.path.join(folder, name)
+        m.export(path)
+        out.append(path)
+        if sidecar:
+            side = os.path.splitext(path)[0] + ".json"
+            _write_json(side, sidecar)
+            out.append(side)
+
+    put(_objects.get_object("mug2").visual, "mug.obj")
+    put(_objects.get_object("bowl1").visual, "bowl.stl", scale=1000.0)
+    put(_objects.get_object("camera0").visual, "camera.ply")
+    put(_objects.get_object("butter").visual, "butter.glb", y_up=True)
+    put(trimesh.creation.torus(0.045, 0.012, major_sections=32, minor_sections=12), "ring.obj",
+        sidecar={"split": "novel", "density": 1200.0})
+    bracket = trimesh.boolean.union([trimesh.creation.box((0.10, 0.03, 0.02)),
+                                     trimesh.creation.box((0.03, 0.08, 0.02),
+                                                          trimesh.transformations.translation_matrix((0.035, 0.04, 0)))],
+                                    engine="manifold")
+    put(bracket, "bracket.stl", scale=100.0)  # centimetres
+    return out
+
+
+def scene_figure(oset, path: str, n_scenes: int = 4, n_objects: int = 3, size: int = 192, seed: int = 0) -> str:
+    """PNG of `n_scenes` random scenes of `n_objects` objects of `oset` (one camera 0.7 m from the
+    look-at point at azimuth 0 and elevation 55 deg, size x size each, in two rows). Returns the path."""
+    import imageio.v2 as imageio
+
+    from envs import render as _render
+    from envs import scene as _scene
+
+    tiles = []
+    for k in range(n_scenes):
+        cfg = _scene.SceneConfig(n_objects=min(n_objects, len(oset.names)), object_pool=oset.names,
+                                 object_set=oset, image_size=(size, size), camera_ids=(),
+                                 extra_cameras=((0.0, 55.0, 0.7),))
+        sc = _scene.build_scene(cfg, np.random.default_rng((seed, k)))
+        sc.settle(0.3)
+        rend = _render.MultiViewRenderer(sc.model, size, size)
+        try:
+            tiles.append(rend.render(sc.data, sc.camera_ids)["rgb"][0])
+        finally:
+            rend.close()
+    cols = (n_scenes + 1) // 2
+    while len(tiles) < 2 * cols:
+        tiles.append(np.zeros_like(tiles[0]))
+    grid = np.concatenate([np.concatenate(tiles[r * cols:(r + 1) * cols], 1) for r in range(2)], 0)
+    imageio.imwrite(path, grid)
+    return path
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m envs.mesh_import",
                                  description="Import a folder of meshes as an object set and report each object.")
@@ -814,7 +876,12 @@ def main(argv=None) -> int:
                                                   "or ~/.cache/gphys-jax/objects)")
     ap.add_argument("--no-check", action="store_true", help="skip the MuJoCo/render/occupancy checks")
     ap.add_argument("--compare", action="store_true", help="also time hull / vhacd / coacd on every object")
+    ap.add_argument("--write-example", action="store_true",
+                    help="first write a small example folder into FOLDER (exported built-ins, primitives)")
+    ap.add_argument("--figure", default=None, help="also write a PNG of 4 random scenes of the set")
     a = ap.parse_args(argv)
+    if a.write_example:
+        write_example_folder(a.folder)
     try:
         oset = load_folder(a.folder, cache_dir=a.cache, check=not a.no_check)
     except ValueError as e:
@@ -827,6 +894,8 @@ def main(argv=None) -> int:
               f"{r['collision_iou']:.3f}; split {r['split']}")
     for n, why in oset.excluded:
         print(f"{n}: LEFT OUT: {why}")
+    if a.figure:
+        print(f"figure: {scene_figure(oset, a.figure)}")
     if a.compare:
         print("\nobject | method | pieces | seconds | IoU | sum of piece volumes / volume")
         for n in oset.names:
