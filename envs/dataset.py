@@ -266,7 +266,7 @@ class Dataset:
         """The batch of examples ``ex_ids`` (rows of ``examples``); views drawn from ``rng``.
 
         ``unroll`` U > 1 adds the next U - 1 pushes of each example's trajectory (for training on
-        teacher-forced unrolls, `gphys_jax.rollout.teacher_forced`), K = U - 1::
+        teacher-forced unrolls, `gphys_jax.unroll.teacher_forced`), K = U - 1::
 
             unroll_action f32[B,K,4]  unroll_dp f32[B,K,O,3]  unroll_dq f32[B,K,O,4]
             unroll_pos f32[B,K,O,3]  unroll_quat f32[B,K,O,4]   (poses before push t+k)

@@ -1,93 +1,31 @@
-"""Paper-scale reproduction on one GPU machine, in resumable stages (issue 8).
+"""The paper's tables at the scale that shows them, on one GPU machine, in resumable stages.
 
-    python -m experiments.reproduce --out runs/repro --stages data1,bench,train1 [--scale paper|smoke]
+    python -m experiments.reproduce --out runs/repro [--stages a,b] [--models v1,v2] [--sizes k=v,...] [--scale paper|smoke]
 
-Stages (each skips what an earlier run already left complete on disk, so a stage killed at its time
-limit picks up where it stopped; run them in the order listed, several per call):
+Stages (each skips what an earlier run left complete on disk, so a stage cut at a time limit resumes):
+  data1 / data1n  paper_1obj, test_1obj (held out: another seed, all test) [, novel: novel objects and views]
+  data2           paper_2obj, test_2obj, varfinger (other effectors), novel
+  train1 / train2 every model variant on 1 / 2 objects, all at once on the GPU (train, both)
+  eval1 / eval2   Tables 1-3, multi-step errors, novel split, on the held-out sets (eval, both)
+  control1/2      Table 4 in MuJoCo, ours and xyz (control, with control_mjx: the MJX bound)
+  tables          OUT/report/tables_<n>obj.md: steps each model needed, errors per seed, paired intervals
+  report          OUT/report: eval tables and figures, Table 4, and the tables stage
+  bench (bench_enc, bench_train, bench_sim)  GPU benchmarks; run them alone on the GPU
 
-  data1   generate paper_1obj and test_1obj           (envs.generate, all cores)
-  data2   generate paper_2obj, test_2obj, varfinger, novel  (test sets: other effectors, novel objects + views)
-  bench   GPU benchmarks: geometry, encoder JAX vs PyTorch, train-step throughput, MPC latency, MJX
-  train1  train ours, ours-depth, xyz, 2d-multiview on paper_1obj  (same data, same wall-clock budget)
-  train2  the same four on paper_2obj
-  eval1   Table 1 (3 and 1 views, gt boxes), Table 3 (detected boxes), multi-step, novel split
-  eval2   Table 2 (2 objects; rod and varfinger), multi-step
-  control Table 4: closed-loop MPC in MuJoCo for ours and xyz (1 and 2 objects) and the MJX upper bound
-  report  combine everything into OUT/report/results.md (+ figures) and OUT/report/table4.md
+Models: every kind (ours, ours-depth, xyz, 2d-multiview) in the push's frame (the paper configs) and,
+with frames=2, ours, xyz and 2d-multiview also in the paper's world frame ("<kind>_world"); seeds
+0..seeds-1 each. --models keeps some variants (e.g. ours,ours_world,xyz). Each trains until its
+validation error (the training set's own test split) has not fallen for `patience` evaluations
+`eval_every` steps apart, or `steps`, and keeps its best checkpoint; evaluation uses that one.
+chunk_s > 0 stops every run after that many seconds, resumable; train_s > 0 ends every run after
+that many seconds with its best checkpoint (final_metrics.json records how each run ended).
 
-Finer and combined stages: bench_enc (geometry, encoder), bench_sim (MPC, MJX), bench_train (train
-throughput per model), train / eval (1 and 2 objects), data1n (paper_1obj + novel), control1 /
-control2 (ours and xyz, 1 or 2 objects), control_mjx (the MJX bound, both settings).
-
-On the device machine (16 cores, one GPU), three 10-minute calls cover it (`--stages` accepts a list;
-`&` runs CPU-bound work beside GPU work):
-
-  call 1: reproduce --stages data1,bench    # the benchmarks alone on the GPU, fed by the real paper_1obj set
-  call 2: reproduce --stages data2 ; reproduce --stages train ;   # 8 models at once, sharing the GPU
-          (reproduce --stages control1 &) ; (reproduce --stages control2 &) ;
-          reproduce --stages eval ; wait ; reproduce --stages report
-  call 3: reproduce --stages eval,control1,control2,control_mjx,report
-          (each stage skips what call 2 finished, so this completes whatever it cut off)
-
-`bench` runs its benchmarks in priority order (train, mpc, mjx, encoder, train_kinds, geometry, flops), so a
-call cut at its limit keeps the figures it finished (each writes its JSON after every row, with
-`"complete": false` until it ends); rerunning skips the complete ones and redoes the rest.
-
-Measured on an H200 (2026-12-17, --sizes train_s=100,episodes=24): data1+data2 87 s, train 277 s
-(8 x 100 s of training plus compilation), then eval and control did not finish in the 156 s left.
-The benchmarks must not share the GPU: in that run they were started beside generation (87 s)
-and ran on into the training, which made their figures unusable. Each benchmark now records how
-many other processes were on the GPU when it started (`OUT/bench/NAME.context.json`, and a warning).
-`--sizes k=v,...` overrides integer sizes of the scale (e.g. --sizes train_s=100,episodes=24).
-`--sizes push_frame=1` trains ours and ours-depth with `model.dyn_push_frame` and xyz with
-`model.xyz_push_frame` (not in the paper; docs/RESULTS.md "Push frame and push numbers": on the
-physics-only data it takes ours' head with the true shape from 0.91x to 0.65x xyz). Use another --out.
-`--sizes unroll=5` trains ours and ours-depth with `train.unroll=5`: each scene-encoder pass also
-supervises the head on the trajectory's next 4 pushes, teacher-forced (`rollout.teacher_forced`: the
-initial crops warped by the true cumulative motion, what a skip-connection rollout feeds the head).
-Not in the paper (it trains on single steps); pose baselines are not data-starved per encoder pass.
-`--sizes background=1` gives ours and ours-depth `model.rollout_background` (saved in their
-config.json, so evaluation and control use it): after the first push, a rollout's crops keep the
-static scene (table) around the objects instead of eq. 3's zeros (`rollout.background_crops`; not in
-the paper; docs/RESULTS.md "Rollout background"). It changes no single-step number.
-`--sizes l2=1` trains every model with `train.translation_loss=l2` (eq. 1's L1 translation term
-squared, `losses.motion_loss`; not in the paper): at quickstart scale L1-trained models under-predict
-pushes and the L2 ones less so (docs/RESULTS.md "Why a rollout's error grows linearly").
-`--sizes mask_input=1` gives ours and ours-depth `model.dyn_mask_input`: the detector's occupancy
-probability as one more memory channel for the head (not in the paper; at quickstart scale with 392
-trajectories it lowered ours' error by 5-8% on 2 seeds and raised it on 2 others, mean -0.3 mm:
-no effect; docs/RESULTS.md "Resolution and the detector's mask").
-`--sizes head_s2=1` gives ours and ours-depth `model.dyn_strides=(2,2,2,1)`: the dynamics head's
-first conv at stride 2, 7.8x less arithmetic per MPC plan (`benchmarks/flops.py --plan`; the paper
-gives the head's channels, not its strides). At quickstart scale it was as good as stride 1 in
-translation and 0.3-1.2 deg worse in rotation (2 seeds, 1 and 2 objects; docs/RESULTS.md "The head's
-first stride").
-`--sizes bf16=1` trains (and evaluates) ours and ours-depth in bf16 compute (`model.compute_dtype`; params,
-losses and Adam stay f32): on the H200 of 2026-12-20 ours trained at 829 ex/s in bf16 against 592 in f32
-(batch 32, benchmarks/RESULTS.md), so the same seconds give it about 1.4x the steps. Off by default: at
-quickstart scale, over 3 seeds, bf16-trained ours was 1.3 mm worse on one push and 20 mm worse after five
-than f32 (not significant at 3 seeds; docs/RESULTS.md "bf16 compute, trained: three seeds"). The pose
-baselines are small and stay f32.
-Control stages run each model's episodes as `control_shards` parallel processes and merge them;
-control1/control2 run ours and xyz, control_mjx the simulator-in-the-loop bound, so they can overlap.
-Benchmarks run while the GPU has no other work (generation and control are CPU-bound); they do
-share the 16 CPU cores with those jobs.
-
-`scripts/device/` holds these calls as scripts (b1: data1 + bench; b2: data1 + the whole speed record in
-priority order, every benchmark's JSON merged into $OUT/b2.json, steps already done skipped on a warm machine; t1: the
-1-object models, eval and control; t2: the same for 2 objects, then the MJX bound; b5: after t1 and t2 on the same
-warm machine, the speed record issue 8 asks for (training ex/s per model, eval ex/s, MPC, JAX vs PyTorch); b3: a short MPC / MJX / throughput fallback, with N=64 on a small paper_1obj set so the
-throughput comes with the loader's GPU-busy fraction; bh: the head study from a carried sim cache). The device tool
-returns at most 8 files, so b1, b3, t1 and t2 pack OUT's results into one tarball, $OUT/repro.tgz (`common.sh`'s pack).
-Children share a persistent XLA compilation cache in OUT/jax_cache (set JAX_COMPILATION_CACHE_DIR to move it).
-`--scale smoke` runs the same stages at toy sizes on a CPU (minutes) to check the wiring.
-Every model gets the same number of training trajectories and the same wall-clock training budget
-(`train.max_seconds`, counted from the first compiled step); a longer run (more trajectories, more
-seconds) would lower every model's error — the paper trained far longer than our 25-minute device budget allows.
-The number of trajectories matters as much as the seconds: `python -m experiments.ceiling` shows that an
-MLP told the object's footprint geometry gets only 0.67x xyz's error from the 256-trajectory paper_1obj
-set, 0.60x from 600 trajectories and 0.52x (the paper's ratio) from about 1,300 (docs/RESULTS.md). A run
-that tests issue 8's 0.6x target needs `--sizes n1=1000` or more (about 4 min of generation on 16 cores).
+Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
+(trajectories), seeds, frames, steps, eval_every, patience, chunk_s, train_s, batch, episodes; and
+options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls), background=1
+(rollouts keep the static scene), l2=1 (squared translation loss, every model), mask_input=1,
+head_s2=1 (stride-2 first head conv), bf16=1. --scale smoke runs the stages at toy sizes on a CPU.
+Results and what they mean: docs/RESULTS.md; device calls: scripts/device/.
 """
 from __future__ import annotations
 
@@ -136,8 +74,7 @@ SCALES = {
 
 # Tables 1-3 and the multi-step errors are measured on test_1obj / test_2obj where they exist: held-out sets of
 # t1 / t2 trajectories from the training sets' generator with another seed, all of them test. The training sets'
-# own 10% test split (26 trajectories at n1=256: 130 examples, a 95% interval of about +-2.8 mm on 2026-12-20)
-# stays the training runs' own final evaluation; t1=0 / t2=0 evaluate on it instead.
+# own test split is the validation split that selects each run's checkpoint; t1=0 / t2=0 evaluate on it instead.
 HELDOUT = ("--config.test_fraction=1.0", "--config.seed=1")
 DATASETS = {  # name -> (generator config, size key, extra generator arguments)
     "paper_1obj": ("envs/configs/paper_1obj.py", "n1", ()),

@@ -89,7 +89,7 @@ def default_config():
     t.batch_size = 8
     t.num_views = 3
     t.unroll = 1                          # >1: also train on the next unroll-1 pushes, teacher-forced from the
-                                          # perceived scene (rollout.teacher_forced; not in the paper)
+                                          # perceived scene (unroll.teacher_forced; not in the paper)
     t.learning_rate = 1e-3
     t.grad_clip = 0.0
     t.w_motion = 1.0

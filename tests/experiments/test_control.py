@@ -192,19 +192,28 @@ def test_reproduce_sizes_override_errors():
 
 
 def test_reproduce_push_frame_overrides_build_the_models():
-    """--sizes push_frame=1: ours/ours-depth get dyn_push_frame, xyz xyz_push_frame, 2d-multiview nothing;
-    each override list parses into a model config with that flag on."""
+    """Every kind trains in the push's frame by default (the paper configs); its "<kind>_world" variant
+    turns that kind's own flag off and no other; each override list parses into a model config."""
     from envs import cli
     from experiments import reproduce, train
-    sc = dict(reproduce.SCALES["paper"], push_frame=1)
-    for kind, flag in (("ours", "dyn_push_frame"), ("ours-depth", "dyn_push_frame"), ("xyz", "xyz_push_frame"),
-                       ("2d-multiview", None)):
-        ov = reproduce._model_overrides("/tmp/r", sc, 1, kind)
-        config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py", *ov])
-        mc = train.build_model_config(config)
-        assert mc.kind == kind
-        assert mc.dyn_push_frame == (flag == "dyn_push_frame") and mc.xyz_push_frame == (flag == "xyz_push_frame")
-    assert not any("push_frame" in o for o in reproduce._model_overrides("/tmp/r", reproduce.SCALES["paper"], 1, "ours"))
+    sc = reproduce.SCALES["paper"]
+    flags = ("dyn_push_frame", "xyz_push_frame", "mv_push_frame")
+    for kind in reproduce.MODELS:
+        for world in (False, True):
+            ov = reproduce._model_overrides("/tmp/r", sc, 1, kind, world)
+            config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py", *ov])
+            mc = train.build_model_config(config)
+            assert mc.kind == kind
+            for f in flags:
+                assert getattr(mc, f) == (not (world and f == reproduce.FRAME_FLAG[kind])), (kind, world, f)
+    names = [v for v, _, _ in reproduce.variants(sc)]
+    assert sorted(set(names)) == sorted(list(reproduce.MODELS) + [f"{k}_world" for k in reproduce.WORLD_KINDS])
+    assert len(names) == len(set(names)) * int(sc["seeds"])
+    assert [(v, k, s) for v, k, s in reproduce.variants(sc, "xyz_world")] == [("xyz_world", "xyz", i)
+                                                                            for i in range(int(sc["seeds"]))]
+    from envs.cli import ConfigError
+    with pytest.raises(ConfigError, match="unknown variant"):
+        reproduce.variants(sc, "ours,nope")
     # --sizes mask_input=1: the 3D feature kinds get the detector's mask as a memory channel
     sc = dict(reproduce.SCALES["paper"], mask_input=1)
     for kind in reproduce.MODELS:
@@ -285,11 +294,11 @@ def test_reproduce_evaluates_on_the_heldout_sets_where_made(tmp_path, monkeypatc
     out = tmp_path / "repro"
     for kind in reproduce.MODELS:
         for n in (1, 2):
-            (out / "runs" / f"{n}obj_{kind}").mkdir(parents=True)
-            (out / "runs" / f"{n}obj_{kind}" / "final_metrics.json").write_text("{}")
+            (out / "runs" / f"{n}obj_{kind}_s0").mkdir(parents=True)
+            (out / "runs" / f"{n}obj_{kind}_s0" / "final_metrics.json").write_text("{}")
     jobs = []
     monkeypatch.setattr(reproduce, "_run_many", lambda js, gpu_share=True: jobs.extend(js))
-    sc = reproduce.SCALES["paper"]
+    sc = dict(reproduce.SCALES["paper"], seeds=1, frames=1)
     reproduce.stage_eval(str(out), sc, (1, 2))
     assert len(jobs) == 12 and not any("--data" in cmd for cmd, _ in jobs)
     for n in (1, 2):
@@ -305,7 +314,7 @@ def test_reproduce_evaluates_on_the_heldout_sets_where_made(tmp_path, monkeypatc
     ran = []
     monkeypatch.setattr(reproduce, "_run", lambda cmd, log, env=None, timeout=None: ran.append(cmd))
     reproduce.stage_data(str(tmp_path / "fresh"), sc, ["paper_1obj", "test_1obj"])
-    assert "--config.test_fraction=1.0" not in ran[0] and "--config.n_trajectories=256" in ran[0]
+    assert "--config.test_fraction=1.0" not in ran[0] and f"--config.n_trajectories={sc['n1']}" in ran[0]
     assert {"--config.test_fraction=1.0", "--config.seed=1", "--config.n_trajectories=96"} <= set(ran[1])
     ran.clear()
     reproduce.stage_data(str(tmp_path / "fresh"), dict(sc, t1=0), ["test_1obj"])
