@@ -65,10 +65,22 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def look_at(eye, target=(0.0, 0.0, 0.1)):
+    """T_wc f32[4, 4] of a camera at `eye` looking at `target` along its -z, +y up (as in envs)."""
+    eye, target = np.asarray(eye, np.float64), np.asarray(target, np.float64)
+    zc = eye - target
+    zc /= np.linalg.norm(zc)
+    xc = np.cross([0.0, 0.0, 1.0], zc)
+    xc /= np.linalg.norm(xc)
+    yc = np.cross(zc, xc)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = xc, yc, zc, eye
+    return T.astype(np.float32)
+
+
 def synthetic_batch(config, B: int, with_view: bool, seed: int, unroll: int = 1) -> dict:
     """A numpy batch of the loader's layout (docs/ARCHITECTURE.md) at the config's shapes; with
     unroll U > 1 also the loader's unroll_* keys for U - 1 further pushes (all valid)."""
-    from benchmarks.bench_encoder import look_at
     rng = np.random.default_rng(seed)
     d = config.data
     V, (H, W), O = int(config.train.num_views), tuple(d.image_size), int(d.n_objects)

@@ -391,7 +391,7 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
         ("mpc", [PY, "benchmarks/bench_mpc.py", *small, "--repeats", "3", "--out", f"{b}/mpc.json"]),
         ("mjx", [PY, "benchmarks/bench_mjx.py", *(small or ["--batch", "256", "1024", "4096"]),
                  "--out", f"{b}/mjx.json"]),
-        ("encoder", [PY, "benchmarks/bench_encoder.py", *small, *([] if small else ["--torch-variants", "default"]),
+        ("encoder", [PY, "studies/bench_encoder.py", *small, *([] if small else ["--torch-variants", "default"]),
                      "--out", f"{b}/encoder.json"]),
         # the other kinds at one size (--small's 'train' row above already times every kind)
         ("train_kinds", [PY, "benchmarks/bench_train.py", "--kinds", "ours-depth,xyz,2d-multiview",

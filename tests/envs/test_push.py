@@ -109,7 +109,7 @@ def test_sanity_failure_rejects_with_reason():
 
 
 def test_physics_only_trajectory_equals_the_rendered_one():
-    """render=False (experiments.ceiling) must give the very trajectory envs.generate stores: the same
+    """render=False (studies.ceiling) must give the very trajectory envs.generate stores: the same
     scene, pushes and motions, bit for bit, only without the image keys."""
     from envs.cli import load_config_file
 

@@ -136,9 +136,10 @@ def test_planner_compute_dtype_switch():
 
 
 def test_rollout_chunk_auto_is_chunked_on_a_cpu_only():
-    assert control.rollout_chunk(-1, "cpu") == control.CPU_ROLLOUT_CHUNK
-    assert control.rollout_chunk(-1, "gpu") == 0
-    assert control.rollout_chunk(0, "cpu") == 0 and control.rollout_chunk(256, "gpu") == 256
+    from gphys_jax import mpc
+    assert mpc.resolve_rollout_chunk(-1, "cpu") == mpc.CPU_ROLLOUT_CHUNK
+    assert mpc.resolve_rollout_chunk(-1, "gpu") == 0
+    assert mpc.resolve_rollout_chunk(0, "cpu") == 0 and mpc.resolve_rollout_chunk(256, "gpu") == 256
     from envs.cli import ConfigError
     with pytest.raises(ConfigError, match="rollout_chunk"):
         control.main(["--config", "experiments/configs/control_1obj.py", "--config.model=analytic",
@@ -272,7 +273,7 @@ def test_reproduce_bench_runs_owed_figures_first_and_skips_finished(tmp_path, mo
     ran = []
     monkeypatch.setattr(reproduce, "gpu_processes", lambda: [])
     monkeypatch.setattr(reproduce, "_run", lambda cmd, log, env=None, timeout=None: ran.append(
-        (os.path.basename(cmd[1]), cmd[cmd.index("--out") + 1], os.environ.get("JAX_COMPILATION_CACHE_DIR"))))
+        (cmd[1], cmd[cmd.index("--out") + 1], os.environ.get("JAX_COMPILATION_CACHE_DIR"))))
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
     out = tmp_path / "repro"
     (out / "bench").mkdir(parents=True)
@@ -283,6 +284,7 @@ def test_reproduce_bench_runs_owed_figures_first_and_skips_finished(tmp_path, mo
     assert names == ["train", "mpc", "encoder", "train_kinds", "train_unroll", "geometry", "flops"]
     assert {c for _, _, c in ran} == {str(out / "jax_cache")}
     assert all(os.path.isfile(out / "bench" / f"{n}.context.json") for n in names)
+    assert all(os.path.isfile(script) for script, _, _ in ran), [s for s, _, _ in ran]   # the scripts it names exist
 
 
 def test_reproduce_evaluates_on_the_heldout_sets_where_made(tmp_path, monkeypatch):
@@ -319,3 +321,142 @@ def test_reproduce_evaluates_on_the_heldout_sets_where_made(tmp_path, monkeypatc
     ran.clear()
     reproduce.stage_data(str(tmp_path / "fresh"), dict(sc, t1=0), ["test_1obj"])
     assert ran == []
+
+
+# ----------------------------------------------------------------------------------------------
+# perceived state (Table 4 from perception)
+
+
+def test_match_detections_one_to_one_within_the_radius():
+    ref = np.array([[0.0, 0.0], [0.2, 0.0]])
+    det = np.array([[0.19, 0.01], [0.01, 0.0], [0.5, 0.5], [0.0, 0.02]])
+    valid = np.array([True, True, True, False])            # the nearest to object 0 of all is not valid
+    np.testing.assert_array_equal(control.match_detections(ref, det, valid, 0.1), [1, 0])
+    # one detection between two objects goes to the nearer; the other object is missed
+    np.testing.assert_array_equal(control.match_detections(ref, det[:1], [True], 0.1), [-1, 0])
+    np.testing.assert_array_equal(control.match_detections(ref, det[2:3], [True], 0.1), [-1, -1])   # too far
+    np.testing.assert_array_equal(control.match_detections(ref, det, np.zeros(4, bool), 1.0), [-1, -1])
+
+
+def test_detection_record_and_summary_name_the_wrong_objects():
+    true = np.array([[0.0, 0.0], [0.2, 0.0]])
+    det = np.array([[0.005, 0.0], [0.3, 0.3], [0.2, 0.01]])
+    r0 = control.detection_record(det, [True, True, True], np.array([0, 2]), true, 0.03)
+    assert r0["status"] == ["ok", "ok"] and r0["spurious"] == 1 and len(r0["detections"]) == 3
+    r1 = control.detection_record(det, [True, True, True], np.array([2, 1]), true, 0.03)
+    assert r1["status"] == ["swapped", "off"] and r1["err"][1] > 0.3
+    r2 = control.detection_record(det, [True, False, False], np.array([0, -1]), true, 0.03)
+    assert r2["status"] == ["ok", "missed"] and r2["err"][1] is None and r2["spurious"] == 0
+    s = control.detection_summary([r0, r1, r2], ["mug", "bowl"])
+    assert s["any_wrong"] and s["spurious_steps"] == [0, 1]
+    assert s["wrong"] == [dict(object=0, name="mug", steps=[1], kinds=["swapped"]),
+                          dict(object=1, name="bowl", steps=[1, 2], kinds=["missed", "off"])]
+    assert not control.detection_summary([r2, r2][:0], ["mug"])["any_wrong"]
+
+
+@pytest.fixture(scope="module")
+def tiny_ours_workdir(tmp_path_factory):
+    """An experiments.train workdir of the tiny 'ours' model (experiments/configs/tiny.py; initialised
+    weights saved by the trainer's Checkpointer as step 0): what load_model and the loop need."""
+    from envs import cli
+    from experiments import train as T
+    from experiments.checkpoint import Checkpointer
+    from gphys_jax.train import create_train_state
+    wd = tmp_path_factory.mktemp("ctl_ours") / "wd"
+    config, _ = cli.parse_args(["--config", "experiments/configs/tiny.py", "--config.model.kind=ours"])
+    os.makedirs(wd)
+    (wd / "config.json").write_text(config.to_json(indent=2))
+    state = create_train_state(T.build_model_config(config), T.build_train_config(config), 0)
+    ck = Checkpointer(str(wd / "checkpoints"), 1, 1)
+    ck.maybe_save(state, force=True)
+    ck.close()
+    return str(wd)
+
+
+def _ours_cfg(**extra):
+    from envs import cli
+    cfg, _ = cli.parse_args(["--config", "experiments/configs/control_1obj.py", "--config.model=ours",
+                             "--config.image_size=(64,64)", "--config.num_views=1", "--config.max_steps=2",
+                             "--config.num_videos=0", "--config.planner.num_candidates=16", "--config.settle_s=0.2"])
+    with cfg.unlocked():
+        for k, v in extra.items():
+            cfg[k] = v
+    return cfg
+
+
+class _NoScene:
+    """A scene whose every attribute is an error: what a perceiving model must not read."""
+    def __getattr__(self, name):
+        raise AssertionError(f"the perceiving model read scene.{name}")
+
+
+def test_perceived_state_takes_no_ground_truth(tiny_ours_workdir):
+    """Perceived mode: the model sees the views only. True poses, radii, occupancy and boxes poisoned in
+    the observation, and a scene that cannot be read, leave the detections, the planner's state and
+    the plan unchanged; the footprint radii come from the detector's masks (no radius in the state)."""
+    import jax
+    import mujoco
+    from envs import render as R
+    from gphys_jax import mpc
+    cfg = _ours_cfg(match_radius=1.0)            # an untrained detector: accept any detection
+    model = control.make_model("ours", cfg, tiny_ours_workdir)
+    assert model.perceived and model.label == "ours, perceived, 1 view"
+    assert model.params.config.boxes == "detected"
+    scene, goals, _ = control._scene_for(cfg, 0)
+    mujoco.mj_forward(scene.model, scene.data)
+    rend = R.MultiViewRenderer(scene.model, 64, 64)
+    obs = rend.render(scene.data, scene.camera_ids, seg=False)
+    rend.close()
+    O, grid = model.params.config.num_objects, model.params.config.grid
+    poison = dict(obs, obj_pos=np.full((O, 3), 0.25, np.float32), obj_quat=np.tile([0.0, 1, 0, 0], (O, 1)).astype(np.float32),
+                  obj_valid=np.ones(O, bool), obj_radius=np.full(O, 0.3, np.float32),
+                  obj_occ=np.full((O,) + tuple(grid.shape), 255, np.uint8), obj_box=np.zeros((O, 2, 3), np.float32))
+    clean, bad = model.perceive(scene, obs), model.perceive(_NoScene(), poison)
+    for a, b in zip(jax.tree.leaves(clean), jax.tree.leaves(bad)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    pos0, _ = scene.object_poses()
+    pcfg = control.planner_config_from(cfg, "ours")
+    plans = []
+    for st in (clean, bad):
+        planned, idx = control.Tracker(pos0[:, :2], 1.0).observe(st)
+        assert planned.radius is None and planned.pos.shape == (len(goals), 3) and idx[0] >= 0
+        np.testing.assert_array_equal(np.asarray(planned.pos[0]), np.asarray(st.pos[idx[0]]))
+        a, info = mpc.plan(model.rollout_fn, model.params, planned, jax.numpy.asarray(goals, jax.numpy.float32),
+                           jax.random.PRNGKey(0), pcfg)
+        plans.append((np.asarray(a), float(info["best_cost"])))
+    np.testing.assert_array_equal(plans[0][0], plans[1][0])
+    # the gt-state ablation is a labelled switch; xyz keeps the true state whatever it says
+    gt = _ours_cfg(state="gt")
+    assert control.model_state("ours", gt) == "gt" and control.model_label("ours", gt) == "ours, gt state (ablation), 1 view"
+    assert control.model_state("xyz", cfg) == "gt" and control.model_label("xyz", cfg) == "xyz (gt state)"
+    assert control.model_label("ours", _ours_cfg(num_views=3)) == "ours, perceived, 3 views"
+    from envs.cli import ConfigError
+    with pytest.raises(ConfigError, match="config.state must be one of perceived, gt"):
+        control.model_state("ours", _ours_cfg(state="oracle"))
+
+
+def test_perceived_episode_end_to_end_records_detections(tiny_ours_workdir, tmp_path):
+    """A perceived-state episode of the tiny ours checkpoint runs through run() (3 views), writes each
+    step's detection record and the episode's summary to results.json, and table4.md labels the column
+    and lists a failed episode's wrongly detected objects."""
+    cfg = _ours_cfg(match_radius=1.0, num_views=3)
+    out = str(tmp_path / "ctl")
+    res = control.run(cfg, out, tiny_ours_workdir, progress=False)
+    assert res["labels"]["ours"] == "ours, perceived, 3 views"
+    saved = json.load(open(os.path.join(out, "results.json")))
+    ep = saved["episodes"]["ours"][0]
+    assert ep["state"] == "perceived" and len(ep["cameras"]) == 3 and ep["steps"] >= 1
+    recs = [s["detection"] for s in ep["trace"]]
+    assert len(recs) == ep["steps"] and all(len(r["status"]) == 1 for r in recs)
+    assert set(ep["detection"]) == {"wrong", "spurious_steps", "any_wrong"}
+    agg = saved["aggregate"]["ours"]
+    assert "failures_detection_wrong" in agg
+    table = control.write_table4(os.path.join(out, "table4.md"), [saved])
+    assert "| ours, perceived, 3 views |" in table.splitlines()[6]
+    if not ep["success"]:
+        assert "## Failed episodes: objects detected wrongly" in table and "episode 0 (" in table
+    # a failed episode's wrong objects are named in the table (synthetic record: deterministic)
+    fake = dict(saved, episodes={"ours": [dict(ep, success=False, failure=None, detection=dict(
+        wrong=[dict(object=0, name="mug", steps=[0, 1], kinds=["off"])], spurious_steps=[1], any_wrong=True))]})
+    t2 = control.write_table4(str(tmp_path / "t.md"), [fake])
+    assert "episode 0 (not within the goal distance" in t2 and "mug off at steps 0,1; spurious detections at steps 1" in t2

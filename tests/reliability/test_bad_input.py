@@ -47,7 +47,7 @@ CASES = {
                              ["unet2d_features"]),
     "control_mask_thresh": ([sys.executable, "-m", "experiments.control", "--config", CONTROL,
                              "--config.planner.mask_thresh=1.5"], ["planner.mask_thresh", "(0, 1)", "1.5"]),
-    "mask_radii_thresholds": ([sys.executable, "-m", "experiments.mask_radii", "--config", CONTROL,
+    "mask_radii_thresholds": ([sys.executable, "-m", "studies.mask_radii", "--config", CONTROL,
                                "--thresholds", "0.5,2"], ["--thresholds", "(0, 1)"]),
 }
 XFAIL: dict = {}   # all bugs these cases found are fixed

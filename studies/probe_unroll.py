@@ -1,6 +1,6 @@
 """What does a 3D-feature model's head read when it is unrolled? A probe under the TRUE motion.
 
-    python -m experiments.probe_unroll --config experiments/configs/quickstart.py --checkpoint RUN \\
+    python -m studies.probe_unroll --config experiments/configs/quickstart.py --checkpoint RUN \\
         --data DIR [--views 2] [--max-trajectories 48] [--out probe.json] [--config.key=value ...]
 
 For every test trajectory and every push t, the model's head is given the true poses before push t

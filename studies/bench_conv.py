@@ -1,7 +1,7 @@
 """Do odd input-channel counts cost the model's 3D convolutions their tensor-core kernels?
 
-    python benchmarks/bench_conv.py --out /tmp/bench_conv.json          # GPU: the model's shapes
-    python benchmarks/bench_conv.py --small --out /tmp/bench_conv.json  # quick CPU run (tiny shapes)
+    python studies/bench_conv.py --out /tmp/bench_conv.json          # GPU: the model's shapes
+    python studies/bench_conv.py --small --out /tmp/bench_conv.json  # quick CPU run (tiny shapes)
 
 The model's convs with input channels that are not a multiple of 8: the dynamics head's first conv
 (F + 4 = 36 channels with the paper config's F = 32; 20 with bench_mpc's F = 16; 16^3 crops, stride 1,
@@ -9,11 +9,11 @@ inference over N = 2,048 crops = 1,024 candidates x 2 objects, as in one MPC ste
 conv of both 3D towers (F2 + 1 = 33 channels: features + occupancy or + seen; 64x64x16, batch 24 =
 8 examples x 3 views for view3d; forward + backward, as in training). Each is timed as is and with
 its input zero-padded to the next multiple of 8 and of 16 (kernel zero-padded to match: the same
-numbers: `nets.XLA_PAD_CHANNELS`, the switch b2.sh then turns on end to end), in f32 and bf16,
+numbers: `nets.XLA_PAD_CHANNELS`, which `bench_train.py --pad-channels` turns on end to end), in f32 and bf16,
 `nets.conv3d` impl 'xla' (cuDNN on a GPU), jitted, median of --n runs after a warm-up. The pad is inside
 the timed function. Prints a table; writes JSON.
 
-    python benchmarks/bench_conv.py --impls xla,xla8,fold --out /tmp/conv_impls.json
+    python studies/bench_conv.py --impls xla,xla8,fold --out /tmp/conv_impls.json
 
 instead times every 3^3 conv shape of the paper models that matters (`MODEL_CASES`: ours' train step at batch 32
 with 3 views, forward + backward; the dynamics head over 2,048 crops of one 1,024-candidate MPC step, forward) with

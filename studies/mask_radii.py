@@ -1,6 +1,6 @@
 """How far the push-ring radii that `ours` perceives are from the true ones, per mask threshold.
 
-    python -m experiments.mask_radii --config experiments/configs/control_1obj.py --checkpoint WORKDIR \
+    python -m studies.mask_radii --config experiments/configs/control_1obj.py --checkpoint WORKDIR \
         [--thresholds 0.5,0.6,0.7,0.8] [--config.seed=7 --config.episodes=30 ...]
 
 For each control episode's initial scene (`experiments.control`'s seeded scenes, cameras and

@@ -1,5 +1,5 @@
 """PyTorch twin of the 'ours' scene encoder (gphys_jax.model.GeometryAwareNet.scene up to M), for speed
-comparisons (benchmarks/bench_encoder.py). Not a dependency of the package: torch is imported here only.
+comparisons (studies/bench_encoder.py). Not a dependency of the package: torch is imported here only.
 
 Same layers as the JAX model (gphys_jax/nets.py, model.py): per-view UNet2D over RGB-D at output stride 2
 -> unproject into the world grid (+ 2 depth-occupancy channels) -> per-view UNet3D -> visibility-masked

@@ -1,4 +1,4 @@
-"""experiments.probe_unroll on the tiny data with a freshly initialised 'ours' (wiring and invariants)."""
+"""studies.probe_unroll on the tiny data with a freshly initialised 'ours' (wiring and invariants)."""
 import jax
 import numpy as np
 import pytest
@@ -9,7 +9,8 @@ from envs.cli import ConfigError
 
 def test_probe_runs_and_keeps_the_rollouts_invariants(tiny_three_push_data):
     from envs.dataset import Dataset
-    from experiments import probe_unroll, train
+    from experiments import train
+    from studies import probe_unroll
     from gphys_jax import model as M
     config, _ = cli.parse_args(["--config", "experiments/configs/tiny.py",
                                 f"--config.data.path={tiny_three_push_data}"])
@@ -32,7 +33,8 @@ def test_probe_runs_and_keeps_the_rollouts_invariants(tiny_three_push_data):
 
 def test_probe_refuses_pose_models(tiny_model_data):
     from envs.dataset import Dataset
-    from experiments import probe_unroll, train
+    from experiments import train
+    from studies import probe_unroll
     from gphys_jax import model as M
     config, _ = cli.parse_args(["--config", "experiments/configs/tiny.py", f"--config.data.path={tiny_model_data}",
                                 "--config.model.kind=xyz"])
@@ -43,7 +45,7 @@ def test_probe_refuses_pose_models(tiny_model_data):
 
 def test_probe_cli_without_checkpoint_is_a_usage_error(capsys):
     """Missing --checkpoint/--data: one line on stderr and exit code 2, as every CLI of the project."""
-    from experiments import probe_unroll
+    from studies import probe_unroll
     with pytest.raises(SystemExit) as e:
         cli.run_main(probe_unroll.main, ["--config", "experiments/configs/tiny.py"])
     assert e.value.code == 2

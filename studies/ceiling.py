@@ -1,6 +1,6 @@
 """How much better than 'xyz' can any model be on our push data? The shape-oracle ceiling.
 
-    python -m experiments.ceiling --config envs/configs/paper_1obj.py --out runs/ceiling \
+    python -m studies.ceiling --config envs/configs/paper_1obj.py --out runs/ceiling \
         [--trajectories 1200] [--gpu-n 256] [--large-sizes 600,0] [--workers 2] [--steps 12000] [--seeds 3]
         [--models 'NAME;NAME'] [--head-steps 6000] [--head-batch 64] [--train-config experiments/configs/paper_1obj.py]
     (--large-sizes none: the 'gpu' training set only)

@@ -1,14 +1,14 @@
 """Scene-encoder speed, JAX vs PyTorch: fwd and fwd+bwd of multi-view RGB-D -> scene memory M.
 
-    python benchmarks/bench_encoder.py --out encoder.json                    # GPU, paper shape
-    python benchmarks/bench_encoder.py --out encoder.json --torch-compile    # + torch.compile rows
-    python benchmarks/bench_encoder.py --small --out /tmp/enc_small.json     # CPU check, < 1 min
+    python studies/bench_encoder.py --out encoder.json                    # GPU, paper shape
+    python studies/bench_encoder.py --out encoder.json --torch-compile    # + torch.compile rows
+    python studies/bench_encoder.py --small --out /tmp/enc_small.json     # CPU check, < 1 min
     # locally torch lives in another venv: --torch-site /tmp/tvenv/lib/python3.11/site-packages
 
 The encoder is the 'ours' model's `GeometryAwareNet.scene` up to M (per-view UNet2D over RGB-D at
 stride 2 -> unproject + depth occupancy -> per-view UNet3D -> masked view mean -> aggregate UNet3D),
 paper shape by default: batch 8, 3 views, 128x128, 64x64x16 grid, F = 32. The PyTorch twin is
-benchmarks/torch_encoder.py. fwd = M (JAX: jit; torch: no_grad); fwd+bwd = grads of mean(M) w.r.t.
+studies/torch_encoder.py. fwd = M (JAX: jit; torch: no_grad); fwd+bwd = grads of mean(M) w.r.t.
 the encoder parameters. bf16 = JAX compute_dtype bfloat16 (f32 params cast inside, f32 M) vs torch
 autocast(bfloat16) (f32 params). f32 uses each framework's default GPU math (TF32 convolutions in
 both: cuDNN allow_tf32 is torch's default, XLA's default precision allows TF32); the agreement check
@@ -33,6 +33,8 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from benchmarks.bench_train import look_at  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -66,18 +68,6 @@ def shape_config(small: bool):
 
 # ----------------------------------------------------------------------------------------------
 # inputs (numpy; cameras as in envs: 1 m from (0, 0, 0.1), looking along -z, +y up)
-
-
-def look_at(eye, target=(0.0, 0.0, 0.1)):
-    eye, target = np.asarray(eye, np.float64), np.asarray(target, np.float64)
-    zc = eye - target
-    zc /= np.linalg.norm(zc)
-    xc = np.cross([0.0, 0.0, 1.0], zc)
-    xc /= np.linalg.norm(xc)
-    yc = np.cross(zc, xc)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = xc, yc, zc, eye
-    return T.astype(np.float32)
 
 
 def make_inputs(B, V, H, W, seed):
@@ -163,7 +153,7 @@ def time_jax(fn, args_sets, iters, warmup):
 
 
 def torch_model(sc, variant, device):
-    from benchmarks import torch_encoder as te
+    from studies import torch_encoder as te
     m = te.SceneEncoderTorch(sc["lo"], sc["hi"], sc["shape"], exact=(variant != "default"),
                              channels_last=(variant == "channels_last"))
     return m.to(device)
@@ -220,7 +210,7 @@ def agreement(sc, args, device):
     """Copy the JAX params into the torch model ('exact' variant) and compare M (f32, TF32 off)."""
     import jax
     import torch
-    from benchmarks import torch_encoder as te
+    from studies import torch_encoder as te
     B = min(args.check_batch, sc["B"])
     rgb, depth, K, T = make_inputs(B, sc["V"], sc["H"], sc["W"], args.seed + 100)
     enc, fwd, _, n_jax = jax_encoder(sc, "f32", args.seed)

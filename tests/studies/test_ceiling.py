@@ -1,4 +1,4 @@
-"""experiments.ceiling: the splits, the oracle fit, and the whole study on a small physics-only set."""
+"""studies.ceiling: the splits, the oracle fit, and the whole study on a small physics-only set."""
 import json
 import os
 
@@ -7,7 +7,7 @@ import pytest
 
 from envs import generate as G
 from envs.cli import ConfigError, load_config_file
-from experiments import ceiling as C
+from studies import ceiling as C
 
 
 def test_splits_hold_the_generators_test_split_and_are_disjoint():
