@@ -20,11 +20,35 @@ Models (`config.model`, comma-separated to run several on the same episodes):
   'analytic'  gphys_jax.mpc.analytic_rollout on the true poses (disc objects): a sanity baseline;
   'mjx'       envs.mjx_push physics on the true poses (simulator in the loop: the upper bound);
   'ours', 'xyz', ...: a trained gphys_jax model from --checkpoint (load_model): perceive on the
-              rendered views (gt boxes: the model config's `boxes`), its rollout (with the static scene
+              rendered views (`config.state`, below), its rollout (with the static scene
               kept in the crops where it was trained so, or as `planner.rollout_background` = 0/1 says),
               in the compute dtype it was trained with or `planner.compute_dtype` (e.g. bfloat16 for an
               f32-trained model: docs/RESULTS.md "bf16 inference of an f32-trained model"), and with its
               rollout's crops composed in f32 or, `planner.rollout_compose_dtype` = 'compute', in that dtype.
+State (`config.state`; kinds with a detector, 'ours' and 'ours-depth'):
+  'perceived' (default; the paper's agent): the model sees only the rendered views (rgb, depth, K,
+      T_wc). Objects are its detections (`gphys_jax.perceive` with boxes='detected'): centres from the
+      detector's boxes, crops of M there, masks from its voxel occupancy, footprint radii for push
+      placement from those masks (`mpc.state_fields`). No true pose, radius or occupancy reaches it.
+      Which detection is which goal object (the matching rule): the task is given as a user would
+      give it, a click on each object where it stands at the start (its true start centre) and a goal
+      for it. At the first step each click is assigned one detection (`match_detections`: the one-to-
+      one assignment of least total distance, a pair farther than `match_radius` (m) not made); after
+      every push the agent expects each object where its own model predicted the executed push would
+      take it, and assigns the new detections to those expectations the same way (`Tracker`). The
+      clicks fix identity only: positions are always the detections'. An object left unassigned is
+      left out of that plan (its expectation kept for the next step); no object assigned ends the
+      episode ('lost_objects'). Detections assigned to no object are not planned with.
+  'gt' (the ablation, labelled "gt state" in table4.md): the true centres and orientations (crops
+      and masks of the model's own M and detector there), as before perception was wired in.
+  Kinds without a detector ('xyz', '2d-multiview') and the reference models always take the true
+  state, as the paper's XYZ does. Each perceived step's detections are checked against the truth
+  (after planning, for the record only: `detection_record`): an object is wrongly detected when its
+  assigned detection's centre is farther than `detection_error_dist` (m) from its true centre
+  ('off', or 'swapped' when it is within that of another object) or none is assigned ('missed');
+  valid detections near no object are 'spurious'. Episodes record which objects were detected
+  wrongly at which steps; table4.md lists them for the failed episodes.
+
 Writes OUT/results.json (per episode + per model aggregate), OUT/table4.md (Table 4's layout; --merge
 adds other runs' results.json), and for the first `num_videos` episodes OUT/videos/*.gif (one camera,
 goals marked) and OUT/videos/*_paths.png (overhead object paths).
@@ -55,7 +79,9 @@ from gphys_jax import mpc  # noqa: E402
 from gphys_jax.model import ROLLOUT_COMPOSE_DTYPES  # noqa: E402
 
 __all__ = ["wilson_interval", "validate_config", "sample_goals", "project_points", "draw_marker", "planner_config_from",
-           "override_flag", "checkpoint_kind", "resolve_models", "load_model", "make_model", "run_episode", "run", "merge_results", "write_table4", "main", "REFERENCE_MODELS"]
+           "override_flag", "checkpoint_kind", "resolve_models", "load_model", "make_model", "model_state", "model_label",
+           "match_detections", "Tracker", "detection_record", "detection_summary", "run_episode", "run", "merge_results",
+           "write_table4", "main", "REFERENCE_MODELS", "PERCEIVING_KINDS", "PERCEIVED_KEYS"]
 
 REFERENCE_MODELS = ("analytic", "mjx")
 
@@ -284,11 +310,16 @@ def load_model(checkpoint: str):
 
 
 class Model:
-    """What the loop needs of a model: perceive(scene, obs) -> state, and (params, rollout_fn)."""
+    """What the loop needs of a model: perceive(scene, obs) -> state, and (params, rollout_fn).
 
-    def __init__(self, name, params, rollout_fn, perceive, per_episode=None):
+    `perceived`: perceive reads the rendered views only (never `scene`) and returns the detections'
+    SceneState, which the loop's `Tracker` turns into the goal objects' state. `label`: the model's
+    column in table4.md (`model_label`)."""
+
+    def __init__(self, name, params, rollout_fn, perceive, per_episode=None, perceived=False, label=None):
         self.name, self.params, self.rollout_fn, self._perceive = name, params, rollout_fn, perceive
         self._per_episode = per_episode
+        self.perceived, self.label = bool(perceived), label or name
 
     def start_episode(self, scene):
         if self._per_episode is not None:
@@ -312,6 +343,97 @@ def _gt_state(scene):
             "obj_valid": jnp.ones(len(pos), bool), "obj_radius": jnp.asarray(ring)}
 
 
+# ----------------------------------------------------------------------------------------------
+# perception: which detection is which object (module docstring, "State"), and the record of it
+
+PERCEIVED_KEYS = ("rgb", "depth", "K", "T_wc")   # all a perceiving model is handed of an observation
+
+
+def match_detections(ref_xy: np.ndarray, det_xy: np.ndarray, det_valid: np.ndarray, max_dist: float) -> np.ndarray:
+    """One-to-one assignment of detections to objects -> int[n] (the detection's index, -1: none).
+
+    ref_xy f[n, 2]: where the agent looks for each object (the task's clicks, then its own
+    predictions); det_xy f[D, 2], det_valid bool[D]. The assignment pairs as many objects as it can
+    with valid detections within `max_dist` (m), with the least total distance among those."""
+    from scipy.optimize import linear_sum_assignment
+    ref, det = np.asarray(ref_xy, float)[:, :2], np.asarray(det_xy, float)[:, :2]
+    out = np.full(len(ref), -1, np.int64)
+    cand = np.flatnonzero(np.asarray(det_valid, bool))
+    if not len(cand) or not len(ref):
+        return out
+    d = np.linalg.norm(ref[:, None] - det[cand][None], axis=-1)
+    r, c = linear_sum_assignment(np.where(d <= max_dist, d, 1e6))
+    for i, j in zip(r, c):
+        if d[i, j] <= max_dist:
+            out[i] = cand[j]
+    return out
+
+
+class Tracker:
+    """The goal objects' state from a perceiving model's detections (module docstring, "State").
+
+    clicks f[n, 2]: the task's click on each object at the start. `observe(state)` takes the
+    detections' SceneState (D slots) -> (the planner's SceneState, one slot per goal object, in
+    the goals' order; assigned int[n]); `advance(pred)` moves the expectations to the model's
+    predicted positions f[n, 3] after the executed push. Reads nothing but its arguments."""
+
+    def __init__(self, clicks: np.ndarray, max_dist: float):
+        self.ref = np.asarray(clicks, np.float64)[:, :2].copy()
+        self.max_dist = float(max_dist)
+
+    def observe(self, state):
+        det_xy, det_valid = np.asarray(state.pos)[:, :2], np.asarray(state.valid, bool)
+        idx = match_detections(self.ref, det_xy, det_valid, self.max_dist)
+        ok = idx >= 0
+        take = jnp.asarray(np.maximum(idx, 0))
+        lost = np.concatenate([self.ref, np.zeros((len(self.ref), 1))], 1).astype(np.float32)
+        pos = jnp.where(jnp.asarray(ok)[:, None], state.pos[take], jnp.asarray(lost))
+        planned = state.replace(pos=pos, quat=state.quat[take], valid=jnp.asarray(ok), crops=state.crops[take],
+                                masks=state.masks[take], radius=None)
+        return planned, idx
+
+    def advance(self, pred_pos) -> None:
+        self.ref = np.asarray(pred_pos, np.float64)[:, :2].copy()
+
+
+def detection_record(det_xy, det_valid, assigned, true_xy, err_dist: float) -> dict:
+    """One step's detections against the truth (for the record; nothing here reaches the planner).
+
+    det_xy f[D, 2], det_valid bool[D], assigned int[n] (`match_detections`), true_xy f[n, 2] (the
+    goal objects' true centres, in the goals' order). Per object: 'ok' (its detection within
+    err_dist m of it), 'missed' (none assigned), 'swapped' (assigned one within err_dist of another
+    object), 'off' (farther); err: the assigned centre's distance (m) or None. spurious: valid
+    detections farther than err_dist from every object."""
+    det, true = np.asarray(det_xy, float)[:, :2], np.asarray(true_xy, float)[:, :2]
+    valid = np.asarray(det_valid, bool)
+    status, err = [], []
+    for i, j in enumerate(np.asarray(assigned)):
+        if j < 0:
+            status.append("missed")
+            err.append(None)
+            continue
+        e = float(np.linalg.norm(det[j] - true[i]))
+        err.append(round(e, 4))
+        near = np.linalg.norm(true - det[j], axis=1) <= err_dist
+        status.append("ok" if e <= err_dist else "swapped" if near.any() else "off")
+    dv = det[valid]
+    far = (np.linalg.norm(dv[:, None] - true[None], axis=-1) > err_dist).all(1) if len(true) else np.ones(len(dv), bool)
+    return dict(status=status, err=err, spurious=int(far.sum()), detections=dv.round(4).tolist())
+
+
+def detection_summary(records: list[dict], names) -> dict:
+    """An episode's step records -> {'wrong': [{object, name, steps, kinds}], 'spurious_steps': [...],
+    'any_wrong': bool}: which objects were detected wrongly, at which steps (0-based) and how."""
+    wrong = []
+    for i, name in enumerate(names):
+        steps = [t for t, r in enumerate(records) if r["status"][i] != "ok"]
+        if steps:
+            kinds = sorted({records[t]["status"][i] for t in steps})
+            wrong.append(dict(object=i, name=str(name), steps=steps, kinds=kinds))
+    spur = [t for t, r in enumerate(records) if r["spurious"]]
+    return dict(wrong=wrong, spurious_steps=spur, any_wrong=bool(wrong or spur))
+
+
 def planner_model_overrides(params, planner):
     """A trained model's params with the planner config's evaluation-time switches applied (no parameter
     depends on them, as experiments.evaluate's EVAL_MODEL_KEYS): `rollout_background` -1 (as trained) / 0 / 1,
@@ -329,13 +451,38 @@ def planner_model_overrides(params, planner):
     return params
 
 
+PERCEIVING_KINDS = ("ours", "ours-depth")   # kinds with a detector: `config.state` applies to them
+STATES = ("perceived", "gt")
+
+
+def model_state(name: str, cfg) -> str:
+    """The state model `name` plans from: `config.state` ('perceived' by default) for PERCEIVING_KINDS,
+    'gt' for every other model (the reference models, 'xyz', '2d-multiview')."""
+    st = str(cfg.get("state", "perceived"))
+    if st not in STATES:
+        raise cli.ConfigError(f"config.state must be one of {', '.join(STATES)}, got {st!r}")
+    return st if name in PERCEIVING_KINDS else "gt"
+
+
+def model_label(name: str, cfg) -> str:
+    """Table 4's column for model `name` under `cfg`: perceiving kinds name their state and views
+    ('ours, perceived, 1 view'; the gt-state ablation 'ours, gt state (ablation), 1 view'), the others
+    'xyz (gt state)'."""
+    if name not in PERCEIVING_KINDS:
+        return f"{name} (gt state)"
+    v = int(cfg.num_views)
+    views = f"{v} view" + ("s" if v != 1 else "")
+    return f"{name}, perceived, {views}" if model_state(name, cfg) == "perceived" else f"{name}, gt state (ablation), {views}"
+
+
 def make_model(name: str, cfg, checkpoint=None) -> Model:
     if name == "analytic":
         def per_episode(scene):
             _, contact = _radii(scene)
             eff = _push.EFFECTOR_RADIUS.get(scene.config.effector, 0.005)
             return mpc.analytic_params(contact, eff), mpc.analytic_rollout
-        return Model(name, None, mpc.analytic_rollout, lambda scene, obs: _gt_state(scene), per_episode)
+        return Model(name, None, mpc.analytic_rollout, lambda scene, obs: _gt_state(scene), per_episode,
+                     label=model_label(name, cfg))
     if name == "mjx":
         from envs import mjx_push
 
@@ -346,7 +493,7 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
                                      settle_time=float(cfg.mjx.settle_time),
                                      max_push_length=float(cfg.mjx.max_push_length))
             return None, mpc.mjx_rollout(sim)
-        return Model(name, None, None, lambda scene, obs: _gt_state(scene), per_episode)
+        return Model(name, None, None, lambda scene, obs: _gt_state(scene), per_episode, label=model_label(name, cfg))
     params, perceive_fn, rollout_fn = load_model(checkpoint)
     if params.config.kind != name:
         raise cli.ConfigError(f"model {name!r} asked for, but {checkpoint} holds a {params.config.kind!r} model")
@@ -356,6 +503,13 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
     if tuple(params.config.image_hw) != hw:
         raise cli.ConfigError(f"the model in {checkpoint} was trained on {tuple(params.config.image_hw)} images; "
                               f"the config renders {hw}: pass {override_flag('image_size', params.config.image_hw)}")
+
+    if model_state(name, cfg) == "perceived":
+        det_params = params if params.config.boxes == "detected" else params.with_config(boxes="detected")
+
+        def perceive_views(scene, obs):   # the views only: `scene` is not read
+            return perceive_fn(det_params, {k: obs[k] for k in PERCEIVED_KEYS})
+        return Model(name, det_params, rollout_fn, perceive_views, perceived=True, label=model_label(name, cfg))
 
     def perceive(scene, obs):
         pos, quat = scene.object_poses()
@@ -371,7 +525,7 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
               # the gt object state anyway; 'ours' places pushes by its own perceived masks
               "obj_radius": pad(_radii(scene)[0][:, None], [mpc.PlannerConfig.default_radius])[:, 0]}
         return perceive_fn(params, ob)
-    return Model(name, params, rollout_fn, perceive)
+    return Model(name, params, rollout_fn, perceive, label=model_label(name, cfg))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -437,6 +591,22 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
     path = [pos0[:, :2].copy()]
     frames, steps, t_plan, t_perc, t_render = [], [], [], [], []
     failure = None
+    tracker, det_records = None, []
+    if model.perceived:
+        O = model.params.config.num_objects
+        if len(pos0) > O:
+            raise cli.ConfigError(f"the model detects at most {O} objects, the scene has {len(pos0)}")
+        # the task as a user gives it: a click on each object where it starts (identity only)
+        tracker = Tracker(pos0[:, :2], float(cfg.get("match_radius", 0.10)))
+    err_dist = float(cfg.get("detection_error_dist", 0.03))
+
+    def agent_state(obs):
+        """The planner's state and, when perceiving, (detections' xy, valid, assignment)."""
+        state = model.perceive(scene, obs)
+        if tracker is None:
+            return state, None
+        planned, idx = tracker.observe(state)
+        return planned, (np.asarray(state.pos)[:, :2], np.asarray(state.valid, bool), idx)
 
     def dist():
         p, _ = scene.object_poses()
@@ -455,7 +625,7 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         mujoco.mj_forward(scene.model, scene.data)
         obs = rend.render(scene.data, scene.camera_ids, seg=False)
         t0 = time.perf_counter()
-        state = model.perceive(scene, obs)
+        state, _ = agent_state(obs)
         jax.block_until_ready(mpc.plan(model.rollout_fn, model.params, state, goal_j, key, pcfg_plan))
         compile_s = time.perf_counter() - t0
         d0 = dist()
@@ -469,8 +639,15 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
             if video_dir is not None:
                 frames.append(frame(obs))
             t0 = time.perf_counter()
-            state = jax.block_until_ready(model.perceive(scene, obs))
+            state, det = agent_state(obs)
+            state = jax.block_until_ready(state)
             t_perc.append(time.perf_counter() - t0)
+            if det is not None:
+                det_records.append(detection_record(*det, scene.object_poses()[0][:, :2], err_dist))
+                if not np.any(det[2] >= 0):     # nothing to plan with
+                    failure = "lost_objects"
+                    steps.append(dict(detection=det_records[-1], rejected="no object detected"))
+                    break
             key, k = jax.random.split(key)
             t0 = time.perf_counter()
             action, info = jax.block_until_ready(mpc.plan(model.rollout_fn, model.params, state, goal_j, k, pcfg_plan))
@@ -481,6 +658,9 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
             target = int(np.argmin(np.linalg.norm(p_now[:, :2] - action[:2], axis=1)))
             rec = dict(action=action.round(4).tolist(), predicted_cost=float(info["best_cost"]),
                        predicted_pos=pred[:, :2].round(4).tolist())
+            if det is not None:
+                rec["detection"] = det_records[-1]
+                tracker.advance(pred)
             try:
                 _push.execute_push(scene, action, pcfg, target=target)
             except _push.Rejected as e:
@@ -502,7 +682,9 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
     out = dict(episode=ep, objects=list(scene.object_names), cameras=list(cams), goals=goals.round(4).tolist(),
                start=pos0[:, :2].round(4).tolist(), initial_dist=d0, final_dist=final, success=bool(success),
                steps=len(steps), failure=failure, plan_s=t_plan, perceive_s=t_perc, render_s=t_render,
-               compile_s=compile_s, trace=steps)
+               compile_s=compile_s, trace=steps, state="perceived" if tracker is not None else "gt")
+    if tracker is not None:
+        out["detection"] = detection_summary(det_records, scene.object_names)
     if video_dir is not None:
         import imageio
         os.makedirs(video_dir, exist_ok=True)
@@ -527,7 +709,12 @@ def _aggregate(eps: list[dict]) -> dict:
     for e in eps:
         if e["failure"]:
             fails[e["failure"]] = fails.get(e["failure"], 0) + 1
-    return dict(episodes=n, successes=int(k), success_rate=k / n if n else float("nan"), wilson95=[lo, hi],
+    det = {}
+    if any("detection" in e for e in eps):   # perceived state: failures with wrong detections
+        failed = [e for e in eps if not e["success"]]
+        det = dict(failures_detection_wrong=sum(bool(e.get("detection", {}).get("any_wrong")) for e in failed),
+                   episodes_detection_wrong=sum(bool(e.get("detection", {}).get("any_wrong")) for e in eps))
+    return dict(**det,episodes=n, successes=int(k), success_rate=k / n if n else float("nan"), wilson95=[lo, hi],
                 mean_final_dist=float(np.mean([e["final_dist"] for e in eps])) if n else float("nan"),
                 mean_steps=float(np.mean([e["steps"] for e in eps])) if n else float("nan"),
                 mean_steps_success=float(np.mean([e["steps"] for e in eps if e["success"]])) if k else float("nan"),
@@ -538,23 +725,29 @@ def _aggregate(eps: list[dict]) -> dict:
 def write_table4(path: str, results: list[dict]) -> str:
     """Table 4's layout from results.json dicts: rows 'success rate 1 object / 2 objects', columns the
     models (each cell: rate [95% Wilson] (n), median plan time), then videos."""
-    cells, models, rows, videos = {}, [], [], []
+    cells, models, rows, videos, failed = {}, [], [], [], []
     for r in results:
         row = f"{r['n_objects']} object" + ("s" if r["n_objects"] > 1 else "")
         if row not in rows:
             rows.append(row)
+        label = lambda m: r.get("labels", {}).get(m, m)   # noqa: E731  (runs before labels: the name)
         for m, agg in r["aggregate"].items():
-            if m not in models:
-                models.append(m)
-            cells[(row, m)] = agg
+            if label(m) not in models:
+                models.append(label(m))
+            cells[(row, label(m))] = agg
         for m, eps in r["episodes"].items():
             for e in eps:
                 if "video" in e:
-                    videos.append((row, m, e, r.get("out", ".")))
+                    videos.append((row, label(m), e, r.get("out", ".")))
+                if "detection" in e and not e["success"]:
+                    failed.append((row, label(m), e))
     rows.sort()
     lines = ["# Table 4: success rate for pushing objects to target locations", "",
              "Success: objects within 5 cm of their goals on average (section 4.3). Cell: rate "
-             "[95% Wilson interval] (episodes); plan = median planning time per step (jitted).", "",
+             "[95% Wilson interval] (episodes); plan = median planning time per step (jitted). "
+             "'perceived': the model plans from its own detections in the views it is given (no true "
+             "pose, radius or occupancy); 'gt state': from the true object poses (xyz as in the paper; "
+             "for ours an ablation).", "",
              "| Setting | " + " | ".join(models) + " |", "|---|" + "---|" * len(models)]
     for row in rows:
         cs = []
@@ -563,14 +756,28 @@ def write_table4(path: str, results: list[dict]) -> str:
             cs.append("-" if a is None else f"{a['success_rate']:.2f} [{a['wilson95'][0]:.2f}, {a['wilson95'][1]:.2f}]"
                       f" ({a['episodes']})")
         lines.append(f"| success rate, {row} | " + " | ".join(cs) + " |")
-    lines += ["", "| Setting | model | mean final dist (cm) | mean pushes | plan s/step | perceive s/step |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "| Setting | model | mean final dist (cm) | mean pushes | plan s/step | perceive s/step | "
+              "failures with a wrong detection |", "|---|---|---|---|---|---|---|"]
     for row in rows:
         for m in models:
             a = cells.get((row, m))
             if a is not None:
+                fd = (f"{a['failures_detection_wrong']} of {a['episodes'] - a['successes']}"
+                      if "failures_detection_wrong" in a else "-")
                 lines.append(f"| {row} | {m} | {a['mean_final_dist'] * 100:.1f} | {a['mean_steps']:.1f} | "
-                             f"{a['plan_s_median']:.3f} | {a['perceive_s_median']:.4f} |")
+                             f"{a['plan_s_median']:.3f} | {a['perceive_s_median']:.4f} | {fd} |")
+    if failed:
+        lines += ["", "## Failed episodes: objects detected wrongly", "",
+                  "Per perceived step, an object is wrongly detected when its assigned detection's centre is "
+                  "off its true centre by more than the run's `detection_error_dist` ('off'; 'swapped' when on "
+                  "another object) or it has none ('missed'); 'spurious': detections near no object. Steps from 0.", ""]
+        for row, m, e in sorted(failed, key=lambda x: (x[0], x[1], x[2]["episode"])):
+            d = e["detection"]
+            what = "; ".join(f"{w['name']} {'/'.join(w['kinds'])} at steps {','.join(map(str, w['steps']))}"
+                             for w in d["wrong"]) or "none"
+            spur = f"; spurious detections at steps {','.join(map(str, d['spurious_steps']))}" if d["spurious_steps"] else ""
+            lines.append(f"- {row}, {m}, episode {e['episode']} ({e['failure'] or 'not within the goal distance'}, "
+                         f"{e['final_dist'] * 100:.1f} cm): wrongly detected: {what}{spur}")
     if videos:
         lines += ["", "## Videos", ""]
         base = os.path.dirname(os.path.abspath(path))
@@ -591,10 +798,12 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
     os.makedirs(out, exist_ok=True)
     names = [m.strip() for m in str(cfg.model).split(",") if m.strip()]
     res = dict(n_objects=int(cfg.n_objects), config=json.loads(cfg.to_json()), out=os.path.abspath(out),
-               checkpoint=checkpoint, device=str(jax.devices()[0]), episodes={}, aggregate={}, complete=False)
+               checkpoint=checkpoint, device=str(jax.devices()[0]), episodes={}, aggregate={}, labels={},
+               complete=False)
     first = int(cfg.get("first_episode", 0))
     for name in names:
         model = make_model(name, cfg, checkpoint)
+        res["labels"][name] = model.label
         eps = []
         for ep in tqdm(range(first, first + int(cfg.episodes)), desc=f"control {name} {cfg.n_objects}obj",
                        disable=not progress):

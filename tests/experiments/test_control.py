@@ -377,7 +377,7 @@ def _ours_cfg(**extra):
     from envs import cli
     cfg, _ = cli.parse_args(["--config", "experiments/configs/control_1obj.py", "--config.model=ours",
                              "--config.image_size=(64,64)", "--config.num_views=1", "--config.max_steps=2",
-                             "--config.num_videos=0", "--config.planner.num_candidates=16", "--config.settle_s=0.2"])
+                             "--config.episodes=1", "--config.num_videos=0", "--config.planner.num_candidates=16", "--config.settle_s=0.2"])
     with cfg.unlocked():
         for k, v in extra.items():
             cfg[k] = v
@@ -452,7 +452,7 @@ def test_perceived_episode_end_to_end_records_detections(tiny_ours_workdir, tmp_
     agg = saved["aggregate"]["ours"]
     assert "failures_detection_wrong" in agg
     table = control.write_table4(os.path.join(out, "table4.md"), [saved])
-    assert "| ours, perceived, 3 views |" in table.splitlines()[6]
+    assert "| Setting | ours, perceived, 3 views |" in table.splitlines()
     if not ep["success"]:
         assert "## Failed episodes: objects detected wrongly" in table and "episode 0 (" in table
     # a failed episode's wrong objects are named in the table (synthetic record: deterministic)
