@@ -227,3 +227,19 @@ def test_selection_keeps_the_lowest_validation_error(data, tmp_path):
 def test_patience_needs_evaluations(data):
     with pytest.raises(ConfigError, match="eval.every"):
         tiny_config(data, **{"train.patience": 3})
+
+
+def test_push_frame_model_learns_translation_below_zero_motion(data):
+    """The paper configs' head (`model.dyn_push_frame`): trained like the world-frame test above, it too
+    must fit tiny's motions far better than predicting no motion."""
+    cfg = tiny_config(data, **{"model.dyn_push_frame": True})
+    mcfg, tcfg = T.build_model_config(cfg), T.build_train_config(cfg)
+    assert mcfg.dyn_push_frame
+    state = TL.create_train_state(mcfg, tcfg, 0)
+    step = TL.make_train_step(tcfg)
+    ds = Dataset(data, "train")
+    it = TL.device_prefetch(ds.batches(2, 2, rng_seed=0, with_view=True), 2)
+    for _ in range(251):
+        state, _ = step(state, next(it))
+    res = T.evaluate(state.params, ds, TL.make_eval_step(), num_views=2, batch_size=2)
+    assert res["trans_mm"] < 0.6 * res["zero_trans_mm"], res
