@@ -1,8 +1,8 @@
 # Python 3.12 wheels the device machine lacks beyond the shared prep's list (mujoco, mjx, trimesh, ...):
 # the object library's geometry packages (coacd: imported meshes' convex decomposition) and the TensorBoard writer, at pyproject.toml's pins, into .whl/.
-# Run from the repository root after the shared device prep, before the first device call:
+# Run from the repository root after the shared device prep, before the first device call (common.sh checks the
+# imports first, so a call without them fails in seconds):
 #   bash scripts/device/extra-wheels.sh
-# (2026-12-19: without manifold3d the first call's data stage failed at `import manifold3d`.)
 set -euo pipefail
 pins=$(python3 - <<'PY'
 import re
