@@ -28,7 +28,7 @@ __all__ = [
     "conv3d", "Conv3D", "XLA_PAD_CHANNELS", "CPU_CONV_IMPL", "GPU_CONV_IMPL", "FOLD_S2",
     "FOLD_MIN_FEATURES", "set_gpu_conv_impl",
     "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
-    "UNet2D", "Encoder2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
+    "UNet2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
     "MultiView2DNet", "motion_from_raw", "MotionOutput",
 ]
 
@@ -394,9 +394,6 @@ class UNet2D(nn.Module):
             x = jnp.concatenate([x, skips[l]], axis=-1)
             x = _ConvNormRelu(self.features[l], (3, 3), 1, self.norm, name=f"up{l}_conv")(x, train)
         return nn.Conv(self.out_features, (1, 1), name="out")(x)
-
-
-Encoder2D = UNet2D
 
 
 # ----------------------------------------------------------------------------------------------
