@@ -6,7 +6,7 @@
 set -euo pipefail
 pins=$(python3 - <<'PY'
 import re
-want = ("manifold3d", "shapely", "mapbox-earcut", "tensorboardX", "coacd")
+want = ("manifold3d", "shapely", "tensorboardX", "coacd")
 txt = open("pyproject.toml").read()
 print(" ".join(m.group(1) for w in want for m in [re.search(r'"(%s==[^"]+)"' % re.escape(w), txt)] if m))
 PY
