@@ -50,8 +50,9 @@ State (`config.state`; kinds with a detector, 'ours' and 'ours-depth'):
   wrongly at which steps; table4.md lists them for the failed episodes.
 
 Writes OUT/results.json (per episode + per model aggregate), OUT/table4.md (Table 4's layout; --merge
-adds other runs' results.json), and for the first `num_videos` episodes OUT/videos/*.gif (one camera,
-goals marked) and OUT/videos/*_paths.png (overhead object paths).
+adds other runs' results.json), and for the first `num_videos` episodes OUT/videos/*.gif (the agent's
+first camera rendered apart at `video_size` px, VIDEO_SIZE by default: goals marked, each push filmed
+with its planned path as an arrow) and OUT/videos/*_paths.png (overhead object paths, labelled axes, legend).
 
 Memory: `planner.rollout_chunk` = -1 (default) scores the candidates in chunks of CPU_ROLLOUT_CHUNK on a
 CPU (ours over 1,024 candidates in one vmap needs ~11 GB there) and all at once on a GPU.
@@ -550,26 +551,85 @@ def _scene_for(cfg, ep):
     return scene, goals, cams
 
 
-def _overhead_png(path, paths, goals, thresh, colors, title):
+VIDEO_SIZE = 256        # px, square: the GIFs' camera (the agent's first view, rendered apart at this size)
+VIDEO_FRAME_S = 0.2     # s of simulated time between GIF frames during a push
+VIDEO_FRAME_MS = 100    # ms each GIF frame shows (a push plays at 2x)
+
+
+class _FilmedArm:
+    """The scene's arm controller, calling `grab()` every `every`-th `set_target` (envs.push.execute_push
+    sets the arm's target once per control step), so a GIF shows the arm's pushes. Rendering only reads
+    MjData: a filmed push is the same push."""
+
+    def __init__(self, arm, every: int, grab):
+        self._arm, self._every, self._grab, self._n = arm, max(1, int(every)), grab, 0
+
+    def set_target(self, m, d, target):
+        self._arm.set_target(m, d, target)
+        self._n += 1
+        if self._n % self._every == 0:
+            self._grab()
+
+    def __getattr__(self, name):
+        return getattr(self._arm, name)
+
+
+def _video_frame(rend, scene, cam: int, goals, push=None, caption: str = "", push_height: float = 0.02):
+    """One GIF frame u8[S, S, 3] of camera `cam`: goals marked in their objects' colours, the push being
+    made (x0, y0, x1, y1) drawn as a yellow arrow at tip height, `caption` at the top left."""
+    from PIL import Image, ImageDraw
+    o = rend.render(scene.data, [int(cam)], seg=False, depth=False)
+    img, K, T = o["rgb"][0], o["K"][0], o["T_wc"][0]
+    S = img.shape[0]
+    uv, ok = project_points(K, T, np.concatenate([goals, np.zeros((len(goals), 1))], 1))
+    for i in range(len(goals)):
+        if ok[i]:
+            img = draw_marker(img, uv[i], (scene.object_rgba[i][:3] * 255).astype(np.uint8), max(2, S // 32))
+    im = Image.fromarray(img)
+    dr = ImageDraw.Draw(im)
+    if push is not None:
+        a = np.asarray(push, float)
+        (p0, p1), okp = project_points(K, T, np.array([[a[0], a[1], push_height], [a[2], a[3], push_height]]))
+        if okp.all() and np.linalg.norm(p1 - p0) > 1:
+            w = max(1, S // 128)
+            dr.line([tuple(p0), tuple(p1)], fill=(255, 220, 0), width=w)
+            u = (p1 - p0) / np.linalg.norm(p1 - p0)
+            n = np.array([-u[1], u[0]])
+            hl = max(4.0, S / 32)
+            for side in (1, -1):
+                dr.line([tuple(p1), tuple(p1 - hl * u + side * 0.5 * hl * n)], fill=(255, 220, 0), width=w)
+    if caption:
+        dr.rectangle([0, 0, 7 * len(caption) + 6, 14], fill=(0, 0, 0))
+        dr.text((3, 2), caption, fill=(255, 255, 255))
+    return np.asarray(im)
+
+
+def _overhead_png(path, paths, goals, thresh, colors, title, names=None):
+    """Overhead plot of the objects' paths f[T, O, 2] (one point per push) towards goals f[O, 2]."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(4, 4))
+    fig, ax = plt.subplots(figsize=(6.6, 3.6))
     W = _scene.WORKSPACE
-    ax.plot([-W, W, W, -W, -W], [-W, -W, W, W, -W], "k-", lw=0.8)
+    ax.plot([-W, W, W, -W, -W], [-W, -W, W, W, -W], "k-", lw=0.8, label="object workspace")
     for i in range(paths.shape[1]):
         c = colors[i][:3]
-        ax.plot(paths[:, i, 0], paths[:, i, 1], "-o", color=c, ms=3, label=f"obj{i}")
-        ax.plot(*goals[i], "x", color=c, ms=10, mew=2)
-        ax.add_patch(plt.Circle(goals[i], thresh, color=c, fill=False, ls="--"))
-    ax.plot(*_arm.ARM_BASE_POS[:2], "ks", ms=8)
+        name = str(names[i]) if names is not None else f"object {i}"
+        ax.plot(paths[:, i, 0], paths[:, i, 1], "-o", color=c, ms=3, label=f"{name}: position after each push")
+        ax.plot(*paths[0, i], "o", color=c, ms=8, mfc="none", mew=1.5, label=f"{name}: start")
+        ax.plot(*goals[i], "x", color=c, ms=10, mew=2, label=f"{name}: goal")
+        ax.add_patch(plt.Circle(goals[i], thresh, color=c, fill=False, ls="--",
+                                label=f"{thresh * 100:.0f} cm around the goal" if i == 0 else None))
+    ax.plot(*_arm.ARM_BASE_POS[:2], "ks", ms=8, label="arm base")
     ax.set_aspect("equal")
     ax.set_xlim(-0.5, 0.35)
     ax.set_ylim(-0.35, 0.35)
+    ax.set_xlabel("x (m), table frame")
+    ax.set_ylabel("y (m)")
     ax.set_title(title, fontsize=8)
-    ax.legend(fontsize=6, loc="lower right")
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
@@ -612,13 +672,16 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         p, _ = scene.object_poses()
         return float(np.mean(np.linalg.norm(p[:, :2] - goals, axis=1)))
 
-    def frame(obs):
-        img = obs["rgb"][0]
-        uv, ok = project_points(obs["K"][0], obs["T_wc"][0], np.concatenate([goals, np.zeros((len(goals), 1))], 1))
-        for i in range(len(goals)):
-            if ok[i]:
-                img = draw_marker(img, uv[i], (scene.object_rgba[i][:3] * 255).astype(np.uint8), max(2, H // 32))
-        return img
+    vrend = None
+    if video_dir is not None:
+        vs = int(cfg.get("video_size", VIDEO_SIZE))
+        vrend = _render.MultiViewRenderer(scene.model, vs, vs)
+
+    durations = []   # ms per GIF frame: the stills before and after the pushes show longer
+
+    def frame(push=None, caption="", still=True):
+        frames.append(_video_frame(vrend, scene, cams[0], goals, push, caption, pcfg.push_height))
+        durations.append(VIDEO_FRAME_MS * (8 if still else 1))
 
     try:
         # warm-up (compile) on the initial state: excluded from the planning times
@@ -636,8 +699,8 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
             t0 = time.perf_counter()
             obs = rend.render(scene.data, scene.camera_ids, seg=False)
             t_render.append(time.perf_counter() - t0)
-            if video_dir is not None:
-                frames.append(frame(obs))
+            if vrend is not None:
+                frame(caption=f"{model.name} ep {ep}: step {step}, {dist() * 100:.1f} cm to go")
             t0 = time.perf_counter()
             state, det = agent_state(obs)
             state = jax.block_until_ready(state)
@@ -661,6 +724,11 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
             if det is not None:
                 rec["detection"] = det_records[-1]
                 tracker.advance(pred)
+            arm = scene.arm
+            if vrend is not None:   # film the push: a frame every VIDEO_FRAME_S of simulated time
+                cap = f"{model.name} ep {ep}: push {step + 1}"
+                scene.arm = _FilmedArm(arm, round(float(cfg.get("video_frame_s", VIDEO_FRAME_S)) / pcfg.control_dt),
+                                       lambda: frame(action, cap, still=False))
             try:
                 _push.execute_push(scene, action, pcfg, target=target)
             except _push.Rejected as e:
@@ -668,16 +736,20 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
                 rec["rejected"] = str(e)
                 steps.append(rec)
                 break
+            finally:
+                scene.arm = arm
             p, _ = scene.object_poses()
             path.append(p[:, :2].copy())
             rec["dist"] = dist()
             steps.append(rec)
         final = dist()
-        if video_dir is not None:
+        if vrend is not None:
             mujoco.mj_forward(scene.model, scene.data)
-            frames.append(frame(rend.render(scene.data, scene.camera_ids, seg=False)))
+            frame(caption=f"{model.name} ep {ep}: end, {final * 100:.1f} cm from the goals")
     finally:
         rend.close()
+        if vrend is not None:
+            vrend.close()
     success = failure is None and final <= thresh
     out = dict(episode=ep, objects=list(scene.object_names), cameras=list(cams), goals=goals.round(4).tolist(),
                start=pos0[:, :2].round(4).tolist(), initial_dist=d0, final_dist=final, success=bool(success),
@@ -689,10 +761,10 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         import imageio
         os.makedirs(video_dir, exist_ok=True)
         base = os.path.join(video_dir, f"{model.name}_ep{ep:03d}")
-        imageio.mimsave(base + ".gif", frames, duration=0.6, loop=0)
+        imageio.mimsave(base + ".gif", frames, duration=durations, loop=0)   # pillow's writer: ms
         _overhead_png(base + "_paths.png", np.stack(path), goals, thresh, scene.object_rgba,
-                      f"{model.name} ep {ep}: {'success' if success else 'failure'} "
-                      f"({final * 100:.1f} cm, {len(steps)} pushes)")
+                      f"{model.label} ep {ep}: {'success' if success else 'failure'} "
+                      f"({final * 100:.1f} cm, {len(steps)} pushes)", names=scene.object_names)
         out["video"] = os.path.relpath(base + ".gif", os.path.dirname(video_dir))
         out["paths_png"] = os.path.relpath(base + "_paths.png", os.path.dirname(video_dir))
     return out

@@ -43,6 +43,9 @@ def test_one_episode_closed_loop_writes_results(tmp_path, capsys):
     table = open(os.path.join(out, "table4.md")).read()
     assert "success rate, 1 object" in table and "analytic" in table
     assert os.path.isfile(os.path.join(out, ep["video"])) and os.path.isfile(os.path.join(out, ep["paths_png"]))
+    from PIL import Image
+    gif = Image.open(os.path.join(out, ep["video"]))      # the GIF films the arm's pushes at 256 px
+    assert gif.size == (control.VIDEO_SIZE,) * 2 and gif.n_frames > 2 * ep["steps"] + 1
 
 
 def test_config_errors():
@@ -439,7 +442,7 @@ def test_perceived_episode_end_to_end_records_detections(tiny_ours_workdir, tmp_
     """A perceived-state episode of the tiny ours checkpoint runs through run() (3 views), writes each
     step's detection record and the episode's summary to results.json, and table4.md labels the column
     and lists a failed episode's wrongly detected objects."""
-    cfg = _ours_cfg(match_radius=1.0, num_views=3)
+    cfg = _ours_cfg(match_radius=1.0, num_views=3, num_videos=1)
     out = str(tmp_path / "ctl")
     res = control.run(cfg, out, tiny_ours_workdir, progress=False)
     assert res["labels"]["ours"] == "ours, perceived, 3 views"
@@ -455,6 +458,7 @@ def test_perceived_episode_end_to_end_records_detections(tiny_ours_workdir, tmp_
     assert "| Setting | ours, perceived, 3 views |" in table.splitlines()
     if not ep["success"]:
         assert "## Failed episodes: objects detected wrongly" in table and "episode 0 (" in table
+    assert os.path.isfile(os.path.join(out, ep["video"])) and "- 1 object, ours, perceived, 3 views, episode 0" in table
     # a failed episode's wrong objects are named in the table (synthetic record: deterministic)
     fake = dict(saved, episodes={"ours": [dict(ep, success=False, failure=None, detection=dict(
         wrong=[dict(object=0, name="mug", steps=[0, 1], kinds=["off"])], spurious_steps=[1], any_wrong=True))]})
