@@ -464,3 +464,17 @@ def test_perceived_episode_end_to_end_records_detections(tiny_ours_workdir, tmp_
         wrong=[dict(object=0, name="mug", steps=[0, 1], kinds=["off"])], spurious_steps=[1], any_wrong=True))]})
     t2 = control.write_table4(str(tmp_path / "t.md"), [fake])
     assert "episode 0 (not within the goal distance" in t2 and "mug off at steps 0,1; spurious detections at steps 1" in t2
+
+
+def test_filming_an_episode_does_not_change_it(tmp_path):
+    """The GIF's frames are rendered during the pushes (a hook on the arm's set_target): the same episode
+    with and without a video makes the same pushes and ends in the same place."""
+    from envs import cli
+    cfg, _ = cli.parse_args(["--config", "experiments/configs/control_1obj.py", "--config.model=analytic",
+                             "--config.image_size=(48,48)", "--config.num_views=1", "--config.max_steps=2",
+                             "--config.planner.num_candidates=64", "--config.settle_s=0.2"])
+    model = control.make_model("analytic", cfg)
+    filmed = control.run_episode(cfg, 0, model, str(tmp_path / "videos"))
+    plain = control.run_episode(cfg, 0, model, None)
+    assert [s["action"] for s in filmed["trace"]] == [s["action"] for s in plain["trace"]]
+    assert filmed["final_dist"] == plain["final_dist"] and "video" in filmed and "video" not in plain
