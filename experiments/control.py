@@ -512,6 +512,9 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
             return perceive_fn(det_params, {k: obs[k] for k in PERCEIVED_KEYS})
         return Model(name, det_params, rollout_fn, perceive_views, perceived=True, label=model_label(name, cfg))
 
+    if name in PERCEIVING_KINDS and params.config.boxes != "gt":   # the gt-state ablation crops at the true centres
+        params = params.with_config(boxes="gt")
+
     def perceive(scene, obs):
         pos, quat = scene.object_poses()
         n = len(pos)
@@ -944,7 +947,7 @@ def main(argv=None):
                 results.append(json.load(f))
     print(write_table4(os.path.join(out, "table4.md"), results))
     for name, a in res["aggregate"].items():
-        print(f"{name}: success {a['successes']}/{a['episodes']} = {a['success_rate']:.2f} "
+        print(f"{res['labels'].get(name, name)}: success {a['successes']}/{a['episodes']} = {a['success_rate']:.2f} "
               f"[{a['wilson95'][0]:.2f}, {a['wilson95'][1]:.2f}], final dist {a['mean_final_dist'] * 100:.1f} cm, "
               f"plan {a['plan_s_median'] * 1e3:.1f} ms/step")
     print(f"control: wrote {os.path.join(os.path.abspath(out), 'results.json')} and table4.md")

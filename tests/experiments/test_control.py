@@ -428,8 +428,11 @@ def test_perceived_state_takes_no_ground_truth(tiny_ours_workdir):
                            jax.random.PRNGKey(0), pcfg)
         plans.append((np.asarray(a), float(info["best_cost"])))
     np.testing.assert_array_equal(plans[0][0], plans[1][0])
-    # the gt-state ablation is a labelled switch; xyz keeps the true state whatever it says
+    # the gt-state ablation is a labelled switch (crops at the true centres); xyz keeps the true state
     gt = _ours_cfg(state="gt")
+    abl = control.make_model("ours", gt, tiny_ours_workdir)
+    assert not abl.perceived and abl.params.config.boxes == "gt" and abl.label == "ours, gt state (ablation), 1 view"
+    np.testing.assert_allclose(np.asarray(abl.perceive(scene, obs).pos)[:len(pos0)], pos0, atol=1e-6)
     assert control.model_state("ours", gt) == "gt" and control.model_label("ours", gt) == "ours, gt state (ablation), 1 view"
     assert control.model_state("xyz", cfg) == "gt" and control.model_label("xyz", cfg) == "xyz (gt state)"
     assert control.model_label("ours", _ours_cfg(num_views=3)) == "ours, perceived, 3 views"
