@@ -591,6 +591,9 @@ def _xyz_predict(variables, cfg, state, action):
         qz = jnp.broadcast_to(geo.quat_from_yaw(-yaw)[:, None], quat.shape)
         turn = lambda v: geo.quat_rotate(qz, v)                                 # noqa: E731
         quat = geo.quat_mul(qz, quat)
+    # q and -q are one rotation: the MLP reads the representative with w >= 0, so that its input (and
+    # the push frame's invariance) does not depend on the sign a pose happened to be stored with
+    quat = geo.quat_canonical(quat)
     rel_a = push_vector(pos, action)                                                           # [B, O, 4]
     own = xyz_own_features(pos)
     neigh = None

@@ -27,6 +27,7 @@ import numpy as np
 import optax
 
 from . import losses as L
+from .augment import AUGMENTS, random_quarter_turn
 from . import model as model_lib
 from . import parallel
 from .model import ModelConfig, Params
@@ -48,9 +49,14 @@ class TrainConfig:
     w_detection: float = 0.1
     w_view: float = 0.1
     translation_loss: str = "l1"      # eq. 1's translation term: 'l1' (the paper) or 'l2' (losses.motion_loss)
+    augment: str = "none"             # 'quarter_turns': each batch turned by a random multiple of 90 degrees
+                                      # about the grid's vertical centre line (`augment.quarter_turn`; exact;
+                                      # not in the paper)
     batch_keys: tuple = ()            # unused; reserved
 
     def __post_init__(self):
+        if self.augment not in AUGMENTS:
+            raise ValueError(f"TrainConfig.augment must be one of {AUGMENTS}, got {self.augment!r}")
         if self.translation_loss not in L.TRANSLATION_LOSSES:
             raise ValueError(f"TrainConfig.translation_loss must be 'l1' or 'l2', got {self.translation_loss!r}")
 
@@ -147,6 +153,8 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
     def step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
         variables, cfg = state.params.variables, state.params.config
+        if tcfg.augment == "quarter_turns":
+            batch = random_quarter_turn(batch, jax.random.fold_in(rng, 1), cfg.grid)
         (loss, (parts, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
             variables["params"], variables, cfg, batch, rng)
         updates, opt_state = opt.update(grads, state.opt_state, variables["params"])
