@@ -452,8 +452,8 @@ def test_perceived_episode_end_to_end_records_detections(tiny_ours_workdir, tmp_
     saved = json.load(open(os.path.join(out, "results.json")))
     ep = saved["episodes"]["ours"][0]
     assert ep["state"] == "perceived" and len(ep["cameras"]) == 3 and ep["steps"] >= 1
-    recs = [s["detection"] for s in ep["trace"]]
-    assert len(recs) == ep["steps"] and all(len(r["status"]) == 1 for r in recs)
+    recs = ep["detection_steps"]                     # one per perceived step (before each push)
+    assert len(recs) == ep["steps"] + (ep["failure"] == "lost_objects") and all(len(r["status"]) == 1 for r in recs)
     assert set(ep["detection"]) == {"wrong", "spurious_steps", "any_wrong"}
     agg = saved["aggregate"]["ours"]
     assert "failures_detection_wrong" in agg
@@ -481,3 +481,13 @@ def test_filming_an_episode_does_not_change_it(tmp_path):
     plain = control.run_episode(cfg, 0, model, None)
     assert [s["action"] for s in filmed["trace"]] == [s["action"] for s in plain["trace"]]
     assert filmed["final_dist"] == plain["final_dist"] and "video" in filmed and "video" not in plain
+
+
+def test_reproduce_augment_size_turns_on_quarter_turns_for_every_model():
+    from envs import cli
+    from experiments import reproduce, train
+    for sc, want in ((reproduce.SCALES["paper"], "none"), (dict(reproduce.SCALES["paper"], augment=1), "quarter_turns")):
+        for kind in reproduce.MODELS:
+            config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
+                                        *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
+            assert train.build_train_config(config).augment == want, kind
