@@ -710,9 +710,8 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
             t_perc.append(time.perf_counter() - t0)
             if det is not None:
                 det_records.append(detection_record(*det, scene.object_poses()[0][:, :2], err_dist))
-                if not np.any(det[2] >= 0):     # nothing to plan with
+                if not np.any(det[2] >= 0):     # nothing to plan with: no push made
                     failure = "lost_objects"
-                    steps.append(dict(detection=det_records[-1], rejected="no object detected"))
                     break
             key, k = jax.random.split(key)
             t0 = time.perf_counter()
@@ -725,7 +724,6 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
             rec = dict(action=action.round(4).tolist(), predicted_cost=float(info["best_cost"]),
                        predicted_pos=pred[:, :2].round(4).tolist())
             if det is not None:
-                rec["detection"] = det_records[-1]
                 tracker.advance(pred)
             arm = scene.arm
             if vrend is not None:   # film the push: a frame every VIDEO_FRAME_S of simulated time
@@ -758,8 +756,9 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
                start=pos0[:, :2].round(4).tolist(), initial_dist=d0, final_dist=final, success=bool(success),
                steps=len(steps), failure=failure, plan_s=t_plan, perceive_s=t_perc, render_s=t_render,
                compile_s=compile_s, trace=steps, state="perceived" if tracker is not None else "gt")
-    if tracker is not None:
+    if tracker is not None:   # det_records[t]: before push t (one more than the pushes when objects were lost)
         out["detection"] = detection_summary(det_records, scene.object_names)
+        out["detection_steps"] = det_records
     if video_dir is not None:
         import imageio
         os.makedirs(video_dir, exist_ok=True)
