@@ -136,8 +136,17 @@ def test_evaluate_cli_end_to_end(tiny_run, tmp_path):
     assert em.shape == (n_obj // ds.n_steps, ds.n_steps)
     np.testing.assert_allclose(em.mean(0), [c["mean"] for c in ms["skip"]["trans_mm"]], rtol=1e-9)
     from experiments import compare
-    rows = compare.compare(str(out / "errors.npz"), str(out / "errors.npz"))     # a run against itself
-    assert rows and all(r["diff"] == 0.0 and r["lo"] == 0.0 == r["hi"] for r in rows)
+    # against a copy whose every translation error is 1 mm larger (and rotation errors the same): compare pairs
+    # this evaluation's examples and reads its arrays (mean_a: the run's own summary), the shift exactly
+    shifted = {k: (v + 1.0 if k.count("|") == 3 and k.endswith("trans_mm") and "|zero_" not in k else v)
+               for k, v in z.items()}
+    np.savez(tmp_path / "shifted.npz", **shifted)
+    rows = {r["metric"]: r for r in compare.compare(str(out / "errors.npz"), str(tmp_path / "shifted.npz"))}
+    assert rows["test 1v single step trans_mm"]["mean_a"] == pytest.approx(s["trans_mm"]["mean"])
+    assert rows["test 1v single step rot_deg"]["diff"] == 0.0
+    for m, r in rows.items():
+        want = 1.0 if m.split(" (")[0].endswith("trans_mm") else 0.0
+        assert r["diff"] == pytest.approx(want) and r["lo"] == pytest.approx(want) == r["hi"], (m, r)
     pngs = sorted(f for f in os.listdir(out) if f.endswith(".png"))
     assert "fig2_test.png" in pngs and "multistep_test_1v.png" in pngs
     for f in pngs:
@@ -208,10 +217,25 @@ def test_quickstart_headline_is_the_number_eval_md_shows(tiny_run, tmp_path, cap
     assert f"{mean:.2f} ±" in row, row
 
 
+# Tables 1-3 of the paper as printed (position mm, then orientation degrees; columns XYZ, 2D-multiview,
+# ours-depth, ours): the text report.PAPER is transcribed from, to catch a mistyped or misplaced number.
+PAPER_TEXT = """
+table1 | 3views + gt-bbox             | 17.68 17.72 12.38 9.02  | 6.13 7.68 5.79 5.62
+table1 | 1view + gt-bbox              | 17.68 17.60 12.26 9.80  | 6.13 7.85 5.96 5.84
+table2 | 3views + gt-bbox             | 13.9 13.9 8.30 7.12     | 10.3 11.7 3.90 3.94
+table2 | 3views + gt-bbox + varfinger | 19.4 23.2 13.6 12.5     | 11.4 12.8 4.06 4.07
+table3 | 3views + est-bbox            | 18.24 17.88 17.60 14.56 | 10.03 7.62 6.94 6.76
+"""
+
+
 def test_paper_numbers_and_settings():
     from experiments import report
-    assert report.PAPER["table1"]["3views + gt-bbox"]["ours"] == (9.02, 5.62)
-    assert report.PAPER["table3"]["3views + est-bbox"]["xyz"] == (18.24, 10.03)
+    want = {}
+    for line in PAPER_TEXT.strip().splitlines():
+        table, row, pos, rot = (x.strip() for x in line.split("|"))
+        want.setdefault(table, {})[row] = {k: (float(p), float(r)) for k, p, r in
+                                           zip(("xyz", "2d-multiview", "ours-depth", "ours"), pos.split(), rot.split())}
+    assert report.PAPER == want
     meta = {"boxes": "gt", "n_objects": 1}
     assert report._setting(meta, "test", "3") == ("table1", "3views + gt-bbox")
     assert report._setting(meta, "test", "1") == ("table1", "1view + gt-bbox")

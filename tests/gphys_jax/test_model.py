@@ -111,7 +111,7 @@ def test_xyz_kind_same_api(ds):
     st = M.perceive(p, {k: obs[k] for k in ("obj_pos", "obj_quat", "obj_valid")})
     dp, dq = M.predict(p, st, jnp.array([-0.1, 0.0, 0.0, 0.0]))
     assert dp.shape == (2, 3) and dq.shape == (2, 4)
-    assert "2d-multiview" not in M.MODEL_KINDS or True  # registry: other kinds plug in by name
+    assert {"ours", "ours-depth", "xyz", "2d-multiview"} <= set(M.MODEL_KINDS)   # the paper's four, by name
     with pytest.raises(ValueError, match="missing key 'obj_quat'"):
         M.perceive(p, {"obj_pos": obs["obj_pos"], "obj_valid": obs["obj_valid"]})
     # no masks: the planner's footprint radii are the observation's gt radii, else its default

@@ -181,27 +181,58 @@ def test_motion_output_shapes(name, m, args, compute):
         np.testing.assert_allclose(np.linalg.norm(dq, axis=-1), 1.0, atol=1e-5)
 
 
-def test_param_counts():
-    """Parameter counts at the defaults (via eval_shape: no compile). Quoted in nets.py's docstring."""
+def _conv(k, nd, cin, cout, bias=True):
+    """Parameters of a k^nd convolution (or, k = 1 and nd = 0, a dense layer)."""
+    return k ** nd * cin * cout + (cout if bias else 0)
+
+
+def _cnr(k, nd, cin, cout):
+    """conv (no bias: a norm follows) + GroupNorm (scale and bias) + ReLU."""
+    return _conv(k, nd, cin, cout, bias=False) + 2 * cout
+
+
+def test_param_counts_match_the_documented_architectures():
+    """Parameter counts at the defaults (via eval_shape: no compile) against closed forms written from each
+    module's documented layers (and the appendix's widths), layer by layer: a missing, extra or resized layer
+    breaks them."""
     def count(m, *shapes):
         args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
         return n_params(jax.eval_shape(m.init, KEY, *args)["params"])
+    motion_out = _conv(1, 0, 256, 7)                                       # MotionOutput: Dense(7)
+    # UNet2D, features (32, 64, 128), RGB-D in, output stride 2: one decoder level (sub-pixel 128 -> 4 x 64)
+    unet2d = (_cnr(3, 2, 4, 32) + _cnr(3, 2, 32, 64) + _cnr(3, 2, 64, 64) + _cnr(3, 2, 64, 128) + _cnr(3, 2, 128, 128)
+              + _conv(3, 2, 128, 4 * 64) + 2 * 64 + _cnr(3, 2, 64 + 64, 64) + _conv(1, 2, 64, 32))
+    # UNet3D, channels (8, 16, 32, 64) at stride 2, sub-pixel ups to (32, 16, 8, 8) channels each concatenated
+    # with the encoder level of its resolution (the last with the 32-channel input), then 1^3 to 32
+    unet3d = (_cnr(3, 3, 32, 8) + _cnr(3, 3, 8, 16) + _cnr(3, 3, 16, 32) + _cnr(3, 3, 32, 64)
+              + _conv(3, 3, 64, 8 * 32) + 2 * 32 + _conv(3, 3, 32 + 32, 8 * 16) + 2 * 16
+              + _conv(3, 3, 16 + 16, 8 * 8) + 2 * 8 + _conv(3, 3, 8 + 8, 8 * 8) + 2 * 8 + _conv(1, 3, 8 + 32, 32))
+    # DynamicsHead: four 3^3 convs (32, 32, 64, 64; with bias, no norm) on 32 + 4 channels, 16^3 -> 2^3 x 64
+    head = (_conv(3, 3, 36, 32) + _conv(3, 3, 32, 32) + _conv(3, 3, 32, 64) + _conv(3, 3, 64, 64)
+            + _conv(1, 0, 2 ** 3 * 64, 256) + motion_out)
+    # Detector3D: two 3^3 conv + norm trunks, then 1^3 heads of 1 + 3 + 3 + 1 channels
+    detector = 2 * _cnr(3, 3, 32, 32) + _conv(1, 3, 32, 1 + 3 + 3 + 1)
+    # ViewDecoder2D, features (64, 32), D x C = 16 x 32 folded into channels
+    decoder = _cnr(3, 2, 16 * 32, 64) + _conv(3, 2, 64, 4 * 32) + 2 * 32 + _cnr(3, 2, 32, 32) + _conv(1, 2, 32, 3)
+    # XYZMLP: pos 3 + quat 4 + action 4 -> four Dense(32) -> Dense(7)
+    xyz = _conv(1, 0, 11, 32) + 3 * _conv(1, 0, 32, 32) + _conv(1, 0, 32, 7)
+    # MultiView2DNet: 7 conv + norm layers (channels 16 ... 128, kernels 3/5) on RGB-D 32^2 -> 2^2 x 128 per view,
+    # + action 4 + T_wc's 3 x 4 per view, 3 views -> Dense(256) + LayerNorm -> Dense(7)
+    ch, ks = (4, 16, 32, 32, 64, 64, 128, 128), (3, 5, 3, 5, 3, 5, 3)
+    per_view = 2 * 2 * 128 + 4 + 12
+    mv = (sum(_cnr(k, 2, ci, co) for k, ci, co in zip(ks, ch[:-1], ch[1:])) + _conv(1, 0, 3 * per_view, 256)
+          + 2 * 256 + motion_out)
     got = {
-        "UNet2D(128^2 RGB-D)": count(N.UNet2D(), (1, 128, 128, 4)),
-        "UNet3D(32 -> 32)": count(N.UNet3D(), (1, 64, 64, 16, 32)),
-        "DynamicsHead(16^3, 32 + 4 ch)": count(N.DynamicsHead(), (1, 16, 16, 16, 32), (1, 16, 16, 16, 4)),
-        "Detector3D(32 ch)": count(N.Detector3D(), (1, 64, 64, 16, 32)),
-        "ViewDecoder2D(D=16, C=32)": count(N.ViewDecoder2D(), (1, 64, 64, 16, 32)),
-        "XYZMLP(A=4)": count(N.XYZMLP(), (1, 3), (1, 4), (1, 4)),
-        "MultiView2DNet(V=3, 32^2)": count(N.MultiView2DNet(), (1, 3, 32, 32, 4), (1, 4), (1, 3, 4, 4)),
+        "UNet2D": count(N.UNet2D(), (1, 128, 128, 4)),
+        "UNet3D": count(N.UNet3D(), (1, 64, 64, 16, 32)),
+        "DynamicsHead": count(N.DynamicsHead(), (1, 16, 16, 16, 32), (1, 16, 16, 16, 4)),
+        "Detector3D": count(N.Detector3D(), (1, 64, 64, 16, 32)),
+        "ViewDecoder2D": count(N.ViewDecoder2D(), (1, 64, 64, 16, 32)),
+        "XYZMLP": count(N.XYZMLP(), (1, 3), (1, 4), (1, 4)),
+        "MultiView2DNet": count(N.MultiView2DNet(), (1, 3, 32, 32, 4), (1, 4), (1, 3, 4, 4)),
     }
-    for k, v in got.items():
-        print(f"{k}: {v}")
-    assert got == {
-        "UNet2D(128^2 RGB-D)": 649696, "UNet3D(32 -> 32)": 828176, "DynamicsHead(16^3, 32 + 4 ch)": 357959,
-        "Detector3D(32 ch)": 55688, "ViewDecoder2D(D=16, C=32)": 378339, "XYZMLP(A=4)": 3783,
-        "MultiView2DNet(V=3, 32^2)": 871399 + 2 * 256,   # + the fc LayerNorm (scale, bias)
-    }
+    assert got == {"UNet2D": unet2d, "UNet3D": unet3d, "DynamicsHead": head, "Detector3D": detector,
+                   "ViewDecoder2D": decoder, "XYZMLP": xyz, "MultiView2DNet": mv}
 
 
 # ---------------------------------------------------------------------------- errors
