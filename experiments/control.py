@@ -34,8 +34,9 @@ State (`config.state`; kinds with a detector, 'ours' and 'ours-depth'):
       give it, a click on each object where it stands at the start (its true start centre) and a goal
       for it. At the first step each click is assigned one detection (`match_detections`: the one-to-
       one assignment of least total distance, a pair farther than `match_radius` (m) not made); after
-      every push the agent expects each object where its own model predicted the executed push would
-      take it, and assigns the new detections to those expectations the same way (`Tracker`). The
+      every push the agent looks for each object where its own model predicted the executed push would
+      take it or where it last saw it (the nearer of the two to a detection counts) and assigns the new
+      detections the same way (`Tracker`). The
       clicks fix identity only: positions are always the detections'. An object left unassigned is
       left out of that plan (its expectation kept for the next step); no object assigned ends the
       episode ('lost_objects'). Detections assigned to no object are not planned with.
@@ -353,16 +354,18 @@ PERCEIVED_KEYS = ("rgb", "depth", "K", "T_wc")   # all a perceiving model is han
 def match_detections(ref_xy: np.ndarray, det_xy: np.ndarray, det_valid: np.ndarray, max_dist: float) -> np.ndarray:
     """One-to-one assignment of detections to objects -> int[n] (the detection's index, -1: none).
 
-    ref_xy f[n, 2]: where the agent looks for each object (the task's clicks, then its own
-    predictions); det_xy f[D, 2], det_valid bool[D]. The assignment pairs as many objects as it can
+    ref_xy f[n, 2] or f[n, K, 2]: where the agent looks for each object (the task's clicks; later its
+    own prediction and where it last saw it: an object's distance to a detection is the least over
+    its K points); det_xy f[D, 2], det_valid bool[D]. The assignment pairs as many objects as it can
     with valid detections within `max_dist` (m), with the least total distance among those."""
     from scipy.optimize import linear_sum_assignment
-    ref, det = np.asarray(ref_xy, float)[:, :2], np.asarray(det_xy, float)[:, :2]
+    ref, det = np.asarray(ref_xy, float), np.asarray(det_xy, float)[:, :2]
+    ref = (ref[:, None] if ref.ndim == 2 else ref)[..., :2]                       # [n, K, 2]
     out = np.full(len(ref), -1, np.int64)
     cand = np.flatnonzero(np.asarray(det_valid, bool))
     if not len(cand) or not len(ref):
         return out
-    d = np.linalg.norm(ref[:, None] - det[cand][None], axis=-1)
+    d = np.linalg.norm(ref[:, :, None] - det[cand][None, None], axis=-1).min(1)   # [n, D']
     r, c = linear_sum_assignment(np.where(d <= max_dist, d, 1e6))
     for i, j in zip(r, c):
         if d[i, j] <= max_dist:
@@ -375,26 +378,28 @@ class Tracker:
 
     clicks f[n, 2]: the task's click on each object at the start. `observe(state)` takes the
     detections' SceneState (D slots) -> (the planner's SceneState, one slot per goal object, in
-    the goals' order; assigned int[n]); `advance(pred)` moves the expectations to the model's
-    predicted positions f[n, 3] after the executed push. Reads nothing but its arguments."""
+    the goals' order; assigned int[n]); `advance(pred)` adds the model's predicted positions f[n, 3]
+    after the executed push to where each object was last seen, as the places to look for it next
+    (a push the model got wrong still finds its object where it was). Reads nothing but its arguments."""
 
     def __init__(self, clicks: np.ndarray, max_dist: float):
-        self.ref = np.asarray(clicks, np.float64)[:, :2].copy()
+        self.seen = np.asarray(clicks, np.float64)[:, :2].copy()
+        self.ref = self.seen[:, None]                                           # [n, K, 2]
         self.max_dist = float(max_dist)
 
     def observe(self, state):
         det_xy, det_valid = np.asarray(state.pos)[:, :2], np.asarray(state.valid, bool)
         idx = match_detections(self.ref, det_xy, det_valid, self.max_dist)
         ok = idx >= 0
+        self.seen = np.where(ok[:, None], det_xy[np.maximum(idx, 0)], self.seen)
         take = jnp.asarray(np.maximum(idx, 0))
-        lost = np.concatenate([self.ref, np.zeros((len(self.ref), 1))], 1).astype(np.float32)
-        pos = jnp.where(jnp.asarray(ok)[:, None], state.pos[take], jnp.asarray(lost))
+        pos = jnp.where(jnp.asarray(ok)[:, None], state.pos[take], 0.0)        # an unassigned slot: invalid, at 0
         planned = state.replace(pos=pos, quat=state.quat[take], valid=jnp.asarray(ok), crops=state.crops[take],
                                 masks=state.masks[take], radius=None)
         return planned, idx
 
     def advance(self, pred_pos) -> None:
-        self.ref = np.asarray(pred_pos, np.float64)[:, :2].copy()
+        self.ref = np.stack([np.asarray(pred_pos, np.float64)[:, :2], self.seen], 1)
 
 
 def detection_record(det_xy, det_valid, assigned, true_xy, err_dist: float) -> dict:

@@ -339,6 +339,31 @@ def test_match_detections_one_to_one_within_the_radius():
     np.testing.assert_array_equal(control.match_detections(ref, det[:1], [True], 0.1), [-1, 0])
     np.testing.assert_array_equal(control.match_detections(ref, det[2:3], [True], 0.1), [-1, -1])   # too far
     np.testing.assert_array_equal(control.match_detections(ref, det, np.zeros(4, bool), 1.0), [-1, -1])
+    # several places to look per object (the prediction and the last sighting): the nearer one counts
+    two = np.stack([ref + [0.0, 0.3], ref], 1)                                        # [n, K=2, 2]
+    np.testing.assert_array_equal(control.match_detections(two, det, valid, 0.1), [1, 0])
+
+
+def test_tracker_finds_an_object_its_model_mispredicted():
+    """After a push the model predicted 12 cm of motion for, the object barely moved: the tracker still
+    finds it near where it was last seen; the planner's state has one slot per goal, in the goals' order."""
+    import jax.numpy as jnp
+    from gphys_jax.model import SceneState
+    def det_state(xy, valid):
+        D = len(xy)
+        return SceneState(jnp.zeros((1, 1, 1, 1)), jnp.asarray(np.c_[xy, np.full(D, 0.03)], jnp.float32),
+                          jnp.tile(jnp.array([1.0, 0, 0, 0]), (D, 1)), jnp.asarray(valid),
+                          jnp.arange(D, dtype=jnp.float32)[:, None, None, None, None] * jnp.ones((D, 2, 2, 2, 1)),
+                          jnp.ones((D, 2, 2, 2)))
+    tr = control.Tracker(np.array([[-0.23, -0.23], [0.1, 0.1]]), 0.1)       # clicks on two objects
+    st, idx = tr.observe(det_state([[0.11, 0.1], [-0.24, -0.21], [0.3, -0.3]], [True, True, True]))
+    np.testing.assert_array_equal(idx, [1, 0])
+    np.testing.assert_allclose(np.asarray(st.pos)[:, :2], [[-0.24, -0.21], [0.11, 0.1]], atol=1e-6)
+    assert np.asarray(st.crops)[:, 0, 0, 0, 0].tolist() == [1.0, 0.0] and st.radius is None
+    tr.advance(np.array([[-0.15, -0.13, 0.03], [0.11, 0.1, 0.03]]))          # predicted: object 0 moves 12 cm
+    st, idx = tr.observe(det_state([[-0.215, -0.21], [0.3, -0.3]], [True, True]))   # it did not; object 1 missed
+    np.testing.assert_array_equal(idx, [0, -1])
+    assert np.asarray(st.valid).tolist() == [True, False] and np.asarray(st.pos)[1].tolist() == [0.0, 0.0, 0.0]
 
 
 def test_detection_record_and_summary_name_the_wrong_objects():
