@@ -1,0 +1,72 @@
+"""scripts/device/run.sh on this CPU machine, with the device's tools stubbed (dpkg, ldconfig, nvidia-smi, pip):
+its syntax, the scripts it names, stage-name checks before anything runs, and one benchmark stage end to end
+(result JSON, context, merged bench.json, the packed tarball, the mark that skips it on a later call)."""
+import json
+import os
+import re
+import subprocess
+import sys
+import tarfile
+
+import pytest
+
+RUNNER = "scripts/device/run.sh"
+SHELL = [RUNNER, "scripts/device/common.sh", "scripts/device/extra-wheels.sh", "studies/head_stride.sh"]
+
+
+@pytest.mark.parametrize("path", SHELL)
+def test_shell_syntax(path):
+    p = subprocess.run(["bash", "-n", path], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+
+
+def test_every_script_the_runner_names_exists():
+    text = open(RUNNER).read()
+    scripts = re.findall(r"script=([^\s;]+)", text)
+    assert len(scripts) == len(re.findall(r"^\s+(\w+)\)\s+cap=", text, re.M)) >= 10
+    assert [s for s in scripts if not os.path.isfile(s)] == []
+
+
+@pytest.fixture
+def device(tmp_path):
+    """Environment for run.sh: stub device tools first on PATH, python3 = this interpreter, OUT and WORK in tmp."""
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    for name, body in {"dpkg": "exit 0", "ldconfig": "exit 0",
+                       "nvidia-smi": 'echo "name, memory.total [MiB], driver_version"; echo "stub, 0 MiB, 0"',
+                       "python3": f'[ "$1" = -m ] && [ "$2" = pip ] && exit 0\nexec {sys.executable} "$@"'}.items():
+        (bin_ / name).write_text(f"#!/bin/sh\n{body}\n")
+        (bin_ / name).chmod(0o755)
+    env = dict(os.environ, PATH=f"{bin_}:{os.environ['PATH']}", OUT=str(tmp_path / "out"), WORK=str(tmp_path / "work"),
+               SITE=str(tmp_path / "site"), T="200")
+    return env, tmp_path
+
+
+def _run(env, *args):
+    return subprocess.run(["bash", RUNNER, *args], capture_output=True, text=True, env=env, timeout=300)
+
+
+def test_usage_and_bad_stages_fail_before_any_stage_runs(device):
+    env, tmp = device
+    p = _run(env, "-h")
+    assert p.returncode == 0 and "run.sh STAGE" in p.stdout and "tables1" in p.stdout
+    assert _run(env).returncode == 2
+    p = _run(env, "data1", "nosuch")
+    assert p.returncode == 2 and "unknown stage 'nosuch'" in p.stderr and "== " not in p.stdout
+    p = _run(env, "bench_geometry", "data1", "--", "--small")                 # ARGS for two programs
+    assert p.returncode == 2 and "several programs" in p.stderr
+    assert not os.path.exists(tmp / "work" / "bench" / "bench_geometry.json")
+
+
+@pytest.mark.slow
+def test_a_benchmark_stage_end_to_end(device):
+    env, tmp = device
+    p = _run(dict(env, TAG="small"), "bench_geometry", "--", "--small", "--n", "1")
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    work, out = tmp / "work", tmp / "out"
+    res = json.loads((work / "bench" / "bench_geometry_small.json").read_text())
+    assert json.loads((out / "bench.json").read_text())["bench_geometry_small"] == res
+    assert "other_gpu_processes" in json.loads((work / "bench" / "bench_geometry_small.context.json").read_text())
+    with tarfile.open(out / "repro.tgz") as t:
+        assert "./bench/bench_geometry_small.json" in t.getnames()
+    assert "stub" in (out / "gpu.txt").read_text() and (work / "bench" / "bench_geometry_small.done").exists()
