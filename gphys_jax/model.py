@@ -28,7 +28,10 @@ training through the `batch_stats` collection), but batch statistics make percep
 rest of the batch and make vmapped rollouts / MPC candidates stateful, so we do not default to it.
 
 All internal functions work on a leading batch axis B; the public `perceive`/`predict` add and
-remove it. Shapes: grid (X, Y, Z) = `config.grid.shape`, S = `config.crop_size`, O = `num_objects`.
+remove it. Shapes: grid (X, Y, Z) = `config.grid.shape`, S = `config.crop_size`, O = the observation's
+object count (1 to `num_objects`, a padding size: no parameter of any kind depends on it, so a model
+trained on O objects runs on scenes of any count up to `params.with_config(num_objects=N)`'s N; with
+detected boxes and no gt objects, O = `num_objects` detection slots).
 """
 from __future__ import annotations
 
@@ -68,7 +71,8 @@ class ModelConfig:
     kind: str = "ours"                         # a key of MODEL_KINDS
     grid: geo.GridSpec = geo.DEFAULT_GRID
     image_hw: tuple = (128, 128)               # input image size (all views)
-    num_objects: int = 2                       # O: gt objects per scene / max detections
+    num_objects: int = 2                       # O_max: most objects per scene / detections (a padding size:
+                                               # no parameter depends on it, `check_observation`)
     norm: str = "group"                        # 'group' | 'batch' | 'none' (see module docstring)
     unet2d_features: tuple = (32, 64, 128)
     feat2d: int = 32                           # 2D tower output channels (unprojected)
@@ -153,7 +157,8 @@ class Params:
     def with_config(self, **changes) -> "Params":
         """The same variables under a config with `changes` applied, e.g.
         `params.with_config(rollout_background=True)`. Only options that leave the variables'
-        shapes alone make sense here (rollout, box source, compute dtype, rollout compose dtype)."""
+        shapes alone make sense here (rollout, box source, compute dtype, rollout compose dtype, and
+        `num_objects`: the most objects an observation may hold)."""
         return self.replace(config=dataclasses.replace(self.config, **changes))
 
 
@@ -678,13 +683,24 @@ def check_observation(cfg: ModelConfig, obs: Mapping[str, Any], batched: bool = 
         raise ValueError("observation has zero views")
     if "view_valid" in obs and V is not None and shp["view_valid"][lead - 1:] != (V,):
         raise ValueError(f"observation['view_valid'] has shape {shp['view_valid']}, expected {pre}{V}]")
-    O = cfg.num_objects
+    # the object count comes from the observation: any O in [1, num_objects] (a padding size, no parameter
+    # depends on it); every object key must agree on it
+    Omax, O = cfg.num_objects, None
     for k, tail in _GT_SHAPES.items():
         if k in obs:
             s = shp[k]
-            if s[lead - 1:] != (O,) + tail:
-                raise ValueError(f"observation[{k!r}] has shape {s}, expected {pre}{', '.join(map(str, (O,) + tail))}]"
-                                 f" (config num_objects={O})")
+            if len(s) != lead + len(tail) or s[lead:] != tail:
+                raise ValueError(f"observation[{k!r}] has shape {s}, expected {pre}O, {', '.join(map(str, tail))}]"
+                                 .replace(", ]", "]") + f" with O <= config num_objects={Omax}")
+            if O is None:
+                O = s[lead - 1]
+                if not 1 <= O <= Omax:
+                    raise ValueError(f"observation[{k!r}] has shape {s}: {O} objects, config num_objects={Omax} "
+                                     f"allows 1 to {Omax} (a padding size: params.with_config(num_objects={max(O, 1)}) "
+                                     "raises it without retraining)")
+            elif s[lead - 1] != O:
+                raise ValueError(f"observation[{k!r}] has {s[lead - 1]} objects (shape {s}), other keys have {O}")
+    O = Omax if O is None else O
     if "obj_occ" in obs and shp["obj_occ"][lead - 1:] != (O,) + tuple(cfg.grid.shape):
         raise ValueError(f"observation['obj_occ'] has shape {shp['obj_occ']}, expected {pre}{O}, "
                          f"{', '.join(map(str, cfg.grid.shape))}] (the model grid)")
