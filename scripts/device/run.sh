@@ -18,8 +18,9 @@
 #       `reproduce --out $WORK --stages NAME ARGS` (ARGS: --sizes, --models, --scale).
 #   tables1, tables2   the tables for 1 / 2 objects: data1n / data2, train1 / train2, then control1 / control2
 #       beside eval1 / eval2 (tables2: then control_mjx), then report; ARGS go to every reproduce call.
-#   data_small         a 48-trajectory paper_1obj set in $WORK/data/small_1obj, which bench_train and
-#       bench_loader read when it is there (loader-fed rows: the GPU-busy fraction).
+#   data_small         a small paper_1obj set (SMALL_N trajectories, default 48) in $WORK/data/small_1obj, which
+#       bench_train and bench_loader read when it is there (loader-fed rows: the GPU-busy fraction; another set:
+#       `-- --data /tmp/repro/data/paper_1obj`, the default WORK, after data1).
 #   bench_train bench_mpc bench_mjx bench_geometry bench_loader bench_render profile_step flops (benchmarks/),
 #   bench_encoder bench_conv (studies/): the script alone on the GPU with the default arguments listed in
 #       `bench_stage` below, then ARGS (a flag in ARGS overrides the default's), writing
@@ -145,7 +146,7 @@ for s in "${STAGES_IN[@]}"; do
     tables1) tables 1;;
     tables2) tables 2;;
     data_small) bench_run data_small 60 python3 -m envs.generate --config envs/configs/paper_1obj.py --out "$D" \
-                  --workers 16 --config.n_trajectories=48 --quiet;;
+                  --workers 16 --config.n_trajectories="${SMALL_N:-48}" --quiet;;
     ceiling) ceiling;;
     head_stride) head_stride;;
     repro:*) repro "${s#repro:}";;
