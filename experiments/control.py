@@ -582,10 +582,12 @@ class _FilmedArm:
         return getattr(self._arm, name)
 
 
-def _video_frame(rend, scene, cam: int, goals, push=None, caption: str = "", push_height: float = 0.02):
+def _video_frame(rend, scene, cam: int, goals, push=None, caption: str = "", push_height: float = 0.02,
+                 detections=None):
     """One GIF frame u8[S, S, 3] of camera `cam`: goals marked in their objects' colours, the push being
-    made (x0, y0, x1, y1) drawn as a yellow arrow at tip height, `caption` at the top left."""
-    from PIL import Image, ImageDraw
+    made (x0, y0, x1, y1) drawn as a yellow arrow at tip height, a perceiving model's detected centres
+    f[D, 3] as white rings, `caption` at the top left."""
+    from PIL import Image, ImageDraw, ImageFont
     o = rend.render(scene.data, [int(cam)], seg=False, depth=False)
     img, K, T = o["rgb"][0], o["K"][0], o["T_wc"][0]
     S = img.shape[0]
@@ -606,9 +608,17 @@ def _video_frame(rend, scene, cam: int, goals, push=None, caption: str = "", pus
             hl = max(4.0, S / 32)
             for side in (1, -1):
                 dr.line([tuple(p1), tuple(p1 - hl * u + side * 0.5 * hl * n)], fill=(255, 220, 0), width=w)
+    if detections is not None and len(detections):
+        uvd, okd = project_points(K, T, np.asarray(detections, float))
+        r = max(3.0, S / 40)
+        for (u, v), o in zip(uvd, okd):
+            if o:
+                dr.ellipse([u - r, v - r, u + r, v + r], outline=(255, 255, 255), width=max(1, S // 128))
     if caption:
-        dr.rectangle([0, 0, 7 * len(caption) + 6, 14], fill=(0, 0, 0))
-        dr.text((3, 2), caption, fill=(255, 255, 255))
+        font = ImageFont.load_default(size=max(10, S // 21))
+        box = dr.textbbox((3, 2), caption, font=font)
+        dr.rectangle([0, 0, box[2] + 3, box[3] + 3], fill=(0, 0, 0))
+        dr.text((3, 2), caption, fill=(255, 255, 255), font=font)
     return np.asarray(im)
 
 
@@ -669,12 +679,12 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
     err_dist = float(cfg.get("detection_error_dist", 0.03))
 
     def agent_state(obs):
-        """The planner's state and, when perceiving, (detections' xy, valid, assignment)."""
+        """The planner's state and, when perceiving, (detected centres f[D, 3], valid, assignment)."""
         state = model.perceive(scene, obs)
         if tracker is None:
             return state, None
         planned, idx = tracker.observe(state)
-        return planned, (np.asarray(state.pos)[:, :2], np.asarray(state.valid, bool), idx)
+        return planned, (np.asarray(state.pos), np.asarray(state.valid, bool), idx)
 
     def dist():
         p, _ = scene.object_poses()
@@ -687,8 +697,8 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
 
     durations = []   # ms per GIF frame: the stills before and after the pushes show longer
 
-    def frame(push=None, caption="", still=True):
-        frames.append(_video_frame(vrend, scene, cams[0], goals, push, caption, pcfg.push_height))
+    def frame(push=None, caption="", still=True, detections=None):
+        frames.append(_video_frame(vrend, scene, cams[0], goals, push, caption, pcfg.push_height, detections))
         durations.append(VIDEO_FRAME_MS * (8 if still else 1))
 
     try:
@@ -707,12 +717,13 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
             t0 = time.perf_counter()
             obs = rend.render(scene.data, scene.camera_ids, seg=False)
             t_render.append(time.perf_counter() - t0)
-            if vrend is not None:
-                frame(caption=f"{model.name} ep {ep}: step {step}, {dist() * 100:.1f} cm to go")
             t0 = time.perf_counter()
             state, det = agent_state(obs)
             state = jax.block_until_ready(state)
             t_perc.append(time.perf_counter() - t0)
+            if vrend is not None:
+                frame(caption=f"{model.name} ep {ep}: step {step}, {dist() * 100:.1f} cm to go",
+                      detections=None if det is None else det[0][det[1]])
             if det is not None:
                 det_records.append(detection_record(*det, scene.object_poses()[0][:, :2], err_dist))
                 if not np.any(det[2] >= 0):     # nothing to plan with: no push made
