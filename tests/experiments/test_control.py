@@ -173,6 +173,9 @@ def test_sharded_episodes_merge_to_the_unsharded_run(tmp_path):
     assert os.path.isfile(os.path.join(merged["out"], a[0]["video"]))
     with pytest.raises(ValueError, match="repeated"):
         control.merge_results([parts[0], parts[0]], str(tmp_path / "bad"))
+    assert merged["labels"] == {"analytic": "analytic (gt state)"}
+    with pytest.raises(ValueError, match="different settings"):          # e.g. another state or view count
+        control.merge_results([parts[0], dict(parts[1], labels={"analytic": "analytic, 3 views"})], str(tmp_path / "bad"))
     assert whole["complete"] and merged["complete"]
     # a shard cut off part-way (results.json written after each episode, complete=False): the
     # reproduction's Table 4 still shows the episodes it finished, and the stage would rerun it
