@@ -922,10 +922,11 @@ def merge_results(parts: list[dict], out: str) -> dict:
     n_obj = {p["n_objects"] for p in parts}
     if len(n_obj) != 1:
         raise ValueError(f"merge_results: shards of different settings (n_objects {sorted(n_obj)})")
-    labels = {json.dumps(p.get("labels", {}), sort_keys=True) for p in parts}
-    if len(labels) != 1:   # e.g. a perceived and a gt-state shard, or 1 and 3 views, of one model
+    labels = {json.dumps(p["labels"], sort_keys=True) for p in parts if p.get("labels")}   # runs before labels: none
+    if len(labels) > 1:   # e.g. a perceived and a gt-state shard, or 1 and 3 views, of one model
         raise ValueError(f"merge_results: shards of different settings (models {' vs '.join(sorted(labels))})")
     res = dict(parts[0], out=os.path.abspath(out), episodes={}, aggregate={},
+               labels=json.loads(labels.pop()) if labels else {},
                shards=[p.get("out") for p in parts], complete=all(p.get("complete", True) for p in parts))
     for p in parts:
         for name, eps in p["episodes"].items():
