@@ -691,10 +691,6 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         return float(np.mean(np.linalg.norm(p[:, :2] - goals, axis=1)))
 
     vrend = None
-    if video_dir is not None:
-        vs = int(cfg.get("video_size", VIDEO_SIZE))
-        vrend = _render.MultiViewRenderer(scene.model, vs, vs)
-
     durations = []   # ms per GIF frame: the stills before and after the pushes show longer
 
     def frame(push=None, caption="", still=True, detections=None):
@@ -702,6 +698,9 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         durations.append(VIDEO_FRAME_MS * (8 if still else 1))
 
     try:
+        if video_dir is not None:
+            vs = int(cfg.get("video_size", VIDEO_SIZE))
+            vrend = _render.MultiViewRenderer(scene.model, vs, vs)
         # warm-up (compile) on the initial state: excluded from the planning times
         mujoco.mj_forward(scene.model, scene.data)
         obs = rend.render(scene.data, scene.camera_ids, seg=False)
