@@ -165,6 +165,58 @@ def parse_args(argv: Sequence[str], extra: dict[str, Any] | None = None,
     return cfg, extra
 
 
+def dataclass_group(cls, exclude: Sequence[str] = (), **extra) -> ml_collections.ConfigDict:
+    """A config group holding every field of dataclass `cls` at its default, plus `extra` keys.
+
+    The default lives once, in the dataclass beside the code that uses it; a config file then sets only
+    what differs (big_vision style), and `--config.GROUP.FIELD=VALUE` works for every field. `exclude`
+    names fields the command fills in from elsewhere (e.g. the model's grid from `config.data`).
+    """
+    import dataclasses
+    g = ml_collections.ConfigDict()
+    for f in dataclasses.fields(cls):
+        if f.name in exclude:
+            continue
+        if f.default is not dataclasses.MISSING:
+            g[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            g[f.name] = f.default_factory()
+    for k, v in extra.items():
+        g[k] = v
+    return g
+
+
+def build_dataclass(cls, group, name: str, extra: Sequence[str] = (), **fixed):
+    """`cls(**group, **fixed)`, leaving out the group's `extra` keys (the command's own settings).
+
+    This is where a config group is validated: a key that is neither a field nor in `extra` is a
+    ConfigError naming close matches, and the dataclass's own checks (ValueError, TypeError in
+    `__post_init__`) become a one-line ConfigError `config.NAME: ...`. Lists become tuples (JSON).
+    Fields the group lacks (a config.json saved before they existed) keep their defaults.
+    """
+    import dataclasses
+    fields = {f.name for f in dataclasses.fields(cls)}
+    kw = {}
+    for k, v in (group or {}).items():
+        if k in extra:
+            continue
+        if k in fixed:
+            raise ConfigError(f"'{name}.{k}' is not a config key: the command derives it from other keys")
+        if k not in fields:
+            close = difflib.get_close_matches(k, sorted((fields | set(extra)) - (set(fixed) - set(extra))), n=3, cutoff=0.5)
+            hint = f"; did you mean {', '.join(name + '.' + c for c in close)}?" if close else ""
+            raise ConfigError(f"unknown config key '{name}.{k}'{hint}")
+        kw[k] = tuple(v) if isinstance(v, list) else v
+    try:
+        return cls(**kw, **fixed)
+    except (TypeError, ValueError) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        for sep in (".", ": "):   # 'PlannerConfig.mask_thresh must ...' -> 'config.planner.mask_thresh must ...'
+            if msg.startswith(cls.__name__ + sep):
+                raise ConfigError(f"config.{name}{sep}{msg[len(cls.__name__) + len(sep):]}") from None
+        raise ConfigError(f"config.{name}: {msg}") from None
+
+
 def check_range(name: str, value, lo=None, hi=None) -> None:
     """Raise ConfigError unless lo <= value <= hi (bounds optional)."""
     if isinstance(value, float) and value != value:

@@ -55,7 +55,7 @@ adds other runs' results.json), and for the first `num_videos` episodes OUT/vide
 first camera rendered apart at `video_size` px, VIDEO_SIZE by default: goals marked, each push filmed
 with its planned path as an arrow) and OUT/videos/*_paths.png (overhead object paths, labelled axes, legend).
 
-Memory: `planner.rollout_chunk` = -1 (default) scores the candidates in chunks of CPU_ROLLOUT_CHUNK on a
+Memory: `planner.rollout_chunk` = -1 (default) scores the candidates in chunks of mpc.CPU_ROLLOUT_CHUNK on a
 CPU (ours over 1,024 candidates in one vmap needs ~11 GB there) and all at once on a GPU.
 """
 from __future__ import annotations
@@ -164,60 +164,85 @@ def draw_marker(img: np.ndarray, uv, color, size: int = 4) -> np.ndarray:
     return out
 
 
+# config.planner's keys besides PlannerConfig's fields: evaluation-time switches of a trained model
+PLANNER_KEYS = dict(
+    rollout_background=-1,       # trained models' rollouts keep the static scene: -1 as trained, 0 no, 1 yes
+    compute_dtype="",            # trained models' perception and rollouts: "" as trained, or float32 / bfloat16
+    rollout_compose_dtype="",    # their rollouts' crop composition: "" as trained, float32, or compute
+)
+
+
+def default_config():
+    """Defaults every control config starts from: Table 4's 1-object setting with the reference model.
+
+    `planner` holds every `gphys_jax.mpc.PlannerConfig` field (plus PLANNER_KEYS) and `push` every
+    `envs.push.PushConfig` field at the dataclasses' defaults, the one place they are written; a config
+    file sets only what differs.
+    """
+    import ml_collections
+    c = ml_collections.ConfigDict()
+    c.model = "analytic"            # analytic | mjx | ours | xyz | ... (comma-separated: several)
+    c.seed = 0
+    c.episodes = 50
+    c.first_episode = 0             # episodes first_episode .. first_episode + episodes - 1 (shards merge)
+    c.max_steps = 10
+    c.success_dist = 0.05           # m, mean over objects (section 4.3)
+    c.n_objects = 1
+    c.object_pool = "train"
+    c.effector = "rod"
+    c.image_size = (128, 128)
+    c.num_views = 1
+    c.settle_s = 0.5
+    c.goal_dist = (0.10, 0.25)      # m from the object's start
+    c.goal_margin = 0.05            # goals inside |x|, |y| <= 0.3 - this
+    c.goal_separation = 0.12        # m between goals of different objects
+    c.num_videos = 2
+    c.planner = cli.dataclass_group(mpc.PlannerConfig, **PLANNER_KEYS)
+    c.push = cli.dataclass_group(_push.PushConfig)
+    m = c.mjx = ml_collections.ConfigDict()   # the 'mjx' model (simulator in the loop)
+    m.num_candidates = 256          # > 0: overrides planner.num_candidates for mjx (CPU cost)
+    m.timestep = 0.005
+    m.collision = "hull"
+    m.settle_time = 0.3
+    m.max_push_length = 0.2
+    return c
+
+
 def validate_config(c) -> None:
-    """Raise ConfigError on out-of-range control settings (called by the config files' validate)."""
+    """Raise ConfigError on out-of-range control settings (called by the config files' validate): this
+    command's own settings here, the planner's and the push's by building their dataclasses."""
     cli.check_range("episodes", c.episodes, 1)
-    cli.check_range("first_episode", c.get("first_episode", 0), 0)
+    cli.check_range("first_episode", c.first_episode, 0)
     cli.check_range("max_steps", c.max_steps, 1)
     cli.check_range("n_objects", c.n_objects, 1, 4)
     cli.check_range("num_views", c.num_views, 1, _scene.N_CAMERAS)
     cli.check_range("success_dist", c.success_dist, 0.0)
-    cli.check_range("planner.num_candidates", c.planner.num_candidates, 1)
-    cli.check_range("planner.horizon", c.planner.horizon, 1)
-    cli.check_range("planner.rollout_chunk", c.planner.rollout_chunk, -1)
-    cli.check_range("planner.rollout_background", c.planner.get("rollout_background", -1), -1, 1)
-    if c.planner.get("compute_dtype", "") not in ("", "float32", "bfloat16"):
+    cli.check_range("planner.rollout_background", c.planner.rollout_background, -1, 1)
+    if c.planner.compute_dtype not in ("", "float32", "bfloat16"):
         raise cli.ConfigError(f"config.planner.compute_dtype must be '' (as trained), float32 or bfloat16, "
                               f"got {c.planner.compute_dtype!r}")
-    if c.planner.get("rollout_compose_dtype", "") not in ("",) + ROLLOUT_COMPOSE_DTYPES:
+    if c.planner.rollout_compose_dtype not in ("",) + ROLLOUT_COMPOSE_DTYPES:
         raise cli.ConfigError(f"config.planner.rollout_compose_dtype must be '' (as trained) or one of "
                               f"{ROLLOUT_COMPOSE_DTYPES}, got {c.planner.rollout_compose_dtype!r}")
-    if not 0.0 < float(c.planner.mask_thresh) < 1.0:
-        raise cli.ConfigError(f"config.planner.mask_thresh must be in (0, 1), got {c.planner.mask_thresh}")
-    if c.planner.method not in ("random", "cem", "grad"):
-        raise cli.ConfigError(f"config.planner.method must be random, cem or grad, got {c.planner.method!r}")
     if len(c.goal_dist) != 2 or not 0 < c.goal_dist[0] <= c.goal_dist[1]:
         raise cli.ConfigError(f"config.goal_dist must be (lo, hi) with 0 < lo <= hi, got {c.goal_dist!r}")
-    if not [m for m in str(c.model).split(",") if m.strip()]:
+    names = [m.strip() for m in str(c.model).split(",") if m.strip()]
+    if not names:
         raise cli.ConfigError("config.model is empty")
-
-
-# On a CPU, one vmapped rollout of all 1,024 candidates of ours holds every candidate's crop
-# activations at once: 11.4 GB peak and 9.7 s per plan at `reproduce --scale smoke` sizes, against
-# 2.1 GB and 3.8 s in chunks of 128 (same plans; measured 2026-12-18 on the 2-core CPU machine).
-CPU_ROLLOUT_CHUNK = 128
-
-
-def rollout_chunk(value: int, backend: str | None = None) -> int:
-    """`planner.rollout_chunk` resolved: -1 (auto) -> CPU_ROLLOUT_CHUNK on a CPU backend, else 0
-    (all candidates in one vmap); any other value as given."""
-    if int(value) != -1:
-        return int(value)
-    return CPU_ROLLOUT_CHUNK if (backend or jax.default_backend()) == "cpu" else 0
+    for name in names:
+        planner_config_from(c, name)
+    cli.build_dataclass(_push.PushConfig, c.push, "push")
 
 
 def planner_config_from(cfg, model: str) -> mpc.PlannerConfig:
+    """The PlannerConfig `model` plans with: config.planner's fields, except that 'mjx' takes
+    `mjx.num_candidates` (> 0) and samples at random where the config says 'grad' (no gradients)."""
     p = cfg.planner
     n = int(cfg.mjx.num_candidates) if model == "mjx" and int(cfg.mjx.num_candidates) > 0 else int(p.num_candidates)
     method = p.method if not (model == "mjx" and p.method == "grad") else "random"   # MJX: no gradients
-    return mpc.PlannerConfig(
-        num_candidates=n, horizon=int(p.horizon), method=method, cem_iters=int(p.cem_iters),
-        cem_elites=min(int(p.cem_elites), n), grad_topk=int(p.grad_topk), grad_steps=int(p.grad_steps),
-        grad_lr=float(p.grad_lr), travel_range=tuple(p.travel_range), ring_margin=float(p.ring_margin),
-        lateral_fraction=float(p.lateral_fraction), goal_dir_prob=float(p.goal_dir_prob),
-        goal_dir_std=float(p.goal_dir_std), rollout_chunk=rollout_chunk(p.rollout_chunk), step_cost=str(p.step_cost),
-        support=bool(p.support), support_slack=float(p.support_slack), mask_thresh=float(p.mask_thresh),
-        reach_center=tuple(float(x) for x in _arm.ARM_BASE_POS[:2]), reach_radius=tuple(p.reach_radius))
+    return cli.build_dataclass(mpc.PlannerConfig, p, "planner",
+                               extra=(*PLANNER_KEYS, "num_candidates", "method", "cem_elites"),
+                               num_candidates=n, method=method, cem_elites=min(int(p.cem_elites), n))
 
 
 def override_flag(key: str, value) -> str:

@@ -33,9 +33,21 @@ __all__ = ["build_model_config", "build_train_config", "ensure_dataset", "open_d
            "train", "main", "TrainingDiverged"]
 
 
+# config.model's ModelConfig fields that come from config.data instead (the dataset fixes them)
+MODEL_FROM_DATA = ("grid", "image_hw", "num_objects")
+
+
 def default_config():
-    """Defaults every experiments/configs/*.py starts from (paper-scale model, 1-object data)."""
+    """Defaults every experiments/configs/*.py starts from (paper-scale model, 1-object data).
+
+    `model` holds every `gphys_jax.model.ModelConfig` field but MODEL_FROM_DATA, and `train` every
+    `gphys_jax.train.TrainConfig` field, at the dataclasses' defaults (the one place they are written);
+    the rest is this command's own settings. A config file sets only what differs.
+    """
     import ml_collections
+
+    from gphys_jax.model import ModelConfig
+    from gphys_jax.train import TrainConfig
     c = ml_collections.ConfigDict()
     c.name = "default"
     c.seed = 0
@@ -51,54 +63,8 @@ def default_config():
     d.grid_lo = (-0.32, -0.32, -0.02)
     d.voxel_size = 0.01
     d.grid_shape = (64, 64, 16)
-    m = c.model = ml_collections.ConfigDict()
-    m.kind = "ours"                       # 'ours' | 'ours-depth' | 'xyz'
-    m.norm = "group"                      # 'group' | 'batch' | 'none'
-    m.unet2d_features = (32, 64, 128)
-    m.feat2d = 32
-    m.unet3d_channels = (8, 16, 32, 64)
-    m.feat_view = 32
-    m.feat = 32
-    m.crop_size = 16
-    m.crop_scale = 1.0
-    m.boxes = "gt"                        # 'gt' | 'detected'
-    m.det_features = 32
-    m.dyn_channels = (32, 32, 64, 64)
-    m.dyn_strides = (1, 2, 2, 2)
-    m.dyn_hidden = 256
-    m.dyn_fc_norm = False                 # True: LayerNorm before the dynamics head's dense ReLU
-    m.dyn_push_vector = False             # True: the push as 4 numbers into the head's dense layer too (not in the paper)
-    m.dyn_push_frame = False              # True: the head works in the push's frame (every push along +x; not in the paper)
-    m.xyz_push_frame = False              # True: the same for the 'xyz' baseline's inputs
-    m.mv_push_frame = False               # True: the same for '2d-multiview' (its camera poses and push turned)
-    m.dyn_mask_input = False              # True: the detector's occupancy probability as one more memory channel (not in the paper)
-    m.rollout_background = False          # True: rollouts keep the static scene in the crops (eq. 3 drops it; not in the paper)
-    m.view_prediction = True
-    m.view_hw = (32, 32)
-    m.view_planes = 16
-    m.view_features = (64, 32)
-    m.compute_dtype = "float32"           # 'float32' | 'bfloat16'
-    m.rollout_compose_dtype = "float32"   # 'float32' | 'compute': rollouts warp and compose crops in the compute dtype
-    t = c.train = ml_collections.ConfigDict()
-    t.steps = 20000
-    t.max_seconds = 0.0                   # >0: stop after this much training wall time (after compile), then evaluate
-    t.chunk_seconds = 0.0                 # >0: leave after this much training wall time in this process, checkpointed
-                                          # and unfinished (no final evaluation): the next run resumes it
-    t.patience = 0                        # >0: stop once this many validation evaluations in a row (eval.every
-                                          # apart) found no new lowest error; the selected checkpoint is kept
-    t.batch_size = 8
-    t.num_views = 3
-    t.unroll = 1                          # >1: also train on the next unroll-1 pushes, teacher-forced from the
-                                          # perceived scene (unroll.teacher_forced; not in the paper)
-    t.learning_rate = 1e-3
-    t.grad_clip = 0.0
-    t.w_motion = 1.0
-    t.translation_loss = "l1"             # eq. 1's translation term: 'l1' (the paper) or 'l2' (not in the paper;
-                                          # docs/RESULTS.md "Why a rollout's error grows linearly")
-    t.w_detection = 0.1
-    t.w_view = 0.1
-    t.log_every = 50
-    t.loader_workers = 2
+    c.model = cli.dataclass_group(ModelConfig, exclude=MODEL_FROM_DATA)
+    c.train = cli.dataclass_group(TrainConfig, **TRAIN_KEYS)
     e = c.eval = ml_collections.ConfigDict()
     e.every = 1000
     e.num_views = (3, 1)
@@ -113,55 +79,58 @@ def default_config():
     return c
 
 
+# config.train's keys besides TrainConfig's fields: the training loop's own, with their defaults
+TRAIN_KEYS = dict(
+    steps=20000,
+    max_seconds=0.0,      # >0: stop after this much training wall time (after compile), then evaluate
+    chunk_seconds=0.0,    # >0: leave after this much training wall time in this process, checkpointed and
+                          # unfinished (no final evaluation): the next run resumes it
+    patience=0,           # >0: stop once this many validation evaluations in a row (eval.every apart) found
+                          # no new lowest error; the selected checkpoint is kept
+    batch_size=8,
+    num_views=3,
+    unroll=1,             # >1: also train on the next unroll-1 pushes, teacher-forced from the perceived
+                          # scene (unroll.teacher_forced; not in the paper)
+    log_every=50,
+    loader_workers=2,
+)
+
+
 def validate_config(c) -> None:
-    """Range and choice checks shared by the configs (ConfigError, one line)."""
-    from gphys_jax.losses import TRANSLATION_LOSSES
-    from gphys_jax.model import MODEL_KINDS, ROLLOUT_COMPOSE_DTYPES
+    """The config's checks, one line each (ConfigError): this command's own settings here, the model's
+    and the optimiser's by building their dataclasses (`build_model_config`, `build_train_config`)."""
     cli.check_range("seed", c.seed, 0)
     cli.check_range("data.n_objects", c.data.n_objects, 1, 4)
     if c.nan_policy not in ("stop", "skip"):
         raise ConfigError(f"config.nan_policy = {c.nan_policy!r}: choose 'stop' or 'skip'")
-    if c.model.kind not in MODEL_KINDS:
-        raise ConfigError(f"config.model.kind = {c.model.kind!r}: choose one of {sorted(MODEL_KINDS)}")
-    if c.train.get("translation_loss", "l1") not in TRANSLATION_LOSSES:
-        raise ConfigError(f"config.train.translation_loss = {c.train.translation_loss!r}: choose 'l1' (eq. 1) or 'l2'")
-    if c.model.boxes not in ("gt", "detected"):
-        raise ConfigError(f"config.model.boxes = {c.model.boxes!r}: choose 'gt' or 'detected'")
-    if c.model.norm not in ("group", "batch", "none"):
-        raise ConfigError(f"config.model.norm = {c.model.norm!r}: choose 'group', 'batch' or 'none'")
-    if c.model.compute_dtype not in ("float32", "bfloat16"):
-        raise ConfigError(f"config.model.compute_dtype = {c.model.compute_dtype!r}: 'float32' or 'bfloat16'")
-    if c.model.get("rollout_compose_dtype", "float32") not in ROLLOUT_COMPOSE_DTYPES:
-        raise ConfigError(f"config.model.rollout_compose_dtype = {c.model.rollout_compose_dtype!r}: "
-                          f"one of {ROLLOUT_COMPOSE_DTYPES}")
-    cli.check_range("model.crop_size", c.model.crop_size, 2, 64)
-    cli.check_range("model.crop_scale", c.model.crop_scale, 0.1, 8.0)
     cli.check_range("train.steps", c.train.steps, 1)
     cli.check_range("train.max_seconds", c.train.max_seconds, 0.0)
-    cli.check_range("train.chunk_seconds", c.train.get("chunk_seconds", 0.0), 0.0)
-    cli.check_range("train.patience", c.train.get("patience", 0), 0)
-    if c.train.get("patience", 0) and not c.eval.every:
+    cli.check_range("train.chunk_seconds", c.train.chunk_seconds, 0.0)
+    cli.check_range("train.patience", c.train.patience, 0)
+    if c.train.patience and not c.eval.every:
         raise ConfigError("config.train.patience needs validation evaluations: set --config.eval.every=N (N > 0)")
     cli.check_range("train.batch_size", c.train.batch_size, 1)
     cli.check_range("train.num_views", c.train.num_views, 1, 27)
     cli.check_range("train.unroll", c.train.unroll, 1, 20)
-    cli.check_range("train.learning_rate", c.train.learning_rate, 0.0, 1.0)
-    cli.check_range("train.grad_clip", c.train.grad_clip, 0.0)
     cli.check_range("train.log_every", c.train.log_every, 1)
     cli.check_range("checkpoint.keep", c.checkpoint.keep, 1)
     cli.check_range("checkpoint.every", c.checkpoint.every, 0)
     cli.check_range("eval.every", c.eval.every, 0)
     for v in c.eval.num_views:
         cli.check_range("eval.num_views", v, 1, 27)
-    n_down = len(c.model.unet3d_channels)
-    for s in c.data.grid_shape:
+    mc = build_model_config(c)
+    build_train_config(c)
+    # the towers halve the grid and the images once per level (the model works at other sizes too, so
+    # this is the command's check of its data against its model, not ModelConfig's)
+    n_down = len(mc.unet3d_channels)
+    for s in mc.grid.shape:
         if s % (2 ** n_down):
-            raise ConfigError(f"config.data.grid_shape {tuple(c.data.grid_shape)} must be divisible by "
+            raise ConfigError(f"config.data.grid_shape {tuple(mc.grid.shape)} must be divisible by "
                               f"{2 ** n_down} (model.unet3d_channels has {n_down} levels)")
-    n2 = 2 ** (len(c.model.unet2d_features) - 1)
-    for s in c.data.image_size:
+    n2 = 2 ** (len(mc.unet2d_features) - 1)
+    for s in mc.image_hw:
         if s % n2:
-            raise ConfigError(f"config.data.image_size {tuple(c.data.image_size)} must be divisible by {n2}")
+            raise ConfigError(f"config.data.image_size {tuple(mc.image_hw)} must be divisible by {n2}")
 
 
 class TrainingDiverged(RuntimeError):
@@ -169,30 +138,23 @@ class TrainingDiverged(RuntimeError):
 
 
 def build_model_config(config):
-    """ml_collections config -> gphys_jax.model.ModelConfig (grid and sizes from config.data)."""
+    """ml_collections config -> gphys_jax.model.ModelConfig (grid and sizes from config.data); a
+    ConfigError for an unknown key or a value ModelConfig rejects."""
     from gphys_jax import geometry as geo
     from gphys_jax.model import ModelConfig
-    d, m = config.data, config.model
+    d = config.data
     lo = tuple(float(x) for x in d.grid_lo)
     shape = tuple(int(s) for s in d.grid_shape)
     hi = tuple(l + s * float(d.voxel_size) for l, s in zip(lo, shape))
-    kw = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in m.items()}
-    try:
-        return ModelConfig(grid=geo.GridSpec(lo, hi, shape), image_hw=tuple(d.image_size),
-                           num_objects=int(d.n_objects), **kw)
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"config.model: {e}") from None
+    return cli.build_dataclass(ModelConfig, config.model, "model", grid=geo.GridSpec(lo, hi, shape),
+                               image_hw=tuple(d.image_size), num_objects=int(d.n_objects))
 
 
 def build_train_config(config):
+    """ml_collections config -> gphys_jax.train.TrainConfig (config.train's TrainConfig fields; the
+    training loop's own keys, TRAIN_KEYS, stay in the config)."""
     from gphys_jax.train import TrainConfig
-    t = config.train
-    try:
-        return TrainConfig(learning_rate=float(t.learning_rate), grad_clip=float(t.grad_clip),
-                           w_motion=float(t.w_motion), w_detection=float(t.w_detection), w_view=float(t.w_view),
-                           translation_loss=str(t.get("translation_loss", "l1")))
-    except ValueError as e:
-        raise ConfigError(f"config.train: {e}") from None
+    return cli.build_dataclass(TrainConfig, config.train, "train", extra=tuple(TRAIN_KEYS))
 
 
 def _expect(config) -> dict:

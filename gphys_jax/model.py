@@ -130,13 +130,19 @@ class ModelConfig:
                   "view_hw", "view_depth", "view_features", "xyz_hidden"):
             object.__setattr__(self, k, tuple(getattr(self, k)))
         if self.kind not in MODEL_KINDS:
-            raise ValueError(f"model kind must be one of {sorted(MODEL_KINDS)}, got {self.kind!r}")
+            raise ValueError(f"ModelConfig.kind must be one of {sorted(MODEL_KINDS)}, got {self.kind!r}")
         if self.boxes not in ("gt", "detected"):
-            raise ValueError(f"boxes must be 'gt' or 'detected', got {self.boxes!r}")
+            raise ValueError(f"ModelConfig.boxes must be 'gt' or 'detected', got {self.boxes!r}")
+        if self.norm not in ("group", "batch", "none"):
+            raise ValueError(f"ModelConfig.norm must be 'group', 'batch' or 'none', got {self.norm!r}")
+        if not 2 <= self.crop_size <= 64:
+            raise ValueError(f"ModelConfig.crop_size = {self.crop_size!r} is out of range [2, 64]")
+        if not 0.1 <= self.crop_scale <= 8.0:   # also false for NaN
+            raise ValueError(f"ModelConfig.crop_scale = {self.crop_scale!r} is out of range [0.1, 8.0]")
         if self.compute_dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+            raise ValueError(f"ModelConfig.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
         if self.rollout_compose_dtype not in ROLLOUT_COMPOSE_DTYPES:
-            raise ValueError(f"rollout_compose_dtype must be one of {ROLLOUT_COMPOSE_DTYPES}, "
+            raise ValueError(f"ModelConfig.rollout_compose_dtype must be one of {ROLLOUT_COMPOSE_DTYPES}, "
                              f"got {self.rollout_compose_dtype!r}")
 
     @property

@@ -39,7 +39,12 @@ Array = jax.Array
 
 __all__ = ["PlannerConfig", "plan", "sample_candidates", "score", "goal_distance", "is_success",
            "footprint_radius", "analytic_rollout", "analytic_params", "rollout_from_predict", "mjx_rollout",
-           "state_fields", "feasible", "in_support"]
+           "state_fields", "feasible", "in_support", "resolve_rollout_chunk", "CPU_ROLLOUT_CHUNK"]
+
+# On a CPU one vmap over all candidates of a learned model holds every candidate's crop activations at
+# once (gigabytes at the paper's 1,024); chunks of this many keep the same plans in a fraction of the
+# memory, and ran faster there too. A GPU takes them all at once.
+CPU_ROLLOUT_CHUNK = 128
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,7 +59,7 @@ class PlannerConfig:
     grad_topk: int = 16
     grad_steps: int = 10
     grad_lr: float = 0.005
-    travel_range: tuple = (0.02, 0.25)  # push length past the ring (roughly: past first contact)
+    travel_range: tuple = (0.02, 0.15)  # push length past the ring (roughly: past first contact)
     ring_margin: float = 0.025          # start this far outside the footprint circle (effector + gap)
     lateral_fraction: float = 0.5       # lateral start offset within this fraction of the radius
     goal_dir_prob: float = 0.8          # fraction of pushes aimed along goal - object (rest: uniform)
@@ -69,7 +74,8 @@ class PlannerConfig:
     infeasible_cost: float = 1.0        # added to the cost of unreachable / colliding / unsupported pushes
     support: bool = True                # refined first pushes must stay where the sampler puts pushes
     support_slack: float = 0.01         # m of slack on the sampler's lateral / start / travel ranges
-    rollout_chunk: int = 0              # >0: lax.map the rollouts in chunks of this many (memory)
+    rollout_chunk: int = -1             # >0: lax.map the rollouts in chunks of this many (memory); 0: all in
+                                        # one vmap; -1: auto (`resolve_rollout_chunk`)
     step_cost: str = "final"            # 'final': the goal distance after the last push (the paper);
                                         # 'every': its mean over the H pushes (rewards progress early)
 
@@ -82,11 +88,22 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.mask_thresh must be in (0, 1), got {self.mask_thresh}")
         if self.num_candidates < 1 or self.horizon < 1:
             raise ValueError("PlannerConfig: num_candidates and horizon must be >= 1")
+        if self.rollout_chunk < -1:
+            raise ValueError(f"PlannerConfig.rollout_chunk must be -1 (auto), 0 (all at once) or > 0, "
+                             f"got {self.rollout_chunk}")
         if self.method == "cem" and not 1 <= self.cem_elites <= self.num_candidates:
             raise ValueError(f"PlannerConfig.cem_elites must be in [1, num_candidates], got {self.cem_elites}")
         object.__setattr__(self, "travel_range", tuple(float(x) for x in self.travel_range))
         object.__setattr__(self, "reach_center", tuple(float(x) for x in self.reach_center))
         object.__setattr__(self, "reach_radius", tuple(float(x) for x in self.reach_radius))
+
+
+def resolve_rollout_chunk(value: int, backend: str | None = None) -> int:
+    """`PlannerConfig.rollout_chunk` resolved: -1 (auto) -> CPU_ROLLOUT_CHUNK on a CPU backend, else 0
+    (all candidates in one vmap); any other value as given."""
+    if int(value) != -1:
+        return int(value)
+    return CPU_ROLLOUT_CHUNK if (backend or jax.default_backend()) == "cpu" else 0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -270,8 +287,9 @@ def score(rollout_fn: Callable, params, state, actions: Array, goal: Array, cfg:
     """
     pos0, _, valid, radius = state_fields(state, cfg) if fields is None else fields
     one = lambda a: rollout_fn(params, state, a)["pos"]                                  # [H, O, 3]
-    if cfg.rollout_chunk and actions.shape[0] > cfg.rollout_chunk:
-        pos = jax.lax.map(one, actions, batch_size=cfg.rollout_chunk)
+    chunk = resolve_rollout_chunk(cfg.rollout_chunk)
+    if chunk and actions.shape[0] > chunk:
+        pos = jax.lax.map(one, actions, batch_size=chunk)
     else:
         pos = jax.vmap(one)(actions)
     ok = jax.vmap(lambda a: feasible(a, pos0, valid, radius, cfg))(actions)

@@ -43,6 +43,7 @@ LOSS_PARTS = ("motion", "detection", "view")
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
+    """Static optimiser and loss settings of the train step (hashable: a static argument of its jit)."""
     learning_rate: float = 1e-3
     grad_clip: float = 0.0            # global-norm clip; 0 = off
     w_motion: float = 1.0
@@ -52,13 +53,16 @@ class TrainConfig:
     augment: str = "none"             # 'quarter_turns': each batch turned by a random multiple of 90 degrees
                                       # about the grid's vertical centre line (`augment.quarter_turn`; exact;
                                       # not in the paper)
-    batch_keys: tuple = ()            # unused; reserved
 
     def __post_init__(self):
         if self.augment not in AUGMENTS:
             raise ValueError(f"TrainConfig.augment must be one of {AUGMENTS}, got {self.augment!r}")
         if self.translation_loss not in L.TRANSLATION_LOSSES:
             raise ValueError(f"TrainConfig.translation_loss must be 'l1' or 'l2', got {self.translation_loss!r}")
+        if not 0.0 <= self.learning_rate <= 1.0:   # also false for NaN
+            raise ValueError(f"TrainConfig.learning_rate = {self.learning_rate!r} is out of range [0, 1]")
+        if not self.grad_clip >= 0.0:
+            raise ValueError(f"TrainConfig.grad_clip = {self.grad_clip!r} must be >= 0 (0 = off)")
 
 
 @struct.dataclass

@@ -5,22 +5,11 @@
 As control_1obj (1 random camera, 1024 candidates, horizon 1) with 2 objects and up to 20 pushes
 (two objects to move).
 """
-import importlib.util
-import os
-
-from experiments.control import validate_config
-
-
-def _base():
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "control_1obj.py")
-    spec = importlib.util.spec_from_file_location("_control_1obj", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.base()
+from experiments.control import default_config, validate_config
 
 
 def get_config():
-    c = _base()
+    c = default_config()
     c.n_objects = 2
     c.max_steps = 20
     return c

@@ -14,9 +14,6 @@ from experiments.train import default_config, validate_config
 def get_config():
     c = default_config()
     c.name = "paper_1obj"
-    c.data.path = "data/paper_1obj"
-    c.data.generator_config = "envs/configs/paper_1obj.py"
-    c.data.n_objects = 1
     c.model.crop_scale = 1.5
     c.model.action_gain = 4.0   # action fields vs memory channels (docs/RESULTS.md)
     # Every kind works in the push's frame (each push turned to run along +x, the motion turned back:
@@ -26,11 +23,7 @@ def get_config():
     c.model.xyz_push_frame = True
     c.model.mv_push_frame = True
     c.train.steps = 40000      # an upper bound: validation decides when to stop
-    c.train.batch_size = 8
     c.train.patience = 5        # stop once 5 validation evaluations in a row found no new best
-    c.eval.every = 1000         # validation (the dataset's own test split); the best checkpoint is kept
-    c.train.num_views = 3
-    c.eval.num_views = (3, 1)
     return c
 
 

@@ -25,11 +25,7 @@ def get_config():
     c.model.xyz_push_frame = True
     c.model.mv_push_frame = True
     c.train.steps = 40000      # an upper bound: validation decides when to stop
-    c.train.batch_size = 8
     c.train.patience = 5        # stop once 5 validation evaluations in a row found no new best
-    c.eval.every = 1000         # validation (the dataset's own test split); the best checkpoint is kept
-    c.train.num_views = 3
-    c.eval.num_views = (3, 1)
     return c
 
 

@@ -28,9 +28,7 @@ def get_config():
     d.path = "data/quickstart"
     d.generator_config = "envs/configs/quickstart.py"
     d.auto_generate = True
-    d.workers = 2
     d.image_size = (64, 64)
-    d.n_objects = 1
     d.voxel_size = 0.02
     d.grid_shape = (32, 32, 8)
     m = c.model
@@ -39,7 +37,6 @@ def get_config():
     m.unet3d_channels = (8, 16, 32)
     m.feat_view = 16
     m.feat = 16
-    m.crop_size = 16
     m.det_features = 8
     m.dyn_channels = (16, 32, 32, 64)
     m.dyn_strides = (2, 2, 2, 1)      # 16^3 -> 8^3 -> 4^3 -> 2^3 -> 2^3: first conv at stride 1 cost 330 of ~1300 ms/step
@@ -56,7 +53,6 @@ def get_config():
     t.w_view = 0.0
     c.eval.every = 0
     c.eval.num_views = (2, 1)
-    c.eval.batch_size = 8
     c.checkpoint.every = 200
     return c
 
