@@ -452,7 +452,7 @@ def simulate_trajectory(cfg, seed, render: bool = True) -> dict:
     ``seed``: anything ``np.random.default_rng`` accepts (the generator passes (seed, i, attempt)).
     Raises Rejected(reason). The result is a pure function of (cfg, seed).
 
-    ``render=False``: physics only, for studies that need no pixels (``experiments.ceiling``): the
+    ``render=False``: physics only, for studies that need no pixels (``studies.ceiling``): the
     same scene, pushes and motions as with rendering (rendering draws no random numbers and leaves
     the physics state alone), without rgb, depth, K, T_wc, obj_box, obj_occ and seg; obj_pos f32[T+1, O, 3]
     and obj_quat f32[T+1, O, 4] are read from qpos.

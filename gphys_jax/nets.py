@@ -36,7 +36,7 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 # 3D convolution (as 2D convolutions where that is faster)
 
-XLA_PAD_CHANNELS = 0              # > 0: impl 'xla' zero-pads input channels to a multiple of this (benchmarks/bench_conv.py)
+XLA_PAD_CHANNELS = 0              # > 0: impl 'xla' zero-pads input channels to a multiple of this (studies/bench_conv.py)
 CPU_CONV_IMPL = "fold"            # what 'auto' picks on the CPU backend for kernels other than 1^3: 'fold' or 'xla'
 GPU_CONV_IMPL = "fold"            # ... and off the CPU: 'fold' or 'xla' (bench_conv.py --impls)
 _FOLD_MIN_DEFAULT = 16
@@ -77,7 +77,7 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
       22 ms. The rule before, im2col for convs whose patch tensor had 2^20-2^28 elements and XLA's conv
       below, had itself been 2.4x faster than XLA's convs alone (2026-12-17).
     - Off the CPU, `GPU_CONV_IMPL`: 'fold' (default) for F >= `FOLD_MIN_FEATURES` output channels and 'xla'
-      below it, or 'xla' for all. Why: on a 2026-12-21 H100 (`benchmarks/bench_conv.py --impls`, the paper
+      below it, or 'xla' for all. Why: on a 2026-12-21 H100 (`studies/bench_conv.py --impls`, the paper
       models' 3^3 conv shapes) 'fold' beat cuDNN's 3D conv at every shape with F >= 16: fwd + bwd 1.55x (f32)
       and 1.52x (bf16) for the detector trunk (32 -> 32 at 64x64x16, batch 32), 2.6x / 1.8x for the tower's
       up3 conv, 1.4-1.6x for the MPC head's strided convs, 1.0-1.1x for its first conv over 2,048 crops. At
