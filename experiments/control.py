@@ -433,23 +433,25 @@ def detection_record(det_xy, det_valid, assigned, true_xy, err_dist: float) -> d
     det_xy f[D, 2], det_valid bool[D], assigned int[n] (`match_detections`), true_xy f[n, 2] (the
     goal objects' true centres, in the goals' order). Per object: 'ok' (its detection within
     err_dist m of it), 'missed' (none assigned), 'swapped' (assigned one within err_dist of another
-    object), 'off' (farther); err: the assigned centre's distance (m) or None. spurious: valid
-    detections farther than err_dist from every object."""
+    object), 'off' (farther); err: the assigned centre's distance (m) or None; centre: its xy or
+    None. spurious: valid detections farther than err_dist from every object."""
     det, true = np.asarray(det_xy, float)[:, :2], np.asarray(true_xy, float)[:, :2]
     valid = np.asarray(det_valid, bool)
-    status, err = [], []
+    status, err, centre = [], [], []
     for i, j in enumerate(np.asarray(assigned)):
         if j < 0:
             status.append("missed")
             err.append(None)
+            centre.append(None)
             continue
         e = float(np.linalg.norm(det[j] - true[i]))
         err.append(round(e, 4))
+        centre.append(det[j].round(4).tolist())
         near = np.linalg.norm(true - det[j], axis=1) <= err_dist
         status.append("ok" if e <= err_dist else "swapped" if near.any() else "off")
     dv = det[valid]
     far = (np.linalg.norm(dv[:, None] - true[None], axis=-1) > err_dist).all(1) if len(true) else np.ones(len(dv), bool)
-    return dict(status=status, err=err, spurious=int(far.sum()), detections=dv.round(4).tolist())
+    return dict(status=status, err=err, centre=centre, spurious=int(far.sum()), detections=dv.round(4).tolist())
 
 
 def detection_summary(records: list[dict], names) -> dict:
@@ -647,8 +649,9 @@ def _video_frame(rend, scene, cam: int, goals, push=None, caption: str = "", pus
     return np.asarray(im)
 
 
-def _overhead_png(path, paths, goals, thresh, colors, title, names=None):
-    """Overhead plot of the objects' paths f[T, O, 2] (one point per push) towards goals f[O, 2]."""
+def _overhead_png(path, paths, goals, thresh, colors, title, names=None, perceived=None):
+    """Overhead plot of the objects' paths f[T, O, 2] (one point per push) towards goals f[O, 2]; with
+    `perceived` (per perceived step, per object: the assigned detection's xy or None) those too."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -658,9 +661,12 @@ def _overhead_png(path, paths, goals, thresh, colors, title, names=None):
     for i in range(paths.shape[1]):
         c = colors[i][:3]
         name = str(names[i]) if names is not None else f"object {i}"
-        ax.plot(paths[:, i, 0], paths[:, i, 1], "-o", color=c, ms=3, label=f"{name}: position after each push")
+        ax.plot(paths[:, i, 0], paths[:, i, 1], "-o", color=c, ms=3, label=f"{name}: true position after each push")
         ax.plot(*paths[0, i], "o", color=c, ms=8, mfc="none", mew=1.5, label=f"{name}: start")
         ax.plot(*goals[i], "x", color=c, ms=10, mew=2, label=f"{name}: goal")
+        seen = np.array([r[i] for r in perceived or [] if r[i] is not None]).reshape(-1, 2)
+        if len(seen):
+            ax.plot(seen[:, 0], seen[:, 1], "+", color=c, ms=9, mew=1.2, label=f"{name}: detected (before each push)")
         ax.add_patch(plt.Circle(goals[i], thresh, color=c, fill=False, ls="--",
                                 label=f"{thresh * 100:.0f} cm around the goal" if i == 0 else None))
     ax.plot(*_arm.ARM_BASE_POS[:2], "ks", ms=8, label="arm base")
@@ -805,8 +811,9 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         base = os.path.join(video_dir, f"{model.name}_ep{ep:03d}")
         imageio.mimsave(base + ".gif", frames, duration=durations, loop=0)   # pillow's writer: ms
         _overhead_png(base + "_paths.png", np.stack(path), goals, thresh, scene.object_rgba,
-                      f"{model.label} ep {ep}: {'success' if success else 'failure'} "
-                      f"({final * 100:.1f} cm, {len(steps)} pushes)", names=scene.object_names)
+                      f"{model.label}, episode {ep}: {'success' if success else 'failure'} "
+                      f"({final * 100:.1f} cm, {len(steps)} pushes)", names=scene.object_names,
+                      perceived=[r["centre"] for r in det_records] if tracker is not None else None)
         out["video"] = os.path.relpath(base + ".gif", os.path.dirname(video_dir))
         out["paths_png"] = os.path.relpath(base + "_paths.png", os.path.dirname(video_dir))
     return out

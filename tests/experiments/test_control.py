@@ -374,10 +374,11 @@ def test_detection_record_and_summary_name_the_wrong_objects():
     det = np.array([[0.005, 0.0], [0.3, 0.3], [0.2, 0.01]])
     r0 = control.detection_record(det, [True, True, True], np.array([0, 2]), true, 0.03)
     assert r0["status"] == ["ok", "ok"] and r0["spurious"] == 1 and len(r0["detections"]) == 3
+    assert r0["centre"] == [[0.005, 0.0], [0.2, 0.01]]
     r1 = control.detection_record(det, [True, True, True], np.array([2, 1]), true, 0.03)
     assert r1["status"] == ["swapped", "off"] and r1["err"][1] > 0.3
     r2 = control.detection_record(det, [True, False, False], np.array([0, -1]), true, 0.03)
-    assert r2["status"] == ["ok", "missed"] and r2["err"][1] is None and r2["spurious"] == 0
+    assert r2["status"] == ["ok", "missed"] and r2["err"][1] is None and r2["centre"][1] is None and r2["spurious"] == 0
     s = control.detection_summary([r0, r1, r2], ["mug", "bowl"])
     assert s["any_wrong"] and s["spurious_steps"] == [0, 1]
     assert s["wrong"] == [dict(object=0, name="mug", steps=[1], kinds=["swapped"]),
