@@ -223,11 +223,16 @@ class SceneEncoderTorch(nn.Module):
         """f2 [N, C, h, w], K [N, 3, 3] for image_hw, T_wc [N, 4, 4] -> (vox [N, C, X, Y, Z], vis [N, 1, X, Y, Z])."""
         N, C, h, w = f2.shape
         H, W = image_hw
-        s = torch.tensor([[w / W], [h / H], [1.0]], dtype=K.dtype, device=K.device)   # scale_intrinsics
+        sx, sy = W // w, H // h
+        ox, oy = (sx - 1) / 2.0, (sy - 1) / 2.0
+        # geometry.strided_intrinsics: feature pixel i of a stride-s conv tower is centred on image pixel s*i + s - 1
+        Ks = torch.stack([(K[:, 0] - ox * K[:, 2]) / sx, (K[:, 1] - oy * K[:, 2]) / sy, K[:, 2]], 1)
         with torch.autocast(K.device.type, enabled=False):                             # geometry in f32
-            uv, z = project(K * s, T_wc, self.pts)
+            uv, z = project(Ks, T_wc, self.pts)
         u, v = uv[..., 0], uv[..., 1]
-        inside = (u >= 0) & (u <= w) & (v >= 0) & (v <= h) & (z > MIN_DEPTH)
+        # the image's own rectangle in feature coordinates (geometry.unproject), then clamp as bilinear_image
+        inside = ((u >= -ox / sx) & (u <= w - ox / sx) & (v >= -oy / sy) & (v <= h - oy / sy) & (z > MIN_DEPTH))
+        u, v = u.clamp(0.0, float(w)), v.clamp(0.0, float(h))
         g = torch.stack([2.0 * u / w - 1.0, 2.0 * v / h - 1.0], -1)                    # align_corners=False
         g = torch.where(inside[..., None], g, torch.zeros_like(g))
         # coordinates and weights in f32 even under autocast (as the JAX sampler), result in f2's dtype

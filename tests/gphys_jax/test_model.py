@@ -278,7 +278,7 @@ def test_memory_is_consistent_across_camera_subsets(ds, params):
         x = np.concatenate([obs["rgb"] / 255.0, obs["depth"][..., None]], -1).astype(np.float32)
         f = np.asarray(net.apply(params.variables, jnp.asarray(x), method=lambda m, x: m.unet2d(x)))
         h, w = f.shape[1:3]
-        k = geo.scale_intrinsics(jnp.asarray(obs["K"][0]), (H, W), (h, w))
+        k = geo.strided_intrinsics(jnp.asarray(obs["K"][0]), (H, W), (h, w))   # the conv tower's grid
         uv, _ = geo.project(k, jnp.asarray(obs["T_wc"][0]), jnp.asarray(pts))
         return np.asarray(geo.bilinear_image(jnp.asarray(f[0]), uv)), f[0].reshape(-1, f.shape[-1]).mean(0)
 
