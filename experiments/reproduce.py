@@ -7,7 +7,8 @@ Stages (each skips what an earlier run left complete on disk, so a stage cut at 
   data2           paper_2obj, test_2obj, varfinger (other effectors), novel
   train1 / train2 every model variant on 1 / 2 objects, all at once on the GPU (train, both)
   eval1 / eval2   Tables 1-3, multi-step errors, novel split, on the held-out sets (eval, both)
-  control1/2      Table 4 in MuJoCo, ours and xyz (control, with control_mjx: the MJX bound)
+  control1/2      Table 4 in MuJoCo: ours from perception (control_views and 3 views), ours with the
+                  true state (ablation), xyz (control, with control_mjx: the MJX bound)
   tables          OUT/report/tables_<n>obj.md: steps each model needed, errors per seed, paired intervals
   report          OUT/report: eval tables and figures, Table 4, and the tables stage
   bench (bench_enc, bench_train, bench_sim)  GPU benchmarks; run them alone on the GPU
@@ -287,7 +288,13 @@ def _shards(n: int, k: int) -> list[tuple[int, int]]:
     return [(sum(sizes[:i]), sizes[i]) for i in range(k)]
 
 
-def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "xyz", "mjx")) -> None:
+# Table 4's rows: name -> (model kind, extra control flags). Ours plans from what its detector sees in
+# `control_views` views (the paper's agent), and from 3 views; its gt-state row is the ablation.
+CONTROL_ROWS = {"ours": ("ours", []), "ours_3v": ("ours", ["--config.num_views=3"]),
+                "ours_gt": ("ours", ["--config.state=gt"]), "xyz": ("xyz", []), "mjx": ("mjx", [])}
+
+
+def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "ours_gt", "xyz", "mjx")) -> None:
     """Table 4: closed-loop episodes, each model's episodes split over `control_shards` processes
     (disjoint `first_episode` ranges: the same episodes as one process would run), merged per model
     into control/<n>obj_<kind>/results.json; then the table of every model run so far (control_table)."""
@@ -304,7 +311,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "xyz", "mjx"
                     continue
                 ck = []
             else:
-                wd = _workdir(out, n_obj, kind)
+                wd = _workdir(out, n_obj, CONTROL_ROWS[kind][0])
                 if not os.path.isfile(os.path.join(wd, "final_metrics.json")):
                     print(f"control {n_obj}obj {kind}: model not trained, skipped")
                     continue
@@ -318,9 +325,9 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "xyz", "mjx"
                 if _complete_json(os.path.join(sd, "results.json")):
                     continue
                 jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
-                              f"--config.model={kind}", *ck, "--out", sd, "--no_progress",
+                              f"--config.model={CONTROL_ROWS[kind][0]}", *ck, "--out", sd, "--no_progress",
                               f"--config.episodes={count}", f"--config.first_episode={first}",
-                              f"--config.num_views={sc['control_views']}", *sc["extra_control"]],
+                              f"--config.num_views={sc['control_views']}", *sc["extra_control"], *CONTROL_ROWS[kind][1]],
                              os.path.join(out, "logs", f"control_{n_obj}obj_{kind}_{i}.log")))
             parts.append((d, shard_dirs))
     _run_many(jobs)
@@ -339,7 +346,7 @@ def control_table(out: str, n_obj: int) -> None:
     """control/<n>obj/{table4.md,results.json} from every model's merged results present so far."""
     from experiments.control import merge_results, write_table4
     results = []
-    for kind in ("ours", "xyz", "mjx"):
+    for kind in CONTROL_ROWS:
         d = os.path.join(out, "control", f"{n_obj}obj_{kind}")
         f = os.path.join(d, "results.json")
         if os.path.isfile(f):
@@ -539,8 +546,8 @@ STAGES = {
     "eval2": lambda o, s: stage_eval(o, s, (2,)),
     "eval": lambda o, s: stage_eval(o, s, (1, 2)),
     "control": stage_control,
-    "control1": lambda o, s: stage_control(o, s, (1,), ("ours", "xyz")),
-    "control2": lambda o, s: stage_control(o, s, (2,), ("ours", "xyz")),
+    "control1": lambda o, s: stage_control(o, s, (1,), ("ours", "ours_3v", "ours_gt", "xyz")),
+    "control2": lambda o, s: stage_control(o, s, (2,), ("ours", "ours_3v", "ours_gt", "xyz")),
     "control_mjx": lambda o, s: stage_control(o, s, (1, 2), ("mjx",)),
     "report": stage_report,
     "tables": lambda o, s: [print(tables(o, n)) for n in (1, 2)],
