@@ -283,7 +283,7 @@ class Dataset:
             raise ValueError(f"num_views={num_views}{' + 1 held-out view' if with_view else ''} > {C} cameras")
         cols = {k: [] for k in ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box",
                                 "obj_occ", "action", "dp", "dq", "obj_id", "step", "traj", "tip_path",
-                                "views", "contact", "effector", "next_obj_pos", "next_obj_quat")}
+                                "views", "contact", "effector", "next_obj_pos", "next_obj_quat", "target")}
         if with_view:
             for k in ("view_rgb", "view_depth", "view_K", "view_T_wc", "view_index"):
                 cols[k] = []
@@ -310,6 +310,7 @@ class Dataset:
             cols["obj_id"].append(a["obj_id"][j])
             for k in ("action", "dp", "dq", "tip_path", "contact"):
                 cols[k].append(a[k][j, t])
+            cols["target"].append(np.int16(a["target"][j, t] if "target" in a else -1))
             cols["effector"].append(a["effector"][j])
             cols["step"].append(t)
             cols["traj"].append(traj)
@@ -353,6 +354,7 @@ class Dataset:
             view_rgb u8[B,H,W,3]  view_depth f32[B,H,W]  view_K f32[B,3,3]  view_T_wc f32[B,4,4]
             obj_id i16[B,O]  step i32[B]  traj i32[B]  tip_path f32[B,P,3]  views i32[B,V]
             view_index i32[B]  contact bool[B]  effector i16[B]  next_obj_pos/next_obj_quat (time t+1)
+            target i16[B] (the object the push aimed at; -1 where the dataset does not record it)
 
         The V input views of each example are a random subset (sorted camera indices) of the C
         stored cameras; the held-out view (``with_view``) is one more camera, never among them.

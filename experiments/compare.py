@@ -8,7 +8,8 @@ tightly than the two means' intervals suggest. For every metric both files hold 
 translation and rotation; multi-step translation after each push, with skip connections and
 without), this prints mean A, mean B, the paired mean difference B - A and its 95% interval from a
 bootstrap over test trajectories (examples of one trajectory are resampled together: they share a
-scene), and the fraction of trajectories where B is better. With one file it compares the run's
+scene), and the fraction of trajectories where B is better; where the test scenes hold several
+objects, also for the pushed object and the other objects apart. With one file it compares the run's
 no-skip rollout, and its skip rollout with the rollout background where evaluated (B), against its
 skip rollout (A).
 
@@ -63,7 +64,7 @@ def paired(a, b, traj, n_boot: int = 2000, seed: int = 0) -> dict:
 
 def _rows(A: dict, B: dict | None):
     """(label, a, b, traj) for every comparable metric."""
-    keys = sorted(k for k in A if k.count("|") == 3 and not k.endswith("|traj"))
+    keys = sorted(k for k in A if k.count("|") == 3 and not k.endswith(("|traj", "|pushed")))
     for k in keys:
         label, views, kind, metric = k.split("|")
         traj = A[f"{label}|{views}|{kind}|traj"]
@@ -83,11 +84,25 @@ def _rows(A: dict, B: dict | None):
         if A[k].shape != B[k].shape or not np.array_equal(traj, tb):
             raise ConfigError(f"{k}: the two evaluations hold different examples ({A[k].shape} vs {B[k].shape}); "
                               f"evaluate both on the same --data with the same seed and views")
-        if kind == "single":
-            yield f"{label} {views}v single step {metric}", A[k], B[k], traj
-        else:
-            for t in range(A[k].shape[1]):
-                yield f"{label} {views}v push {t + 1} {metric}", A[k][:, t], B[k][:, t], traj
+        for part, sel in _parts(A, B, f"{label}|{views}|{kind}|pushed"):
+            a, b, tr = A[k][sel], B[k][sel], traj[sel]
+            if kind == "single":
+                yield f"{label} {views}v single step {metric}{part}", a, b, tr
+            else:
+                for t in range(a.shape[1]):
+                    yield f"{label} {views}v push {t + 1} {metric}{part}", a[:, t], b[:, t], tr
+
+
+def _parts(A: dict, B: dict, key: str):
+    """(row suffix, example selection): all examples, then, where both evaluations flag the pushed
+    object (`key`, bool[N]) and the set has other objects, the pushed and the other objects apart."""
+    yield "", slice(None)
+    p = A.get(key)
+    if p is None or key not in B or not np.array_equal(p, B[key]) or p.all() or not p.any():
+        return
+    p = np.asarray(p, bool)
+    yield " (pushed object)", p
+    yield " (other objects)", ~p
 
 
 def _same_pushes(A: dict, B: dict, label: str) -> bool:
@@ -130,7 +145,7 @@ def seed_mean(paths: list[str]) -> dict:
         raise ConfigError("seed_mean: no evaluations given")
     out = dict(runs[0])
     for k, v in runs[0].items():
-        if k.count("|") != 3 or k.endswith("|traj") or k.split("|")[3].startswith(("zero_", "dp_")):
+        if k.count("|") != 3 or k.endswith(("|traj", "|pushed")) or k.split("|")[3].startswith(("zero_", "dp_")):
             continue
         if any(k not in r or r[k].shape != v.shape for r in runs[1:]):
             raise ConfigError(f"{k}: the evaluations of {paths} hold different examples")

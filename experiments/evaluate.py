@@ -25,7 +25,11 @@ The model is the one the checkpoint's run trained: every `config.model` key of i
 `boxes`, `rollout_background`, `compute_dtype` and `rollout_compose_dtype` replaces the `--config`'s
 (one log line per change; `adopt_trained_model`), so a `--config` without the run's overrides (e.g. `model.dyn_push_frame`, which
 changes no parameter shape) cannot silently evaluate another function; `data.image_size` and
-`data.n_objects` come from the run too (the test set is checked against them). Multi-step errors are of
+`data.n_objects` come from the run too; the test set is checked against the image size, and may hold
+any number of objects (more or fewer than the run trained on: the model's object count is a padding
+size, `ModelConfig.num_objects`, raised to each test set's). Every error is also reported for the
+pushed object ('pushed': the object the push aimed at, the dataset's `target`; after several pushes,
+any object a push of the trajectory aimed at) and the others ('others') apart. Multi-step errors are of
 absolute poses, so with `--boxes detected` they include the detector's error in the starting position.
 `--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
 '2d-multiview') take the object centres from a detector checkpoint (`--detector` workdir of an
@@ -54,7 +58,7 @@ import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview' before confi
 from envs import cli
 from envs.cli import ConfigError
 
-__all__ = ["load_checkpoint", "adopt_trained_model", "single_step", "initial_observation", "multi_step",
+__all__ = ["load_checkpoint", "adopt_trained_model", "pad_objects", "single_step", "initial_observation", "multi_step",
            "evaluate_checkpoint", "main"]
 
 _IDENT = np.array([1.0, 0.0, 0.0, 0.0])
@@ -73,8 +77,9 @@ def adopt_trained_model(config, checkpoint: str, log=print) -> list[str]:
     that lacks them and the model then runs a function it was never trained as (silently wrong numbers).
     Every model key of WORKDIR/config.json except EVAL_MODEL_KEYS is copied into `config` (in place),
     with one log line per change; so are `data.image_size` and `data.n_objects` (the test set is then
-    checked against the image size and object count the model was trained on, e.g. a 128x128 run
-    under the 64x64 quickstart config, or a 2-object run under a 1-object config). A run
+    checked against the image size the model was trained on, e.g. a 128x128 run under the 64x64
+    quickstart config; `data.n_objects` is the trained count the results record, while a test set may
+    hold any number of objects, `pad_objects`). A run
     whose scene grid differs from `config.data`'s is a ConfigError (the test set must match the
     config's grid). Without a config.json nothing changes.
     """
@@ -204,6 +209,34 @@ def _head(tree, n: int):
     return jax.tree.map(lambda x: x[:n], tree)
 
 
+_NOT_ERRORS = ("traj", "dp_pred", "dp_true", "pushed")   # per-example arrays that are not errors
+
+
+def pad_objects(params, n_objects: int):
+    """`params` whose object padding (`ModelConfig.num_objects`, no parameter depends on it) holds
+    `n_objects`: raised to it where smaller, else as given; None stays None."""
+    if params is None or params.config.num_objects >= int(n_objects):
+        return params
+    return params.with_config(num_objects=int(n_objects))
+
+
+def _pushed_objects(a: dict) -> np.ndarray:
+    """bool[O]: the objects some push of trajectory `a` (`ds.trajectory(i)`) aimed at (its `target`);
+    all False where the dataset does not record targets."""
+    O = a["obj_valid"].shape[0]
+    t = np.asarray(a["target"]) if "target" in a else np.zeros(0, int)
+    return np.isin(np.arange(O), t)
+
+
+def _split_pushed(per: dict, metrics) -> dict:
+    """Summaries of per-example errors for the pushed objects and the others apart:
+    -> {'pushed_<metric>': summary, 'others_<metric>': summary}."""
+    from gphys_jax import metrics as mx
+    p = np.asarray(per["pushed"], bool)
+    return {f"{part}_{m}": mx.summarize(np.asarray(per[m])[sel]) for m in metrics
+            for part, sel in (("pushed", p), ("others", ~p))}
+
+
 def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_examples: int = 0,
                 det_params=None, progress: bool = False) -> dict:
     """Per-example single-step errors over the test split -> summaries (+ detection metrics);
@@ -216,7 +249,8 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
     ids = np.arange(n_all)
     if max_examples and max_examples < n_all:
         ids = np.sort(np.random.default_rng([seed, 3]).choice(n_all, max_examples, replace=False))
-    errs = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg", "traj", "dp_pred", "dp_true")}
+    errs = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg", "traj", "dp_pred", "dp_true",
+                            "pushed")}
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "obj_box", "obj_valid")}
     mask_iou, n_gt_mask = 0.0, 0
     size = min(batch_size, len(ids))                          # every batch padded to this: one compilation
@@ -234,6 +268,7 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
         errs["traj"].append(np.broadcast_to(np.asarray(b["traj"])[:, None], v.shape)[v])
         errs["dp_pred"].append(np.asarray(out["dp"], np.float32)[v])
         errs["dp_true"].append(np.asarray(b["dp"], np.float32)[v])
+        errs["pushed"].append((np.arange(v.shape[1])[None, :] == np.asarray(b["target"])[:, None])[v])
         if "det_boxes" in out:
             for k in ("det_boxes", "det_scores", "det_valid"):
                 det[k].append(np.asarray(out[k]))
@@ -245,8 +280,9 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
                 mask_iou += dm["mask_iou"] * dm["num_gt"]
                 n_gt_mask += dm["num_gt"]
     per = {k: np.concatenate(v) for k, v in errs.items()}
-    res = {k: mx.summarize(v) for k, v in per.items() if k not in ("traj", "dp_pred", "dp_true")}
+    res = {k: mx.summarize(v) for k, v in per.items() if k not in _NOT_ERRORS}
     res["gain"] = mx.displacement_gain(per["dp_pred"], per["dp_true"])
+    res.update(_split_pushed(per, ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg")))
     res["_per_example"] = per                 # for errors.npz (paired comparisons, `experiments.compare`)
     res["num_examples"] = int(len(ids))
     res["num_test_examples"] = int(n_all)
@@ -301,7 +337,7 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
                                              + (("skip_gtmask",) if gt_masks else ()))
     n = ds.n_trajectories if not max_trajectories else min(max_trajectories, ds.n_trajectories)
     preds = {s: {"pos": [], "quat": []} for s in variants}
-    gts = {"pos": [], "quat": [], "valid": []}
+    gts = {"pos": [], "quat": [], "valid": [], "pushed": []}
     figs = []
     grid = ds.manifest["grid"]
     size = min(batch_size, n)                                 # every batch padded to this: one compilation
@@ -329,6 +365,7 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
         gts["pos"].append(np.stack(gp))
         gts["quat"].append(np.stack(gq))
         gts["valid"].append(obs["obj_valid"])
+        gts["pushed"].append(np.stack([_pushed_objects(a) for a in trajs]))
         for j, (i, a) in enumerate(zip(ids, trajs)):
             if len(figs) >= n_figure:
                 break
@@ -344,13 +381,17 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     valid = np.concatenate(gts["valid"])
     gP, gQ = np.concatenate(gts["pos"]), np.concatenate(gts["quat"])
     res = {"pose_model": pose_model, "num_trajectories": int(n), "num_views": int(num_views)}
-    per = {"traj": np.broadcast_to(np.arange(n)[:, None], valid.shape)[valid]}
+    per = {"traj": np.broadcast_to(np.arange(n)[:, None], valid.shape)[valid],
+           "pushed": np.concatenate(gts["pushed"])[valid]}
     for name in ("skip", "noskip", *variants[2:]):            # variants[2:]: skip_bg, skip_gtmask where evaluated
         src = preds.get(name, preds["skip"])                 # pose models: one variant, reported twice
         e = mx.multistep_errors(np.concatenate(src["pos"]), np.concatenate(src["quat"]), gP, gQ, valid)
         res[name] = {"trans_mm": e["trans_mm"], "rot_deg": e["rot_deg"]}
         per[f"{name}_trans_mm"] = np.swapaxes(e["trans_mm_all"], 1, 2)[valid]        # [n valid objects, T]
         per[f"{name}_rot_deg"] = np.swapaxes(e["rot_deg_all"], 1, 2)[valid]
+        res[name].update({f"{part}_{m}": [mx.summarize(x) for x in per[f"{name}_{m}"][sel].T]
+                          for part, sel in (("pushed", per["pushed"]), ("others", ~per["pushed"]))
+                          for m in ("trans_mm", "rot_deg")})
     res["_per_example"] = per
     return res, figs
 
@@ -389,9 +430,10 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
     bs = int(batch_size or config.eval.batch_size)
     sets = {}
     main_path = data or config.data.path
+    expect = {k: v for k, v in _expect(config).items() if k != "n_objects"}   # any number of objects
     for label, path in [(None, main_path)] + list((extra or {}).items()):
         try:
-            ds = Dataset(path, "test", expect=_expect(config))
+            ds = Dataset(path, "test", expect=expect)
         except DatasetError as e:
             raise ConfigError(f"test set {path}: {e}") from None
         sets[label or _dataset_label(ds)] = ds
@@ -408,10 +450,12 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
     per_example = {}                           # errors.npz: "{set}|{views}|{single|multi}|{metric}" -> array
     for label, ds in sets.items():
         d = res["datasets"][label] = {"path": os.path.abspath(ds.path), "n_trajectories": ds.n_trajectories,
-                                      "n_examples": len(ds), "single_step": {}, "multistep": {}, "detection": {}}
+                                      "n_examples": len(ds), "n_objects": int(ds.n_objects),
+                                      "single_step": {}, "multistep": {}, "detection": {}}
+        p_ds, det_ds = pad_objects(params, ds.n_objects), pad_objects(det_params, ds.n_objects)
         for v in views:
             t0 = time.time()
-            s = single_step(params, ds, v, bs, seed, max_examples, det_params, progress)
+            s = single_step(p_ds, ds, v, bs, seed, max_examples, det_ds, progress)
             per_example.update({f"{label}|{v}|single|{k}": a for k, a in s.pop("_per_example").items()})
             if "detection" in s:
                 d["detection"][str(v)] = s.pop("detection")
@@ -419,9 +463,14 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
             log(f"{label} {v} views: translation {s['trans_mm']['mean']:.2f} ± {s['trans_mm']['std']:.2f} mm, "
                 f"rotation {s['rot_deg']['mean']:.2f} ± {s['rot_deg']['std']:.2f} deg over {s['trans_mm']['n']} "
                 f"examples; gain along the true motion {s['gain']['gain']:.2f} ({time.time() - t0:.1f} s)")
+            if ds.n_objects > 1:
+                log(f"{label} {v} views: pushed object {s['pushed_trans_mm']['mean']:.2f} mm "
+                    f"(zero motion {s['pushed_zero_trans_mm']['mean']:.2f}, n {s['pushed_trans_mm']['n']}), "
+                    f"others {s['others_trans_mm']['mean']:.2f} mm (zero motion {s['others_zero_trans_mm']['mean']:.2f}, "
+                    f"n {s['others_trans_mm']['n']})")
             if multistep:
-                m, figs = multi_step(params, ds, v, bs, seed, max_examples and max(1, max_examples // ds.n_steps),
-                                     det_params, n_figure if v == views[0] else 0, progress, gt_masks)
+                m, figs = multi_step(p_ds, ds, v, bs, seed, max_examples and max(1, max_examples // ds.n_steps),
+                                     det_ds, n_figure if v == views[0] else 0, progress, gt_masks)
                 per_example.update({f"{label}|{v}|multi|{k}": a for k, a in m.pop("_per_example").items()})
                 d["multistep"][str(v)] = m
                 if figs:

@@ -49,6 +49,7 @@ TABLE_TITLE = {
     "table2": "Table 2: single-step prediction error, multiple objects",
     "table3": "Table 3: single-step prediction error, 1 object, detected boxes",
     "novel": "Novel objects / novel viewpoints (not in the paper)",
+    "objects": "Tested on another number of objects than trained on (not in the paper)",
     "other": "Other settings",
 }
 
@@ -201,11 +202,14 @@ def _gain_cell(g) -> str:
     return f"{g['gain']:.2f} ({g['along_mm']:.1f} / {g['across_mm']:.1f})"
 
 
-def _setting(meta, label, views):
-    """(table key, row name) of one evaluated setting."""
+def _setting(meta, label, views, test_objects=None):
+    """(table key, row name) of one evaluated setting; `test_objects`: the test set's object count
+    (None: the trained one, `meta['n_objects']`)."""
     boxes = "gt-bbox" if meta["boxes"] == "gt" else "est-bbox"
     vname = f"{views}view{'s' if int(views) != 1 else ''}"
     row = f"{vname} + {boxes}"
+    if test_objects is not None and int(test_objects) != int(meta["n_objects"]):
+        return "objects", f"{row} + {label}, trained on {meta['n_objects']}, tested on {int(test_objects)} objects"
     if label == "novel":
         return "novel", row
     if label == "varfinger":
@@ -213,6 +217,9 @@ def _setting(meta, label, views):
     if meta["boxes"] == "detected":
         return ("table3" if meta["n_objects"] == 1 else "other"), row
     return ("table1" if meta["n_objects"] == 1 else "table2"), row
+
+
+_PUSHED_KEYS = ("pushed_trans_mm", "pushed_zero_trans_mm", "others_trans_mm", "others_zero_trans_mm")
 
 
 def load_results(paths: Sequence[str]) -> list[dict]:
@@ -242,11 +249,11 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
         meta = r["meta"]
         for label, d in r["datasets"].items():
             for views, s in d["single_step"].items():
-                tab, row = _setting(meta, label, views)
+                tab, row = _setting(meta, label, views, d.get("n_objects"))
                 cells.setdefault(tab, {}).setdefault(row, {})[meta["kind"]] = {
                     "trans_mm": s["trans_mm"], "rot_deg": s["rot_deg"], "n": s["trans_mm"]["n"],
                     "zero_trans_mm": s.get("zero_trans_mm"), "zero_rot_deg": s.get("zero_rot_deg"),
-                    "gain": s.get("gain"),
+                    "gain": s.get("gain"), **{k: s[k] for k in _PUSHED_KEYS if k in s and s[k]["n"]},
                     "checkpoint": meta.get("checkpoint"), "step": meta.get("step")}
     md = ["# Evaluation results", "",
           "Cells: mean ± std over the test examples (one example = one valid object in one push step), "
@@ -254,7 +261,7 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
           "true motion the predicted translation goes, over the objects that moved more than 2 mm (1 = right "
           "on average, below 1 = under-predicted; `metrics.displacement_gain`). Produced by "
           "`python -m experiments.report`.", ""]
-    for tab in ("table1", "table2", "table3", "novel", "other"):
+    for tab in ("table1", "table2", "table3", "novel", "objects", "other"):
         if tab not in cells:
             continue
         md += [f"## {TABLE_TITLE[tab]}", "", "| Setting | Metric | " + " | ".join(KIND_LABEL.get(k, k) for k in kinds) + " |",
@@ -269,6 +276,11 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
             if any(k in per and (per[k].get("gain") or {}).get("n") for k in kinds):
                 md.append("| | gain along true motion (along / across, mm) | " + " | ".join(
                     _gain_cell(per[k].get("gain")) if k in per else "—" for k in kinds) + " |")
+            for part, name in (("pushed", "pushed object"), ("others", "other objects")):
+                if any(k in per and f"{part}_trans_mm" in per[k] for k in kinds):
+                    cell = lambda c: (f"{_cell(c[f'{part}_trans_mm'])} (zero motion {_cell(c[f'{part}_zero_trans_mm'])}), "
+                                      f"n {c[f'{part}_trans_mm']['n']}") if f"{part}_trans_mm" in c else "—"
+                    md.append(f"| | {name} (mm) | " + " | ".join(cell(per[k]) if k in per else "—" for k in kinds) + " |")
             zero = next((per[k] for k in kinds if k in per and per[k].get("zero_trans_mm")), None)
             if zero:
                 md.append(f"| | zero motion (mm / deg) | {_cell(zero['zero_trans_mm'])} / {_cell(zero['zero_rot_deg'])} |"
@@ -276,15 +288,17 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
         md.append("")
     # multi-step and Figure 2 are per test set; 1- and 2-object evaluations both call theirs 'test', so
     # when the results mix object counts each set is keyed (and its files named) with its count: test_1obj
-    mixed = len({r["meta"]["n_objects"] for r in results}) > 1
-    set_key = lambda meta, label: f"{label}_{meta['n_objects']}obj" if mixed else label
+    # (a test set's own count where it records one: a model may be tested on more objects than it trained on)
+    n_test = lambda meta, d: int(d.get("n_objects", meta["n_objects"]))
+    mixed = len({n_test(r["meta"], d) for r in results for d in r["datasets"].values()}) > 1
+    set_key = lambda meta, label, d: f"{label}_{n_test(meta, d)}obj" if mixed else label
     ms_json: dict = {}
     figs = []
     for r in results:
         meta = r["meta"]
         for label, d in r["datasets"].items():
             for views, m in d.get("multistep", {}).items():
-                ms_json.setdefault(f"{set_key(meta, label)}/{views}/{meta['boxes']}", {})[meta["kind"]] = m
+                ms_json.setdefault(f"{set_key(meta, label, d)}/{views}/{meta['boxes']}", {})[meta["kind"]] = m
     if ms_json:
         md += ["## Multi-step prediction error per unroll step (section 4.2)", "",
                "From the initial observation of each test trajectory; poses after each push vs ground truth. "
@@ -309,6 +323,9 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                                                     "skip_gtmask": " (skip, gt masks)"}[var])
                     for metric, mk in (("mm", "trans_mm"), ("deg", "rot_deg")):
                         md.append(f"| {name} | {metric} | " + " | ".join(_cell(s) for s in per[k][var][mk]) + " |")
+                    if var == "skip" and (per[k][var].get("others_trans_mm") or [{}])[0].get("n"):
+                        for part in ("pushed", "others"):          # several objects: pushed object(s) and the rest
+                            md.append(f"| {name} | mm, {part} | " + " | ".join(_cell(s) for s in per[k][var][f"{part}_trans_mm"]) + " |")
                     curves.append({"label": name, "trans": per[k][var]["trans_mm"], "rot": per[k][var]["rot_deg"],
                                    "dashed": var != "skip"})
             md.append("")
@@ -323,7 +340,7 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
         for r in results:
             for label, d in r["datasets"].items():
                 for ex in d.get("figure_examples", []):
-                    by_set.setdefault(set_key(r["meta"], label), {}).setdefault(ex["traj"], []).append((r["meta"]["kind"], r["meta"]["boxes"], ex))
+                    by_set.setdefault(set_key(r["meta"], label, d), {}).setdefault(ex["traj"], []).append((r["meta"]["kind"], r["meta"]["boxes"], ex))
         for label, per_traj in sorted(by_set.items()):
             # several models: the trajectory most of them have; one model: its first few trajectories
             order = sorted(per_traj, key=lambda t: (-len(per_traj[t]), t))

@@ -78,3 +78,21 @@ def tiny_three_push_data(tmp_path_factory):
     for what differs only from the third push on (skip vs no-skip rollouts). Read-only, as above."""
     return make_tiny(tmp_path_factory, "tiny_3push",
                      ("--config.n_steps=3", "--config.n_trajectories=2", "--config.test_fraction=0.5"))
+
+
+@pytest.fixture(scope="session")
+def tiny_three_object_data(tmp_path_factory):
+    """The tiny config with 3 objects per scene (6 trajectories: 5 train, 1 test): for models trained
+    on fewer objects (issue 48). Read-only, as above."""
+    return make_tiny(tmp_path_factory, "tiny_3obj",
+                     ("--config.n_objects=3", "--config.n_trajectories=6", "--config.test_fraction=0.2",
+                      "--config.shard_size=6"))
+
+
+@pytest.fixture(scope="session")
+def tiny_one_object_data(tmp_path_factory):
+    """The tiny config with 1 object per scene and 12 trajectories (9 train, 3 test): enough pushes for
+    a tiny model to learn single-object motion. Read-only, as above."""
+    return make_tiny(tmp_path_factory, "tiny_1obj",
+                     ("--config.n_objects=1", "--config.n_trajectories=12", "--config.test_fraction=0.25",
+                      "--config.shard_size=6"))

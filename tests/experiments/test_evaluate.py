@@ -167,6 +167,7 @@ def test_evaluate_cli_end_to_end(tiny_run, tmp_path):
     two = json.loads((out / "eval.json").read_text())
     n0 = two["meta"]["n_objects"]
     n1 = two["meta"]["n_objects"] = 3 - n0 if n0 in (1, 2) else 1
+    two["datasets"]["test"]["n_objects"] = n1                                  # its own test set's count
     for c in two["datasets"]["test"]["multistep"]["1"]["skip"]["trans_mm"]:
         c["mean"] = 777.0
     (tmp_path / "c").mkdir()
@@ -420,3 +421,41 @@ def test_report_detection_rows_name_objects_and_boxes(tmp_path):
     assert rows == ["| ours | 1 | test | 3 | detected boxes | 0.800 | 0.400 | 0.500 | 10 |",
                     "| ours | 1 | test | 3 | gt boxes | 0.700 | 0.350 | 0.500 | 10 |",
                     "| ours | 2 | test | 3 | gt boxes | 0.900 | 0.450 | 0.500 | 20 |"]
+
+
+def test_evaluate_on_more_objects_than_trained(tiny_run, tiny_three_object_data, tmp_path):
+    """A 2-object run on a 3-object test set (issue 48): it runs (the object padding is raised to the set's
+    count), every valid object of every push is an example, and the pushed object (the dataset's
+    `target`) and the others are reported apart, in eval.json, eval.md, errors.npz and the paired
+    comparison."""
+    from envs.dataset import Dataset
+    from experiments import compare
+    from experiments import evaluate as ev
+    from envs import cli
+    data, wd = tiny_run
+    config, _ = cli.load_config_file("experiments/configs/tiny.py")
+    config.data.path = str(data)
+    config.model.kind = "xyz"
+    out = tmp_path / "eval3"
+    res = ev.evaluate_checkpoint(config, str(wd), str(out), data=str(tiny_three_object_data), views=(1,),
+                                 n_figure=0, progress=False, gt_masks=False, log=lambda *a: None)
+    ds = Dataset(str(tiny_three_object_data), "test")
+    assert ds.n_objects == 3 and res["meta"]["n_objects"] == 2
+    d = res["datasets"]["test"]
+    assert d["n_objects"] == 3
+    s = d["single_step"]["1"]
+    assert s["trans_mm"]["n"] == 3 * len(ds)
+    assert s["pushed_trans_mm"]["n"] == len(ds) and s["others_trans_mm"]["n"] == 2 * len(ds)
+    z = np.load(out / "errors.npz")
+    e, pushed = z["test|1|single|trans_mm"], z["test|1|single|pushed"]
+    tgt = [ds.trajectory(i)["target"] for i in range(ds.n_trajectories)]
+    assert pushed.sum() == sum(len(t) for t in tgt)
+    np.testing.assert_allclose(e[pushed].mean(), s["pushed_trans_mm"]["mean"], rtol=1e-9)
+    np.testing.assert_allclose(e[~pushed].mean(), s["others_trans_mm"]["mean"], rtol=1e-9)
+    ms = d["multistep"]["1"]["skip"]
+    assert len(ms["pushed_trans_mm"]) == ds.n_steps and ms["others_trans_mm"][0]["n"] >= 1
+    md = (out / "eval.md").read_text()
+    assert "Tested on another number of objects" in md and "trained on 2, tested on 3 objects" in md
+    assert "pushed object (mm)" in md and "other objects (mm)" in md and "mm, pushed" in md
+    rows = {r["metric"] for r in compare.compare(str(out / "errors.npz"), str(out / "errors.npz"))}
+    assert "test 1v single step trans_mm (pushed object)" in rows and "test 1v push 1 skip_trans_mm (other objects)" in rows
