@@ -364,6 +364,9 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
             preds[sk]["quat"].append(np.asarray(o["quat"]))
         gts["pos"].append(np.stack(gp))
         gts["quat"].append(np.stack(gq))
+        # zero motion: every object stays where it started, at every step
+        gts.setdefault("pos0", []).append(np.stack([np.repeat(a["obj_pos"][:1], len(x), 0) for a, x in zip(trajs, gp)]))
+        gts.setdefault("quat0", []).append(np.stack([np.repeat(a["obj_quat"][:1], len(x), 0) for a, x in zip(trajs, gq)]))
         gts["valid"].append(obs["obj_valid"])
         gts["pushed"].append(np.stack([_pushed_objects(a) for a in trajs]))
         for j, (i, a) in enumerate(zip(ids, trajs)):
@@ -376,6 +379,7 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
                 "points_local": [_points_local(a["obj_occ"][0, o], grid, a["obj_pos"][0, o], a["obj_quat"][0, o]).tolist()
                                  if a["obj_valid"][o] else [] for o in range(O)],
                 "gt_pos": np.asarray(a["obj_pos"]).tolist(), "gt_quat": np.asarray(a["obj_quat"]).tolist(),
+                "action": np.asarray(a["action"]).tolist(),
                 "pred": {sk: {"pos": np.asarray(o["pos"][j]).tolist(), "quat": np.asarray(o["quat"][j]).tolist()}
                          for sk, o in zip(variants, outs)}})
     valid = np.concatenate(gts["valid"])
@@ -392,6 +396,8 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
         res[name].update({f"{part}_{m}": [mx.summarize(x) for x in per[f"{name}_{m}"][sel].T]
                           for part, sel in (("pushed", per["pushed"]), ("others", ~per["pushed"]))
                           for m in ("trans_mm", "rot_deg")})
+    e = mx.multistep_errors(np.concatenate(gts["pos0"]), np.concatenate(gts["quat0"]), gP, gQ, valid)
+    res["zero"] = {"trans_mm": e["trans_mm"], "rot_deg": e["rot_deg"]}
     res["_per_example"] = per
     return res, figs
 

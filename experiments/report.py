@@ -126,11 +126,15 @@ def _extent(ex, preds, margin=0.04):
 def figure2(rows: Sequence[tuple], path: str, title: str = "") -> str:
     """Figure 2 style grid: one row per (label, example, prediction), one column per unroll step.
 
-    example: dict(points_local, voxel, gt_pos f[T+1, O, 3], gt_quat f[T+1, O, 4], valid bool[O]);
-    prediction: dict(pos f[T, O, 3], quat f[T, O, 4]). Writes a PNG at `path` and returns it."""
+    example: dict(points_local, voxel, gt_pos f[T+1, O, 3], gt_quat f[T+1, O, 4], valid bool[O], and
+    optionally action f[T, 4]: each step's push, drawn as an arrow); prediction: dict(pos f[T, O, 3],
+    quat f[T, O, 4]). Top view, x to the right, y up; every panel has a 5 cm scale bar; a legend names
+    the colours. Writes a PNG at `path` and returns it."""
     plt = _plt()
+    from matplotlib.patches import Patch
+    from matplotlib.lines import Line2D
     T = max(len(np.asarray(pr["pos"])) for _, _, pr in rows)
-    fig, axes = plt.subplots(len(rows), T, figsize=(1.8 * T + 1.2, 1.8 * len(rows) + 0.4), squeeze=False)
+    fig, axes = plt.subplots(len(rows), T, figsize=(1.8 * T + 1.2, 1.8 * len(rows) + 0.9), squeeze=False)
     for r, (label, ex, pr) in enumerate(rows):
         v = np.asarray(ex["valid"], bool)
         pts = [np.asarray(p) for p, ok in zip(ex["points_local"], v) if ok]
@@ -144,37 +148,62 @@ def figure2(rows: Sequence[tuple], path: str, title: str = "") -> str:
             if t < len(pp):
                 img = footprint_image(pts, ex["voxel"], gp[t + 1][v], gq[t + 1][v], pp[t][v], pq[t][v], ext)
                 ax.imshow(img, extent=ext, interpolation="nearest")
+                if "action" in ex and t < len(ex["action"]):         # the push of this step
+                    a = np.asarray(ex["action"][t], float)
+                    ax.annotate("", xy=(a[2], a[3]), xytext=(a[0], a[1]),
+                                arrowprops=dict(arrowstyle="->", color="tab:blue", lw=1.2))
+                x0, y0 = ext[0] + 0.06 * (ext[1] - ext[0]), ext[2] + 0.07 * (ext[3] - ext[2])
+                ax.plot([x0, x0 + 0.05], [y0, y0], color="k", lw=2)                # 5 cm scale bar
+                ax.text(x0 + 0.025, y0 + 0.02 * (ext[3] - ext[2]), "5 cm", ha="center", va="bottom", fontsize=6)
+                ax.set_xlim(ext[0], ext[1])
+                ax.set_ylim(ext[2], ext[3])
             if r == 0:
                 ax.set_title(f"step {t + 1}", fontsize=9)
             if t == 0:
                 ax.set_ylabel(label, fontsize=8)
+    handles = [Patch(color=(220 / 255, 30 / 255, 30 / 255), label="ground truth"),
+               Patch(color=(30 / 255, 170 / 255, 30 / 255), label="predicted"), Patch(color="k", label="overlap")]
+    if any("action" in ex for _, ex, _ in rows):
+        handles.append(Line2D([], [], color="tab:blue", marker=">", label="push (this step)"))
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
 
 def plot_multistep(curves: Sequence[dict], path: str, title: str = "") -> str:
-    """Error vs unroll step: curves = [dict(label, trans (list of summaries), rot (list), dashed bool)]."""
+    """Error vs unroll step: curves = [dict(label, trans (list of summaries), rot (list), dashed bool,
+    variant str (optional: the rollout variant, which picks the line style and marker; one colour per
+    model label before its parenthesis), zero bool (optional: the zero-motion baseline, grey dotted))]."""
     plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    styles = {"skip": ("-", "o"), "noskip": ("--", "s"), "skip_bg": ("-.", "^"), "skip_gtmask": (":", "v")}
+    colours: dict = {}
     for c in curves:
+        model = c["label"].split(" (")[0]
+        if c.get("zero"):
+            colour, (ls, mk) = "0.45", (":", "")
+        else:
+            colour = colours.setdefault(model, f"C{len(colours) % 10}")
+            ls, mk = styles.get(c.get("variant", ""), ("--" if c.get("dashed") else "-", "o"))
         for ax, key in zip(axes, ("trans", "rot")):
             s = c[key]
             x = np.arange(1, len(s) + 1)
             m = np.array([d["mean"] for d in s])
             ci = np.array([d["ci95"] for d in s])
-            line, = ax.plot(x, m, "--" if c.get("dashed") else "-", marker="o", ms=3, label=c["label"])
+            ax.plot(x, m, ls, marker=mk or None, ms=3, color=colour, label=c["label"])
             ax.set_xticks(x)
-            ax.fill_between(x, m - ci, m + ci, alpha=0.15, color=line.get_color())
+            if not c.get("zero"):
+                ax.fill_between(x, m - ci, m + ci, alpha=0.12, color=colour)
     axes[0].set_ylabel("position error (mm)")
     axes[1].set_ylabel("orientation error (deg)")
     for ax in axes:
         ax.set_xlabel("unroll step")
         ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=7)
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
@@ -327,7 +356,10 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                         for part in ("pushed", "others"):          # several objects: pushed object(s) and the rest
                             md.append(f"| {name} | mm, {part} | " + " | ".join(_cell(s) for s in per[k][var][f"{part}_trans_mm"]) + " |")
                     curves.append({"label": name, "trans": per[k][var]["trans_mm"], "rot": per[k][var]["rot_deg"],
-                                   "dashed": var != "skip"})
+                                   "dashed": var != "skip", "variant": var})
+            zero = next((per[k]["zero"] for k in kinds if k in per and per[k].get("zero")), None)
+            if zero:                                    # predicting no motion at all, for scale
+                curves.append({"label": "zero motion", "trans": zero["trans_mm"], "rot": zero["rot_deg"], "zero": True})
             md.append("")
             if figures and curves:
                 fn = f"multistep_{lab}_{nv}v{'' if bx == 'gt' else '_' + bx}.png"

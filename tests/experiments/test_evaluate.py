@@ -120,6 +120,12 @@ def test_evaluate_cli_end_to_end(tiny_run, tmp_path):
     assert np.isfinite(s["trans_mm"]["mean"]) and s["rot_deg"]["mean"] >= 0
     ms = d["multistep"]["1"]
     assert len(ms["skip"]["trans_mm"]) == ds.n_steps and ms["pose_model"]
+    # the zero-motion baseline after each push: the true distance travelled from the start, computed here
+    moved = [np.linalg.norm(ds.trajectory(i)["obj_pos"][1:] - ds.trajectory(i)["obj_pos"][:1], axis=-1)[:, ds.trajectory(i)["obj_valid"]]
+             for i in range(ds.n_trajectories)]
+    for t in range(ds.n_steps):
+        want = 1000 * np.mean(np.concatenate([m[t] for m in moved]))
+        assert abs(ms["zero"]["trans_mm"][t]["mean"] - want) < 1e-3 * max(want, 1.0)
     md = (out / "eval.md").read_text()
     assert "Table 2" in md and "position (mm)" in md and "n examples" in md
     # errors.npz: every example's errors, the same numbers the summaries were made of
