@@ -539,6 +539,8 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
 
     if model_state(name, cfg) == "perceived":
         det_params = params if params.config.boxes == "detected" else params.with_config(boxes="detected")
+        if int(cfg.n_objects) > O:   # detection slots (a padding size, no parameter) for the scene's objects
+            det_params = det_params.with_config(num_objects=int(cfg.n_objects))
 
         def perceive_views(scene, obs):   # the views only: `scene` is not read
             return perceive_fn(det_params, {k: obs[k] for k in PERCEIVED_KEYS})
@@ -550,17 +552,14 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
     def perceive(scene, obs):
         pos, quat = scene.object_poses()
         n = len(pos)
-        if n > O:
-            raise cli.ConfigError(f"the model handles {O} objects, the scene has {n}")
-        pad = lambda x, fill: np.concatenate([x, np.tile(fill, (O - n, 1))]) if O > n else x
+        # the scene's own n objects, unpadded (the state then matches the n goals): the object count is a
+        # shape, and the model's `num_objects` a padding size, raised where the scene has more
         ob = {"rgb": obs["rgb"], "depth": obs["depth"], "K": obs["K"], "T_wc": obs["T_wc"],
-              "obj_pos": pad(pos, [0, 0, 0]).astype(np.float32),
-              "obj_quat": pad(quat, [1, 0, 0, 0]).astype(np.float32),
-              "obj_valid": np.arange(O) < n,
+              "obj_pos": pos.astype(np.float32), "obj_quat": quat.astype(np.float32), "obj_valid": np.ones(n, bool),
               # gt footprint radii: used by kinds without object masks (xyz, 2d-multiview), which get
               # the gt object state anyway; 'ours' places pushes by its own perceived masks
-              "obj_radius": pad(_radii(scene)[0][:, None], [mpc.PlannerConfig.default_radius])[:, 0]}
-        return perceive_fn(params, ob)
+              "obj_radius": _radii(scene)[0].astype(np.float32)}
+        return perceive_fn(params if n <= O else params.with_config(num_objects=n), ob)
     return Model(name, params, rollout_fn, perceive, label=model_label(name, cfg))
 
 

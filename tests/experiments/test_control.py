@@ -520,3 +520,24 @@ def test_reproduce_augment_size_turns_on_quarter_turns_for_every_model():
             config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
                                         *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
             assert train.build_train_config(config).augment == want, kind
+
+
+def test_perceived_model_detects_as_many_objects_as_the_scene_has(tiny_ours_workdir):
+    """A 2-object checkpoint perceiving a 3-object scene (issue 48): its detection slots, a padding size and
+    no parameter, are raised to the scene's count, so each of the 3 objects can get a detection."""
+    import mujoco
+    from envs import render as R
+    from experiments.checkpoint import run_config
+    assert int(run_config(tiny_ours_workdir).data.n_objects) == 2
+    cfg = _ours_cfg(match_radius=1.0, n_objects=3)
+    model = control.make_model("ours", cfg, tiny_ours_workdir)
+    assert model.perceived and model.params.config.num_objects == 3
+    scene, goals, _ = control._scene_for(cfg, 0)
+    assert scene.n_objects == 3 and len(goals) == 3
+    mujoco.mj_forward(scene.model, scene.data)
+    rend = R.MultiViewRenderer(scene.model, 64, 64)
+    obs = rend.render(scene.data, scene.camera_ids, seg=False)
+    rend.close()
+    st = model.perceive(scene, obs)
+    assert st.pos.shape == (3, 3) and st.valid.shape == (3,)
+    assert control.make_model("ours", _ours_cfg(), tiny_ours_workdir).params.config.num_objects == 2   # 1 object: as trained

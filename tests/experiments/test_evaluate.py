@@ -465,3 +465,23 @@ def test_evaluate_on_more_objects_than_trained(tiny_run, tiny_three_object_data,
     assert "pushed object (mm)" in md and "other objects (mm)" in md and "mm, pushed" in md
     rows = {r["metric"] for r in compare.compare(str(out / "errors.npz"), str(out / "errors.npz"))}
     assert "test 1v single step trans_mm (pushed object)" in rows and "test 1v push 1 skip_trans_mm (other objects)" in rows
+
+
+def test_control_on_more_objects_than_trained(tiny_run, tmp_path):
+    """experiments.control with a 2-object checkpoint in a 3-object scene (issue 48): the model's object
+    padding is raised to the scene's count, and the episode plans and pushes every object's goal."""
+    from experiments import control
+    _, wd = tiny_run
+    params, _, _ = control.load_model(str(wd))
+    assert params.config.num_objects == 2
+    hw = tuple(params.config.image_hw)
+    out = tmp_path / "ctl3"
+    control.main(["--config", "experiments/configs/control_1obj.py", "--checkpoint", str(wd), "--config.n_objects=3",
+                  "--config.episodes=1", "--config.num_views=1", "--config.max_steps=1", "--config.num_videos=0",
+                  "--config.planner.num_candidates=16", "--config.settle_s=0.2", f"--config.image_size=({hw[0]},{hw[1]})",
+                  "--out", str(out), "--no_progress"])
+    res = json.loads((out / "results.json").read_text())
+    assert res["n_objects"] == 3 and res["complete"]
+    (ep,) = res["episodes"]["xyz"]
+    assert ep["failure"] is None and ep["steps"] == 1 and len(ep["goals"]) == len(ep["objects"]) == 3, ep
+    assert np.isfinite(ep["final_dist"]) and ep["final_dist"] != ep["initial_dist"]    # it pushed something
