@@ -197,6 +197,11 @@ def default_config():
     c.goal_margin = 0.05            # goals inside |x|, |y| <= 0.3 - this
     c.goal_separation = 0.12        # m between goals of different objects
     c.num_videos = 2
+    c.video_size = VIDEO_SIZE       # px, the GIFs' camera
+    c.video_frame_s = VIDEO_FRAME_S
+    c.state = "perceived"           # learned kinds with a detector: 'perceived' (the views only) | 'gt' (ablation)
+    c.match_radius = 0.10           # m: a detection farther than this from an object's expected place is not it
+    c.detection_error_dist = 0.03   # m: a detection farther than this from the true centre is recorded wrong
     c.planner = cli.dataclass_group(mpc.PlannerConfig, **PLANNER_KEYS)
     c.push = cli.dataclass_group(_push.PushConfig)
     m = c.mjx = ml_collections.ConfigDict()   # the 'mjx' model (simulator in the loop)
@@ -491,7 +496,7 @@ STATES = ("perceived", "gt")
 def model_state(name: str, cfg) -> str:
     """The state model `name` plans from: `config.state` ('perceived' by default) for PERCEIVING_KINDS,
     'gt' for every other model (the reference models, 'xyz', '2d-multiview')."""
-    st = str(cfg.get("state", "perceived"))
+    st = str(cfg.state)
     if st not in STATES:
         raise cli.ConfigError(f"config.state must be one of {', '.join(STATES)}, got {st!r}")
     return st if name in PERCEIVING_KINDS else "gt"
@@ -705,8 +710,8 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         if len(pos0) > O:
             raise cli.ConfigError(f"the model detects at most {O} objects, the scene has {len(pos0)}")
         # the task as a user gives it: a click on each object where it starts (identity only)
-        tracker = Tracker(pos0[:, :2], float(cfg.get("match_radius", 0.10)))
-    err_dist = float(cfg.get("detection_error_dist", 0.03))
+        tracker = Tracker(pos0[:, :2], float(cfg.match_radius))
+    err_dist = float(cfg.detection_error_dist)
 
     def agent_state(obs):
         """The planner's state and, when perceiving, (detected centres f[D, 3], valid, assignment)."""
@@ -729,7 +734,7 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
 
     try:
         if video_dir is not None:
-            vs = int(cfg.get("video_size", VIDEO_SIZE))
+            vs = int(cfg.video_size)
             vrend = _render.MultiViewRenderer(scene.model, vs, vs)
         # warm-up (compile) on the initial state: excluded from the planning times
         mujoco.mj_forward(scene.model, scene.data)
@@ -773,7 +778,7 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
             arm = scene.arm
             if vrend is not None:   # film the push: a frame every VIDEO_FRAME_S of simulated time
                 cap = f"{model.name} ep {ep}: push {step + 1}"
-                scene.arm = _FilmedArm(arm, round(float(cfg.get("video_frame_s", VIDEO_FRAME_S)) / pcfg.control_dt),
+                scene.arm = _FilmedArm(arm, round(float(cfg.video_frame_s) / pcfg.control_dt),
                                        lambda: frame(action, cap, still=False))
             try:
                 _push.execute_push(scene, action, pcfg, target=target)
@@ -920,7 +925,7 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
     res = dict(n_objects=int(cfg.n_objects), config=json.loads(cfg.to_json()), out=os.path.abspath(out),
                checkpoint=checkpoint, device=str(jax.devices()[0]), episodes={}, aggregate={}, labels={},
                complete=False)
-    first = int(cfg.get("first_episode", 0))
+    first = int(cfg.first_episode)
     for name in names:
         model = make_model(name, cfg, checkpoint)
         res["labels"][name] = model.label
