@@ -699,13 +699,13 @@ def check_observation(cfg: ModelConfig, obs: Mapping[str, Any], batched: bool = 
                 raise ValueError(f"observation[{k!r}] has shape {s}, expected {pre}O, {', '.join(map(str, tail))}]"
                                  .replace(", ]", "]") + f" with O <= config num_objects={Omax}")
             if O is None:
-                O = s[lead - 1]
+                O, first = s[lead - 1], k
                 if not 1 <= O <= Omax:
                     raise ValueError(f"observation[{k!r}] has shape {s}: {O} objects, config num_objects={Omax} "
                                      f"allows 1 to {Omax} (a padding size: params.with_config(num_objects={max(O, 1)}) "
                                      "raises it without retraining)")
             elif s[lead - 1] != O:
-                raise ValueError(f"observation[{k!r}] has {s[lead - 1]} objects (shape {s}), other keys have {O}")
+                raise ValueError(f"observation[{k!r}] has {s[lead - 1]} objects (shape {s}), {first!r} has {O}")
     O = Omax if O is None else O
     if "obj_occ" in obs and shp["obj_occ"][lead - 1:] != (O,) + tuple(cfg.grid.shape):
         raise ValueError(f"observation['obj_occ'] has shape {shp['obj_occ']}, expected {pre}{O}, "

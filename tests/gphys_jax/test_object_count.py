@@ -102,7 +102,7 @@ def test_more_objects_than_the_padding_is_one_clear_error(ds):
     with pytest.raises(ValueError, match=r"3 objects, config num_objects=2 allows 1 to 2 .*with_config\(num_objects=3\)"):
         M.check_observation(p.config, obs)
     bad = dict(obs, obj_quat=obs["obj_quat"][:2])
-    with pytest.raises(ValueError, match=r"'obj_quat'\] has 2 objects .*, other keys have 3"):
+    with pytest.raises(ValueError, match=r"'obj_quat'\] has 2 objects .*, 'obj_pos' has 3"):
         M.check_observation(p.with_config(num_objects=4).config, bad)
     M.check_observation(p.with_config(num_objects=4).config, obs)          # 3 of at most 4: fine
 
