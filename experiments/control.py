@@ -56,7 +56,7 @@ first camera rendered apart at `video_size` px, VIDEO_SIZE by default: goals mar
 with its planned path as an arrow) and OUT/videos/*_paths.png (overhead object paths, labelled axes, legend).
 
 Memory: `planner.rollout_chunk` = -1 (default) scores the candidates in chunks of mpc.CPU_ROLLOUT_CHUNK on a
-CPU (ours over 1,024 candidates in one vmap needs ~11 GB there) and all at once on a GPU.
+CPU (ours over a thousand candidates in one vmap would take gigabytes there) and all at once on a GPU.
 """
 from __future__ import annotations
 

@@ -1,22 +1,13 @@
-"""quickstart: train a small 'ours' model on this 2-core CPU in about 10 minutes, data included.
+"""quickstart: train a small 'ours' model on a 2-core CPU in minutes, data included.
 
     python -m experiments.train --config experiments/configs/quickstart.py --workdir runs/quickstart
 
 Generates data/quickstart first if missing (envs/configs/quickstart.py: 1 object, 8 cameras at
-64x64, a 32x32x8 grid of 2 cm voxels; 265 s with 2 workers, measured under load). Model: 2 input
-views, a 3-level 2D tower (16, 32, 64), 3-level 3D towers (8, 16, 32), 16 memory channels, 16^3
-crops (32 cm at 2 cm voxels), a detector trunk of 8 channels, a dynamics head whose first conv has
-stride 2, action fields x4 (`action_gain`); view prediction off (~30% of a CPU step for little here).
-
-Measured (shared 2-core CPU, load average 2-4, data already generated), 450 steps of batch 4:
-5 min 50 s wall for training + compile + final evaluation (0.75 s/step), i.e. ~10 min with data
-generation. Held-out (40 examples, 2 views): translation 30.0 mm vs 60.2 mm for zero motion (0.50x),
-rotation 9.2 vs 14.9 deg; 1 view: 29.8 mm, 9.3 deg. Training set (40 examples): 22.8 mm vs 48.9 mm.
-Detector (2 views): box AP@0.25 1.00, AP@0.5 0.35, mask IoU 0.42 (1 view: 1.00, 0.27, 0.43).
-Before (commit 1e1421b: stride-1 head, 16-channel detector, gain 1, unweighted mask BCE): 400 steps
-in 15.7 min under load 5-12, held-out 45.9 mm (0.76x) / 13.2 deg, training set 40.6 mm vs 48.9 mm,
-AP@0.5 0.47, mask IoU 0.0 (the mask head predicted no voxel: see losses.detection_loss).
-`train.max_seconds` caps training at 6 min on a busier machine (fewer steps, worse numbers).
+64x64, a 32x32x8 grid of 2 cm voxels). Model: 2 input views, a 3-level 2D tower (16, 32, 64), 3-level
+3D towers (8, 16, 32), 16 memory channels, 16^3 crops (32 cm at 2 cm voxels), a detector trunk of 8
+channels, a dynamics head whose first conv has stride 2, action fields x4 (`action_gain`); view
+prediction off (a large share of a CPU step for little at this size). `train.max_seconds` caps
+training on a busy machine (fewer steps, worse numbers). What it reaches: docs/RESULTS.md, "Quickstart".
 """
 from experiments.train import default_config, validate_config
 
