@@ -5,6 +5,7 @@
 Stages (each skips what an earlier run left complete on disk, so a stage cut at a time limit resumes):
   data1 / data1n  paper_1obj, test_1obj (held out: another seed, all test) [, novel: novel objects and views]
   data2           paper_2obj, test_2obj, varfinger (other effectors), novel
+  data_many       test_3obj, test_4obj: held-out scenes of 3 and 4 objects, which eval1/eval2 then add
   train1 / train2 every model variant on 1 / 2 objects, all at once on the GPU (train, both)
   eval1 / eval2   Tables 1-3, multi-step errors, novel split, on the held-out sets (eval, both)
   control1/2      Table 4 in MuJoCo: ours from perception (control_views and 3 views), ours with the
@@ -52,13 +53,13 @@ WORLD_KINDS = ("ours", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, train_s=0, chunk_s=0, batch=8, steps=40000,
+    "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, batch=8, steps=40000,
                   eval_every=1000, patience=5, seeds=2, frames=2, episodes=50, control_shards=6,
                   unroll=1, background=0, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
-    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, train_s=25, chunk_s=0, batch=2, steps=60,
+    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, batch=2, steps=60,
                   eval_every=20, patience=2, seeds=1, frames=1, episodes=3, control_shards=2,
                   unroll=1, background=0, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=1, bench_timeout=300,
@@ -82,6 +83,9 @@ DATASETS = {  # name -> (generator config, size key, extra generator arguments)
     "paper_2obj": ("envs/configs/paper_2obj.py", "n2", ()),
     "test_1obj": ("envs/configs/paper_1obj.py", "t1", HELDOUT),
     "test_2obj": ("envs/configs/paper_2obj.py", "t2", HELDOUT),
+    # more objects than any model was trained on (issue: object count as a shape), held out likewise
+    "test_3obj": ("envs/configs/paper_2obj.py", "t3", HELDOUT + ("--config.n_objects=3",)),
+    "test_4obj": ("envs/configs/paper_2obj.py", "t4", HELDOUT + ("--config.n_objects=4",)),
     "varfinger": ("envs/configs/varfinger.py", "n_var", ()),
     "novel": ("envs/configs/novel.py", "n_novel", ()),
 }
@@ -265,11 +269,10 @@ def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
                 continue
             held = os.path.join(out, "data", f"test_{n_obj}obj")     # the held-out set, where made (DATASETS)
             data = ["--data", held] if _complete_dataset(held) else []
-            extra = list(data)
-            if n_obj == 1 and _complete_dataset(os.path.join(out, "data", "novel")):
-                extra += ["--extra", f"novel={os.path.join(out, 'data', 'novel')}"]
-            if n_obj == 2 and _complete_dataset(os.path.join(out, "data", "varfinger")):
-                extra += ["--extra", f"varfinger={os.path.join(out, 'data', 'varfinger')}"]
+            sets = [name for name in (("novel",) if n_obj == 1 else ("varfinger",)) + ("test_3obj", "test_4obj")
+                    if _complete_dataset(os.path.join(out, "data", name))]
+            extra = list(data) + (["--extra", ",".join(f"{name}={os.path.join(out, 'data', name)}" for name in sets)]
+                                  if sets else [])
             jobs.append(_eval_job(out, sc, n_obj, variant, kind, seed, "gt", ["--views", views, "--boxes", "gt", *extra]))
             if n_obj == 1:  # Table 3: detected boxes (the pose baselines take centres from ours' detector, same seed)
                 det = [] if kind in ("ours", "ours-depth") else ["--detector", _workdir(out, 1, "ours", seed)]
@@ -535,6 +538,7 @@ STAGES = {
     "data1": lambda o, s: stage_data(o, s, ["paper_1obj", "test_1obj"]),
     "data2": lambda o, s: stage_data(o, s, ["paper_2obj", "test_2obj", "varfinger", "novel"]),
     "data1n": lambda o, s: stage_data(o, s, ["paper_1obj", "test_1obj", "novel"]),
+    "data_many": lambda o, s: stage_data(o, s, ["test_3obj", "test_4obj"]),
     "bench": stage_bench,
     "bench_enc": lambda o, s: stage_bench(o, s, ("geometry", "encoder")),
     "bench_train": lambda o, s: stage_bench(o, s, ("train", "train_kinds", "train_unroll")),

@@ -541,3 +541,27 @@ def test_perceived_model_detects_as_many_objects_as_the_scene_has(tiny_ours_work
     st = model.perceive(scene, obs)
     assert st.pos.shape == (3, 3) and st.valid.shape == (3,)
     assert control.make_model("ours", _ours_cfg(), tiny_ours_workdir).params.config.num_objects == 2   # 1 object: as trained
+
+
+def test_reproduce_evaluates_more_objects_than_trained_where_made(tmp_path, monkeypatch):
+    """data_many's held-out 3- and 4-object sets join every gt evaluation as --extra sets, in one flag."""
+    import json as _json
+    from experiments import reproduce
+    out = tmp_path / "repro"
+    (out / "runs" / "1obj_ours_s0").mkdir(parents=True)
+    (out / "runs" / "1obj_ours_s0" / "final_metrics.json").write_text("{}")
+    for name in ("test_3obj", "test_4obj"):
+        (out / "data" / name).mkdir(parents=True)
+        (out / "data" / name / "manifest.json").write_text(_json.dumps({"complete": True}))
+    jobs = []
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, gpu_share=True: jobs.extend(js))
+    reproduce.stage_eval(str(out), dict(reproduce.SCALES["paper"], seeds=1, frames=1, only="ours"), (1,))
+    gt = [cmd for cmd, _ in jobs if cmd[cmd.index("--boxes") + 1] == "gt"]
+    assert len(gt) == 1 and gt[0].count("--extra") == 1
+    assert gt[0][gt[0].index("--extra") + 1] == (f"test_3obj={out / 'data' / 'test_3obj'},"
+                                                f"test_4obj={out / 'data' / 'test_4obj'}")
+    ran = []
+    monkeypatch.setattr(reproduce, "_run", lambda cmd, log, env=None, timeout=None: ran.append(cmd))
+    reproduce.stage_data(str(tmp_path / "fresh"), reproduce.SCALES["paper"], ["test_3obj", "test_4obj"])
+    assert [c[c.index("--config") + 1] for c in ran] == ["envs/configs/paper_2obj.py"] * 2
+    assert "--config.n_objects=3" in ran[0] and "--config.n_objects=4" in ran[1] and "--config.seed=1" in ran[0]
