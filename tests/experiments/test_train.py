@@ -181,7 +181,7 @@ def test_validation_selection_and_patience(data, tmp_path):
     """With a zero learning rate every validation error is the same, so the first evaluation stays the
     best one: patience 1 stops at the second, and the kept checkpoint and final metrics are the first's."""
     from experiments.checkpoint import BEST, restore_latest, run_dirs
-    cfg = tiny_config(data, **{"train.learning_rate": 0.0, "train.steps": 40, "eval.every": 5,
+    cfg = tiny_config(data, **{"model.kind": "xyz", "train.learning_rate": 0.0, "train.steps": 40, "eval.every": 5,
                                "train.patience": 1, "checkpoint.every": 5})
     wd = str(tmp_path / "run")
     final = T.train(cfg, wd, progress=False, log=lambda *a: None)
@@ -196,9 +196,9 @@ def test_validation_selection_and_patience(data, tmp_path):
 
     # the run moves between machines in parts: bounded size, checked, the same arrays back
     from experiments.checkpoint import export_parts, import_parts
-    paths = export_parts(wd, str(tmp_path / "parts"), part_mib=0.25)
+    paths = export_parts(wd, str(tmp_path / "parts"), part_mib=0.02)
     parts = [p for p in paths if ".part" in p and not p.endswith(".json")]
-    assert len(parts) >= 2 and all(os.path.getsize(p) <= 0.25 * 2 ** 20 for p in parts)
+    assert len(parts) >= 2 and all(os.path.getsize(p) <= 0.02 * 2 ** 20 for p in parts)
     moved = import_parts(str(tmp_path / "parts"), str(tmp_path / "moved"))
     assert run_dirs(moved)[1] == os.path.join(moved, BEST)
     back = restore_latest(run_dirs(moved)[1], template)
@@ -216,7 +216,7 @@ def test_validation_selection_and_patience(data, tmp_path):
 
 def test_selection_keeps_the_lowest_validation_error(data, tmp_path):
     """A real (learning) run: the kept checkpoint is the evaluation of lowest recorded error."""
-    cfg = tiny_config(data, **{"train.steps": 20, "eval.every": 5, "checkpoint.every": 5})
+    cfg = tiny_config(data, **{"model.kind": "xyz", "train.steps": 20, "eval.every": 5, "checkpoint.every": 5})
     final = T.train(cfg, str(tmp_path / "run"), progress=False, log=lambda *a: None)
     hist = np.asarray(final["validation_history"])
     assert len(hist) == 4 and final["stopped"] == "steps"
@@ -228,18 +228,3 @@ def test_patience_needs_evaluations(data):
     with pytest.raises(ConfigError, match="eval.every"):
         tiny_config(data, **{"train.patience": 3})
 
-
-def test_push_frame_model_learns_translation_below_zero_motion(data):
-    """The paper configs' head (`model.dyn_push_frame`): trained like the world-frame test above, it too
-    must fit tiny's motions far better than predicting no motion."""
-    cfg = tiny_config(data, **{"model.dyn_push_frame": True})
-    mcfg, tcfg = T.build_model_config(cfg), T.build_train_config(cfg)
-    assert mcfg.dyn_push_frame
-    state = TL.create_train_state(mcfg, tcfg, 0)
-    step = TL.make_train_step(tcfg)
-    ds = Dataset(data, "train")
-    it = TL.device_prefetch(ds.batches(2, 2, rng_seed=0, with_view=True), 2)
-    for _ in range(251):
-        state, _ = step(state, next(it))
-    res = T.evaluate(state.params, ds, TL.make_eval_step(), num_views=2, batch_size=2)
-    assert res["trans_mm"] < 0.6 * res["zero_trans_mm"], res

@@ -101,7 +101,7 @@ def test_four_quarter_turns_are_the_identity_and_bad_grids_are_refused(ds, batch
 def test_train_step_with_quarter_turns_runs(ds, batch):
     from gphys_jax import train as TL
     tcfg = TL.TrainConfig(augment="quarter_turns")
-    state = TL.create_train_state(tiny_cfg(ds), tcfg, 0)
+    state = TL.create_train_state(tiny_cfg(ds, kind="xyz"), tcfg, 0)    # the step's augmentation is kind-blind
     state, m = TL.make_train_step(tcfg)(state, batch)
     assert bool(m["isfinite"]) and int(state.step) == 1
     with pytest.raises(ValueError, match="augment"):
