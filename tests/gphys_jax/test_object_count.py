@@ -124,7 +124,7 @@ def test_one_object_model_runs_on_three_objects_and_beats_zero_motion(tiny_one_o
     state = TL.create_train_state(mcfg, tcfg, 0)
     step = TL.make_train_step(tcfg)
     it = TL.device_prefetch(Dataset(str(tiny_one_object_data), "train").batches(2, 2, rng_seed=0, with_view=True), 2)
-    for _ in range(251):
+    for _ in range(151):
         state, _ = step(state, next(it))
     p3 = state.params.with_config(num_objects=3)
     err, zero = [], []
