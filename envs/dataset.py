@@ -74,7 +74,8 @@ class DatasetError(ValueError):
     """A dataset on disk is missing, corrupt, inconsistent or not the one expected."""
 
 
-def _sha256(path: str) -> str:
+def file_sha256(path: str) -> str:
+    """The sha256 hex digest of a file's bytes, read in chunks (shards, imported meshes)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for b in iter(lambda: f.read(1 << 22), b""):
@@ -231,7 +232,7 @@ class Dataset:
                 return
             for fname, want in s.info["files"].items():
                 fp = os.path.join(s.dir, fname)
-                if _sha256(fp) != want:
+                if file_sha256(fp) != want:
                     raise DatasetError(f"{fp}: sha256 mismatch (corrupted file)")
             s.verified = True
 

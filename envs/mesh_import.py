@@ -67,6 +67,7 @@ import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
 
 from envs import objects as _objects  # noqa: E402
+from envs.dataset import file_sha256  # noqa: E402
 
 __all__ = [
     "MESH_EXTENSIONS", "SIDECAR_KEYS", "UNITS", "MAX_EXTENT_XY", "MAX_HEIGHT", "MIN_EXTENT", "MAX_PIECES",
@@ -206,14 +207,6 @@ def default_cache_dir() -> str:
     """``$GPHYS_OBJECT_CACHE``, else ``~/.cache/gphys-jax/objects``."""
     return os.environ.get("GPHYS_OBJECT_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "gphys-jax",
                                                                "objects")
-
-
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for b in iter(lambda: f.read(1 << 20), b""):
-            h.update(b)
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -501,7 +494,7 @@ def import_mesh(path: str, options: ImportOptions | None = None, cache_dir: str 
     opts = options or read_options(path)
     name = opts.name
     notes: list[str] = []
-    file_hash = file_hash or _sha256(path)
+    file_hash = file_hash or file_sha256(path)
     raw, file_units = _read(path, name)
     verts = np.asarray(raw.vertices, float)
     if not np.all(np.isfinite(verts)):
@@ -741,7 +734,7 @@ def load_folder(folder: str, cache_dir: str | None = None, check: bool = True, l
                              f"({os.path.basename(seen[o.name])}, {os.path.basename(p)}); rename one or "
                              f"give one a 'name' in its sidecar")
         seen[o.name] = p
-    hashes = tuple(_sha256(p) for p in files)
+    hashes = tuple(file_sha256(p) for p in files)
     cache = os.path.abspath(cache_dir or default_cache_dir())
     oset = _load_folder(folder, tuple(files), tuple(opts), hashes, cache, bool(check))
     if log is not None:

@@ -266,14 +266,20 @@ def override_flag(key: str, value) -> str:
 def checkpoint_kind(checkpoint: str) -> str:
     """The model kind ('ours', 'xyz', ...) an experiments.train workdir (or its checkpoint folder) was
     trained as, from its config.json; a ConfigError when it has none."""
+    return str(_trained_run(checkpoint)[2].model.kind)
+
+
+def _trained_run(checkpoint: str):
+    """(workdir, Orbax folder, its config.json as a ConfigDict) of an experiments.train run; a ConfigError
+    when `checkpoint` is no training workdir."""
     from experiments import checkpoint as ck
     if checkpoint is None or not os.path.isdir(checkpoint):
         raise cli.ConfigError(f"--checkpoint must be a training workdir, got {checkpoint!r}")
-    work, _ = ck.run_dirs(checkpoint)
+    work, ckdir = ck.run_dirs(checkpoint)
     tconf = ck.run_config(work)
     if tconf is None:
         raise cli.ConfigError(f"{work} has no config.json (not an experiments.train workdir)")
-    return str(tconf.model.kind)
+    return work, ckdir, tconf
 
 
 def resolve_models(cfg, checkpoint: str | None, explicit: bool) -> list[str]:
@@ -322,12 +328,7 @@ def load_model(checkpoint: str):
     from gphys_jax import model as M
     from gphys_jax.train import create_train_state
 
-    if checkpoint is None or not os.path.isdir(checkpoint):
-        raise cli.ConfigError(f"--checkpoint must be a training workdir, got {checkpoint!r}")
-    work, ckdir = ck.run_dirs(checkpoint)
-    tconf = ck.run_config(work)
-    if tconf is None:
-        raise cli.ConfigError(f"{work} has no config.json (not an experiments.train workdir)")
+    work, ckdir, tconf = _trained_run(checkpoint)
     mcfg, tcfg = T.build_model_config(tconf), T.build_train_config(tconf)
     # shapes only: a real init runs op by op (slow); the checkpoint fills in every array
     template = jax.eval_shape(lambda: create_train_state(mcfg, tcfg, 0))
