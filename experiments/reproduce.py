@@ -459,18 +459,19 @@ def tables(out: str, n_obj: int) -> str:
     from experiments.compare import compare_groups, load, paired, seed_mean, _rows
     lines, rows_json = [f"# {n_obj} object(s): held-out test sets", ""], {}
     runs = os.path.join(out, "runs")
-    names = sorted({d[len(f"{n_obj}obj_"):].rsplit("_s", 1)[0] for d in os.listdir(runs)
-                    if d.startswith(f"{n_obj}obj_")}) if os.path.isdir(runs) else []
+    pre = f"{n_obj}obj_"
+    folders = [d[len(pre):] for d in (os.listdir(runs) if os.path.isdir(runs) else []) if d.startswith(pre)]
+    trained = sorted((v, int(sd)) for v, _, sd in (f.rpartition("_s") for f in folders) if v and sd.isdigit())
+    names = sorted({v for v, _ in trained})              # run folders are <n>obj_<variant>_s<seed>
     lines += ["## Training (validation-selected checkpoints)", "",
               "| model | seed | selected step | steps run | ended by | validation mm |", "|---|---|---|---|---|---|"]
-    for v in names:
-        for seed in range(16):
-            f = os.path.join(_workdir(out, n_obj, v, seed), "final_metrics.json")
-            if os.path.isfile(f):
-                with open(f) as fh:
-                    fm = json.load(fh)
-                lines.append(f"| {v} | {seed} | {fm['step']} | {fm.get('steps_run', fm['step'])} | "
-                             f"{fm.get('stopped', '?')} | {fm['trans_mm']:.2f} |")
+    for v, seed in trained:
+        f = os.path.join(_workdir(out, n_obj, v, seed), "final_metrics.json")
+        if os.path.isfile(f):
+            with open(f) as fh:
+                fm = json.load(fh)
+            lines.append(f"| {v} | {seed} | {fm['step']} | {fm.get('steps_run', fm['step'])} | "
+                         f"{fm.get('stopped', '?')} | {fm['trans_mm']:.2f} |")
     for tag in ("gt", "detected"):
         have = {v: _errors(out, n_obj, v, tag) for v in names}
         have = {v: p for v, p in have.items() if p}

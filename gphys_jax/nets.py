@@ -66,28 +66,18 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
     numbers up to summation order.
     'auto' (default), decided at trace time from `jax.default_backend()` (so a program jitted onto CPU
     devices of a GPU machine follows the CPU rule):
-    - A 1^3 kernel of stride 1 is a matmul over the channel axis, on every backend. Why: on a 2026-12-20
-      H200 (`benchmarks/profile_step.py`, ours' bf16 train step, batch 32) cuDNN ran the per-view tower's 1^3
-      output conv (41 -> 32 channels over 96 x 64x64x16 voxels, 0.9 GB in and out) in 1.79 ms forward
-      (0.51 ms in f32); the data alone needs about 0.2 ms.
+    - A 1^3 kernel of stride 1 is a matmul over the channel axis, on every backend. Why: cuDNN ran the
+      per-view tower's 1^3 output conv several times slower than its data traffic needs
+      (`benchmarks/profile_step.py`).
     - On the CPU backend, other kernels follow `CPU_CONV_IMPL`: 'fold' (default) or 'xla'. Why: XLA's CPU 3D
-      convolution is slow and its 2D one is not. On this project's 2-core CPU (2026-12-21, JAX 0.9.2) folding
-      every conv took ours' quickstart train step (batch 4, 2 views, 32x32x8) from 550-688 ms to 273-275 ms
-      (compile 33-35 s either way), a 256-candidate MPC plan from 301 to 80 ms and `perceive` from 70 to
-      22 ms. The rule before, im2col for convs whose patch tensor had 2^20-2^28 elements and XLA's conv
-      below, had itself been 2.4x faster than XLA's convs alone (2026-12-17).
+      convolution is slow and its 2D one is not; folding every conv made the quickstart's train step,
+      `perceive` and MPC plans several times faster.
     - Off the CPU, `GPU_CONV_IMPL`: 'fold' (default) for F >= `FOLD_MIN_FEATURES` output channels and 'xla'
-      below it, or 'xla' for all. Why: on a 2026-12-21 H100 (`studies/bench_conv.py --impls`, the paper
-      models' 3^3 conv shapes) 'fold' beat cuDNN's 3D conv at every shape with F >= 16: fwd + bwd 1.55x (f32)
-      and 1.52x (bf16) for the detector trunk (32 -> 32 at 64x64x16, batch 32), 2.6x / 1.8x for the tower's
-      up3 conv, 1.4-1.6x for the MPC head's strided convs, 1.0-1.1x for its first conv over 2,048 crops. At
-      the towers' first conv (33 -> 8, stride 2) it tied alone (0.97x) and lost inside the model: ours' bf16
-      train step spent 5.0 ms in the fusion that built its stacked input out of the unprojection
-      (`benchmarks/profile_step.py`). End to end, all convs folded: ours' train step at batch 32 went from
-      817.7 to 905.4 ex/s in bf16, and the 1,024 x 5 MPC plan (paper_2obj, f32) from 70.6 to 56.3 ms. With this
-      F >= 16 rule (and two smaller changes, not timed apart) the bf16 step ran at 999.8-1,022.6 ex/s loader-fed
-      on an H100 in four runs; for the stride-2 MPC head in bf16, cuDNN's 3D convs were 22% slower (27.96 ms
-      against 23.0-23.2).
+      below it, or 'xla' for all. Why: on the GPU, 'fold' beat cuDNN's 3D conv at every paper-model 3^3
+      shape with F >= 16 (`studies/bench_conv.py --impls`), while at the towers' first conv (33 -> 8,
+      stride 2) it tied alone and lost inside the model, where building its stacked input from the
+      unprojection cost more than the conv (`benchmarks/profile_step.py`).
+    The measured figures: benchmarks/RESULTS.md and docs/archive/BENCHMARKS-history.md.
     With `XLA_PAD_CHANNELS` = k > 0 (read at trace time; 0 by default), impl 'xla' zero-pads the input's
     channels and the kernel's input axis to a multiple of k first: the same numbers, a shape that
     tensor-core kernels take (the model's odd counts: 33 = features + occupancy, 36 = F + action).
