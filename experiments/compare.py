@@ -62,6 +62,12 @@ def paired(a, b, traj, n_boot: int = 2000, seed: int = 0) -> dict:
                 hi=float(hi), b_better=float(np.mean(d_sum / cnt < 0)), n=int(len(a)), n_traj=int(T))
 
 
+# The multi-step rollout variants `experiments.evaluate` writes ("<set>|<views>|multi|<variant>_<metric>"),
+# with the labels the tables and figures give them; 'skip' is the model's own configuration.
+VARIANT_LABELS = {"skip": "skip", "noskip": "no skip", "skip_bg": "skip + background",
+                  "skip_nobg": "skip, eq. 4 crops (no background)", "skip_gtmask": "skip, gt masks"}
+
+
 def _rows(A: dict, B: dict | None):
     """(label, a, b, traj) for every comparable metric."""
     keys = sorted(k for k in A if k.count("|") == 3 and not k.endswith(("|traj", "|pushed")))
@@ -70,8 +76,7 @@ def _rows(A: dict, B: dict | None):
         traj = A[f"{label}|{views}|{kind}|traj"]
         if B is None:                      # one run: its other rollout variants (B) vs skip (A)
             if kind == "multi" and metric in ("skip_trans_mm", "skip_rot_deg"):
-                for var, name in (("noskip", "no skip"), ("skip_bg", "skip + background"),
-                                  ("skip_gtmask", "skip, gt masks")):
+                for var, name in ((v, n) for v, n in VARIANT_LABELS.items() if v != "skip"):
                     other = k.replace("|skip_", f"|{var}_")
                     if other in A:
                         for t in range(A[k].shape[1]):

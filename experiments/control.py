@@ -187,6 +187,10 @@ def default_config():
     c.first_episode = 0             # episodes first_episode .. first_episode + episodes - 1 (shards merge)
     c.max_steps = 10
     c.success_dist = 0.05           # m, mean over objects (section 4.3)
+    # m: tighter goal distances also reported. An episode goes on past success_dist until the smallest is
+    # reached (or max_steps); up to each distance it is the episode a run stopping there makes (same seeds)
+    c.report_dists = (0.02, 0.03)
+    c.setting = ""                  # a name for the setting, beside the object count in Table 4's rows
     c.n_objects = 1
     c.object_pool = "train"
     c.effector = "rod"
@@ -222,6 +226,8 @@ def validate_config(c) -> None:
     cli.check_range("n_objects", c.n_objects, 1, 4)
     cli.check_range("num_views", c.num_views, 1, _scene.N_CAMERAS)
     cli.check_range("success_dist", c.success_dist, 0.0)
+    for d in c.report_dists:
+        cli.check_range("report_dists", d, 0.0)
     cli.check_range("planner.rollout_background", c.planner.rollout_background, -1, 1)
     if c.planner.compute_dtype not in ("", "float32", "bfloat16"):
         raise cli.ConfigError(f"config.planner.compute_dtype must be '' (as trained), float32 or bfloat16, "
@@ -745,8 +751,9 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         jax.block_until_ready(mpc.plan(model.rollout_fn, model.params, state, goal_j, key, pcfg_plan))
         compile_s = time.perf_counter() - t0
         d0 = dist()
+        stop = min([thresh, *(float(d) for d in cfg.report_dists)])
         for step in range(int(cfg.max_steps)):
-            if dist() <= thresh:
+            if dist() <= stop:
                 break
             mujoco.mj_forward(scene.model, scene.data)
             t0 = time.perf_counter()
@@ -802,10 +809,15 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         rend.close()
         if vrend is not None:
             vrend.close()
-    success = failure is None and final <= thresh
+    reached = reached_within(d0, [s.get("dist") for s in steps], [thresh, *cfg.report_dists])
+    k = reached[_dist_key(thresh)]        # the episode a run stopping at success_dist makes ends after k pushes
+    success = k is not None
     out = dict(episode=ep, objects=list(scene.object_names), cameras=list(cams), goals=goals.round(4).tolist(),
-               start=pos0[:, :2].round(4).tolist(), initial_dist=d0, final_dist=final, success=bool(success),
-               steps=len(steps), failure=failure, plan_s=t_plan, perceive_s=t_perc, render_s=t_render,
+               start=pos0[:, :2].round(4).tolist(), initial_dist=d0,
+               final_dist=(d0 if k == 0 else steps[k - 1]["dist"]) if success else final, success=success,
+               steps=k if success else len(steps), failure=None if success else failure, reached=reached,
+               end_dist=final, pushes_run=len(steps), failure_after_success=failure if success else None,
+               plan_s=t_plan, perceive_s=t_perc, render_s=t_render,
                compile_s=compile_s, trace=steps, state="perceived" if tracker is not None else "gt")
     if tracker is not None:   # det_records[t]: before push t (one more than the pushes when objects were lost)
         out["detection"] = detection_summary(det_records, scene.object_names)
@@ -821,6 +833,21 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
                       perceived=[r["centre"] for r in det_records] if tracker is not None else None)
         out["video"] = os.path.relpath(base + ".gif", os.path.dirname(video_dir))
         out["paths_png"] = os.path.relpath(base + "_paths.png", os.path.dirname(video_dir))
+    return out
+
+
+def _dist_key(d: float) -> str:
+    return f"{float(d) * 100:g} cm"
+
+
+def reached_within(d0: float, dists: list, thresholds) -> dict:
+    """Pushes an episode needed to first bring the objects within each distance: d0 the mean distance
+    before the first push, dists[i] after push i (None: the push was rejected). -> {'5 cm': k | None}
+    (0: within before any push; None: never)."""
+    out = {}
+    for t in sorted({float(x) for x in thresholds}):
+        k = 0 if d0 <= t else next((i + 1 for i, d in enumerate(dists) if d is not None and d <= t), None)
+        out[_dist_key(t)] = k
     return out
 
 
@@ -845,7 +872,18 @@ def _aggregate(eps: list[dict]) -> dict:
                 mean_steps=float(np.mean([e["steps"] for e in eps])) if n else float("nan"),
                 mean_steps_success=float(np.mean([e["steps"] for e in eps if e["success"]])) if k else float("nan"),
                 plan_s_median=med(plan), plan_s_mean=float(np.mean(plan)) if plan else float("nan"),
-                perceive_s_median=med(perc), rejections=fails)
+                perceive_s_median=med(perc), rejections=fails, success_at=_success_at(eps))
+
+
+def _success_at(eps: list[dict]) -> dict:
+    """Success rate at every distance the episodes report (`reached`): {'2 cm': {successes, rate, wilson95}}."""
+    keys = sorted({k for e in eps for k in e.get("reached", {})}, key=lambda k: float(k.split()[0]))
+    out = {}
+    for key in keys:
+        es = [e for e in eps if key in e.get("reached", {})]
+        k = sum(e["reached"][key] is not None for e in es)
+        out[key] = dict(successes=k, episodes=len(es), rate=k / len(es), wilson95=list(wilson_interval(k, len(es))))
+    return out
 
 
 def write_table4(path: str, results: list[dict]) -> str:
@@ -853,7 +891,8 @@ def write_table4(path: str, results: list[dict]) -> str:
     models (each cell: rate [95% Wilson] (n), median plan time), then videos."""
     cells, models, rows, videos, failed = {}, [], [], [], []
     for r in results:
-        row = f"{r['n_objects']} object" + ("s" if r["n_objects"] > 1 else "")
+        row = f"{r['n_objects']} object" + ("s" if r["n_objects"] > 1 else "") + (
+            f", {r['setting']}" if r.get("setting") else "")
         if row not in rows:
             rows.append(row)
         label = lambda m: r.get("labels", {}).get(m, m)   # noqa: E731  (runs before labels: the name)
@@ -873,7 +912,8 @@ def write_table4(path: str, results: list[dict]) -> str:
              "[95% Wilson interval] (episodes); plan = median planning time per step (jitted). "
              "'perceived': the model plans from its own detections in the views it is given (no true "
              "pose, radius or occupancy); 'gt state': from the true object poses (xyz as in the paper; "
-             "for ours an ablation).", "",
+             "for ours an ablation). 'Success within 2 / 3 cm': the same episodes, which go on past 5 cm "
+             "until 2 cm (`report_dists`); mean final distance and pushes are those of the 5-cm episode.", "",
              "| Setting | " + " | ".join(models) + " |", "|---|" + "---|" * len(models)]
     for row in rows:
         cs = []
@@ -882,15 +922,17 @@ def write_table4(path: str, results: list[dict]) -> str:
             cs.append("-" if a is None else f"{a['success_rate']:.2f} [{a['wilson95'][0]:.2f}, {a['wilson95'][1]:.2f}]"
                       f" ({a['episodes']})")
         lines.append(f"| success rate, {row} | " + " | ".join(cs) + " |")
-    lines += ["", "| Setting | model | mean final dist (cm) | mean pushes | plan s/step | perceive s/step | "
-              "failures with a wrong detection |", "|---|---|---|---|---|---|---|"]
+    lines += ["", "| Setting | model | mean final dist (cm) | mean pushes | success within 2 / 3 / 5 cm | "
+              "plan s/step | perceive s/step | failures with a wrong detection |", "|---|---|---|---|---|---|---|---|"]
     for row in rows:
         for m in models:
             a = cells.get((row, m))
             if a is not None:
                 fd = (f"{a['failures_detection_wrong']} of {a['episodes'] - a['successes']}"
                       if "failures_detection_wrong" in a else "-")
-                lines.append(f"| {row} | {m} | {a['mean_final_dist'] * 100:.1f} | {a['mean_steps']:.1f} | "
+                at = a.get("success_at", {})
+                sa = " / ".join(f"{at[k]['rate']:.2f}" if k in at else "-" for k in ("2 cm", "3 cm", "5 cm"))
+                lines.append(f"| {row} | {m} | {a['mean_final_dist'] * 100:.1f} | {a['mean_steps']:.1f} | {sa} | "
                              f"{a['plan_s_median']:.3f} | {a['perceive_s_median']:.4f} | {fd} |")
     if failed:
         lines += ["", "## Failed episodes: objects detected wrongly", "",
@@ -923,7 +965,8 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
     from tqdm import tqdm
     os.makedirs(out, exist_ok=True)
     names = [m.strip() for m in str(cfg.model).split(",") if m.strip()]
-    res = dict(n_objects=int(cfg.n_objects), config=json.loads(cfg.to_json()), out=os.path.abspath(out),
+    res = dict(n_objects=int(cfg.n_objects), setting=str(cfg.setting), config=json.loads(cfg.to_json()),
+               out=os.path.abspath(out),
                checkpoint=checkpoint, device=str(jax.devices()[0]), episodes={}, aggregate={}, labels={},
                complete=False)
     first = int(cfg.first_episode)
@@ -955,9 +998,9 @@ def merge_results(parts: list[dict], out: str) -> dict:
     video paths are rewritten relative to `out`. Raises ValueError on mixed settings or repeated episodes."""
     if not parts:
         raise ValueError("merge_results: nothing to merge")
-    n_obj = {p["n_objects"] for p in parts}
+    n_obj = {(p["n_objects"], p.get("setting", "")) for p in parts}
     if len(n_obj) != 1:
-        raise ValueError(f"merge_results: shards of different settings (n_objects {sorted(n_obj)})")
+        raise ValueError(f"merge_results: shards of different settings (n_objects, setting {sorted(n_obj)})")
     labels = {json.dumps(p["labels"], sort_keys=True) for p in parts if p.get("labels")}   # runs before labels: none
     if len(labels) > 1:   # e.g. a perceived and a gt-state shard, or 1 and 3 views, of one model
         raise ValueError(f"merge_results: shards of different settings (models {' vs '.join(sorted(labels))})")

@@ -13,8 +13,9 @@ when asked), jitted per batch:
     and the bias a mean error hides, `metrics.displacement_gain`: how far along the true motion the
     predicted one goes (1 = right on average; < 1 = motion under-predicted);
   * multi-step: from the t = 0 observation of each test trajectory, `gphys_jax.rollout` over its T
-    actions, with temporal skip connections and without (3D kinds), and with skip connections plus
-    the rollout background (`model.rollout_background`, not in the paper; 3D kinds whose config
+    actions, with temporal skip connections and without (3D kinds), and with skip connections and the
+    other rollout background setting (`model.rollout_background`, not in the paper, on in the paper
+    configs: 'skip_nobg' is then eq. 4's crops as the paper has them; 'skip_bg' where the config
     leaves it off); eq. 4's object masks are the detector's, and (3D kinds, unless `--gt-masks=false`)
     'skip_gtmask' is the ablation with ground-truth occupancy masks; error of the poses after each
     push vs the dataset's poses at t = 1..T;
@@ -168,11 +169,12 @@ def _single_fn(params, det_params, batch):
     return out
 
 
-# multi-step variants: name -> (skip connections, rollout background forced on, ground-truth masks).
-# Eq. 4's object masks m are the detector's (perceived without `obj_occ`), as the paper's system has
-# them; 'skip_gtmask' is the ablation with the true occupancy cropped at each object instead.
-_VARIANTS = {"skip": (True, False, False), "noskip": (False, False, False), "skip_bg": (True, True, False),
-             "skip_gtmask": (True, False, True)}
+# multi-step variants (names and labels: `compare.VARIANT_LABELS`): name -> (skip connections, rollout
+# background: None as the config has it, True / False forced, ground-truth masks). Eq. 4's object masks m
+# are the detector's (perceived without `obj_occ`), as the paper's system has them; 'skip_gtmask' is the
+# ablation with the true occupancy cropped at each object instead.
+_VARIANTS = {"skip": (True, None, False), "noskip": (False, None, False), "skip_bg": (True, True, False),
+             "skip_nobg": (True, False, False), "skip_gtmask": (True, None, True)}
 
 
 @functools.partial(jax.jit, static_argnames=("variants",))
@@ -183,9 +185,9 @@ def _multi_fn(params, det_params, obs, actions, variants):
         obs = dict(obs, obj_pos=_detected_pos(det_params, obs))
     state, _, _ = M.perceive_batch(params, {k: v for k, v in obs.items() if k != "obj_occ"}, False, None)
     gt = M.perceive_batch(params, obs, False, None)[0] if any(_VARIANTS[v][2] for v in variants) else None
-    bg = params.with_config(rollout_background=True)
-    return tuple(rollout_batch(bg if _VARIANTS[v][1] else params, gt if _VARIANTS[v][2] else state, actions,
-                               skip=_VARIANTS[v][0])
+    def model(bg):
+        return params if bg is None else params.with_config(rollout_background=bg)
+    return tuple(rollout_batch(model(_VARIANTS[v][1]), gt if _VARIANTS[v][2] else state, actions, skip=_VARIANTS[v][0])
                  for v in variants)
 
 
@@ -322,8 +324,9 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
                det_params=None, n_figure: int = 3, progress: bool = False, gt_masks: bool = True) -> dict:
     """Unroll from each test trajectory's t = 0 observation -> per-step summaries and figure examples.
 
-    3D feature kinds: with skip connections ('skip'), without ('noskip'), with the rollout background
-    ('skip_bg', where the config leaves it off), all with the detector's masks in eq. 4; `gt_masks`
+    3D feature kinds: with skip connections ('skip'), without ('noskip'), with the other rollout
+    background setting ('skip_bg' where the config leaves it off, 'skip_nobg' where it is on: eq. 4's
+    crops as in the paper), all with the detector's masks in eq. 4; `gt_masks`
     adds 'skip_gtmask', the same as 'skip' with ground-truth occupancy masks (the ablation).
     `progress`: a tqdm bar over the batches."""
     from tqdm import tqdm
@@ -332,8 +335,8 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     from gphys_jax.unroll import rollout_mode
     cfg = params.config
     pose_model = rollout_mode(cfg.kind) == "poses"
-    # 3D kinds: skip, no skip, and (where the config leaves it off) skip with the rollout background
-    variants = ("skip",) if pose_model else (("skip", "noskip") + (() if cfg.rollout_background else ("skip_bg",))
+    # 3D kinds: skip, no skip, skip with the other rollout background setting, and the gt-mask ablation
+    variants = ("skip",) if pose_model else (("skip", "noskip", "skip_nobg" if cfg.rollout_background else "skip_bg")
                                              + (("skip_gtmask",) if gt_masks else ()))
     n = ds.n_trajectories if not max_trajectories else min(max_trajectories, ds.n_trajectories)
     preds = {s: {"pos": [], "quat": []} for s in variants}
@@ -387,7 +390,7 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     res = {"pose_model": pose_model, "num_trajectories": int(n), "num_views": int(num_views)}
     per = {"traj": np.broadcast_to(np.arange(n)[:, None], valid.shape)[valid],
            "pushed": np.concatenate(gts["pushed"])[valid]}
-    for name in ("skip", "noskip", *variants[2:]):            # variants[2:]: skip_bg, skip_gtmask where evaluated
+    for name in ("skip", "noskip", *variants[2:]):            # variants[2:]: skip_bg / skip_nobg, skip_gtmask
         src = preds.get(name, preds["skip"])                 # pose models: one variant, reported twice
         e = mx.multistep_errors(np.concatenate(src["pos"]), np.concatenate(src["quat"]), gP, gQ, valid)
         res[name] = {"trans_mm": e["trans_mm"], "rot_deg": e["rot_deg"]}

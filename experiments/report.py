@@ -24,6 +24,7 @@ import numpy as np
 
 from envs import cli
 from envs.cli import ConfigError
+from experiments.compare import VARIANT_LABELS
 
 __all__ = ["PAPER", "KIND_LABEL", "MODEL_ORDER", "footprint_image", "figure2", "plot_multistep",
            "load_results", "build_report", "main"]
@@ -180,7 +181,8 @@ def plot_multistep(curves: Sequence[dict], path: str, title: str = "") -> str:
     model label before its parenthesis), zero bool (optional: the zero-motion baseline, grey dotted))]."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    styles = {"skip": ("-", "o"), "noskip": ("--", "s"), "skip_bg": ("-.", "^"), "skip_gtmask": (":", "v")}
+    styles = {"skip": ("-", "o"), "noskip": ("--", "s"), "skip_bg": ("-.", "^"), "skip_nobg": ("-.", "^"),
+              "skip_gtmask": (":", "v")}
     colours: dict = {}
     for c in curves:
         model = c["label"].split(" (")[0]
@@ -333,7 +335,8 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                "From the initial observation of each test trajectory; poses after each push vs ground truth. "
                "'skip' = temporal skip connections (eqs. 2-4), 'no skip' = re-crop the last prediction, "
                "'skip + background' = skip with the static scene kept in the crops (`rollout_background`, "
-               "not in the paper); eq. 4's object masks are the detector's, and 'skip, gt masks' is the "
+               "not in the paper, on in the paper configs; 'skip, eq. 4 crops' is then the paper's form); "
+               "eq. 4's object masks are the detector's, and 'skip, gt masks' is the "
                "ablation with the true occupancy instead; the pose models (XYZ, 2D-multiview) feed poses back "
                "and have one variant.", ""]
         for key, per in sorted(ms_json.items()):
@@ -343,13 +346,10 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                    "|---|---|" + "---|" * T]
             curves = []
             for k in [k for k in kinds if k in per]:
-                for var in ("skip", "noskip", "skip_bg", "skip_gtmask"):
+                for var in VARIANT_LABELS:
                     if var not in per[k] or (var != "skip" and per[k].get("pose_model")):
                         continue
-                    name = KIND_LABEL.get(k, k) + ("" if per[k].get("pose_model") else
-                                                   {"skip": " (skip)", "noskip": " (no skip)",
-                                                    "skip_bg": " (skip + background)",
-                                                    "skip_gtmask": " (skip, gt masks)"}[var])
+                    name = KIND_LABEL.get(k, k) + ("" if per[k].get("pose_model") else f" ({VARIANT_LABELS[var]})")
                     for metric, mk in (("mm", "trans_mm"), ("deg", "rot_deg")):
                         md.append(f"| {name} | {metric} | " + " | ".join(_cell(s) for s in per[k][var][mk]) + " |")
                     if var == "skip" and (per[k][var].get("others_trans_mm") or [{}])[0].get("n"):

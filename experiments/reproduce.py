@@ -9,7 +9,8 @@ Stages (each skips what an earlier run left complete on disk, so a stage cut at 
   train1 / train2 every model variant on 1 / 2 objects, all at once on the GPU (train, both)
   eval1 / eval2   Tables 1-3, multi-step errors, novel split, on the held-out sets (eval, both)
   control1/2      Table 4 in MuJoCo: ours from perception (control_views and 3 views), ours with the
-                  true state (ablation), xyz (control, with control_mjx: the MJX bound)
+                  true state (ablation), xyz (control, with control_mjx: the MJX bound); success
+                  within 2, 3 and 5 cm; control1_far: ours and xyz with goals 20-35 cm away
   tables          OUT/report/tables_<n>obj.md: steps each model needed, errors per seed, paired intervals
   report          OUT/report: eval tables and figures, Table 4, and the tables stage
   bench (bench_enc, bench_train, bench_sim)  GPU benchmarks; run them alone on the GPU
@@ -24,8 +25,7 @@ that many seconds with its best checkpoint (final_metrics.json records how each 
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
 (trajectories), seeds, frames, steps, eval_every, patience, chunk_s, train_s, batch, episodes; and
-options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls), background=1
-(rollouts keep the static scene), l2=1 (squared translation loss, every model), mask_input=1,
+options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls), l2=1 (squared translation loss, every model), mask_input=1,
 head_s2=1 (stride-2 first head conv), bf16=1; augment=1 (quarter-turn augmentation, every model). --scale smoke runs the stages at toy sizes on a CPU.
 Results and what they mean: docs/RESULTS.md; device calls: scripts/device/.
 """
@@ -55,13 +55,13 @@ WORLD_KINDS = ("ours", "xyz", "2d-multiview")
 SCALES = {
     "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, batch=8, steps=40000,
                   eval_every=1000, patience=5, seeds=2, frames=2, episodes=50, control_shards=6,
-                  unroll=1, background=0, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
+                  unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, batch=2, steps=60,
                   eval_every=20, patience=2, seeds=1, frames=1, episodes=3, control_shards=2,
-                  unroll=1, background=0, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
+                  unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
@@ -196,8 +196,6 @@ def _model_overrides(out: str, sc: dict, n_obj: int, kind: str, world: bool = Fa
         extra.append(f"--config.model.{FRAME_FLAG[kind]}=False")
     if int(sc.get("unroll", 1)) > 1 and kind in ("ours", "ours-depth"):   # unroll=U: teacher-forced unroll
         extra.append(f"--config.train.unroll={int(sc['unroll'])}")
-    if sc.get("background") and kind in ("ours", "ours-depth"):   # background=1: rollouts keep the static scene
-        extra.append("--config.model.rollout_background=True")
     if sc.get("l2"):           # l2=1: every model's translation loss squared instead of eq. 1's L1
         extra.append("--config.train.translation_loss=l2")
     if sc.get("mask_input") and kind in ("ours", "ours-depth"):   # mask_input=1: detector's mask into the head
@@ -297,15 +295,21 @@ CONTROL_ROWS = {"ours": ("ours", []), "ours_3v": ("ours", ["--config.num_views=3
                 "ours_gt": ("ours", ["--config.state=gt"]), "xyz": ("xyz", []), "mjx": ("mjx", [])}
 
 
-def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "ours_gt", "xyz", "mjx")) -> None:
+# Table 4's harder setting (where the 1-object task saturates): goals farther away. name -> control flags
+SETTINGS = {"": [], "far": ["--config.goal_dist=(0.20,0.35)", "--config.setting=goals 20-35 cm"]}
+
+
+def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "ours_gt", "xyz", "mjx"),
+                  setting: str = "") -> None:
     """Table 4: closed-loop episodes, each model's episodes split over `control_shards` processes
     (disjoint `first_episode` ranges: the same episodes as one process would run), merged per model
-    into control/<n>obj_<kind>/results.json; then the table of every model run so far (control_table)."""
+    into control/<n>obj[_<setting>]_<kind>/results.json; then the table of every model run so far
+    (control_table). `setting`: a SETTINGS name (a harder task)."""
     from experiments.control import merge_results
     jobs, parts = [], []
     for n_obj in n_objs:
         for kind in kinds:
-            d = os.path.join(out, "control", f"{n_obj}obj_{kind}")
+            d = os.path.join(out, "control", f"{n_obj}obj_{setting + '_' if setting else ''}{kind}")
             if os.path.isfile(os.path.join(d, "results.json")):
                 print(f"control {n_obj}obj {kind}: done, skipped")
                 continue
@@ -330,7 +334,8 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                 jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
                               f"--config.model={CONTROL_ROWS[kind][0]}", *ck, "--out", sd, "--no_progress",
                               f"--config.episodes={count}", f"--config.first_episode={first}",
-                              f"--config.num_views={sc['control_views']}", *sc["extra_control"], *CONTROL_ROWS[kind][1]],
+                              f"--config.num_views={sc['control_views']}", *sc["extra_control"], *CONTROL_ROWS[kind][1],
+                              *SETTINGS[setting]],
                              os.path.join(out, "logs", f"control_{n_obj}obj_{kind}_{i}.log")))
             parts.append((d, shard_dirs))
     _run_many(jobs)
@@ -349,8 +354,8 @@ def control_table(out: str, n_obj: int) -> None:
     """control/<n>obj/{table4.md,results.json} from every model's merged results present so far."""
     from experiments.control import merge_results, write_table4
     results = []
-    for kind in CONTROL_ROWS:
-        d = os.path.join(out, "control", f"{n_obj}obj_{kind}")
+    for setting, kind in [(s, k) for s in SETTINGS for k in CONTROL_ROWS]:
+        d = os.path.join(out, "control", f"{n_obj}obj_{setting + '_' if setting else ''}{kind}")
         f = os.path.join(d, "results.json")
         if os.path.isfile(f):
             with open(f) as fh:
@@ -554,6 +559,7 @@ STAGES = {
     "control1": lambda o, s: stage_control(o, s, (1,), ("ours", "ours_3v", "ours_gt", "xyz")),
     "control2": lambda o, s: stage_control(o, s, (2,), ("ours", "ours_3v", "ours_gt", "xyz")),
     "control_mjx": lambda o, s: stage_control(o, s, (1, 2), ("mjx",)),
+    "control1_far": lambda o, s: stage_control(o, s, (1,), ("ours", "xyz"), setting="far"),
     "report": stage_report,
     "tables": lambda o, s: [print(tables(o, n)) for n in (1, 2)],
 }

@@ -22,6 +22,10 @@ def get_config():
     c.model.dyn_push_frame = True
     c.model.xyz_push_frame = True
     c.model.mv_push_frame = True
+    # Rollouts keep the static scene around the objects in the crops (not in the paper; multi-step only,
+    # training and single-step predictions are unchanged). The paper's eq. 4 crops:
+    # --config.model.rollout_background=False; experiments.evaluate reports both ('skip_nobg').
+    c.model.rollout_background = True
     c.train.steps = 40000      # an upper bound: validation decides when to stop
     c.train.patience = 5        # stop once 5 validation evaluations in a row found no new best
     return c

@@ -63,6 +63,29 @@ def _default_for(path):
     return (control, control.default_config) if "experiments.control import" in src else (train, train.default_config)
 
 
+def _load_fresh(path):
+    """cli.load_config_file with every config module the file imports (paper_2obj imports paper_1obj)
+    imported anew, under the poisoned default, and forgotten afterwards: one kept would hold the
+    poisoned default for every later test, one imported earlier would hide it from this one."""
+    import sys
+    import experiments.configs as pkg
+    pre = "experiments.configs."
+
+    def take():
+        mods = {n: sys.modules.pop(n) for n in [n for n in sys.modules if n.startswith(pre)]}
+        for n in mods:
+            pkg.__dict__.pop(n[len(pre):], None)
+        return mods
+    saved = take()
+    try:
+        return cli.load_config_file(path)
+    finally:
+        take()
+        sys.modules.update(saved)
+        for n, m in saved.items():
+            setattr(pkg, n[len(pre):], m)
+
+
 @pytest.mark.parametrize("path", CONFIGS, ids=os.path.basename)
 def test_no_config_restates_a_default(path, monkeypatch):
     """Run the config file on a default config whose every value is changed: a key that comes back
@@ -71,7 +94,7 @@ def test_no_config_restates_a_default(path, monkeypatch):
     module, default_config = _default_for(path)
     real = default_config()
     monkeypatch.setattr(module, "default_config", lambda: _poisoned(real))
-    got, _ = cli.load_config_file(path)
+    got, _ = _load_fresh(path)
     restated = [k for k, v in _leaves(real) if _get(got, k) == v]
     assert not restated, f"{os.path.basename(path)} restates code defaults: {restated}"
     added = sorted(set(dict(_leaves(got))) - set(dict(_leaves(real))))

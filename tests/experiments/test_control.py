@@ -48,6 +48,28 @@ def test_one_episode_closed_loop_writes_results(tmp_path, capsys):
     assert gif.size == (control.VIDEO_SIZE,) * 2 and gif.n_frames > 2 * ep["steps"] + 1
 
 
+def test_tighter_distances_continue_the_episode_a_5cm_run_makes(tmp_path):
+    """report_dists: the episode goes on past success_dist towards 2 cm, and what it records for 5 cm
+    (success, pushes, final distance, trace) is the episode a run stopping at 5 cm makes."""
+    from experiments import control
+    base = ["--config", "experiments/configs/control_1obj.py", "--config.model=analytic", "--config.episodes=1",
+            "--config.image_size=(48,48)", "--config.num_views=1", "--config.max_steps=4", "--config.num_videos=0"]
+    runs = {}
+    for name, extra in (("5cm", ["--config.report_dists=()"]), ("2cm", [])):
+        control.main(base + extra + ["--out", str(tmp_path / name), "--no_progress"])
+        runs[name] = json.load(open(tmp_path / name / "results.json"))["episodes"]["analytic"][0]
+    short, long = runs["5cm"], runs["2cm"]
+    assert set(long["reached"]) == {"2 cm", "3 cm", "5 cm"} and set(short["reached"]) == {"5 cm"}
+    for k in ("success", "steps", "final_dist", "initial_dist"):
+        assert short[k] == long[k], k
+    assert long["trace"][:short["pushes_run"]] == short["trace"]
+    assert short["success"] and long["pushes_run"] > short["pushes_run"]   # episode 0 goes on past 5 cm
+    r = [v for v in (long["reached"][k] for k in ("2 cm", "3 cm", "5 cm")) if v is not None]
+    assert r == sorted(r, reverse=True)          # a tighter distance needs at least as many pushes
+    assert control.reached_within(0.06, [0.04, None, 0.01], [0.05, 0.02]) == {"2 cm": 3, "5 cm": 1}
+    assert control.reached_within(0.01, [], [0.05]) == {"5 cm": 0}
+
+
 def test_config_errors():
     from envs.cli import ConfigError
     with pytest.raises(ConfigError):
@@ -249,12 +271,11 @@ def test_reproduce_push_frame_overrides_build_the_models():
                                     *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
         assert config.train.unroll == (5 if kind in ("ours", "ours-depth") else 1), kind
     assert not any("unroll" in o for o in reproduce._model_overrides("/tmp/r", reproduce.SCALES["paper"], 1, "ours"))
-    # --sizes background=1: the 3D feature kinds' rollouts keep the static scene
-    sc = dict(reproduce.SCALES["paper"], background=1)
-    for kind in reproduce.MODELS:
-        config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
-                                    *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
-        assert train.build_model_config(config).rollout_background == (kind in ("ours", "ours-depth")), kind
+    # the paper configs' rollouts keep the static scene (evaluate reports eq. 4's crops as 'skip_nobg')
+    for n_obj in (1, 2):
+        config, _ = cli.parse_args(["--config", f"experiments/configs/paper_{n_obj}obj.py",
+                                    *reproduce._model_overrides("/tmp/r", reproduce.SCALES["paper"], n_obj, "ours")])
+        assert train.build_model_config(config).rollout_background is True
     # --sizes l2=1: every model's translation loss squared
     for sc, want in ((dict(reproduce.SCALES["paper"], l2=1), "l2"), (reproduce.SCALES["paper"], "l1")):
         for kind in reproduce.MODELS:

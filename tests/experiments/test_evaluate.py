@@ -357,6 +357,9 @@ def test_multi_step_variants_of_a_3d_kind(tiny_model_data):
     res_on, _ = ev.multi_step(on, ds, 2, 4, n_figure=0)
     assert "skip_bg" not in res_on
     np.testing.assert_allclose(res_on["_per_example"]["skip_trans_mm"], per["skip_bg_trans_mm"], rtol=1e-5)
+    # with the background on in the config, 'skip_nobg' is the paper's eq. 4 form: the other config's skip
+    np.testing.assert_allclose(res_on["_per_example"]["skip_nobg_trans_mm"], per["skip_trans_mm"], rtol=1e-5)
+    assert np.abs(per["skip_bg_trans_mm"][:, 1:] - per["skip_trans_mm"][:, 1:]).max() > 1e-4   # it changes rollouts
 
 
 def test_control_closed_loop_with_a_trained_checkpoint(tiny_run, tmp_path):
