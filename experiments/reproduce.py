@@ -292,7 +292,8 @@ def _shards(n: int, k: int) -> list[tuple[int, int]]:
 # Table 4's rows: name -> (model kind, extra control flags). Ours plans from what its detector sees in
 # `control_views` views (the paper's agent), and from 3 views; its gt-state row is the ablation.
 CONTROL_ROWS = {"ours": ("ours", []), "ours_3v": ("ours", ["--config.num_views=3"]),
-                "ours_gt": ("ours", ["--config.state=gt"]), "xyz": ("xyz", []), "mjx": ("mjx", [])}
+                "ours_gt": ("ours", ["--config.state=gt"]), "xyz": ("xyz", []),
+                "mjx": ("mjx", ["--config.report_dists=()"])}   # the simulator in the loop: 5 cm only (cost)
 
 
 # Table 4's harder setting (where the 1-object task saturates): goals farther away. name -> control flags
