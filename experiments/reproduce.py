@@ -476,8 +476,9 @@ def tables(out: str, n_obj: int) -> str:
         if os.path.isfile(f):
             with open(f) as fh:
                 fm = json.load(fh)
+            dead = "" if fm.get("learned", True) else ", **did not learn** (zero motion)"
             lines.append(f"| {v} | {seed} | {fm['step']} | {fm.get('steps_run', fm['step'])} | "
-                         f"{fm.get('stopped', '?')} | {fm['trans_mm']:.2f} |")
+                         f"{fm.get('stopped', '?')}{dead} | {fm['trans_mm']:.2f} |")
     for tag in ("gt", "detected"):
         have = {v: _errors(out, n_obj, v, tag) for v in names}
         have = {v: p for v, p in have.items() if p}

@@ -272,6 +272,11 @@ def _load_selection(workdir: str, start: int) -> dict:
     return sel
 
 
+# A run whose selected checkpoint's translation error is not below this fraction of zero motion's did not
+# learn (e.g. a head that stayed at zero output): final_metrics.json says so ('learned') and the tables mark it.
+LEARNED_BELOW = 0.9
+
+
 def _select(sel: dict, step: int, trans_mm: float, rot_deg: float) -> bool:
     """Record one validation evaluation in `sel`; True when it is the new lowest translation error."""
     sel["history"].append([int(step), float(trans_mm), float(rot_deg)])
@@ -483,9 +488,14 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
              "kind": model_cfg.kind, "boxes": model_cfg.boxes,
              "trans_mm": first["trans_mm"], "rot_deg": first["rot_deg"],
              "zero_motion_trans_mm": first["zero_trans_mm"], "zero_motion_rot_deg": first["zero_rot_deg"],
+             "learned": bool(first["trans_mm"] < LEARNED_BELOW * first["zero_trans_mm"]),
              "by_views": ev}
     with open(os.path.join(workdir, "final_metrics.json"), "w") as f:
         json.dump(final, f, indent=2)
+    if not final["learned"]:
+        log(f"WARNING: the selected checkpoint is no better than zero motion ({final['trans_mm']:.2f} against "
+            f"{final['zero_motion_trans_mm']:.2f} mm): the run did not learn (final_metrics.json 'learned': "
+            f"false); train it again with another --config.seed")
     log(f"validation split, step {best_step} of {int(state.step)} (views={config.eval.num_views[0]}): translation {final['trans_mm']:.2f} mm "
         f"(zero motion {final['zero_motion_trans_mm']:.2f}), rotation {final['rot_deg']:.2f} deg "
         f"(zero motion {final['zero_motion_rot_deg']:.2f})")

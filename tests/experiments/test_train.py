@@ -184,8 +184,11 @@ def test_validation_selection_and_patience(data, tmp_path):
     cfg = tiny_config(data, **{"model.kind": "xyz", "train.learning_rate": 0.0, "train.steps": 40, "eval.every": 5,
                                "train.patience": 1, "checkpoint.every": 5})
     wd = str(tmp_path / "run")
-    final = T.train(cfg, wd, progress=False, log=lambda *a: None)
+    logs = []
+    final = T.train(cfg, wd, progress=False, log=logs.append)
     assert final["stopped"] == "patience" and final["steps_run"] == 10 and final["step"] == 5
+    # an untrained model is no better than zero motion: the run says it did not learn
+    assert final["learned"] is False and any("did not learn" in m for m in logs)
     hist = final["validation_history"]
     assert [h[0] for h in hist] == [5, 10] and hist[0][1] == pytest.approx(hist[1][1])
     work, ckdir = run_dirs(wd)
