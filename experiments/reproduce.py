@@ -267,8 +267,9 @@ def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
                 continue
             held = os.path.join(out, "data", f"test_{n_obj}obj")     # the held-out set, where made (DATASETS)
             data = ["--data", held] if _complete_dataset(held) else []
-            sets = [name for name in (("novel",) if n_obj == 1 else ("varfinger",)) + ("test_3obj", "test_4obj")
-                    if _complete_dataset(os.path.join(out, "data", name))]
+            # the other object count's held-out set and 3 / 4 objects: a model runs on any count (issue 48's table)
+            sets = [name for name in (("novel", "test_2obj") if n_obj == 1 else ("varfinger", "test_1obj"))
+                    + ("test_3obj", "test_4obj") if _complete_dataset(os.path.join(out, "data", name))]
             extra = list(data) + (["--extra", ",".join(f"{name}={os.path.join(out, 'data', name)}" for name in sets)]
                                   if sets else [])
             jobs.append(_eval_job(out, sc, n_obj, variant, kind, seed, "gt", ["--views", views, "--boxes", "gt", *extra]))

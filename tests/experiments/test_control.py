@@ -571,7 +571,7 @@ def test_reproduce_evaluates_more_objects_than_trained_where_made(tmp_path, monk
     out = tmp_path / "repro"
     (out / "runs" / "1obj_ours_s0").mkdir(parents=True)
     (out / "runs" / "1obj_ours_s0" / "final_metrics.json").write_text("{}")
-    for name in ("test_3obj", "test_4obj"):
+    for name in ("test_2obj", "test_3obj", "test_4obj"):
         (out / "data" / name).mkdir(parents=True)
         (out / "data" / name / "manifest.json").write_text(_json.dumps({"complete": True}))
     jobs = []
@@ -579,8 +579,8 @@ def test_reproduce_evaluates_more_objects_than_trained_where_made(tmp_path, monk
     reproduce.stage_eval(str(out), dict(reproduce.SCALES["paper"], seeds=1, frames=1, only="ours"), (1,))
     gt = [cmd for cmd, _ in jobs if cmd[cmd.index("--boxes") + 1] == "gt"]
     assert len(gt) == 1 and gt[0].count("--extra") == 1
-    assert gt[0][gt[0].index("--extra") + 1] == (f"test_3obj={out / 'data' / 'test_3obj'},"
-                                                f"test_4obj={out / 'data' / 'test_4obj'}")
+    assert gt[0][gt[0].index("--extra") + 1] == ",".join(f"test_{n}obj={out / 'data' / f'test_{n}obj'}"
+                                                         for n in (2, 3, 4))
     ran = []
     monkeypatch.setattr(reproduce, "_run", lambda cmd, log, env=None, timeout=None: ran.append(cmd))
     reproduce.stage_data(str(tmp_path / "fresh"), reproduce.SCALES["paper"], ["test_3obj", "test_4obj"])
