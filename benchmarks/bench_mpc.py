@@ -12,7 +12,8 @@ bfloat16 compute (variants timed at N = 1,024 only); 'xyz'. Every learned model 
 each push (the paper's skip connections). Until 2026-12-20 (third session) it chained `predict` on the
 perceived crops instead, and 'ours' had F = 16: its H = 5 rows before then are not the planner's cost.
 The state is what `perceive` gives for random views; perception is timed separately. `--small`: N in
-64/256, the learned 'ours' model at a small config, H = 1 only for it. Prints a table and writes JSON.
+64/256, the learned 'ours' model at a small config, H = 1 only for it. Prints a table and writes JSON (with
+`card`, jax.devices()[0].device_kind, which benchmarks/check_speed.py matches its references on).
 """
 from __future__ import annotations
 
@@ -138,6 +139,7 @@ def main():
     models = models[::-1]   # learned models first: under a time limit their rows matter most
     rows = []
     dev = str(jax.devices()[0])
+    head = dict(device=dev, card=jax.devices()[0].device_kind, small=args.small)   # card: check_speed matches on it
     for name, params, state, rollout, t_perc, hs in models:
         # the headline cell (N=1024, H=5) first, then H=1: under a time limit these rows matter most
         ns = (min(Ns, key=lambda n: abs(n - 1024)),) if name.startswith("ours_") else Ns   # variants: N = 1024 only
@@ -159,14 +161,14 @@ def main():
                 print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)
                 if args.out:   # after every row: a run cut off by a time limit keeps what it measured
-                    _write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows, complete=False))
+                    _write_json_atomic(args.out, dict(head, rows=rows, complete=False))
     print("\n| model | method | N | H | chunk | plan ms (median) | perceive ms |\n|---|---|---|---|---|---|---|")
     for r in rows:
         pm = "-" if r["perceive_ms"] is None else f"{r['perceive_ms']:.1f}"
         print(f"| {r['model']} | {r['method']} | {r['N']} | {r['H']} | {r['rollout_chunk']} | {r['plan_ms']:.2f} "
               f"| {pm} |")
     if args.out:
-        _write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows, complete=True))
+        _write_json_atomic(args.out, dict(head, rows=rows, complete=True))
 
 
 if __name__ == "__main__":

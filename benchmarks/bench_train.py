@@ -23,7 +23,8 @@ With --data DIR (an envs.generate dataset of the config's shape), also the loop 
 Dataset.batches (--loader-workers threads) -> train.device_prefetch(2) -> step -> device_get(previous metrics),
   loader_wall_ms wall time per step, and busy_frac = pipelined_ms / loader_wall_ms (1 = the loader
   keeps up; below 1 the GPU waits for data or for the host).
-Prints a table; writes JSON to --out.
+Prints a table; writes JSON to --out (with `card`, jax.devices()[0].device_kind, which
+benchmarks/check_speed.py matches its references on).
 """
 from __future__ import annotations
 
@@ -233,11 +234,14 @@ def main(argv=None):
     config, _ = load_config_file(cfg_path)
     bss = [int(b) for b in (args.batch_sizes or ("2" if args.small else "8,32")).split(",") if b]
     dtypes = [d for d in (args.dtypes or ("f32" if args.small else "f32,bf16")).split(",") if d]
+    if set(dtypes) - {"f32", "bf16"}:   # any other name would silently run in f32 (bench_row tests == "bf16")
+        raise SystemExit(f"bench_train: --dtypes {args.dtypes!r}: a comma list of f32 | bf16")
     unrolls = [int(u) for u in args.unroll.split(",") if u]
     steps = args.steps or (3 if args.small else 20)
     warmup = args.warmup if args.warmup is not None else (1 if args.small else 3)
     workers = args.loader_workers if args.loader_workers is not None else int(config.train.loader_workers)
-    res = {"config": cfg_path, "jax": jax.__version__, "device": str(jax.devices()[0]), "steps": steps,
+    res = {"config": cfg_path, "jax": jax.__version__, "device": str(jax.devices()[0]),
+           "card": jax.devices()[0].device_kind, "steps": steps,
            "warmup": warmup, "data": args.data or None, "pad_channels": args.pad_channels, "conv_impl": args.conv_impl, "fold_s2": args.fold_s2, "rows": [], "skipped": {}}
     print(f"config {os.path.basename(cfg_path)}: {config.train.num_views} views of {tuple(config.data.image_size)}, "
           f"grid {tuple(config.data.grid_shape)}, {config.data.n_objects} object(s); JAX {jax.__version__} on "
