@@ -9,8 +9,8 @@ strides (1, 2, 2, 2)); 'ours_s2' the same with `dyn_strides=(2,2,2,1)`, a first 
 (8x fewer FLOPs per plan by `benchmarks/flops.py --plan`); 'ours_bf16' and 'ours_s2_bf16' the same two in
 bfloat16 compute (variants timed at N = 1,024 only); 'xyz'. Every learned model is rolled out by
 `gphys_jax.rollout`, the closed loop's, which warps the initial crops by the cumulative motion after
-each push (the paper's skip connections). Until 2026-12-20 (third session) it chained `predict` on the
-perceived crops instead, and 'ours' had F = 16: its H = 5 rows before then are not the planner's cost.
+each push (the paper's skip connections); older result files whose rows chained `predict` on the
+perceived crops are not the planner's cost (benchmarks/RESULTS.md keeps only rows of this form).
 The state is what `perceive` gives for random views; perception is timed separately. `--small`: N in
 64/256, the learned 'ours' model at a small config, H = 1 only for it. Prints a table and writes JSON (with
 `card`, jax.devices()[0].device_kind, which benchmarks/check_speed.py matches its references on).
@@ -71,7 +71,7 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dty
     T[:3, 3] = [0.0, -0.7, 0.8]
     c, s = np.cos(np.deg2rad(40)), np.sin(np.deg2rad(40))
     # OpenGL camera axes (docs/ARCHITECTURE.md): columns right, up, back; it looks along +y and 40 deg down, at
-    # the table from -y (until 2026-12-21 this was the transpose, a camera looking away, so memory and crops were 0)
+    # the table from -y (its transpose looks away from the table: empty memory and crops, a meaningless timing)
     T[:3, :3] = np.array([[1, 0, 0], [0, s, -c], [0, c, s]], np.float32)
     obs = dict(rgb=rng.integers(0, 255, (1, H, W, 3), dtype=np.uint8),
                depth=rng.uniform(0.6, 1.2, (1, H, W)).astype(np.float32), K=K[None], T_wc=T[None],

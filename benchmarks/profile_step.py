@@ -133,7 +133,7 @@ def _stream_times(events: list[dict]) -> list[tuple[dict, float]]:
     kernel launched before the last one ends, e.g. by programmatic dependent launch on an H100): each event gets
     the part of its interval not already covered by an earlier-starting event of its track, so a track's times
     sum to the union of its intervals. (`_self_times` would take an overlapped kernel for a child and subtract
-    it: the H100 plan profile of 2026-12-22 summed 11.9 ms of kernels in 19.0 ms of busy device.)"""
+    it, and a track's kernels would sum to more than its busy time.)"""
     out = []
     for evs in _by_track(events):
         cover = float("-inf")
