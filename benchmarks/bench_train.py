@@ -8,7 +8,7 @@ Model and loss are exactly what `python -m experiments.train --config experiment
 trains (experiments.train.build_model_config / build_train_config; config.model.kind and
 compute_dtype overridden per row): 'ours' = towers + detector + dynamics + view decoder, eq. 1 +
 detection + view losses, Adam; gt boxes (config.model.boxes='gt'). Kinds not in
-gphys_jax.model.MODEL_KINDS (e.g. '2d-multiview' until it is registered) are reported as skipped.
+gphys_jax.model.MODEL_KINDS are reported as skipped.
 
 Per row (kind, compute dtype, batch size), on synthetic batches of the loader's layout (3 views of
 128x128 RGB-D, cameras 1 m from the table, one object with its box, occupancy, action, motion):
@@ -159,7 +159,7 @@ def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed, unroll
     config.model.compute_dtype = "bfloat16" if dtype == "bf16" else "float32"
     config.train.batch_size = B
     mcfg, tcfg = build_model_config(config), build_train_config(config)
-    with_view = mcfg.view_prediction and tcfg.w_view > 0 and kind in ("ours", "ours-depth")
+    with_view = train_lib.needs_view(mcfg, tcfg)
     state = train_lib.create_train_state(mcfg, tcfg, seed)
     n_params = model_lib.param_count(state.params.variables)
     step = train_lib.make_train_step(tcfg)
@@ -222,11 +222,6 @@ def main(argv=None):
     nets.XLA_PAD_CHANNELS = args.pad_channels
     nets.set_gpu_conv_impl(args.conv_impl)
     nets.FOLD_S2 = args.fold_s2
-    for mod in ("gphys_jax.baselines",):      # registers further kinds ('2d-multiview') on import
-        try:
-            __import__(mod)
-        except ImportError as e:
-            print(f"({mod} not importable: {e})")
 
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")

@@ -220,7 +220,7 @@ def trace_step(config, kind: str, dtype: str, B: int, seed: int = 0):
     config = _kind_config(config, kind, dtype)
     config.train.batch_size = B
     mcfg, tcfg = build_model_config(config), build_train_config(config)
-    with_view = mcfg.view_prediction and tcfg.w_view > 0 and kind in ("ours", "ours-depth")
+    with_view = train_lib.needs_view(mcfg, tcfg)
     with _xla_convs():
         state = jax.eval_shape(lambda: train_lib.create_train_state(mcfg, tcfg, seed))
         step = train_lib.make_train_step(tcfg)
@@ -426,7 +426,6 @@ def main(argv=None):
     if args.backend == "cpu":
         os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax
-    import gphys_jax.baselines  # noqa: F401  (registers 2d-multiview)
     from envs.cli import ConfigError, apply_override, load_config_file
     from envs.generate import _write_json_atomic
     from gphys_jax.model import MODEL_KINDS

@@ -285,14 +285,13 @@ def _train_program(args):
     from experiments.train import build_model_config, build_train_config
     from gphys_jax import train as train_lib
 
-    import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview')
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")
     config = _kind_config(load_config_file(cfg_path)[0], args.kind, args.dtype)
     B = args.batch or (2 if args.small else 32)
     config.train.batch_size = B
     mcfg, tcfg = build_model_config(config), build_train_config(config)
-    with_view = mcfg.view_prediction and tcfg.w_view > 0 and args.kind in ("ours", "ours-depth")
+    with_view = train_lib.needs_view(mcfg, tcfg)
     state = train_lib.create_train_state(mcfg, tcfg, 0)
     batch = jax.device_put(train_lib.model_batch(synthetic_batch(config, B, with_view, 0)))
     compiled = train_lib.make_train_step(tcfg).lower(state, batch).compile()

@@ -78,12 +78,12 @@ from envs import cli  # noqa: E402
 from envs import push as _push  # noqa: E402
 from envs import scene as _scene  # noqa: E402
 from gphys_jax import mpc  # noqa: E402
-from gphys_jax.model import ROLLOUT_COMPOSE_DTYPES  # noqa: E402
+from gphys_jax.model import MODEL_KINDS, ROLLOUT_COMPOSE_DTYPES  # noqa: E402
 
 __all__ = ["wilson_interval", "validate_config", "sample_goals", "project_points", "draw_marker", "planner_config_from",
            "override_flag", "checkpoint_kind", "resolve_models", "load_model", "make_model", "model_state", "model_label",
            "match_detections", "Tracker", "detection_record", "detection_summary", "run_episode", "run", "merge_results",
-           "write_table4", "main", "REFERENCE_MODELS", "PERCEIVING_KINDS", "PERCEIVED_KEYS"]
+           "write_table4", "main", "REFERENCE_MODELS", "perceiving", "PERCEIVED_KEYS"]
 
 REFERENCE_MODELS = ("analytic", "mjx")
 
@@ -490,24 +490,29 @@ def planner_model_overrides(params, planner):
     return params
 
 
-PERCEIVING_KINDS = ("ours", "ours-depth")   # kinds with a detector: `config.state` applies to them
 STATES = ("perceived", "gt")
 
 
+def perceiving(name: str) -> bool:
+    """Whether model `name` can plan from its own perception, so that `config.state` applies to it: a
+    registered kind with a detector. The reference models and kinds without one take the true state."""
+    return name in MODEL_KINDS and MODEL_KINDS[name].has_detector
+
+
 def model_state(name: str, cfg) -> str:
-    """The state model `name` plans from: `config.state` ('perceived' by default) for PERCEIVING_KINDS,
+    """The state model `name` plans from: `config.state` ('perceived' by default) where it is `perceiving`,
     'gt' for every other model (the reference models, 'xyz', '2d-multiview')."""
     st = str(cfg.state)
     if st not in STATES:
         raise cli.ConfigError(f"config.state must be one of {', '.join(STATES)}, got {st!r}")
-    return st if name in PERCEIVING_KINDS else "gt"
+    return st if perceiving(name) else "gt"
 
 
 def model_label(name: str, cfg) -> str:
     """Table 4's column for model `name` under `cfg`: perceiving kinds name their state and views
     ('ours, perceived, 1 view'; the gt-state ablation 'ours, gt state (ablation), 1 view'), the others
     'xyz (gt state)'."""
-    if name not in PERCEIVING_KINDS:
+    if not perceiving(name):
         return f"{name} (gt state)"
     v = int(cfg.num_views)
     views = f"{v} view" + ("s" if v != 1 else "")
@@ -552,7 +557,7 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
             return perceive_fn(det_params, {k: obs[k] for k in PERCEIVED_KEYS})
         return Model(name, det_params, rollout_fn, perceive_views, perceived=True, label=model_label(name, cfg))
 
-    if name in PERCEIVING_KINDS and params.config.boxes != "gt":   # the gt-state ablation crops at the true centres
+    if perceiving(name) and params.config.boxes != "gt":   # the gt-state ablation crops at the true centres
         params = params.with_config(boxes="gt")
 
     def perceive(scene, obs):

@@ -18,7 +18,8 @@ when asked), jitted per batch:
     leaves it off); eq. 4's object masks are the detector's, and (3D kinds, unless `--gt-masks=false`)
     'skip_gtmask' is the ablation with ground-truth occupancy masks; error of the poses after each
     push vs the dataset's poses at t = 1..T;
-  * detection ('ours', 'ours-depth'): box AP@0.25 / AP@0.5 and mask IoU (`model.detection_metrics`);
+  * detection (kinds with a detector, 'ours' and 'ours-depth'): box AP@0.25 / AP@0.5 and mask IoU
+    (`metrics.detection_metrics`);
   * figures: Figure 2 style overhead footprints of the first `--figures` trajectories and error vs
     unroll step (PNG next to the JSON).
 The model is the one the checkpoint's run trained: every `config.model` key of its config.json except
@@ -31,7 +32,7 @@ size, `ModelConfig.num_objects`, raised to each test set's). Every error is also
 pushed object ('pushed': the object the push aimed at, the dataset's `target`; after several pushes,
 any object a push of the trajectory aimed at) and the others ('others') apart. Multi-step errors are of
 absolute poses, so with `--boxes detected` they include the detector's error in the starting position.
-`--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
+`--boxes detected` crops at the nearest detection to each gt object; kinds without a detector ('xyz',
 '2d-multiview') take the object centres from a detector checkpoint (`--detector` workdir of an
 'ours' run, its config file `--detector-config`). `--extra label=DIR,...` evaluates further test
 sets (novel objects/viewpoints: `novel`; other effectors: `varfinger`) the same way.
@@ -54,7 +55,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview' before configs are validated)
 from envs import cli
 from envs.cli import ConfigError
 
@@ -120,7 +120,6 @@ def load_checkpoint(config, checkpoint: str, boxes: str | None = None, log=print
     The model keys the run was trained with (its config.json) replace `config`'s (`adopt_trained_model`,
     in place); `boxes` (None: the config's) and the other EVAL_MODEL_KEYS stay as given.
     """
-    import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview')
     from experiments.checkpoint import CheckpointMismatch, restore_latest, run_dirs
     from experiments.train import build_model_config, build_train_config
     from gphys_jax import train as train_lib
@@ -156,7 +155,7 @@ def _detected_pos(det_params, obs):
 def _single_fn(params, det_params, batch):
     from gphys_jax import model as M
     cfg = params.config
-    kind = M.MODEL_KINDS[cfg.kind]
+    kind = M.kind_of(cfg)
     if det_params is not None:
         batch = dict(batch, obj_pos=_detected_pos(det_params, batch))
     state, aux, _ = kind.perceive(params.variables, cfg, batch, False, None)
@@ -329,9 +328,9 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     from tqdm import tqdm
 
     from gphys_jax import metrics as mx
-    from gphys_jax.unroll import rollout_mode
+    from gphys_jax.model import kind_of
     cfg = params.config
-    pose_model = rollout_mode(cfg.kind) == "poses"
+    pose_model = kind_of(cfg).rollout_mode == "poses"
     # 3D kinds: skip, no skip, and (where the config leaves it off) skip with the rollout background
     variants = ("skip",) if pose_model else (("skip", "noskip") + (() if cfg.rollout_background else ("skip_bg",))
                                              + (("skip_gtmask",) if gt_masks else ()))
@@ -426,7 +425,8 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
     params, step = load_checkpoint(config, checkpoint, boxes, log)
     cfg = params.config
     det_params = None
-    if cfg.boxes == "detected" and cfg.kind not in ("ours", "ours-depth"):
+    from gphys_jax.model import kind_of
+    if cfg.boxes == "detected" and not kind_of(cfg).has_detector:
         if detector is None:
             raise ConfigError(f"--boxes detected for model kind {cfg.kind!r} needs a detector: "
                               f"--detector WORKDIR --detector-config CONFIG.py (an 'ours' run)")

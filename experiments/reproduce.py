@@ -45,10 +45,8 @@ from envs.cli import ConfigError
 
 PY = sys.executable
 MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
-# Each kind's push-frame flag (the paper configs turn them all on); the paper's world-frame form of a kind
-# is its variant "<kind>_world". ours-depth is trained in the default frame only.
-FRAME_FLAG = {"ours": "dyn_push_frame", "ours-depth": "dyn_push_frame", "xyz": "xyz_push_frame",
-              "2d-multiview": "mv_push_frame"}
+# The paper configs turn every kind's push frame on (`ModelKind.push_frame_field`); the paper's world-frame
+# form of a kind is its variant "<kind>_world". ours-depth is trained in the default frame only.
 WORLD_KINDS = ("ours", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
@@ -191,20 +189,23 @@ def variants(sc: dict, only: str = "") -> list[tuple[str, str, int]]:
 
 
 def _model_overrides(out: str, sc: dict, n_obj: int, kind: str, world: bool = False) -> list[str]:
+    from gphys_jax.model import kind_of
+    k = kind_of(kind)
+    features = k.rollout_mode == "features"   # the 3D feature kinds: options of their memory, crops and head
     extra = []                 # the paper's world-frame head, and options beyond the paper, from --sizes
     if world:                  # the paper configs work in the push's frame; "<kind>_world" is the paper's form
-        extra.append(f"--config.model.{FRAME_FLAG[kind]}=False")
-    if int(sc.get("unroll", 1)) > 1 and kind in ("ours", "ours-depth"):   # unroll=U: teacher-forced unroll
+        extra.append(f"--config.model.{k.push_frame_field}=False")
+    if int(sc.get("unroll", 1)) > 1 and features:   # unroll=U: teacher-forced unroll
         extra.append(f"--config.train.unroll={int(sc['unroll'])}")
-    if sc.get("background") and kind in ("ours", "ours-depth"):   # background=1: rollouts keep the static scene
+    if sc.get("background") and features:   # background=1: rollouts keep the static scene
         extra.append("--config.model.rollout_background=True")
     if sc.get("l2"):           # l2=1: every model's translation loss squared instead of eq. 1's L1
         extra.append("--config.train.translation_loss=l2")
-    if sc.get("mask_input") and kind in ("ours", "ours-depth"):   # mask_input=1: detector's mask into the head
+    if sc.get("mask_input") and k.has_detector:   # mask_input=1: detector's mask into the head
         extra.append("--config.model.dyn_mask_input=True")
-    if sc.get("head_s2") and kind in ("ours", "ours-depth"):   # head_s2=1: the head's first conv at stride 2
+    if sc.get("head_s2") and features:   # head_s2=1: the head's first conv at stride 2
         extra.append("--config.model.dyn_strides=(2,2,2,1)")
-    if sc.get("bf16") and kind in ("ours", "ours-depth"):   # bf16=1: bf16 compute (params, losses, Adam stay f32)
+    if sc.get("bf16") and features:   # bf16=1: bf16 compute (params, losses, Adam stay f32)
         extra.append("--config.model.compute_dtype=bfloat16")
     if sc.get("augment"):      # augment=1: every batch turned by a random quarter turn (gphys_jax.augment)
         extra.append("--config.train.augment=quarter_turns")
@@ -260,6 +261,7 @@ def _eval_job(out: str, sc: dict, n_obj: int, variant: str, kind: str, seed: int
 
 def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
     """Every evaluation (of the given settings) at once (they share the GPU; each is one jitted pass)."""
+    from gphys_jax.model import kind_of
     views = "2,1" if sc.get("name") == "smoke" else "3,1"
     jobs = []
     for n_obj in n_objs:
@@ -275,7 +277,7 @@ def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
                                   if sets else [])
             jobs.append(_eval_job(out, sc, n_obj, variant, kind, seed, "gt", ["--views", views, "--boxes", "gt", *extra]))
             if n_obj == 1:  # Table 3: detected boxes (the pose baselines take centres from ours' detector, same seed)
-                det = [] if kind in ("ours", "ours-depth") else ["--detector", _workdir(out, 1, "ours", seed)]
+                det = [] if kind_of(kind).has_detector else ["--detector", _workdir(out, 1, "ours", seed)]
                 if det and not _trained(out, 1, "ours", seed):
                     continue
                 jobs.append(_eval_job(out, sc, n_obj, variant, kind, seed, "detected",

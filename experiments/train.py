@@ -340,14 +340,14 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     sel = _load_selection(workdir, int(state.step))
     patience = int(config.train.get("patience", 0))
     step_fn = train_lib.make_train_step(tcfg, mesh)
-    detection = model_cfg.kind in ("ours", "ours-depth")
+    detection = model_lib.kind_of(model_cfg).has_detector
     eval_step = train_lib.make_eval_step(tcfg, detection=detection)
 
     start = int(state.step)
     total = int(config.train.steps)
     stop_at = total if max_steps is None else min(total, int(max_steps))
     B, V = int(config.train.batch_size), int(config.train.num_views)
-    with_view = model_cfg.view_prediction and tcfg.w_view > 0 and model_cfg.kind in ("ours", "ours-depth")
+    with_view = train_lib.needs_view(model_cfg, tcfg)
     U = int(config.train.unroll)
     if U > train_ds.n_steps:
         raise ConfigError(f"config.train.unroll = {U} > {train_ds.n_steps}, the push steps of {train_ds.path}")

@@ -5,6 +5,7 @@
     s     = summarize(e_mm[valid])                      # {'mean', 'std', 'ci95', 'median', 'n'}
     per_step = multistep_errors(pos_pred, quat_pred, pos_true, quat_true, valid)
     g     = displacement_gain(dp_pred[valid], dp_true[valid])   # how far along the true motion
+    d     = detection_metrics(boxes, scores, valid_det, gt_boxes, gt_valid)   # box AP, mask IoU
 
 These run on host arrays after a jitted evaluation step (the errors are cheap; float64 keeps a
 5-degree rotation at 5.000 degrees where float32 acos near 1 would not).
@@ -16,7 +17,7 @@ import math
 import numpy as np
 
 __all__ = ["translation_error_mm", "rotation_error_deg", "summarize", "mean_std_ci", "multistep_errors",
-           "displacement_gain", "format_cell"]
+           "displacement_gain", "format_cell", "detection_metrics"]
 
 
 def translation_error_mm(p_pred, p_true) -> np.ndarray:
@@ -105,3 +106,102 @@ def format_cell(s: dict | None, digits: int = 2, spread: str = "std") -> str:
     if not s or s.get("n", 0) == 0 or not np.isfinite(s.get("mean", float("nan"))):
         return "—"
     return f"{s['mean']:.{digits}f} ± {s[spread]:.{digits}f}"
+
+
+# ----------------------------------------------------------------------------------------------
+# 3D detection: box AP and mask IoU
+
+
+def _ap(tp: np.ndarray, scores: np.ndarray, n_gt: int) -> float:
+    """Area under the interpolated precision-recall curve (all-point interpolation, VOC 2010+)."""
+    if n_gt == 0:
+        return float("nan")
+    if len(scores) == 0:
+        return 0.0
+    order = np.argsort(-scores, kind="stable")
+    tp = tp[order].astype(np.float64)
+    ctp, cfp = np.cumsum(tp), np.cumsum(1.0 - tp)
+    rec = ctp / n_gt
+    prec = ctp / np.maximum(ctp + cfp, 1e-12)
+    mrec = np.concatenate([[0.0], rec, [1.0]])
+    mpre = np.concatenate([[0.0], prec, [0.0]])
+    for i in range(len(mpre) - 2, -1, -1):
+        mpre[i] = max(mpre[i], mpre[i + 1])
+    idx = np.where(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
+
+
+def _iou_np(a, b):
+    lo = np.maximum(a[:, None, 0], b[None, :, 0])
+    hi = np.minimum(a[:, None, 1], b[None, :, 1])
+    inter = np.prod(np.clip(hi - lo, 0, None), -1)
+    va = np.prod(np.clip(a[:, 1] - a[:, 0], 0, None), -1)
+    vb = np.prod(np.clip(b[:, 1] - b[:, 0], 0, None), -1)
+    u = va[:, None] + vb[None] - inter
+    return np.where(u > 0, inter / np.where(u > 0, u, 1), 0.0)
+
+
+def _binary_occ(x) -> np.ndarray:
+    """bool, u8 occupancy (fraction x 255, the dataset's encoding) or float fraction -> bool at >= 0.5.
+
+    (`astype(bool)` would count any voxel an object grazes, u8 value 1, as occupied.)"""
+    x = np.asarray(x)
+    if x.dtype == bool:
+        return x
+    if x.dtype == np.uint8:
+        return x >= 128
+    return x >= 0.5
+
+
+def detection_metrics(pred_boxes, pred_scores, pred_valid, gt_boxes, gt_valid, pred_masks=None,
+                      gt_occ=None, thresholds=(0.25, 0.5)) -> dict:
+    """Box AP at IoU thresholds and mean mask IoU over a set of scenes (numpy).
+
+    pred_boxes f32[N, D, 2, 3], pred_scores f32[N, D], pred_valid bool[N, D]; gt_boxes f32[N, O, 2, 3],
+    gt_valid bool[N, O]; optional pred_masks bool[N, D, X, Y, Z], gt_occ u8/bool/f32[N, O, X, Y, Z] on the
+    same grid (u8 = fraction x 255 and float fractions are occupied at >= 0.5, as in training).
+    AP: detections of all scenes sorted by score; each is a true positive if it has IoU >= t with a
+    not-yet-matched gt box of its scene (greedy, highest IoU first), else a false positive; AP is
+    the area under the interpolated precision-recall curve. Mask IoU: for every valid gt object, the
+    voxel IoU with the mask of the valid detection of highest box IoU (0 if there is none).
+    Returns {'ap@0.25': .., 'ap@0.5': .., 'mask_iou': .. (if masks given), 'num_gt': n}.
+    """
+    pb, ps, pv = np.asarray(pred_boxes), np.asarray(pred_scores), np.asarray(pred_valid, bool)
+    gb, gv = np.asarray(gt_boxes), np.asarray(gt_valid, bool)
+    n_gt = int(gv.sum())
+    out = {"num_gt": n_gt}
+    for t in thresholds:
+        tps, scs = [], []
+        for i in range(pb.shape[0]):
+            d = np.where(pv[i])[0]
+            g = np.where(gv[i])[0]
+            d = d[np.argsort(-ps[i, d], kind="stable")]
+            iou = _iou_np(pb[i, d], gb[i, g]) if len(d) and len(g) else np.zeros((len(d), len(g)))
+            used = np.zeros(len(g), bool)
+            for r in range(len(d)):
+                cand = np.where(~used & (iou[r] >= t))[0] if len(g) else np.array([], int)
+                if len(cand):
+                    used[cand[np.argmax(iou[r, cand])]] = True
+                    tps.append(1.0)
+                else:
+                    tps.append(0.0)
+                scs.append(ps[i, d[r]])
+        out[f"ap@{t:g}"] = _ap(np.asarray(tps), np.asarray(scs), n_gt)
+    if pred_masks is not None and gt_occ is not None:
+        pm, go = _binary_occ(pred_masks), _binary_occ(gt_occ)
+        if pm.shape[0] != go.shape[0] or pm.shape[2:] != go.shape[2:]:
+            raise ValueError(f"detection_metrics: pred_masks {pm.shape} and gt_occ {go.shape} are not on the "
+                             "same scenes / grid ([N, D, X, Y, Z] vs [N, O, X, Y, Z])")
+        ious = []
+        for i in range(pb.shape[0]):
+            d = np.where(pv[i])[0]
+            for o in np.where(gv[i])[0]:
+                if not len(d):
+                    ious.append(0.0)
+                    continue
+                j = d[np.argmax(_iou_np(pb[i, d], gb[i, o][None])[:, 0])]
+                inter = np.logical_and(pm[i, j], go[i, o]).sum()
+                union = np.logical_or(pm[i, j], go[i, o]).sum()
+                ious.append(inter / union if union else 0.0)
+        out["mask_iou"] = float(np.mean(ious)) if ious else float("nan")
+    return out

@@ -35,7 +35,7 @@ from .model import ModelConfig, Params
 Array = jax.Array
 
 __all__ = ["TrainConfig", "TrainState", "make_optimizer", "create_train_state", "make_train_step",
-           "make_eval_step", "device_prefetch", "LOSS_PARTS"]
+           "make_eval_step", "device_prefetch", "needs_view", "LOSS_PARTS"]
 
 # Loss parts that enter the total (others, e.g. det_heatmap, are logged only).
 LOSS_PARTS = ("motion", "detection", "view")
@@ -73,6 +73,12 @@ class TrainState:
     rng: Array           # u32[2] (raw PRNGKey, checkpoint-friendly)
 
 
+def needs_view(model_cfg: ModelConfig, tcfg: TrainConfig) -> bool:
+    """Whether the train step reads the loader's held-out view (`Dataset.batches(with_view=True)`): the
+    kind has view prediction, the model config builds its decoder and the view loss has a weight."""
+    return bool(model_cfg.view_prediction and tcfg.w_view > 0 and model_lib.kind_of(model_cfg).has_view_prediction)
+
+
 def make_optimizer(tcfg: TrainConfig) -> optax.GradientTransformation:
     opt = optax.adam(tcfg.learning_rate)
     if tcfg.grad_clip and tcfg.grad_clip > 0:
@@ -95,7 +101,7 @@ def _create_impl(model_cfg, tcfg, seed):
     rng = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
     # init draws from the RngBitGenerator PRNG: XLA CPU compiles threefry over a whole network's
     # initialisers very slowly (minutes on a busy 2-core machine)
-    params = Params(model_lib.MODEL_KINDS[model_cfg.kind].init(model_cfg, jax.random.key(seed, impl="unsafe_rbg")),
+    params = Params(model_lib.kind_of(model_cfg).init(model_cfg, jax.random.key(seed, impl="unsafe_rbg")),
                     model_cfg)
     opt_state = make_optimizer(tcfg).init(params.variables["params"])
     return TrainState(jnp.zeros((), jnp.int32), params, opt_state, rng)
@@ -195,7 +201,7 @@ def make_eval_step(tcfg: TrainConfig | None = None, detection: bool = False):
     @jax.jit
     def evaluate(params: Params, batch):
         cfg = params.config
-        kind = model_lib.MODEL_KINDS[cfg.kind]
+        kind = model_lib.kind_of(cfg)
         state, aux, _ = kind.perceive(params.variables, cfg, batch, False, None)
         dp, dq = kind.predict(params.variables, cfg, state, jnp.asarray(batch["action"], jnp.float32))
         valid = jnp.asarray(batch["obj_valid"], bool)

@@ -12,7 +12,7 @@ over them (`nets.Conv3D`'s split form: crop part + action part) runs once, not N
 FLOPs for an H = 1 plan of ours, 13% fewer at H = 5 (`benchmarks/flops.py --plan`).
 `rollout_batch` is the same over a leading batch of scenes.
 
-3D feature kinds ('ours', 'ours-depth'; `ROLLOUT_MODES[kind] == 'features'`), per step t:
+3D feature kinds (`ModelKind.rollout_mode` 'features': 'ours', 'ours-depth'), per step t:
   1. predict (dp_t, dq_t) per object from its current crop C_t at p_t (the model's own `predict`);
   2. p_{t+1} = p_t + dp_t, q_{t+1} = dq_t q_t; the cumulative rotation relative to the first step
      Q_{t+1} = dq_t Q_t (`geometry.compose_motion`);
@@ -32,9 +32,9 @@ FLOPs for an H = 1 plan of ours, 13% fewer at H = 5 (`benchmarks/flops.py --plan
   With `ModelConfig.rollout_background` (not in the paper) the static scene is filled in wherever
   no object is (`background_crops`: the perceived memory with the objects' initial voxels cut out,
   cropped at p_{t+1}), so the head sees the table around the object as it did when perceiving.
-Pose kinds ('xyz', '2d-multiview'; mode 'poses'): the predicted poses are fed back as the next
+Pose kinds (mode 'poses': 'xyz', '2d-multiview'): the predicted poses are fed back as the next
 state's poses (for '2d-multiview' that re-projects the patches at the predicted position from the
-initial images, see gphys_jax.baselines); `skip` is ignored.
+initial images, see gphys_jax.kinds.multiview); `skip` is ignored.
 """
 from __future__ import annotations
 
@@ -45,16 +45,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import geometry as geo
-from . import model as M
+from .kinds import core as M
 
 Array = jax.Array
 
 __all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "background_crops", "compose_scene",
-           "ROLLOUT_MODES", "SHIFT_IMPL", "set_options",
-           "register_rollout_mode", "rollout_mode"]
-
-ROLLOUT_MODES: dict[str, str] = {"ours": "features", "ours-depth": "features", "xyz": "poses",
-                                 "2d-multiview": "poses"}
+           "SHIFT_IMPL", "set_options"]
 
 # An MPC speed experiment, read at trace time, off by default and not yet timed on a GPU
 # (`benchmarks/bench_mpc.py --shift-impl`, `set_options`). Its companion, bf16 composition, changes numbers,
@@ -73,20 +69,6 @@ def set_options(shift_impl: str | None = None) -> None:
     if shift_impl is not None and shift_impl not in _SHIFT_IMPLS:
         raise ValueError(f"shift impl must be one of {_SHIFT_IMPLS}, got {shift_impl!r}")
     SHIFT_IMPL = SHIFT_IMPL if shift_impl is None else shift_impl
-
-
-def register_rollout_mode(kind: str, mode: str) -> None:
-    """Declare how a model kind unrolls: 'features' (eqs. 2-4 on its crops) or 'poses' (feed poses back)."""
-    if mode not in ("features", "poses"):
-        raise ValueError(f"rollout mode must be 'features' or 'poses', got {mode!r}")
-    ROLLOUT_MODES[kind] = mode
-
-
-def rollout_mode(kind: str) -> str:
-    if kind not in ROLLOUT_MODES:
-        raise ValueError(f"no rollout mode for model kind {kind!r}; call register_rollout_mode "
-                         f"(known: {sorted(ROLLOUT_MODES)})")
-    return ROLLOUT_MODES[kind]
 
 
 def _crop_voxel(state: M.SceneState) -> Array:
@@ -197,7 +179,7 @@ def background_crops(memory: Array, masks0: Array, pos0: Array, pos: Array, vali
     """
     S = masks0.shape[1]
     voxel = jnp.asarray(grid.voxel_size, jnp.float32) * crop_scale
-    raw = jax.vmap(lambda p: M._crop_scaled(memory, grid, p, S, crop_scale))(pos)             # [O, S, S, S, F]
+    raw = jax.vmap(lambda p: M.crop_scaled(memory, grid, p, S, crop_scale))(pos)             # [O, S, S, S, F]
     m0 = _cross_shifted(masks0[..., None], pos, pos0, voxel)[..., 0]                         # [i, j, S, S, S]
     hole = jnp.einsum("j,ij...->i...", valid.astype(m0.dtype), m0)
     return raw * jnp.clip(1.0 - hole, 0.0, 1.0)[..., None].astype(raw.dtype)
@@ -230,7 +212,7 @@ def _backgrounds(params: M.Params, state: M.SceneState, pos: Array):
 def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: bool = True) -> dict:
     """`rollout` over a leading batch: SceneState[B], actions f32[B, T, 4] -> dict of f32[B, T, O, ...]."""
     cfg = params.config
-    mode = rollout_mode(cfg.kind)
+    mode = M.kind_of(cfg).rollout_mode
     actions = jnp.asarray(actions, jnp.float32)
     if actions.ndim != 3 or actions.shape[-1] != 4:
         raise ValueError(f"rollout_batch: actions must be f32[B, T, 4], got shape {actions.shape}")
@@ -299,7 +281,7 @@ def teacher_forced(params: M.Params, state: M.SceneState, actions: Array, pos: A
     actions = jnp.asarray(actions, jnp.float32)
     pos, quat = jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32)
     valid = state.valid
-    features = rollout_mode(cfg.kind) == "features"
+    features = M.kind_of(cfg).rollout_mode == "features"
     nxt = jax.vmap(functools.partial(next_crops, voxel=_crop_voxel(state)))
 
     def one(a, p, q):                                                    # f32[B, 4], [B, O, 3], [B, O, 4]

@@ -107,7 +107,8 @@ def _jax_encoder(sc, dtype: str, seed: int):
     import jax
     import jax.numpy as jnp
     from gphys_jax import geometry as geo
-    from gphys_jax.model import GeometryAwareNet, ModelConfig, init_params
+    from gphys_jax.kinds.ours import GeometryAwareNet
+    from gphys_jax.model import ModelConfig, init_params
 
     grid = geo.GridSpec(sc["lo"], sc["hi"], sc["shape"])
     cfg = ModelConfig(kind="ours", grid=grid, image_hw=(sc["H"], sc["W"]), view_prediction=False,

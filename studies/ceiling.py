@@ -217,7 +217,7 @@ def _yaw(q: np.ndarray) -> np.ndarray:
 
 
 def features(ex: dict, oracle: str | None, n_ids: int, profiles: np.ndarray | None = None):
-    """The xyz kind's inputs (`gphys_jax.model._xyz_predict`, 1 object): own f32[E, 3] = (0, 0, 10 z),
+    """The xyz kind's inputs (`gphys_jax.kinds.xyz`, 1 object): own f32[E, 3] = (0, 0, 10 z),
     quat f32[E, 4], the push start/end relative to the object's centre in decimetres f32[E, 4 + k]
     followed by the oracle's k features, and the neighbour slot f32[E, 7] (zeros: one object).
 
@@ -228,8 +228,9 @@ def features(ex: dict, oracle: str | None, n_ids: int, profiles: np.ndarray | No
     in a form shared across objects.
     """
     from gphys_jax import model as M
+    from gphys_jax.kinds.xyz import xyz_own_features
     pos = ex["pos"]
-    own = np.asarray(M.xyz_own_features(pos))
+    own = np.asarray(xyz_own_features(pos))
     rel = np.asarray(M.push_vector(pos[:, None], ex["action"]))[:, 0]     # xyz's own encoding of the push
     if oracle == "id":
         rel = np.concatenate([rel, np.eye(n_ids, dtype=np.float32)[ex["obj_id"]]], -1)
@@ -261,6 +262,7 @@ def fit(train: dict, val: dict, tests: dict, oracle: str | None, hidden, n_ids: 
     """
     import jax
 
+    from gphys_jax import geometry as geo
     from gphys_jax import model as M
     from gphys_jax import nets
 
@@ -273,7 +275,7 @@ def fit(train: dict, val: dict, tests: dict, oracle: str | None, hidden, n_ids: 
             return features(ex, base, n_ids)
         yaw, act = M.push_frame(np.asarray(ex["pos"])[:, None], np.asarray(ex["action"]))
         yaw = np.asarray(yaw, np.float32)
-        quat = np.asarray(M.geo.quat_mul(M.geo.quat_from_yaw(-yaw), ex["quat"]), np.float32)
+        quat = np.asarray(geo.quat_mul(geo.quat_from_yaw(-yaw), ex["quat"]), np.float32)
         return (*features(dict(ex, action=np.asarray(act[:, 0]), quat=quat), base, n_ids), yaw)
 
     X = {k: feats(v) for k, v in (("train", train), ("val", val), *tests.items())}
@@ -381,7 +383,7 @@ def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: in
     dp_scale) on ``train``, select on ``val``, score ``tests``: the same protocol and returns as `fit`.
 
     Its input is what ours' head sees, with perception replaced by the truth: the push as ours
-    encodes it (`gphys_jax.model._action_fields`: gripper mask + flow in the object's crop, times
+    encodes it (`gphys_jax.kinds.ours._action_fields`: gripper mask + flow in the object's crop, times
     mc.action_gain) and, with ``occupancy``, the object's true occupancy in that crop (the examples'
     'occ' u8[E, S, S, S]) as one more channel, in place of the scene memory. So 'occupancy' is ours
     with perfect perception, and 'head' is ours with none (it knows only the push relative to the object).
@@ -395,7 +397,8 @@ def fit_head(train: dict, val: dict, tests: dict, occupancy: bool, mc, steps: in
 
     from gphys_jax import model as M
     from gphys_jax import nets
-    from gphys_jax.model import _action_fields, push_vector as push_numbers
+    from gphys_jax.kinds.frames import push_vector as push_numbers
+    from gphys_jax.kinds.ours import _action_fields
 
     net = nets.DynamicsHead(mc.dyn_channels, mc.dyn_strides, mc.dyn_hidden, mc.dp_scale, fc_norm=mc.dyn_fc_norm)
     S = mc.crop_size

@@ -65,8 +65,8 @@ def probe(params, ds, num_views: int, seed: int, max_trajectories: int = 0, batc
     kind ('ours', 'ours-depth'); ds: envs.dataset.Dataset (a test split)."""
     from experiments.evaluate import initial_observation
     from gphys_jax import geometry as geo
-    from gphys_jax.unroll import rollout_mode
-    if rollout_mode(params.config.kind) != "features":
+    from gphys_jax.model import kind_of
+    if kind_of(params.config).rollout_mode != "features":
         raise ConfigError(f"probe_unroll needs a 3D feature model ('ours', 'ours-depth'), got {params.config.kind!r}")
     n = ds.n_trajectories if not max_trajectories else min(max_trajectories, ds.n_trajectories)
     T = ds.n_steps

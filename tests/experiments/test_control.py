@@ -205,6 +205,8 @@ def test_reproduce_push_frame_overrides_build_the_models():
     from experiments import reproduce, train
     sc = reproduce.SCALES["paper"]
     flags = ("dyn_push_frame", "xyz_push_frame", "mv_push_frame")
+    frame = {"ours": "dyn_push_frame", "ours-depth": "dyn_push_frame", "xyz": "xyz_push_frame",
+             "2d-multiview": "mv_push_frame"}        # each kind's `push_frame_field`
     for kind in reproduce.MODELS:
         for world in (False, True):
             ov = reproduce._model_overrides("/tmp/r", sc, 1, kind, world)
@@ -212,7 +214,7 @@ def test_reproduce_push_frame_overrides_build_the_models():
             mc = train.build_model_config(config)
             assert mc.kind == kind
             for f in flags:
-                assert getattr(mc, f) == (not (world and f == reproduce.FRAME_FLAG[kind])), (kind, world, f)
+                assert getattr(mc, f) == (not (world and f == frame[kind])), (kind, world, f)
     names = [v for v, _, _ in reproduce.variants(sc)]
     assert sorted(set(names)) == sorted(list(reproduce.MODELS) + [f"{k}_world" for k in reproduce.WORLD_KINDS])
     assert len(names) == len(set(names)) * int(sc["seeds"])

@@ -1,4 +1,4 @@
-"""Tests for gphys_jax.baselines ('2d-multiview'): patch extraction centres the object's projected
+"""Tests for gphys_jax.kinds.multiview ('2d-multiview'): patch extraction centres the object's projected
 pixel (checked against a numpy pinhole projection), view-slot filling, packing round trip, one train
 step that changes the parameters, and that every kind is reachable from the training CLI's config."""
 import jax
@@ -6,9 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gphys_jax import baselines as B
 from gphys_jax import geometry as geo
 from gphys_jax import model as M
+from gphys_jax.kinds import multiview as B
 
 GRID = geo.GridSpec((-0.32, -0.32, -0.02), (0.32, 0.32, 0.14), (16, 16, 4))
 H = W = 64

@@ -10,7 +10,8 @@ import pytest
 from gphys_jax import action as A
 from gphys_jax import geometry as geo
 from gphys_jax import model as M
-
+from gphys_jax.kinds.core import crop_scaled
+from gphys_jax.kinds.ours import GeometryAwareNet
 
 
 @pytest.fixture(scope="module")
@@ -151,12 +152,12 @@ def test_crop_scaled_matches_geometry_crop():
     grid = geo.GridSpec((-0.32, -0.32, -0.02), (0.32, 0.32, 0.14), (32, 32, 8))
     vol = jax.random.normal(jax.random.PRNGKey(0), (32, 32, 8, 3))
     c = jnp.array([0.013, -0.05, 0.04])
-    a = M._crop_scaled(vol, grid, c, 6, 1.0)
+    a = crop_scaled(vol, grid, c, 6, 1.0)
     pts = A.crop_points(c, 6, grid.voxel_size, 1.0)
     b = geo.trilinear(vol, geo.world_to_voxel(grid, pts))
     np.testing.assert_allclose(a, b, atol=1e-5)
-    s2 = M._crop_scaled(vol, grid, c, 4, 2.0)   # every other voxel of a size-7 crop at scale 1
-    s1 = M._crop_scaled(vol, grid, c, 7, 1.0)
+    s2 = crop_scaled(vol, grid, c, 4, 2.0)   # every other voxel of a size-7 crop at scale 1
+    s1 = crop_scaled(vol, grid, c, 7, 1.0)
     np.testing.assert_allclose(s2, s1[::2, ::2, ::2], atol=1e-5)
 
 
@@ -267,7 +268,7 @@ def test_memory_is_consistent_across_camera_subsets(ds, params):
     assert occ.sum() >= 2
     ours = _centered_cos(mA[occ], mB[occ], mA.reshape(-1, cfg.feat).mean(0), mB.reshape(-1, cfg.feat).mean(0))
 
-    net = M.GeometryAwareNet(cfg)
+    net = GeometryAwareNet(cfg)
     H, W = cfg.image_hw
 
     pts = np.asarray(cfg.grid.centres())[occ]                                # occupied voxel centres
@@ -451,3 +452,23 @@ def test_mask_input_option_adds_the_detectors_mask_as_a_channel(ds, params):
     assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g["agg3d"])) > 0.0   # M still learns from it
     dp = M.predict(mi, jax.tree.map(lambda x: x[0], st1), act[0])[0]
     assert bool(jnp.all(jnp.isfinite(dp)))
+
+
+def test_kinds_declare_what_they_have():
+    """Each kind says what it has, and callers ask it instead of naming kinds. The table is the paper's
+    models: ours and ours-depth unroll on 3D crops with a detector and view prediction, from RGB-D or depth;
+    the two baselines feed poses back and read the objects' poses from the observation."""
+    want = {"ours": ("features", True, True, False, "rgbd", "dyn_push_frame"),
+            "ours-depth": ("features", True, True, False, "depth", "dyn_push_frame"),
+            "xyz": ("poses", False, False, True, "poses", "xyz_push_frame"),
+            "2d-multiview": ("poses", False, False, True, "rgbd", "mv_push_frame")}
+    for name, w in want.items():
+        k = M.kind_of(name)
+        assert (k.rollout_mode, k.has_detector, k.has_view_prediction, k.needs_object_poses, k.input,
+                k.push_frame_field) == w, name
+        assert k.push_frame_field in {f.name for f in __import__("dataclasses").fields(M.ModelConfig)}
+    assert M.kind_of(M.ModelConfig(kind="xyz")) is M.MODEL_KINDS["xyz"]
+    with pytest.raises(ValueError, match="unknown model kind 'nope'"):
+        M.kind_of("nope")
+    with pytest.raises(ValueError, match="rollout_mode"):
+        M.ModelKind(*[None] * 4, (), rollout_mode="pixels")

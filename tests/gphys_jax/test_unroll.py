@@ -11,6 +11,7 @@ import pytest
 from gphys_jax import geometry as geo
 from gphys_jax import model as M
 from gphys_jax import unroll as R
+from gphys_jax.kinds.core import mask_invalid
 
 _next_crops = jax.jit(R.next_crops)
 
@@ -31,7 +32,7 @@ def _fake_predict(variables, cfg, state, action):
     feat = jnp.mean(state.crops, axis=(2, 3, 4, 5))                           # [B, O]
     dp = jnp.concatenate([p["gain"] * d[:, None, :] + 0.01 * feat[..., None], jnp.zeros((B, Ob, 1))], -1)
     dq = geo.quat_from_yaw(p["yaw"] * action[:, None, 0] + 0.0 * feat)
-    return M._mask_invalid(dp, dq, state.valid)
+    return mask_invalid(dp, dq, state.valid)
 
 
 def _const_predict(variables, cfg, state, action):
@@ -41,20 +42,16 @@ def _const_predict(variables, cfg, state, action):
 
 
 _none = lambda *a, **k: (_ for _ in ()).throw(NotImplementedError)
-M.register_kind("_test_fake", M.ModelKind(_fake_init, _none, _fake_predict, lambda *a: {}, ()))
-M.register_kind("_test_const", M.ModelKind(_fake_init, _none, _const_predict, lambda *a: {}, ()))
-M.register_kind("_test_const_pose", M.ModelKind(_fake_init, _none, _const_predict, lambda *a: {}, ()))
-R.register_rollout_mode("_test_fake", "features")
-R.register_rollout_mode("_test_const", "features")
-R.register_rollout_mode("_test_const_pose", "poses")
+M.register_kind("_test_fake", M.ModelKind(_fake_init, _none, _fake_predict, lambda *a: {}, (), rollout_mode="features"))
+M.register_kind("_test_const", M.ModelKind(_fake_init, _none, _const_predict, lambda *a: {}, (), rollout_mode="features"))
+M.register_kind("_test_const_pose", M.ModelKind(_fake_init, _none, _const_predict, lambda *a: {}, (), rollout_mode="poses"))
 _TEST_KINDS = ("_test_fake", "_test_const", "_test_const_pose")
 
 
 def teardown_module():
-    """Leave the registries as other test modules expect them."""
+    """Leave the registry as other test modules expect it."""
     for k in _TEST_KINDS:
         M.MODEL_KINDS.pop(k, None)
-        R.ROLLOUT_MODES.pop(k, None)
 
 
 def _state(seed=0, valid=(True, True)):
@@ -413,8 +410,8 @@ def test_compose_dtype_compute_composes_a_bf16_models_crops_in_bf16(monkeypatch)
         seen.append(state.crops.dtype)
         return _fake_predict(variables, cfg, state, action)
 
-    monkeypatch.setitem(M.MODEL_KINDS, "_test_spy", M.ModelKind(_fake_init, _none, spy, lambda *a: {}, ()))
-    monkeypatch.setitem(R.ROLLOUT_MODES, "_test_spy", "features")
+    monkeypatch.setitem(M.MODEL_KINDS, "_test_spy", M.ModelKind(_fake_init, _none, spy, lambda *a: {}, (),
+                                                                 rollout_mode="features"))
     p32 = _params("_test_spy", gain=0.5, yaw=0.3)
     p16 = p32.with_config(compute_dtype="bfloat16")
     st = _state(7)

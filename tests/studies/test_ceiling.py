@@ -110,12 +110,12 @@ def test_the_study_runs_caches_and_refuses_another_config(tmp_path):
 
 def test_occupancy_crop_sits_where_ours_crops_the_scene_grid():
     """`occupancy_crops` against an independent route: the object's occupancy on the 1 cm scene grid,
-    cropped by ours' own crop (`model._crop_scaled`, trilinear at 1.5 cm)."""
+    cropped by ours' own crop (`kinds.core.crop_scaled`, trilinear at 1.5 cm)."""
     import jax.numpy as jnp
 
     from envs import objects as O
     from gphys_jax import geometry as geo
-    from gphys_jax.model import _crop_scaled
+    from gphys_jax.kinds.core import crop_scaled as _crop_scaled
 
     g = geo.DEFAULT_GRID
     names = O.OBJECT_NAMES

@@ -1,4 +1,4 @@
-"""The '2d-multiview' baseline of the paper (section 4, ii), registered into `gphys_jax.model.MODEL_KINDS`.
+"""The kind '2d-multiview': the paper's image-patch baseline (section 4, ii).
 
 Object-centred 2D image patches, one per view: the object's centre is projected with each view's K and
 T_wc and a P x P patch of RGB-D (P = H / 4: 32 at 128^2, 16 at 64^2, at the image's own pixel
@@ -23,17 +23,19 @@ model can only see its initial images: `gphys_jax.rollout` feeds the predicted p
 patches are re-projected at the predicted position from the t = 0 images (the object is not moved
 in them: that is what a 2D patch model without a renderer can do).
 
-Normalisation: `config.norm` 'group' or 'none'; 'batch' is mapped to 'group' (the registry's predict
-has no training flag, so batch statistics would never be updated).
+Normalisation: `config.norm` 'group' or 'none'; 'batch' is mapped to 'group' (a kind's predict has
+no training flag, so batch statistics would never be updated). It has no detector (`boxes='detected'`
+takes a detector's centres as `obj_pos`: `needs_object_poses`) and no view decoder.
 """
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
-from . import geometry as geo
-from . import model as M
-from . import nets
+from .. import geometry as geo
+from .. import nets
+from .core import ModelConfig, ModelKind, SceneState, apply_module, mask_invalid, obs_radius, register_kind, to_float_rgb
+from .frames import from_push_frame, push_frame
 
 Array = jax.Array
 
@@ -44,7 +46,7 @@ MV_VIEWS = 3          # view slots of the dense layer (the paper trains with thr
 _CAM = 26             # packed floats per view before the image: K 9, T_wc 16, view_valid 1
 
 
-def patch_size(cfg: M.ModelConfig) -> int:
+def patch_size(cfg: ModelConfig) -> int:
     """P: 32 at 128x128 input, scaled with the image height (at least 16, so the CNN's /16 leaves 1x1)."""
     return max(16, int(cfg.image_hw[0]) // 4)
 
@@ -92,7 +94,7 @@ def view_slots(view_valid: Array, n_slots: int = MV_VIEWS) -> Array:
     return order[jnp.arange(n_slots) % n] if V else jnp.zeros((n_slots,), jnp.int32)
 
 
-def _net(cfg: M.ModelConfig) -> nets.MultiView2DNet:
+def _net(cfg: ModelConfig) -> nets.MultiView2DNet:
     norm = "group" if cfg.norm == "batch" else cfg.norm
     return nets.MultiView2DNet(hidden=cfg.dyn_hidden, dp_scale=cfg.dp_scale, norm=norm)
 
@@ -107,7 +109,7 @@ def _perceive(variables, cfg, obs, train=False, boxes=None):
     boxes = cfg.boxes if boxes is None else boxes
     depth = jnp.asarray(obs["depth"], jnp.float32)
     B, V = depth.shape[:2]
-    rgb = M._to_float_rgb(obs["rgb"])
+    rgb = to_float_rgb(obs["rgb"])
     vv = jnp.asarray(obs.get("view_valid", jnp.ones((B, V), bool)), bool)
     K = jnp.asarray(obs["K"], jnp.float32)
     T = jnp.asarray(obs["T_wc"], jnp.float32)
@@ -115,8 +117,8 @@ def _perceive(variables, cfg, obs, train=False, boxes=None):
     quat = jnp.asarray(obs["obj_quat"], jnp.float32)    # centres as obj_pos, experiments.evaluate does)
     valid = jnp.asarray(obs["obj_valid"], bool)
     mem = pack_views(rgb, depth, K, T, vv)
-    st = M.SceneState(mem, pos, quat, valid, jnp.zeros((B, pos.shape[1], 1, 1, 1, 1)),
-                      jnp.zeros((B, pos.shape[1], 1, 1, 1)), cfg.grid, cfg.crop_scale, M.obs_radius(obs))
+    st = SceneState(mem, pos, quat, valid, jnp.zeros((B, pos.shape[1], 1, 1, 1, 1)),
+                      jnp.zeros((B, pos.shape[1], 1, 1, 1)), cfg.grid, cfg.crop_scale, obs_radius(obs))
     st = st.replace(crops=_patches(cfg, st))
     return st, {}, None
 
@@ -162,18 +164,19 @@ def _predict(variables, cfg, state, action):
         # The scene turned about each object's vertical axis so that its push runs along +x: the same
         # images, seen by cameras turned by minus the push's yaw (exact: physics on a level table is
         # the same under any yaw), the push turned likewise, the motion turned back.
-        yaw, action = M.push_frame(state.pos, action)                   # f32[B], f32[B, O, 4]
+        yaw, action = push_frame(state.pos, action)                   # f32[B], f32[B, O, 4]
         ctr = jnp.broadcast_to(state.pos[:, :, None], (B, O, MV_VIEWS, 3))
         poses = turn_poses(poses, ctr, jnp.broadcast_to(-yaw[:, None, None], (B, O, MV_VIEWS)))
     a = action if action.ndim == 3 else action[:, None, :]
     rel_a = 10.0 * (a - jnp.concatenate([xy, xy], -1))                  # [B, O, 4], decimetres
-    (dp, dq), _ = M._apply(_net(cfg), variables, cfg, patches.reshape(B * O, MV_VIEWS, P, P, 4).astype(cfg.dtype),
+    (dp, dq), _ = apply_module(_net(cfg), variables, cfg, patches.reshape(B * O, MV_VIEWS, P, P, 4).astype(cfg.dtype),
                            rel_a.reshape(B * O, 4), poses.reshape(B * O, MV_VIEWS, 4, 4))
     dp, dq = dp.reshape(B, O, 3).astype(jnp.float32), dq.reshape(B, O, 4).astype(jnp.float32)
     if cfg.mv_push_frame:
-        dp, dq = M.from_push_frame(dp, dq, yaw[:, None])
-    return M._mask_invalid(dp, dq, state.valid)
+        dp, dq = from_push_frame(dp, dq, yaw[:, None])
+    return mask_invalid(dp, dq, state.valid)
 
 
-MultiViewKind = M.ModelKind(_init, _perceive, _predict, lambda cfg, aux, batch: {}, ("rgb", "depth", "K", "T_wc"))
-M.register_kind("2d-multiview", MultiViewKind)
+MultiViewKind = ModelKind(_init, _perceive, _predict, lambda cfg, aux, batch: {}, ("rgb", "depth", "K", "T_wc"),
+                          rollout_mode="poses", needs_object_poses=True, push_frame_field="mv_push_frame")
+register_kind("2d-multiview", MultiViewKind)
