@@ -12,6 +12,8 @@ from typing import Optional, Sequence
 import jax
 import jax.numpy as jnp
 
+from . import geometry as geo
+
 Array = jax.Array
 
 __all__ = [
@@ -38,10 +40,6 @@ def _safe_norm(x: Array, axis: int = -1) -> Array:
     n2 = jnp.sum(x * x, axis=axis)
     pos = n2 > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
-
-
-def _unit(q: Array) -> Array:
-    return q * jax.lax.rsqrt(jnp.sum(q * q, axis=-1, keepdims=True) + 1e-12)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -82,15 +80,9 @@ def translation_error_mm(dp_pred: Array, dp_true: Array, valid: Optional[Array] 
 
 def rotation_error_deg(q_pred: Array, q_true: Array, valid: Optional[Array] = None,
                        reduce: bool = True) -> Array:
-    """Sign-invariant angle between rotations in degrees, 2 * acos(|<q1, q2>|). f32[..., 4] -> f32[] (mean).
-
-    Computed as 4 * atan2(||q1 - s q2||, ||q1 + s q2||) with s = sign(<q1, q2>) (accurate near 0
-    and 180 degrees, finite gradients); inputs are normalised first.
-    """
-    a, b = _unit(q_pred), _unit(q_true)
-    s = jnp.where(jnp.sum(a * b, axis=-1, keepdims=True) < 0, -1.0, 1.0)
-    ang = 4.0 * jnp.arctan2(_safe_norm(a - s * b), _safe_norm(a + s * b))
-    return _reduce(jnp.degrees(ang), valid, reduce)
+    """Sign-invariant angle between rotations in degrees (`geometry.quat_angle_deg`, traced: finite
+    gradients), mean over valid entries. f32[..., 4] x2 -> f32[] (f32[...] with reduce=False)."""
+    return _reduce(geo.quat_angle_deg(jnp.asarray(q_true), jnp.asarray(q_pred)), valid, reduce)
 
 
 # ----------------------------------------------------------------------------------------------

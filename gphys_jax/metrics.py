@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 
+from .geometry import quat_angle_deg
+
 __all__ = ["translation_error_mm", "rotation_error_deg", "summarize", "mean_std_ci", "multistep_errors",
            "displacement_gain", "format_cell", "detection_metrics"]
 
@@ -29,19 +31,10 @@ def translation_error_mm(p_pred, p_true) -> np.ndarray:
 def rotation_error_deg(q_pred, q_true) -> np.ndarray:
     """Geodesic angle between rotations in degrees, in [0, 180]; q and -q are the same rotation.
 
-    f[..., 4] (wxyz, normalised here) x2 -> f64[...]. Angle of r = q_true^-1 q_pred as
-    2 atan2(|r_xyz|, |r_w|), accurate for small angles.
+    f[..., 4] (wxyz, normalised here) x2 -> f64[...]: `geometry.quat_angle_deg(q_true, q_pred)` in float64,
+    the angle of r = q_true^-1 q_pred as 2 atan2(|r_xyz|, |r_w|), accurate for small angles.
     """
-    a = np.asarray(q_pred, np.float64)
-    b = np.asarray(q_true, np.float64)
-    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-300)
-    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-300)
-    # r = conj(b) * a
-    bw, bv = b[..., :1], -b[..., 1:]
-    aw, av = a[..., :1], a[..., 1:]
-    rw = bw * aw - np.sum(bv * av, axis=-1, keepdims=True)
-    rv = bw * av + aw * bv + np.cross(bv, av)
-    return np.degrees(2.0 * np.arctan2(np.linalg.norm(rv, axis=-1), np.abs(rw[..., 0])))
+    return quat_angle_deg(np.asarray(q_true, np.float64), np.asarray(q_pred, np.float64))
 
 
 def mean_std_ci(x) -> tuple[float, float, float]:

@@ -173,12 +173,36 @@ def quat_relative(q0, q1):
 
 
 def quat_angle_deg(q0, q1):
-    """Geodesic angle between two rotations in degrees, in [0, 180], sign-invariant. f32[..., 4] x2 -> f32[...]."""
+    """The rotation error, the one function every rotation error of the project calls: the geodesic angle
+    between rotations q0 and q1 in degrees, in [0, 180], sign-invariant (q and -q are one rotation).
+    f[..., 4] x2 (wxyz, normalised here) -> f[...].
+
+    The angle of r = conj(q0) q1 as 2 atan2(|r_xyz|, |r_w|): accurate near 0 and 180 degrees, with finite
+    gradients at 0. NumPy arrays (or lists) are computed with NumPy in float64, the precision the reported
+    errors keep (`gphys_jax.metrics.rotation_error_deg`); JAX arrays (also under jit, vmap and grad) with
+    jax.numpy in their floating dtype (at least float32).
+    """
     _maybe_check(q0, q1)
-    d = quat_mul(q1, quat_conj(q0))
-    # sqrt with a floor keeps the gradient finite at zero angle (used in losses)
-    s = jnp.sqrt(jnp.maximum(jnp.sum(d[..., 1:] ** 2, axis=-1), 1e-30))
-    return jnp.degrees(2.0 * jnp.arctan2(s, jnp.abs(d[..., 0])))
+    if isinstance(q0, jax.Array) or isinstance(q1, jax.Array):
+        xp = jnp
+        b, a = (jnp.asarray(q, jnp.promote_types(jnp.asarray(q).dtype, jnp.float32)) for q in (q0, q1))
+    else:
+        xp = np
+        b, a = np.asarray(q0, np.float64), np.asarray(q1, np.float64)
+    a = a / xp.maximum(_norm(a, xp)[..., None], 1e-300)
+    b = b / xp.maximum(_norm(b, xp)[..., None], 1e-300)
+    bw, bv = b[..., :1], -b[..., 1:]                           # conj(q0)
+    aw, av = a[..., :1], a[..., 1:]
+    rw = bw * aw - xp.sum(bv * av, axis=-1, keepdims=True)
+    rv = bw * av + aw * bv + xp.cross(bv, av)
+    return xp.degrees(2.0 * xp.arctan2(_norm(rv, xp), xp.abs(rw[..., 0])))
+
+
+def _norm(x, xp):
+    """||x|| over the last axis, with a finite gradient (0) at x = 0 under jax.grad."""
+    n2 = xp.sum(x * x, axis=-1)
+    pos = n2 > 0
+    return xp.where(pos, xp.sqrt(xp.where(pos, n2, 1.0)), 0.0)
 
 
 def compose_motion(p, q, dp, dq):
