@@ -106,8 +106,8 @@ def main():
         print(f"{r['case']:<16}{r['shape']:<36}{r['dtype']:<10}{r['ms']:>10.3f}{r['bytes'] / 1e6:>12.1f}{r['gbps']:>10.1f}"
               f"{r['min_bytes'] / 1e6:>10.1f}{r['min_gbps']:>10.1f}")
     if args.out:
-        from envs.generate import _write_json_atomic   # `complete`: experiments.reproduce skips it
-        _write_json_atomic(args.out, dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__, n=n,
+        from envs.fileio import write_json_atomic   # `complete`: experiments.reproduce skips it
+        write_json_atomic(args.out, dict(device=dev.device_kind, platform=dev.platform, jax=jax.__version__, n=n,
                                           small=args.small, results=rows, complete=True))
 
 

@@ -23,6 +23,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from envs import generate  # noqa: E402
 from envs.cli import load_config_file  # noqa: E402
 from envs.dataset import Dataset  # noqa: E402
+from envs.fileio import write_json_atomic  # noqa: E402
 
 
 def make_fake(out: str, n: int, shard_size: int, seed: int = 0) -> None:
@@ -56,7 +57,7 @@ def make_fake(out: str, n: int, shard_size: int, seed: int = 0) -> None:
                 interact=np.array(False), effector=np.array(0, np.int16))
             res.append((i, 0, a, {}))
         metas[(split, num)] = generate.write_shard(os.path.join(out, split), num, ind, res)
-    generate._write_json_atomic(os.path.join(out, "manifest.json"),
+    write_json_atomic(os.path.join(out, "manifest.json"),
                                 generate._manifest(cfg, metas, complete=True, extra={"fake": True}))
 
 

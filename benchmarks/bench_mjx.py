@@ -29,7 +29,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import numpy as np  # noqa: E402
 
-from envs.generate import _write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
+from envs.fileio import write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
 
 _WORKER = {}
 
@@ -145,7 +145,7 @@ def main(argv=None):
             rows.append(row)
             print(f"B={B}: compile {compile_s:.1f}s, MJX {row['mjx_pushes_per_s']:.1f} pushes/s, "
                   f"MuJoCo C x{args.procs} {row['cpu_pushes_per_s']:.1f} pushes/s", flush=True)
-            _write_json_atomic(args.out, dict(info=info, rows=rows, complete=False))   # after every batch: a cut run keeps these
+            write_json_atomic(args.out, dict(info=info, rows=rows, complete=False))   # after every batch: a cut run keeps these
 
     hdr = (f"{'batch':>6} {'compile s':>9} {'MJX push/s':>11} {'MJX step/s':>11} {'C push/s':>9} "
            f"{'MJX/C':>6} {'err mm med/max':>15} {'yaw deg med/max':>16}")
@@ -154,7 +154,7 @@ def main(argv=None):
         print(f"{r['batch']:>6} {r['compile_s']:>9.1f} {r['mjx_pushes_per_s']:>11.1f} {r['mjx_steps_per_s']:>11.0f} "
               f"{r['cpu_pushes_per_s']:>9.1f} {r['speedup']:>6.2f} "
               f"{r['err_mm_median']:>7.2f}/{r['err_mm_max']:<7.2f} {r['yaw_deg_median']:>7.2f}/{r['yaw_deg_max']:<7.2f}")
-    _write_json_atomic(args.out, dict(info=info, rows=rows, complete=True))   # `complete`: reproduce skips it
+    write_json_atomic(args.out, dict(info=info, rows=rows, complete=True))   # `complete`: reproduce skips it
     print(f"wrote {args.out}")
 
 

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.generate import _write_json_atomic  # atomic: a killed run never leaves a truncated file
+from envs.fileio import write_json_atomic  # atomic: a killed run never leaves a truncated file
 from gphys_jax import mpc
 
 
@@ -159,14 +159,14 @@ def main():
                 print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)
                 if args.out:   # after every row: a run cut off by a time limit keeps what it measured
-                    _write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows, complete=False))
+                    write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows, complete=False))
     print("\n| model | method | N | H | chunk | plan ms (median) | perceive ms |\n|---|---|---|---|---|---|---|")
     for r in rows:
         pm = "-" if r["perceive_ms"] is None else f"{r['perceive_ms']:.1f}"
         print(f"| {r['model']} | {r['method']} | {r['N']} | {r['H']} | {r['rollout_chunk']} | {r['plan_ms']:.2f} "
               f"| {pm} |")
     if args.out:
-        _write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows, complete=True))
+        write_json_atomic(args.out, dict(device=dev, small=args.small, rows=rows, complete=True))
 
 
 if __name__ == "__main__":

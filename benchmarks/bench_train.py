@@ -37,7 +37,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from envs.generate import _write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
+from envs.fileio import write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
 
 
 def parse_args(argv=None):
@@ -256,7 +256,7 @@ def main(argv=None):
                       + (f", eval {r['eval_examples_per_s']:.1f} ex/s" if "eval_examples_per_s" in r else ""))
             res["rows"].append(r)
             if args.out:   # after every row, `complete` false: a run cut by a time limit keeps these; reproduce reruns it
-                _write_json_atomic(args.out, dict(res, complete=False))
+                write_json_atomic(args.out, dict(res, complete=False))
     print()
     hdr = f"{'kind':<14} {'prec':<5} {'batch':>5} {'unroll':>6} {'params':>10} {'step ms':>9} {'pipe ms':>9} {'ex/s':>9}"
     if args.data:
@@ -278,7 +278,7 @@ def main(argv=None):
     for k, why in res["skipped"].items():
         print(f"{k:<14} skipped: {why}")
     if args.out:
-        _write_json_atomic(args.out, dict(res, complete=True))
+        write_json_atomic(args.out, dict(res, complete=True))
         print(f"wrote {args.out}")
     return res
 

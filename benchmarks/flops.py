@@ -427,7 +427,7 @@ def main(argv=None):
         os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax
     from envs.cli import ConfigError, apply_override, load_config_file
-    from envs.generate import _write_json_atomic
+    from envs.fileio import write_json_atomic
     from gphys_jax.model import MODEL_KINDS
 
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -466,7 +466,7 @@ def main(argv=None):
                         print(f"  {row['module']:<16} {row['phase']:<5} {row['n_ops']:>6} ops "
                               f"{row['flops'] / 1e9:>10.1f} GFLOP {row['bytes'] / 1e9:>8.2f} GB")
         if args.out:
-            _write_json_atomic(args.out, dict(res, complete=True))
+            write_json_atomic(args.out, dict(res, complete=True))
             print(f"\nwrote {args.out}")
         return res
     for kind in [k for k in args.kinds.split(",") if k]:
@@ -495,9 +495,9 @@ def main(argv=None):
                     print(f"  {row['module']:<28} {row['phase']:<5} {row['n_kernels']:>7} {row['bytes'] / B / 1e6:>9.1f} "
                           f"{row['bytes'] / fu['fused_bytes']:>6.1%}")
             if args.out:   # after every row, `complete` false until the end (reproduce reruns an unfinished one)
-                _write_json_atomic(args.out, dict(res, complete=False))
+                write_json_atomic(args.out, dict(res, complete=False))
     if args.out:
-        _write_json_atomic(args.out, dict(res, complete=True))
+        write_json_atomic(args.out, dict(res, complete=True))
         print(f"\nwrote {args.out}")
     return res
 

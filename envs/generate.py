@@ -46,6 +46,7 @@ import numpy as np  # noqa: E402
 
 from envs import cli  # noqa: E402
 from envs.cli import ConfigError, check_range  # noqa: E402
+from envs.fileio import write_json_atomic  # noqa: E402
 
 FORMAT = "gphys-push-v1"
 SPLITS = ("train", "test")
@@ -263,18 +264,6 @@ def sha256_file(path: str, bufsize: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
-def _write_json_atomic(path: str, obj) -> None:
-    """JSON to `path` (its folder made if missing) atomically: a run killed mid-write leaves the
-    previous file, never a truncated one."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def shard_stats(arrs: dict, attempts, rejects: collections.Counter) -> dict:
     return {
         "n": int(arrs["action"].shape[0]),
@@ -312,7 +301,7 @@ def write_shard(split_dir: str, number: int, indices, results: list, final_name:
                              "bytes": os.path.getsize(p)}
     meta = {"format": FORMAT, "name": name, "indices": [int(i) for i in indices], "files": files,
             "stats": shard_stats(arrs, arrs["attempt"], rej)}
-    _write_json_atomic(os.path.join(tmp, "meta.json"), meta)
+    write_json_atomic(os.path.join(tmp, "meta.json"), meta)
     fd = os.open(tmp, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -437,7 +426,7 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
     n_skip = len(plan) - len(todo)
     if n_skip:
         log(f"resume: {n_skip} of {len(plan)} shards already complete")
-    _write_json_atomic(mpath, _manifest(cfg, metas, complete=False, extra={"objects": objects_entry}))
+    write_json_atomic(mpath, _manifest(cfg, metas, complete=False, extra={"objects": objects_entry}))
 
     owner = {}
     for split, num, ind in todo:
@@ -471,7 +460,7 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
                 results = [buf[(split, num)][j] for j in ind]
                 del buf[(split, num)]
                 metas[(split, num)] = write_shard(os.path.join(out, split), num, ind, results)
-                _write_json_atomic(mpath, _manifest(cfg, metas, complete=False, extra={"objects": objects_entry}))
+                write_json_atomic(mpath, _manifest(cfg, metas, complete=False, extra={"objects": objects_entry}))
     finally:
         if bar is not None:
             bar.close()
@@ -483,7 +472,7 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
                                                       "last_run": {"wall_s": wall, "workers": int(workers),
                                                                    "generated_shards": len(todo),
                                                                    "skipped_shards": n_skip}})
-    _write_json_atomic(mpath, man)
+    write_json_atomic(mpath, man)
     return man
 
 

@@ -68,6 +68,7 @@ import trimesh  # noqa: E402
 
 from envs import objects as _objects  # noqa: E402
 from envs.dataset import file_sha256  # noqa: E402
+from envs.fileio import write_json_atomic  # noqa: E402
 
 __all__ = [
     "MESH_EXTENSIONS", "SIDECAR_KEYS", "UNITS", "MAX_EXTENT_XY", "MAX_HEIGHT", "MIN_EXTENT", "MAX_PIECES",
@@ -464,13 +465,6 @@ def _load_pieces(path: str):
     return out
 
 
-def _write_json(path: str, obj) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-    os.replace(tmp, path)
-
-
 # ----------------------------------------------------------------------------------------------
 # one object
 # ----------------------------------------------------------------------------------------------
@@ -705,7 +699,7 @@ def _import_and_check(path, opts, cache, file_hash, check):
         if res is None:
             fails, metrics = check_asset(asset)
             res = {"failures": fails, "metrics": metrics}
-            _write_json(cpath, res)
+            write_json_atomic(cpath, res)
         report["check"] = res
         if res["failures"]:
             raise ImportFailure(asset.name, "; ".join(res["failures"]))
@@ -816,7 +810,7 @@ def write_example_folder(folder: str) -> list[str]:
         out.append(path)
         if sidecar:
             side = os.path.splitext(path)[0] + ".json"
-            _write_json(side, sidecar)
+            write_json_atomic(side, sidecar)
             out.append(side)
 
     put(_objects.get_object("mug2").visual, "mug.obj")

@@ -198,9 +198,9 @@ def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | No
     tar parts of at most `part_mib` MiB plus a NAME.parts.json manifest; returns the paths written."""
     import hashlib
     import io
-    import json
     import tarfile
     from envs.cli import ConfigError
+    from envs.fileio import write_json_atomic
     workdir = os.path.abspath(workdir)
     latest = _latest_step_dir(os.path.join(workdir, "checkpoints"))
     if latest is None:
@@ -227,9 +227,7 @@ def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | No
         parts.append({"file": os.path.basename(p), "bytes": len(chunk), "sha256": hashlib.sha256(chunk).hexdigest()})
         paths.append(p)
     man = os.path.join(dest, f"{name}.parts.json")
-    with open(man + ".tmp", "w") as f:
-        json.dump({"name": name, "bytes": len(data), "parts": parts}, f, indent=1)
-    os.replace(man + ".tmp", man)
+    write_json_atomic(man, {"name": name, "bytes": len(data), "parts": parts}, sort_keys=False)
     return paths + [man]
 
 

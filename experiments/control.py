@@ -75,6 +75,7 @@ import numpy as np  # noqa: E402
 
 from envs import arm as _arm  # noqa: E402
 from envs import cli  # noqa: E402
+from envs.fileio import write_json_atomic  # noqa: E402
 from envs import push as _push  # noqa: E402
 from envs import scene as _scene  # noqa: E402
 from gphys_jax import mpc  # noqa: E402
@@ -942,16 +943,10 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
             eps.append(run_episode(cfg, ep, model, vd))
             res["episodes"][name] = eps
             res["aggregate"][name] = _aggregate(eps)
-            _write_json(os.path.join(out, "results.json"), res)   # after every episode: a killed run keeps them
+            write_json_atomic(os.path.join(out, "results.json"), res, sort_keys=False)   # after every episode: a killed run keeps them
     res["complete"] = True
-    _write_json(os.path.join(out, "results.json"), res)
+    write_json_atomic(os.path.join(out, "results.json"), res, sort_keys=False)
     return res
-
-
-def _write_json(path: str, obj) -> None:
-    with open(path + ".tmp", "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(path + ".tmp", path)
 
 
 def merge_results(parts: list[dict], out: str) -> dict:

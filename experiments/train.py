@@ -28,6 +28,7 @@ import numpy as np
 
 from envs import cli
 from envs.cli import ConfigError
+from envs.fileio import write_json_atomic, write_text_atomic
 
 __all__ = ["build_model_config", "build_train_config", "ensure_dataset", "open_datasets", "evaluate",
            "train", "main", "TrainingDiverged"]
@@ -283,10 +284,7 @@ def _select(sel: dict, step: int, trans_mm: float, rot_deg: float) -> bool:
 
 
 def _save_selection(workdir: str, sel: dict) -> None:
-    path = os.path.join(workdir, "selection.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(sel, f, indent=1)
-    os.replace(path + ".tmp", path)
+    write_json_atomic(os.path.join(workdir, "selection.json"), sel, sort_keys=False)
 
 
 def make_mesh(config):
@@ -319,10 +317,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     mesh = make_mesh(config)
     train_ds, test_ds = open_datasets(config)
     os.makedirs(workdir, exist_ok=True)
-    cfg_path = os.path.join(workdir, "config.json")
-    with open(cfg_path + ".tmp", "w") as f:
-        f.write(config.to_json(indent=2))
-    os.replace(cfg_path + ".tmp", cfg_path)
+    write_text_atomic(os.path.join(workdir, "config.json"), config.to_json(indent=2))
 
     state = train_lib.create_train_state(model_cfg, tcfg, int(config.seed), mesh=mesh)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), int(config.checkpoint.every), int(config.checkpoint.keep))

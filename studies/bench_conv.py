@@ -33,7 +33,7 @@ import jax.numpy as jnp
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks.bench_geometry import _time  # noqa: E402  (median seconds after compile + warm-up)
-from envs.generate import _write_json_atomic  # noqa: E402
+from envs.fileio import write_json_atomic  # noqa: E402
 from gphys_jax import nets  # noqa: E402
 
 
@@ -96,13 +96,13 @@ def run_impls(impls, cases, n, out, dev):
                 print(f"{name:36s} {jnp.dtype(dt).name:8s} {impl:5s}: {ms:9.3f} ms ({base / ms:.2f}x, "
                       f"{flop / ms / 1e9:6.1f} TFLOP/s)", flush=True)
                 if out:
-                    _write_json_atomic(out, dict(device=dev, rows=rows, complete=False))
+                    write_json_atomic(out, dict(device=dev, rows=rows, complete=False))
     print(f"\n| case | phase | dtype | impl | ms | vs {impls[0]} | TFLOP/s |\n|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['case']} | {r['phase']} | {r['dtype']} | {r['impl']} | {r['ms']:.3f} | {r['vs_first']:.2f}x "
               f"| {r['tflops']:.1f} |")
     if out:
-        _write_json_atomic(out, dict(device=dev, rows=rows, complete=True))
+        write_json_atomic(out, dict(device=dev, rows=rows, complete=True))
 
 
 def main():
@@ -149,13 +149,13 @@ def main():
                 print(f"{name:34s} {jnp.dtype(dt).name:8s} C {c_in:3d} -> {cp:3d}: {ms:9.3f} ms "
                       f"({base / ms:.2f}x)", flush=True)
                 if args.out:
-                    _write_json_atomic(args.out, dict(device=dev, rows=rows, complete=False))
+                    write_json_atomic(args.out, dict(device=dev, rows=rows, complete=False))
     print("\n| case | phase | dtype | C in | padded to | ms | speed-up |\n|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['case']} | {r['phase']} | {r['dtype']} | {r['c_in']} | {r['c_padded']} | {r['ms']:.3f} "
               f"| {r['speedup']:.2f}x |")
     if args.out:
-        _write_json_atomic(args.out, dict(device=dev, rows=rows, complete=True))
+        write_json_atomic(args.out, dict(device=dev, rows=rows, complete=True))
 
 
 if __name__ == "__main__":

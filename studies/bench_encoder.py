@@ -386,8 +386,8 @@ def main(argv=None):
         print(f"{r['framework']:<10} {r['variant']:<14} {r['precision']:<5} {r['fwd_ms']:>9.2f} "
               f"{r['fwdbwd_ms']:>11.2f} {r['examples_per_s']:>9.1f} {rs} {str(r['finite']):>7}")
     if args.out:
-        from envs.generate import _write_json_atomic
-        _write_json_atomic(args.out, dict(res, complete=True))   # `complete`: experiments.reproduce skips it
+        from envs.fileio import write_json_atomic
+        write_json_atomic(args.out, dict(res, complete=True))   # `complete`: experiments.reproduce skips it
         print(f"wrote {args.out}")
     return res
 

@@ -122,6 +122,7 @@ def simulate(cfg, n: int, sim_dir: str, workers: int = 1, progress: bool = True)
     from tqdm import tqdm
 
     from envs import generate as G
+    from envs.fileio import write_json_atomic
 
     os.makedirs(sim_dir, exist_ok=True)
     meta_path = os.path.join(sim_dir, "meta.json")
@@ -132,7 +133,7 @@ def simulate(cfg, n: int, sim_dir: str, workers: int = 1, progress: bool = True)
         if not G._same_config(old["config"], cj):
             raise ValueError(f"{meta_path}: a simulation of another config is cached here; use another --out")
     else:
-        G._write_json_atomic(meta_path, {"config": cj, "code_version": G.code_version()})
+        write_json_atomic(meta_path, {"config": cj, "code_version": G.code_version()})
     todo = [i for i in range(n) if not os.path.isfile(_traj_path(sim_dir, i))]
     jobs = [(cfg.to_dict(), i) for i in todo]
     with tqdm(total=len(todo), desc="simulate (physics only)", unit="traj", disable=not progress) as bar:
@@ -557,8 +558,8 @@ def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int,
 
 
 def _write_json(out: str, res: dict) -> None:
-    from envs import generate as G
-    G._write_json_atomic(os.path.join(out, "ceiling.json"), res)
+    from envs.fileio import write_json_atomic
+    write_json_atomic(os.path.join(out, "ceiling.json"), res)
 
 
 def write_outputs(out: str, res: dict) -> None:
