@@ -132,7 +132,8 @@ def bench_eval(config, params, B: int, steps: int, warmup: int, seed: int) -> di
     config = config.copy_and_resolve_references()
     config.train.num_views = int(tuple(config.eval.num_views)[0])
     b = synthetic_batch(config, B, False, seed + 7)
-    batch = jax.device_put({k: b[k] for k in ev._MODEL_KEYS})
+    from gphys_jax.train import model_batch
+    batch = jax.device_put(model_batch(b))
     t0 = time.perf_counter()
     jax.block_until_ready(ev._single_fn(params, None, batch))
     compile_s = time.perf_counter() - t0

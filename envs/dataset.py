@@ -65,9 +65,16 @@ from typing import Iterator
 
 import numpy as np
 
-__all__ = ["Dataset", "DatasetError", "FORMAT"]
+__all__ = ["Dataset", "DatasetError", "FORMAT", "BATCH_KEYS", "VIEW_KEYS", "UNROLL_KEYS"]
 
-FORMAT = "gphys-push-v1"
+FORMAT = "gphys-push-v1"        # the manifest's and every shard's meta.json 'format' (written by envs.generate)
+
+# The keys of a batch (`Dataset.make_batch`): always; with `with_view`; with `unroll` > 1
+BATCH_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ", "action", "dp",
+              "dq", "obj_id", "step", "traj", "tip_path", "views", "contact", "effector", "next_obj_pos",
+              "next_obj_quat", "target")
+VIEW_KEYS = ("view_rgb", "view_depth", "view_K", "view_T_wc", "view_index")
+UNROLL_KEYS = ("unroll_action", "unroll_dp", "unroll_dq", "unroll_pos", "unroll_quat", "unroll_valid")
 
 
 class DatasetError(ValueError):
@@ -282,16 +289,8 @@ class Dataset:
         need = num_views + (1 if with_view else 0)
         if need > C:
             raise ValueError(f"num_views={num_views}{' + 1 held-out view' if with_view else ''} > {C} cameras")
-        cols = {k: [] for k in ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box",
-                                "obj_occ", "action", "dp", "dq", "obj_id", "step", "traj", "tip_path",
-                                "views", "contact", "effector", "next_obj_pos", "next_obj_quat", "target")}
-        if with_view:
-            for k in ("view_rgb", "view_depth", "view_K", "view_T_wc", "view_index"):
-                cols[k] = []
         U = int(unroll)
-        if U > 1:
-            for k in ("unroll_action", "unroll_dp", "unroll_dq", "unroll_pos", "unroll_quat", "unroll_valid"):
-                cols[k] = []
+        cols = {k: [] for k in BATCH_KEYS + (VIEW_KEYS if with_view else ()) + (UNROLL_KEYS if U > 1 else ())}
         T = self.n_steps
         for e in ex_ids:
             traj, t = (int(x) for x in self.examples[int(e)])

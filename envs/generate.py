@@ -46,9 +46,8 @@ import numpy as np  # noqa: E402
 
 from envs import cli  # noqa: E402
 from envs.cli import ConfigError, check_range  # noqa: E402
+from envs.dataset import FORMAT  # noqa: E402,F401  (the on-disk format this writes)
 from envs.fileio import write_json_atomic  # noqa: E402
-
-FORMAT = "gphys-push-v1"
 SPLITS = ("train", "test")
 
 

@@ -188,10 +188,6 @@ def _multi_fn(params, det_params, obs, actions, variants):
                  for v in variants)
 
 
-_MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ", "action",
-               "dp", "dq")
-
-
 # ----------------------------------------------------------------------------------------------
 # evaluations
 
@@ -244,6 +240,7 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
 
     from gphys_jax import metrics as mx
     from gphys_jax import model as M
+    from gphys_jax.train import model_batch
     n_all = len(ds)
     ids = np.arange(n_all)
     if max_examples and max_examples < n_all:
@@ -258,7 +255,7 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
                                 dynamic_ncols=True, leave=False)):
         b = ds.make_batch(ids[s:s + batch_size], num_views, np.random.default_rng([seed, 1, bi]), with_view=False)
         n = len(b["dp"])
-        out = _head(jax.device_get(_single_fn(params, det_params, _pad_rows({k: b[k] for k in _MODEL_KEYS}, size))), n)
+        out = _head(jax.device_get(_single_fn(params, det_params, _pad_rows(model_batch(b), size))), n)
         v = np.asarray(b["obj_valid"], bool)
         errs["trans_mm"].append(mx.translation_error_mm(out["dp"], b["dp"])[v])
         errs["rot_deg"].append(mx.rotation_error_deg(out["dq"], b["dq"])[v])
@@ -343,14 +340,14 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     for s in tqdm(range(0, n, batch_size), desc=f"multi-step, {num_views} views", disable=not progress,
                   dynamic_ncols=True, leave=False):
         ids = range(s, min(n, s + batch_size))
-        cols = {k: [] for k in ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ")}
+        cols: dict = {}
         acts, gp, gq = [], [], []
         trajs = []
         for i in ids:
             a = ds.trajectory(i)
             trajs.append(a)
             for k, x in initial_observation(ds, a, i, num_views, seed).items():
-                cols[k].append(x)
+                cols.setdefault(k, []).append(x)
             acts.append(a["action"])
             gp.append(a["obj_pos"][1:])
             gq.append(a["obj_quat"][1:])

@@ -35,7 +35,7 @@ from .model import ModelConfig, Params
 Array = jax.Array
 
 __all__ = ["TrainConfig", "TrainState", "make_optimizer", "create_train_state", "make_train_step",
-           "make_eval_step", "device_prefetch", "needs_view", "LOSS_PARTS"]
+           "make_eval_step", "device_prefetch", "needs_view", "model_batch", "MODEL_KEYS", "LOSS_PARTS"]
 
 # Loss parts that enter the total (others, e.g. det_heatmap, are logged only).
 LOSS_PARTS = ("motion", "detection", "view")
@@ -110,14 +110,15 @@ def _create_impl(model_cfg, tcfg, seed):
 _create = jax.jit(_create_impl, static_argnums=(0, 1))
 
 
-_MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ",
-               "action", "dp", "dq", "view_rgb", "view_K", "view_T_wc", "unroll_action", "unroll_dp",
-               "unroll_dq", "unroll_pos", "unroll_quat", "unroll_valid")
+# The keys of a loader batch (envs.dataset's layout) the model and its losses read
+MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ",
+              "action", "dp", "dq", "view_rgb", "view_K", "view_T_wc", "unroll_action", "unroll_dp",
+              "unroll_dq", "unroll_pos", "unroll_quat", "unroll_valid")
 
 
 def model_batch(batch: Mapping[str, Any]) -> dict:
     """The subset of a loader batch the model reads (drops bookkeeping keys such as traj, tip_path)."""
-    return {k: batch[k] for k in _MODEL_KEYS if k in batch}
+    return {k: batch[k] for k in MODEL_KEYS if k in batch}
 
 
 def _weights(tcfg):

@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from envs.dataset import Dataset, DatasetError
+from envs.dataset import BATCH_KEYS, VIEW_KEYS, Dataset, DatasetError
 
 @pytest.fixture(scope="module")
 def tiny(tiny_model_data):
@@ -37,6 +37,7 @@ def test_batch_layout(tiny):
         "obj_id": (np.int16, (B, O)), "step": (np.int32, (B,)), "traj": (np.int32, (B,)),
         "tip_path": (np.float32, (B, 16, 3)),
     }
+    assert set(b) == set(BATCH_KEYS + VIEW_KEYS)
     for k, (dt, shp) in want.items():
         assert b[k].dtype == dt and b[k].shape == shp, (k, b[k].dtype, b[k].shape)
     # depth in metres, 0 = no return

@@ -228,3 +228,12 @@ def test_patience_needs_evaluations(data):
     with pytest.raises(ConfigError, match="eval.every"):
         tiny_config(data, **{"train.patience": 3})
 
+
+
+def test_the_model_reads_only_keys_the_loader_makes():
+    """The batch contract between envs (which builds batches) and gphys_jax (which reads them): every key
+    the model reads is one the loader makes, and `model_batch` keeps exactly those."""
+    from envs.dataset import BATCH_KEYS, UNROLL_KEYS, VIEW_KEYS
+    loader = BATCH_KEYS + VIEW_KEYS + UNROLL_KEYS
+    assert set(TL.MODEL_KEYS) <= set(loader), sorted(set(TL.MODEL_KEYS) - set(loader))
+    assert set(TL.model_batch({k: 0 for k in loader})) == set(TL.MODEL_KEYS)
