@@ -61,9 +61,6 @@ from envs.cli import ConfigError
 __all__ = ["load_checkpoint", "adopt_trained_model", "pad_objects", "single_step", "initial_observation", "multi_step",
            "evaluate_checkpoint", "main"]
 
-_IDENT = np.array([1.0, 0.0, 0.0, 0.0])
-
-
 # model keys an evaluation may set differently from training; every other model key is how the network
 # was trained, and comes from the run's config.json (`adopt_trained_model`)
 EVAL_MODEL_KEYS = ("boxes", "rollout_background", "compute_dtype", "rollout_compose_dtype")
@@ -239,14 +236,12 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
     from tqdm import tqdm
 
     from gphys_jax import metrics as mx
-    from gphys_jax import model as M
     from gphys_jax.train import model_batch
     n_all = len(ds)
     ids = np.arange(n_all)
     if max_examples and max_examples < n_all:
         ids = np.sort(np.random.default_rng([seed, 3]).choice(n_all, max_examples, replace=False))
-    errs = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg", "traj", "dp_pred", "dp_true",
-                            "pushed")}
+    errs = {k: [] for k in mx.SINGLE_STEP_ERRORS + ("traj", "dp_pred", "dp_true", "pushed")}
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "obj_box", "obj_valid")}
     mask_iou, n_gt_mask = 0.0, 0
     size = min(batch_size, len(ids))                          # every batch padded to this: one compilation
@@ -257,10 +252,8 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
         n = len(b["dp"])
         out = _head(jax.device_get(_single_fn(params, det_params, _pad_rows(model_batch(b), size))), n)
         v = np.asarray(b["obj_valid"], bool)
-        errs["trans_mm"].append(mx.translation_error_mm(out["dp"], b["dp"])[v])
-        errs["rot_deg"].append(mx.rotation_error_deg(out["dq"], b["dq"])[v])
-        errs["zero_trans_mm"].append(mx.translation_error_mm(np.zeros_like(b["dp"]), b["dp"])[v])
-        errs["zero_rot_deg"].append(mx.rotation_error_deg(np.broadcast_to(_IDENT, b["dq"].shape), b["dq"])[v])
+        for k, e in mx.single_step_errors(out["dp"], out["dq"], b["dp"], b["dq"], v).items():
+            errs[k].append(e)
         errs["traj"].append(np.broadcast_to(np.asarray(b["traj"])[:, None], v.shape)[v])
         errs["dp_pred"].append(np.asarray(out["dp"], np.float32)[v])
         errs["dp_true"].append(np.asarray(b["dp"], np.float32)[v])
@@ -270,22 +263,22 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
                 det[k].append(np.asarray(out[k]))
             det["obj_box"].append(b["obj_box"])
             det["obj_valid"].append(v)
-            dm = M.detection_metrics(out["det_boxes"], out["det_scores"], out["det_valid"], b["obj_box"], v,
-                                     out["det_masks"], b["obj_occ"] >= 128, thresholds=())
+            dm = mx.detection_metrics(out["det_boxes"], out["det_scores"], out["det_valid"], b["obj_box"], v,
+                                      out["det_masks"], b["obj_occ"] >= 128, thresholds=())
             if dm["num_gt"]:
                 mask_iou += dm["mask_iou"] * dm["num_gt"]
                 n_gt_mask += dm["num_gt"]
     per = {k: np.concatenate(v) for k, v in errs.items()}
     res = {k: mx.summarize(v) for k, v in per.items() if k not in _NOT_ERRORS}
     res["gain"] = mx.displacement_gain(per["dp_pred"], per["dp_true"])
-    res.update(_split_pushed(per, ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg")))
+    res.update(_split_pushed(per, mx.SINGLE_STEP_ERRORS))
     res["_per_example"] = per                 # for errors.npz (paired comparisons, `experiments.compare`)
     res["num_examples"] = int(len(ids))
     res["num_test_examples"] = int(n_all)
     res["num_views"] = int(num_views)
     if det["det_boxes"]:
         cat = {k: np.concatenate(v) for k, v in det.items()}
-        dm = M.detection_metrics(cat["det_boxes"], cat["det_scores"], cat["det_valid"], cat["obj_box"], cat["obj_valid"])
+        dm = mx.detection_metrics(cat["det_boxes"], cat["det_scores"], cat["det_valid"], cat["obj_box"], cat["obj_valid"])
         dm["mask_iou"] = mask_iou / n_gt_mask if n_gt_mask else float("nan")
         res["detection"] = dm
     return res

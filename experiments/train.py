@@ -209,11 +209,13 @@ def _eval_put(batch, mesh):
 
 def evaluate(params, ds, eval_step, num_views: int, batch_size: int, seed: int = 0,
              max_batches: int = 0, detection: bool = False, mesh=None) -> dict:
-    """Held-out single-step errors of the model and the zero-motion baseline, mean over valid objects."""
-    from gphys_jax import model as model_lib
+    """Held-out single-step errors of the model and the zero-motion baseline, mean over valid objects, and
+    the eval step's loss parts (means over batches). The errors of each batch are
+    `gphys_jax.metrics.single_step_errors` of the step's (dp, dq), as in `experiments.evaluate`."""
+    from gphys_jax import metrics as mx
     from gphys_jax.train import model_batch
     bs = min(batch_size, len(ds))
-    acc = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg")}
+    acc = {k: [] for k in mx.SINGLE_STEP_ERRORS}
     losses: dict = {}
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "det_masks", "obj_box", "obj_valid", "obj_occ")}
     n = 0
@@ -222,9 +224,8 @@ def evaluate(params, ds, eval_step, num_views: int, batch_size: int, seed: int =
         if max_batches and i >= max_batches:
             break
         out = jax.device_get(eval_step(params, _eval_put(model_batch(b), mesh)))
-        v = np.asarray(out["valid"], bool)
-        for k in acc:
-            acc[k].append(np.asarray(out[k])[v])
+        for k, e in mx.single_step_errors(out["dp"], out["dq"], b["dp"], b["dq"], b["obj_valid"]).items():
+            acc[k].append(e)
         for k, val in out.items():
             if k.startswith("loss_"):
                 losses.setdefault(k, []).append(float(val))
@@ -240,8 +241,8 @@ def evaluate(params, ds, eval_step, num_views: int, batch_size: int, seed: int =
     res["num_objects"] = int(sum(len(x) for x in acc["trans_mm"]))
     if detection and det["det_boxes"]:
         cat = {k: np.concatenate(v) for k, v in det.items()}
-        dm = model_lib.detection_metrics(cat["det_boxes"], cat["det_scores"], cat["det_valid"], cat["obj_box"],
-                                         cat["obj_valid"], cat["det_masks"], cat["obj_occ"] >= 128)
+        dm = mx.detection_metrics(cat["det_boxes"], cat["det_scores"], cat["det_valid"], cat["obj_box"],
+                                  cat["obj_valid"], cat["det_masks"], cat["obj_occ"] >= 128)
         res.update({f"det_{k}": v for k, v in dm.items()})
     return res
 

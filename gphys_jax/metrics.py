@@ -2,6 +2,7 @@
 
     e_mm  = translation_error_mm(p_pred, p_true)        # Euclidean, millimetres, per example
     e_deg = rotation_error_deg(q_pred, q_true)          # geodesic angle, degrees, sign-invariant
+    e = single_step_errors(dp, dq, dp_true, dq_true, valid)   # one batch, model and zero motion
     s     = summarize(e_mm[valid])                      # {'mean', 'std', 'ci95', 'median', 'n'}
     per_step = multistep_errors(pos_pred, quat_pred, pos_true, quat_true, valid)
     g     = displacement_gain(dp_pred[valid], dp_true[valid])   # how far along the true motion
@@ -18,8 +19,10 @@ import numpy as np
 
 from .geometry import quat_angle_deg
 
-__all__ = ["translation_error_mm", "rotation_error_deg", "summarize", "mean_std_ci", "multistep_errors",
-           "displacement_gain", "format_cell", "detection_metrics"]
+__all__ = ["translation_error_mm", "rotation_error_deg", "single_step_errors", "SINGLE_STEP_ERRORS", "summarize",
+           "mean_std_ci", "multistep_errors", "displacement_gain", "format_cell", "detection_metrics"]
+
+_IDENT = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def translation_error_mm(p_pred, p_true) -> np.ndarray:
@@ -35,6 +38,24 @@ def rotation_error_deg(q_pred, q_true) -> np.ndarray:
     the angle of r = q_true^-1 q_pred as 2 atan2(|r_xyz|, |r_w|), accurate for small angles.
     """
     return quat_angle_deg(np.asarray(q_true, np.float64), np.asarray(q_pred, np.float64))
+
+
+SINGLE_STEP_ERRORS = ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg")   # `single_step_errors`' keys
+
+
+def single_step_errors(dp_pred, dq_pred, dp_true, dq_true, valid) -> dict:
+    """The single-step errors of one batch, of the model and of zero motion (dp = 0, dq = identity), for
+    its valid objects: what training's validation and `experiments.evaluate` both report.
+
+    dp_* f[B, O, 3] (metres), dq_* f[B, O, 4] (wxyz), valid bool[B, O] -> {'trans_mm', 'rot_deg',
+    'zero_trans_mm', 'zero_rot_deg'}: f64[n] each, the n valid objects in row-major order.
+    """
+    v = np.asarray(valid, bool)
+    dp_true, dq_true = np.asarray(dp_true), np.asarray(dq_true)
+    return {"trans_mm": translation_error_mm(dp_pred, dp_true)[v],
+            "rot_deg": rotation_error_deg(dq_pred, dq_true)[v],
+            "zero_trans_mm": translation_error_mm(np.zeros_like(dp_true), dp_true)[v],
+            "zero_rot_deg": rotation_error_deg(np.broadcast_to(_IDENT, dq_true.shape), dq_true)[v]}
 
 
 def mean_std_ci(x) -> tuple[float, float, float]:

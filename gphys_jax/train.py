@@ -3,7 +3,7 @@
     state = create_train_state(model_cfg, train_cfg, seed)
     step = make_train_step(train_cfg)          # jitted, state donated (donate_argnums=0)
     state, metrics = step(state, batch)        # batch: the loader's numpy dict (ARCHITECTURE.md)
-    evaluate = make_eval_step(train_cfg)       # jitted: per-example errors, model and zero motion
+    evaluate = make_eval_step(train_cfg)       # jitted: the model's motion, its errors, zero motion's
 
 Data parallel (docs/PARALLEL.md): pass one `mesh = parallel.make_mesh()` to `create_train_state`,
 `make_train_step` and `device_prefetch`; the state is replicated, each batch split over 'data'.
@@ -194,8 +194,10 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
 def make_eval_step(tcfg: TrainConfig | None = None, detection: bool = False):
     """-> jitted `evaluate(params, batch) -> dict` of per-object arrays (numpy-friendly):
 
-    trans_mm f32[B, O], rot_deg f32[B, O] (the model), zero_trans_mm, zero_rot_deg (zero motion:
-    dp = 0, dq = identity), valid bool[B, O], and the loss parts (means over the batch).
+    dp f32[B, O, 3], dq f32[B, O, 4] (the model's motion), trans_mm f32[B, O], rot_deg f32[B, O] (its
+    errors, in float32), zero_trans_mm, zero_rot_deg (zero motion: dp = 0, dq = identity), valid bool[B, O],
+    and the loss parts (means over the batch). The reported errors (`experiments.train`,
+    `experiments.evaluate`) are `metrics.single_step_errors` of dp and dq, in float64 on the host.
     Boxes follow `params.config.boxes` ('detected' crops at the nearest detection to each gt object).
     With `detection=True` also det_boxes, det_scores, det_valid, det_masks (instance voxel masks).
     """
@@ -208,6 +210,7 @@ def make_eval_step(tcfg: TrainConfig | None = None, detection: bool = False):
         valid = jnp.asarray(batch["obj_valid"], bool)
         ident = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0]), dq.shape)
         out = {
+            "dp": dp, "dq": dq,
             "trans_mm": L.translation_error_mm(dp, batch["dp"], reduce=False),
             "rot_deg": L.rotation_error_deg(dq, batch["dq"], reduce=False),
             "zero_trans_mm": L.translation_error_mm(jnp.zeros_like(dp), batch["dp"], reduce=False),
