@@ -44,11 +44,13 @@ def _time(fn, repeats):
     return statistics.median(ts), ts
 
 
-def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dtype="float32"):
+def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dtype="float32", impl=None):
+    """(params, state, rollout, perceive seconds) of a fresh learned model; `impl`: ModelConfig's
+    implementation switches (conv_impl_gpu, conv_fold_s2, conv_pad_channels, rollout_shift_impl, ...)."""
     from gphys_jax import geometry as geo
     from gphys_jax import model as M
     kw = dict(kind=kind, num_objects=2, view_prediction=False, compute_dtype=compute_dtype,
-              rollout_compose_dtype=compose_dtype)
+              rollout_compose_dtype=compose_dtype, **(impl or {}))
     if dyn_strides is not None:
         kw.update(dyn_strides=tuple(dyn_strides))
     if small:
@@ -83,6 +85,12 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dty
     return params, state, rollout, t_perc
 
 
+def impl_fields(args) -> dict:
+    """The ModelConfig implementation switches of this script's flags (`profile_step.py --plan` shares them)."""
+    return dict(conv_pad_channels=args.pad_channels, conv_impl_gpu=args.conv_impl, conv_fold_s2=args.fold_s2,
+                rollout_shift_impl=args.shift_impl)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None)
@@ -91,29 +99,24 @@ def main():
     ap.add_argument("--no-learned", action="store_true")
     ap.add_argument("--candidates", default="", help="comma list of N (default 256,1024,4096; --small: 64,256)")
     ap.add_argument("--pad-channels", type=int, default=0,
-                    help="set gphys_jax.nets.XLA_PAD_CHANNELS (3D conv inputs zero-padded to a multiple of it)")
+                    help="model.conv_pad_channels (3D conv inputs zero-padded to a multiple of it)")
     ap.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
-                    help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
-                   "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
+                    help="model.conv_impl_gpu, how 3^3 convs run off the CPU: 'fold' (default: F >= "
+                   "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'")
     ap.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
-                    help="gphys_jax.nets.FOLD_S2: how a folded conv lays out a stride-2 x axis")
+                    help="model.conv_fold_s2: how a folded conv lays out a stride-2 x axis")
     ap.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
                     help="model.rollout_compose_dtype: the dtype the rollout warps and composes crops in "
                          "('compute': the model's compute dtype, bf16 for the *_bf16 models)")
     ap.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
-                    help="gphys_jax.unroll.SHIFT_IMPL: how eq. 4's neighbour term samples a translated crop")
+                    help="model.rollout_shift_impl: how eq. 4's neighbour term samples a translated crop")
     ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
                          "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
                          "model.compute_dtype='bfloat16', N=1024 only), xyz, analytic")
     args = ap.parse_args()
     Ns = tuple(int(n) for n in args.candidates.split(",") if n) or ((64, 256) if args.small else (256, 1024, 4096))
-    from gphys_jax import nets
-    nets.XLA_PAD_CHANNELS = args.pad_channels
-    nets.set_gpu_conv_impl(args.conv_impl)
-    nets.FOLD_S2 = args.fold_s2
-    from gphys_jax import unroll as unroll_lib
-    unroll_lib.set_options(shift_impl=args.shift_impl)
+    impl = impl_fields(args)
     Hs = (1, 5)
     goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
@@ -132,7 +135,7 @@ def main():
         for name, (kind, strides, dtype) in learned.items():
             if name not in want:
                 continue
-            p, st, ro, tp = _learned(kind, args.small, strides, dtype, args.compose_dtype)
+            p, st, ro, tp = _learned(kind, args.small, strides, dtype, args.compose_dtype, impl)
             hs = (1,) if (args.small and kind == "ours") else Hs
             models.append((name, p, st, ro, tp, hs))
     models = models[::-1]   # learned models first: under a time limit their rows matter most

@@ -55,12 +55,12 @@ def parse_args(argv=None):
     p.add_argument("--loader-workers", type=int, default=None, help="default: config.train.loader_workers")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pad-channels", type=int, default=0,
-                   help="set gphys_jax.nets.XLA_PAD_CHANNELS (3D conv inputs zero-padded to a multiple of it)")
+                   help="model.conv_pad_channels (3D conv inputs zero-padded to a multiple of it)")
     p.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
-                   help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
-                   "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
+                   help="model.conv_impl_gpu, how 3^3 convs run off the CPU: 'fold' (default: F >= "
+                   "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'")
     p.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
-                   help="gphys_jax.nets.FOLD_S2: how a folded conv lays out a stride-2 x axis")
+                   help="model.conv_fold_s2: how a folded conv lays out a stride-2 x axis")
     p.add_argument("--eval", action="store_true", help="f32 rows: also time evaluation's forward pass (ex/s)")
     return p.parse_args(argv)
 
@@ -218,15 +218,13 @@ def main(argv=None):
         os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax
     from envs.cli import load_config_file
-    from gphys_jax import nets
     from gphys_jax.model import MODEL_KINDS
-    nets.XLA_PAD_CHANNELS = args.pad_channels
-    nets.set_gpu_conv_impl(args.conv_impl)
-    nets.FOLD_S2 = args.fold_s2
 
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")
     config, _ = load_config_file(cfg_path)
+    m = config.model        # the implementation switches, config fields: in every row's model config
+    m.conv_pad_channels, m.conv_impl_gpu, m.conv_fold_s2 = args.pad_channels, args.conv_impl, args.fold_s2
     bss = [int(b) for b in (args.batch_sizes or ("2" if args.small else "8,32")).split(",") if b]
     dtypes = [d for d in (args.dtypes or ("f32" if args.small else "f32,bf16")).split(",") if d]
     unrolls = [int(u) for u in args.unroll.split(",") if u]

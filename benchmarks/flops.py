@@ -42,7 +42,6 @@ bilinear corners an unprojection gathers from one feature map, for instance).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import re
 import sys
@@ -190,18 +189,13 @@ def _kind_config(config, kind: str, dtype: str):
     return config
 
 
-@contextlib.contextmanager
-def _xla_convs():
-    """Trace `nets.conv3d` as XLA's 3D convolutions (one conv op per 3D conv, named as such) on every backend,
-    not as the folded 2D convs that 'auto' picks on the CPU and, for F >= 16, on a GPU (their explicit x
-    padding would count taps on padding as work)."""
-    from gphys_jax import nets
-    old = nets.CPU_CONV_IMPL, nets.GPU_CONV_IMPL
-    nets.CPU_CONV_IMPL = nets.GPU_CONV_IMPL = "xla"
-    try:
-        yield
-    finally:
-        nets.CPU_CONV_IMPL, nets.GPU_CONV_IMPL = old
+def _xla_convs(config):
+    """`config` with the model's 3D convs traced as XLA's 3D convolutions (one conv op per 3D conv, named as
+    such) on every backend (model.conv_impl_cpu = conv_impl_gpu = 'xla'), not as the folded 2D convs that
+    'auto' picks on the CPU and, for F >= 16, on a GPU (their explicit x padding would count taps on padding
+    as work)."""
+    config.model.conv_impl_cpu = config.model.conv_impl_gpu = "xla"
+    return config
 
 
 def _cost(analysis) -> dict:
@@ -217,16 +211,15 @@ def trace_step(config, kind: str, dtype: str, B: int, seed: int = 0):
     from experiments.train import build_model_config, build_train_config
     from gphys_jax import train as train_lib
 
-    config = _kind_config(config, kind, dtype)
+    config = _xla_convs(_kind_config(config, kind, dtype))
     config.train.batch_size = B
     mcfg, tcfg = build_model_config(config), build_train_config(config)
     with_view = train_lib.needs_view(mcfg, tcfg)
-    with _xla_convs():
-        state = jax.eval_shape(lambda: train_lib.create_train_state(mcfg, tcfg, seed))
-        step = train_lib.make_train_step(tcfg)
-        batch = train_lib.model_batch(synthetic_batch(config, B, with_view, seed))
-        batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), batch)
-        return jax.make_jaxpr(step)(state, batch), step.lower(state, batch)
+    state = jax.eval_shape(lambda: train_lib.create_train_state(mcfg, tcfg, seed))
+    step = train_lib.make_train_step(tcfg)
+    batch = train_lib.model_batch(synthetic_batch(config, B, with_view, seed))
+    batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype), batch)
+    return jax.make_jaxpr(step)(state, batch), step.lower(state, batch)
 
 
 def analyse(config, kind: str, dtype: str, B: int, card: dict, seed: int = 0, fused: bool = False,
@@ -260,20 +253,19 @@ def analyse_plan(config, kind: str, N: int, H: int, card: dict, seed: int = 0, d
     from gphys_jax import model as M
     from gphys_jax.unroll import rollout
 
-    config = _kind_config(config, kind, dtype)
+    config = _xla_convs(_kind_config(config, kind, dtype))
     mcfg = build_model_config(config)
-    with _xla_convs():
-        params = jax.eval_shape(lambda: M.init_params(mcfg, jax.random.key(seed)))
-        b = synthetic_batch(config, 1, False, seed)
-        obs = {k: jax.ShapeDtypeStruct(np.shape(v)[1:], np.asarray(v).dtype) for k, v in b.items()
-               if k in ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box")}
-        state = jax.eval_shape(lambda p, o: jax.tree.map(lambda x: x[0], M.perceive_batch(
-            p, {k: v[None] for k, v in o.items()})[0]), params, obs)
-        O = int(config.data.n_objects)
-        goal = jnp.zeros((O, 2), jnp.float32)
-        pcfg = mpc.PlannerConfig(num_candidates=N, horizon=H, method="random", rollout_chunk=0)
-        cj = jax.make_jaxpr(lambda p, st, k: mpc.plan(rollout, p, st, goal, k, pcfg))(
-            params, state, jax.random.key(0))
+    params = jax.eval_shape(lambda: M.init_params(mcfg, jax.random.key(seed)))
+    b = synthetic_batch(config, 1, False, seed)
+    obs = {k: jax.ShapeDtypeStruct(np.shape(v)[1:], np.asarray(v).dtype) for k, v in b.items()
+           if k in ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box")}
+    state = jax.eval_shape(lambda p, o: jax.tree.map(lambda x: x[0], M.perceive_batch(
+        p, {k: v[None] for k, v in o.items()})[0]), params, obs)
+    O = int(config.data.n_objects)
+    goal = jnp.zeros((O, 2), jnp.float32)
+    pcfg = mpc.PlannerConfig(num_candidates=N, horizon=H, method="random", rollout_chunk=0)
+    cj = jax.make_jaxpr(lambda p, st, k: mpc.plan(rollout, p, st, goal, k, pcfg))(
+        params, state, jax.random.key(0))
     rows, tot_t = _module_rows(count_ops(cj), card, dtype)
     return dict(kind=kind, precision=dtype, N=N, H=H, objects=O, card=card["name"], rows=rows,
                 conv_dot_flops=sum(r["flops"] for r in rows), conv_dot_bytes=sum(r["bytes"] for r in rows),

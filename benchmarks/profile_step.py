@@ -59,9 +59,9 @@ def parse_args(argv=None):
     p.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
                    help="--plan: model.rollout_compose_dtype (as bench_mpc.py --compose-dtype)")
     p.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
-                   help="--plan: gphys_jax.unroll.SHIFT_IMPL (as bench_mpc.py --shift-impl)")
+                   help="--plan: model.rollout_shift_impl (as bench_mpc.py --shift-impl)")
     p.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
-                   help="gphys_jax.nets.FOLD_S2 (as bench_mpc.py --fold-s2)")
+                   help="model.conv_fold_s2 (as bench_mpc.py --fold-s2)")
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--top", type=int, default=25, help="kernels listed")
@@ -69,8 +69,8 @@ def parse_args(argv=None):
     p.add_argument("--keep-command-buffers", action="store_true",
                    help="leave XLA's GPU command buffers on (per-kernel attribution may be lost)")
     p.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
-                   help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
-                   "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
+                   help="model.conv_impl_gpu, how 3^3 convs run off the CPU: 'fold' (default: F >= "
+                   "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'")
     p.add_argument("--trace-dir", default="", help="keep the raw trace here (default: a temporary directory)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
@@ -288,6 +288,7 @@ def _train_program(args):
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")
     config = _kind_config(load_config_file(cfg_path)[0], args.kind, args.dtype)
+    config.model.conv_impl_gpu, config.model.conv_fold_s2 = args.conv_impl, args.fold_s2
     B = args.batch or (2 if args.small else 32)
     config.train.batch_size = B
     mcfg, tcfg = build_model_config(config), build_train_config(config)
@@ -308,10 +309,9 @@ def _plan_program(args):
     from benchmarks.bench_mpc import GOAL, _learned
     from gphys_jax import mpc
 
-    from gphys_jax import unroll as unroll_lib
-    unroll_lib.set_options(shift_impl=args.shift_impl)
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
-    params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype, args.compose_dtype)
+    impl = dict(conv_impl_gpu=args.conv_impl, conv_fold_s2=args.fold_s2, rollout_shift_impl=args.shift_impl)
+    params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype, args.compose_dtype, impl)
     goal = jnp.asarray(GOAL)
     pcfg = mpc.PlannerConfig(num_candidates=args.plan_n, horizon=args.plan_h, method="random", rollout_chunk=0)
     fn = jax.jit(lambda p, st, k: mpc.plan(rollout, p, st, goal, k, pcfg))
@@ -331,10 +331,7 @@ def _plan_program(args):
 def profile(args) -> dict:
     import jax
     from benchmarks.flops import fused_bytes
-    from gphys_jax import nets
 
-    nets.set_gpu_conv_impl(args.conv_impl)
-    nets.FOLD_S2 = args.fold_s2
     compiled, a, run, label = (_plan_program if args.plan else _train_program)(args)
     kernels = {k[0]: k[1:] for k in fused_bytes(compiled.as_text(), with_names=True)}
     steps = args.steps or (2 if args.small else 5)

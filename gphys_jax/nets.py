@@ -16,6 +16,7 @@ Parameter counts at the defaults (asserted by tests/gphys_jax/test_nets.py::test
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Optional, Sequence, Tuple
 
 import jax
@@ -25,8 +26,8 @@ import flax.linen as nn
 Array = jax.Array
 
 __all__ = [
-    "conv3d", "Conv3D", "XLA_PAD_CHANNELS", "CPU_CONV_IMPL", "GPU_CONV_IMPL", "FOLD_S2",
-    "FOLD_MIN_FEATURES", "set_gpu_conv_impl",
+    "conv3d", "Conv3D", "ConvImpl", "DEFAULT_CONV", "CPU_CONV_IMPLS", "GPU_CONV_IMPLS", "FOLD_S2_MODES",
+    "FOLD_MIN_FEATURES",
     "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
     "UNet2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
     "MultiView2DNet", "motion_from_raw", "MotionOutput",
@@ -36,24 +37,48 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 # 3D convolution (as 2D convolutions where that is faster)
 
-XLA_PAD_CHANNELS = 0              # > 0: impl 'xla' zero-pads input channels to a multiple of this (studies/bench_conv.py)
-CPU_CONV_IMPL = "fold"            # what 'auto' picks on the CPU backend for kernels other than 1^3: 'fold' or 'xla'
-GPU_CONV_IMPL = "fold"            # ... and off the CPU: 'fold' or 'xla' (bench_conv.py --impls)
-_FOLD_MIN_DEFAULT = 16
-FOLD_MIN_FEATURES = _FOLD_MIN_DEFAULT  # off the CPU, 'fold' only for convs with at least this many output channels ('xla' below)
 _IMPLS = ("auto", "xla", "im2col", "fold")
-# How impl 'fold' lays out a 3-tap, stride-2 x axis of even length: 'stack' (the 3 strided x-slices stacked on the
-# channel axis, 1.5x the input), 'pair' (`_conv3d_fold_pair`: the x axis split into pairs moved onto the channel
-# axis, 1x, with the third tap as more output channels) or 'auto' (default: 'stack' on the CPU backend, 'pair'
-# off it). Read at trace time (`benchmarks/bench_mpc.py --fold-s2`). The same numbers up to summation order.
-# Why: on an H100 (2026-12-22, benchmarks/RESULTS.md) 'pair' took the 1,024 x 5 MPC plan of the stride-2 bf16 head
-# from 21.30 to 17.00 ms and left ours' bf16 train step as it was (1,010 against 1,014 ex/s, synthetic batches);
-# on the 2-core CPU its forward pass is 1.3-1.8x faster and its backward 1.1-1.8x slower, so training there keeps
-# 'stack'.
-FOLD_S2 = "auto"
+CPU_CONV_IMPLS = ("fold", "xla")             # `ConvImpl.cpu`'s values
+GPU_CONV_IMPLS = ("fold", "fold-all", "xla")  # `ConvImpl.gpu`'s values
+FOLD_S2_MODES = ("auto", "stack", "pair")    # `ConvImpl.fold_s2`'s values
+FOLD_MIN_FEATURES = 16    # off the CPU, ConvImpl.gpu 'fold' folds convs with at least this many output channels
 
 
-def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: str = "auto") -> Array:
+@dataclasses.dataclass(frozen=True)
+class ConvImpl:
+    """How `conv3d(impl='auto')` computes a 3D convolution: implementation switches that give the same
+    numbers up to summation order. The model takes them from its config (`ModelConfig.conv_impl_cpu`,
+    `conv_impl_gpu`, `conv_fold_s2`, `conv_pad_channels`), so they are in the jit cache key and saved
+    with a run; `conv3d` documents each rule and why it is the default.
+
+    cpu: 'fold' | 'xla', kernels other than 1^3 on the CPU backend.
+    gpu: off the CPU: 'fold' (F >= FOLD_MIN_FEATURES output channels folded, 'xla' below), 'fold-all'
+        (every conv folded) or 'xla' (every conv as XLA's 3D convolution, cuDNN).
+    fold_s2: how a folded conv lays out a 3-tap, stride-2 x axis of even length: 'stack' (the 3 strided
+        x-slices stacked on the channel axis, 1.5x the input), 'pair' (`_conv3d_fold_pair`: the x axis
+        split into pairs moved onto the channel axis, 1x, with the third tap as more output channels) or
+        'auto' ('stack' on the CPU backend, 'pair' off it).
+    pad_channels: k > 0: impl 'xla' zero-pads the input's channels and the kernel's input axis to a
+        multiple of k first (a shape that tensor-core kernels take); 0: no padding.
+    """
+    cpu: str = "fold"
+    gpu: str = "fold"
+    fold_s2: str = "auto"
+    pad_channels: int = 0
+
+    def __post_init__(self):
+        for name, allowed in (("cpu", CPU_CONV_IMPLS), ("gpu", GPU_CONV_IMPLS), ("fold_s2", FOLD_S2_MODES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"ConvImpl.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not isinstance(self.pad_channels, int) or self.pad_channels < 0:
+            raise ValueError(f"ConvImpl.pad_channels must be an int >= 0, got {self.pad_channels!r}")
+
+
+DEFAULT_CONV = ConvImpl()
+
+
+def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: str = "auto",
+           rules: ConvImpl = DEFAULT_CONV) -> Array:
     """'SAME'-padded 3D convolution, channels-last: x f32[B, X, Y, Z, C], kernel f32[kx, ky, kz, C, F]
     -> f32[B, ceil(X / sx), ceil(Y / sy), ceil(Z / sz), F]; the same numbers as
     `lax.conv_general_dilated(x, kernel, strides, 'SAME', ('NDHWC', 'DHWIO', 'NDHWC'))` (and `nn.Conv`).
@@ -65,22 +90,25 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
     with the kernel as f32[ky, kz, kx * C, F]: the backend's 2D convolution instead of its 3D one. The same
     numbers up to summation order.
     'auto' (default), decided at trace time from `jax.default_backend()` (so a program jitted onto CPU
-    devices of a GPU machine follows the CPU rule):
+    devices of a GPU machine follows the CPU rule) and `rules` (`ConvImpl`):
     - A 1^3 kernel of stride 1 is a matmul over the channel axis, on every backend. Why: cuDNN ran the
       per-view tower's 1^3 output conv several times slower than its data traffic needs
       (`benchmarks/profile_step.py`).
-    - On the CPU backend, other kernels follow `CPU_CONV_IMPL`: 'fold' (default) or 'xla'. Why: XLA's CPU 3D
+    - On the CPU backend, other kernels follow `rules.cpu`: 'fold' (default) or 'xla'. Why: XLA's CPU 3D
       convolution is slow and its 2D one is not; folding every conv made the quickstart's train step,
       `perceive` and MPC plans several times faster.
-    - Off the CPU, `GPU_CONV_IMPL`: 'fold' (default) for F >= `FOLD_MIN_FEATURES` output channels and 'xla'
-      below it, or 'xla' for all. Why: on the GPU, 'fold' beat cuDNN's 3D conv at every paper-model 3^3
+    - Off the CPU, `rules.gpu`: 'fold' (default) for F >= `FOLD_MIN_FEATURES` output channels and 'xla'
+      below it, 'fold-all', or 'xla' for all. Why: on the GPU, 'fold' beat cuDNN's 3D conv at every paper-model 3^3
       shape with F >= 16 (`studies/bench_conv.py --impls`), while at the towers' first conv (33 -> 8,
       stride 2) it tied alone and lost inside the model, where building its stacked input from the
       unprojection cost more than the conv (`benchmarks/profile_step.py`).
+    - A folded stride-2 x axis is laid out as `rules.fold_s2` says. Why 'auto' picks 'pair' off the CPU: it
+      made the MPC plan of the stride-2 bf16 head faster on the GPU and left the train step as it was; on
+      the CPU its backward pass is slower, so training there keeps 'stack'.
     The measured figures: benchmarks/RESULTS.md and docs/archive/BENCHMARKS-history.md.
-    With `XLA_PAD_CHANNELS` = k > 0 (read at trace time; 0 by default), impl 'xla' zero-pads the input's
-    channels and the kernel's input axis to a multiple of k first: the same numbers, a shape that
-    tensor-core kernels take (the model's odd counts: 33 = features + occupancy, 36 = F + action).
+    With `rules.pad_channels` = k > 0, impl 'xla' zero-pads the input's channels and the kernel's input axis
+    to a multiple of k first: the same numbers, a shape that tensor-core kernels take (the model's odd
+    counts: 33 = features + occupancy, 36 = F + action).
     """
     if impl not in _IMPLS:
         raise ValueError(f"conv3d impl must be one of {_IMPLS}, got {impl!r}")
@@ -100,20 +128,17 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
         return x @ kernel.reshape(C, -1)
     if impl == "auto":
         if jax.default_backend() == "cpu":
-            if CPU_CONV_IMPL not in ("xla", "fold"):
-                raise ValueError(f"nets.CPU_CONV_IMPL must be 'xla' or 'fold', got {CPU_CONV_IMPL!r}")
-            impl = CPU_CONV_IMPL
-        elif GPU_CONV_IMPL == "fold":
-            impl = "fold" if kernel.shape[-1] >= FOLD_MIN_FEATURES else "xla"
-        elif GPU_CONV_IMPL == "xla":
+            impl = rules.cpu
+        elif rules.gpu == "xla":
             impl = "xla"
         else:
-            raise ValueError(f"nets.GPU_CONV_IMPL must be 'xla' or 'fold', got {GPU_CONV_IMPL!r}")
+            impl = "fold" if rules.gpu == "fold-all" or kernel.shape[-1] >= FOLD_MIN_FEATURES else "xla"
     if impl == "fold":
-        return _conv3d_fold(x, kernel, strides, pads, outs)
+        return _conv3d_fold(x, kernel, strides, pads, outs, rules.fold_s2)
     if impl == "xla":
-        if XLA_PAD_CHANNELS > 0 and C % XLA_PAD_CHANNELS:
-            cp = -(-C // XLA_PAD_CHANNELS) * XLA_PAD_CHANNELS
+        k = rules.pad_channels
+        if k > 0 and C % k:
+            cp = -(-C // k) * k
             x = jnp.pad(x, ((0, 0),) * 4 + ((0, cp - C),))
             kernel = jnp.pad(kernel, ((0, 0),) * 3 + ((0, cp - C), (0, 0)))
         return jax.lax.conv_general_dilated(x, kernel, strides, "SAME",
@@ -128,25 +153,15 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
     return jnp.concatenate(cols, axis=-1) @ kernel.reshape(-1, kernel.shape[-1])
 
 
-def set_gpu_conv_impl(name: str) -> None:
-    """Benchmark switch: 'fold' (the default rule), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla' (cuDNN's 3D
-    convs everywhere): sets `GPU_CONV_IMPL` and `FOLD_MIN_FEATURES`, read when a program is traced."""
-    global GPU_CONV_IMPL, FOLD_MIN_FEATURES
-    if name not in ("fold", "fold-all", "xla"):
-        raise ValueError(f"GPU conv impl must be 'fold', 'fold-all' or 'xla', got {name!r}")
-    GPU_CONV_IMPL = "xla" if name == "xla" else "fold"
-    FOLD_MIN_FEATURES = 0 if name == "fold-all" else _FOLD_MIN_DEFAULT
-
-
-def _conv3d_fold(x: Array, kernel: Array, strides: Tuple[int, ...], pads, outs) -> Array:
+def _conv3d_fold(x: Array, kernel: Array, strides: Tuple[int, ...], pads, outs, fold_s2: str = "auto") -> Array:
     """conv3d impl 'fold' (see there): x f32[B, X, Y, Z, C], kernel f32[kx, ky, kz, C, F], 'SAME' `pads` and
-    output sizes `outs` per axis -> f32[B, X', Y', Z', F]."""
+    output sizes `outs` per axis -> f32[B, X', Y', Z', F]; `fold_s2` as `ConvImpl.fold_s2`."""
     B, X, Y, Z, C = x.shape
     kx, ky, kz, _, F = kernel.shape
     sx, xo = strides[0], outs[0]
-    if FOLD_S2 not in ("auto", "stack", "pair"):
-        raise ValueError(f"nets.FOLD_S2 must be 'auto', 'stack' or 'pair', got {FOLD_S2!r}")
-    mode = FOLD_S2 if FOLD_S2 != "auto" else ("stack" if jax.default_backend() == "cpu" else "pair")
+    if fold_s2 not in FOLD_S2_MODES:
+        raise ValueError(f"conv3d fold_s2 must be one of {FOLD_S2_MODES}, got {fold_s2!r}")
+    mode = fold_s2 if fold_s2 != "auto" else ("stack" if jax.default_backend() == "cpu" else "pair")
     if mode == "pair" and kx == 3 and sx == 2 and X % 2 == 0 and tuple(pads[0]) == (0, 1):
         return _conv3d_fold_pair(x, kernel, strides, pads, outs)
     xp = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
@@ -189,7 +204,7 @@ class Conv3D(nn.Module):
     conv(x, kernel[..., :C, :]) + conv(extra, kernel[..., C:, :]) with one kernel of C + E input
     channels (the same params as the concatenated call). The same numbers; under `vmap`, a part whose
     input is not batched (the object crop shared by all MPC candidates at a rollout's first push) is
-    computed once instead of once per candidate.
+    computed once instead of once per candidate. `impl` and `conv` (`ConvImpl`) pick how `conv3d` computes it.
     """
     features: int
     kernel_size: Sequence[int] = (3, 3, 3)
@@ -198,6 +213,7 @@ class Conv3D(nn.Module):
     kernel_init: nn.initializers.Initializer = nn.initializers.lecun_normal()
     bias_init: nn.initializers.Initializer = nn.initializers.zeros_init()
     impl: str = "auto"
+    conv: ConvImpl = DEFAULT_CONV
 
     @nn.compact
     def __call__(self, x: Array, extra: Optional[Array] = None) -> Array:
@@ -212,11 +228,11 @@ class Conv3D(nn.Module):
         bias = self.param("bias", self.bias_init, (self.features,), jnp.float32) if self.use_bias else None
         if extra is None:
             x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias)
-            y = conv3d(x, kernel, self.strides, self.impl)
+            y = conv3d(x, kernel, self.strides, self.impl, self.conv)
         else:
             x, extra, kernel, bias = nn.dtypes.promote_dtype(x, extra, kernel, bias)
-            y = (conv3d(x, kernel[..., :c, :], self.strides, self.impl)
-                 + conv3d(extra, kernel[..., c:, :], self.strides, self.impl))
+            y = (conv3d(x, kernel[..., :c, :], self.strides, self.impl, self.conv)
+                 + conv3d(extra, kernel[..., c:, :], self.strides, self.impl, self.conv))
         return y if bias is None else y + bias
 
 
@@ -263,10 +279,11 @@ class SubpixelUp3D(nn.Module):
     """x2 up-sampling: Conv3D(3^3, 8 * features) then depth-to-space. f32[B,X,Y,Z,C] -> f32[B,2X,2Y,2Z,features]."""
     features: int
     kernel: int = 3
+    conv: ConvImpl = DEFAULT_CONV
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        x = Conv3D(8 * self.features, (self.kernel,) * 3, name="conv")(x)
+        x = Conv3D(8 * self.features, (self.kernel,) * 3, conv=self.conv, name="conv")(x)
         return depth_to_space_3d(x)
 
 
@@ -319,13 +336,14 @@ class _ConvNormRelu(nn.Module):
     kernel: Tuple[int, ...]
     stride: int = 1
     norm: str = "group"
+    conv: ConvImpl = DEFAULT_CONV          # 3D kernels only
 
     @nn.compact
     def __call__(self, x: Array, train: bool = False) -> Array:
         nd = len(self.kernel)
-        conv = Conv3D if nd == 3 else nn.Conv
-        x = conv(self.features, self.kernel, strides=(self.stride,) * nd, use_bias=self.norm == "none",
-                 name="conv")(x)
+        kw = dict(strides=(self.stride,) * nd, use_bias=self.norm == "none", name="conv")
+        x = (Conv3D(self.features, self.kernel, conv=self.conv, **kw) if nd == 3
+             else nn.Conv(self.features, self.kernel, **kw))(x)
         return nn.relu(Norm(self.norm, name="norm")(x, train))
 
 
@@ -397,11 +415,13 @@ class UNet3D(nn.Module):
     Decoder: as many sub-pixel x2 up-samplings (channels mirrored: 32, 16, 8, 8), each norm + ReLU
     and concatenated with the encoder level of matching resolution (the last one with the input
     itself); a final 1^3 conv to `out_features`. X, Y, Z must be divisible by 2^len(channels)
-    (16 by default: 64x64x16 -> bottleneck 4x4x1; a 16^3 object crop -> 1x1x1).
+    (16 by default: 64x64x16 -> bottleneck 4x4x1; a 16^3 object crop -> 1x1x1). `conv`: how its 3D convs
+    are computed (`ConvImpl`).
     """
     channels: Sequence[int] = (8, 16, 32, 64)
     out_features: int = 32
     norm: str = "group"
+    conv: ConvImpl = DEFAULT_CONV
 
     @nn.compact
     def __call__(self, x: Array, train: bool = False) -> Array:
@@ -410,15 +430,15 @@ class UNet3D(nn.Module):
         _check_divisible("UNet3D", x.shape[1:4], 2 ** len(self.channels), "grid shape (X, Y, Z)")
         skips = [x]
         for l, c in enumerate(self.channels):
-            x = _ConvNormRelu(c, (3, 3, 3), 2, self.norm, name=f"down{l}")(x, train)
+            x = _ConvNormRelu(c, (3, 3, 3), 2, self.norm, self.conv, name=f"down{l}")(x, train)
             skips.append(x)
         skips.pop()  # the bottleneck is x itself
         up_ch = tuple(self.channels[-2::-1]) + (self.channels[0],)
         for l, c in enumerate(up_ch):
-            x = SubpixelUp3D(c, name=f"up{l}")(x)
+            x = SubpixelUp3D(c, conv=self.conv, name=f"up{l}")(x)
             x = nn.relu(Norm(self.norm, name=f"up{l}_norm")(x, train))
             x = jnp.concatenate([x, skips[-1 - l]], axis=-1)
-        return Conv3D(self.out_features, (1, 1, 1), name="out")(x)
+        return Conv3D(self.out_features, (1, 1, 1), conv=self.conv, name="out")(x)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -467,13 +487,14 @@ class DynamicsHead(nn.Module):
     Dense(256) (+ LayerNorm with `fc_norm`, off by default as in the paper) + ReLU;
     `MotionOutput` (Dense(7)).
     Returns dp f32[B, 3] (metres, raw scaled by `dp_scale` so init predicts ~0) and dq f32[B, 4]
-    (unit quaternion, biased to identity at init).
+    (unit quaternion, biased to identity at init). `conv`: how its 3D convs are computed (`ConvImpl`).
     """
     conv_channels: Sequence[int] = (32, 32, 64, 64)
     conv_strides: Sequence[int] = (1, 2, 2, 2)
     hidden: int = 256
     dp_scale: float = 0.05
     fc_norm: bool = False         # LayerNorm between the dense layer and its ReLU (as MultiView2DNet)
+    conv: ConvImpl = DEFAULT_CONV
 
     @nn.compact
     def __call__(self, crop: Array, action: Optional[Array] = None,
@@ -484,7 +505,7 @@ class DynamicsHead(nn.Module):
             raise ValueError("DynamicsHead: conv_channels and conv_strides differ in length")
         x = crop
         for l, (c, s) in enumerate(zip(self.conv_channels, self.conv_strides)):
-            conv = Conv3D(c, (3, 3, 3), strides=(s,) * 3, name=f"conv{l}")
+            conv = Conv3D(c, (3, 3, 3), strides=(s,) * 3, conv=self.conv, name=f"conv{l}")
             # the first conv sees [crop, action] (split: Conv3D's `extra`, the same numbers and params)
             x = nn.relu(conv(x, action.astype(x.dtype)) if l == 0 and action is not None else conv(x))
         x = x.reshape(x.shape[0], -1)
@@ -515,17 +536,19 @@ class Detector3D(nn.Module):
       'mask'    f32[B, X, Y, Z]     per-voxel object-occupancy logits (any object; instances are
                                     assigned to the nearest detected centre elsewhere).
     Size and offset losses are L1 masked at the centre voxels (`losses.masked_l1_loss`).
-    The heatmap bias starts at -2.19 (sigmoid = 0.1), the usual focal-loss prior.
+    The heatmap bias starts at -2.19 (sigmoid = 0.1), the usual focal-loss prior. `conv`: how its trunk's
+    3D convs are computed (`ConvImpl`).
     """
     features: int = 32
     norm: str = "group"
+    conv: ConvImpl = DEFAULT_CONV
 
     @nn.compact
     def __call__(self, m: Array, train: bool = False) -> dict:
         if m.ndim != 5:
             raise ValueError(f"Detector3D wants f32[B, X, Y, Z, F], got shape {m.shape}")
-        x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, name="trunk0")(m, train)
-        x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, name="trunk1")(x, train)
+        x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, self.conv, name="trunk0")(m, train)
+        x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, self.conv, name="trunk1")(x, train)
         # The four 1^3 heads (Conv3D's params, names and init draws) as ONE matmul to 8 channels, its bias
         # gradient summed over wide rows (`_bias_add`). Why: on a 2026-12-21 H100 profile of ours' bf16 train
         # step (batch 32) the offset head's bias gradient alone, a sum over 2M voxels x 3 channels, took 1.2 ms

@@ -49,26 +49,7 @@ from .kinds import core as M
 
 Array = jax.Array
 
-__all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "background_crops", "compose_scene",
-           "SHIFT_IMPL", "set_options"]
-
-# An MPC speed experiment, read at trace time, off by default and not yet timed on a GPU
-# (`benchmarks/bench_mpc.py --shift-impl`, `set_options`). Its companion, bf16 composition, changes numbers,
-# so it is a model config key instead: `ModelConfig.rollout_compose_dtype`.
-# SHIFT_IMPL, how eq. 4's neighbour term (and `background_crops`) samples a crop at a translation: 'gather'
-# (default, `_shifted`: trilinear, one gather per voxel and corner) or 'window' (`_shifted_window`: one dynamic
-# window and three lerps, no per-voxel indices). The same numbers.
-SHIFT_IMPL = "gather"
-_SHIFT_IMPLS = ("gather", "window")
-
-
-def set_options(shift_impl: str | None = None) -> None:
-    """Set `SHIFT_IMPL` (None: leave it as it is); a bad value is a ValueError. Functions jitted before the
-    call keep the implementation they were traced with."""
-    global SHIFT_IMPL
-    if shift_impl is not None and shift_impl not in _SHIFT_IMPLS:
-        raise ValueError(f"shift impl must be one of {_SHIFT_IMPLS}, got {shift_impl!r}")
-    SHIFT_IMPL = SHIFT_IMPL if shift_impl is None else shift_impl
+__all__ = ["rollout", "rollout_batch", "teacher_forced", "rotate_crop", "next_crops", "background_crops", "compose_scene"]
 
 
 def _crop_voxel(state: M.SceneState) -> Array:
@@ -111,8 +92,13 @@ def _shifted_window(vol: Array, shift: Array) -> Array:
     return win.astype(vol.dtype)
 
 
-def _shift_fn():
-    return _shifted_window if SHIFT_IMPL == "window" else _shifted
+def _shift_fn(shift: str):
+    """How a crop is sampled at a translation (`ModelConfig.rollout_shift_impl`): 'gather' (`_shifted`:
+    trilinear, one gather per voxel and corner) or 'window' (`_shifted_window`: one dynamic window and three
+    lerps, no per-voxel indices), the same numbers."""
+    if shift not in M.ROLLOUT_SHIFT_IMPLS:
+        raise ValueError(f"shift impl must be one of {M.ROLLOUT_SHIFT_IMPLS}, got {shift!r}")
+    return _shifted_window if shift == "window" else _shifted
 
 
 def _others(O: int) -> np.ndarray:
@@ -121,19 +107,21 @@ def _others(O: int) -> np.ndarray:
 
 
 def _cross_shifted(vol: Array, pos_at: Array, pos_from: Array, voxel: Array,
-                   pairs: np.ndarray | None = None) -> Array:
+                   pairs: np.ndarray | None = None, shift_impl: str = "gather") -> Array:
     """CROP at each pos_at[i] of DRAW(vol[j], pos_from[j]), as one trilinear sample per pair (eqs. 3-4
     fused): vol f32[O, S, S, S, C], pos_at f32[I, 3], pos_from f32[O, 3] -> f32[I, O, S, S, S, C].
-    pairs int32[I, K] (static, e.g. `_others`): only the pairs (i, pairs[i, k]) -> f32[I, K, S, S, S, C]."""
+    pairs int32[I, K] (static, e.g. `_others`): only the pairs (i, pairs[i, k]) -> f32[I, K, S, S, S, C].
+    shift_impl: `_shift_fn`'s."""
+    f = _shift_fn(shift_impl)
     if pairs is None:                                                    # every pair: vol is shared
         shift = (pos_at[:, None, :] - pos_from[None, :, :]) / voxel      # [i, j, 3] in crop voxels
-        return jax.vmap(lambda sh: jax.vmap(_shift_fn())(vol, sh))(shift)
+        return jax.vmap(lambda sh: jax.vmap(f)(vol, sh))(shift)
     shift = (pos_at[:, None, :] - pos_from[pairs]) / voxel               # [i, k, 3]
-    return jax.vmap(jax.vmap(_shift_fn()))(vol[pairs], shift)
+    return jax.vmap(jax.vmap(f))(vol[pairs], shift)
 
 
 def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, voxel: Array,
-               background: Array | None = None):
+               background: Array | None = None, shift_impl: str = "gather"):
     """Eqs. 2-4 for one scene: warped objects composed and re-cropped at their positions.
 
     base f32[O, S, S, S, F] (M_0^o, or the last crops for skip=False), masks f32[O, S, S, S] (m^o),
@@ -141,7 +129,8 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
     valid bool[O], voxel f32[3] -> (crops f32[O, S, S, S, F], warped masks f32[O, S, S, S]).
     background f32[O, S, S, S, F] | None: the static scene (`background_crops`) at each p_{t+1},
     filled in where no object is (not in the paper, `ModelConfig.rollout_background`); None: eq. 4
-    as the paper writes it, zero wherever no object is.
+    as the paper writes it, zero wherever no object is. shift_impl: how the neighbours are sampled at
+    their offsets (`ModelConfig.rollout_shift_impl`: 'gather' or 'window', the same numbers).
     """
     vm = valid.astype(base.dtype)
     warp = jax.vmap(lambda v, q: rotate_crop(v, q, voxel))
@@ -157,7 +146,7 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
         ctx = jnp.zeros_like(both[0:1])
     else:   # the O (O - 1) pairs i != j only: the diagonal's samples were multiplied by zero
         nb = _others(O)                                                  # [O, O-1], static
-        others = _cross_shifted(both, pos, pos, voxel, nb)               # [i, k, S, S, S, F(+1)]
+        others = _cross_shifted(both, pos, pos, voxel, nb, shift_impl)   # [i, k, S, S, S, F(+1)]
         ctx = jnp.einsum("ik,ik...->i...", vm[nb], others)
     crops = own + (1.0 - w[..., None]) * ctx[..., :F]                     # eq. 4
     if background is not None:                                           # where no object is now
@@ -167,7 +156,7 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
 
 
 def background_crops(memory: Array, masks0: Array, pos0: Array, pos: Array, valid: Array,
-                     grid: geo.GridSpec, crop_scale: float) -> Array:
+                     grid: geo.GridSpec, crop_scale: float, shift_impl: str = "gather") -> Array:
     """The scene without its objects, cropped at new object positions (one scene).
 
     memory f32[X, Y, Z, F] (M), masks0 f32[O, S, S, S] (m^o at the perceived positions), pos0
@@ -176,11 +165,12 @@ def background_crops(memory: Array, masks0: Array, pos0: Array, pos: Array, vali
     that does not move, with a hole where the objects were. Eq. 3 composes the next scene from the
     objects alone, so without it the crops a rollout feeds the head after the first push are zero
     away from the objects while the perceived ones are not (`ModelConfig.rollout_background`).
+    shift_impl: as `next_crops`'.
     """
     S = masks0.shape[1]
     voxel = jnp.asarray(grid.voxel_size, jnp.float32) * crop_scale
     raw = jax.vmap(lambda p: M.crop_scaled(memory, grid, p, S, crop_scale))(pos)             # [O, S, S, S, F]
-    m0 = _cross_shifted(masks0[..., None], pos, pos0, voxel)[..., 0]                         # [i, j, S, S, S]
+    m0 = _cross_shifted(masks0[..., None], pos, pos0, voxel, None, shift_impl)[..., 0]         # [i, j, S, S, S]
     hole = jnp.einsum("j,ij...->i...", valid.astype(m0.dtype), m0)
     return raw * jnp.clip(1.0 - hole, 0.0, 1.0)[..., None].astype(raw.dtype)
 
@@ -205,7 +195,8 @@ def _backgrounds(params: M.Params, state: M.SceneState, pos: Array):
     or None where the model config does not ask for it (`rollout_background`)."""
     if not params.config.rollout_background:
         return None
-    f = functools.partial(background_crops, grid=state.grid, crop_scale=state.crop_scale)
+    f = functools.partial(background_crops, grid=state.grid, crop_scale=state.crop_scale,
+                          shift_impl=params.config.rollout_shift_impl)
     return jax.vmap(f)(state.memory, state.masks, state.pos, pos, state.valid).astype(state.crops.dtype)
 
 
@@ -227,7 +218,7 @@ def rollout_batch(params: M.Params, state: M.SceneState, actions: Array, skip: b
         _, (P, Q, DP, DQ) = jax.lax.scan(step, (state.pos, state.quat), jnp.swapaxes(actions, 0, 1))
     else:
         voxel = _crop_voxel(state)
-        nxt = jax.vmap(functools.partial(next_crops, voxel=voxel))
+        nxt = jax.vmap(functools.partial(next_crops, voxel=voxel, shift_impl=cfg.rollout_shift_impl))
         if cfg.rollout_compose_dtype == "compute" and jnp.dtype(cfg.dtype) != state.crops.dtype:
             state = state.replace(crops=state.crops.astype(cfg.dtype), masks=state.masks.astype(cfg.dtype),
                                   memory=state.memory.astype(cfg.dtype))
@@ -282,7 +273,7 @@ def teacher_forced(params: M.Params, state: M.SceneState, actions: Array, pos: A
     pos, quat = jnp.asarray(pos, jnp.float32), jnp.asarray(quat, jnp.float32)
     valid = state.valid
     features = M.kind_of(cfg).rollout_mode == "features"
-    nxt = jax.vmap(functools.partial(next_crops, voxel=_crop_voxel(state)))
+    nxt = jax.vmap(functools.partial(next_crops, voxel=_crop_voxel(state), shift_impl=cfg.rollout_shift_impl))
 
     def one(a, p, q):                                                    # f32[B, 4], [B, O, 3], [B, O, 4]
         st = state.replace(pos=p, quat=q)

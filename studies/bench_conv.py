@@ -9,7 +9,7 @@ inference over N = 2,048 crops = 1,024 candidates x 2 objects, as in one MPC ste
 conv of both 3D towers (F2 + 1 = 33 channels: features + occupancy or + seen; 64x64x16, batch 24 =
 8 examples x 3 views for view3d; forward + backward, as in training). Each is timed as is and with
 its input zero-padded to the next multiple of 8 and of 16 (kernel zero-padded to match: the same
-numbers: `nets.XLA_PAD_CHANNELS`, which `bench_train.py --pad-channels` turns on end to end), in f32 and bf16,
+numbers: `nets.ConvImpl.pad_channels`, model.conv_pad_channels, which `bench_train.py --pad-channels` turns on end to end), in f32 and bf16,
 `nets.conv3d` impl 'xla' (cuDNN on a GPU), jitted, median of --n runs after a warm-up. The pad is inside
 the timed function. Prints a table; writes JSON.
 
@@ -41,11 +41,12 @@ def _padded(c_in, to):
     return c_in if to == 0 else -(-c_in // to) * to
 
 
-def case_fn(stride, grad, impl="xla"):
-    """The conv as the model runs it (`nets.conv3d` with `impl`, default 'xla'), jitted; impl 'xla' pads by
-    `nets.XLA_PAD_CHANNELS` when first called (traced); with `grad`, the gradient of a sum of squares with
+def case_fn(stride, grad, impl="xla", pad_channels=0):
+    """The conv as the model runs it (`nets.conv3d` with `impl`, default 'xla'), jitted; impl 'xla' pads the
+    input channels to a multiple of `pad_channels` (> 0); with `grad`, the gradient of a sum of squares with
     respect to input and kernel (forward + backward)."""
-    fwd = lambda x, k: nets.conv3d(x, k, (stride,) * 3, impl)  # noqa: E731
+    rules = nets.ConvImpl(pad_channels=pad_channels)
+    fwd = lambda x, k: nets.conv3d(x, k, (stride,) * 3, impl, rules)  # noqa: E731
     if not grad:
         return jax.jit(fwd)
     return jax.jit(jax.grad(lambda x, k: jnp.sum(fwd(x, k).astype(jnp.float32) ** 2), argnums=(0, 1)))
@@ -81,14 +82,12 @@ def run_impls(impls, cases, n, out, dev):
             for impl in impls:
                 if impl == "xla8" and c_in % 8 == 0:
                     continue
-                nets.XLA_PAD_CHANNELS = 8 if impl == "xla8" else 0   # read when _time's first call traces the conv
                 try:
-                    ms = _time(case_fn(stride, grad, "xla" if impl == "xla8" else impl), (x, k), n) * 1e3
+                    fn = case_fn(stride, grad, "xla" if impl == "xla8" else impl, 8 if impl == "xla8" else 0)
+                    ms = _time(fn, (x, k), n) * 1e3
                 except Exception as e:  # noqa: BLE001  (an impl that fails to compile is a row, not the end)
                     print(f"{name:36s} {jnp.dtype(dt).name:8s} {impl:5s}: failed: {str(e).splitlines()[0][:120]}")
                     continue
-                finally:
-                    nets.XLA_PAD_CHANNELS = 0
                 base = ms if base is None else base
                 rows.append(dict(case=name, shape=list(shape), c_in=c_in, c_out=c_out, stride=stride, impl=impl,
                                  phase="fwd+bwd" if grad else "fwd", dtype=jnp.dtype(dt).name, ms=ms,
@@ -137,11 +136,7 @@ def main():
                 cp = _padded(c_in, to)
                 if to == 16 and cp == _padded(c_in, 8):
                     continue                     # padding to 16 is the same as to 8 here
-                nets.XLA_PAD_CHANNELS = to       # read when _time's first call traces the conv
-                try:
-                    ms = _time(case_fn(stride, grad), (x, k), args.n) * 1e3
-                finally:
-                    nets.XLA_PAD_CHANNELS = 0
+                ms = _time(case_fn(stride, grad, pad_channels=to), (x, k), args.n) * 1e3
                 base = ms if to == 0 else base
                 rows.append(dict(case=name, shape=list(shape), c_in=c_in, c_padded=cp, c_out=c_out, stride=stride,
                                  phase="fwd+bwd" if grad else "fwd", dtype=jnp.dtype(dt).name, ms=ms,

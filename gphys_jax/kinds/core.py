@@ -22,17 +22,19 @@ from flax import struct
 
 from .. import action as action_lib
 from .. import geometry as geo
+from .. import nets
 
 Array = jax.Array
 
 __all__ = ["ModelConfig", "Params", "SceneState", "ModelKind", "MODEL_KINDS", "ROLLOUT_MODES", "register_kind",
-           "kind_of", "perceive_batch", "predict_batch", "param_count", "ROLLOUT_COMPOSE_DTYPES"]
+           "kind_of", "perceive_batch", "predict_batch", "param_count", "ROLLOUT_COMPOSE_DTYPES", "ROLLOUT_SHIFT_IMPLS"]
 
 
 # ----------------------------------------------------------------------------------------------
 # configuration and state
 
 ROLLOUT_COMPOSE_DTYPES = ("float32", "compute")   # `ModelConfig.rollout_compose_dtype`'s values
+ROLLOUT_SHIFT_IMPLS = ("gather", "window")         # `ModelConfig.rollout_shift_impl`'s values
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +96,16 @@ class ModelConfig:
                                                # crops in: 'float32' (the perceived crops') or 'compute' (the
                                                # compute dtype: a bf16 model composes bf16 crops; an MPC speed
                                                # option, `gphys_jax.rollout`). No parameter depends on it.
+    # Implementation switches: the same numbers up to summation order, no parameter depends on them; config
+    # fields so that they are in the jit cache key and saved with a run. `nets.ConvImpl` / `nets.conv3d`:
+    conv_impl_cpu: str = "fold"                # 3D convs on the CPU backend: 'fold' (as 2D convs) | 'xla'
+    conv_impl_gpu: str = "fold"                # off the CPU: 'fold' (F >= nets.FOLD_MIN_FEATURES) | 'fold-all' | 'xla'
+    conv_fold_s2: str = "auto"                 # a folded stride-2 x axis: 'auto' ('stack' on the CPU, 'pair'
+                                               # off it) | 'stack' | 'pair'
+    conv_pad_channels: int = 0                 # > 0: 'xla' convs pad input channels to a multiple of it
+    rollout_shift_impl: str = "gather"         # how eq. 4's neighbour term (and the rollout background) samples a
+                                               # crop at a translation: 'gather' (trilinear, `unroll._shifted`) |
+                                               # 'window' (one window and three lerps, `unroll._shifted_window`)
 
     def __post_init__(self):
         for k in ("image_hw", "unet2d_features", "unet3d_channels", "dyn_channels", "dyn_strides",
@@ -114,6 +126,12 @@ class ModelConfig:
         if self.rollout_compose_dtype not in ROLLOUT_COMPOSE_DTYPES:
             raise ValueError(f"ModelConfig.rollout_compose_dtype must be one of {ROLLOUT_COMPOSE_DTYPES}, "
                              f"got {self.rollout_compose_dtype!r}")
+        for k, allowed in (("conv_impl_cpu", nets.CPU_CONV_IMPLS), ("conv_impl_gpu", nets.GPU_CONV_IMPLS),
+                           ("conv_fold_s2", nets.FOLD_S2_MODES), ("rollout_shift_impl", ROLLOUT_SHIFT_IMPLS)):
+            if getattr(self, k) not in allowed:
+                raise ValueError(f"ModelConfig.{k} must be one of {allowed}, got {getattr(self, k)!r}")
+        if not isinstance(self.conv_pad_channels, int) or self.conv_pad_channels < 0:
+            raise ValueError(f"ModelConfig.conv_pad_channels must be an int >= 0, got {self.conv_pad_channels!r}")
 
     @property
     def dtype(self):
@@ -122,6 +140,11 @@ class ModelConfig:
     @property
     def softness(self) -> float:
         return self.action_softness or 0.5 * min(self.grid.voxel_size)
+
+    @property
+    def conv(self) -> nets.ConvImpl:
+        """How the networks compute their 3D convolutions (the conv_* fields)."""
+        return nets.ConvImpl(self.conv_impl_cpu, self.conv_impl_gpu, self.conv_fold_s2, self.conv_pad_channels)
 
 
 @struct.dataclass

@@ -35,11 +35,11 @@ class GeometryAwareNet(nn.Module):
     def setup(self):
         c = self.cfg
         self.unet2d = nets.UNet2D(c.unet2d_features, c.feat2d, c.out_stride, c.norm)
-        self.view3d = nets.UNet3D(c.unet3d_channels, c.feat_view, c.norm)
-        self.agg3d = nets.UNet3D(c.unet3d_channels, c.feat, c.norm)
-        self.detector = nets.Detector3D(c.det_features, c.norm)
+        self.view3d = nets.UNet3D(c.unet3d_channels, c.feat_view, c.norm, conv=c.conv)
+        self.agg3d = nets.UNet3D(c.unet3d_channels, c.feat, c.norm, conv=c.conv)
+        self.detector = nets.Detector3D(c.det_features, c.norm, conv=c.conv)
         self.dynamics = nets.DynamicsHead(c.dyn_channels, c.dyn_strides, c.dyn_hidden, c.dp_scale,
-                                          fc_norm=c.dyn_fc_norm)
+                                          fc_norm=c.dyn_fc_norm, conv=c.conv)
         if c.view_prediction:
             self.view_decoder = nets.ViewDecoder2D(c.view_features, c.norm)
 

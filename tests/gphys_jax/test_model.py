@@ -472,3 +472,27 @@ def test_kinds_declare_what_they_have():
         M.kind_of("nope")
     with pytest.raises(ValueError, match="rollout_mode"):
         M.ModelKind(*[None] * 4, (), rollout_mode="pixels")
+
+
+def test_implementation_switches_are_config_fields(ds):
+    """The conv implementation is a ModelConfig field: it reaches the networks (XLA's 3D convolutions in the
+    perceive program with conv_impl_cpu='xla', only folded 2D ones with the default), it is part of the jit
+    cache key (a second compile, not the first program again) and gives the same numbers up to summation
+    order."""
+    from benchmarks.flops import equations
+    p = M.init_params(tiny_cfg(ds, view_prediction=False), 0)
+    obs, _ = observation(ds, [0])
+    px = p.with_config(conv_impl_cpu="xla")
+
+    def conv_ranks(params):
+        jaxpr = jax.make_jaxpr(lambda o: M.perceive_batch(params, {k: v[None] for k, v in o.items()})[0])(obs)
+        return {e.invars[1].aval.ndim for e, _ in equations(jaxpr) if e.primitive.name == "conv_general_dilated"}
+
+    assert conv_ranks(p) == {4} and conv_ranks(px) == {4, 5}     # the 2D tower's convs are 2D in both
+    a = M.perceive(p, obs)
+    n0 = M._perceive_jit._cache_size()
+    b = M.perceive(px, obs)
+    assert M._perceive_jit._cache_size() == n0 + 1
+    np.testing.assert_allclose(b.crops, a.crops, atol=1e-4)
+    with pytest.raises(ValueError, match="conv_impl_gpu"):
+        p.with_config(conv_impl_gpu="cudnn")

@@ -391,66 +391,59 @@ def test_conv3d_im2col_is_lax_conv(shape, kernel, strides):
 @pytest.mark.parametrize("shape,strides", [((2, 8, 6, 5, 3), (2, 2, 2)), ((1, 6, 7, 4, 2), (2, 1, 1)),
                                            ((2, 16, 4, 4, 5), (2, 2, 1)), ((1, 7, 6, 5, 2), (2, 2, 1))])
 def test_conv3d_fold_pair_is_lax_conv(monkeypatch, shape, strides):
-    """`FOLD_S2='pair'`: impl 'fold' with the stride-2 x axis as channel pairs gives lax's 3D conv and its
-    gradients (an odd x length falls back to the stacked fold); a bad value is an error."""
+    """`ConvImpl(fold_s2='pair')`: impl 'fold' with the stride-2 x axis as channel pairs gives lax's 3D conv and
+    its gradients (an odd x length falls back to the stacked fold); a bad value is an error."""
     x = jax.random.normal(jax.random.PRNGKey(7), shape)
     k = jax.random.normal(jax.random.PRNGKey(8), (3, 3, 3, shape[-1], 4))
     ref = lambda x, k: jax.lax.conv_general_dilated(x, k, strides, "SAME", dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
     loss = lambda f: lambda x, k: jnp.sum(jnp.sin(f(x, k)))  # noqa: E731
-    monkeypatch.setattr(N, "FOLD_S2", "pair")
+    pair = N.ConvImpl(fold_s2="pair")
     seen = []
     orig = N._conv3d_fold_pair
     monkeypatch.setattr(N, "_conv3d_fold_pair", lambda *a: (seen.append(1), orig(*a))[1])
-    got = N.conv3d(x, k, strides, impl="fold")
+    got = N.conv3d(x, k, strides, impl="fold", rules=pair)
     assert bool(seen) == (shape[1] % 2 == 0)
     np.testing.assert_allclose(got, ref(x, k), atol=1e-4, rtol=1e-5)
-    fold = lambda x, k: N.conv3d(x, k, strides, impl="fold")  # noqa: E731
+    fold = lambda x, k: N.conv3d(x, k, strides, impl="fold", rules=pair)  # noqa: E731
     for a, b in zip(jax.grad(loss(fold), argnums=(0, 1))(x, k), jax.grad(loss(ref), argnums=(0, 1))(x, k)):
         np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-4)
     monkeypatch.setattr(N.jax, "default_backend", lambda: "cpu")
-    monkeypatch.setattr(N, "FOLD_S2", "auto")                   # 'stack' on the CPU
-    seen.clear()
+    seen.clear()                                                # fold_s2 'auto' (the default): 'stack' on the CPU
     np.testing.assert_allclose(N.conv3d(x, k, strides, impl="fold"), ref(x, k), atol=1e-4, rtol=1e-5)
     assert not seen
-    monkeypatch.setattr(N, "FOLD_S2", "pairs")
-    with pytest.raises(ValueError, match="FOLD_S2"):
-        N.conv3d(jnp.zeros((1, 5, 4, 4, 2)), k[..., :2, :], strides, impl="fold")
+    with pytest.raises(ValueError, match="fold_s2"):
+        N.ConvImpl(fold_s2="pairs")
 
 
-def test_conv3d_auto_folds_on_the_cpu(monkeypatch):
-    """On the CPU backend 'auto' runs a 3^3 kernel as `CPU_CONV_IMPL` says: 'fold' (default) one 2D convolution
+def test_conv3d_auto_folds_on_the_cpu():
+    """On the CPU backend 'auto' runs a 3^3 kernel as `ConvImpl.cpu` says: 'fold' (default) one 2D convolution
     with kx * C input channels, 'xla' one 3D convolution; a bad value is an error."""
-    convs = lambda: [(e.invars[0].aval.shape, e.invars[1].aval.shape) for e in jax.make_jaxpr(  # noqa: E731
-        lambda x, k: N.conv3d(x, k, (2, 2, 2)))(jnp.zeros((1, 8, 8, 8, 4)), jnp.zeros((3, 3, 3, 4, 8))).eqns
+    convs = lambda r=N.DEFAULT_CONV: [(e.invars[0].aval.shape, e.invars[1].aval.shape) for e in jax.make_jaxpr(  # noqa: E731
+        lambda x, k: N.conv3d(x, k, (2, 2, 2), rules=r))(jnp.zeros((1, 8, 8, 8, 4)), jnp.zeros((3, 3, 3, 4, 8))).eqns
         if e.primitive.name == "conv_general_dilated"]
-    assert jax.default_backend() == "cpu" and N.CPU_CONV_IMPL == "fold"
+    assert jax.default_backend() == "cpu" and N.DEFAULT_CONV.cpu == "fold"
     assert convs() == [((4, 8, 8, 12), (3, 3, 12, 8))]
-    monkeypatch.setattr(N, "CPU_CONV_IMPL", "xla")
-    assert convs() == [((1, 8, 8, 8, 4), (3, 3, 3, 4, 8))]
-    monkeypatch.setattr(N, "CPU_CONV_IMPL", "im2col")
-    with pytest.raises(ValueError, match="CPU_CONV_IMPL"):
-        convs()
+    assert convs(N.ConvImpl(cpu="xla")) == [((1, 8, 8, 8, 4), (3, 3, 3, 4, 8))]
+    with pytest.raises(ValueError, match="ConvImpl.cpu"):
+        N.ConvImpl(cpu="im2col")
 
 
-def test_conv3d_auto_follows_gpu_conv_impl_off_the_cpu(monkeypatch):
-    """Off the CPU backend, 'auto' runs a 3^3 kernel as `GPU_CONV_IMPL` says: 'fold' (the default) one 2D
+def test_conv3d_auto_follows_conv_impl_gpu_off_the_cpu(monkeypatch):
+    """Off the CPU backend, 'auto' runs a 3^3 kernel as `ConvImpl.gpu` says: 'fold' (the default) one 2D
     convolution over (y, z) with kx * C input channels when F >= FOLD_MIN_FEATURES, else one 3D convolution;
-    'xla' always the 3D one; a bad value is an error."""
+    'fold-all' the 2D one at any F; 'xla' always the 3D one; a bad value is an error."""
     monkeypatch.setattr(N.jax, "default_backend", lambda: "gpu")
-    convs = lambda F: [e for e in jax.make_jaxpr(lambda x, k: N.conv3d(x, k, (2, 1, 2)))(  # noqa: E731
+    convs = lambda F, r: [e for e in jax.make_jaxpr(lambda x, k: N.conv3d(x, k, (2, 1, 2), rules=r))(  # noqa: E731
         jnp.zeros((2, 8, 8, 8, 5)), jnp.zeros((3, 3, 3, 5, F))).eqns if e.primitive.name == "conv_general_dilated"]
-    shapes = lambda F: [(e.invars[0].aval.shape, e.invars[1].aval.shape) for e in convs(F)]  # noqa: E731
-    assert N.GPU_CONV_IMPL == "fold" and N.FOLD_MIN_FEATURES == 16 and N.FOLD_S2 == "auto"
-    assert shapes(16) == [((8, 8, 8, 10), (3, 3, 10, 32))]      # off the CPU, x's pairs as channels (FOLD_S2)
-    monkeypatch.setattr(N, "FOLD_S2", "stack")
-    assert shapes(16) == [((8, 8, 8, 15), (3, 3, 15, 16))]      # the 3 strided slices stacked
-    monkeypatch.setattr(N, "FOLD_S2", "auto")
+    shapes = lambda F, r=N.DEFAULT_CONV: [(e.invars[0].aval.shape, e.invars[1].aval.shape) for e in convs(F, r)]  # noqa: E731
+    assert (N.DEFAULT_CONV.gpu, N.DEFAULT_CONV.fold_s2, N.FOLD_MIN_FEATURES) == ("fold", "auto", 16)
+    assert shapes(16) == [((8, 8, 8, 10), (3, 3, 10, 32))]      # off the CPU, x's pairs as channels (fold_s2)
+    assert shapes(16, N.ConvImpl(fold_s2="stack")) == [((8, 8, 8, 15), (3, 3, 15, 16))]   # 3 strided slices stacked
     assert shapes(8) == [((2, 8, 8, 8, 5), (3, 3, 3, 5, 8))]
-    monkeypatch.setattr(N, "GPU_CONV_IMPL", "xla")
-    assert shapes(16) == [((2, 8, 8, 8, 5), (3, 3, 3, 5, 16))]
-    monkeypatch.setattr(N, "GPU_CONV_IMPL", "cudnn")
-    with pytest.raises(ValueError, match="GPU_CONV_IMPL"):
-        convs(16)
+    assert shapes(8, N.ConvImpl(gpu="fold-all")) == [((8, 8, 8, 10), (3, 3, 10, 16))]
+    assert shapes(16, N.ConvImpl(gpu="xla")) == [((2, 8, 8, 8, 5), (3, 3, 3, 5, 16))]
+    with pytest.raises(ValueError, match="ConvImpl.gpu"):
+        N.ConvImpl(gpu="cudnn")
 
 
 def test_conv3d_auto_runs_a_pointwise_kernel_as_a_matmul_on_every_backend():
@@ -467,16 +460,15 @@ def test_conv3d_auto_runs_a_pointwise_kernel_as_a_matmul_on_every_backend():
         np.testing.assert_allclose(g, want, rtol=1e-4, atol=1e-4)
     assert "conv_general_dilated" in str(jax.make_jaxpr(lambda a, b: N.conv3d(a, b, (2, 2, 2)))(x, k))
 
-def test_conv3d_channel_padding_is_the_same_conv(monkeypatch):
-    """XLA_PAD_CHANNELS: the input and kernel zero-padded to a multiple of 8 channels give lax.conv's numbers
-    and gradients (with respect to the unpadded input and kernel), and the padded conv is what runs."""
+def test_conv3d_channel_padding_is_the_same_conv():
+    """`ConvImpl(pad_channels=8)`: the input and kernel zero-padded to a multiple of 8 channels give lax.conv's
+    numbers and gradients (with respect to the unpadded input and kernel), and the padded conv is what runs."""
     x = jax.random.normal(jax.random.PRNGKey(1), (2, 6, 5, 4, 5))
     k = jax.random.normal(jax.random.PRNGKey(2), (3, 3, 3, 5, 7))
     ref = lambda x, k: jax.lax.conv_general_dilated(x, k, (2, 1, 2), "SAME",  # noqa: E731
                                                     dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
     loss = lambda f: lambda x, k: jnp.sum(jnp.sin(f(x, k)))  # noqa: E731
-    monkeypatch.setattr(N, "XLA_PAD_CHANNELS", 8)
-    ours = lambda x, k: N.conv3d(x, k, (2, 1, 2), "xla")  # noqa: E731
+    ours = lambda x, k: N.conv3d(x, k, (2, 1, 2), "xla", N.ConvImpl(pad_channels=8))  # noqa: E731
     conv = [e for e in jax.make_jaxpr(ours)(x, k).eqns if e.primitive.name == "conv_general_dilated"]
     assert [v.aval.shape[-1] for v in conv[0].invars] == [8, 7]                # C 5 -> 8; kernel [.., 8, 7]
     np.testing.assert_allclose(ours(x, k), ref(x, k), atol=1e-5, rtol=1e-5)

@@ -342,16 +342,15 @@ def test_rollout_background_flag_changes_only_the_crops(skip):
 
 
 @pytest.mark.parametrize("impl", ["fold", "xla"])
-def test_first_push_crop_conv_is_shared_by_all_candidates(monkeypatch, impl):
+def test_first_push_crop_conv_is_shared_by_all_candidates(impl):
     """Under a vmap over N candidate action sequences (MPC), the head's first conv over the perceived crops
     (F input channels) runs once for the O objects, not N x O times; its action part (4 channels) per
     candidate. Only at the first push: later crops are warped per candidate. With the CPU's convs folded
-    into 2D ones ('fold': batch x S, 3 x channels) and as XLA's 3D convs ('xla')."""
+    into 2D ones ('fold': batch x S, 3 x channels) and as XLA's 3D convs ('xla'; `ModelConfig.conv_impl_cpu`)."""
     from benchmarks.flops import equations
-    from gphys_jax import nets as NETS
-    monkeypatch.setattr(NETS, "CPU_CONV_IMPL", impl)
     cfg = M.ModelConfig(kind="ours", grid=GRID, image_hw=(32, 32), num_objects=O, crop_size=S, feat=F,
-                        dyn_channels=(6, 4, 8, 8), dyn_hidden=16, view_prediction=False)   # 6: no other conv has it
+                        dyn_channels=(6, 4, 8, 8), dyn_hidden=16, view_prediction=False,   # 6: no other conv has it
+                        conv_impl_cpu=impl)
     from gphys_jax import nets
     head = nets.DynamicsHead(cfg.dyn_channels, cfg.dyn_strides, cfg.dyn_hidden, cfg.dp_scale)
     v = head.init(jax.random.PRNGKey(0), jnp.zeros((1, S, S, S, F)), jnp.zeros((1, S, S, S, 4)))
@@ -448,9 +447,9 @@ def test_shifted_window_is_scipys_linear_sampling(shift):
 
 
 def test_shift_impl_window_gives_the_same_crops_and_rollout(monkeypatch):
-    """`set_options(shift_impl='window')`: next_crops (fractional offsets, 2 objects, with a background) and a rollout
-    equal the default 'gather' form; the gradient in the crops too. Bad values are errors; a non-finite shift
-    samples zero, as trilinear does."""
+    """`shift_impl='window'` (`ModelConfig.rollout_shift_impl`): next_crops (fractional offsets, 2 objects, with a
+    background) and a rollout equal the default 'gather' form; the gradient in the crops too. Bad values are
+    errors; a non-finite shift samples zero, as trilinear does."""
     rng = np.random.default_rng(9)
     base = jnp.asarray(rng.random((2, S, S, S, F), np.float32))
     masks = jnp.asarray(rng.random((2, S, S, S)), jnp.float32)
@@ -459,20 +458,26 @@ def test_shift_impl_window_gives_the_same_crops_and_rollout(monkeypatch):
     pos = jnp.asarray([[0.013, -0.021, 0.04], [0.071, 0.018, 0.035]], jnp.float32)
     vox = jnp.asarray(GRID.voxel_size, jnp.float32)
     valid = jnp.ones((2,), bool)
-    loss = lambda b: (R.next_crops(b, masks, rot, pos, valid, vox, background=bg)[0] ** 2).sum()
-    monkeypatch.setattr(R, "SHIFT_IMPL", "gather")
+    loss = lambda b, s: (R.next_crops(b, masks, rot, pos, valid, vox, background=bg, shift_impl=s)[0] ** 2).sum()
     ref, ref_w = R.next_crops(base, masks, rot, pos, valid, vox, background=bg)
-    ref_g = jax.grad(loss)(base)
-    ref_ro = R.rollout(_params("_test_fake", gain=0.5, yaw=0.3), _state(3), ACTIONS)
-    R.set_options(shift_impl="window")
-    got, got_w = R.next_crops(base, masks, rot, pos, valid, vox, background=bg)
-    assert float(jnp.abs(got - R.next_crops(base, masks, rot, pos, valid, vox)[0]).max()) > 0.01   # bg matters
+    ref_g = jax.grad(loss)(base, "gather")
+    p = _params("_test_fake", gain=0.5, yaw=0.3)
+    ref_ro = R.rollout(p, _state(3), ACTIONS)
+    got, got_w = R.next_crops(base, masks, rot, pos, valid, vox, background=bg, shift_impl="window")
+    no_bg = R.next_crops(base, masks, rot, pos, valid, vox, shift_impl="window")[0]
+    assert float(jnp.abs(got - no_bg).max()) > 0.01   # the background matters
     np.testing.assert_allclose(got, ref, atol=1e-5)
     np.testing.assert_array_equal(got_w, ref_w)
-    np.testing.assert_allclose(jax.grad(loss)(base), ref_g, atol=1e-4)
-    ro = R.rollout(_params("_test_fake", gain=0.5, yaw=0.3), _state(3), ACTIONS)
+    np.testing.assert_allclose(jax.grad(loss)(base, "window"), ref_g, atol=1e-4)
+    calls = []
+    window = R._shifted_window
+    monkeypatch.setattr(R, "_shifted_window", lambda *a: (calls.append(1), window(*a))[1])
+    ro = R.rollout(p.with_config(rollout_shift_impl="window"), _state(3), ACTIONS)
+    assert calls                                          # the config field reached the rollout's composition
     for k in ("pos", "quat"):
         np.testing.assert_allclose(ro[k], ref_ro[k], atol=1e-6)
     assert float(jnp.abs(R._shifted_window(base[0], jnp.asarray([jnp.nan, 0.0, 0.0]))).max()) == 0.0
     with pytest.raises(ValueError, match="shift impl"):
-        R.set_options(shift_impl="dynamic")
+        R.next_crops(base, masks, rot, pos, valid, vox, shift_impl="dynamic")
+    with pytest.raises(ValueError, match="rollout_shift_impl"):
+        p.with_config(rollout_shift_impl="dynamic")
