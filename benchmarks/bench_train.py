@@ -8,7 +8,7 @@ Model and loss are exactly what `python -m experiments.train --config experiment
 trains (experiments.train.build_model_config / build_train_config; config.model.kind and
 compute_dtype overridden per row): 'ours' = towers + detector + dynamics + view decoder, eq. 1 +
 detection + view losses, Adam; gt boxes (config.model.boxes='gt'). Kinds not in
-gphys_jax.model.MODEL_KINDS (e.g. '2d-multiview' until it is registered) are reported as skipped.
+gphys_jax.model.MODEL_KINDS are reported as skipped.
 
 Per row (kind, compute dtype, batch size), on synthetic batches of the loader's layout (3 views of
 128x128 RGB-D, cameras 1 m from the table, one object with its box, occupancy, action, motion):
@@ -38,7 +38,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from envs.generate import _write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
+from envs.fileio import write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
 
 
 def parse_args(argv=None):
@@ -56,12 +56,12 @@ def parse_args(argv=None):
     p.add_argument("--loader-workers", type=int, default=None, help="default: config.train.loader_workers")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pad-channels", type=int, default=0,
-                   help="set gphys_jax.nets.XLA_PAD_CHANNELS (3D conv inputs zero-padded to a multiple of it)")
+                   help="model.conv_pad_channels (3D conv inputs zero-padded to a multiple of it)")
     p.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
-                   help="how 3^3 convs run off the CPU: gphys_jax.nets.GPU_CONV_IMPL 'fold' (default: F >= "
-                   "FOLD_MIN_FEATURES), 'fold-all' (FOLD_MIN_FEATURES = 0) or 'xla'")
+                   help="model.conv_impl_gpu, how 3^3 convs run off the CPU: 'fold' (default: F >= "
+                   "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'")
     p.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
-                   help="gphys_jax.nets.FOLD_S2: how a folded conv lays out a stride-2 x axis")
+                   help="model.conv_fold_s2: how a folded conv lays out a stride-2 x axis")
     p.add_argument("--eval", action="store_true", help="f32 rows: also time evaluation's forward pass (ex/s)")
     return p.parse_args(argv)
 
@@ -133,7 +133,8 @@ def bench_eval(config, params, B: int, steps: int, warmup: int, seed: int) -> di
     config = config.copy_and_resolve_references()
     config.train.num_views = int(tuple(config.eval.num_views)[0])
     b = synthetic_batch(config, B, False, seed + 7)
-    batch = jax.device_put({k: b[k] for k in ev._MODEL_KEYS})
+    from gphys_jax.train import model_batch
+    batch = jax.device_put(model_batch(b))
     t0 = time.perf_counter()
     jax.block_until_ready(ev._single_fn(params, None, batch))
     compile_s = time.perf_counter() - t0
@@ -160,7 +161,7 @@ def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed, unroll
     config.model.compute_dtype = "bfloat16" if dtype == "bf16" else "float32"
     config.train.batch_size = B
     mcfg, tcfg = build_model_config(config), build_train_config(config)
-    with_view = mcfg.view_prediction and tcfg.w_view > 0 and kind in ("ours", "ours-depth")
+    with_view = train_lib.needs_view(mcfg, tcfg)
     state = train_lib.create_train_state(mcfg, tcfg, seed)
     n_params = model_lib.param_count(state.params.variables)
     step = train_lib.make_train_step(tcfg)
@@ -218,20 +219,13 @@ def main(argv=None):
         os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax
     from envs.cli import load_config_file
-    from gphys_jax import nets
     from gphys_jax.model import MODEL_KINDS
-    nets.XLA_PAD_CHANNELS = args.pad_channels
-    nets.set_gpu_conv_impl(args.conv_impl)
-    nets.FOLD_S2 = args.fold_s2
-    for mod in ("gphys_jax.baselines",):      # registers further kinds ('2d-multiview') on import
-        try:
-            __import__(mod)
-        except ImportError as e:
-            print(f"({mod} not importable: {e})")
 
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")
     config, _ = load_config_file(cfg_path)
+    m = config.model        # the implementation switches, config fields: in every row's model config
+    m.conv_pad_channels, m.conv_impl_gpu, m.conv_fold_s2 = args.pad_channels, args.conv_impl, args.fold_s2
     bss = [int(b) for b in (args.batch_sizes or ("2" if args.small else "8,32")).split(",") if b]
     dtypes = [d for d in (args.dtypes or ("f32" if args.small else "f32,bf16")).split(",") if d]
     if set(dtypes) - {"f32", "bf16"}:   # any other name would silently run in f32 (bench_row tests == "bf16")
@@ -265,7 +259,7 @@ def main(argv=None):
                       + (f", eval {r['eval_examples_per_s']:.1f} ex/s" if "eval_examples_per_s" in r else ""))
             res["rows"].append(r)
             if args.out:   # after every row, `complete` false: a run cut by a time limit keeps these; reproduce reruns it
-                _write_json_atomic(args.out, dict(res, complete=False))
+                write_json_atomic(args.out, dict(res, complete=False))
     print()
     hdr = f"{'kind':<14} {'prec':<5} {'batch':>5} {'unroll':>6} {'params':>10} {'step ms':>9} {'pipe ms':>9} {'ex/s':>9}"
     if args.data:
@@ -287,7 +281,7 @@ def main(argv=None):
     for k, why in res["skipped"].items():
         print(f"{k:<14} skipped: {why}")
     if args.out:
-        _write_json_atomic(args.out, dict(res, complete=True))
+        write_json_atomic(args.out, dict(res, complete=True))
         print(f"wrote {args.out}")
     return res
 

@@ -49,7 +49,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
 
-from envs.generate import _write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
+from envs.fileio import write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
 
 
 class Metric(NamedTuple):
@@ -399,7 +399,7 @@ def main(argv=None, rerun: Callable[[str, list[str]], dict | None] | None = None
                         res["verdicts"].append(dict(v, run=ref["name"] if ref["name"] != bench else None,
                                                     path=ref["path"]))
                     if args.out:   # after every process: a run cut off by a time limit keeps what it compared
-                        _write_json_atomic(args.out, res)
+                        write_json_atomic(args.out, res)
     if args.dry_run:
         return 0
     print(f"\ncard {card}, commit {commit}, {date}; ratio = now / reference; SLOWER: worse by more than "
@@ -408,7 +408,7 @@ def main(argv=None, rerun: Callable[[str, list[str]], dict | None] | None = None
     if not res["verdicts"]:
         print("check_speed: the references had no row to compare")
     if args.out:
-        _write_json_atomic(args.out, dict(res, complete=True, exit_code=rc))
+        write_json_atomic(args.out, dict(res, complete=True, exit_code=rc))
         print(f"wrote {args.out}")
     return rc
 

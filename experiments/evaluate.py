@@ -19,7 +19,8 @@ when asked), jitted per batch:
     leaves it off); eq. 4's object masks are the detector's, and (3D kinds, unless `--gt-masks=false`)
     'skip_gtmask' is the ablation with ground-truth occupancy masks; error of the poses after each
     push vs the dataset's poses at t = 1..T;
-  * detection ('ours', 'ours-depth'): box AP@0.25 / AP@0.5 and mask IoU (`model.detection_metrics`);
+  * detection (kinds with a detector, 'ours' and 'ours-depth'): box AP@0.25 / AP@0.5 and mask IoU
+    (`metrics.detection_metrics`);
   * figures: Figure 2 style overhead footprints of the first `--figures` trajectories and error vs
     unroll step (PNG next to the JSON).
 The model is the one the checkpoint's run trained: every `config.model` key of its config.json except
@@ -32,7 +33,7 @@ size, `ModelConfig.num_objects`, raised to each test set's). Every error is also
 pushed object ('pushed': the object the push aimed at, the dataset's `target`; after several pushes,
 any object a push of the trajectory aimed at) and the others ('others') apart. Multi-step errors are of
 absolute poses, so with `--boxes detected` they include the detector's error in the starting position.
-`--boxes detected` crops at the nearest detection to each gt object; the pose baselines ('xyz',
+`--boxes detected` crops at the nearest detection to each gt object; kinds without a detector ('xyz',
 '2d-multiview') take the object centres from a detector checkpoint (`--detector` workdir of an
 'ours' run, its config file `--detector-config`). `--extra label=DIR,...` evaluates further test
 sets (novel objects/viewpoints: `novel`; other effectors: `varfinger`) the same way.
@@ -55,15 +56,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview' before configs are validated)
 from envs import cli
 from envs.cli import ConfigError
 
 __all__ = ["load_checkpoint", "adopt_trained_model", "pad_objects", "single_step", "initial_observation", "multi_step",
            "evaluate_checkpoint", "main"]
-
-_IDENT = np.array([1.0, 0.0, 0.0, 0.0])
-
 
 # model keys an evaluation may set differently from training; every other model key is how the network
 # was trained, and comes from the run's config.json (`adopt_trained_model`)
@@ -121,7 +118,6 @@ def load_checkpoint(config, checkpoint: str, boxes: str | None = None, log=print
     The model keys the run was trained with (its config.json) replace `config`'s (`adopt_trained_model`,
     in place); `boxes` (None: the config's) and the other EVAL_MODEL_KEYS stay as given.
     """
-    import gphys_jax.baselines  # noqa: F401  (registers '2d-multiview')
     from experiments.checkpoint import CheckpointMismatch, restore_latest, run_dirs
     from experiments.train import build_model_config, build_train_config
     from gphys_jax import train as train_lib
@@ -157,7 +153,7 @@ def _detected_pos(det_params, obs):
 def _single_fn(params, det_params, batch):
     from gphys_jax import model as M
     cfg = params.config
-    kind = M.MODEL_KINDS[cfg.kind]
+    kind = M.kind_of(cfg)
     if det_params is not None:
         batch = dict(batch, obj_pos=_detected_pos(det_params, batch))
     state, aux, _ = kind.perceive(params.variables, cfg, batch, False, None)
@@ -189,10 +185,6 @@ def _multi_fn(params, det_params, obs, actions, variants):
         return params if bg is None else params.with_config(rollout_background=bg)
     return tuple(rollout_batch(model(_VARIANTS[v][1]), gt if _VARIANTS[v][2] else state, actions, skip=_VARIANTS[v][0])
                  for v in variants)
-
-
-_MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ", "action",
-               "dp", "dq")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -246,13 +238,12 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
     from tqdm import tqdm
 
     from gphys_jax import metrics as mx
-    from gphys_jax import model as M
+    from gphys_jax.train import model_batch
     n_all = len(ds)
     ids = np.arange(n_all)
     if max_examples and max_examples < n_all:
         ids = np.sort(np.random.default_rng([seed, 3]).choice(n_all, max_examples, replace=False))
-    errs = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg", "traj", "dp_pred", "dp_true",
-                            "pushed")}
+    errs = {k: [] for k in mx.SINGLE_STEP_ERRORS + ("traj", "dp_pred", "dp_true", "pushed")}
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "obj_box", "obj_valid")}
     mask_iou, n_gt_mask = 0.0, 0
     size = min(batch_size, len(ids))                          # every batch padded to this: one compilation
@@ -261,12 +252,10 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
                                 dynamic_ncols=True, leave=False)):
         b = ds.make_batch(ids[s:s + batch_size], num_views, np.random.default_rng([seed, 1, bi]), with_view=False)
         n = len(b["dp"])
-        out = _head(jax.device_get(_single_fn(params, det_params, _pad_rows({k: b[k] for k in _MODEL_KEYS}, size))), n)
+        out = _head(jax.device_get(_single_fn(params, det_params, _pad_rows(model_batch(b), size))), n)
         v = np.asarray(b["obj_valid"], bool)
-        errs["trans_mm"].append(mx.translation_error_mm(out["dp"], b["dp"])[v])
-        errs["rot_deg"].append(mx.rotation_error_deg(out["dq"], b["dq"])[v])
-        errs["zero_trans_mm"].append(mx.translation_error_mm(np.zeros_like(b["dp"]), b["dp"])[v])
-        errs["zero_rot_deg"].append(mx.rotation_error_deg(np.broadcast_to(_IDENT, b["dq"].shape), b["dq"])[v])
+        for k, e in mx.single_step_errors(out["dp"], out["dq"], b["dp"], b["dq"], v).items():
+            errs[k].append(e)
         errs["traj"].append(np.broadcast_to(np.asarray(b["traj"])[:, None], v.shape)[v])
         errs["dp_pred"].append(np.asarray(out["dp"], np.float32)[v])
         errs["dp_true"].append(np.asarray(b["dp"], np.float32)[v])
@@ -276,22 +265,22 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
                 det[k].append(np.asarray(out[k]))
             det["obj_box"].append(b["obj_box"])
             det["obj_valid"].append(v)
-            dm = M.detection_metrics(out["det_boxes"], out["det_scores"], out["det_valid"], b["obj_box"], v,
-                                     out["det_masks"], b["obj_occ"] >= 128, thresholds=())
+            dm = mx.detection_metrics(out["det_boxes"], out["det_scores"], out["det_valid"], b["obj_box"], v,
+                                      out["det_masks"], b["obj_occ"] >= 128, thresholds=())
             if dm["num_gt"]:
                 mask_iou += dm["mask_iou"] * dm["num_gt"]
                 n_gt_mask += dm["num_gt"]
     per = {k: np.concatenate(v) for k, v in errs.items()}
     res = {k: mx.summarize(v) for k, v in per.items() if k not in _NOT_ERRORS}
     res["gain"] = mx.displacement_gain(per["dp_pred"], per["dp_true"])
-    res.update(_split_pushed(per, ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg")))
+    res.update(_split_pushed(per, mx.SINGLE_STEP_ERRORS))
     res["_per_example"] = per                 # for errors.npz (paired comparisons, `experiments.compare`)
     res["num_examples"] = int(len(ids))
     res["num_test_examples"] = int(n_all)
     res["num_views"] = int(num_views)
     if det["det_boxes"]:
         cat = {k: np.concatenate(v) for k, v in det.items()}
-        dm = M.detection_metrics(cat["det_boxes"], cat["det_scores"], cat["det_valid"], cat["obj_box"], cat["obj_valid"])
+        dm = mx.detection_metrics(cat["det_boxes"], cat["det_scores"], cat["det_valid"], cat["obj_box"], cat["obj_valid"])
         dm["mask_iou"] = mask_iou / n_gt_mask if n_gt_mask else float("nan")
         res["detection"] = dm
     return res
@@ -332,9 +321,9 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     from tqdm import tqdm
 
     from gphys_jax import metrics as mx
-    from gphys_jax.unroll import rollout_mode
+    from gphys_jax.model import kind_of
     cfg = params.config
-    pose_model = rollout_mode(cfg.kind) == "poses"
+    pose_model = kind_of(cfg).rollout_mode == "poses"
     # 3D kinds: skip, no skip, skip with the other rollout background setting, and the gt-mask ablation
     variants = ("skip",) if pose_model else (("skip", "noskip", "skip_nobg" if cfg.rollout_background else "skip_bg")
                                              + (("skip_gtmask",) if gt_masks else ()))
@@ -347,14 +336,14 @@ def multi_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_t
     for s in tqdm(range(0, n, batch_size), desc=f"multi-step, {num_views} views", disable=not progress,
                   dynamic_ncols=True, leave=False):
         ids = range(s, min(n, s + batch_size))
-        cols = {k: [] for k in ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ")}
+        cols: dict = {}
         acts, gp, gq = [], [], []
         trajs = []
         for i in ids:
             a = ds.trajectory(i)
             trajs.append(a)
             for k, x in initial_observation(ds, a, i, num_views, seed).items():
-                cols[k].append(x)
+                cols.setdefault(k, []).append(x)
             acts.append(a["action"])
             gp.append(a["obj_pos"][1:])
             gq.append(a["obj_quat"][1:])
@@ -429,7 +418,8 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
     params, step = load_checkpoint(config, checkpoint, boxes, log)
     cfg = params.config
     det_params = None
-    if cfg.boxes == "detected" and cfg.kind not in ("ours", "ours-depth"):
+    from gphys_jax.model import kind_of
+    if cfg.boxes == "detected" and not kind_of(cfg).has_detector:
         if detector is None:
             raise ConfigError(f"--boxes detected for model kind {cfg.kind!r} needs a detector: "
                               f"--detector WORKDIR --detector-config CONFIG.py (an 'ours' run)")

@@ -28,6 +28,7 @@ import numpy as np
 
 from envs import cli
 from envs.cli import ConfigError
+from envs.fileio import write_json_atomic, write_text_atomic
 
 __all__ = ["build_model_config", "build_train_config", "ensure_dataset", "open_datasets", "evaluate",
            "train", "main", "TrainingDiverged"]
@@ -208,11 +209,13 @@ def _eval_put(batch, mesh):
 
 def evaluate(params, ds, eval_step, num_views: int, batch_size: int, seed: int = 0,
              max_batches: int = 0, detection: bool = False, mesh=None) -> dict:
-    """Held-out single-step errors of the model and the zero-motion baseline, mean over valid objects."""
-    from gphys_jax import model as model_lib
+    """Held-out single-step errors of the model and the zero-motion baseline, mean over valid objects, and
+    the eval step's loss parts (means over batches). The errors of each batch are
+    `gphys_jax.metrics.single_step_errors` of the step's (dp, dq), as in `experiments.evaluate`."""
+    from gphys_jax import metrics as mx
     from gphys_jax.train import model_batch
     bs = min(batch_size, len(ds))
-    acc = {k: [] for k in ("trans_mm", "rot_deg", "zero_trans_mm", "zero_rot_deg")}
+    acc = {k: [] for k in mx.SINGLE_STEP_ERRORS}
     losses: dict = {}
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "det_masks", "obj_box", "obj_valid", "obj_occ")}
     n = 0
@@ -221,9 +224,8 @@ def evaluate(params, ds, eval_step, num_views: int, batch_size: int, seed: int =
         if max_batches and i >= max_batches:
             break
         out = jax.device_get(eval_step(params, _eval_put(model_batch(b), mesh)))
-        v = np.asarray(out["valid"], bool)
-        for k in acc:
-            acc[k].append(np.asarray(out[k])[v])
+        for k, e in mx.single_step_errors(out["dp"], out["dq"], b["dp"], b["dq"], b["obj_valid"]).items():
+            acc[k].append(e)
         for k, val in out.items():
             if k.startswith("loss_"):
                 losses.setdefault(k, []).append(float(val))
@@ -239,8 +241,8 @@ def evaluate(params, ds, eval_step, num_views: int, batch_size: int, seed: int =
     res["num_objects"] = int(sum(len(x) for x in acc["trans_mm"]))
     if detection and det["det_boxes"]:
         cat = {k: np.concatenate(v) for k, v in det.items()}
-        dm = model_lib.detection_metrics(cat["det_boxes"], cat["det_scores"], cat["det_valid"], cat["obj_box"],
-                                         cat["obj_valid"], cat["det_masks"], cat["obj_occ"] >= 128)
+        dm = mx.detection_metrics(cat["det_boxes"], cat["det_scores"], cat["det_valid"], cat["obj_box"],
+                                  cat["obj_valid"], cat["det_masks"], cat["obj_occ"] >= 128)
         res.update({f"det_{k}": v for k, v in dm.items()})
     return res
 
@@ -288,10 +290,7 @@ def _select(sel: dict, step: int, trans_mm: float, rot_deg: float) -> bool:
 
 
 def _save_selection(workdir: str, sel: dict) -> None:
-    path = os.path.join(workdir, "selection.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(sel, f, indent=1)
-    os.replace(path + ".tmp", path)
+    write_json_atomic(os.path.join(workdir, "selection.json"), sel, sort_keys=False)
 
 
 def make_mesh(config):
@@ -324,10 +323,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     mesh = make_mesh(config)
     train_ds, test_ds = open_datasets(config)
     os.makedirs(workdir, exist_ok=True)
-    cfg_path = os.path.join(workdir, "config.json")
-    with open(cfg_path + ".tmp", "w") as f:
-        f.write(config.to_json(indent=2))
-    os.replace(cfg_path + ".tmp", cfg_path)
+    write_text_atomic(os.path.join(workdir, "config.json"), config.to_json(indent=2))
 
     state = train_lib.create_train_state(model_cfg, tcfg, int(config.seed), mesh=mesh)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), int(config.checkpoint.every), int(config.checkpoint.keep))
@@ -345,14 +341,14 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     sel = _load_selection(workdir, int(state.step))
     patience = int(config.train.get("patience", 0))
     step_fn = train_lib.make_train_step(tcfg, mesh)
-    detection = model_cfg.kind in ("ours", "ours-depth")
+    detection = model_lib.kind_of(model_cfg).has_detector
     eval_step = train_lib.make_eval_step(tcfg, detection=detection)
 
     start = int(state.step)
     total = int(config.train.steps)
     stop_at = total if max_steps is None else min(total, int(max_steps))
     B, V = int(config.train.batch_size), int(config.train.num_views)
-    with_view = model_cfg.view_prediction and tcfg.w_view > 0 and model_cfg.kind in ("ours", "ours-depth")
+    with_view = train_lib.needs_view(model_cfg, tcfg)
     U = int(config.train.unroll)
     if U > train_ds.n_steps:
         raise ConfigError(f"config.train.unroll = {U} > {train_ds.n_steps}, the push steps of {train_ds.path}")

@@ -3,7 +3,7 @@
     state = create_train_state(model_cfg, train_cfg, seed)
     step = make_train_step(train_cfg)          # jitted, state donated (donate_argnums=0)
     state, metrics = step(state, batch)        # batch: the loader's numpy dict (ARCHITECTURE.md)
-    evaluate = make_eval_step(train_cfg)       # jitted: per-example errors, model and zero motion
+    evaluate = make_eval_step(train_cfg)       # jitted: the model's motion, its errors, zero motion's
 
 Data parallel (docs/PARALLEL.md): pass one `mesh = parallel.make_mesh()` to `create_train_state`,
 `make_train_step` and `device_prefetch`; the state is replicated, each batch split over 'data'.
@@ -35,7 +35,7 @@ from .model import ModelConfig, Params
 Array = jax.Array
 
 __all__ = ["TrainConfig", "TrainState", "make_optimizer", "create_train_state", "make_train_step",
-           "make_eval_step", "device_prefetch", "LOSS_PARTS"]
+           "make_eval_step", "device_prefetch", "needs_view", "model_batch", "MODEL_KEYS", "LOSS_PARTS"]
 
 # Loss parts that enter the total (others, e.g. det_heatmap, are logged only).
 LOSS_PARTS = ("motion", "detection", "view")
@@ -73,6 +73,12 @@ class TrainState:
     rng: Array           # u32[2] (raw PRNGKey, checkpoint-friendly)
 
 
+def needs_view(model_cfg: ModelConfig, tcfg: TrainConfig) -> bool:
+    """Whether the train step reads the loader's held-out view (`Dataset.batches(with_view=True)`): the
+    kind has view prediction, the model config builds its decoder and the view loss has a weight."""
+    return bool(model_cfg.view_prediction and tcfg.w_view > 0 and model_lib.kind_of(model_cfg).has_view_prediction)
+
+
 def make_optimizer(tcfg: TrainConfig) -> optax.GradientTransformation:
     opt = optax.adam(tcfg.learning_rate)
     if tcfg.grad_clip and tcfg.grad_clip > 0:
@@ -95,7 +101,7 @@ def _create_impl(model_cfg, tcfg, seed):
     rng = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
     # init draws from the RngBitGenerator PRNG: XLA CPU compiles threefry over a whole network's
     # initialisers very slowly (minutes on a busy 2-core machine)
-    params = Params(model_lib.MODEL_KINDS[model_cfg.kind].init(model_cfg, jax.random.key(seed, impl="unsafe_rbg")),
+    params = Params(model_lib.kind_of(model_cfg).init(model_cfg, jax.random.key(seed, impl="unsafe_rbg")),
                     model_cfg)
     opt_state = make_optimizer(tcfg).init(params.variables["params"])
     return TrainState(jnp.zeros((), jnp.int32), params, opt_state, rng)
@@ -104,14 +110,15 @@ def _create_impl(model_cfg, tcfg, seed):
 _create = jax.jit(_create_impl, static_argnums=(0, 1))
 
 
-_MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ",
-               "action", "dp", "dq", "view_rgb", "view_K", "view_T_wc", "unroll_action", "unroll_dp",
-               "unroll_dq", "unroll_pos", "unroll_quat", "unroll_valid")
+# The keys of a loader batch (envs.dataset's layout) the model and its losses read
+MODEL_KEYS = ("rgb", "depth", "K", "T_wc", "obj_pos", "obj_quat", "obj_valid", "obj_box", "obj_occ",
+              "action", "dp", "dq", "view_rgb", "view_K", "view_T_wc", "unroll_action", "unroll_dp",
+              "unroll_dq", "unroll_pos", "unroll_quat", "unroll_valid")
 
 
 def model_batch(batch: Mapping[str, Any]) -> dict:
     """The subset of a loader batch the model reads (drops bookkeeping keys such as traj, tip_path)."""
-    return {k: batch[k] for k in _MODEL_KEYS if k in batch}
+    return {k: batch[k] for k in MODEL_KEYS if k in batch}
 
 
 def _weights(tcfg):
@@ -187,20 +194,23 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
 def make_eval_step(tcfg: TrainConfig | None = None, detection: bool = False):
     """-> jitted `evaluate(params, batch) -> dict` of per-object arrays (numpy-friendly):
 
-    trans_mm f32[B, O], rot_deg f32[B, O] (the model), zero_trans_mm, zero_rot_deg (zero motion:
-    dp = 0, dq = identity), valid bool[B, O], and the loss parts (means over the batch).
+    dp f32[B, O, 3], dq f32[B, O, 4] (the model's motion), trans_mm f32[B, O], rot_deg f32[B, O] (its
+    errors, in float32), zero_trans_mm, zero_rot_deg (zero motion: dp = 0, dq = identity), valid bool[B, O],
+    and the loss parts (means over the batch). The reported errors (`experiments.train`,
+    `experiments.evaluate`) are `metrics.single_step_errors` of dp and dq, in float64 on the host.
     Boxes follow `params.config.boxes` ('detected' crops at the nearest detection to each gt object).
     With `detection=True` also det_boxes, det_scores, det_valid, det_masks (instance voxel masks).
     """
     @jax.jit
     def evaluate(params: Params, batch):
         cfg = params.config
-        kind = model_lib.MODEL_KINDS[cfg.kind]
+        kind = model_lib.kind_of(cfg)
         state, aux, _ = kind.perceive(params.variables, cfg, batch, False, None)
         dp, dq = kind.predict(params.variables, cfg, state, jnp.asarray(batch["action"], jnp.float32))
         valid = jnp.asarray(batch["obj_valid"], bool)
         ident = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0]), dq.shape)
         out = {
+            "dp": dp, "dq": dq,
             "trans_mm": L.translation_error_mm(dp, batch["dp"], reduce=False),
             "rot_deg": L.rotation_error_deg(dq, batch["dq"], reduce=False),
             "zero_trans_mm": L.translation_error_mm(jnp.zeros_like(dp), batch["dp"], reduce=False),
