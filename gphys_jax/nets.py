@@ -550,9 +550,8 @@ class Detector3D(nn.Module):
         x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, self.conv, name="trunk0")(m, train)
         x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, self.conv, name="trunk1")(x, train)
         # The four 1^3 heads (Conv3D's params, names and init draws) as ONE matmul to 8 channels, its bias
-        # gradient summed over wide rows (`_bias_add`). Why: on a 2026-12-21 H100 profile of ours' bf16 train
-        # step (batch 32) the offset head's bias gradient alone, a sum over 2M voxels x 3 channels, took 1.2 ms
-        # (97 GB/s).
+        # gradient summed over wide rows (`_bias_add`). Why: a bias gradient is a sum over every voxel of the
+        # batch (millions), which XLA ran as a slow narrow reduction per head (a profile: benchmarks/RESULTS.md).
         c = x.shape[-1]
         heads = (("heatmap", 1, nn.initializers.constant(-2.19)), ("size", 3, nn.initializers.zeros_init()),
                  ("offset", 3, nn.initializers.zeros_init()), ("mask", 1, nn.initializers.zeros_init()))

@@ -133,10 +133,9 @@ def _total(parts, tcfg):
 def tree_norm(tree) -> jax.Array:
     """The global L2 norm of a pytree of arrays (f32[]), as `optax.tree.norm`, computed over ONE vector of all
     leaves (cast to f32) so the compiled step has one reduction kernel for it, not one per leaf. Why: ours'
-    paper_1obj step has 122 parameter arrays and three such norms in its metrics; a 2026-12-21 H100 profile
-    (`benchmarks/profile_step.py`, bf16, batch 32) found 445 tiny kernels outside the model (0.48 ms of
-    kernel time) in a step whose GPU sat idle for 25% of its wall time between kernels. With this and two other
-    changes the step ran 12-13% faster (same card kind, benchmarks/RESULTS.md); they were not timed one by one."""
+    paper_1obj step has one parameter array per layer and three such norms in its metrics, and per-leaf
+    norms are hundreds of tiny kernels in a launch-bound step (`benchmarks/profile_step.py`; the figures are
+    in benchmarks/RESULTS.md)."""
     leaves = jax.tree.leaves(tree)
     if not leaves:
         return jnp.zeros((), jnp.float32)

@@ -6,8 +6,8 @@ Weights are computed and accumulated in float32 (at least); the result has the i
 The corners are gathered from the table at that compute dtype too (a bf16 table is cast once), so
 the gathers' transposes in a backward pass are float32 scatter-adds: a bf16 scatter-add is a 16-bit
 atomic read-modify-write per update on a GPU, with tens of voxels landing on each feature pixel.
-The bf16 train step's backward, with bf16 scatter-adds here, ran 2x slower than f32's (H200,
-2026-12-19, benchmarks/RESULTS.md); this is the likely cause, and the change is not yet re-timed.
+Why: a bf16 train step whose backward had bf16 scatter-adds here ran far slower than f32's
+(benchmarks/RESULTS.md).
 """
 from __future__ import annotations
 

@@ -208,11 +208,8 @@ def _action_fields(cfg, state, action):
     """Gripper mask + flow in every object's crop, times `cfg.action_gain`: action f32[B, 4] (one push
     per scene) or f32[B, O, 4] (one per object: `push_frame`'s) -> f32[B, O, S, S, S, 4].
 
-    Why the gain: the head sees F memory channels (std ~0.4-0.6 each, GroupNorm'd) beside these 4
-    channels (mask <= 0.73 at 2 cm voxels, flow ~1). Measured on the quickstart data (dynamics head
-    alone, 400 Adam steps, batch 8): action channels only -> held-out 28.8 mm vs 60.2 mm zero motion;
-    plus 16 fixed N(0, 0.5^2) channels the head stalled near zero motion for ~200 steps (49.5 mm at
-    step 200 with std 0.25, 57.2 mm with std 1); gain 4 with std 0.5: 25.8 mm at step 200.
+    Why the gain: the head sees F GroupNorm'd memory channels beside these 4 channels, which are no
+    larger than 1; without a gain the head can stall near zero motion (docs/RESULTS.md, "Action gain").
     """
     vs = state.grid.voxel_size
     pts = jax.vmap(jax.vmap(lambda p: action_lib.crop_points(p, cfg.crop_size, vs, state.crop_scale)))(state.pos)
