@@ -78,20 +78,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.grid_lo = (-0.32, -0.32, -0.02)
     c.voxel_size = 0.01
     c.grid_shape = (64, 64, 16)
-    p = ml_collections.ConfigDict()
-    p.push_height = 0.02
-    p.speed = 0.1
-    p.path_points = 16
-    p.start_margin = 0.02
-    p.lateral_fraction = 0.8
-    p.travel_range = (0.04, 0.12)
-    p.settle_max_s = 2.0
-    p.workspace_margin = 0.05
-    p.max_tilt_deg = 20.0
-    p.max_penetration = 0.005
-    p.max_speed = 2.0
-    p.max_track_err = 0.01
-    c.push = p
+    from envs.push import PushConfig
+    c.push = cli.dataclass_group(PushConfig)   # every field at its default, written once in the dataclass
     return c
 
 
@@ -376,8 +364,11 @@ def _manifest(cfg, shard_metas: dict, complete: bool, extra: dict | None = None)
 
 
 def _same_config(a: dict, b: dict) -> bool:
-    # a manifest written before config.objects existed holds the built-in set
-    a, b = ({"objects": "", **x} for x in (a, b))
+    # a manifest written before config.objects existed holds the built-in set, and one written when the
+    # config held only some push fields had the others at their (PushConfig) defaults
+    from envs.push import PushConfig
+    push = config_json(cli.dataclass_group(PushConfig))
+    a, b = ({"objects": "", **x, "push": {**push, **x.get("push", {})}} for x in (a, b))
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 

@@ -149,6 +149,21 @@ def test_other_config_in_out_dir_is_refused(tiny):
     assert p.returncode == 2 and "another config" in se
 
 
+def test_a_manifest_with_fewer_push_fields_is_the_same_config():
+    """The push group holds every PushConfig field at its default (written once, in the dataclass); a
+    manifest from when it held some of them, the rest at their defaults, is the same config, and a
+    changed value is not."""
+    from envs import cli
+    from envs.push import PushConfig
+    import dataclasses
+    cfg, _ = cli.parse_args(["--config", "envs/configs/paper_1obj.py"])
+    assert set(cfg.push) == {f.name for f in dataclasses.fields(PushConfig)}
+    new = generate.config_json(cfg)
+    old = dict(new, push={k: new["push"][k] for k in ("push_height", "speed", "travel_range", "max_speed")})
+    assert generate._same_config(old, new) and generate._same_config(new, old)
+    assert not generate._same_config(dict(old, push=dict(old["push"], speed=0.2)), new)
+
+
 def test_configs_validate():
     for name in ("tiny", "quickstart", "paper_1obj", "paper_2obj", "varfinger", "novel"):
         cfg, validate = load_config_file(os.path.join(REPO, "envs", "configs", name + ".py"))
