@@ -136,7 +136,7 @@ def bench_eval(config, params, B: int, steps: int, warmup: int, seed: int) -> di
     from gphys_jax.train import model_batch
     batch = jax.device_put(model_batch(b))
     t0 = time.perf_counter()
-    jax.block_until_ready(ev._single_fn(params, None, batch))
+    out = jax.block_until_ready(ev._single_fn(params, None, batch))
     compile_s = time.perf_counter() - t0
     for _ in range(warmup):
         out = ev._single_fn(params, None, batch)
