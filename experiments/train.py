@@ -21,7 +21,7 @@ import json
 import os
 import sys
 import time
-from typing import Any, Optional
+from typing import Optional
 
 import jax
 import numpy as np
