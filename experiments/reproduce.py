@@ -20,11 +20,13 @@ with frames=2, ours, xyz and 2d-multiview also in the paper's world frame ("<kin
 0..seeds-1 each. --models keeps some variants (e.g. ours,ours_world,xyz). Each trains until its
 validation error (the training set's own test split) has not fallen for `patience` evaluations
 `eval_every` steps apart, or `steps`, and keeps its best checkpoint; evaluation uses that one.
-chunk_s > 0 stops every run after that many seconds, resumable; train_s > 0 ends every run after
-that many seconds with its best checkpoint (final_metrics.json records how each run ended).
+chunk_s > 0 stops every run after that many seconds, resumable; leave_at > 0 (Unix seconds) stops
+every run, resumable, at that time (scripts/device/run.sh sets it to its call's end); train_s > 0 ends
+every run after that many seconds with its best checkpoint (final_metrics.json records how each run ended).
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
-(trajectories), seeds, frames, steps, eval_every, patience, chunk_s, train_s, batch, episodes; and
+(trajectories), seeds, frames, steps, eval_every, patience, chunk_s, leave_at, train_s, batch, episodes; and
+(--sizes may be given more than once: later values win)
 options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls), l2=1 (squared translation loss, every model), mask_input=1,
 head_s2=1 (stride-2 first head conv), bf16=1; augment=1 (quarter-turn augmentation, every model). --scale smoke runs the stages at toy sizes on a CPU.
 Results and what they mean: docs/RESULTS.md; device calls: scripts/device/.
@@ -51,13 +53,15 @@ WORLD_KINDS = ("ours", "xyz", "2d-multiview")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, batch=8, steps=40000,
+    "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
+                  batch=8, steps=40000,
                   eval_every=1000, patience=5, seeds=2, frames=2, episodes=50, control_shards=6,
                   unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
-    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, batch=2, steps=60,
+    "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, leave_at=0,
+                  batch=2, steps=60,
                   eval_every=20, patience=2, seeds=1, frames=1, episodes=3, control_shards=2,
                   unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=1, bench_timeout=300,
@@ -236,6 +240,7 @@ def stage_train(out: str, sc: dict, n_objs=(1,)) -> None:
             jobs.append(([PY, "-m", "experiments.train", "--config", _train_cfg(n_obj), "--workdir", wd,
                           *_model_overrides(out, sc, n_obj, kind, variant != kind), f"--config.seed={seed}",
                           f"--config.train.max_seconds={sc['train_s']}", f"--config.train.chunk_seconds={sc['chunk_s']}",
+                          f"--config.train.leave_at={sc['leave_at']}",
                           f"--config.train.steps={sc['steps']}", f"--config.train.batch_size={sc['batch']}",
                           f"--config.eval.every={sc['eval_every']}", f"--config.train.patience={sc['patience']}",
                           "--config.eval.num_views=(3,)" if sc.get("name") != "smoke" else "--config.eval.num_views=(2,)",
@@ -578,7 +583,8 @@ def main(argv) -> None:
             raise ConfigError(f"unknown argument {a!r}; use --out DIR --stages a,b --scale paper|smoke --sizes k=v,... "
                               f"--models v1,v2")
         k, _, v = a[2:].partition("=")
-        args[k] = v or next(it, "")
+        v = v or next(it, "")
+        args[k] = f"{args[k]},{v}" if k == "sizes" and args[k] else v   # --sizes twice: both, later wins
     if args["scale"] not in SCALES:
         raise ConfigError(f"--scale must be one of {sorted(SCALES)}, got {args['scale']!r}")
     stages = [s for s in args["stages"].split(",") if s]

@@ -86,6 +86,8 @@ TRAIN_KEYS = dict(
     max_seconds=0.0,      # >0: stop after this much training wall time (after compile), then evaluate
     chunk_seconds=0.0,    # >0: leave after this much training wall time in this process, checkpointed and
                           # unfinished (no final evaluation): the next run resumes it
+    leave_at=0.0,         # >0: a wall-clock time (Unix seconds) to leave at as chunk_seconds does: the end of
+                          # a device call, whatever the start-up and compile took
     patience=0,           # >0: stop once this many validation evaluations in a row (eval.every apart) found
                           # no new lowest error; the selected checkpoint is kept
     batch_size=8,
@@ -107,6 +109,7 @@ def validate_config(c) -> None:
     cli.check_range("train.steps", c.train.steps, 1)
     cli.check_range("train.max_seconds", c.train.max_seconds, 0.0)
     cli.check_range("train.chunk_seconds", c.train.chunk_seconds, 0.0)
+    cli.check_range("train.leave_at", c.train.leave_at, 0.0)
     cli.check_range("train.patience", c.train.patience, 0)
     if c.train.patience and not c.eval.every:
         raise ConfigError("config.train.patience needs validation evaluations: set --config.eval.every=N (N > 0)")
@@ -373,6 +376,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     last_good = start
     max_s = float(config.train.get("max_seconds", 0.0))
     chunk_s = float(config.train.get("chunk_seconds", 0.0))
+    leave_at = float(config.train.get("leave_at", 0.0))
     stopped = "steps"
     planned_steps = total   # differs from the steps run when train.max_seconds stops the run early
     t_start = None   # the budget starts after the first (compiling) step
@@ -415,9 +419,10 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
                 total = stop_at = step
                 stopped = "max_seconds"
                 break
-            if chunk_s and t_start is not None and time.time() - t_start > chunk_s:
-                log(f"train.chunk_seconds={chunk_s:g} reached at step {step} of {total}: checkpointed, "
-                    f"run the same command again to resume")
+            if (chunk_s and t_start is not None and time.time() - t_start > chunk_s) or (
+                    leave_at and time.time() > leave_at):
+                why = "train.leave_at passed" if leave_at and time.time() > leave_at else f"train.chunk_seconds={chunk_s:g} reached"
+                log(f"{why} at step {step} of {total}: checkpointed, run the same command again to resume")
                 stopped = "chunk"
                 break
             batch = next(it)

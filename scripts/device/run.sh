@@ -30,6 +30,8 @@
 #   repro:NAME         reproduce's stage NAME where a benchmark has taken the name (repro:bench_train).
 # ARGS go to every stage named, so name the stages of one program per call when giving ARGS.
 #
+# Training stages leave checkpointed and resumable 50 s before T (reproduce's --sizes leave_at), so a next call
+# on the warm machine, or with the run's exported checkpoint, resumes them however long start-up took.
 # Environment: T (seconds for the whole call, default 540; every stage gets what is left), WORK (default
 # /tmp/repro), TAG (suffix of a benchmark's result name), STEP_S (a benchmark stage's limit instead of its own),
 # TAILN (log lines shown per stage), SNAP (run a copy, see common.sh); XLA_FLAGS and the like pass through.
@@ -79,7 +81,8 @@ repro() {   # repro STAGE: one reproduce stage under the time left, with ARGS
   local l; l=$(limit)
   [ "$l" -lt 20 ] && { echo "== $1: skipped, $l s left"; return 1; }
   echo "== reproduce $1 (limit $l s)"; local s=$(date +%s)
-  timeout "$l" $R --stages "$1" "${ARGS[@]}" 2>&1 | tail -"${TAILN:-80}"; local rc=$?
+  # training runs leave, checkpointed and resumable, 50 s before the call's end (after it: the stage's kill)
+  timeout "$l" $R --stages "$1" "${ARGS[@]}" --sizes leave_at=$(( t0 + T - 50 )) 2>&1 | tail -"${TAILN:-80}"; local rc=$?
   echo "== reproduce $1 rc $rc in $(( $(date +%s) - s )) s"; return $rc
 }
 

@@ -220,6 +220,17 @@ def test_reproduce_sizes_override_errors():
         reproduce.main(["--out", "/nonexistent/x", "--stages", "", "--sizes", "train_s=abc"])
 
 
+def test_reproduce_sizes_given_twice_merge_and_reach_training(tmp_path, monkeypatch):
+    """--sizes twice (scripts/device/run.sh adds leave_at to the caller's): both apply, later wins."""
+    from experiments import reproduce
+    jobs = []
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, gpu_share=True: jobs.extend(js))
+    reproduce.main(["--out", str(tmp_path), "--stages", "train1", "--models", "xyz", "--sizes", "seeds=1,chunk_s=5",
+                    "--sizes", "leave_at=123,chunk_s=7"])
+    cmd = jobs[0][0]
+    assert "--config.train.leave_at=123" in cmd and "--config.train.chunk_seconds=7" in cmd and len(jobs) == 1
+
+
 def test_reproduce_push_frame_overrides_build_the_models():
     """Every kind trains in the push's frame by default (the paper configs); its "<kind>_world" variant
     turns that kind's own flag off and no other; each override list parses into a model config."""

@@ -227,6 +227,23 @@ def test_selection_keeps_the_lowest_validation_error(data, tmp_path):
     assert final["trans_mm"] == pytest.approx(hist[:, 1].min(), rel=1e-4)
 
 
+def test_leave_at_a_past_time_leaves_checkpointed_and_resumes(data, tmp_path):
+    """train.leave_at (a device call's end): past it, the run leaves before training, checkpointed and
+    unfinished; the same command without it resumes and finishes."""
+    import time
+    from experiments.checkpoint import Checkpointer
+    wd = str(tmp_path / "run")
+    logs = []
+    cfg = tiny_config(data, **{"model.kind": "xyz", "train.steps": 6, "checkpoint.every": 3,
+                               "train.leave_at": time.time() - 1})
+    out = T.train(cfg, wd, progress=False, log=logs.append)
+    assert out == {"step": 0} and any("leave_at passed" in m for m in logs)
+    assert not os.path.exists(os.path.join(wd, "final_metrics.json"))
+    final = T.train(tiny_config(data, **{"model.kind": "xyz", "train.steps": 6, "checkpoint.every": 3}), wd,
+                    progress=False, log=lambda *a: None)
+    assert final["steps_run"] == 6 and Checkpointer(os.path.join(wd, "checkpoints")).latest_step() == 6
+
+
 def test_patience_needs_evaluations(data):
     with pytest.raises(ConfigError, match="eval.every"):
         tiny_config(data, **{"train.patience": 3})
