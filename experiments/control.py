@@ -188,9 +188,10 @@ def default_config():
     c.first_episode = 0             # episodes first_episode .. first_episode + episodes - 1 (shards merge)
     c.max_steps = 10
     c.success_dist = 0.05           # m, mean over objects (section 4.3)
-    # m: tighter goal distances also reported. An episode goes on past success_dist until the smallest is
-    # reached (or max_steps); up to each distance it is the episode a run stopping there makes (same seeds)
-    c.report_dists = (0.02, 0.03)
+    # m: tighter goal distances also reported (reproduce's Table 4: 2 and 3 cm). An episode goes on past
+    # success_dist until the smallest is reached (or max_steps); up to each distance it is the episode a run
+    # stopping there makes (same seeds). () = the paper's task only, which stops at success_dist
+    c.report_dists = ()
     c.setting = ""                  # a name for the setting, beside the object count in Table 4's rows
     c.n_objects = 1
     c.object_pool = "train"

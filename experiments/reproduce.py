@@ -301,7 +301,8 @@ def _shards(n: int, k: int) -> list[tuple[int, int]]:
 # `control_views` views (the paper's agent), and from 3 views; its gt-state row is the ablation.
 CONTROL_ROWS = {"ours": ("ours", []), "ours_3v": ("ours", ["--config.num_views=3"]),
                 "ours_gt": ("ours", ["--config.state=gt"]), "xyz": ("xyz", []),
-                "mjx": ("mjx", ["--config.report_dists=()"])}   # the simulator in the loop: 5 cm only (cost)
+                "mjx": ("mjx", [])}   # the simulator in the loop: 5 cm only (continuing would multiply its cost)
+REPORT_DISTS = "--config.report_dists=(0.02,0.03)"   # Table 4's learned rows: success within 2 and 3 cm too
 
 
 # Table 4's harder setting (where the 1-object task saturates): goals farther away. name -> control flags
@@ -344,7 +345,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                               f"--config.model={CONTROL_ROWS[kind][0]}", *ck, "--out", sd, "--no_progress",
                               f"--config.episodes={count}", f"--config.first_episode={first}",
                               f"--config.num_views={sc['control_views']}", *sc["extra_control"], *CONTROL_ROWS[kind][1],
-                              *SETTINGS[setting]],
+                              *SETTINGS[setting], *([] if kind == "mjx" else [REPORT_DISTS])],
                              os.path.join(out, "logs", f"control_{n_obj}obj_{kind}_{i}.log")))
             parts.append((d, shard_dirs))
     _run_many(jobs)

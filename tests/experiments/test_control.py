@@ -55,7 +55,7 @@ def test_tighter_distances_continue_the_episode_a_5cm_run_makes(tmp_path):
     base = ["--config", "experiments/configs/control_1obj.py", "--config.model=analytic", "--config.episodes=1",
             "--config.image_size=(48,48)", "--config.num_views=1", "--config.max_steps=4", "--config.num_videos=0"]
     runs = {}
-    for name, extra in (("5cm", ["--config.report_dists=()"]), ("2cm", [])):
+    for name, extra in (("5cm", []), ("2cm", ["--config.report_dists=(0.02,0.03)"])):
         control.main(base + extra + ["--out", str(tmp_path / name), "--no_progress"])
         runs[name] = json.load(open(tmp_path / name / "results.json"))["episodes"]["analytic"][0]
     short, long = runs["5cm"], runs["2cm"]
