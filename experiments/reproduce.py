@@ -298,11 +298,18 @@ def _shards(n: int, k: int) -> list[tuple[int, int]]:
 
 
 # Table 4's rows: name -> (model kind, extra control flags). Ours plans from what its detector sees in
-# `control_views` views (the paper's agent), and from 3 views; its gt-state row is the ablation.
-CONTROL_ROWS = {"ours": ("ours", []), "ours_3v": ("ours", ["--config.num_views=3"]),
-                "ours_gt": ("ours", ["--config.state=gt"]), "xyz": ("xyz", []),
-                "mjx": ("mjx", [])}   # the simulator in the loop: 5 cm only (continuing would multiply its cost)
-REPORT_DISTS = "--config.report_dists=(0.02,0.03)"   # Table 4's learned rows: success within 2 and 3 cm too
+# `control_views` views (the paper's agent), and from 3 views; its gt-state row is the ablation. The learned
+# rows also report success within 2 and 3 cm; MJX (the simulator in the loop) 5 cm only, as continuing its
+# episodes would multiply its cost.
+REPORT_DISTS = "--config.report_dists=(0.02,0.03)"
+CONTROL_ROWS = {"ours": ("ours", [REPORT_DISTS]), "ours_3v": ("ours", ["--config.num_views=3", REPORT_DISTS]),
+                "ours_gt": ("ours", ["--config.state=gt", REPORT_DISTS]), "xyz": ("xyz", [REPORT_DISTS]),
+                "mjx": ("mjx", [])}
+
+
+def _control_dir(out: str, n_obj: int, setting: str, row: str) -> str:
+    """control/<n>obj[_<setting>]_<row>: one Table 4 row's merged results (and its shards)."""
+    return os.path.join(out, "control", f"{n_obj}obj_{setting + '_' if setting else ''}{row}")
 
 
 # Table 4's harder setting (where the 1-object task saturates): goals farther away. name -> control flags
@@ -319,7 +326,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
     jobs, parts = [], []
     for n_obj in n_objs:
         for kind in kinds:
-            d = os.path.join(out, "control", f"{n_obj}obj_{setting + '_' if setting else ''}{kind}")
+            d = _control_dir(out, n_obj, setting, kind)
             if os.path.isfile(os.path.join(d, "results.json")):
                 print(f"control {n_obj}obj {kind}: done, skipped")
                 continue
@@ -345,7 +352,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                               f"--config.model={CONTROL_ROWS[kind][0]}", *ck, "--out", sd, "--no_progress",
                               f"--config.episodes={count}", f"--config.first_episode={first}",
                               f"--config.num_views={sc['control_views']}", *sc["extra_control"], *CONTROL_ROWS[kind][1],
-                              *SETTINGS[setting], *([] if kind == "mjx" else [REPORT_DISTS])],
+                              *SETTINGS[setting]],
                              os.path.join(out, "logs", f"control_{n_obj}obj_{kind}_{i}.log")))
             parts.append((d, shard_dirs))
     _run_many(jobs)
@@ -365,7 +372,7 @@ def control_table(out: str, n_obj: int) -> None:
     from experiments.control import merge_results, write_table4
     results = []
     for setting, kind in [(s, k) for s in SETTINGS for k in CONTROL_ROWS]:
-        d = os.path.join(out, "control", f"{n_obj}obj_{setting + '_' if setting else ''}{kind}")
+        d = _control_dir(out, n_obj, setting, kind)
         f = os.path.join(d, "results.json")
         if os.path.isfile(f):
             with open(f) as fh:

@@ -419,9 +419,10 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
                 total = stop_at = step
                 stopped = "max_seconds"
                 break
-            if (chunk_s and t_start is not None and time.time() - t_start > chunk_s) or (
-                    leave_at and time.time() > leave_at):
-                why = "train.leave_at passed" if leave_at and time.time() > leave_at else f"train.chunk_seconds={chunk_s:g} reached"
+            now = time.time()
+            past_leave = bool(leave_at) and now > leave_at
+            if past_leave or (chunk_s and t_start is not None and now - t_start > chunk_s):
+                why = "train.leave_at passed" if past_leave else f"train.chunk_seconds={chunk_s:g} reached"
                 log(f"{why} at step {step} of {total}: checkpointed, run the same command again to resume")
                 stopped = "chunk"
                 break
