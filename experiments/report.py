@@ -232,6 +232,14 @@ def _gain_cell(g) -> str:
     return f"{g['gain']:.2f} ({g['along_mm']:.1f} / {g['across_mm']:.1f})"
 
 
+def _run_tag(meta: dict, results: list[dict]) -> str:
+    """' [<run folder>]' where several results of one kind and box source would share a row label
+    (seeds, frames), else ''. The run folder is the checkpoint's last path component."""
+    same = [r for r in results if r["meta"]["kind"] == meta["kind"] and r["meta"]["boxes"] == meta["boxes"]]
+    ck = str(meta.get("checkpoint") or "").rstrip("/")
+    return f" [{os.path.basename(ck)}]" if len(same) > 1 and ck else ""
+
+
 def _setting(meta, label, views, test_objects=None):
     """(table key, row name) of one evaluated setting; `test_objects`: the test set's object count
     (None: the trained one, `meta['n_objects']`)."""
@@ -371,18 +379,19 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
         for r in results:
             for label, d in r["datasets"].items():
                 for ex in d.get("figure_examples", []):
-                    by_set.setdefault(set_key(r["meta"], label, d), {}).setdefault(ex["traj"], []).append((r["meta"]["kind"], r["meta"]["boxes"], ex))
+                    by_set.setdefault(set_key(r["meta"], label, d), {}).setdefault(ex["traj"], []).append(
+                        (r["meta"]["kind"], r["meta"]["boxes"], ex, _run_tag(r["meta"], results)))
         for label, per_traj in sorted(by_set.items()):
             # several models: the trajectory most of them have; one model: its first few trajectories
             order = sorted(per_traj, key=lambda t: (-len(per_traj[t]), t))
             trajs = order[:1] if len(results) > 1 else order[:3]
             rows = []
             for traj in trajs:
-                order_key = lambda ke: (MODEL_ORDER.index(ke[0]) if ke[0] in MODEL_ORDER else 9, ke[1])
-                for kind, boxes, ex in sorted(per_traj[traj], key=order_key):
+                order_key = lambda ke: (MODEL_ORDER.index(ke[0]) if ke[0] in MODEL_ORDER else 9, ke[1], ke[3])
+                for kind, boxes, ex, tag in sorted(per_traj[traj], key=order_key):
                     for var in ("skip", "noskip"):
                         if var in ex["pred"] and not (var == "noskip" and ex.get("pose_model")):
-                            name = KIND_LABEL.get(kind, kind) + ("" if ex.get("pose_model") else f" ({var})")
+                            name = KIND_LABEL.get(kind, kind) + tag + ("" if ex.get("pose_model") else f" ({var})")
                             name += "" if boxes == "gt" else " est-bbox"
                             rows.append((name if len(trajs) == 1 else f"#{traj} {name}", ex, ex["pred"][var]))
             if rows:

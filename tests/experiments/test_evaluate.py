@@ -250,6 +250,15 @@ def test_paper_numbers_and_settings():
     assert report._setting({"boxes": "gt", "n_objects": 2}, "varfinger", "3") == ("table2", "3views + gt-bbox + varfinger")
 
 
+def test_figure_rows_of_one_kind_name_their_run():
+    """Two seeds of one kind get their run folder in Figure 2's row label; a kind run once keeps its plain label."""
+    from experiments import report
+    meta = lambda kind, run, boxes="gt": {"kind": kind, "boxes": boxes, "checkpoint": f"/x/runs/{run}/"}
+    results = [{"meta": meta("ours", "1obj_ours_s0")}, {"meta": meta("ours", "1obj_ours_s1")},
+               {"meta": meta("xyz", "1obj_xyz_s0")}, {"meta": meta("ours", "1obj_ours_s0", "detected")}]
+    assert [report._run_tag(r["meta"], results) for r in results] == [" [1obj_ours_s0]", " [1obj_ours_s1]", "", ""]
+
+
 def test_footprint_image_colours():
     from experiments import report
     pts = [np.stack(np.meshgrid(*[np.arange(-2, 3) * 0.01] * 2, [0.0], indexing="ij"), -1).reshape(-1, 3)]
