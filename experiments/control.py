@@ -967,12 +967,30 @@ def write_table4(path: str, results: list[dict]) -> str:
     return text
 
 
+def _resumable(out: str, config: dict, checkpoint) -> dict:
+    """The episodes a killed run of the same config and checkpoint left in out/results.json, per model
+    ({} when there is none, it finished, or it was another run): a rerun continues after them."""
+    try:
+        with open(os.path.join(out, "results.json")) as f:
+            old = json.load(f)
+    except (OSError, ValueError):
+        return {}
+    if old.get("complete") or old.get("config") != config or old.get("checkpoint") != checkpoint:
+        return {}
+    return old.get("episodes", {})
+
+
 def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
-    """All episodes for every model of `cfg.model`; writes results.json and table4.md under `out`."""
+    """All episodes for every model of `cfg.model`; writes results.json and table4.md under `out`.
+
+    results.json is rewritten after every episode; a rerun with the same config and checkpoint keeps
+    the episodes a killed run finished and runs the rest."""
     from tqdm import tqdm
     os.makedirs(out, exist_ok=True)
     names = [m.strip() for m in str(cfg.model).split(",") if m.strip()]
-    res = dict(n_objects=int(cfg.n_objects), setting=str(cfg.setting), config=json.loads(cfg.to_json()),
+    config = json.loads(cfg.to_json())
+    done = _resumable(out, config, checkpoint)
+    res = dict(n_objects=int(cfg.n_objects), setting=str(cfg.setting), config=config,
                out=os.path.abspath(out),
                checkpoint=checkpoint, device=str(jax.devices()[0]), episodes={}, aggregate={}, labels={},
                complete=False)
@@ -980,9 +998,13 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
     for name in names:
         model = make_model(name, cfg, checkpoint)
         res["labels"][name] = model.label
-        eps = []
-        for ep in tqdm(range(first, first + int(cfg.episodes)), desc=f"control {name} {cfg.n_objects}obj",
-                       disable=not progress):
+        eps = [e for e in done.get(name, []) if first <= e["episode"] < first + int(cfg.episodes)]
+        kept = {e["episode"] for e in eps}
+        if eps:
+            print(f"control {name}: {len(eps)} episodes kept from an unfinished run in {out}", flush=True)
+            res["episodes"][name], res["aggregate"][name] = eps, _aggregate(eps)
+        for ep in tqdm([e for e in range(first, first + int(cfg.episodes)) if e not in kept],
+                       desc=f"control {name} {cfg.n_objects}obj", disable=not progress):
             vd = os.path.join(out, "videos") if ep < int(cfg.num_videos) else None
             eps.append(run_episode(cfg, ep, model, vd))
             res["episodes"][name] = eps

@@ -25,9 +25,9 @@ every run, resumable, at that time (scripts/device/run.sh sets it to its call's 
 every run after that many seconds with its best checkpoint (final_metrics.json records how each run ended).
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
-(trajectories), seeds, frames, steps, eval_every, patience, chunk_s, leave_at, train_s, batch, episodes; and
-(--sizes may be given more than once: later values win)
-options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls), l2=1 (squared translation loss, every model), mask_input=1,
+(trajectories), seeds, frames, steps, eval_every, patience, chunk_s, leave_at, train_s, batch, episodes,
+eval_parallel / control_parallel (evaluations / control processes at once on the GPU); --sizes may be
+given more than once (later values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls), l2=1 (squared translation loss, every model), mask_input=1,
 head_s2=1 (stride-2 first head conv), bf16=1; augment=1 (quarter-turn augmentation, every model). --scale smoke runs the stages at toy sizes on a CPU.
 Results and what they mean: docs/RESULTS.md; device calls: scripts/device/.
 """
@@ -56,14 +56,14 @@ SCALES = {
     "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
                   batch=8, steps=40000,
                   eval_every=1000, patience=5, seeds=2, frames=2, episodes=50, control_shards=6,
-                  unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
+                  eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, leave_at=0,
                   batch=2, steps=60,
                   eval_every=20, patience=2, seeds=1, frames=1, episodes=3, control_shards=2,
-                  unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
+                  eval_parallel=2, control_parallel=2, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
@@ -112,10 +112,17 @@ def _run(cmd: list[str], log_path: str, env=None, timeout: float | None = None) 
     print(f"  done in {dt:.0f}s (log {log_path})", flush=True)
 
 
-def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True) -> None:
-    """Run several commands at once (e.g. four models sharing the one GPU); raise after all end if any failed.
+def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True, parallel: int = 0,
+              stagger: str = "", stagger_s: float = 300.0) -> None:
+    """Run several commands at once (e.g. several models sharing the one GPU); raise after all end if any failed.
 
     Each process lets XLA allocate GPU memory on demand (no 75% preallocation), so they fit together.
+    `parallel` > 0 runs at most that many at a time (the next starts when one ends): processes that each
+    grow a GPU memory pool must not outnumber what the card holds. `stagger`: a line the commands print
+    when their compile is done (`experiments.train.FIRST_STEP`); each command then starts only once the
+    one started before it has printed it in its log (or ended, or `stagger_s` passed), so no two compile
+    at once, and a command whose program an earlier one compiled (another seed) loads it from the
+    persistent cache instead of compiling it again.
     """
     if len(jobs) <= 1:
         for cmd, log in jobs:
@@ -124,24 +131,46 @@ def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True) -> None
     env = dict(os.environ)
     if gpu_share:
         env.update(XLA_PYTHON_CLIENT_PREALLOCATE="false")
-    procs = []
     t = time.time()
-    for cmd, log in jobs:
+    pending, running, failed, n = list(jobs), [], [], len(jobs)
+
+    def start(cmd, log):
         os.makedirs(os.path.dirname(log), exist_ok=True)
         print("$ (parallel) " + " ".join(shlex.quote(c) for c in cmd), flush=True)
         f = open(log, "a")
         f.write("$ " + " ".join(cmd) + "\n")
         f.flush()
-        procs.append((subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env), f, cmd, log))
-    failed = []
-    for p, f, cmd, log in procs:
-        rc = p.wait()
-        f.close()
-        print(f"  [{rc}] {os.path.basename(log)} after {time.time() - t:.0f}s", flush=True)
-        if rc != 0:
-            failed.append(f"{' '.join(cmd)}\n{open(log).read()[-2000:]}")
+        running.append((subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env), f, cmd, log,
+                        os.path.getsize(log), time.time()))
+
+    def reap():
+        for r in [r for r in running if r[0].poll() is not None]:
+            p, f, cmd, log = r[:4]
+            f.close()
+            running.remove(r)
+            print(f"  [{p.returncode}] {os.path.basename(log)} after {time.time() - t:.0f}s", flush=True)
+            if p.returncode != 0:
+                failed.append(f"{' '.join(cmd)}\n{open(log).read()[-2000:]}")
+
+    def compiled(r) -> bool:   # the last command started printed `stagger` (or ended, or waited long enough)
+        p, _, _, log, offset, t0 = r
+        if p.poll() is not None or time.time() - t0 > stagger_s:
+            return True
+        with open(log, "rb") as fh:
+            fh.seek(offset)
+            return stagger.encode() in fh.read()
+
+    last = None
+    while pending or running:
+        reap()
+        while pending and (not parallel or len(running) < parallel) and (
+                not stagger or last is None or compiled(last)):
+            start(*pending.pop(0))
+            last = running[-1]
+        if pending or running:
+            time.sleep(0.5)
     if failed:
-        raise RuntimeError(f"{len(failed)} of {len(procs)} parallel commands failed:\n" + "\n".join(failed))
+        raise RuntimeError(f"{len(failed)} of {n} parallel commands failed:\n" + "\n".join(failed))
 
 
 def _complete_json(path: str) -> bool:
@@ -247,7 +276,8 @@ def stage_train(out: str, sc: dict, n_objs=(1,)) -> None:
                           f"--config.checkpoint.every={sc['eval_every']}", "--config.checkpoint.keep=2",
                           "--config.train.loader_workers=2"],
                          os.path.join(out, "logs", f"train_{n_obj}obj_{variant}_s{seed}.log")))
-    _run_many(jobs)
+    from experiments.train import FIRST_STEP
+    _run_many(jobs, stagger=FIRST_STEP)   # one compile at a time; a second seed loads the first's program
 
 
 def _eval_job(out: str, sc: dict, n_obj: int, variant: str, kind: str, seed: int, tag: str, args: list[str]):
@@ -287,7 +317,7 @@ def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
                 jobs.append(_eval_job(out, sc, n_obj, variant, kind, seed, "detected",
                                       ["--views", views.split(",")[0], "--boxes", "detected", "--multistep=false",
                                        *det, *data]))
-    _run_many([j for j in jobs if j is not None])
+    _run_many([j for j in jobs if j is not None], parallel=sc["eval_parallel"])
 
 
 def _shards(n: int, k: int) -> list[tuple[int, int]]:
@@ -355,7 +385,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                               *SETTINGS[setting]],
                              os.path.join(out, "logs", f"control_{n_obj}obj_{kind}_{i}.log")))
             parts.append((d, shard_dirs))
-    _run_many(jobs)
+    _run_many(jobs, parallel=sc["control_parallel"])
     for d, shard_dirs in parts:
         shards = []
         for sd in shard_dirs:

@@ -307,6 +307,11 @@ def make_mesh(config):
     return mesh
 
 
+# Printed once the first (compiling) step of a run has finished: experiments.reproduce starts the next
+# run's compile when it sees this line (staggered compiles; a later seed loads the program from the cache).
+FIRST_STEP = "first step done"
+
+
 def train(config, workdir: str, log=print, progress: bool = True, max_steps: Optional[int] = None) -> dict:
     """Train per `config` in `workdir` (resuming from its latest checkpoint). Returns final metrics.
 
@@ -321,6 +326,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     from gphys_jax import parallel
     from gphys_jax import train as train_lib
 
+    t_launch = time.time()
     model_cfg = build_model_config(config)
     tcfg = build_train_config(config)
     mesh = make_mesh(config)
@@ -432,6 +438,8 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
             if t_start is None:
                 jax.block_until_ready(state.step)
                 t_start = time.time()
+                log(f"{FIRST_STEP} {t_start - t_launch:.0f} s after start (compile included)")
+                sys.stdout.flush()   # the line is read from the log by experiments.reproduce while this runs
             # The step just queued runs on the device while the host reads the previous one's metrics
             # (a skipped non-finite update leaves the parameters as they were, so reading one step late
             # is safe: the state saved below is never a diverged one).

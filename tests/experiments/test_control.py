@@ -224,7 +224,7 @@ def test_reproduce_sizes_given_twice_merge_and_reach_training(tmp_path, monkeypa
     """--sizes twice (scripts/device/run.sh adds leave_at to the caller's): both apply, later wins."""
     from experiments import reproduce
     jobs = []
-    monkeypatch.setattr(reproduce, "_run_many", lambda js, gpu_share=True: jobs.extend(js))
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
     reproduce.main(["--out", str(tmp_path), "--stages", "train1", "--models", "xyz", "--sizes", "seeds=1,chunk_s=5",
                     "--sizes", "leave_at=123,chunk_s=7"])
     cmd = jobs[0][0]
@@ -339,7 +339,7 @@ def test_reproduce_evaluates_on_the_heldout_sets_where_made(tmp_path, monkeypatc
             (out / "runs" / f"{n}obj_{kind}_s0").mkdir(parents=True)
             (out / "runs" / f"{n}obj_{kind}_s0" / "final_metrics.json").write_text("{}")
     jobs = []
-    monkeypatch.setattr(reproduce, "_run_many", lambda js, gpu_share=True: jobs.extend(js))
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
     sc = dict(reproduce.SCALES["paper"], seeds=1, frames=1)
     reproduce.stage_eval(str(out), sc, (1, 2))
     assert len(jobs) == 12 and not any("--data" in cmd for cmd, _ in jobs)
@@ -588,7 +588,7 @@ def test_reproduce_evaluates_more_objects_than_trained_where_made(tmp_path, monk
         (out / "data" / name).mkdir(parents=True)
         (out / "data" / name / "manifest.json").write_text(_json.dumps({"complete": True}))
     jobs = []
-    monkeypatch.setattr(reproduce, "_run_many", lambda js, gpu_share=True: jobs.extend(js))
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
     reproduce.stage_eval(str(out), dict(reproduce.SCALES["paper"], seeds=1, frames=1, only="ours"), (1,))
     gt = [cmd for cmd, _ in jobs if cmd[cmd.index("--boxes") + 1] == "gt"]
     assert len(gt) == 1 and gt[0].count("--extra") == 1

@@ -189,6 +189,7 @@ def test_validation_selection_and_patience(data, tmp_path):
     assert final["stopped"] == "patience" and final["steps_run"] == 10 and final["step"] == 5
     # an untrained model is no better than zero motion: the run says it did not learn
     assert final["learned"] is False and any("did not learn" in m for m in logs)
+    assert sum(m.startswith(T.FIRST_STEP) for m in logs) == 1   # the line experiments.reproduce staggers on
     hist = final["validation_history"]
     assert [h[0] for h in hist] == [5, 10] and hist[0][1] == pytest.approx(hist[1][1])
     work, ckdir = run_dirs(wd)

@@ -1,0 +1,90 @@
+"""experiments.reproduce's job runner and control's resume: how many processes share the GPU at once,
+staggered compiles, and a killed Table 4 shard continuing where it stopped."""
+import json
+import os
+import sys
+
+import pytest
+
+from experiments import reproduce
+
+# a job: writes its start time, prints MARK after `mark_s`, ends after `end_s` more, writes its end time
+JOB = ("import sys, time; d, name, mark_s, end_s = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4]); "
+       "open(f'{d}/{name}.start', 'w').write(repr(time.time())); time.sleep(mark_s); "
+       "open(f'{d}/{name}.mark', 'w').write(repr(time.time())); print('MARK', flush=True); time.sleep(end_s); "
+       "open(f'{d}/{name}.end', 'w').write(repr(time.time()))")
+
+
+def _jobs(tmp_path, n, mark_s=0.0, end_s=0.6):
+    return [([sys.executable, "-c", JOB, str(tmp_path), f"j{i}", str(mark_s), str(end_s)],
+             str(tmp_path / "logs" / f"j{i}.log")) for i in range(n)]
+
+
+def _times(tmp_path, n, what):
+    return [float(open(tmp_path / f"j{i}.{what}").read()) for i in range(n)]
+
+
+def test_run_many_runs_at_most_parallel_jobs_at_once(tmp_path):
+    reproduce._run_many(_jobs(tmp_path, 5), parallel=2)
+    start, end = _times(tmp_path, 5, "start"), _times(tmp_path, 5, "end")
+    # at every job's start, fewer than 2 others are running
+    overlap = max(sum(s2 <= s < e2 for s2, e2 in zip(start, end)) for s in start)
+    assert overlap <= 2
+    assert overlap == 2   # and the pool is used: two did run together
+
+
+def test_run_many_staggers_each_start_after_the_previous_jobs_mark(tmp_path):
+    reproduce._run_many(_jobs(tmp_path, 3, mark_s=0.6, end_s=0.6), stagger="MARK")
+    start, mark = _times(tmp_path, 3, "start"), _times(tmp_path, 3, "mark")
+    assert start[1] >= mark[0] and start[2] >= mark[1]
+    assert start[1] < _times(tmp_path, 3, "end")[0]   # it did not wait for the end: they overlap
+
+
+def test_run_many_reports_every_failed_job(tmp_path):
+    jobs = _jobs(tmp_path, 2) + [([sys.executable, "-c", "raise SystemExit(3)"], str(tmp_path / "logs" / "bad.log"))]
+    with pytest.raises(RuntimeError, match="1 of 3 parallel commands failed"):
+        reproduce._run_many(jobs, parallel=2)
+    assert all(os.path.isfile(tmp_path / f"j{i}.end") for i in range(2))   # the others still ran to the end
+
+
+def test_control_run_resumes_a_killed_shard(tmp_path, monkeypatch):
+    """A shard killed after 2 of 4 episodes: the rerun keeps those 2, runs episodes 2 and 3 only, and ends
+    complete with the same records a run that was never killed writes."""
+    from envs import cli
+    from experiments import control
+    cfg, _ = cli.parse_args(["--config", "experiments/configs/control_1obj.py", "--config.model=analytic",
+                             "--config.episodes=4", "--config.first_episode=0"])
+
+    class Model:
+        label = "analytic"
+
+    class Killed(Exception):
+        pass
+
+    calls, kill = [], [True]
+
+    def episode(c, ep, model, video_dir):
+        calls.append(ep)
+        if ep == 2 and kill[0]:    # the first run dies in episode 2
+            kill[0] = False
+            raise Killed
+        return dict(episode=ep, success=ep % 2 == 0, final_dist=0.01 * ep, steps=ep + 1, plan_s=[0.1],
+                    perceive_s=[], failure=None)
+
+    monkeypatch.setattr(control, "make_model", lambda name, c, ck=None: Model())
+    monkeypatch.setattr(control, "run_episode", episode)
+    out = str(tmp_path / "shard")
+    with pytest.raises(Killed):
+        control.run(cfg, out, None, progress=False)
+    part = json.load(open(os.path.join(out, "results.json")))
+    assert not part["complete"] and [e["episode"] for e in part["episodes"]["analytic"]] == [0, 1]
+    res = control.run(cfg, out, None, progress=False)
+    assert calls == [0, 1, 2, 2, 3] and res["complete"]
+    fresh = control.run(cfg, str(tmp_path / "fresh"), None, progress=False)
+    same = lambda a, b: json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)   # NaN medians compare equal
+    assert same(res["episodes"], fresh["episodes"]) and same(res["aggregate"], fresh["aggregate"])
+    # another checkpoint (or config) in the same folder starts over
+    calls.clear()
+    json.dump(dict(part, complete=False), open(os.path.join(out, "results.json"), "w"))
+    control.run(cfg, out, "runs/other", progress=False)
+    assert calls == [0, 1, 2, 3]
