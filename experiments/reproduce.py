@@ -16,16 +16,17 @@ Stages (each skips what an earlier run left complete on disk, so a stage cut at 
   bench (bench_enc, bench_train, bench_sim)  GPU benchmarks; run them alone on the GPU
 
 Models: every kind (ours, ours-depth, xyz, 2d-multiview) in the push's frame (the paper configs) and,
-with frames=2, ours, xyz and 2d-multiview also in the paper's world frame ("<kind>_world"); seeds
-0..seeds-1 each. --models keeps some variants (e.g. ours,ours_world,xyz). Each trains until its
-validation error (the training set's own test split) has not fallen for `patience` evaluations
-`eval_every` steps apart, or `steps`, and keeps its best checkpoint; evaluation uses that one.
+with frames=2, ours, xyz and 2d-multiview also in the paper's world frame ("<kind>_world"); with
+precisions=2, ours also trained in bf16 ("ours_bf16", paired against f32); seeds 0..seeds-1 each.
+--models keeps some variants (e.g. ours,ours_world,xyz). Each trains until its validation error (the
+training set's own test split) has not fallen for `patience` evaluations `eval_every` steps apart, or
+`steps`, and keeps its best checkpoint; evaluation uses that one.
 chunk_s > 0 stops every run after that many seconds, resumable; leave_at > 0 (Unix seconds) stops
 every run, resumable, at that time (scripts/device/run.sh sets it to its call's end); train_s > 0 ends
 every run after that many seconds with its best checkpoint (final_metrics.json records how each run ended).
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
-(trajectories), seeds, frames, steps, eval_every, patience, chunk_s, leave_at, train_s, batch, episodes,
+(trajectories), seeds, frames, precisions, steps, eval_every, patience, chunk_s, leave_at, train_s, batch, episodes,
 eval_parallel / control_parallel (evaluations / control processes at once on the GPU); --sizes may be
 given more than once (later values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls), l2=1 (squared translation loss, every model), mask_input=1,
 head_s2=1 (stride-2 first head conv), bf16=1; augment=1 (quarter-turn augmentation, every model). --scale smoke runs the stages at toy sizes on a CPU.
@@ -50,19 +51,22 @@ MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
 # The paper configs turn every kind's push frame on (`ModelKind.push_frame_field`); the paper's world-frame
 # form of a kind is its variant "<kind>_world". ours-depth is trained in the default frame only.
 WORLD_KINDS = ("ours", "xyz", "2d-multiview")
+# With precisions=2, ours also trains in bf16 ("ours_bf16"), paired against f32 in the tables: bf16
+# training is the default only once its accuracy equals f32's within a paired interval.
+BF16_KINDS = ("ours",)
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
     "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
                   batch=8, steps=40000,
-                  eval_every=1000, patience=5, seeds=2, frames=2, episodes=50, control_shards=6,
+                  eval_every=1000, patience=5, seeds=2, frames=2, precisions=1, episodes=50, control_shards=6,
                   eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, leave_at=0,
                   batch=2, steps=60,
-                  eval_every=20, patience=2, seeds=1, frames=1, episodes=3, control_shards=2,
+                  eval_every=20, patience=2, seeds=1, frames=1, precisions=1, episodes=3, control_shards=2,
                   eval_parallel=2, control_parallel=2, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
@@ -206,22 +210,32 @@ def _train_cfg(n_obj: int) -> str:
     return f"experiments/configs/paper_{n_obj}obj.py"
 
 
+def _variant_parts(variant: str) -> tuple[str, bool, bool]:
+    """(kind, world frame, bf16) of a variant name: "<kind>[_world][_bf16]"."""
+    bf16 = variant.endswith("_bf16")
+    v = variant[:-len("_bf16")] if bf16 else variant
+    world = v.endswith("_world")
+    return (v[:-len("_world")] if world else v), world, bf16
+
+
 def variants(sc: dict, only: str = "") -> list[tuple[str, str, int]]:
     """The trained models of a scale: (variant, kind, seed) for every kind, its world-frame form where
-    `frames` = 2 ("<kind>_world", WORLD_KINDS), and seeds 0..seeds-1. `only` (comma-separated variant
-    names, e.g. "ours,xyz_world") keeps those."""
+    `frames` = 2 ("<kind>_world", WORLD_KINDS), its bf16-trained form where `precisions` = 2
+    ("<kind>_bf16", BF16_KINDS: the accuracy check bf16 training needs), and seeds 0..seeds-1. `only`
+    (comma-separated variant names, e.g. "ours,xyz_world") keeps those."""
     names = [n for k in MODELS for n in ([k] + ([f"{k}_world"] if int(sc.get("frames", 1)) > 1 and k in WORLD_KINDS
-                                              else []))]
+                                              else [])
+                                         + ([f"{k}_bf16"] if int(sc.get("precisions", 1)) > 1 and k in BF16_KINDS
+                                            else []))]
     keep = [x for x in only.split(",") if x]
     bad = sorted(set(keep) - set(names))
     if bad:
         raise ConfigError(f"--models: unknown variant(s) {', '.join(bad)}; variants: {','.join(names)}")
     names = [n for n in names if not keep or n in keep]
-    return [(n, n[:-len("_world")] if n.endswith("_world") else n, s)
-            for n in names for s in range(int(sc.get("seeds", 1)))]
+    return [(n, _variant_parts(n)[0], s) for n in names for s in range(int(sc.get("seeds", 1)))]
 
 
-def _model_overrides(out: str, sc: dict, n_obj: int, kind: str, world: bool = False) -> list[str]:
+def _model_overrides(out: str, sc: dict, n_obj: int, kind: str, world: bool = False, bf16: bool = False) -> list[str]:
     from gphys_jax.model import kind_of
     k = kind_of(kind)
     features = k.rollout_mode == "features"   # the 3D feature kinds: options of their memory, crops and head
@@ -236,11 +250,11 @@ def _model_overrides(out: str, sc: dict, n_obj: int, kind: str, world: bool = Fa
         extra.append("--config.model.dyn_mask_input=True")
     if sc.get("head_s2") and features:   # head_s2=1: the head's first conv at stride 2
         extra.append("--config.model.dyn_strides=(2,2,2,1)")
-    if sc.get("bf16") and features:   # bf16=1: bf16 compute (params, losses, Adam stay f32)
+    if (sc.get("bf16") or bf16) and features:   # bf16=1 or "<kind>_bf16": bf16 compute (params, losses, Adam f32)
         extra.append("--config.model.compute_dtype=bfloat16")
     if sc.get("augment"):      # augment=1: every batch turned by a random quarter turn (gphys_jax.augment)
         extra.append("--config.train.augment=quarter_turns")
-    name = f"{kind}_world" if world else kind
+    name = kind + ("_world" if world else "") + ("_bf16" if bf16 else "")
     return [f"--config.model.kind={kind}", f"--config.data.path={os.path.join(out, 'data', f'paper_{n_obj}obj')}",
             f"--config.name=paper_{n_obj}obj_{name}", *extra, *sc["extra_train"]]
 
@@ -267,7 +281,7 @@ def stage_train(out: str, sc: dict, n_objs=(1,)) -> None:
                 print(f"train {n_obj}obj {variant} seed {seed}: done, skipped")
                 continue
             jobs.append(([PY, "-m", "experiments.train", "--config", _train_cfg(n_obj), "--workdir", wd,
-                          *_model_overrides(out, sc, n_obj, kind, variant != kind), f"--config.seed={seed}",
+                          *_model_overrides(out, sc, n_obj, kind, *_variant_parts(variant)[1:]), f"--config.seed={seed}",
                           f"--config.train.max_seconds={sc['train_s']}", f"--config.train.chunk_seconds={sc['chunk_s']}",
                           f"--config.train.leave_at={sc['leave_at']}",
                           f"--config.train.steps={sc['steps']}", f"--config.train.batch_size={sc['batch']}",
@@ -287,7 +301,7 @@ def _eval_job(out: str, sc: dict, n_obj: int, variant: str, kind: str, seed: int
         return None
     # no --config.seed: every model is evaluated with the same views of the same examples (paired)
     return ([PY, "-m", "experiments.evaluate", "--config", _train_cfg(n_obj),
-             *_model_overrides(out, sc, n_obj, kind, variant != kind),
+             *_model_overrides(out, sc, n_obj, kind, *_variant_parts(variant)[1:]),
              "--checkpoint", _workdir(out, n_obj, variant, seed), "--out", dest, "--batch-size", str(sc["eval_batch"]),
              *args], os.path.join(out, "logs", f"eval_{n_obj}obj_{variant}_s{seed}_{tag}.log"))
 
@@ -486,7 +500,8 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
 # (reference A, model B) pairs of the tables: B - A < 0 means B is better
 PAIRS = (("xyz", "ours"), ("2d-multiview", "ours"), ("ours-depth", "ours"), ("xyz", "ours-depth"),
          ("ours_world", "ours"), ("xyz_world", "xyz"), ("2d-multiview_world", "2d-multiview"),
-         ("xyz_world", "ours_world"), ("xyz", "2d-multiview"))
+         ("xyz_world", "ours_world"), ("xyz", "2d-multiview"), ("2d-multiview_world", "ours"),
+         ("2d-multiview_world", "ours_world"), ("ours", "ours_bf16"))
 
 
 def _errors(out: str, n_obj: int, variant: str, tag: str) -> list[str]:

@@ -253,6 +253,15 @@ def test_reproduce_push_frame_overrides_build_the_models():
     assert len(names) == len(set(names)) * int(sc["seeds"])
     assert [(v, k, s) for v, k, s in reproduce.variants(sc, "xyz_world")] == [("xyz_world", "xyz", i)
                                                                             for i in range(int(sc["seeds"]))]
+    # precisions=2: ours also in bf16, the same model otherwise, paired against f32 in the tables
+    sc2 = dict(sc, precisions=2)
+    assert [v for v, _, s in reproduce.variants(sc2) if s == 0 and v.endswith("_bf16")] == ["ours_bf16"]
+    for v, dtype in (("ours", "float32"), ("ours_bf16", "bfloat16"), ("ours_world", "float32")):
+        ov = reproduce._model_overrides("/tmp/r", sc2, 1, "ours", *reproduce._variant_parts(v)[1:])
+        mc = train.build_model_config(cli.parse_args(["--config", "experiments/configs/paper_1obj.py", *ov])[0])
+        assert (mc.compute_dtype, mc.dyn_push_frame, f"--config.name=paper_1obj_{v}" in ov) == (
+            dtype, v != "ours_world", True), v
+    assert ("ours", "ours_bf16") in reproduce.PAIRS
     from envs.cli import ConfigError
     with pytest.raises(ConfigError, match="unknown variant"):
         reproduce.variants(sc, "ours,nope")
