@@ -23,6 +23,7 @@ from flax import struct
 from .. import action as action_lib
 from .. import geometry as geo
 from .. import nets
+from .frames import TURN_IMPLS
 
 Array = jax.Array
 
@@ -106,6 +107,8 @@ class ModelConfig:
     rollout_shift_impl: str = "gather"         # how eq. 4's neighbour term (and the rollout background) samples a
                                                # crop at a translation: 'gather' (trilinear, `unroll._shifted`) |
                                                # 'window' (one window and three lerps, `unroll._shifted_window`)
+    turn_impl: str = "gather"                  # how the push-frame head's crops are turned (`frames.turn_crops`):
+                                               # 'gather' (trilinear) | 'matmul' (tent-weight matrices)
 
     def __post_init__(self):
         for k in ("image_hw", "unet2d_features", "unet3d_channels", "dyn_channels", "dyn_strides",
@@ -127,7 +130,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.rollout_compose_dtype must be one of {ROLLOUT_COMPOSE_DTYPES}, "
                              f"got {self.rollout_compose_dtype!r}")
         for k, allowed in (("conv_impl_cpu", nets.CPU_CONV_IMPLS), ("conv_impl_gpu", nets.GPU_CONV_IMPLS),
-                           ("conv_fold_s2", nets.FOLD_S2_MODES), ("rollout_shift_impl", ROLLOUT_SHIFT_IMPLS)):
+                           ("conv_fold_s2", nets.FOLD_S2_MODES), ("rollout_shift_impl", ROLLOUT_SHIFT_IMPLS),
+                           ("turn_impl", TURN_IMPLS)):
             if getattr(self, k) not in allowed:
                 raise ValueError(f"ModelConfig.{k} must be one of {allowed}, got {getattr(self, k)!r}")
         if not isinstance(self.conv_pad_channels, int) or self.conv_pad_channels < 0:

@@ -16,7 +16,7 @@ from .. import geometry as geo
 
 Array = jax.Array
 
-__all__ = ["push_vector", "push_frame", "turn_crops", "from_push_frame"]
+__all__ = ["push_vector", "push_frame", "turn_crops", "from_push_frame", "TURN_IMPLS"]
 
 
 def push_vector(pos: Array, action: Array) -> Array:
@@ -48,10 +48,46 @@ def push_frame(pos: Array, action: Array):
                                  rot(jnp.broadcast_to(action[:, None, 2:], ctr.shape))], -1)
 
 
-def turn_crops(crops: Array, yaw: Array, voxel: Array) -> Array:
+TURN_IMPLS = ("gather", "matmul")   # `ModelConfig.turn_impl`'s values: how `turn_crops` samples
+
+
+def turn_crops(crops: Array, yaw: Array, voxel: Array, impl: str = "gather") -> Array:
     """Object crops into the push frame: each turned by minus its push's yaw about its centre
-    (`geometry.rotate_crop`). crops f32[N, S, S, S, C], yaw f32[N], voxel f32[3] -> f32[N, S, S, S, C]."""
+    (`geometry.rotate_crop`: trilinear, zero outside). crops f32[N, S, S, S, C], yaw f32[N], voxel f32[3]
+    -> f32[N, S, S, S, C].
+
+    impl 'gather': `geometry.rotate_crop` per crop (8 gathers per output voxel). 'matmul': the same
+    sampling as one batched matrix product per crop (`_turn_matmul`), no gathers; on an accelerator the
+    product runs at the matmul precision the model's convs use."""
+    if impl == "matmul":
+        return _turn_matmul(crops, yaw, voxel)
+    if impl != "gather":
+        raise ValueError(f"turn_crops: impl must be one of {TURN_IMPLS}, got {impl!r}")
     return jax.vmap(lambda v, q: geo.rotate_crop(v, q, voxel))(crops, geo.quat_from_yaw(-yaw))
+
+
+def _turn_matmul(crops: Array, yaw: Array, voxel: Array) -> Array:
+    """`turn_crops` as matrices: a turn about +z keeps every z slice in place, so the trilinear sample is
+    bilinear within each slice, and bilinear sampling with zero outside is the tent weights
+    w(src, a) = max(0, 1 - |src - a|) over the source voxels a. With W[n, (i, j), (a, b)] =
+    w(sx[n, i, j], a) w(sy[n, i, j], b), out[n] = W[n] @ crops[n] over the (x, y) voxels, the (z, C)
+    values of a column carried along. crops f32[N, S0, S1, S2, C], yaw f32[N], voxel f32[3] -> same shape."""
+    N, S0, S1, S2, C = crops.shape
+    v = jnp.asarray(voxel, jnp.float32)
+    R = geo.quat_to_mat(geo.quat_from_yaw(-jnp.asarray(yaw, jnp.float32)))            # f32[N, 3, 3]
+    c0, c1 = (S0 - 1) / 2.0, (S1 - 1) / 2.0
+    ox = ((jnp.arange(S0, dtype=jnp.float32) - c0) * v[0])[:, None]                      # f32[S0, 1]
+    oy = ((jnp.arange(S1, dtype=jnp.float32) - c1) * v[1])[None, :]                      # f32[1, S1]
+    # source voxel coordinates, row form of R^T off as in `geometry.rotate_crop`: f32[N, S0, S1]
+    sx = (ox * R[:, None, None, 0, 0] + oy * R[:, None, None, 1, 0]) / v[0] + c0
+    sy = (ox * R[:, None, None, 0, 1] + oy * R[:, None, None, 1, 1]) / v[1] + c1
+    wx = jnp.maximum(0.0, 1.0 - jnp.abs(sx[..., None] - jnp.arange(S0, dtype=jnp.float32)))  # f32[N, S0, S1, S0]
+    wy = jnp.maximum(0.0, 1.0 - jnp.abs(sy[..., None] - jnp.arange(S1, dtype=jnp.float32)))  # f32[N, S0, S1, S1]
+    W = (wx[..., :, None] * wy[..., None, :]).reshape(N, S0 * S1, S0 * S1)
+    cdt = jnp.promote_types(crops.dtype, jnp.float32)
+    flat = crops.reshape(N, S0 * S1, S2 * C).astype(cdt)
+    out = jnp.einsum("npq,nqk->npk", W.astype(cdt), flat)
+    return out.astype(crops.dtype).reshape(crops.shape)
 
 
 def from_push_frame(dp: Array, dq: Array, yaw: Array):

@@ -227,7 +227,7 @@ def _predict(variables, cfg, state, action):
     if cfg.dyn_push_frame:                    # the head sees every push along +x (crop and push turned)
         yaw, action = push_frame(state.pos, action)                            # f32[B], f32[B, O, 4]
         voxel = jnp.asarray(state.grid.voxel_size, jnp.float32) * state.crop_scale
-        crops = turn_crops(crops, jnp.repeat(yaw, O), voxel)
+        crops = turn_crops(crops, jnp.repeat(yaw, O), voxel, cfg.turn_impl)
     fields = _action_fields(cfg, state, action)
     push = push_vector(state.pos, action).reshape(B * O, 4) if cfg.dyn_push_vector else None
     (dp, dq), _ = apply_module(GeometryAwareNet(cfg), variables, cfg, crops, fields.reshape(B * O, S, S, S, 4),

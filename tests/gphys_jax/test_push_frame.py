@@ -51,6 +51,45 @@ def test_push_along_x_is_its_own_push_frame(ds):
     assert d > 0.05 * float(jnp.abs(M.predict(world, st, along_y)[0]).max())
 
 
+def test_turned_crops_match_scipy_for_both_impls():
+    """`turn_crops` against scipy: every z slice of the crop rotated by -yaw about its centre, bilinear
+    with zero outside (`map_coordinates(order=1, mode='grid-constant')`), for 'gather' and 'matmul',
+    with anisotropic voxels."""
+    from scipy import ndimage
+    rng = np.random.default_rng(0)
+    N, S0, S1, S2, C = 3, 8, 6, 4, 2
+    crops = rng.normal(size=(N, S0, S1, S2, C)).astype(np.float32)
+    yaw = np.float32([0.3, -2.0, np.pi / 2])
+    voxel = np.float32([0.01, 0.015, 0.02])
+    c0, c1 = (S0 - 1) / 2, (S1 - 1) / 2
+    i, j = np.meshgrid(np.arange(S0), np.arange(S1), indexing="ij")
+    for impl in ("gather", "matmul"):
+        out = np.asarray(M.turn_crops(jnp.asarray(crops), jnp.asarray(yaw), jnp.asarray(voxel), impl))
+        for n in range(N):
+            ct, st = np.cos(-yaw[n]), np.sin(-yaw[n])               # R(-yaw); source = c + R^T (x - c), metric
+            ox, oy = (i - c0) * voxel[0], (j - c1) * voxel[1]
+            sx, sy = (ct * ox + st * oy) / voxel[0] + c0, (-st * ox + ct * oy) / voxel[1] + c1
+            ref = np.stack([np.stack([ndimage.map_coordinates(crops[n, :, :, z, k], [sx, sy], order=1,
+                                                              mode="grid-constant", cval=0.0)
+                                      for k in range(C)], -1) for z in range(S2)], 2)
+            np.testing.assert_allclose(out[n], ref, atol=2e-5, err_msg=f"{impl}, crop {n}")
+    with pytest.raises(ValueError, match="impl must be one of"):
+        M.turn_crops(jnp.asarray(crops), jnp.asarray(yaw), jnp.asarray(voxel), "fft")
+
+
+def test_push_frame_head_predicts_the_same_with_either_turn(ds):
+    pf = _loud(M.init_params(tiny_cfg(ds, dyn_push_frame=True), 0))
+    obs, _ = observation(ds, [0, 1])
+    st = M.perceive(pf, obs)
+    c = np.asarray(st.pos[0, :2])
+    push = np.array([c[0] + 0.02, c[1] - 0.06, c[0] - 0.01, c[1] + 0.03], np.float32)   # not along an axis
+    dp_g, dq_g = M.predict(pf, st, push)
+    dp_m, dq_m = M.predict(pf.with_config(turn_impl="matmul"), st, push)
+    assert float(jnp.abs(dp_g).max()) > 1e-3
+    np.testing.assert_allclose(dp_m, dp_g, atol=1e-4 * float(jnp.abs(dp_g).max()))
+    np.testing.assert_allclose(dq_m, dq_g, atol=1e-5)
+
+
 def _turn_obs(obs, th, c):
     """The scene turned by `th` about the vertical axis through `c` (xy): camera poses, object poses."""
     Rz = Rot.from_euler("z", th)
