@@ -8,7 +8,8 @@
 The encoder is the 'ours' model's `GeometryAwareNet.scene` up to M (per-view UNet2D over RGB-D at
 stride 2 -> unproject + depth occupancy -> per-view UNet3D -> masked view mean -> aggregate UNet3D),
 paper shape by default: batch 8, 3 views, 128x128, 64x64x16 grid, F = 32. The PyTorch twin is
-studies/torch_encoder.py. fwd = M (JAX: jit; torch: no_grad); fwd+bwd = grads of mean(M) w.r.t.
+benchmarks/torch_twin.py's SceneEncoderTorch (benchmarks/bench_torch.py times the whole training forward,
+with the dynamics head, against eager and torch.compile). fwd = M (JAX: jit; torch: no_grad); fwd+bwd = grads of mean(M) w.r.t.
 the encoder parameters. bf16 = JAX compute_dtype bfloat16 (f32 params cast inside, f32 M) vs torch
 autocast(bfloat16) (f32 params). f32 uses each framework's default GPU math (TF32 convolutions in
 both: cuDNN allow_tf32 is torch's default, XLA's default precision allows TF32); the agreement check
@@ -154,7 +155,7 @@ def time_jax(fn, args_sets, iters, warmup):
 
 
 def torch_model(sc, variant, device):
-    from studies import torch_encoder as te
+    from benchmarks import torch_twin as te
     m = te.SceneEncoderTorch(sc["lo"], sc["hi"], sc["shape"], exact=(variant != "default"),
                              channels_last=(variant == "channels_last"))
     return m.to(device)
@@ -211,7 +212,7 @@ def agreement(sc, args, device):
     """Copy the JAX params into the torch model ('exact' variant) and compare M (f32, TF32 off)."""
     import jax
     import torch
-    from studies import torch_encoder as te
+    from benchmarks import torch_twin as te
     B = min(args.check_batch, sc["B"])
     rgb, depth, K, T = make_inputs(B, sc["V"], sc["H"], sc["W"], args.seed + 100)
     enc, fwd, _, n_jax = jax_encoder(sc, "f32", args.seed)
