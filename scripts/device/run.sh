@@ -12,6 +12,7 @@
 #   TAG=window bash scripts/device/run.sh bench_mpc -- --shift-impl window     # -> bench/bench_mpc_window.json
 #   TAG=plan bash scripts/device/run.sh profile_step -- --plan 1024x5 --dtype bf16
 #   T=590 bash scripts/device/run.sh data_small check_speed -- --card-of benchmarks/results/FILE.json="NVIDIA H200"
+#   T=590 bash scripts/device/run.sh bench_torch            # JAX against PyTorch eager and torch.compile, same weights
 #
 # Stages:
 #   a stage of experiments.reproduce (data1, data1n, data2, train1, train2, eval1, eval2, control1, control2,
@@ -22,7 +23,8 @@
 #   data_small         a small paper_1obj set (SMALL_N trajectories, default 48) in $WORK/data/small_1obj, which
 #       bench_train and bench_loader read when it is there (loader-fed rows: the GPU-busy fraction; another set:
 #       `-- --data /tmp/repro/data/paper_1obj`, the default WORK, after data1).
-#   bench_train bench_mpc bench_mjx bench_geometry bench_loader bench_render profile_step flops check_speed (benchmarks/),
+#   bench_train bench_mpc bench_mjx bench_geometry bench_loader bench_render profile_step flops check_speed bench_torch
+#       (benchmarks/; bench_torch: ours' fwd+bwd in JAX against its PyTorch twin, eager and torch.compile: T=590),
 #   bench_encoder bench_conv (studies/): the script alone on the GPU with the default arguments listed in
 #       `bench_stage` below, then ARGS (a flag in ARGS overrides the default's), writing
 #       $WORK/bench/NAME[_TAG].json; a stage that finished is skipped by a later call on the warm machine.
@@ -48,7 +50,7 @@ while [ $# -gt 0 ]; do
   STAGES_IN+=("$1"); shift
 done
 
-BENCHES="bench_train bench_mpc bench_mjx bench_geometry bench_loader bench_render profile_step flops bench_encoder bench_conv check_speed"
+BENCHES="bench_train bench_mpc bench_mjx bench_geometry bench_loader bench_render profile_step flops bench_encoder bench_conv check_speed bench_torch"
 
 source scripts/device/common.sh
 source studies/head_stride.sh
@@ -129,6 +131,7 @@ bench_stage() {  # bench_stage NAME: a benchmark script, its default arguments, 
     bench_encoder)  cap=170; script=studies/bench_encoder.py; def=(--torch-variants default);;
     bench_conv)     cap=150; script=studies/bench_conv.py; def=(--impls xla,xla8,fold --n 10);;
     check_speed)    cap=560; script=benchmarks/check_speed.py; def=("${data[@]}");;   # rc 1: a row SLOWER
+    bench_torch)    cap=560; script=benchmarks/bench_torch.py;;      # the device's python3 has torch; rc 1: check failed
   esac
   local name=$n; [ -n "$TAG" ] && name=${n}_$TAG
   bench_run "$name" $cap python3 $script "${def[@]}" "${ARGS[@]}" --out "$WORK/bench/$name.json"
