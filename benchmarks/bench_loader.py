@@ -11,7 +11,6 @@ passes from the page cache (both are reported: 'cold' is only cold if the cache 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -112,8 +111,7 @@ def main(argv=None):
     res = {"data": path, "split": a.split, "n_examples": len(ds), "cameras": ds.n_cameras,
            "image_size": list(ds.image_size), "cpu_count": os.cpu_count(), "rows": rows}
     if a.out:
-        with open(a.out, "w") as f:
-            json.dump(res, f, indent=1)
+        write_json_atomic(a.out, res, sort_keys=False)
     return res
 
 

@@ -15,7 +15,6 @@ included): less sensitive than wall-clock views/s to other jobs on a shared mach
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import os
 import platform
@@ -27,6 +26,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from envs import gl  # noqa: E402
 
 gl.configure_gl()
+
+from envs.fileio import write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
 
 MODES = {"rgbd": dict(rgb=True, depth=True, seg=False), "rgbd_seg": dict(rgb=True, depth=True, seg=True)}
 
@@ -92,9 +93,7 @@ def main():
     import mujoco
     result["mujoco"] = mujoco.__version__
     if a.out:
-        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-        with open(a.out, "w") as f:
-            json.dump(result, f, indent=2)
+        write_json_atomic(a.out, result, indent=2, sort_keys=False)
         print(f"wrote {a.out}")
 
 

@@ -68,7 +68,7 @@ import trimesh  # noqa: E402
 
 from envs import objects as _objects  # noqa: E402
 from envs.dataset import file_sha256  # noqa: E402
-from envs.fileio import write_json_atomic  # noqa: E402
+from envs.fileio import write_json_atomic, write_npz_atomic  # noqa: E402
 
 __all__ = [
     "MESH_EXTENSIONS", "SIDECAR_KEYS", "UNITS", "MAX_EXTENT_XY", "MAX_HEIGHT", "MIN_EXTENT", "MAX_PIECES",
@@ -450,9 +450,8 @@ def decompose(mesh: trimesh.Trimesh, method: str = "coacd", max_pieces: int = MA
 def _save_pieces(path: str, pieces) -> None:
     v = np.concatenate([p.vertices for p in pieces])
     f = np.concatenate([p.faces for p in pieces])
-    tmp = f"{path}.tmp-{os.getpid()}.npz"
-    np.savez(tmp, vertices=v, faces=f, nv=[len(p.vertices) for p in pieces], nf=[len(p.faces) for p in pieces])
-    os.replace(tmp, path)
+    write_npz_atomic(path, dict(vertices=v, faces=f, nv=[len(p.vertices) for p in pieces],
+                                nf=[len(p.faces) for p in pieces]), compressed=False)
 
 
 def _load_pieces(path: str):

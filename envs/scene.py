@@ -43,6 +43,7 @@ import numpy as np  # noqa: E402
 
 from envs import arm as _arm  # noqa: E402
 from envs import objects as _objects  # noqa: E402
+from envs.fileio import write_text_atomic  # noqa: E402
 
 __all__ = [
     "LOOK_AT", "N_CAMERAS", "CAMERA_AZIMUTHS", "CAMERA_ELEVATIONS", "CAMERA_DISTANCE",
@@ -220,11 +221,7 @@ class Scene:
             b.quat = quat[i]
         spec.add_key(name="saved", time=float(self.data.time), qpos=self.data.qpos.tolist(),
                      qvel=self.data.qvel.tolist(), ctrl=self.data.ctrl.tolist())
-        xml = spec.to_xml()
-        d = os.path.dirname(os.path.abspath(path))
-        os.makedirs(d, exist_ok=True)
-        with open(path, "w") as f:
-            f.write(xml)
+        write_text_atomic(path, spec.to_xml())
         return path
 
 

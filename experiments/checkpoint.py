@@ -200,7 +200,7 @@ def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | No
     import io
     import tarfile
     from envs.cli import ConfigError
-    from envs.fileio import write_json_atomic
+    from envs.fileio import atomic_open, write_json_atomic
     workdir = os.path.abspath(workdir)
     latest = _latest_step_dir(os.path.join(workdir, "checkpoints"))
     if latest is None:
@@ -222,7 +222,7 @@ def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | No
     for i in range(0, len(data), size):
         chunk = data[i:i + size]
         p = os.path.join(dest, f"{name}.part{i // size:03d}")
-        with open(p, "wb") as f:
+        with atomic_open(p, "wb") as f:
             f.write(chunk)
         parts.append({"file": os.path.basename(p), "bytes": len(chunk), "sha256": hashlib.sha256(chunk).hexdigest()})
         paths.append(p)

@@ -28,6 +28,7 @@ import sys
 import numpy as np
 
 from envs.cli import ConfigError
+from envs.fileio import write_text_atomic
 
 __all__ = ["load", "seed_mean", "paired", "compare", "compare_groups", "main"]
 
@@ -193,8 +194,7 @@ def main(argv=None) -> None:
         md = "\n".join(notes) + "\n\n" + md
     print(md)
     if args.out:
-        with open(args.out, "w") as f:
-            f.write(md + "\n")
+        write_text_atomic(args.out, md + "\n")
         print(f"wrote {args.out}")
 
 

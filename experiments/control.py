@@ -75,7 +75,7 @@ import numpy as np  # noqa: E402
 
 from envs import arm as _arm  # noqa: E402
 from envs import cli  # noqa: E402
-from envs.fileio import write_json_atomic  # noqa: E402
+from envs.fileio import write_json_atomic, write_text_atomic  # noqa: E402
 from envs import push as _push  # noqa: E402
 from envs import scene as _scene  # noqa: E402
 from gphys_jax import mpc  # noqa: E402
@@ -962,8 +962,7 @@ def write_table4(path: str, results: list[dict]) -> str:
             lines.append(f"- {row}, {m}, episode {e['episode']} ({'success' if e['success'] else 'failure'}, "
                          f"{e['final_dist'] * 100:.1f} cm): [gif]({rel}) ![paths]({relp})")
     text = "\n".join(lines) + "\n"
-    with open(path, "w") as f:
-        f.write(text)
+    write_text_atomic(path, text)
     return text
 
 

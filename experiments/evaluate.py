@@ -47,7 +47,6 @@ set: `python -m experiments.compare A/errors.npz B/errors.npz`.
 from __future__ import annotations
 
 import functools
-import json
 import os
 import time
 
@@ -57,6 +56,7 @@ import numpy as np
 
 from envs import cli
 from envs.cli import ConfigError
+from envs.fileio import write_json_atomic, write_npz_atomic
 
 __all__ = ["load_checkpoint", "adopt_trained_model", "pad_objects", "single_step", "initial_observation", "multi_step",
            "evaluate_checkpoint", "main"]
@@ -473,15 +473,13 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
                 d["multistep"][str(v)] = m
                 if figs:
                     d["figure_examples"] = figs
-    with open(os.path.join(out, "eval.json"), "w") as f:
-        json.dump(res, f, indent=1)
-    np.savez_compressed(os.path.join(out, "errors.npz"), **per_example,
-                        **{"meta|" + k: np.asarray(str(v)) for k, v in res["meta"].items()},
-                        **{f"path|{k}": np.asarray(d["path"]) for k, d in res["datasets"].items()})
+    write_json_atomic(os.path.join(out, "eval.json"), res, sort_keys=False)
+    write_npz_atomic(os.path.join(out, "errors.npz"),
+                     {**per_example, **{"meta|" + k: np.asarray(str(v)) for k, v in res["meta"].items()},
+                      **{f"path|{k}": np.asarray(d["path"]) for k, d in res["datasets"].items()}})
     rep = report.build_report([res], out, figures=True, stem="eval")
     res["figures"] = rep["figures"]
-    with open(os.path.join(out, "eval.json"), "w") as f:
-        json.dump(res, f, indent=1)
+    write_json_atomic(os.path.join(out, "eval.json"), res, sort_keys=False)
     log(f"wrote {os.path.join(out, 'eval.json')}, errors.npz (per example: `python -m experiments.compare`) "
         f"and eval.md ({len(rep['figures'])} figures)")
     return res

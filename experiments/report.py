@@ -23,6 +23,7 @@ import numpy as np
 
 from envs import cli
 from envs.cli import ConfigError
+from envs.fileio import write_json_atomic, write_text_atomic
 from experiments.compare import VARIANT_LABELS
 
 __all__ = ["PAPER", "KIND_LABEL", "MODEL_ORDER", "footprint_image", "figure2", "plot_multistep",
@@ -410,10 +411,8 @@ def build_report(results: Sequence[dict], out_dir: str, figures: bool = True, st
                   f"{m.get('step')} |")
     out = {"tables": cells, "multistep": ms_json, "figures": figs, "paper": PAPER}
     if stem != "eval":   # evaluate writes its own eval.json (the raw results)
-        with open(os.path.join(out_dir, f"{stem}.json"), "w") as f:
-            json.dump(out, f, indent=2)
-    with open(os.path.join(out_dir, f"{stem}.md"), "w") as f:
-        f.write("\n".join(md) + "\n")
+        write_json_atomic(os.path.join(out_dir, f"{stem}.json"), out, indent=2, sort_keys=False)
+    write_text_atomic(os.path.join(out_dir, f"{stem}.md"), "\n".join(md) + "\n")
     return out
 
 

@@ -44,6 +44,7 @@ import numpy as np
 
 from envs import cli
 from envs.cli import ConfigError
+from envs.fileio import write_json_atomic, write_text_atomic
 
 PY = sys.executable
 MODELS = ("ours", "ours-depth", "xyz", "2d-multiview")
@@ -361,8 +362,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
         for sd in shard_dirs:
             with open(os.path.join(sd, "results.json")) as f:
                 shards.append(json.load(f))
-        with open(os.path.join(d, "results.json"), "w") as f:
-            json.dump(merge_results(shards, d), f, indent=1)
+        write_json_atomic(os.path.join(d, "results.json"), merge_results(shards, d), sort_keys=False)
     for n_obj in n_objs:
         control_table(out, n_obj)
 
@@ -397,8 +397,7 @@ def control_table(out: str, n_obj: int) -> None:
     dest = os.path.join(out, "control", f"{n_obj}obj")
     os.makedirs(dest, exist_ok=True)
     print(write_table4(os.path.join(dest, "table4.md"), results))
-    with open(os.path.join(dest, "results.json"), "w") as f:
-        json.dump(results, f, indent=2)
+    write_json_atomic(os.path.join(dest, "results.json"), results, indent=2, sort_keys=False)
 
 
 def gpu_processes() -> list[str]:
@@ -442,8 +441,8 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
         if name not in names or _complete_json(f"{b}/{name}.json") or (small and name == "train_kinds"):
             continue
         others = gpu_processes()
-        with open(f"{b}/{name}.context.json", "w") as f:
-            json.dump(dict(other_gpu_processes=others, started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())), f)
+        write_json_atomic(f"{b}/{name}.context.json", dict(other_gpu_processes=others,
+                          started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())), indent=None, sort_keys=False)
         if others:
             print(f"bench {name}: WARNING {len(others)} other process(es) on the GPU; its figures are not clean: "
                   + ", ".join(others[:4]), flush=True)
@@ -530,10 +529,8 @@ def tables(out: str, n_obj: int) -> str:
     text = "\n".join(lines) + "\n"
     dest = os.path.join(out, "report")
     os.makedirs(dest, exist_ok=True)
-    with open(os.path.join(dest, f"tables_{n_obj}obj.md"), "w") as f:
-        f.write(text)
-    with open(os.path.join(dest, f"tables_{n_obj}obj.json"), "w") as f:
-        json.dump(rows_json, f, indent=1)
+    write_text_atomic(os.path.join(dest, f"tables_{n_obj}obj.md"), text)
+    write_json_atomic(os.path.join(dest, f"tables_{n_obj}obj.json"), rows_json, sort_keys=False)
     return text
 
 
@@ -551,8 +548,7 @@ def stage_report(out: str, sc: dict) -> None:
             with open(f) as fh:
                 finals[d] = json.load(fh)
     os.makedirs(os.path.join(out, "report"), exist_ok=True)
-    with open(os.path.join(out, "report", "final_metrics.json"), "w") as f:
-        json.dump(finals, f, indent=2)
+    write_json_atomic(os.path.join(out, "report", "final_metrics.json"), finals, indent=2, sort_keys=False)
     for n_obj in (1, 2):
         control_table(out, n_obj)
         tables(out, n_obj)

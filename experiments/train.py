@@ -492,8 +492,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
              "zero_motion_trans_mm": first["zero_trans_mm"], "zero_motion_rot_deg": first["zero_rot_deg"],
              "learned": bool(first["trans_mm"] < LEARNED_BELOW * first["zero_trans_mm"]),
              "by_views": ev}
-    with open(os.path.join(workdir, "final_metrics.json"), "w") as f:
-        json.dump(final, f, indent=2)
+    write_json_atomic(os.path.join(workdir, "final_metrics.json"), final, indent=2, sort_keys=False)
     if not final["learned"]:
         log(f"WARNING: the selected checkpoint is no better than zero motion ({final['trans_mm']:.2f} against "
             f"{final['zero_motion_trans_mm']:.2f} mm): the run did not learn (final_metrics.json 'learned': "

@@ -59,6 +59,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from envs import cli
+from envs.fileio import write_json_atomic, write_npz_atomic, write_text_atomic
 
 __all__ = ["simulate", "examples", "footprint_profiles", "features", "fit", "head_config", "occupancy_crops",
            "fit_head", "splits", "train_sets", "run", "write_outputs", "main", "MODELS", "HEAD_MODELS",
@@ -105,9 +106,8 @@ def _traj_path(sim_dir: str, i: int) -> str:
 
 def _save(sim_dir: str, r) -> None:
     index, attempt, arr, rejects = r
-    tmp = _traj_path(sim_dir, index) + ".tmp.npz"
-    np.savez(tmp, attempt=np.int32(attempt), rejected_json=np.array(json.dumps(rejects)), **arr)
-    os.replace(tmp, _traj_path(sim_dir, index))
+    write_npz_atomic(_traj_path(sim_dir, index),
+                     dict(attempt=np.int32(attempt), rejected_json=np.array(json.dumps(rejects)), **arr), compressed=False)
 
 
 def simulate(cfg, n: int, sim_dir: str, workers: int = 1, progress: bool = True) -> dict:
@@ -122,7 +122,6 @@ def simulate(cfg, n: int, sim_dir: str, workers: int = 1, progress: bool = True)
     from tqdm import tqdm
 
     from envs import generate as G
-    from envs.fileio import write_json_atomic
 
     os.makedirs(sim_dir, exist_ok=True)
     meta_path = os.path.join(sim_dir, "meta.json")
@@ -371,9 +370,7 @@ def occupancy_crops(sim: dict, sim_dir: str, size: int, voxel: float, progress: 
             p, q = sim["obj_pos"][i, t, 0].astype(np.float64), sim["obj_quat"][i, t, 0].astype(np.float64)
             o = _objects.occupancy(a, p, q, lo=p - 0.5 * size * voxel, voxel_size=voxel, shape=(size,) * 3)
             out[i, t] = np.round(np.clip(o, 0, 1) * 255).astype(np.uint8)
-    tmp = path + ".tmp.npz"
-    np.savez_compressed(tmp, occ=out)          # mostly zeros: 32 MB -> 0.5 MB for 1,600 trajectories
-    os.replace(tmp, path)
+    write_npz_atomic(path, dict(occ=out))          # mostly zeros: compressed, a small fraction of the raw size
     return out
 
 
@@ -558,7 +555,6 @@ def run(cfg, out: str, n: int, gpu_n: int, workers: int, steps: int, seeds: int,
 
 
 def _write_json(out: str, res: dict) -> None:
-    from envs.fileio import write_json_atomic
     write_json_atomic(os.path.join(out, "ceiling.json"), res)
 
 
@@ -579,8 +575,7 @@ def write_outputs(out: str, res: dict) -> None:
         f = lambda k: f"{cell[k][0]:.2f} ± {cell[k][1]:.2f}"  # noqa: E731
         lines.append(f"| {m} | {t} ({cell['train_trajectories']}) | {cell.get('steps', c['steps'])} | {f('test_gpu_trans_mm')} | {f('test_gpu_rot_deg')} "
                      f"| {f('test_large_trans_mm')} | {f('test_large_rot_deg')} |")
-    with open(os.path.join(out, "ceiling.md"), "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+    write_text_atomic(os.path.join(out, "ceiling.md"), "\n".join(lines) + "\n")
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -17,6 +17,7 @@ import os
 import sys
 
 from envs.cli import ConfigError, run_main
+from envs.fileio import write_json_atomic
 from experiments.control import _aggregate, merge_results, write_table4
 
 
@@ -55,8 +56,7 @@ def merge(n: int, gpu_dir: str, cpu_dirs: list[str], out_root: str) -> dict:
     m.update(out=out, shards=[f"{os.path.join(gpu_dir, f'{n}obj_mjx')} (episodes {gpu_eps}, GPU)", *cpu_dirs],
              checkpoint=None, note="MJX episodes of a GPU run and of CPU shards of the same seeded scenes, goals and "
                                    "cameras; plan times are per device (each episode's 'device')")
-    with open(os.path.join(out, "results_mjx.json"), "w") as f:
-        json.dump(m, f, indent=1)
+    write_json_atomic(os.path.join(out, "results_mjx.json"), m, sort_keys=False)
     eps = {k: {e["episode"]: e for e in by[k]["episodes"][k]} for k in ("ours", "xyz")}
     eps["mjx"] = {e["episode"]: e for e in m["episodes"]["mjx"]}
     ids = sorted(set(eps["mjx"]) & set(eps["ours"]) & set(eps["xyz"]))

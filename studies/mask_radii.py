@@ -15,12 +15,12 @@ episodes' (e.g. `--config.seed=7`; the control runs use seed 0).
 """
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
 
 from envs import cli
+from envs.fileio import write_json_atomic
 
 
 def main(argv) -> None:
@@ -62,9 +62,9 @@ def main(argv) -> None:
         print(f"thresh {t}: perceived - true radius: mean {d.mean():+.2f} cm, median {np.median(d):+.2f}, "
               f"min {d.min():+.2f}, max {d.max():+.2f} (n={d.size})")
     if extra["out"]:
-        with open(extra["out"], "w") as f:
-            json.dump({"checkpoint": extra["checkpoint"], "seed": int(cfg.seed), "episodes": int(cfg.episodes),
-                       "n_objects": int(cfg.n_objects), "per_threshold": res}, f, indent=1)
+        write_json_atomic(extra["out"], {"checkpoint": extra["checkpoint"], "seed": int(cfg.seed),
+                                         "episodes": int(cfg.episodes), "n_objects": int(cfg.n_objects),
+                                         "per_threshold": res}, sort_keys=False)
 
 
 if __name__ == "__main__":

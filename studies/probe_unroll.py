@@ -18,7 +18,6 @@ compounds: this isolates what the rollout's inputs cost, push by push.
 """
 from __future__ import annotations
 
-import json
 import os
 import sys
 
@@ -28,6 +27,7 @@ import numpy as np
 
 from envs import cli
 from envs.cli import ConfigError
+from envs.fileio import write_json_atomic
 
 __all__ = ["probe", "main"]
 
@@ -133,8 +133,7 @@ def main(argv=None) -> None:
           f"test trajectories, {ex['views']} views, step {step}")
     print(_table(res))
     if ex["out"]:
-        with open(ex["out"], "w") as f:
-            json.dump(res, f, indent=1)
+        write_json_atomic(ex["out"], res, sort_keys=False)
         print(f"wrote {ex['out']}")
 
 

@@ -50,13 +50,14 @@ pack() {
 collect() {
   python3 - "$WORK/bench" "$OUT/bench.json" <<'PY'
 import glob, json, os, sys
+from envs.fileio import write_json_atomic
 out = {}
 for f in sorted(glob.glob(os.path.join(sys.argv[1], "*.json"))):
     try:
         out[os.path.basename(f)[:-5]] = json.load(open(f))
     except ValueError as e:
         out[os.path.basename(f)[:-5]] = {"unreadable": str(e)}
-json.dump(out, open(sys.argv[2], "w"), indent=1)
+write_json_atomic(sys.argv[2], out, sort_keys=False)
 PY
   for f in "$WORK"/logs/step_*.log "$WORK"/logs/bench_*.log; do [ -f "$f" ] && { echo "##### $f"; grep -v cuda_timer "$f"; }; done > "$OUT/bench.log"
   true

@@ -101,7 +101,7 @@ bench_run() {  # bench_run NAME CAP CMD...: one benchmark alone on the GPU, its 
   if [ -f "$WORK/bench/$n.done" ]; then echo "== $n: done in an earlier call (rm $WORK/bench/$n.done to rerun)"; return 0; fi
   local l; l=$(limit "$cap")
   [ "$l" -lt 20 ] && { echo "== $n: skipped, $l s left"; return 1; }
-  python3 -c "import json, sys, time; from experiments.reproduce import gpu_processes; json.dump(dict(other_gpu_processes=gpu_processes(), started=time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())), open(sys.argv[1], 'w'))" \
+  python3 -c "import sys, time; from envs.fileio import write_json_atomic; from experiments.reproduce import gpu_processes; write_json_atomic(sys.argv[1], dict(other_gpu_processes=gpu_processes(), started=time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())), indent=None, sort_keys=False)" \
     "$WORK/bench/$n.context.json"
   echo "== $n (limit $l s)"; local s=$(date +%s)
   timeout "$l" "$@" > "$WORK/logs/step_$n.log" 2>&1; local rc=$?
