@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import impl_flags
 from envs.fileio import write_json_atomic  # atomic: a killed run never leaves a truncated file
 from gphys_jax import mpc
 
@@ -47,7 +48,7 @@ def _time(fn, repeats):
 
 def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dtype="float32", impl=None):
     """(params, state, rollout, perceive seconds) of a fresh learned model; `impl`: ModelConfig's
-    implementation switches (conv_impl_gpu, conv_fold_s2, conv_pad_channels, rollout_shift_impl, ...)."""
+    implementation switches ({field: value}, `impl_flags.model_fields`)."""
     from gphys_jax import geometry as geo
     from gphys_jax import model as M
     kw = dict(kind=kind, num_objects=2, view_prediction=False, compute_dtype=compute_dtype,
@@ -86,38 +87,30 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dty
     return params, state, rollout, t_perc
 
 
-def impl_fields(args) -> dict:
-    """The ModelConfig implementation switches of this script's flags (`profile_step.py --plan` shares them)."""
-    return dict(conv_pad_channels=args.pad_channels, conv_impl_gpu=args.conv_impl, conv_fold_s2=args.fold_s2,
-                rollout_shift_impl=args.shift_impl)
-
-
-def main():
+def parser() -> argparse.ArgumentParser:
+    """This script's flags (`impl_flags`' switches among them)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None)
     ap.add_argument("--small", action="store_true")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-learned", action="store_true")
     ap.add_argument("--candidates", default="", help="comma list of N (default 256,1024,4096; --small: 64,256)")
-    ap.add_argument("--pad-channels", type=int, default=0,
-                    help="model.conv_pad_channels (3D conv inputs zero-padded to a multiple of it)")
-    ap.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
-                    help="model.conv_impl_gpu, how 3^3 convs run off the CPU: 'fold' (default: F >= "
-                   "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'")
-    ap.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
-                    help="model.conv_fold_s2: how a folded conv lays out a stride-2 x axis")
+    impl_flags.add_flags(ap, impl_flags.ALL)
     ap.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
                     help="model.rollout_compose_dtype: the dtype the rollout warps and composes crops in "
                          "('compute': the model's compute dtype, bf16 for the *_bf16 models)")
-    ap.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
-                    help="model.rollout_shift_impl: how eq. 4's neighbour term samples a translated crop")
     ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
                          "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
                          "model.compute_dtype='bfloat16', N=1024 only), xyz, analytic")
+    return ap
+
+
+def main():
+    ap = parser()
     args = ap.parse_args()
     Ns = tuple(int(n) for n in args.candidates.split(",") if n) or ((64, 256) if args.small else (256, 1024, 4096))
-    impl = impl_fields(args)
+    impl = impl_flags.model_fields(args, impl_flags.ALL)
     Hs = (1, 5)
     goal = jnp.asarray(GOAL)
     an_state = {"obj_pos": jnp.array([[0.05, 0.0, 0.025], [-0.1, 0.15, 0.025]]), "obj_valid": jnp.ones(2, bool),
@@ -158,8 +151,7 @@ def main():
                 fn = lambda i: mpc.plan(rollout, params, state, goal, jax.random.PRNGKey(i), cfg)
                 med, ts = _time(fn, args.repeats)
                 rows.append(dict(model=name, method=method, N=N, H=H, rollout_chunk=chunk, plan_ms=med * 1e3,
-                                 pad_channels=args.pad_channels, conv_impl=args.conv_impl,
-                                 compose_dtype=args.compose_dtype, shift_impl=args.shift_impl, fold_s2=args.fold_s2,
+                                 **impl_flags.record(args, impl_flags.ALL), compose_dtype=args.compose_dtype,
                                  perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
                 print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)

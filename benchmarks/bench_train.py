@@ -38,6 +38,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from benchmarks import impl_flags  # noqa: E402
 from envs.fileio import write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
 
 
@@ -55,13 +56,7 @@ def parse_args(argv=None):
     p.add_argument("--data", default="", help="dataset dir: also time the real loader loop")
     p.add_argument("--loader-workers", type=int, default=None, help="default: config.train.loader_workers")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--pad-channels", type=int, default=0,
-                   help="model.conv_pad_channels (3D conv inputs zero-padded to a multiple of it)")
-    p.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
-                   help="model.conv_impl_gpu, how 3^3 convs run off the CPU: 'fold' (default: F >= "
-                   "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'")
-    p.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
-                   help="model.conv_fold_s2: how a folded conv lays out a stride-2 x axis")
+    impl_flags.add_flags(p, impl_flags.CONV)
     p.add_argument("--eval", action="store_true", help="f32 rows: also time evaluation's forward pass (ex/s)")
     return p.parse_args(argv)
 
@@ -224,8 +219,7 @@ def main(argv=None):
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")
     config, _ = load_config_file(cfg_path)
-    m = config.model        # the implementation switches, config fields: in every row's model config
-    m.conv_pad_channels, m.conv_impl_gpu, m.conv_fold_s2 = args.pad_channels, args.conv_impl, args.fold_s2
+    config.model.update(impl_flags.model_fields(args, impl_flags.CONV))   # config fields: in every row's model config
     bss = [int(b) for b in (args.batch_sizes or ("2" if args.small else "8,32")).split(",") if b]
     dtypes = [d for d in (args.dtypes or ("f32" if args.small else "f32,bf16")).split(",") if d]
     if set(dtypes) - {"f32", "bf16"}:   # any other name would silently run in f32 (bench_row tests == "bf16")
@@ -236,7 +230,8 @@ def main(argv=None):
     workers = args.loader_workers if args.loader_workers is not None else int(config.train.loader_workers)
     res = {"config": cfg_path, "jax": jax.__version__, "device": str(jax.devices()[0]),
            "card": jax.devices()[0].device_kind, "steps": steps,
-           "warmup": warmup, "data": args.data or None, "pad_channels": args.pad_channels, "conv_impl": args.conv_impl, "fold_s2": args.fold_s2, "rows": [], "skipped": {}}
+           "warmup": warmup, "data": args.data or None, **impl_flags.record(args, impl_flags.CONV), "rows": [],
+           "skipped": {}}
     print(f"config {os.path.basename(cfg_path)}: {config.train.num_views} views of {tuple(config.data.image_size)}, "
           f"grid {tuple(config.data.grid_shape)}, {config.data.n_objects} object(s); JAX {jax.__version__} on "
           f"{jax.devices()[0]}")

@@ -49,6 +49,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path.insert(0, ROOT)
 
+from benchmarks import impl_flags  # noqa: E402
 from envs.fileio import write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
 
 
@@ -75,10 +76,9 @@ BENCHES = {
         Metric("perceive_ms", "perceive ms", False, True, ("model",)))),
 }
 # run-level fields of a bench_train JSON -> its flags; row-level fields of a bench_mpc row -> its flags
-_TRAIN_FLAGS = {"steps": "--steps", "warmup": "--warmup", "pad_channels": "--pad-channels",
-                "conv_impl": "--conv-impl", "fold_s2": "--fold-s2"}
-_MPC_FLAGS = {"pad_channels": "--pad-channels", "conv_impl": "--conv-impl", "fold_s2": "--fold-s2",
-              "compose_dtype": "--compose-dtype", "shift_impl": "--shift-impl"}
+# (the implementation switches' flags: impl_flags, as the two scripts add them)
+_TRAIN_FLAGS = {"steps": "--steps", "warmup": "--warmup", **{k: impl_flags.FLAGS[k] for k in impl_flags.CONV}}
+_MPC_FLAGS = {**{k: impl_flags.FLAGS[k] for k in impl_flags.ALL}, "compose_dtype": "--compose-dtype"}
 
 
 def bench_of(row) -> str | None:

@@ -46,6 +46,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from benchmarks import impl_flags  # noqa: E402
 from envs.fileio import write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
 
 
@@ -60,19 +61,13 @@ def parse_args(argv=None):
                    help="--plan only: the dynamics head's conv strides (e.g. 2,2,2,1: bench_mpc's ours_s2)")
     p.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
                    help="--plan: model.rollout_compose_dtype (as bench_mpc.py --compose-dtype)")
-    p.add_argument("--shift-impl", default="gather", choices=("gather", "window"),
-                   help="--plan: model.rollout_shift_impl (as bench_mpc.py --shift-impl)")
-    p.add_argument("--fold-s2", default="auto", choices=("auto", "stack", "pair"),
-                   help="model.conv_fold_s2 (as bench_mpc.py --fold-s2)")
+    impl_flags.add_flags(p, impl_flags.ALL, help_suffix={"shift_impl": "--plan only"})
     p.add_argument("--steps", type=int, default=None, help="profiled runs (default 5; --small: 2)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--top", type=int, default=25, help="kernels listed")
     p.add_argument("--small", action="store_true", help="tiny config / small model (a CPU smoke run)")
     p.add_argument("--keep-command-buffers", action="store_true",
                    help="leave XLA's GPU command buffers on (per-kernel attribution may be lost)")
-    p.add_argument("--conv-impl", default="fold", choices=("fold", "fold-all", "xla"),
-                   help="model.conv_impl_gpu, how 3^3 convs run off the CPU: 'fold' (default: F >= "
-                   "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'")
     p.add_argument("--trace-dir", default="", help="keep the raw trace here (default: a temporary directory)")
     p.add_argument("--out", default="")
     a = p.parse_args(argv)
@@ -85,7 +80,8 @@ def parse_args(argv=None):
         a.dyn_strides = tuple(int(x) for x in a.dyn_strides.split(",")) if a.dyn_strides else None
     except ValueError:
         p.error(f"--dyn-strides takes comma-separated ints, e.g. 2,2,2,1, not {a.dyn_strides!r}")
-    if (a.dyn_strides or a.compose_dtype != "float32" or a.shift_impl != "gather") and not a.plan:
+    if (a.dyn_strides or a.compose_dtype != "float32" or a.shift_impl != impl_flags.SWITCHES["shift_impl"].default
+            ) and not a.plan:
         p.error("--dyn-strides, --compose-dtype and --shift-impl apply to --plan only")
     return a
 
@@ -290,7 +286,7 @@ def _train_program(args):
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     cfg_path = args.config or os.path.join(here, "experiments", "configs", "tiny.py" if args.small else "paper_1obj.py")
     config = _kind_config(load_config_file(cfg_path)[0], args.kind, args.dtype)
-    config.model.conv_impl_gpu, config.model.conv_fold_s2 = args.conv_impl, args.fold_s2
+    config.model.update(impl_flags.model_fields(args, impl_flags.CONV))
     B = args.batch or (2 if args.small else 32)
     config.train.batch_size = B
     mcfg, tcfg = build_model_config(config), build_train_config(config)
@@ -312,7 +308,7 @@ def _plan_program(args):
     from gphys_jax import mpc
 
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
-    impl = dict(conv_impl_gpu=args.conv_impl, conv_fold_s2=args.fold_s2, rollout_shift_impl=args.shift_impl)
+    impl = impl_flags.model_fields(args, impl_flags.ALL)
     params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype, args.compose_dtype, impl)
     goal = jnp.asarray(GOAL)
     pcfg = mpc.PlannerConfig(num_candidates=args.plan_n, horizon=args.plan_h, method="random", rollout_chunk=0)
@@ -355,7 +351,8 @@ def profile(args) -> dict:
     res = attribute(ops, kernels, steps, args.top)
     res["trace_layout"] = trace_layout(trace)
     res["idle"] = idle_gaps(trace, steps)
-    res.update(label=label, conv_impl=args.conv_impl, fold_s2=args.fold_s2, device=str(jax.devices()[0]), jax=jax.__version__, source=source, steps=steps,
+    res.update(label=label, **impl_flags.record(args, impl_flags.ALL), device=str(jax.devices()[0]), jax=jax.__version__,
+               source=source, steps=steps,
                wall_ms_per_run=wall_ms, xla_flags=os.environ.get("XLA_FLAGS", ""), trace_dir=tdir,
                n_compiled_kernels=len(kernels))
     return res

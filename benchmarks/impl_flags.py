@@ -1,0 +1,69 @@
+"""The model's implementation switches as benchmark flags, in one table: `ModelConfig` fields that change
+no number beyond summation order (how 3D convs and eq. 4's shifted crops run), which bench_train.py,
+bench_mpc.py and profile_step.py add, apply and record alike, and check_speed.py passes back to re-run a
+recorded result.
+
+    add_flags(parser, CONV)            # --pad-channels --conv-impl --fold-s2 (ALL adds --shift-impl)
+    model_fields(args, CONV)           # -> {'conv_pad_channels': 0, 'conv_impl_gpu': 'fold', ...}
+    record(args, CONV)                 # -> {'pad_channels': 0, 'conv_impl': 'fold', ...}: a result's keys
+    FLAGS                              # result key -> flag, for re-running a result
+
+No JAX here: a script parses its flags before it imports jax (JAX_PLATFORMS is read at import), so the
+choices and defaults are written out; tests/test_benchmark_impl_flags.py holds them to gphys_jax's.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+__all__ = ["Switch", "SWITCHES", "CONV", "ALL", "FLAGS", "add_flags", "model_fields", "record"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Switch:
+    """One switch: its flag, the ModelConfig field it sets, that field's default, its values (None: any
+    int >= 0) and the flag's help."""
+    flag: str
+    field: str
+    default: object
+    choices: tuple | None
+    help: str
+
+
+# result key (what a result JSON calls it) -> switch
+SWITCHES = {
+    "pad_channels": Switch("--pad-channels", "conv_pad_channels", 0, None,
+                           "model.conv_pad_channels (3D conv inputs zero-padded to a multiple of it)"),
+    "conv_impl": Switch("--conv-impl", "conv_impl_gpu", "fold", ("fold", "fold-all", "xla"),
+                        "model.conv_impl_gpu, how 3^3 convs run off the CPU: 'fold' (default: F >= "
+                        "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'"),
+    "fold_s2": Switch("--fold-s2", "conv_fold_s2", "auto", ("auto", "stack", "pair"),
+                      "model.conv_fold_s2: how a folded conv lays out a stride-2 x axis"),
+    "shift_impl": Switch("--shift-impl", "rollout_shift_impl", "gather", ("gather", "window"),
+                         "model.rollout_shift_impl: how eq. 4's neighbour term samples a translated crop"),
+}
+CONV = ("pad_channels", "conv_impl", "fold_s2")    # the 3D conv switches (every benchmark of a model)
+ALL = CONV + ("shift_impl",)                       # + the rollout's (benchmarks that roll out)
+FLAGS = {k: s.flag for k, s in SWITCHES.items()}
+
+
+def add_flags(parser: argparse.ArgumentParser, names=ALL, help_suffix: dict | None = None) -> None:
+    """Add the flags of switches `names` (SWITCHES keys) to `parser`, each defaulting to ModelConfig's
+    default; `help_suffix`: {name: text} appended to a flag's help (e.g. where it applies)."""
+    for k in names:
+        s = SWITCHES[k]
+        extra = (help_suffix or {}).get(k)
+        parser.add_argument(s.flag, type=int if s.choices is None else str, default=s.default, choices=s.choices,
+                            help=s.help + (f" ({extra})" if extra else ""))
+
+
+def model_fields(args: argparse.Namespace, names=ALL) -> dict:
+    """{ModelConfig field: value} of switches `names` as parsed into `args`: `ModelConfig(**...)` or
+    `config.model.update(...)` keywords."""
+    return {SWITCHES[k].field: getattr(args, k) for k in names}
+
+
+def record(args: argparse.Namespace, names=ALL) -> dict:
+    """{result key: value} of switches `names` as parsed into `args`: what a result JSON records (the
+    keys check_speed.py maps back to flags through FLAGS)."""
+    return {k: getattr(args, k) for k in names}
