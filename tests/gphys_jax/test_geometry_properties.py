@@ -3,23 +3,14 @@ per test so jit compiles once; hypothesis varies the values."""
 import jax
 import jax.numpy as jnp
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, strategies as st
 from scipy.spatial.transform import Rotation
 
 import gphys_jax.geometry as g
 from test_geometry_helpers import look_at
+from tests.strategies import derandomized, floats, unit_quats, vec3
 
-SETTINGS = settings(max_examples=30, deadline=None, derandomize=True)
-floats = lambda lo, hi: st.floats(lo, hi, allow_nan=False, allow_infinity=False)
-vec3 = lambda lo, hi: st.tuples(floats(lo, hi), floats(lo, hi), floats(lo, hi))
-
-
-@st.composite
-def unit_quats(draw):
-    q = np.array(draw(st.tuples(*[floats(-1, 1)] * 4)), np.float64)
-    if np.linalg.norm(q) < 0.1:
-        q = np.array([1.0, 0.0, 0.0, 0.0]) + q
-    return (q / np.linalg.norm(q)).astype(np.float32)
+SETTINGS = derandomized(30)
 
 
 @st.composite

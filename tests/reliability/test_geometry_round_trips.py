@@ -10,23 +10,13 @@ rotation composition; greedy 3D NMS invariants (suppression, order, padding, per
 import jax
 import jax.numpy as jnp
 import numpy as np
-from hypothesis import given, settings, strategies as st  # noqa: F401
+from hypothesis import given, strategies as st
 from scipy.spatial.transform import Rotation
 
 import gphys_jax.geometry as g
+from tests.strategies import derandomized, floats, unit_quats, vec3
 
-SETTINGS = settings(max_examples=25, deadline=None, derandomize=True)
-# no subnormals: XLA on the CPU flushes them to zero, so 1e-42 > 0 in numpy but not inside nms_3d
-floats = lambda lo, hi: st.floats(lo, hi, allow_nan=False, allow_infinity=False, allow_subnormal=False)  # noqa: E731
-vec3 = lambda lo, hi: st.tuples(floats(lo, hi), floats(lo, hi), floats(lo, hi))  # noqa: E731
-
-
-@st.composite
-def unit_quats(draw):
-    q = np.array(draw(st.tuples(*[floats(-1, 1)] * 4)), np.float64)
-    if np.linalg.norm(q) < 0.1:
-        q = np.array([1.0, 0.0, 0.0, 0.0]) + q
-    return (q / np.linalg.norm(q)).astype(np.float32)
+SETTINGS = derandomized(25)
 
 
 @st.composite
