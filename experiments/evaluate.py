@@ -58,8 +58,8 @@ from envs import cli
 from envs.cli import ConfigError
 from envs.fileio import write_json_atomic, write_npz_atomic
 
-__all__ = ["load_checkpoint", "adopt_trained_model", "pad_objects", "single_step", "initial_observation", "multi_step",
-           "evaluate_checkpoint", "main"]
+__all__ = ["load_checkpoint", "adopt_trained_model", "pad_objects", "single_step_batches", "single_step",
+           "initial_observation", "multi_step", "evaluate_checkpoint", "main"]
 
 # model keys an evaluation may set differently from training; every other model key is how the network
 # was trained, and comes from the run's config.json (`adopt_trained_model`)
@@ -230,14 +230,56 @@ def _split_pushed(per: dict, metrics) -> dict:
             for part, sel in (("pushed", p), ("others", ~p))}
 
 
+def single_step_batches(ds, num_views: int, batch_size: int, run, view_seed: tuple, ids=None,
+                        max_batches: int = 0):
+    """The single-step pass over held-out examples, one batch at a time: what `single_step` and training's
+    validation (`experiments.train.evaluate`) share. Yields (batch, out, errors) per batch:
+
+    batch: `ds.make_batch` of the next `batch_size` of `ids` (default every example of `ds`, in order; the
+    last batch may be shorter), without a held-out view, batch b's `num_views` views per example drawn from
+    `np.random.default_rng([*view_seed, b])`; out = `run(gphys_jax.train.model_batch(batch))`, host arrays
+    with dp f[B, O, 3] and dq f[B, O, 4] (any other keys pass through); errors =
+    `metrics.single_step_errors` of out's (dp, dq) against the batch's: f64[n valid objects] each.
+    `max_batches` > 0 stops after that many batches.
+
+    The two callers pass different `view_seed`s and `run`s, on purpose, and keep different things:
+      * views: validation draws batch b's from `[seed, 1, 0, b]` (`Dataset.batches`' key for epoch 0's
+        batch b, what validation iterated before it shared this loop), `single_step` from `[seed, 1, b]`.
+        Both seeds are `config.seed + 1` and, at `config.eval.batch_size` over the whole split, both passes
+        see the same examples in the same batches, but not the same views: a run's final_metrics.json and
+        its eval.json (the same checkpoint: `checkpoint.run_dirs`) differ by the view draw. Each
+        keeps its key because changing either re-draws views: every selected checkpoint (selection.json)
+        or every table number would change.
+      * `run`: validation's is the training eval step (`gphys_jax.train.make_eval_step`: also the loss
+        parts validation logs, on the training mesh, each batch at its own size); `single_step`'s is
+        `_single_fn` (centres from a separate detector for kinds without one; every batch padded to one
+        shape, one compilation per test set). A batch's shape can change the last digits of XLA's
+        results, so neither path can take the other's batching without changing its numbers.
+      * results: validation keeps means (logged, and what selects the checkpoint), `single_step` every
+        example's errors (summaries, gain, pushed / others, errors.npz); for detection, validation keeps
+        every batch's masks for one `detection_metrics` call, `single_step` the mask IoU of each batch
+        (weighted by its objects: a test set's masks need not fit in memory), the same mean up to
+        summation order.
+    """
+    from gphys_jax import metrics as mx
+    from gphys_jax.train import model_batch
+    ids = np.arange(len(ds)) if ids is None else np.asarray(ids)
+    for bi, s in enumerate(range(0, len(ids), batch_size)):
+        if max_batches and bi >= max_batches:
+            return
+        b = ds.make_batch(ids[s:s + batch_size], num_views, np.random.default_rng([*view_seed, bi]), with_view=False)
+        out = run(model_batch(b))
+        yield b, out, mx.single_step_errors(out["dp"], out["dq"], b["dp"], b["dq"], b["obj_valid"])
+
+
 def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_examples: int = 0,
                 det_params=None, progress: bool = False) -> dict:
     """Per-example single-step errors over the test split -> summaries (+ detection metrics);
-    `progress`: a tqdm bar over the batches."""
+    `progress`: a tqdm bar over the batches. `single_step_batches` with views from `[seed, 1, b]` and
+    every batch padded to one shape (how and why training's validation differs: there)."""
     from tqdm import tqdm
 
     from gphys_jax import metrics as mx
-    from gphys_jax.train import model_batch
     n_all = len(ds)
     ids = np.arange(n_all)
     if max_examples and max_examples < n_all:
@@ -246,15 +288,16 @@ def single_step(params, ds, num_views: int, batch_size: int, seed: int = 0, max_
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "obj_box", "obj_valid")}
     mask_iou, n_gt_mask = 0.0, 0
     size = min(batch_size, len(ids))                          # every batch padded to this: one compilation
-    starts = range(0, len(ids), batch_size)
-    for bi, s in enumerate(tqdm(starts, desc=f"single step, {num_views} views", disable=not progress,
-                                dynamic_ncols=True, leave=False)):
-        b = ds.make_batch(ids[s:s + batch_size], num_views, np.random.default_rng([seed, 1, bi]), with_view=False)
-        n = len(b["dp"])
-        out = _head(jax.device_get(_single_fn(params, det_params, _pad_rows(model_batch(b), size))), n)
+
+    def run(mb):
+        return _head(jax.device_get(_single_fn(params, det_params, _pad_rows(mb, size))), len(mb["action"]))
+
+    passes = single_step_batches(ds, num_views, batch_size, run, (seed, 1), ids)
+    for b, out, e in tqdm(passes, total=-(-len(ids) // batch_size), desc=f"single step, {num_views} views",
+                          disable=not progress, dynamic_ncols=True, leave=False):
         v = np.asarray(b["obj_valid"], bool)
-        for k, e in mx.single_step_errors(out["dp"], out["dq"], b["dp"], b["dq"], v).items():
-            errs[k].append(e)
+        for k, x in e.items():
+            errs[k].append(x)
         errs["traj"].append(np.broadcast_to(np.asarray(b["traj"])[:, None], v.shape)[v])
         errs["dp_pred"].append(np.asarray(out["dp"], np.float32)[v])
         errs["dp_true"].append(np.asarray(b["dp"], np.float32)[v])

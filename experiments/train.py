@@ -213,22 +213,26 @@ def _eval_put(batch, mesh):
 def evaluate(params, ds, eval_step, num_views: int, batch_size: int, seed: int = 0,
              max_batches: int = 0, detection: bool = False, mesh=None) -> dict:
     """Held-out single-step errors of the model and the zero-motion baseline, mean over valid objects, and
-    the eval step's loss parts (means over batches). The errors of each batch are
-    `gphys_jax.metrics.single_step_errors` of the step's (dp, dq), as in `experiments.evaluate`."""
+    the eval step's loss parts (means over batches) -> {'trans_mm', 'rot_deg', 'zero_trans_mm',
+    'zero_rot_deg', 'loss_*', 'num_examples', 'num_objects'} (+ 'det_*' with `detection`).
+
+    `experiments.evaluate.single_step_batches` over every example of `ds` in batches of `batch_size`, views
+    from `[seed, 1, 0, b]`, each batch through `eval_step` (on `mesh`) at its own size; why
+    `experiments.evaluate.single_step` draws other views and pads its batches: there."""
+    from experiments.evaluate import single_step_batches
     from gphys_jax import metrics as mx
-    from gphys_jax.train import model_batch
     bs = min(batch_size, len(ds))
     acc = {k: [] for k in mx.SINGLE_STEP_ERRORS}
     losses: dict = {}
     det = {k: [] for k in ("det_boxes", "det_scores", "det_valid", "det_masks", "obj_box", "obj_valid", "obj_occ")}
     n = 0
-    for i, b in enumerate(ds.batches(bs, num_views, rng_seed=seed, shuffle=False, epochs=1, with_view=False,
-                                     drop_last=False)):
-        if max_batches and i >= max_batches:
-            break
-        out = jax.device_get(eval_step(params, _eval_put(model_batch(b), mesh)))
-        for k, e in mx.single_step_errors(out["dp"], out["dq"], b["dp"], b["dq"], b["obj_valid"]).items():
-            acc[k].append(e)
+
+    def run(mb):
+        return jax.device_get(eval_step(params, _eval_put(mb, mesh)))
+
+    for b, out, e in single_step_batches(ds, num_views, bs, run, (seed, 1, 0), max_batches=max_batches):
+        for k, x in e.items():
+            acc[k].append(x)
         for k, val in out.items():
             if k.startswith("loss_"):
                 losses.setdefault(k, []).append(float(val))

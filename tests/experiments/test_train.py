@@ -257,3 +257,26 @@ def test_the_model_reads_only_keys_the_loader_makes():
     loader = BATCH_KEYS + VIEW_KEYS + UNROLL_KEYS
     assert set(TL.MODEL_KEYS) <= set(loader), sorted(set(TL.MODEL_KEYS) - set(loader))
     assert set(TL.model_batch({k: 0 for k in loader})) == set(TL.MODEL_KEYS)
+
+
+def test_validation_reads_the_batches_it_always_read(data):
+    """Training's validation runs `experiments.evaluate.single_step_batches` with views from [seed, 1, 0, b]:
+    the batches of `Dataset.batches(shuffle=False, epochs=1, drop_last=False)` it iterated before, key by
+    key and value by value (a last batch shorter than the rest included); `max_batches` stops early.
+    `single_step`'s [seed, 1, b] draws other views of the same examples."""
+    from experiments.evaluate import single_step_batches
+    ds = Dataset(str(data), "train")
+    bs = next(b for b in (4, 5, 7) if len(ds) % b)
+    zero = lambda mb: {"dp": np.zeros_like(mb["dp"]), "dq": np.zeros_like(mb["dq"])}   # noqa: E731
+    got = [b for b, _, _ in single_step_batches(ds, 2, bs, zero, (7, 1, 0))]
+    want = list(ds.batches(bs, 2, rng_seed=7, shuffle=False, epochs=1, with_view=False, drop_last=False))
+    assert len(got) == len(want) == -(-len(ds) // bs) and len(got[-1]["action"]) < bs
+    for g, w in zip(got, want):
+        assert g.keys() == w.keys()
+        for k in w:
+            np.testing.assert_array_equal(g[k], w[k], err_msg=k)
+    assert len(list(single_step_batches(ds, 2, bs, zero, (7, 1, 0), max_batches=1))) == 1
+    other = [b["views"] for b, _, _ in single_step_batches(ds, 2, bs, zero, (7, 1))]
+    assert any(not np.array_equal(o, g["views"]) for o, g in zip(other, got))
+    b, out, e = next(single_step_batches(ds, 2, bs, zero, (7, 1, 0)))
+    np.testing.assert_allclose(e["trans_mm"], e["zero_trans_mm"])         # zero motion predicted: its error
