@@ -1,9 +1,9 @@
 """The model's implementation switches as benchmark flags, in one table: `ModelConfig` fields that change
-no number beyond summation order (how 3D convs and eq. 4's shifted crops run), which bench_train.py,
+no number beyond summation order (how 3D convs, the push frame's crop turn and eq. 4's shifted crops run), which bench_train.py,
 bench_mpc.py and profile_step.py add, apply and record alike, and check_speed.py passes back to re-run a
 recorded result.
 
-    add_flags(parser, CONV)            # --pad-channels --conv-impl --fold-s2 (ALL adds --shift-impl)
+    add_flags(parser, CONV)            # --pad-channels --conv-impl --fold-s2 --turn-impl (ALL adds --shift-impl)
     model_fields(args, CONV)           # -> {'conv_pad_channels': 0, 'conv_impl_gpu': 'fold', ...}
     record(args, CONV)                 # -> {'pad_channels': 0, 'conv_impl': 'fold', ...}: a result's keys
     FLAGS                              # result key -> flag, for re-running a result
@@ -39,10 +39,13 @@ SWITCHES = {
                         "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'"),
     "fold_s2": Switch("--fold-s2", "conv_fold_s2", "auto", ("auto", "stack", "pair"),
                       "model.conv_fold_s2: how a folded conv lays out a stride-2 x axis"),
+    "turn_impl": Switch("--turn-impl", "turn_impl", "gather", ("gather", "matmul"),
+                        "model.turn_impl: how the push-frame head's crops are turned ('gather': trilinear; "
+                        "'matmul': tent-weight matrices)"),
     "shift_impl": Switch("--shift-impl", "rollout_shift_impl", "gather", ("gather", "window"),
                          "model.rollout_shift_impl: how eq. 4's neighbour term samples a translated crop"),
 }
-CONV = ("pad_channels", "conv_impl", "fold_s2")    # the 3D conv switches (every benchmark of a model)
+CONV = ("pad_channels", "conv_impl", "fold_s2", "turn_impl")   # every benchmark of a model: 3D convs, crop turn
 ALL = CONV + ("shift_impl",)                       # + the rollout's (benchmarks that roll out)
 FLAGS = {k: s.flag for k, s in SWITCHES.items()}
 

@@ -8,21 +8,22 @@ from benchmarks import bench_mpc, bench_train, impl_flags
 from benchmarks import profile_step as ps
 from gphys_jax import nets
 from gphys_jax.kinds.core import ROLLOUT_SHIFT_IMPLS
+from gphys_jax.kinds.frames import TURN_IMPLS
 from gphys_jax.model import ModelConfig
 
 
 def test_switches_are_model_config_fields_with_its_defaults_and_values():
     defaults = {f.name: f.default for f in dataclasses.fields(ModelConfig)}
     values = {"conv_impl_gpu": nets.GPU_CONV_IMPLS, "conv_fold_s2": nets.FOLD_S2_MODES,
-              "rollout_shift_impl": ROLLOUT_SHIFT_IMPLS, "conv_pad_channels": None}
+              "rollout_shift_impl": ROLLOUT_SHIFT_IMPLS, "conv_pad_channels": None, "turn_impl": TURN_IMPLS}
     for s in impl_flags.SWITCHES.values():
         assert s.default == defaults[s.field], s
         assert s.choices == values[s.field], s
     assert set(impl_flags.ALL) == set(impl_flags.SWITCHES)
 
 
-SET = ["--pad-channels", "8", "--conv-impl", "xla", "--fold-s2", "pair"]
-WANT = dict(conv_pad_channels=8, conv_impl_gpu="xla", conv_fold_s2="pair")
+SET = ["--pad-channels", "8", "--conv-impl", "xla", "--fold-s2", "pair", "--turn-impl", "matmul"]
+WANT = dict(conv_pad_channels=8, conv_impl_gpu="xla", conv_fold_s2="pair", turn_impl="matmul")
 
 
 @pytest.mark.parametrize("parse, names, extra", [
