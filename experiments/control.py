@@ -997,12 +997,11 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
     for name in names:
         model = make_model(name, cfg, checkpoint)
         res["labels"][name] = model.label
-        eps = [e for e in done.get(name, []) if first <= e["episode"] < first + int(cfg.episodes)]
-        kept = {e["episode"] for e in eps}
+        eps = list(done.get(name, []))    # same config: the first len(eps) episodes of this range, in order
         if eps:
             print(f"control {name}: {len(eps)} episodes kept from an unfinished run in {out}", flush=True)
             res["episodes"][name], res["aggregate"][name] = eps, _aggregate(eps)
-        for ep in tqdm([e for e in range(first, first + int(cfg.episodes)) if e not in kept],
+        for ep in tqdm(range(first + len(eps), first + int(cfg.episodes)),
                        desc=f"control {name} {cfg.n_objects}obj", disable=not progress):
             vd = os.path.join(out, "videos") if ep < int(cfg.num_videos) else None
             eps.append(run_episode(cfg, ep, model, vd))

@@ -145,33 +145,34 @@ def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True, paralle
         f = open(log, "a")
         f.write("$ " + " ".join(cmd) + "\n")
         f.flush()
-        running.append((subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env), f, cmd, log,
-                        os.path.getsize(log), time.time()))
+        running.append((subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env), f, cmd, log))
+        return dict(proc=running[-1][0], log=log, pos=os.path.getsize(log), tail=b"", t0=time.time(), done=not stagger)
 
     def reap():
         for r in [r for r in running if r[0].poll() is not None]:
-            p, f, cmd, log = r[:4]
+            p, f, cmd, log = r
             f.close()
             running.remove(r)
             print(f"  [{p.returncode}] {os.path.basename(log)} after {time.time() - t:.0f}s", flush=True)
             if p.returncode != 0:
                 failed.append(f"{' '.join(cmd)}\n{open(log).read()[-2000:]}")
 
-    def compiled(r) -> bool:   # the last command started printed `stagger` (or ended, or waited long enough)
-        p, _, _, log, offset, t0 = r
-        if p.poll() is not None or time.time() - t0 > stagger_s:
-            return True
-        with open(log, "rb") as fh:
-            fh.seek(offset)
-            return stagger.encode() in fh.read()
+    def compiled(w) -> bool:   # the last command started printed `stagger` (or ended, or waited long enough)
+        if not w["done"]:
+            with open(w["log"], "rb") as fh:      # only what it wrote since the last look (and a line's start)
+                fh.seek(w["pos"])
+                got = fh.read()
+            w["pos"] += len(got)
+            text, w["tail"] = w["tail"] + got, (w["tail"] + got)[-len(stagger):]
+            w["done"] = (stagger.encode() in text or w["proc"].poll() is not None
+                         or time.time() - w["t0"] > stagger_s)
+        return w["done"]
 
     last = None
     while pending or running:
         reap()
-        while pending and (not parallel or len(running) < parallel) and (
-                not stagger or last is None or compiled(last)):
-            start(*pending.pop(0))
-            last = running[-1]
+        while pending and (not parallel or len(running) < parallel) and (last is None or compiled(last)):
+            last = start(*pending.pop(0))
         if pending or running:
             time.sleep(0.5)
     if failed:
@@ -282,7 +283,7 @@ def stage_train(out: str, sc: dict, n_objs=(1,)) -> None:
                 print(f"train {n_obj}obj {variant} seed {seed}: done, skipped")
                 continue
             jobs.append(([PY, "-m", "experiments.train", "--config", _train_cfg(n_obj), "--workdir", wd,
-                          *_model_overrides(out, sc, n_obj, kind, *_variant_parts(variant)[1:]), f"--config.seed={seed}",
+                          *_model_overrides(out, sc, n_obj, *_variant_parts(variant)), f"--config.seed={seed}",
                           f"--config.train.max_seconds={sc['train_s']}", f"--config.train.chunk_seconds={sc['chunk_s']}",
                           f"--config.train.leave_at={sc['leave_at']}",
                           f"--config.train.steps={sc['steps']}", f"--config.train.batch_size={sc['batch']}",
@@ -302,7 +303,7 @@ def _eval_job(out: str, sc: dict, n_obj: int, variant: str, kind: str, seed: int
         return None
     # no --config.seed: every model is evaluated with the same views of the same examples (paired)
     return ([PY, "-m", "experiments.evaluate", "--config", _train_cfg(n_obj),
-             *_model_overrides(out, sc, n_obj, kind, *_variant_parts(variant)[1:]),
+             *_model_overrides(out, sc, n_obj, *_variant_parts(variant)),
              "--checkpoint", _workdir(out, n_obj, variant, seed), "--out", dest, "--batch-size", str(sc["eval_batch"]),
              *args], os.path.join(out, "logs", f"eval_{n_obj}obj_{variant}_s{seed}_{tag}.log"))
 
