@@ -84,9 +84,8 @@ def _turn_matmul(crops: Array, yaw: Array, voxel: Array) -> Array:
     wx = jnp.maximum(0.0, 1.0 - jnp.abs(sx[..., None] - jnp.arange(S0, dtype=jnp.float32)))  # f32[N, S0, S1, S0]
     wy = jnp.maximum(0.0, 1.0 - jnp.abs(sy[..., None] - jnp.arange(S1, dtype=jnp.float32)))  # f32[N, S0, S1, S1]
     W = (wx[..., :, None] * wy[..., None, :]).reshape(N, S0 * S1, S0 * S1)
-    cdt = jnp.promote_types(crops.dtype, jnp.float32)
-    flat = crops.reshape(N, S0 * S1, S2 * C).astype(cdt)
-    out = jnp.einsum("npq,nqk->npk", W.astype(cdt), flat)
+    flat = crops.reshape(N, S0 * S1, S2 * C).astype(jnp.float32)   # sampled in f32, as `trilinear` does
+    out = jnp.einsum("npq,nqk->npk", W, flat)
     return out.astype(crops.dtype).reshape(crops.shape)
 
 
