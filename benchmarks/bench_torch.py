@@ -65,7 +65,6 @@ import os
 import platform
 import shlex
 import statistics
-import subprocess
 import sys
 import time
 
@@ -73,6 +72,8 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+
+from benchmarks.check_speed import commit  # noqa: E402  (what every benchmark result records)
 
 TRAINED = ("unet2d", "view3d", "agg3d", "dynamics")   # the parameters the motion depends on
 SMALL_GRID = ((-0.16, -0.16, -0.02), (0.16, 0.16, 0.30), (16, 16, 16))
@@ -488,18 +489,6 @@ def torch_row(model, variant, dtype, sets, iters, warmup, compile_mode, device) 
 
 
 # ----------------------------------------------------------------------------------------------
-
-
-def commit() -> str:
-    """The checkout's commit (+ a mark for uncommitted changes), or 'unknown' outside a git checkout."""
-    try:
-        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return head + (" + uncommitted changes" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown (not a git checkout)"
 
 
 def print_table(rows) -> None:

@@ -314,14 +314,16 @@ def current_card(env: dict) -> str:
     return p.stdout.strip().splitlines()[-1]
 
 
-def _commit() -> str:
+def commit() -> str:
+    """The checkout's commit (+ a mark for uncommitted changes), or 'unknown' outside a git checkout: what a
+    benchmark's result records (bench_torch.py uses it too)."""
     try:
-        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
+        head = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              check=True, timeout=10).stdout.strip()
         dirty = subprocess.run(["git", "-C", ROOT, "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True).stdout.strip()
+                               capture_output=True, text=True, timeout=10).stdout.strip()
         return head + (" + uncommitted changes" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
+    except (OSError, subprocess.SubprocessError):
         return "unknown (not a git checkout)"
 
 
@@ -370,14 +372,14 @@ def main(argv=None, rerun: Callable[[str, list[str]], dict | None] | None = None
         print(f"check_speed: no {'/'.join(wanted)} reference for card {card!r} in {len(files)} file(s) "
               "(a run names its card in 'card'; give older files one with --card-of FILE=NAME)")
         return 2
-    commit, date = _commit(), time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    print(f"check_speed: card {card}, commit {commit}, {date}, tolerance {args.tolerance:.0%}")
+    head, date = commit(), time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    print(f"check_speed: card {card}, commit {head}, {date}, tolerance {args.tolerance:.0%}")
     for bench, runs in refs.items():
         for r in runs:
             print(f"  {bench} reference: {os.path.relpath(r['path'])}" + (f" [{r['name']}]" if r["name"] else "")
                   + f", {r['date']}" + (f", commit {r['commit']}" if r["commit"] else "")
                   + f", {len(r['rows'])} row(s)")
-    res = dict(card=card, commit=commit, date=date, tolerance=args.tolerance, verdicts=[], complete=False,
+    res = dict(card=card, commit=head, date=date, tolerance=args.tolerance, verdicts=[], complete=False,
                references=[{k: r[k] for k in ("bench", "path", "name", "date", "commit", "card")}
                            for runs in refs.values() for r in runs])
     with tempfile.TemporaryDirectory(prefix="check_speed_") as tmp:
@@ -402,7 +404,7 @@ def main(argv=None, rerun: Callable[[str, list[str]], dict | None] | None = None
                         write_json_atomic(args.out, res)
     if args.dry_run:
         return 0
-    print(f"\ncard {card}, commit {commit}, {date}; ratio = now / reference; SLOWER: worse by more than "
+    print(f"\ncard {card}, commit {head}, {date}; ratio = now / reference; SLOWER: worse by more than "
           f"{args.tolerance:.0%}\n" + format_table(res["verdicts"]))
     rc = exit_code(res["verdicts"]) if res["verdicts"] else 2
     if not res["verdicts"]:
