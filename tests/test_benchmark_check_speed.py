@@ -1,6 +1,7 @@
 """benchmarks/check_speed.py on injected figures (no benchmark runs, no timing asserted): the verdicts, the
 choice of reference by card and date, the commands a reference row is re-run with, and the exit codes."""
 import json
+import time
 
 from benchmarks import check_speed as cs
 
@@ -72,12 +73,17 @@ def _write(path, doc):
     return str(path)
 
 
+def _stamp(s: float) -> str:
+    """A benchmark context's 'started' stamp, `s` seconds after an arbitrary fixed instant."""
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(1.8e9 + s))
+
+
 def test_pick_reference_by_card_then_date(tmp_path):
-    new = _write(tmp_path / "new.json", {"bench_train.context": {"started": "2027-01-02T10:00:00Z"},
+    new = _write(tmp_path / "new.json", {"bench_train.context": {"started": _stamp(86400)},
                                          "bench_train": _train_run(card="NVIDIA H200")})
-    old = _write(tmp_path / "old.json", {"bench_train.context": {"started": "2027-01-01T10:00:00Z"},
+    old = _write(tmp_path / "old.json", {"bench_train.context": {"started": _stamp(0)},
                                          "bench_train": _train_run(), "bench_mpc": dict(rows=MPC_ROWS, small=False),
-                                         "bench_mpc.context": {"started": "2027-01-01T10:05:00Z"}})
+                                         "bench_mpc.context": {"started": _stamp(300)}})
     legacy = _write(tmp_path / "legacy.json", {"card": "name, memory.total [MiB]\nNVIDIA H100 80GB HBM3, 81559 MiB",
                                                "calls": [{"commit": "abc1234", "steps": {"train": _train_run()}}]})
     enc = _write(tmp_path / "enc.json", {"rows": [dict(framework="jax", precision="f32", examples_per_s=1.0)]})
@@ -87,7 +93,7 @@ def test_pick_reference_by_card_then_date(tmp_path):
     # a file without a card gets one from --card-of; per benchmark, the newest file that has a run on the card
     got = cs.pick_reference(files, "NVIDIA H200", {old: "NVIDIA H200"})
     assert got["bench_train"][0]["path"] == new and got["bench_mpc"][0]["path"] == old
-    assert got["bench_mpc"][0]["date"] == "2027-01-01T10:05:00Z"
+    assert got["bench_mpc"][0]["date"] == _stamp(300)
     assert cs.pick_reference(files, "NVIDIA H100 80GB HBM3") == {}    # the legacy card string names no card exactly
     got = cs.pick_reference(files, "NVIDIA H100 80GB HBM3", {legacy: "NVIDIA H100 80GB HBM3"})["bench_train"]
     assert [(r["name"], r["commit"], len(r["rows"])) for r in got] == [("train", "abc1234", 2)]
