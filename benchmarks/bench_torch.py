@@ -30,8 +30,9 @@ What is timed, per framework, variant, precision and batch:
 JAX: jax.jit of each; bf16 = ModelConfig.compute_dtype 'bfloat16' (f32 params cast inside). PyTorch:
 benchmarks.torch_twin.OursTorch eager and torch.compile(mode=--compile-mode, dynamic=False; a fresh
 torch._dynamo state per row), fwd under no_grad; bf16 = torch.autocast(bfloat16) over f32 params. f32
-uses each framework's default GPU math (TF32 convolutions in both: cuDNN allow_tf32 is torch's default,
-XLA's default precision allows TF32; both recorded). --torch-padding: 'exact' (default: flax's (0, 1)
+uses TF32 tensor cores in both frameworks, as XLA's default precision does for f32 convolutions and dots
+(cuDNN allow_tf32 is torch's default for convolutions; its matmuls get TF32 from --torch-matmul-tf32 'on',
+the default; both flags recorded). --torch-padding: 'exact' (default: flax's (0, 1)
 'SAME' padding of stride-2 convs as F.pad, the network checked equal) or 'symmetric' (padding=1, what
 one writes in PyTorch; the same FLOPs; the check still runs on the exact twin, and the rows' agreement
 column shows how far the symmetric network is from it). Both frameworks share the card:
@@ -92,6 +93,8 @@ def parse_args(argv=None):
     p.add_argument("--variants", default=None,
                    help="comma list of jax | compile | eager (default all; --small: jax,eager)")
     p.add_argument("--compile-mode", default="default", help="torch.compile mode")
+    p.add_argument("--torch-matmul-tf32", default="on", choices=("on", "off"),
+                   help="torch f32 matmuls in TF32 (on: as XLA's default precision; off: torch's default)")
     p.add_argument("--torch-padding", default="exact", choices=("exact", "symmetric"))
     p.add_argument("--iters", type=int, default=None, help="timed calls (default 20; --small: 2)")
     p.add_argument("--warmup", type=int, default=None, help="untimed calls after the first (default 3; --small: 1)")
@@ -544,6 +547,9 @@ def main(argv=None):
     warmup = args.warmup if args.warmup is not None else (1 if args.small else 3)
     device = torch.device("cuda" if torch.cuda.is_available() and not args.small else "cpu")
     torch.backends.cudnn.benchmark = True
+    # f32 rows: TF32 for matmuls as for convolutions, as XLA's default precision does on this card
+    # (torch's own default leaves f32 matmuls in full f32); the agreement check turns both off (no_tf32)
+    torch.backends.cuda.matmul.allow_tf32 = args.torch_matmul_tf32 == "on"
     threads = args.torch_threads if args.torch_threads is not None else (1 if args.small else None)
     if threads:
         torch.set_num_threads(threads)

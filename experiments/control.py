@@ -10,7 +10,8 @@ With --checkpoint, the checkpoint's own kind runs (its config.json) and labels t
 config's reference model runs ('analytic' by default). The output folder is printed at the start and the end.
 
 Per episode (seed (config.seed, episode)): a fresh scene (envs.scene.build_scene), random goals 10-25 cm
-from the objects (inside the workspace and reachable), 1 or 3 random cameras of the 27. Each step renders
+from the objects (inside the workspace and reachable), 1 or 3 random cameras of the 27 (the scene and
+goals do not depend on how many: `episode_cameras`). Each step renders
 the live scene, perceives, plans (gphys_jax.mpc.plan, receding horizon: only the first push is executed
 with the arm, envs.push.execute_push) and re-plans, until the objects are within `success_dist` (5 cm)
 of their goals on average (success) or `max_steps` pushes were made. A push the arm or physics rejects
@@ -83,8 +84,8 @@ from gphys_jax.model import MODEL_KINDS, ROLLOUT_COMPOSE_DTYPES  # noqa: E402
 
 __all__ = ["wilson_interval", "validate_config", "sample_goals", "project_points", "draw_marker", "planner_config_from",
            "override_flag", "checkpoint_kind", "resolve_models", "load_model", "make_model", "model_state", "model_label",
-           "match_detections", "Tracker", "detection_record", "detection_summary", "run_episode", "run", "merge_results",
-           "write_table4", "main", "REFERENCE_MODELS", "perceiving", "PERCEIVED_KEYS"]
+           "match_detections", "episode_cameras", "Tracker", "detection_record", "detection_summary", "run_episode", "run", "merge_results",
+           "write_table4", "paired_episodes", "main", "REFERENCE_MODELS", "perceiving", "PERCEIVED_KEYS"]
 
 REFERENCE_MODELS = ("analytic", "mjx")
 
@@ -586,9 +587,21 @@ def make_model(name: str, cfg, checkpoint=None) -> Model:
 # episodes
 
 
+def episode_cameras(seed: int, ep: int, num_views: int, rng: np.random.Generator | None = None) -> tuple:
+    """Episode `ep`'s cameras: `num_views` distinct ids of the 27, sorted. The first is drawn from the
+    episode's scene stream `rng` (default_rng([seed, ep]), as for one view), the others from a stream of
+    their own, so the scene and goals of an episode do not depend on the number of views and the
+    one-view camera is one of the several views' (rows with 1 and 3 views run the same episodes)."""
+    rng = np.random.default_rng([int(seed), int(ep)]) if rng is None else rng
+    first = int(rng.choice(_scene.N_CAMERAS, size=1, replace=False)[0])
+    rest = [c for c in range(_scene.N_CAMERAS) if c != first]
+    more = np.random.default_rng([int(seed), int(ep), 1]).choice(rest, size=int(num_views) - 1, replace=False)
+    return tuple(sorted([first, *(int(c) for c in more)]))
+
+
 def _scene_for(cfg, ep):
     rng = np.random.default_rng([int(cfg.seed), int(ep)])
-    cams = tuple(int(c) for c in sorted(rng.choice(_scene.N_CAMERAS, size=int(cfg.num_views), replace=False)))
+    cams = episode_cameras(cfg.seed, ep, cfg.num_views, rng)
     pool = cfg.object_pool
     from envs import objects as _objects
     pool = {"train": _objects.TRAIN_OBJECTS, "novel": _objects.NOVEL_OBJECTS, "all": _objects.OBJECT_NAMES}.get(
@@ -893,10 +906,36 @@ def _success_at(eps: list[dict]) -> dict:
     return out
 
 
+def _same_scene(a: dict, b: dict) -> bool:
+    return a["objects"] == b["objects"] and a["goals"] == b["goals"] and a["start"] == b["start"]
+
+
+def paired_episodes(eps_a: list[dict], eps_b: list[dict], n_boot: int = 2000) -> dict | None:
+    """Two models on the same episodes: the paired difference B - A of success (5 cm; and within 2 cm
+    where both report it) and of the final distance (cm), each with a 95% bootstrap interval over the
+    episodes both ran on the same scene (same objects, start and goals; experiments.compare.paired).
+    -> {'episodes': n, 'success': {...}, 'success_2cm': {...}, 'final_cm': {...}} (each compare.paired's
+    dict), or None when no episode matches."""
+    from experiments.compare import paired
+    by_a = {e["episode"]: e for e in eps_a}
+    both = [(by_a[e["episode"]], e) for e in eps_b if e["episode"] in by_a and _same_scene(by_a[e["episode"]], e)]
+    if not both:
+        return None
+    ids = [a["episode"] for a, _ in both]
+    col = lambda f: (np.array([f(a) for a, _ in both], float), np.array([f(b) for _, b in both], float))  # noqa: E731
+    out = {"episodes": len(both)}
+    for key, f in (("success", lambda e: e["success"]), ("final_cm", lambda e: 100 * e["final_dist"])):
+        out[key] = paired(*col(f), ids, n_boot=n_boot)
+    if all("2 cm" in a.get("reached", {}) and "2 cm" in b.get("reached", {}) for a, b in both):
+        out["success_2cm"] = paired(*col(lambda e: e["reached"]["2 cm"] is not None), ids, n_boot=n_boot)
+    return out
+
+
 def write_table4(path: str, results: list[dict]) -> str:
     """Table 4's layout from results.json dicts: rows 'success rate 1 object / 2 objects', columns the
-    models (each cell: rate [95% Wilson] (n), median plan time), then videos."""
-    cells, models, rows, videos, failed = {}, [], [], [], []
+    models (each cell: rate [95% Wilson] (n), median plan time); then every two models of a setting
+    paired on their common episodes (`paired_episodes`), the failed episodes' wrong detections, videos."""
+    cells, models, rows, videos, failed, eps_of = {}, [], [], [], [], {}
     for r in results:
         row = f"{r['n_objects']} object" + ("s" if r["n_objects"] > 1 else "") + (
             f", {r['setting']}" if r.get("setting") else "")
@@ -908,6 +947,7 @@ def write_table4(path: str, results: list[dict]) -> str:
                 models.append(label(m))
             cells[(row, label(m))] = agg
         for m, eps in r["episodes"].items():
+            eps_of.setdefault((row, label(m)), []).extend(eps)
             for e in eps:
                 if "video" in e:
                     videos.append((row, label(m), e, r.get("out", ".")))
@@ -941,6 +981,25 @@ def write_table4(path: str, results: list[dict]) -> str:
                 sa = " / ".join(f"{at[k]['rate']:.2f}" if k in at else "-" for k in ("2 cm", "3 cm", "5 cm"))
                 lines.append(f"| {row} | {m} | {a['mean_final_dist'] * 100:.1f} | {a['mean_steps']:.1f} | {sa} | "
                              f"{a['plan_s_median']:.3f} | {a['perceive_s_median']:.4f} | {fd} |")
+    pairs = []
+    for row in rows:
+        ms = [m for m in models if (row, m) in eps_of]
+        for i, b in enumerate(ms):
+            for a in ms[i + 1:]:
+                p = paired_episodes(eps_of[(row, a)], eps_of[(row, b)])
+                if p is not None:
+                    pairs.append((row, a, b, p))
+    if pairs:
+        ci = lambda d, f="+.2f": f"{d['diff']:{f}} [{d['lo']:{f}}, {d['hi']:{f}}]"   # noqa: E731
+        lines += ["", "## Paired on the same episodes", "",
+                  "B - A over the episodes both models ran on the same scene (same objects, start and goals), "
+                  "95% bootstrap interval over episodes: success above 0 and final distance below 0 mean B did "
+                  "better; an interval that holds 0 gives no verdict. A is the later column of the table above.", "",
+                  "| Setting | A | B | episodes | success (5 cm), B - A | success within 2 cm, B - A | "
+                  "final dist (cm), B - A |", "|---|---|---|---|---|---|---|"]
+        for row, a, b, p in pairs:
+            s2 = ci(p["success_2cm"]) if "success_2cm" in p else "-"
+            lines.append(f"| {row} | {a} | {b} | {p['episodes']} | {ci(p['success'])} | {s2} | {ci(p['final_cm'])} |")
     if failed:
         lines += ["", "## Failed episodes: objects detected wrongly", "",
                   "Per perceived step, an object is wrongly detected when its assigned detection's centre is "

@@ -118,7 +118,7 @@ def _run(cmd: list[str], log_path: str, env=None, timeout: float | None = None) 
 
 
 def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True, parallel: int = 0,
-              stagger: str = "", stagger_s: float = 300.0) -> None:
+              stagger: str = "", stagger_s: float = 300.0, retry: bool = False) -> None:
     """Run several commands at once (e.g. several models sharing the one GPU); raise after all end if any failed.
 
     Each process lets XLA allocate GPU memory on demand (no 75% preallocation), so they fit together.
@@ -127,11 +127,19 @@ def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True, paralle
     when their compile is done (`experiments.train.FIRST_STEP`); each command then starts only once the
     one started before it has printed it in its log (or ended, or `stagger_s` passed), so no two compile
     at once, and a command whose program an earlier one compiled (another seed) loads it from the
-    persistent cache instead of compiling it again.
+    persistent cache instead of compiling it again. `retry`: a command that failed runs once more, alone,
+    after all the others ended (one that lost the card to its neighbours, e.g. GPU memory, then has it
+    to itself; commands that resume, as control shards do, keep what they finished).
     """
     if len(jobs) <= 1:
         for cmd, log in jobs:
-            _run(cmd, log)
+            try:
+                _run(cmd, log)
+            except RuntimeError:
+                if not retry:
+                    raise
+                print("  failed; once more", flush=True)
+                _run(cmd, log)
         return
     env = dict(os.environ)
     if gpu_share:
@@ -155,7 +163,7 @@ def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True, paralle
             running.remove(r)
             print(f"  [{p.returncode}] {os.path.basename(log)} after {time.time() - t:.0f}s", flush=True)
             if p.returncode != 0:
-                failed.append(f"{' '.join(cmd)}\n{open(log).read()[-2000:]}")
+                failed.append((cmd, log, f"{' '.join(cmd)}\n{open(log).read()[-2000:]}"))
 
     def compiled(w) -> bool:   # the last command started printed `stagger` (or ended, or waited long enough)
         if not w["done"]:
@@ -175,8 +183,16 @@ def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True, paralle
             last = start(*pending.pop(0))
         if pending or running:
             time.sleep(0.5)
+    if failed and retry:
+        again, failed[:] = [(cmd, log) for cmd, log, _ in failed], []
+        print(f"  {len(again)} of {n} failed; each once more, alone", flush=True)
+        for cmd, log in again:
+            try:
+                _run(cmd, log, env=env)
+            except RuntimeError as e:
+                failed.append((cmd, log, str(e)[-2000:]))
     if failed:
-        raise RuntimeError(f"{len(failed)} of {n} parallel commands failed:\n" + "\n".join(failed))
+        raise RuntimeError(f"{len(failed)} of {n} parallel commands failed:\n" + "\n".join(f[2] for f in failed))
 
 
 def _complete_json(path: str) -> bool:
@@ -333,7 +349,7 @@ def stage_eval(out: str, sc: dict, n_objs=(1,)) -> None:
                 jobs.append(_eval_job(out, sc, n_obj, variant, kind, seed, "detected",
                                       ["--views", views.split(",")[0], "--boxes", "detected", "--multistep=false",
                                        *det, *data]))
-    _run_many([j for j in jobs if j is not None], parallel=sc["eval_parallel"])
+    _run_many([j for j in jobs if j is not None], parallel=sc["eval_parallel"], retry=True)
 
 
 def _shards(n: int, k: int) -> list[tuple[int, int]]:
@@ -401,7 +417,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                               *SETTINGS[setting]],
                              os.path.join(out, "logs", f"control_{n_obj}obj_{kind}_{i}.log")))
             parts.append((d, shard_dirs))
-    _run_many(jobs, parallel=sc["control_parallel"])
+    _run_many(jobs, parallel=sc["control_parallel"], retry=True)
     for d, shard_dirs in parts:
         shards = []
         for sd in shard_dirs:

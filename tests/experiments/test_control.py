@@ -608,3 +608,46 @@ def test_reproduce_evaluates_more_objects_than_trained_where_made(tmp_path, monk
     reproduce.stage_data(str(tmp_path / "fresh"), reproduce.SCALES["paper"], ["test_3obj", "test_4obj"])
     assert [c[c.index("--config") + 1] for c in ran] == ["envs/configs/paper_2obj.py"] * 2
     assert "--config.n_objects=3" in ran[0] and "--config.n_objects=4" in ran[1] and "--config.seed=1" in ran[0]
+
+
+def test_episode_scene_does_not_depend_on_the_number_of_views():
+    """Rows with 1 and 3 views run the same episodes: the same objects, start poses and goals, and the
+    one-view camera among the three views'; the one-view draw is the scene stream's first draw."""
+    from envs import scene as S
+    for ep in (0, 3):
+        one, three = _ours_cfg(settle_s=0.0, num_views=1), _ours_cfg(settle_s=0.0, num_views=3)
+        s1, g1, c1 = control._scene_for(one, ep)
+        s3, g3, c3 = control._scene_for(three, ep)
+        assert len(c1) == 1 and len(c3) == 3 and len(set(c3)) == 3 and c1[0] in c3
+        assert s1.object_names == s3.object_names
+        np.testing.assert_array_equal(s1.object_poses()[0], s3.object_poses()[0])
+        np.testing.assert_array_equal(g1, g3)
+        rng = np.random.default_rng([int(one.seed), ep])
+        assert c1[0] == int(rng.choice(S.N_CAMERAS, size=1, replace=False)[0])
+
+
+def test_table4_pairs_models_on_their_common_episodes(tmp_path):
+    """The paired section compares two models only on episodes of the same scene; its mean difference is
+    the plain mean over those episodes, and a model that succeeds wherever the other fails gets an
+    interval above 0."""
+    def ep(i, success, dist, goal=0.1):
+        return dict(episode=i, objects=["a"], goals=[[goal, 0.0]], start=[[0.0, 0.0]], success=success,
+                    final_dist=dist, reached={"2 cm": 1 if dist <= 0.02 else None})
+    a = [ep(i, i % 2 == 0, 0.01 if i % 2 == 0 else 0.08) for i in range(20)]
+    b = [ep(i, True, 0.01) for i in range(20)] + [ep(20, False, 0.5)]
+    b[3] = ep(3, False, 0.5, goal=0.2)                 # another scene: left out
+    p = control.paired_episodes(a, b)
+    common = [i for i in range(20) if i != 3]
+    assert p["episodes"] == len(common)
+    want = np.mean([(1.0 - (i % 2 == 0)) for i in common])
+    assert abs(p["success"]["diff"] - want) < 1e-12 and p["success"]["lo"] > 0
+    want_cm = np.mean([100 * (0.01 - (0.01 if i % 2 == 0 else 0.08)) for i in common])
+    assert abs(p["final_cm"]["diff"] - want_cm) < 1e-9 and p["final_cm"]["hi"] < 0
+    assert p["success_2cm"]["diff"] == p["success"]["diff"]
+    assert control.paired_episodes(a, [ep(0, True, 0.0, goal=0.3)]) is None
+    def res(name, eps):
+        return dict(n_objects=1, setting="", config={}, out=str(tmp_path), episodes={name: eps},
+                    aggregate={name: control._aggregate([dict(e, steps=1, failure=None, plan_s=[0.0], perceive_s=[0.0])
+                                                         for e in eps])})
+    text = control.write_table4(str(tmp_path / "t4.md"), [res("m1", b), res("m2", a)])
+    assert "## Paired on the same episodes" in text and "| 1 object | m2 | m1 | 19 |" in text

@@ -47,6 +47,25 @@ def test_run_many_reports_every_failed_job(tmp_path):
     assert all(os.path.isfile(tmp_path / f"j{i}.end") for i in range(2))   # the others still ran to the end
 
 
+# fails while a flag file is absent (making it), succeeds once it is there, and records each attempt's start
+FLAKY = ("import os, sys, time; d = sys.argv[1]; open(f'{d}/flaky.tries', 'a').write(repr(time.time()) + '\\n'); "
+         "f = f'{d}/flaky.flag'; ok = os.path.exists(f); open(f, 'w').close(); raise SystemExit(0 if ok else 4)")
+
+
+def test_run_many_retries_a_failed_job_once_alone_after_the_others(tmp_path):
+    flaky = ([sys.executable, "-c", FLAKY, str(tmp_path)], str(tmp_path / "logs" / "flaky.log"))
+    reproduce._run_many([flaky] + _jobs(tmp_path, 2, end_s=0.8), parallel=3, retry=True)
+    tries = [float(t) for t in open(tmp_path / "flaky.tries").read().split()]
+    assert len(tries) == 2 and tries[1] >= max(_times(tmp_path, 2, "end"))   # the second try came after both ended
+    with pytest.raises(RuntimeError, match="1 of 3 parallel commands failed"):   # still failing: reported
+        bad = ([sys.executable, "-c", "raise SystemExit(3)"], str(tmp_path / "logs" / "bad.log"))
+        reproduce._run_many([bad] + _jobs(tmp_path, 2), parallel=3, retry=True)
+    assert open(tmp_path / "logs" / "bad.log").read().count("$ ") == 2     # tried twice
+    os.remove(tmp_path / "flaky.flag")
+    reproduce._run_many([flaky], retry=True)                              # a lone job too
+    assert len(open(tmp_path / "flaky.tries").read().split()) == 4
+
+
 def test_control_run_resumes_a_killed_shard(tmp_path, monkeypatch):
     """A shard killed after 2 of 4 episodes: the rerun keeps those 2, runs episodes 2 and 3 only, and ends
     complete with the same records a run that was never killed writes."""
