@@ -116,6 +116,7 @@ def sample_goals(rng: np.random.Generator, obj_xy: np.ndarray, radius: np.ndarra
     O = len(obj_xy)
     lim = _scene.WORKSPACE - float(cfg.goal_margin)
     h = float(cfg.push.push_height)
+    stuck = 0                      # rounds in which some object had no goal in 200 draws: give up after 20
     for _ in range(1000):
         goals = []
         for i in range(O):
@@ -129,7 +130,10 @@ def sample_goals(rng: np.random.Generator, obj_xy: np.ndarray, radius: np.ndarra
                     goals.append(g)
                     break
             else:
+                stuck += 1
                 break
+        if stuck >= 20:
+            break
         if len(goals) == O and all(np.linalg.norm(goals[i] - goals[j]) >= float(cfg.goal_separation)
                                    for i in range(O) for j in range(i)):
             return np.asarray(goals)
@@ -609,12 +613,22 @@ def _scene_for(cfg, ep):
     scfg = _scene.SceneConfig(n_objects=int(cfg.n_objects), object_pool=tuple(pool), effector=str(cfg.effector),
                               image_size=tuple(int(x) for x in cfg.image_size), camera_ids=cams,
                               max_objects=max(4, int(cfg.n_objects)))
-    scene = _scene.build_scene(scfg, rng)
-    scene.settle(float(cfg.settle_s))
-    pos, _ = scene.object_poses()
-    ring, _ = _radii(scene)
-    goals = sample_goals(rng, pos[:, :2], ring, cfg)
-    return scene, goals, cams
+    for attempt in range(SCENE_ATTEMPTS):
+        scene = _scene.build_scene(scfg, rng)
+        scene.settle(float(cfg.settle_s))
+        pos, _ = scene.object_poses()
+        ring, _ = _radii(scene)
+        try:
+            return scene, sample_goals(rng, pos[:, :2], ring, cfg), cams
+        except RuntimeError:    # no reachable goal for some object here (e.g. far goals, an object at the edge)
+            rng = np.random.default_rng([int(cfg.seed), int(ep), 2, attempt + 1])
+    raise RuntimeError(f"episode {ep}: none of {SCENE_ATTEMPTS} scenes has reachable goals; loosen goal_dist / "
+                       "goal_margin")
+
+
+# scenes drawn for one episode until one has reachable goals: the first from the episode's stream (what
+# nearly every episode uses), the others from streams (seed, episode, 2, attempt)
+SCENE_ATTEMPTS = 10
 
 
 VIDEO_SIZE = 256        # px, square: the GIFs' camera (the agent's first view, rendered apart at this size)

@@ -415,7 +415,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                               f"--config.episodes={count}", f"--config.first_episode={first}",
                               f"--config.num_views={sc['control_views']}", *sc["extra_control"], *CONTROL_ROWS[kind][1],
                               *SETTINGS[setting]],
-                             os.path.join(out, "logs", f"control_{n_obj}obj_{kind}_{i}.log")))
+                             os.path.join(out, "logs", f"control_{n_obj}obj_{setting + '_' if setting else ''}{kind}_{i}.log")))
             parts.append((d, shard_dirs))
     _run_many(jobs, parallel=sc["control_parallel"], retry=True)
     for d, shard_dirs in parts:

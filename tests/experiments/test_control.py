@@ -651,3 +651,27 @@ def test_table4_pairs_models_on_their_common_episodes(tmp_path):
                                                          for e in eps])})
     text = control.write_table4(str(tmp_path / "t4.md"), [res("m1", b), res("m2", a)])
     assert "## Paired on the same episodes" in text and "| 1 object | m2 | m1 | 19 |" in text
+
+
+def test_an_episode_without_reachable_goals_draws_another_scene(monkeypatch):
+    """Far goals (20-35 cm) leave no reachable goal in episode 32's first scene (its object near the
+    workspace's edge); the episode then runs on a redrawn scene whose goals meet every rule, and an
+    episode whose first scene has goals keeps it."""
+    from envs import cli
+    from envs import scene as S
+    cfg, _ = cli.parse_args(["--config", "experiments/configs/control_1obj.py", "--config.model=analytic",
+                             "--config.goal_dist=(0.20,0.35)"])
+    built = []
+    real = S.build_scene
+    monkeypatch.setattr(S, "build_scene", lambda *a, **k: built.append(1) or real(*a, **k))
+    scene, goals, _ = control._scene_for(cfg, 32)
+    assert len(built) > 1                                   # the first scene had no reachable goal
+    pos, _ = scene.object_poses()
+    d = np.linalg.norm(goals - pos[:, :2], axis=1)
+    assert np.all((d >= 0.20) & (d <= 0.35))
+    assert np.all(np.abs(goals) <= S.WORKSPACE - float(cfg.goal_margin))
+    start = pos[:, :2] - (goals - pos[:, :2]) / d[:, None] * (control._radii(scene)[0][:, None] + 0.03)
+    assert np.all(control._reachable_xy(np.concatenate([goals, start]), float(cfg.push.push_height)))
+    built.clear()
+    control._scene_for(cfg, 31)
+    assert len(built) == 1
