@@ -577,15 +577,17 @@ def tables(out: str, n_obj: int) -> str:
                         lines.append(f"| {a} | {b} | {r['metric']} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | "
                                      f"{r['mean_b'] / r['mean_a']:.2f} | {r['diff']:+.2f} | "
                                      f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {len(have[a])}, {len(have[b])} |")
-        if tag == "gt":   # eqs. 2-4's temporal skip connections against feeding the crops back
+        if tag == "gt":   # eqs. 2-4's temporal skip connections against feeding the crops back (every push),
+            # and the other rollout variants (the paper's eq.-4 crops, gt masks) after the last push
             for v in ("ours", "ours-depth", "ours_world"):
                 if v in have:
                     A = seed_mean(have[v])
+                    last = max((A[k].shape[1] for k in A if "|multi|skip_trans_mm" in k), default=0)
                     for m, x, y, t in _rows(A, None):
-                        if "no skip" in m and "trans_mm" in m:
+                        if "skip -> " in m and "trans_mm" in m and ("no skip" in m or f"push {last} " in m):
                             r = paired(x, y, t)
                             rows_json.setdefault("skip", []).append(dict(model=v, metric=m, **r))
-                            lines.append(f"| {v} skip | {v} no skip | {m} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | "
+                            lines.append(f"| {v} skip | {v} {m.split('-> ')[1]} | {m} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | "
                                          f"{r['mean_b'] / r['mean_a']:.2f} | {r['diff']:+.2f} | "
                                          f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {len(have[v])} |")
     text = "\n".join(lines) + "\n"
