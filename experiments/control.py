@@ -15,7 +15,9 @@ goals do not depend on how many: `episode_cameras`). Each step renders
 the live scene, perceives, plans (gphys_jax.mpc.plan, receding horizon: only the first push is executed
 with the arm, envs.push.execute_push) and re-plans, until the objects are within `success_dist` (5 cm)
 of their goals on average (success) or `max_steps` pushes were made. A push the arm or physics rejects
-(envs.push.Rejected) ends the episode as a failure.
+(envs.push.Rejected) ends the episode as a failure. Harder settings: `goal_dist` farther; `still_objects`
+= k keeps the last k objects' goals where they stand, and `success_rule` = 'max' judges the episode by
+its farthest object instead of the mean (so a kept object moved more than 5 cm fails it).
 
 Models (`config.model`, comma-separated to run several on the same episodes):
   'analytic'  gphys_jax.mpc.analytic_rollout on the true poses (disc objects): a sanity baseline;
@@ -112,14 +114,20 @@ def _reachable_xy(xy, h):
 
 def sample_goals(rng: np.random.Generator, obj_xy: np.ndarray, radius: np.ndarray, cfg) -> np.ndarray:
     """Goals f64[O, 2]: each `goal_dist` (range) from its object, inside WORKSPACE - goal_margin, the goal
-    and the start of a straight push toward it reachable by the tip, goals `goal_separation` apart."""
+    and the start of a straight push toward it reachable by the tip, goals `goal_separation` apart. The
+    last `still_objects` objects' goals are where they stand (the others' goals keep that separation
+    from them)."""
     O = len(obj_xy)
+    still = int(cfg.get("still_objects", 0))
     lim = _scene.WORKSPACE - float(cfg.goal_margin)
     h = float(cfg.push.push_height)
     stuck = 0                      # rounds in which some object had no goal in 200 draws: give up after 20
     for _ in range(1000):
         goals = []
         for i in range(O):
+            if i >= O - still:
+                goals.append(np.asarray(obj_xy[i], float))
+                continue
             for _ in range(200):
                 d = rng.uniform(*cfg.goal_dist)
                 a = rng.uniform(-math.pi, math.pi)
@@ -193,6 +201,10 @@ def default_config():
     c.first_episode = 0             # episodes first_episode .. first_episode + episodes - 1 (shards merge)
     c.max_steps = 10
     c.success_dist = 0.05           # m, mean over objects (section 4.3)
+    # how an episode's distance to its goals is measured: 'mean' over the objects (the paper) or 'max'
+    # (every object within success_dist: with still_objects, the kept object may not move that far)
+    c.success_rule = "mean"
+    c.still_objects = 0             # the last k objects' goals are where they stand: they must not be moved
     # m: tighter goal distances also reported (reproduce's Table 4: 2 and 3 cm). An episode goes on past
     # success_dist until the smallest is reached (or max_steps); up to each distance it is the episode a run
     # stopping there makes (same seeds). () = the paper's task only, which stops at success_dist
@@ -233,6 +245,9 @@ def validate_config(c) -> None:
     cli.check_range("n_objects", c.n_objects, 1, 4)
     cli.check_range("num_views", c.num_views, 1, _scene.N_CAMERAS)
     cli.check_range("success_dist", c.success_dist, 0.0)
+    if c.success_rule not in ("mean", "max"):
+        raise cli.ConfigError(f"config.success_rule must be 'mean' or 'max', got {c.success_rule!r}")
+    cli.check_range("still_objects", c.still_objects, 0, c.n_objects - 1)
     for d in c.report_dists:
         cli.check_range("report_dists", d, 0.0)
     cli.check_range("planner.rollout_background", c.planner.rollout_background, -1, 1)
@@ -762,9 +777,10 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         planned, idx = tracker.observe(state)
         return planned, (np.asarray(state.pos), np.asarray(state.valid, bool), idx)
 
-    def dist():
+    def dist():   # the episode's distance to its goals (config.success_rule)
         p, _ = scene.object_poses()
-        return float(np.mean(np.linalg.norm(p[:, :2] - goals, axis=1)))
+        d = np.linalg.norm(p[:, :2] - goals, axis=1)
+        return float(np.max(d) if cfg.success_rule == "max" else np.mean(d))
 
     vrend = None
     durations = []   # ms per GIF frame: the stills before and after the pushes show longer

@@ -10,7 +10,8 @@ Stages (each skips what an earlier run left complete on disk, so a stage cut at 
   eval1 / eval2   Tables 1-3, multi-step errors, novel split, on the held-out sets (eval, both)
   control1/2      Table 4 in MuJoCo: ours from perception (control_views and 3 views), ours with the
                   true state (ablation), xyz (control, with control_mjx: the MJX bound); success
-                  within 2, 3 and 5 cm; control1_far: ours and xyz with goals 20-35 cm away
+                  within 2, 3 and 5 cm; control1_far: ours and xyz with goals 20-35 cm away;
+                  control2_keep: two objects, the second to stay in place (each within 5 cm)
   tables          OUT/report/tables_<n>obj.md: steps each model needed, errors per seed, paired intervals
   report          OUT/report: eval tables and figures, Table 4, and the tables stage
   bench (bench_enc, bench_train, bench_sim)  GPU benchmarks; run them alone on the GPU
@@ -374,8 +375,12 @@ def _control_dir(out: str, n_obj: int, setting: str, row: str) -> str:
     return os.path.join(out, "control", f"{n_obj}obj_{setting + '_' if setting else ''}{row}")
 
 
-# Table 4's harder setting (where the 1-object task saturates): goals farther away. name -> control flags
-SETTINGS = {"": [], "far": ["--config.goal_dist=(0.20,0.35)", "--config.setting=goals 20-35 cm"]}
+# Table 4's harder settings (where the 1-object task saturates): goals farther away; two objects of which the
+# second must stay where it is (every object within the success distance: pushing one object past the other
+# without moving it needs the interaction the models learned). name -> control flags
+SETTINGS = {"": [], "far": ["--config.goal_dist=(0.20,0.35)", "--config.setting=goals 20-35 cm"],
+            "keep": ["--config.still_objects=1", "--config.success_rule=max",
+                     "--config.setting=one kept in place, each object within the distance"]}
 
 
 def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "ours_gt", "xyz", "mjx"),
@@ -638,6 +643,7 @@ STAGES = {
     "control2": lambda o, s: stage_control(o, s, (2,), ("ours", "ours_3v", "ours_gt", "xyz")),
     "control_mjx": lambda o, s: stage_control(o, s, (1, 2), ("mjx",)),
     "control1_far": lambda o, s: stage_control(o, s, (1,), ("ours", "xyz"), setting="far"),
+    "control2_keep": lambda o, s: stage_control(o, s, (2,), ("ours", "ours_gt", "xyz"), setting="keep"),
     "report": stage_report,
     "tables": lambda o, s: [print(tables(o, n)) for n in (1, 2)],
 }

@@ -675,3 +675,28 @@ def test_an_episode_without_reachable_goals_draws_another_scene(monkeypatch):
     built.clear()
     control._scene_for(cfg, 31)
     assert len(built) == 1
+
+
+def test_kept_object_setting_goals_and_the_farthest_object_rule(tmp_path):
+    """still_objects=1: the second object's goal is where it stands and the first's is goal_dist away and
+    goal_separation from it; with success_rule='max' an episode's distance is its farthest object's,
+    not the mean; out-of-range settings are one-line errors."""
+    from envs import cli
+    cfg, _ = cli.parse_args(["--config", "experiments/configs/control_2obj.py", "--config.model=analytic",
+                             "--config.still_objects=1", "--config.success_rule=max", "--config.settle_s=0.2",
+                             "--config.episodes=1", "--config.max_steps=1", "--config.num_videos=0"])
+    for ep in (0, 1):
+        scene, goals, _ = control._scene_for(cfg, ep)
+        pos, _ = scene.object_poses()
+        np.testing.assert_array_equal(goals[1], pos[1, :2])
+        d = np.linalg.norm(goals[0] - pos[0, :2])
+        assert cfg.goal_dist[0] <= d <= cfg.goal_dist[1]
+        assert np.linalg.norm(goals[0] - goals[1]) >= cfg.goal_separation
+    res = control.run(cfg, str(tmp_path / "keep"), progress=False)
+    e = res["episodes"]["analytic"][0]
+    d = np.linalg.norm(np.asarray(e["start"]) - np.asarray(e["goals"]), axis=1)   # (rounded to 0.1 mm)
+    assert d[1] == 0 and abs(e["initial_dist"] - d.max()) < 2e-4 and d.max() - d.mean() > 0.04   # not the mean
+    with pytest.raises(cli.ConfigError, match="success_rule"):
+        cli.parse_args(["--config", "experiments/configs/control_2obj.py", "--config.success_rule=sum"])
+    with pytest.raises(cli.ConfigError, match="still_objects"):
+        cli.parse_args(["--config", "experiments/configs/control_1obj.py", "--config.still_objects=1"])
