@@ -29,6 +29,8 @@
 #       `bench_stage` below, then ARGS (a flag in ARGS overrides the default's), writing
 #       $WORK/bench/NAME[_TAG].json; a stage that finished is skipped by a later call on the warm machine.
 #   ceiling, head_stride   the studies of studies/README.md (ARGS: more flags for the study).
+#   grad_balance       studies.grad_balance on a trained run ($WORK/runs/${GB_RUN:-1obj_ours_s0}, after train1) and
+#       its data: each loss term's gradient per module, -> $WORK/bench/grad_balance.json (ARGS: more flags).
 #   repro:NAME         reproduce's stage NAME where a benchmark has taken the name (repro:bench_train).
 # ARGS go to every stage named, so name the stages of one program per call when giving ARGS.
 #
@@ -60,13 +62,13 @@ D=$WORK/data/small_1obj
 REPRO_STAGES=" $(python3 -c 'from experiments.reproduce import STAGES; print(*STAGES)') " || exit 1
 prog() {   # the program a stage runs, to refuse ARGS meant for two programs
   case " $BENCHES " in *" $1 "*) echo "$1"; return;; esac
-  case "$1" in tables1|tables2|repro:*) echo reproduce;; data_small) echo -;; ceiling|head_stride) echo "$1";;
+  case "$1" in tables1|tables2|repro:*) echo reproduce;; data_small) echo -;; ceiling|head_stride|grad_balance) echo "$1";;
     *) case "$REPRO_STAGES" in *" $1 "*) echo reproduce;; *) echo "?";; esac;; esac
 }
 progs=""
 for s in "${STAGES_IN[@]}"; do
   p=$(prog "$s")
-  [ "$p" = "?" ] && { echo "run.sh: unknown stage '$s'; stages:$REPRO_STAGES tables1 tables2 data_small $BENCHES ceiling head_stride" >&2; exit 2; }
+  [ "$p" = "?" ] && { echo "run.sh: unknown stage '$s'; stages:$REPRO_STAGES tables1 tables2 data_small $BENCHES ceiling head_stride grad_balance" >&2; exit 2; }
   [ "$p" = "-" ] || case " $progs " in *" $p "*) ;; *) progs="$progs $p";; esac
 done
 if [ ${#ARGS[@]} -gt 0 ] && [ $(wc -w <<< "$progs") -gt 1 ]; then
@@ -148,6 +150,14 @@ ceiling() {  # the shape-oracle study's GPU part (the heads), from a carried sim
     | tr '\r' '\n' | grep -v "it/s\]$" | tail -"${TAILN:-40}"
 }
 
+grad_balance() {   # which loss term drives which network, on a run trained by an earlier stage
+  local run=$WORK/runs/${GB_RUN:-1obj_ours_s0} l; l=$(limit 240)
+  mkdir -p "$WORK/bench"
+  echo "== grad_balance $run (limit $l s)"
+  timeout "$l" python3 -m studies.grad_balance --checkpoint "$run" --out "$WORK/bench/grad_balance.json" "${ARGS[@]}" 2>&1 \
+    | tail -"${TAILN:-40}"
+}
+
 rc=0
 for s in "${STAGES_IN[@]}"; do
   case $s in
@@ -157,6 +167,7 @@ for s in "${STAGES_IN[@]}"; do
                   --workers 16 --config.n_trajectories="${SMALL_N:-48}" --quiet;;
     ceiling) ceiling;;
     head_stride) head_stride;;
+    grad_balance) grad_balance;;
     repro:*) repro "${s#repro:}";;
     *) case " $BENCHES " in *" $s "*) bench_stage "$s";; *) repro "$s";; esac;;
   esac || rc=1
