@@ -618,6 +618,11 @@ def episode_cameras(seed: int, ep: int, num_views: int, rng: np.random.Generator
     return tuple(sorted([first, *(int(c) for c in more)]))
 
 
+# scenes drawn for one episode until one has reachable goals: the first from the episode's stream (what
+# nearly every episode uses), the others from streams (seed, episode, 2, attempt)
+SCENE_ATTEMPTS = 10
+
+
 def _scene_for(cfg, ep):
     rng = np.random.default_rng([int(cfg.seed), int(ep)])
     cams = episode_cameras(cfg.seed, ep, cfg.num_views, rng)
@@ -639,11 +644,6 @@ def _scene_for(cfg, ep):
             rng = np.random.default_rng([int(cfg.seed), int(ep), 2, attempt + 1])
     raise RuntimeError(f"episode {ep}: none of {SCENE_ATTEMPTS} scenes has reachable goals; loosen goal_dist / "
                        "goal_margin")
-
-
-# scenes drawn for one episode until one has reachable goals: the first from the episode's stream (what
-# nearly every episode uses), the others from streams (seed, episode, 2, attempt)
-SCENE_ATTEMPTS = 10
 
 
 VIDEO_SIZE = 256        # px, square: the GIFs' camera (the agent's first view, rendered apart at this size)
@@ -891,9 +891,10 @@ def _dist_key(d: float) -> str:
 
 
 def reached_within(d0: float, dists: list, thresholds) -> dict:
-    """Pushes an episode needed to first bring the objects within each distance: d0 the mean distance
-    before the first push, dists[i] after push i (None: the push was rejected). -> {'5 cm': k | None}
-    (0: within before any push; None: never)."""
+    """Pushes an episode needed to first bring the objects within each distance: d0 the episode's distance
+    to its goals (the mean over objects, or the farthest's with success_rule 'max') before the first
+    push, dists[i] after push i (None: the push was rejected). -> {'5 cm': k | None} (0: within before
+    any push; None: never)."""
     out = {}
     for t in sorted({float(x) for x in thresholds}):
         k = 0 if d0 <= t else next((i + 1 for i, d in enumerate(dists) if d is not None and d <= t), None)
