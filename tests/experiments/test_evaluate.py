@@ -334,7 +334,8 @@ def test_multi_step_variants_of_a_3d_kind(tiny_model_data):
     background, and with skip and ground-truth masks; all share the first push (and skip = no skip
     on the second: the first re-crop is the same); eq. 4's masks are the detector's unless the
     ablation says otherwise (the gt-mask rollout is a separate perception with obj_occ, and differs
-    from the second push on); a config with the background on has no separate background variant."""
+    from the second push on); a config with the background on has no separate background variant, and
+    without gt masks no gt-mask variant."""
 
     from envs import cli
     from envs.dataset import Dataset
@@ -361,10 +362,9 @@ def test_multi_step_variants_of_a_3d_kind(tiny_model_data):
     for v, r, e in zip(variants, real, empty):
         same = np.array_equal(np.asarray(r["pos"]), np.asarray(e["pos"]))
         assert same == (v != "skip_gtmask"), v
-    assert "skip_gtmask" not in ev.multi_step(params, ds, 2, 4, n_figure=0, gt_masks=False)[0]
     on = params.with_config(rollout_background=True)
-    res_on, _ = ev.multi_step(on, ds, 2, 4, n_figure=0)
-    assert "skip_bg" not in res_on
+    res_on, _ = ev.multi_step(on, ds, 2, 4, n_figure=0, gt_masks=False)
+    assert "skip_bg" not in res_on and "skip_gtmask" not in res_on
     np.testing.assert_allclose(res_on["_per_example"]["skip_trans_mm"], per["skip_bg_trans_mm"], rtol=1e-5)
     # with the background on in the config, 'skip_nobg' is the paper's eq. 4 form: the other config's skip
     np.testing.assert_allclose(res_on["_per_example"]["skip_nobg_trans_mm"], per["skip_trans_mm"], rtol=1e-5)

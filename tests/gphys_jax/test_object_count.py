@@ -22,6 +22,12 @@ from test_model import observation, tiny_cfg  # noqa: E402 (tests/gphys_jax is o
 
 _KINDS = ("ours", "ours-depth", "xyz", "2d-multiview")
 
+# jitted as the planner and evaluation run them (op by op, the 'ours' model compiles hundreds of
+# single-op programs); the config rides in Params' treedef, so 2 and 4 slots are two traces each
+_predict = jax.jit(M.predict)
+_rollout = jax.jit(rollout)
+_score = jax.jit(mpc.score, static_argnums=(0, 5))
+
 
 @pytest.fixture(scope="module")
 def ds(tiny_model_data):
@@ -69,8 +75,8 @@ def test_two_objects_padded_to_four_predict_the_same(ds, kind):
     assert s4.pos.shape == (4, 3) and not bool(jnp.any(s4.valid[2:]))
     np.testing.assert_allclose(s4.crops[:2], s2.crops, rtol=1e-5, atol=1e-6)
     acts = np.asarray(a["action"], np.float32)                              # this scene's true pushes, [T, 4]
-    dp2, dq2 = M.predict(p2, s2, acts[0])
-    dp4, dq4 = M.predict(p4, s4, acts[0])
+    dp2, dq2 = _predict(p2, s2, acts[0])
+    dp4, dq4 = _predict(p4, s4, acts[0])
     scale = float(jnp.abs(dp2).max())
     assert scale > 1e-4                                                     # the model predicts a motion
     np.testing.assert_allclose(dp4[:2], dp2, rtol=1e-4, atol=1e-4 * scale)
@@ -78,10 +84,10 @@ def test_two_objects_padded_to_four_predict_the_same(ds, kind):
     np.testing.assert_allclose(dp4[2:], 0.0)                                # padding does not move
     if kind == "xyz":   # the neighbour feature is what would see the padding: the nearest object is a pad
         moved = dict(obs4, obj_valid=np.ones(4, bool))
-        d = float(jnp.abs(M.predict(p4, M.perceive(p4, moved), acts[0])[0][0] - dp2[0]).max())
+        d = float(jnp.abs(_predict(p4, M.perceive(p4, moved), acts[0])[0][0] - dp2[0]).max())
         assert d > 1e-3 * scale, "padding placed as neighbours should change xyz's prediction"
     T = np.concatenate([acts, acts[::-1]])                                  # a few pushes (eqs. 2-4 compose)
-    r2, r4 = rollout(p2, s2, T), rollout(p4, s4, T)
+    r2, r4 = _rollout(p2, s2, T), _rollout(p4, s4, T)
     for k in ("pos", "quat"):
         np.testing.assert_allclose(r4[k][:, :2], r2[k], rtol=1e-4, atol=1e-5)
     # the planner's cost of the same candidate pushes, goals padded alike
@@ -89,8 +95,8 @@ def test_two_objects_padded_to_four_predict_the_same(ds, kind):
     goal2 = np.asarray(s2.pos) + np.float32([0.05, 0.0, 0.0])
     goal4 = np.concatenate([goal2, np.asarray(s4.pos[2:])])
     cand = np.stack([T[:2], T[1:3], T[2:4], T[::2][:2]])
-    c2, f2 = mpc.score(rollout, p2, s2, jnp.asarray(cand), jnp.asarray(goal2), cfg)
-    c4, f4 = mpc.score(rollout, p4, s4, jnp.asarray(cand), jnp.asarray(goal4), cfg)
+    c2, f2 = _score(rollout, p2, s2, jnp.asarray(cand), jnp.asarray(goal2), cfg)
+    c4, f4 = _score(rollout, p4, s4, jnp.asarray(cand), jnp.asarray(goal4), cfg)
     np.testing.assert_allclose(c4, c2, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(f4[:, :2], f2, rtol=1e-4, atol=1e-5)
     if kind != "ours":   # the whole planner on padded state (ours' plan shares score's path and costs minutes here)

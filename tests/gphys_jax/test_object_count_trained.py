@@ -1,10 +1,19 @@
 """A model trained on one object runs, unretrained, on scenes with three (the object count is a shape,
 `ModelConfig.num_objects` a padding size): apart from tests/gphys_jax/test_object_count.py so that the
 two long tests can run on different test workers."""
+import jax
 import numpy as np
 import pytest
 
 from gphys_jax import model as M
+
+
+@jax.jit
+def _predict_perceived(params, batch):
+    """The pushes' predicted motions dp f32[B, O, 3] from the batch's perception (one program, as
+    evaluation runs it: op by op the 'ours' model compiles hundreds of single-op programs)."""
+    st, _, _ = M.perceive_batch(params, batch)
+    return M.predict_batch(params, st, batch["action"])[0]
 
 
 def test_one_object_model_runs_on_three_objects_and_beats_zero_motion(tiny_one_object_data, tiny_three_object_data):
@@ -34,8 +43,7 @@ def test_one_object_model_runs_on_three_objects_and_beats_zero_motion(tiny_one_o
     b = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}   # every push of the set, one batch
     with pytest.raises(ValueError, match="num_objects"):                # the trained padding is too small
         M.check_observation(state.params.config, b, batched=True)
-    st, _, _ = M.perceive_batch(p3, b)
-    dp, _ = M.predict_batch(p3, st, b["action"])
+    dp = _predict_perceived(p3, b)
     r = np.arange(len(b["target"]))
     assert np.all(b["target"] >= 0)
     err = np.linalg.norm(np.asarray(dp)[r, b["target"]] - b["dp"][r, b["target"]], axis=-1)

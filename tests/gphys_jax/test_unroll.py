@@ -13,7 +13,7 @@ from gphys_jax import model as M
 from gphys_jax import unroll as R
 from gphys_jax.kinds.core import mask_invalid
 
-_next_crops = jax.jit(R.next_crops)
+_next_crops = jax.jit(R.next_crops, static_argnames="shift_impl")
 
 GRID = geo.GridSpec((-0.32, -0.32, -0.02), (0.32, 0.32, 0.14), (16, 16, 4))   # 4 cm voxels
 S, F, O = 6, 2, 2
@@ -74,17 +74,31 @@ ACTIONS = jnp.asarray([[0.0, 0.0, 0.05, 0.02], [0.1, -0.1, 0.05, -0.02], [-0.2, 
                        [0.05, 0.05, 0.0, 0.0]], jnp.float32)
 
 
+def _head_variables(cfg, seed=0):
+    """Variables of `nets.DynamicsHead` for cfg, filled from numpy (kernels ~ N(0, 1/fan_in), biases 0):
+    no flax init is compiled (XLA CPU compiles threefry over a network's initialisers slowly)."""
+    from gphys_jax import nets
+    head = nets.DynamicsHead(cfg.dyn_channels, cfg.dyn_strides, cfg.dyn_hidden, cfg.dp_scale)
+    shapes = jax.eval_shape(head.init, jax.random.PRNGKey(0), jnp.zeros((1, S, S, S, cfg.feat)),
+                            jnp.zeros((1, S, S, S, 4)))
+    rng = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        if jax.tree_util.keystr(path).endswith("['kernel']"):
+            return jnp.asarray(rng.normal(size=leaf.shape) / np.sqrt(np.prod(leaf.shape[:-1])), leaf.dtype)
+        return jnp.ones(leaf.shape, leaf.dtype) if jax.tree_util.keystr(path).endswith("['scale']") else \
+            jnp.zeros(leaf.shape, leaf.dtype)
+    return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
 @pytest.fixture(scope="module")
 def ours_zero():
     """A real 'ours' kind (tiny) whose dynamics head's final dense layer is zeroed: (dp, dq) = (0, 1).
     Only the dynamics head's parameters are built: `predict` uses nothing else."""
-    from gphys_jax import nets
     cfg = M.ModelConfig(kind="ours", grid=GRID, image_hw=(32, 32), num_objects=O, crop_size=S, feat=F,
                         dyn_channels=(4, 4, 8, 8), dyn_hidden=16, view_prediction=False)
-    head = nets.DynamicsHead(cfg.dyn_channels, cfg.dyn_strides, cfg.dyn_hidden, cfg.dp_scale)
-    v = jax.jit(head.init)(jax.random.PRNGKey(0), jnp.zeros((1, S, S, S, F)), jnp.zeros((1, S, S, S, 4)))
     v = jax.tree_util.tree_map_with_path(
-        lambda path, x: jnp.zeros_like(x) if "raw" in jax.tree_util.keystr(path) else x, v)
+        lambda path, x: jnp.zeros_like(x) if "raw" in jax.tree_util.keystr(path) else x, _head_variables(cfg))
     return M.Params({"params": {"dynamics": v["params"]}}, cfg)
 
 
@@ -264,14 +278,15 @@ def test_teacher_forced_crops_follow_the_given_poses():
     a = ACTIONS[None, :1]
     q1 = geo.quat_mul(geo.quat_from_yaw(jnp.array([0.7, 0.0])), st.quat)          # object 0 turned 0.7 rad
     p0, p1 = st.pos[:, None], st.pos.at[:, 0, 0].add(0.1)[:, None]               # object 0 nearer object 1
-    base = R.teacher_forced(params, st, a, p0, st.quat[:, None])[0]
-    assert not np.allclose(R.teacher_forced(params, st, a, p0, q1[:, None])[0], base, atol=1e-6)
-    assert not np.allclose(R.teacher_forced(params, st, a, p1, st.quat[:, None])[0], base, atol=1e-6)
+    tf = jax.jit(R.teacher_forced)
+    base = tf(params, st, a, p0, st.quat[:, None])[0]
+    assert not np.allclose(tf(params, st, a, p0, q1[:, None])[0], base, atol=1e-6)
+    assert not np.allclose(tf(params, st, a, p1, st.quat[:, None])[0], base, atol=1e-6)
     # which equals next_crops of the initial crops by the true cumulative rotation, read by the model
-    crops, masks = R.next_crops(st.crops[0], st.masks[0], geo.quat_mul(q1[0], geo.quat_conj(st.quat[0])),
-                                st.pos[0], st.valid[0], jnp.asarray(GRID.voxel_size, jnp.float32))
+    crops, masks = _next_crops(st.crops[0], st.masks[0], geo.quat_mul(q1[0], geo.quat_conj(st.quat[0])),
+                               st.pos[0], st.valid[0], jnp.asarray(GRID.voxel_size, jnp.float32))
     want = M.predict_batch(params, st.replace(quat=q1, crops=crops[None], masks=masks[None]), a[:, 0])[0]
-    np.testing.assert_allclose(R.teacher_forced(params, st, a, p0, q1[:, None])[0][:, 0], want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(tf(params, st, a, p0, q1[:, None])[0][:, 0], want, rtol=1e-5, atol=1e-6)
 
 
 def _cube_grid():
@@ -351,10 +366,7 @@ def test_first_push_crop_conv_is_shared_by_all_candidates(impl):
     cfg = M.ModelConfig(kind="ours", grid=GRID, image_hw=(32, 32), num_objects=O, crop_size=S, feat=F,
                         dyn_channels=(6, 4, 8, 8), dyn_hidden=16, view_prediction=False,   # 6: no other conv has it
                         conv_impl_cpu=impl)
-    from gphys_jax import nets
-    head = nets.DynamicsHead(cfg.dyn_channels, cfg.dyn_strides, cfg.dyn_hidden, cfg.dp_scale)
-    v = head.init(jax.random.PRNGKey(0), jnp.zeros((1, S, S, S, F)), jnp.zeros((1, S, S, S, 4)))
-    params = M.Params({"params": {"dynamics": v["params"]}}, cfg)
+    params = M.Params({"params": {"dynamics": _head_variables(cfg)["params"]}}, cfg)
     N, T = 6, 3
     cands = jnp.broadcast_to(ACTIONS[:T], (N, T, 4))
     jaxpr = jax.make_jaxpr(jax.vmap(R.rollout, in_axes=(None, None, 0)))(params, _state(), cands)
@@ -389,8 +401,8 @@ def test_one_push_rollout_composes_no_next_crops(monkeypatch):
     monkeypatch.setattr(R, "next_crops", lambda *a, **k: (calls.append(1), orig(*a, **k))[1])
     for T in (1, 2, 3, 5):
         calls.clear()
-        jax.clear_caches()                                        # rollout's inner jit would not retrace
-        jax.make_jaxpr(R.rollout)(params, st, jnp.resize(ACTIONS, (T, 4)))
+        # a new function each time: the traces of T = 1 and 3 above are cached under R.rollout's own
+        jax.make_jaxpr(lambda *a: R.rollout(*a))(params, st, jnp.resize(ACTIONS, (T, 4)))
         assert len(calls) == min(T - 1, 2), (T, len(calls))       # traced: after the first push, in the scan body
     monkeypatch.undo()
     one, three = R.rollout(params, st, ACTIONS[:1]), R.rollout(params, st, ACTIONS[:3])
