@@ -65,7 +65,7 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dty
         pc = build_model_config(load_config_file(PAPER_CONFIG)[0])
         kw = {**{f.name: getattr(pc, f.name) for f in dataclasses.fields(pc)}, **kw}
     cfg = M.ModelConfig(**kw)
-    params = M.init_params(cfg, jax.random.PRNGKey(0))
+    params = M.init_params(cfg, 0)   # an int seed: the RBG PRNG (XLA CPU compiles threefry inits slowly)
     H, W = cfg.image_hw
     rng = np.random.default_rng(0)
     K = np.array([[H / 2 / np.tan(np.deg2rad(22.5)), 0, W / 2], [0, H / 2 / np.tan(np.deg2rad(22.5)), H / 2], [0, 0, 1]],

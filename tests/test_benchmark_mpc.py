@@ -25,7 +25,7 @@ def test_bench_mpc_rolls_out_with_warped_crops():
     # camera looked away from the table, the memory was all zero and this test put random crops in)
     assert float(jnp.abs(state.crops).mean(axis=(1, 2, 3, 4)).min()) > 0.05
     acts = jnp.asarray(np.random.default_rng(0).uniform(-0.15, 0.15, (3, 4)), jnp.float32)
-    ours = fn(params, state, acts)
+    ours = jax.jit(fn)(params, state, acts)     # one program (op by op, ours compiles hundreds)
     chained = mpc.rollout_from_predict(M.predict)(params, state, acts)
     np.testing.assert_allclose(ours["pos"][0], chained["pos"][0], atol=1e-5)   # the first push: same crops
     assert float(jnp.abs(ours["pos"][1:] - chained["pos"][1:]).max()) > 1e-5
