@@ -5,7 +5,7 @@
 Stages (each skips what an earlier run left complete on disk, so a stage cut at a time limit resumes):
   data1 / data1n  paper_1obj, test_1obj (held out: another seed, all test) [, novel: novel objects and views]
   data2           paper_2obj, test_2obj, varfinger (other effectors), novel
-  data_many       test_2obj, test_3obj, test_4obj: held-out scenes of 2-4 objects, which eval1/eval2 then add
+  data_many       test_1obj, test_2obj, test_3obj, test_4obj: held-out scenes of 1-4 objects, which eval1/eval2 add
   train1 / train2 every model variant on 1 / 2 objects, all at once on the GPU (train, both)
   eval1 / eval2   Tables 1-3, multi-step errors, novel split, on the held-out sets (eval, both)
   control1/2      Table 4 in MuJoCo: ours from perception (control_views and 3 views), ours with the
@@ -627,7 +627,7 @@ STAGES = {
     "data1": lambda o, s: stage_data(o, s, ["paper_1obj", "test_1obj"]),
     "data2": lambda o, s: stage_data(o, s, ["paper_2obj", "test_2obj", "varfinger", "novel"]),
     "data1n": lambda o, s: stage_data(o, s, ["paper_1obj", "test_1obj", "novel"]),
-    "data_many": lambda o, s: stage_data(o, s, ["test_2obj", "test_3obj", "test_4obj"]),
+    "data_many": lambda o, s: stage_data(o, s, ["test_1obj", "test_2obj", "test_3obj", "test_4obj"]),
     "bench": stage_bench,
     "bench_enc": lambda o, s: stage_bench(o, s, ("geometry", "encoder")),
     "bench_train": lambda o, s: stage_bench(o, s, ("train", "train_kinds", "train_unroll")),
