@@ -17,6 +17,11 @@ KEY = jax.random.PRNGKey(0)
 FAST_KEY = jax.random.key(0, impl="unsafe_rbg")
 
 
+def rkey(n):
+    """The RngBitGenerator PRNG key of seed n (inputs and init draws that are compiled)."""
+    return jax.random.key(n, impl="unsafe_rbg")
+
+
 def n_params(tree):
     return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(tree))
 
@@ -104,7 +109,7 @@ def test_group_count():
 
 
 def test_norm_kinds():
-    x = jax.random.normal(KEY, (4, 5, 12)) * 3 + 2
+    x = jax.random.normal(FAST_KEY, (4, 5, 12)) * 3 + 2
     _, y = init_apply(N.Norm("group"), x)
     assert y.shape == x.shape and abs(float(y.mean())) < 1e-3
     _, y = init_apply(N.Norm("none"), x)
@@ -252,7 +257,7 @@ def test_unet2d_bad_input_raises():
 
 def test_unet3d_batchnorm_train():
     m = N.UNet3D(channels=(4, 8), out_features=3, norm="batch")
-    x = jax.random.normal(KEY, (2, 8, 8, 4, 2))
+    x = jax.random.normal(FAST_KEY, (2, 8, 8, 4, 2))
     v = fake_params(m, x)
     y, upd = jax.jit(functools.partial(m.apply, train=True, mutable=["batch_stats"]))(v, x)
     assert y.shape == (2, 8, 8, 4, 3) and "batch_stats" in upd
@@ -319,7 +324,7 @@ def test_xyzmlp_overfits_linear_dynamics():
 def test_grads_finite_unet3d_dynamics():
     unet = N.UNet3D(channels=(4, 8, 8, 8), out_features=4)
     head = N.DynamicsHead(conv_channels=(4, 8, 8, 8), hidden=16)
-    x = jax.random.normal(KEY, (1, 16, 16, 16, 2))
+    x = jax.random.normal(FAST_KEY, (1, 16, 16, 16, 2))
     act = jnp.ones((1, 16, 16, 16, 4))
     pu = fake_params(unet, x)
     ph = fake_params(head, jnp.zeros((1, 16, 16, 16, 4)), act)
@@ -371,14 +376,14 @@ def test_dynamics_head_fc_norm_adds_only_the_norm():
 def test_conv3d_im2col_is_lax_conv(shape, kernel, strides):
     """`Conv3D` (im2col, xla and fold) against flax's own nn.Conv: same init draws, outputs and gradients."""
     import flax.linen as nn
-    x = jax.random.normal(jax.random.PRNGKey(1), shape)
+    x = jax.random.normal(rkey(1), shape)
     ref = nn.Conv(6, (kernel,) * 3, strides=strides, padding="SAME")
-    pr = ref.init(jax.random.PRNGKey(3), x)
+    pr = ref.init(rkey(3), x)
     loss = lambda m: lambda p, x: jnp.sum(jnp.sin(m.apply(p, x)))  # noqa: E731
     g_ref = jax.grad(loss(ref), argnums=(0, 1))(pr, x)
     for impl in ("im2col", "xla", "fold"):
         m = N.Conv3D(6, (kernel,) * 3, strides=strides, impl=impl)
-        pm = m.init(jax.random.PRNGKey(3), x)
+        pm = m.init(rkey(3), x)
         assert jax.tree.structure(pm) == jax.tree.structure(pr)
         assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(pm), jax.tree.leaves(pr)))
         np.testing.assert_allclose(m.apply(pr, x), ref.apply(pr, x), atol=1e-5, rtol=1e-5)
@@ -393,8 +398,8 @@ def test_conv3d_im2col_is_lax_conv(shape, kernel, strides):
 def test_conv3d_fold_pair_is_lax_conv(monkeypatch, shape, strides):
     """`ConvImpl(fold_s2='pair')`: impl 'fold' with the stride-2 x axis as channel pairs gives lax's 3D conv and
     its gradients (an odd x length falls back to the stacked fold); a bad value is an error."""
-    x = jax.random.normal(jax.random.PRNGKey(7), shape)
-    k = jax.random.normal(jax.random.PRNGKey(8), (3, 3, 3, shape[-1], 4))
+    x = jax.random.normal(rkey(7), shape)
+    k = jax.random.normal(rkey(8), (3, 3, 3, shape[-1], 4))
     ref = lambda x, k: jax.lax.conv_general_dilated(x, k, strides, "SAME", dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
     loss = lambda f: lambda x, k: jnp.sum(jnp.sin(f(x, k)))  # noqa: E731
     pair = N.ConvImpl(fold_s2="pair")
@@ -463,8 +468,8 @@ def test_conv3d_auto_runs_a_pointwise_kernel_as_a_matmul_on_every_backend():
 def test_conv3d_channel_padding_is_the_same_conv():
     """`ConvImpl(pad_channels=8)`: the input and kernel zero-padded to a multiple of 8 channels give lax.conv's
     numbers and gradients (with respect to the unpadded input and kernel), and the padded conv is what runs."""
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 6, 5, 4, 5))
-    k = jax.random.normal(jax.random.PRNGKey(2), (3, 3, 3, 5, 7))
+    x = jax.random.normal(rkey(1), (2, 6, 5, 4, 5))
+    k = jax.random.normal(rkey(2), (3, 3, 3, 5, 7))
     ref = lambda x, k: jax.lax.conv_general_dilated(x, k, (2, 1, 2), "SAME",  # noqa: E731
                                                     dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
     loss = lambda f: lambda x, k: jnp.sum(jnp.sin(f(x, k)))  # noqa: E731
@@ -480,11 +485,11 @@ def test_conv3d_channel_padding_is_the_same_conv():
 def test_conv3d_extra_input_is_the_concatenated_conv():
     """Conv3D(x, extra): the params of Conv3D(concat([x, extra])) (same names, shapes, init draws) and its
     outputs and gradients."""
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 6, 6, 6, 5))
-    e = jax.random.normal(jax.random.PRNGKey(2), (2, 6, 6, 6, 3))
+    x = jax.random.normal(rkey(1), (2, 6, 6, 6, 5))
+    e = jax.random.normal(rkey(2), (2, 6, 6, 6, 3))
     m = N.Conv3D(7, strides=(2, 2, 2), impl="xla")
     cat = jnp.concatenate([x, e], -1)
-    p_cat, p_split = m.init(jax.random.PRNGKey(3), cat), m.init(jax.random.PRNGKey(3), x, e)
+    p_cat, p_split = m.init(rkey(3), cat), m.init(rkey(3), x, e)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p_cat), jax.tree.leaves(p_split)))
     np.testing.assert_allclose(m.apply(p_cat, x, e), m.apply(p_cat, cat), atol=1e-5, rtol=1e-5)
     g1 = jax.grad(lambda p: jnp.sum(jnp.sin(m.apply(p, x, e))))(p_cat)
@@ -511,10 +516,10 @@ def test_detector_heads_as_one_matmul_are_four_convs():
                     "size": N.Conv3D(3, k1, name="size")(x), "offset": N.Conv3D(3, k1, name="offset")(x),
                     "mask": N.Conv3D(1, k1, name="mask")(x)[..., 0]}
 
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 8, 8, 4, 5))
+    x = jax.random.normal(rkey(1), (2, 8, 8, 4, 5))
     ours, ref = N.Detector3D(features=6), FourHeads()
-    p = ours.init(jax.random.PRNGKey(3), x)
-    p_ref = ref.init(jax.random.PRNGKey(3), x)
+    p = ours.init(rkey(3), x)
+    p_ref = ref.init(rkey(3), x)
     assert jax.tree.structure(p) == jax.tree.structure(p_ref)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(p_ref)))
     got, want = ours.apply(p, x), ref.apply(p, x)
@@ -526,8 +531,8 @@ def test_detector_heads_as_one_matmul_are_four_convs():
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(np.max(np.abs(b))))
     for shape in [(1, 3, 5, 3, 8), (2, 4, 4, 2, 3), (7, 8)]:       # 45, 32 and 7 rows: odd, power-of-2, 2D
-        y = jax.random.normal(jax.random.PRNGKey(4), shape)
-        b = jax.random.normal(jax.random.PRNGKey(5), shape[-1:])
+        y = jax.random.normal(rkey(4), shape)
+        b = jax.random.normal(rkey(5), shape[-1:])
         loss = lambda f: lambda y, b: jnp.sum(jnp.sin(f(y, b)) * jnp.arange(y.size).reshape(y.shape))  # noqa: E731
         for a, want in zip(jax.grad(loss(N._bias_add), (0, 1))(y, b), jax.grad(loss(jnp.add), (0, 1))(y, b)):
             np.testing.assert_allclose(a, want, rtol=1e-5, atol=1e-4)
