@@ -14,6 +14,10 @@ from gphys_jax.kinds.core import crop_scaled
 from gphys_jax.kinds.ours import GeometryAwareNet
 
 
+# jitted: op by op, each 'ours' head compiles a hundred single-op programs
+_predict = jax.jit(M.predict)
+
+
 @pytest.fixture(scope="module")
 def ds(tiny_model_data):
     from envs.dataset import Dataset
@@ -46,6 +50,20 @@ def params(ds):
     return M.init_params(tiny_cfg(ds), 0)
 
 
+def filled_params(cfg, seed=0):
+    """Params of cfg's shapes filled from numpy (kernels ~ N(0, 1/fan_in), norm scales 1, the rest 0):
+    for a test that needs the shapes and some weights of a variant, not its initialisers (no init compile)."""
+    rng = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        name = jax.tree_util.keystr(path)
+        if name.endswith("['kernel']"):
+            return jnp.asarray(rng.normal(size=leaf.shape) / np.sqrt(np.prod(leaf.shape[:-1])), leaf.dtype)
+        return jnp.ones(leaf.shape, leaf.dtype) if name.endswith("['scale']") else jnp.zeros(leaf.shape, leaf.dtype)
+    return M.Params(jax.tree_util.tree_map_with_path(fill, jax.eval_shape(lambda: M.init_params(cfg, 0).variables)),
+                    cfg)
+
+
 def test_perceive_one_and_three_views_same_shapes(ds, params):
     cfg = params.config
     s1 = M.perceive(params, observation(ds, [1])[0])
@@ -70,7 +88,7 @@ def test_predict_vmaps_over_actions_and_masks_invalid(ds, params):
     np.testing.assert_allclose(np.linalg.norm(dq, axis=-1), 1.0, atol=1e-5)
     np.testing.assert_array_equal(dp[:, 1], 0.0)
     np.testing.assert_array_equal(dq[:, 1], [[1, 0, 0, 0]] * 3)
-    dp0, _ = M.predict(params, st, acts[0])
+    dp0, _ = _predict(params, st, acts[0])
     np.testing.assert_allclose(dp0, dp[0], atol=1e-6)
 
 
@@ -110,7 +128,7 @@ def test_xyz_kind_same_api(ds):
     p = M.init_params(tiny_cfg(ds, kind="xyz"), 1)
     obs, _ = observation(ds, [0])
     st = M.perceive(p, {k: obs[k] for k in ("obj_pos", "obj_quat", "obj_valid")})
-    dp, dq = M.predict(p, st, jnp.array([-0.1, 0.0, 0.0, 0.0]))
+    dp, dq = _predict(p, st, jnp.array([-0.1, 0.0, 0.0, 0.0]))
     assert dp.shape == (2, 3) and dq.shape == (2, 4)
     assert {"ours", "ours-depth", "xyz", "2d-multiview"} <= set(M.MODEL_KINDS)   # the paper's four, by name
     with pytest.raises(ValueError, match="missing key 'obj_quat'"):
@@ -122,7 +140,7 @@ def test_xyz_kind_same_api(ds):
     st_r = M.perceive(p, {**{k: obs[k] for k in ("obj_pos", "obj_quat", "obj_valid")},
                           "obj_radius": np.array([0.07, 0.03], np.float32)})
     np.testing.assert_allclose(mpc.state_fields(st_r)[3], [0.07, 0.03])
-    np.testing.assert_allclose(M.predict(p, st_r, jnp.array([-0.1, 0.0, 0.0, 0.0]))[0], dp)   # same motion
+    np.testing.assert_allclose(_predict(p, st_r, jnp.array([-0.1, 0.0, 0.0, 0.0]))[0], dp)   # same motion
     with pytest.raises(ValueError, match="obj_radius"):
         M.perceive(p, {**{k: obs[k] for k in ("obj_pos", "obj_quat", "obj_valid")}, "obj_radius": np.ones(3)})
 
@@ -297,7 +315,7 @@ def test_push_vector_option_enters_only_the_dense_layer(ds, params):
     pos = jnp.array([[[0.1, -0.05, 0.03], [0.0, 0.2, 0.04]]])
     a = jnp.array([[0.05, -0.05, 0.15, 0.0]])
     np.testing.assert_allclose(M.push_vector(pos, a)[0], [[-0.5, 0.0, 0.5, 0.5], [0.5, -2.5, 1.5, -2.0]], atol=1e-6)
-    pv = M.init_params(tiny_cfg(ds, dyn_push_vector=True), 0)
+    pv = filled_params(tiny_cfg(ds, dyn_push_vector=True))
     k0 = params.variables["params"]["dynamics"]["fc"]["kernel"]
     k1 = pv.variables["params"]["dynamics"]["fc"]["kernel"]
     assert k1.shape == (k0.shape[0] + 4, k0.shape[1])
@@ -308,10 +326,10 @@ def test_push_vector_option_enters_only_the_dense_layer(ds, params):
     st = M.perceive(params, obs)
     acts = jnp.array([[-0.1, 0.0, 0.0, 0.0], [0.0, -0.1, 0.0, 0.05]])
     for act in acts:
-        np.testing.assert_allclose(M.predict(zero, st, act)[0], M.predict(params, st, act)[0], atol=1e-6)
+        np.testing.assert_allclose(_predict(zero, st, act)[0], _predict(params, st, act)[0], atol=1e-6)
     v["params"]["dynamics"]["fc"]["kernel"] = k1.at[:-4].set(k0)        # now the push rows count
     moved = M.Params(v, pv.config)
-    assert not np.allclose(M.predict(moved, st, acts[0])[0], M.predict(params, st, acts[0])[0], atol=1e-6)
+    assert not np.allclose(_predict(moved, st, acts[0])[0], _predict(params, st, acts[0])[0], atol=1e-6)
 
 
 def test_push_frame_against_scipy():
@@ -360,8 +378,8 @@ def test_push_frame_model_is_equivariant_to_yaw(ds, params):
     Rz = Rot.from_euler("z", 90, degrees=True)
 
     def turned(p):
-        dp1, dq1 = M.predict(p, st, a)
-        dp2, dq2 = M.predict(p, st2, a2)
+        dp1, dq1 = _predict(p, st, a)
+        dp2, dq2 = _predict(p, st2, a2)
         want_q = (Rz * Rot.from_quat(np.asarray(dq1[0])[[1, 2, 3, 0]]) * Rz.inv()).as_quat()
         got_q = np.asarray(dq2[0])[[1, 2, 3, 0]]
         return (np.abs(np.asarray(dp2[0]) - Rz.apply(np.asarray(dp1[0]))).max(),
@@ -380,7 +398,7 @@ def test_push_frame_model_is_equivariant_to_yaw(ds, params):
     cands = jnp.stack([jnp.stack([a, a]), jnp.stack([a2, a])])
     out = jax.jit(jax.vmap(rollout, in_axes=(None, None, 0)))(pf, st, cands)
     assert out["dp"].shape == (2, 2, st.pos.shape[0], 3) and bool(jnp.all(jnp.isfinite(out["dp"])))
-    np.testing.assert_allclose(out["dp"][0, 0], M.predict(pf, st, a)[0], atol=1e-6)
+    np.testing.assert_allclose(out["dp"][0, 0], _predict(pf, st, a)[0], atol=1e-6)
     err_p0, _, scale0 = turned(loud(params))
     assert scale0 > 1e-3 and err_p0 > 0.05 * scale0, (err_p0, scale0)   # the world-frame head is not equivariant
 
@@ -405,8 +423,8 @@ def test_xyz_push_frame_is_equivariant_to_yaw(ds):
         v = jax.tree.map(lambda x: 300.0 * x if x.ndim == 2 and x.shape[-1] == 7 else x, p.variables)
         p = M.Params(v, p.config)                          # output layer x 300: cm-scale motions
         st = lambda P, Q: M.perceive(p, {"obj_pos": P, "obj_quat": Q, "obj_valid": np.array([True, True])})  # noqa: E731
-        dp1, dq1 = M.predict(p, st(pos, quat), a)
-        dp2, dq2 = M.predict(p, st(pos2, quat2), a2.astype(np.float32))
+        dp1, dq1 = _predict(p, st(pos, quat), a)
+        dp2, dq2 = _predict(p, st(pos2, quat2), a2.astype(np.float32))
         want_q = (Rz * Rot.from_quat(np.asarray(dq1)[:, [1, 2, 3, 0]]) * Rz.inv()).as_quat()
         got_q = np.asarray(dq2)[:, [1, 2, 3, 0]]
         eq = np.minimum(np.abs(got_q - want_q).max(-1), np.abs(got_q + want_q).max(-1)).max()
@@ -422,7 +440,7 @@ def test_mask_input_option_adds_the_detectors_mask_as_a_channel(ds, params):
     """`dyn_mask_input`: M gets one more channel, sigmoid of the detector's mask logits; the other F
     channels are the default model's (same tower weights); the head's first conv takes F + 1 + 4
     inputs; and no gradient of the predicted motion reaches the mask head through that channel."""
-    mi = M.init_params(tiny_cfg(ds, dyn_mask_input=True), 0)
+    mi = filled_params(tiny_cfg(ds, dyn_mask_input=True))
     F = params.config.feat
     k0 = params.variables["params"]["dynamics"]["conv0"]["kernel"]
     k1 = mi.variables["params"]["dynamics"]["conv0"]["kernel"]
@@ -450,7 +468,7 @@ def test_mask_input_option_adds_the_detectors_mask_as_a_channel(ds, params):
     g = jax.jit(jax.grad(motion))({k: mi.variables["params"][k] for k in ("detector", "agg3d")})
     assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree.leaves(g["detector"]))
     assert max(float(jnp.abs(x).max()) for x in jax.tree.leaves(g["agg3d"])) > 0.0   # M still learns from it
-    dp = M.predict(mi, jax.tree.map(lambda x: x[0], st1), act[0])[0]
+    dp = _predict(mi, jax.tree.map(lambda x: x[0], st1), act[0])[0]
     assert bool(jnp.all(jnp.isfinite(dp)))
 
 
@@ -474,14 +492,14 @@ def test_kinds_declare_what_they_have():
         M.ModelKind(*[None] * 4, (), rollout_mode="pixels")
 
 
-def test_implementation_switches_are_config_fields(ds):
+def test_implementation_switches_are_config_fields(ds, params):
     """The conv implementation is a ModelConfig field: it reaches the networks (XLA's 3D convolutions in the
     perceive program with conv_impl_cpu='xla', only folded 2D ones with the default), it is part of the jit
     cache key (a second compile, not the first program again) and gives the same numbers up to summation
     order."""
     from benchmarks.flops import equations
-    p = M.init_params(tiny_cfg(ds, view_prediction=False), 0)
-    obs, _ = observation(ds, [0])
+    p = params
+    obs, _ = observation(ds, [1])                  # one view, as test_perceive_one_and_three_views_same_shapes
     px = p.with_config(conv_impl_cpu="xla")
 
     def conv_ranks(params):

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation as Rot
 from gphys_jax import geometry as geo
 from gphys_jax import model as M
 
-from test_model import observation, tiny_cfg  # noqa: E402 (tests/gphys_jax is on sys.path under pytest)
+from test_model import _predict, observation, tiny_cfg  # noqa: E402 (tests/gphys_jax is on sys.path under pytest)
 
 
 @pytest.fixture(scope="module")
@@ -41,14 +41,14 @@ def test_push_along_x_is_its_own_push_frame(ds):
     st = M.perceive(pf, obs)
     c = np.asarray(st.pos[0, :2])
     along_x = np.array([c[0] - 0.06, c[1] + 0.01, c[0] + 0.03, c[1] + 0.01], np.float32)
-    dp_pf, dq_pf = M.predict(pf, st, along_x)
-    dp_w, dq_w = M.predict(world, st, along_x)
+    dp_pf, dq_pf = _predict(pf, st, along_x)
+    dp_w, dq_w = _predict(world, st, along_x)
     assert float(jnp.abs(dp_pf).max()) > 1e-3
     np.testing.assert_allclose(dp_pf, dp_w, atol=1e-5 * float(jnp.abs(dp_w).max()) + 1e-7)
     np.testing.assert_allclose(dq_pf, dq_w, atol=1e-5)
     along_y = np.array([c[0] + 0.01, c[1] - 0.06, c[0] + 0.01, c[1] + 0.03], np.float32)
-    d = float(jnp.abs(M.predict(pf, st, along_y)[0] - M.predict(world, st, along_y)[0]).max())
-    assert d > 0.05 * float(jnp.abs(M.predict(world, st, along_y)[0]).max())
+    d = float(jnp.abs(_predict(pf, st, along_y)[0] - _predict(world, st, along_y)[0]).max())
+    assert d > 0.05 * float(jnp.abs(_predict(world, st, along_y)[0]).max())
 
 
 def test_turned_crops_match_scipy_for_both_impls():
@@ -83,8 +83,8 @@ def test_push_frame_head_predicts_the_same_with_either_turn(ds):
     st = M.perceive(pf, obs)
     c = np.asarray(st.pos[0, :2])
     push = np.array([c[0] + 0.02, c[1] - 0.06, c[0] - 0.01, c[1] + 0.03], np.float32)   # not along an axis
-    dp_g, dq_g = M.predict(pf, st, push)
-    dp_m, dq_m = M.predict(pf.with_config(turn_impl="matmul"), st, push)
+    dp_g, dq_g = _predict(pf, st, push)
+    dp_m, dq_m = _predict(pf.with_config(turn_impl="matmul"), st, push)
     assert float(jnp.abs(dp_g).max()) > 1e-3
     np.testing.assert_allclose(dp_m, dp_g, atol=1e-4 * float(jnp.abs(dp_g).max()))
     np.testing.assert_allclose(dq_m, dq_g, atol=1e-5)
@@ -119,8 +119,8 @@ def test_2d_multiview_push_frame_is_equivariant_to_yaw(ds):
         p = M.init_params(tiny_cfg(ds, kind="2d-multiview", mv_push_frame=push_frame), 2)
         v = jax.tree.map(lambda x: 300.0 * x if x.ndim == 2 and x.shape[-1] == 7 else x, p.variables)
         p = M.Params(v, p.config)
-        dp1, dq1 = M.predict(p, M.perceive(p, obs), a.astype(np.float32))
-        dp2, dq2 = M.predict(p, M.perceive(p, obs2), a2)
+        dp1, dq1 = _predict(p, M.perceive(p, obs), a.astype(np.float32))
+        dp2, dq2 = _predict(p, M.perceive(p, obs2), a2)
         dp1, dq1, dp2, dq2 = (np.asarray(x)[:1] for x in (dp1, dq1, dp2, dq2))   # object 0: the turn's axis
         want_q = (Rz * Rot.from_quat(dq1[:, [1, 2, 3, 0]]) * Rz.inv()).as_quat()
         got_q = dq2[:, [1, 2, 3, 0]]
