@@ -38,13 +38,16 @@ def tiny_config(data, **over):
 
 @pytest.fixture(scope="module")
 def trained(data):
-    """One compiled step, trained on tiny's training split; records every loss."""
+    """One compiled step, trained on tiny's training split; records every loss. On experiments.train's mesh
+    (`make_mesh`: every device, one here), so the step is the program `experiments.train.train` compiles for
+    the tiny config: the session's compilation cache gives it to later runs of the CLI and of `train`."""
     cfg = tiny_config(data)
     mcfg, tcfg = T.build_model_config(cfg), T.build_train_config(cfg)
-    state = TL.create_train_state(mcfg, tcfg, 0)
-    step = TL.make_train_step(tcfg)
+    mesh = T.make_mesh(cfg)
+    state = TL.create_train_state(mcfg, tcfg, 0, mesh=mesh)
+    step = TL.make_train_step(tcfg, mesh)
     ds = Dataset(data, "train")
-    it = TL.device_prefetch(ds.batches(2, 2, rng_seed=0, with_view=True), 2)
+    it = TL.device_prefetch(ds.batches(2, 2, rng_seed=0, with_view=True), 2, mesh=mesh)
     first = next(it)
     t0 = time.time()
     state, m = step(state, first)
@@ -148,9 +151,12 @@ def test_unroll_trains_on_teacher_forced_pushes(trained):
     from gphys_jax import model as ML
     ds, params = trained["ds"], trained["state"].params
     b = TL.model_batch(ds.make_batch(np.arange(len(ds)), 2, np.random.default_rng(0), with_view=True, unroll=2))
-    plain = {k: v for k, v in b.items() if not k.startswith("unroll_")}
-    p_u, _ = jax.jit(lambda b: ML.model_losses(params, b, train=False))(b)
-    p_0, _ = jax.jit(lambda b: ML.model_losses(params, b, train=False))(plain)
+
+    @jax.jit
+    def losses(b):   # one program: with the unroll keys and without them (the plain batch's)
+        plain = {k: v for k, v in b.items() if not k.startswith("unroll_")}
+        return ML.model_losses(params, b, train=False)[0], ML.model_losses(params, plain, train=False)[0]
+    p_u, p_0 = losses(b)
     np.testing.assert_allclose(p_u["motion_first"], p_0["motion"], rtol=1e-5)
     assert np.isfinite(p_u["motion"]) and abs(float(p_u["motion"]) - float(p_0["motion"])) > 1e-6
     # the CLI's config takes it; a value beyond the data's push steps is a clear error
