@@ -67,7 +67,7 @@ def test_no_parameter_depends_on_the_number_of_objects(ds, kind):
 
 @pytest.mark.parametrize("kind", ("ours", "xyz", "2d-multiview"))
 def test_two_objects_padded_to_four_predict_the_same(ds, kind):
-    p2 = _loud(M.init_params(tiny_cfg(ds, kind=kind, num_objects=2, dyn_hidden=32), 0))
+    p2 = _loud(M.init_params(tiny_cfg(ds, kind=kind, num_objects=2), 0))   # test_model's config: one init/perceive program
     p4 = p2.with_config(num_objects=4)
     obs, a = observation(ds, [0, 2])
     obs4 = _pad(obs, 4)
