@@ -46,9 +46,11 @@ def _time(fn, repeats):
     return statistics.median(ts), ts
 
 
-def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dtype="float32", impl=None):
-    """(params, state, rollout, perceive seconds) of a fresh learned model; `impl`: ModelConfig's
-    implementation switches ({field: value}, `impl_flags.model_fields`)."""
+def model_config(kind, small, dyn_strides=None, compute_dtype="float32", compose_dtype="float32", impl=None,
+                 world=False):
+    """The ModelConfig of a timed learned model: paper_2obj's for 'ours' (its push-frame head), the small
+    test config with `small`; `impl`: ModelConfig's implementation switches ({field: value},
+    `impl_flags.model_fields`); `world`: the paper's world-frame head (`dyn_push_frame=False`)."""
     from gphys_jax import geometry as geo
     from gphys_jax import model as M
     kw = dict(kind=kind, num_objects=2, view_prediction=False, compute_dtype=compute_dtype,
@@ -64,7 +66,16 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dty
         from experiments.train import build_model_config
         pc = build_model_config(load_config_file(PAPER_CONFIG)[0])
         kw = {**{f.name: getattr(pc, f.name) for f in dataclasses.fields(pc)}, **kw}
-    cfg = M.ModelConfig(**kw)
+    if world:
+        kw.update(dyn_push_frame=False)
+    return M.ModelConfig(**kw)
+
+
+def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dtype="float32", impl=None,
+             world=False):
+    """(params, state, rollout, perceive seconds) of a fresh learned model of `model_config`'s arguments."""
+    from gphys_jax import model as M
+    cfg = model_config(kind, small, dyn_strides, compute_dtype, compose_dtype, impl, world)
     params = M.init_params(cfg, 0)   # an int seed: the RBG PRNG (XLA CPU compiles threefry inits slowly)
     H, W = cfg.image_hw
     rng = np.random.default_rng(0)
@@ -102,7 +113,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
                          "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
-                         "model.compute_dtype='bfloat16', N=1024 only), xyz, analytic")
+                         "model.compute_dtype='bfloat16', N=1024 only), each of the four with '_world' "
+                         "appended (the paper's world-frame head, model.dyn_push_frame=False, N=1024 only: "
+                         "what the push frame costs, on the same machine), xyz, analytic")
     return ap
 
 
@@ -120,16 +133,17 @@ def main():
     learned = {"xyz": ("xyz", None, "float32"), "ours_s2_bf16": ("ours", (2, 2, 2, 1), "bfloat16"),
                "ours_bf16": ("ours", None, "bfloat16"), "ours_s2": ("ours", (2, 2, 2, 1), "float32"),
                "ours": ("ours", None, "float32")}
+    learned.update({f"{n}_world": v + (True,) for n, v in learned.items() if n.startswith("ours")})
     known = {*learned, "analytic"}
     if want - known:
         ap.error(f"--models: unknown {sorted(want - known)}; choose from {', '.join(sorted(known))}")
     models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs)
               ] if "analytic" in want else []
     if not args.no_learned:
-        for name, (kind, strides, dtype) in learned.items():
+        for name, (kind, strides, dtype, *world) in learned.items():
             if name not in want:
                 continue
-            p, st, ro, tp = _learned(kind, args.small, strides, dtype, args.compose_dtype, impl)
+            p, st, ro, tp = _learned(kind, args.small, strides, dtype, args.compose_dtype, impl, world=bool(world))
             hs = (1,) if (args.small and kind == "ours") else Hs
             models.append((name, p, st, ro, tp, hs))
     models = models[::-1]   # learned models first: under a time limit their rows matter most

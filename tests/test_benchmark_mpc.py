@@ -29,3 +29,20 @@ def test_bench_mpc_rolls_out_with_warped_crops():
     chained = mpc.rollout_from_predict(M.predict)(params, state, acts)
     np.testing.assert_allclose(ours["pos"][0], chained["pos"][0], atol=1e-5)   # the first push: same crops
     assert float(jnp.abs(ours["pos"][1:] - chained["pos"][1:]).max()) > 1e-5
+
+
+def test_bench_mpc_times_both_frames_of_the_paper_model():
+    """'ours' is paper_2obj's push-frame model; '<name>_world' the same with the paper's world-frame head,
+    all else equal, so one run on one machine prices the push frame; an unknown name is refused."""
+    import dataclasses
+    import pytest
+    pf = bench_mpc.model_config("ours", False, (2, 2, 2, 1), "bfloat16")
+    world = bench_mpc.model_config("ours", False, (2, 2, 2, 1), "bfloat16", world=True)
+    assert pf.dyn_push_frame and not world.dyn_push_frame
+    assert dataclasses.replace(world, dyn_push_frame=True) == pf
+    assert pf.dyn_strides == (2, 2, 2, 1) and pf.compute_dtype == "bfloat16" and pf.num_objects == 2
+    with pytest.raises(SystemExit):
+        import sys
+        from unittest import mock
+        with mock.patch.object(sys, "argv", ["bench_mpc", "--models", "ours_world_s2"]):
+            bench_mpc.main()
