@@ -70,3 +70,19 @@ def test_a_benchmark_stage_end_to_end(device):
     with tarfile.open(out / "repro.tgz") as t:
         assert "./bench/bench_geometry_small.json" in t.getnames()
     assert "stub" in (out / "gpu.txt").read_text() and (work / "bench" / "bench_geometry_small.done").exists()
+
+
+def test_eval_beside_control_runs_every_stage_then_report(device):
+    """eval2_control2: control2 then control2_keep (in that order) beside eval2, report last, each given ARGS."""
+    env, tmp = device
+    calls = tmp / "calls"
+    (tmp / "bin" / "python3").write_text(
+        "#!/bin/sh\n[ \"$1\" = -m ] && [ \"$2\" = pip ] && exit 0\n"
+        f"[ \"$1\" = -m ] && [ \"$2\" = experiments.reproduce ] && {{ echo \"$*\" >> {calls}; exit 0; }}\n"
+        f"exec {sys.executable} \"$@\"\n")
+    p = _run(env, "eval2_control2", "--", "--models", "ours,xyz")
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    stages = [re.search(r"--stages (\S+)", line).group(1) for line in calls.read_text().splitlines()]
+    assert sorted(stages[:3]) == ["control2", "control2_keep", "eval2"] and stages[3:] == ["report"]
+    assert stages.index("control2") < stages.index("control2_keep")
+    assert all("--models ours,xyz" in line for line in calls.read_text().splitlines())

@@ -20,6 +20,8 @@
 #       `reproduce --out $WORK --stages NAME ARGS` (ARGS: --sizes, --models, --scale).
 #   tables1, tables2   the tables for 1 / 2 objects: data1n / data2, train1 / train2, then control1 / control2
 #       beside eval1 / eval2 (tables2: then control_mjx), then report; ARGS go to every reproduce call.
+#   eval1_control1, eval2_control2   trained models' tables: control1 then control1_far (control2 then
+#       control2_keep) in the background beside eval1 (eval2), then report.
 #   data_small         a small paper_1obj set (SMALL_N trajectories, default 48) in $WORK/data/small_1obj, which
 #       bench_train and bench_loader read when it is there (loader-fed rows: the GPU-busy fraction; another set:
 #       `-- --data /tmp/repro/data/paper_1obj`, the default WORK, after data1).
@@ -62,13 +64,13 @@ D=$WORK/data/small_1obj
 REPRO_STAGES=" $(python3 -c 'from experiments.reproduce import STAGES; print(*STAGES)') " || exit 1
 prog() {   # the program a stage runs, to refuse ARGS meant for two programs
   case " $BENCHES " in *" $1 "*) echo "$1"; return;; esac
-  case "$1" in tables1|tables2|repro:*) echo reproduce;; data_small) echo -;; ceiling|head_stride|grad_balance) echo "$1";;
+  case "$1" in tables1|tables2|eval1_control1|eval2_control2|repro:*) echo reproduce;; data_small) echo -;; ceiling|head_stride|grad_balance) echo "$1";;
     *) case "$REPRO_STAGES" in *" $1 "*) echo reproduce;; *) echo "?";; esac;; esac
 }
 progs=""
 for s in "${STAGES_IN[@]}"; do
   p=$(prog "$s")
-  [ "$p" = "?" ] && { echo "run.sh: unknown stage '$s'; stages:$REPRO_STAGES tables1 tables2 data_small $BENCHES ceiling head_stride grad_balance" >&2; exit 2; }
+  [ "$p" = "?" ] && { echo "run.sh: unknown stage '$s'; stages:$REPRO_STAGES tables1 tables2 eval1_control1 eval2_control2 data_small $BENCHES ceiling head_stride grad_balance" >&2; exit 2; }
   [ "$p" = "-" ] || case " $progs " in *" $p "*) ;; *) progs="$progs $p";; esac
 done
 if [ ${#ARGS[@]} -gt 0 ] && [ $(wc -w <<< "$progs") -gt 1 ]; then
@@ -97,6 +99,17 @@ tables() {  # tables N: the tables for N objects, control beside eval (waited fo
   timeout "$l" $R --stages control$n "${ARGS[@]}" > "$WORK/logs/control$n.out" 2>&1 & local c=$!
   repro eval$n; wait $c; echo "== reproduce control$n rc $?"; tail -30 "$WORK/logs/control$n.out"
   [ "$n" = 2 ] && repro control_mjx
+  repro report
+}
+
+beside() {  # beside N CONTROL...: the control stages one after another in the background, beside evalN; then report
+  local n=$1 c; shift
+  ( for c in "$@"; do
+      local l; l=$(limit); [ "$l" -lt 20 ] && { echo "== $c: skipped, $l s left"; continue; }
+      echo "== reproduce $c (limit $l s)"; timeout "$l" $R --stages "$c" "${ARGS[@]}" 2>&1 | tail -"${TAILN:-40}"
+      echo "== reproduce $c rc $?"
+    done ) > "$WORK/logs/beside$n.out" 2>&1 & local pid=$!
+  repro eval$n; wait $pid; cat "$WORK/logs/beside$n.out"
   repro report
 }
 
@@ -163,6 +176,8 @@ for s in "${STAGES_IN[@]}"; do
   case $s in
     tables1) tables 1;;
     tables2) tables 2;;
+    eval1_control1) beside 1 control1 control1_far;;
+    eval2_control2) beside 2 control2 control2_keep;;
     data_small) bench_run data_small 60 python3 -m envs.generate --config envs/configs/paper_1obj.py --out "$D" \
                   --workers 16 --config.n_trajectories="${SMALL_N:-48}" --quiet;;
     ceiling) ceiling;;
