@@ -28,7 +28,8 @@ every run after that many seconds with its best checkpoint (final_metrics.json r
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
 (trajectories), seeds, frames, precisions, steps, eval_every, patience, chunk_s, leave_at, train_s, batch, episodes,
-eval_parallel / control_parallel (evaluations / control processes at once on the GPU); --sizes may be
+eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations (0: Table 4
+without its 3-view and true-state rows of ours); --sizes may be
 given more than once (later values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls), l2=1 (squared translation loss, every model), mask_input=1,
 head_s2=1 (stride-2 first head conv), bf16=1; augment=1 (quarter-turn augmentation, every model). --scale smoke runs the stages at toy sizes on a CPU.
 Results and what they mean: docs/RESULTS.md; device calls: scripts/device/.
@@ -61,14 +62,14 @@ BF16_KINDS = ("ours",)
 SCALES = {
     "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
                   batch=8, steps=40000,
-                  eval_every=1000, patience=5, seeds=2, frames=2, precisions=1, episodes=50, control_shards=6,
+                  eval_every=1000, patience=5, seeds=2, frames=2, precisions=1, episodes=50, control_shards=6, ablations=1,
                   eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, leave_at=0,
                   batch=2, steps=60,
-                  eval_every=20, patience=2, seeds=1, frames=1, precisions=1, episodes=3, control_shards=2,
+                  eval_every=20, patience=2, seeds=1, frames=1, precisions=1, episodes=3, control_shards=2, ablations=1,
                   eval_parallel=2, control_parallel=2, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
@@ -370,6 +371,9 @@ CONTROL_ROWS = {"ours": ("ours", [REPORT_DISTS]), "ours_3v": ("ours", ["--config
                 "mjx": ("mjx", [])}
 
 
+ABLATION_ROWS = ("ours_3v", "ours_gt")   # Table 4's ablation rows, which `--sizes ablations=0` leaves out
+
+
 def _control_dir(out: str, n_obj: int, setting: str, row: str) -> str:
     """control/<n>obj[_<setting>]_<row>: one Table 4 row's merged results (and its shards)."""
     return os.path.join(out, "control", f"{n_obj}obj_{setting + '_' if setting else ''}{row}")
@@ -391,6 +395,8 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
     (control_table). `setting`: a SETTINGS name (a harder task)."""
     from experiments.control import merge_results
     jobs, parts = [], []
+    if not int(sc.get("ablations", 1)):   # ablations=0: only the models' own rows (ours from perception, xyz)
+        kinds = tuple(k for k in kinds if k not in ABLATION_ROWS)
     for n_obj in n_objs:
         for kind in kinds:
             d = _control_dir(out, n_obj, setting, kind)

@@ -107,3 +107,28 @@ def test_control_run_resumes_a_killed_shard(tmp_path, monkeypatch):
     json.dump(dict(part, complete=False), open(os.path.join(out, "results.json"), "w"))
     control.run(cfg, out, "runs/other", progress=False)
     assert calls == [0, 1, 2, 3]
+
+
+def test_control_without_ablations_runs_only_the_models_own_rows(tmp_path, monkeypatch):
+    """`--sizes ablations=0`: Table 4's stages leave out ours' 3-view and true-state rows, in every setting;
+    by default they run."""
+    out = tmp_path / "repro"
+    for v in ("ours", "xyz"):
+        (out / "runs" / f"2obj_{v}_s0").mkdir(parents=True)
+        (out / "runs" / f"2obj_{v}_s0" / "final_metrics.json").write_text("{}")
+    jobs = []
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
+    monkeypatch.setattr(reproduce, "control_table", lambda *a: None)
+
+    def rows(stage, **sizes):
+        jobs.clear()
+        sc = dict(reproduce.SCALES["paper"], **sizes)
+        try:
+            reproduce.STAGES[stage](str(out), sc)
+        except FileNotFoundError:   # merging the shards no job wrote
+            pass
+        return sorted({os.path.basename(log).rsplit("_", 1)[0] for _, log in jobs})
+
+    assert rows("control2") == ["control_2obj_ours", "control_2obj_ours_3v", "control_2obj_ours_gt", "control_2obj_xyz"]
+    assert rows("control2", ablations=0) == ["control_2obj_ours", "control_2obj_xyz"]
+    assert rows("control2_keep", ablations=0) == ["control_2obj_keep_ours", "control_2obj_keep_xyz"]
