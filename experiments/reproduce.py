@@ -129,23 +129,24 @@ def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True, paralle
     when their compile is done (`experiments.train.FIRST_STEP`); each command then starts only once the
     one started before it has printed it in its log (or ended, or `stagger_s` passed), so no two compile
     at once, and a command whose program an earlier one compiled (another seed) loads it from the
-    persistent cache instead of compiling it again. `retry`: a command that failed runs once more, alone,
-    after all the others ended (one that lost the card to its neighbours, e.g. GPU memory, then has it
-    to itself; commands that resume, as control shards do, keep what they finished).
+    persistent cache instead of compiling it again. `retry`: the commands that failed run once more after
+    all the others ended, a quarter as many at a time (at least one): those that lost the card to their
+    neighbours, e.g. GPU memory, then share it with few (commands that resume, as control shards do, keep
+    what they finished).
     """
+    env = dict(os.environ)
+    if gpu_share:   # a lone command too: another stage may share the card (run.sh's control beside eval)
+        env.update(XLA_PYTHON_CLIENT_PREALLOCATE="false")
     if len(jobs) <= 1:
         for cmd, log in jobs:
             try:
-                _run(cmd, log)
+                _run(cmd, log, env=env)
             except RuntimeError:
                 if not retry:
                     raise
                 print("  failed; once more", flush=True)
-                _run(cmd, log)
+                _run(cmd, log, env=env)
         return
-    env = dict(os.environ)
-    if gpu_share:
-        env.update(XLA_PYTHON_CLIENT_PREALLOCATE="false")
     t = time.time()
     pending, running, failed, n = list(jobs), [], [], len(jobs)
 
@@ -178,21 +179,21 @@ def _run_many(jobs: list[tuple[list[str], str]], gpu_share: bool = True, paralle
                          or time.time() - w["t0"] > stagger_s)
         return w["done"]
 
-    last = None
-    while pending or running:
-        reap()
-        while pending and (not parallel or len(running) < parallel) and (last is None or compiled(last)):
-            last = start(*pending.pop(0))
-        if pending or running:
-            time.sleep(0.5)
+    def run_all(limit):   # every pending command, at most `limit` at a time (0: all)
+        last = None
+        while pending or running:
+            reap()
+            while pending and (not limit or len(running) < limit) and (last is None or compiled(last)):
+                last = start(*pending.pop(0))
+            if pending or running:
+                time.sleep(0.5)
+
+    run_all(parallel)
     if failed and retry:
-        again, failed[:] = [(cmd, log) for cmd, log, _ in failed], []
-        print(f"  {len(again)} of {n} failed; each once more, alone", flush=True)
-        for cmd, log in again:
-            try:
-                _run(cmd, log, env=env)
-            except RuntimeError as e:
-                failed.append((cmd, log, str(e)[-2000:]))
+        k = max(1, (parallel or n) // 4)
+        print(f"  {len(failed)} of {n} failed; each once more, {k} at a time", flush=True)
+        pending[:], failed[:] = [(cmd, log) for cmd, log, _ in failed], []
+        run_all(k)
     if failed:
         raise RuntimeError(f"{len(failed)} of {n} parallel commands failed:\n" + "\n".join(f[2] for f in failed))
 

@@ -52,7 +52,26 @@ FLAKY = ("import os, sys, time; d = sys.argv[1]; open(f'{d}/flaky.tries', 'a').w
          "f = f'{d}/flaky.flag'; ok = os.path.exists(f); open(f, 'w').close(); raise SystemExit(0 if ok else 4)")
 
 
-def test_run_many_retries_a_failed_job_once_alone_after_the_others(tmp_path):
+# fails on its first run (records that run's start and end), then runs as JOB does
+FAIL_ONCE = ("import os, sys, time; d, name = sys.argv[1], sys.argv[2]; f = f'{d}/{name}.failed'; "
+             "first = not os.path.exists(f); open(f, 'a').close(); "
+             "open(f'{d}/{name}.start', 'w').write(repr(time.time())); time.sleep(0.6); "
+             "open(f'{d}/{name}.end', 'w').write(repr(time.time())); raise SystemExit(5 if first else 0)")
+
+
+def test_run_many_retries_the_failed_jobs_a_quarter_as_many_at_a_time(tmp_path):
+    """Eight jobs at once that all fail once (as shards that ran the card out of memory do): each is tried
+    twice, the retries 2 at a time (8 // 4), and the stage then succeeds."""
+    jobs = [([sys.executable, "-c", FAIL_ONCE, str(tmp_path), f"j{i}"], str(tmp_path / "logs" / f"j{i}.log"))
+            for i in range(8)]
+    reproduce._run_many(jobs, parallel=8, retry=True)
+    start, end = _times(tmp_path, 8, "start"), _times(tmp_path, 8, "end")   # the retries' times
+    overlap = max(sum(s2 <= s < e2 for s2, e2 in zip(start, end)) for s in start)
+    assert overlap == 2
+    assert all(open(tmp_path / "logs" / f"j{i}.log").read().count("$ ") == 2 for i in range(8))
+
+
+def test_run_many_retries_a_failed_job_once_after_the_others(tmp_path):
     flaky = ([sys.executable, "-c", FLAKY, str(tmp_path)], str(tmp_path / "logs" / "flaky.log"))
     reproduce._run_many([flaky] + _jobs(tmp_path, 2, end_s=0.8), parallel=3, retry=True)
     tries = [float(t) for t in open(tmp_path / "flaky.tries").read().split()]
