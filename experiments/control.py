@@ -877,9 +877,12 @@ def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dic
         os.makedirs(video_dir, exist_ok=True)
         base = os.path.join(video_dir, f"{model.name}_ep{ep:03d}")
         imageio.mimsave(base + ".gif", frames, duration=durations, loop=0)   # pillow's writer: ms
+        # a success names the 5-cm episode the tables count, then where the run past it (report_dists) ended
+        what = (f"success within {thresh * 100:g} cm after {k} pushes ({out['final_dist'] * 100:.1f} cm); "
+                f"{final * 100:.1f} cm after {len(steps)}" if success else
+                f"failure ({final * 100:.1f} cm, {len(steps)} pushes)")
         _overhead_png(base + "_paths.png", np.stack(path), goals, thresh, scene.object_rgba,
-                      f"{model.label}, episode {ep}: {'success' if success else 'failure'} "
-                      f"({final * 100:.1f} cm, {len(steps)} pushes)", names=scene.object_names,
+                      f"{model.label}, episode {ep}: {what}", names=scene.object_names,
                       perceived=[r["centre"] for r in det_records] if tracker is not None else None)
         out["video"] = os.path.relpath(base + ".gif", os.path.dirname(video_dir))
         out["paths_png"] = os.path.relpath(base + "_paths.png", os.path.dirname(video_dir))
