@@ -905,6 +905,16 @@ def reached_within(d0: float, dists: list, thresholds) -> dict:
     return out
 
 
+def _failure_reasons(agg: dict) -> str:
+    """"tipped 7, left_workspace 2, short of the goals 5" of an aggregate: each physics check that ended a
+    failed episode (`envs.push.REJECT_REASONS`, or the loop's own), most first; the rest ran out of pushes
+    short of the goal distance. "-" without failures."""
+    rej = agg.get("rejections", {})
+    short = agg["episodes"] - agg["successes"] - sum(rej.values())
+    parts = [f"{r} {n}" for r, n in sorted(rej.items(), key=lambda kv: (-kv[1], kv[0]))]
+    return ", ".join(parts + ([f"short of the goals {short}"] if short else [])) or "-"
+
+
 def _aggregate(eps: list[dict]) -> dict:
     n = len(eps)
     k = sum(e["success"] for e in eps)
@@ -1004,7 +1014,8 @@ def write_table4(path: str, results: list[dict]) -> str:
                       f" ({a['episodes']})")
         lines.append(f"| success rate, {row} | " + " | ".join(cs) + " |")
     lines += ["", "| Setting | model | mean final dist (cm) | mean pushes | success within 2 / 3 / 5 cm | "
-              "plan s/step | perceive s/step | failures with a wrong detection |", "|---|---|---|---|---|---|---|---|"]
+              "plan s/step | perceive s/step | failures with a wrong detection | failures by reason |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         for m in models:
             a = cells.get((row, m))
@@ -1014,7 +1025,7 @@ def write_table4(path: str, results: list[dict]) -> str:
                 at = a.get("success_at", {})
                 sa = " / ".join(f"{at[k]['rate']:.2f}" if k in at else "-" for k in ("2 cm", "3 cm", "5 cm"))
                 lines.append(f"| {row} | {m} | {a['mean_final_dist'] * 100:.1f} | {a['mean_steps']:.1f} | {sa} | "
-                             f"{a['plan_s_median']:.3f} | {a['perceive_s_median']:.4f} | {fd} |")
+                             f"{a['plan_s_median']:.3f} | {a['perceive_s_median']:.4f} | {fd} | {_failure_reasons(a)} |")
     pairs = []
     for row in rows:
         ms = [m for m in models if (row, m) in eps_of]

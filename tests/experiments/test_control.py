@@ -700,3 +700,15 @@ def test_kept_object_setting_goals_and_the_farthest_object_rule(tmp_path):
         cli.parse_args(["--config", "experiments/configs/control_2obj.py", "--config.success_rule=sum"])
     with pytest.raises(cli.ConfigError, match="still_objects"):
         cli.parse_args(["--config", "experiments/configs/control_1obj.py", "--config.still_objects=1"])
+
+
+def test_table4_counts_each_failure_by_what_ended_it():
+    """The detail table's last column: each check that ended a failed episode, most first, and the failures
+    that ran out of pushes short of the goals; a row without failures shows '-'."""
+    def ep(i, success, failure=None):
+        return dict(episode=i, success=success, failure=failure, final_dist=0.01, steps=2, plan_s=[0.01],
+                    perceive_s=[])
+    eps = [ep(0, True), ep(1, False, "tipped"), ep(2, False, "tipped"), ep(3, False), ep(4, False, "left_workspace")]
+    agg = control._aggregate(eps)
+    assert control._failure_reasons(agg) == "tipped 2, left_workspace 1, short of the goals 1"
+    assert control._failure_reasons(control._aggregate(eps[:1])) == "-"
