@@ -325,9 +325,11 @@ def _bowl(p):
     pieces = []
     # foot: the solid below the floor, a frustum from radius rf at z=0 to r_out(b) at z=b
     # (a 4-vertex base: MuJoCo keeps <= 4 plane contacts per pair, so a round base would wobble as the
-    # chosen contact set switches; the square's corners lie on the foot circle)
+    # chosen contact set switches). The square's sides touch the foot circle: with its corners on the
+    # circle the support across a side is rf / sqrt(2), and the narrow-footed bowls tip under most pushes
+    # at the push height (`studies.tipping`), which the generator then rejects
     ring = _ellipse(1.0, 1.0, 24)
-    square = _ellipse(1.0, 1.0, 4)
+    square = _ellipse(1.0, 1.0, 4) * np.sqrt(2.0)
     pieces.append(_hull(np.concatenate([np.c_[rf * square, np.zeros(4)],
                                         np.c_[float(r_out(b)) * ring, np.full(24, b)]])))
     zb = np.linspace(b, H, BOWL_BANDS + 1)
