@@ -45,7 +45,7 @@ positive volume) that together approximate the visual volume (pieces may overlap
   ``MUG_HANDLE_SEGMENTS`` = 5 handle pieces (hulls of consecutive tube cross-sections) = 18 pieces;
   the cavity stays open, so objects and the pusher can enter it.
 * bowl: ``BOWL_SECTORS`` = 10 sectors x ``BOWL_BANDS`` = 2 bands of convex wall slabs + the foot
-  (a square base inscribed in the foot circle rising to the round floor) = 21 pieces.
+  (a square base whose sides touch the foot circle, rising to the round floor) = 21 pieces.
 
 The piece counts stay <= 21 so MuJoCo's narrow phase stays cheap.
 
