@@ -15,8 +15,9 @@
 #   T=590 bash scripts/device/run.sh bench_torch            # JAX against PyTorch eager and torch.compile, same weights
 #
 # Stages:
-#   a stage of experiments.reproduce (data1, data1n, data2, train1, train2, eval1, eval2, control1, control2,
-#       control_mjx, tables, report, bench, bench_enc, bench_sim; `python -m experiments.reproduce --help`):
+#   a stage of experiments.reproduce (data1, data1n, data2, data_many, train1, train2, eval1, eval2, control1,
+#       control1_far, control2, control2_keep, control_mjx, tables, report, bench, bench_enc, bench_sim;
+#       `python -m experiments.reproduce --help`):
 #       `reproduce --out $WORK --stages NAME ARGS` (ARGS: --sizes, --models, --scale).
 #   tables1, tables2   the tables for 1 / 2 objects: data1n / data2, train1 / train2, then control1 / control2
 #       beside eval1 / eval2 (tables2: then control_mjx), then report; ARGS go to every reproduce call.
