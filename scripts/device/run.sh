@@ -105,11 +105,7 @@ tables() {  # tables N: the tables for N objects, control beside eval (waited fo
 
 beside() {  # beside N CONTROL...: the control stages one after another in the background, beside evalN; then report
   local n=$1 c; shift
-  ( for c in "$@"; do
-      local l; l=$(limit); [ "$l" -lt 20 ] && { echo "== $c: skipped, $l s left"; continue; }
-      echo "== reproduce $c (limit $l s)"; timeout "$l" $R --stages "$c" "${ARGS[@]}" 2>&1 | tail -"${TAILN:-40}"
-      echo "== reproduce $c rc $?"
-    done ) > "$WORK/logs/beside$n.out" 2>&1 & local pid=$!
+  ( for c in "$@"; do repro "$c"; done ) > "$WORK/logs/beside$n.out" 2>&1 & local pid=$!
   repro eval$n; wait $pid; cat "$WORK/logs/beside$n.out"
   repro report
 }
