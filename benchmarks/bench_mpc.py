@@ -133,17 +133,19 @@ def main():
     learned = {"xyz": ("xyz", None, "float32"), "ours_s2_bf16": ("ours", (2, 2, 2, 1), "bfloat16"),
                "ours_bf16": ("ours", None, "bfloat16"), "ours_s2": ("ours", (2, 2, 2, 1), "float32"),
                "ours": ("ours", None, "float32")}
-    learned.update({f"{n}_world": v + (True,) for n, v in learned.items() if n.startswith("ours")})
+    # and the world-frame flag: every ours variant again as '<name>_world', the paper's head
+    learned = {**{n: v + (False,) for n, v in learned.items()},
+               **{f"{n}_world": v + (True,) for n, v in learned.items() if n.startswith("ours")}}
     known = {*learned, "analytic"}
     if want - known:
         ap.error(f"--models: unknown {sorted(want - known)}; choose from {', '.join(sorted(known))}")
     models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs)
               ] if "analytic" in want else []
     if not args.no_learned:
-        for name, (kind, strides, dtype, *world) in learned.items():
+        for name, (kind, strides, dtype, world) in learned.items():
             if name not in want:
                 continue
-            p, st, ro, tp = _learned(kind, args.small, strides, dtype, args.compose_dtype, impl, world=bool(world))
+            p, st, ro, tp = _learned(kind, args.small, strides, dtype, args.compose_dtype, impl, world=world)
             hs = (1,) if (args.small and kind == "ours") else Hs
             models.append((name, p, st, ro, tp, hs))
     models = models[::-1]   # learned models first: under a time limit their rows matter most

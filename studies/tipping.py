@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import functools
 import multiprocessing as mp
 
 import numpy as np
@@ -29,15 +30,20 @@ from experiments.control import wilson_interval as wilson
 CONFIG = "envs/configs/paper_1obj.py"
 
 
+@functools.lru_cache(maxsize=1)
+def _setup():
+    """(generator config, its rod scene config, push config): read once per worker process."""
+    cfg = load_config_file(CONFIG)[0]
+    return cfg, P.scene_config_from(cfg, "rod"), P.push_config_from(cfg)
+
+
 def one_push(args) -> str:
     """The outcome ('ok' or a Rejected reason) of one random push on a scene holding only `name`."""
     name, i_obj, k = args
-    cfg = load_config_file(CONFIG)[0]
+    cfg, base, pcfg = _setup()
     rng = np.random.default_rng((7, i_obj, k))
-    sc = dataclasses.replace(P.scene_config_from(cfg, "rod"), n_objects=1, object_names=(name,))
-    scene = S.build_scene(sc, rng)
+    scene = S.build_scene(dataclasses.replace(base, n_objects=1, object_names=(name,)), rng)
     scene.settle(float(cfg.settle_s))
-    pcfg = P.push_config_from(cfg)
     try:
         P.execute_push(scene, P.sample_action(scene, rng, 0, pcfg), pcfg, target=0)
     except P.Rejected as e:
