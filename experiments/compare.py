@@ -2,6 +2,7 @@
 
     python -m experiments.compare RUN_A/eval_gt/errors.npz RUN_B/eval_gt/errors.npz [--out cmp.md]
     python -m experiments.compare RUN/eval_gt/errors.npz            # one run: no skip (+ background) vs skip
+    python -m experiments.compare A_s0/errors.npz,A_s1/errors.npz B_s0/errors.npz,B_s1/errors.npz   # seed means
 
 Two models judged on one test set share its examples, so their difference is measured far more
 tightly than the two means' intervals suggest. For every metric both files hold (single-step
@@ -11,7 +12,8 @@ bootstrap over test trajectories (examples of one trajectory are resampled toget
 scene), and the fraction of trajectories where B is better; where the test scenes hold several
 objects, also for the pushed object and the other objects apart. With one file it compares the run's
 no-skip rollout, and its skip rollout with the rollout background where evaluated (B), against its
-skip rollout (A).
+skip rollout (A). A comma-separated list of files is one model trained with several seeds: each
+example's error is averaged over them (`seed_mean`) before the comparison.
 
 The examples must match: same test set, number of views, and example order (the evaluation seed
 picks the views; `experiments.evaluate` uses the config's seed), else an error says which key
@@ -120,11 +122,19 @@ def _same_pushes(A: dict, B: dict, label: str) -> bool:
         and np.array_equal(A[k.replace("|dp_true", "|traj")], B[k.replace("|dp_true", "|traj")]) for k in keys)
 
 
-def compare(path_a: str, path_b: str | None = None, notes: list | None = None) -> list[dict]:
+def _load_any(path) -> dict:
+    """One errors.npz (a path), or the seed mean of several (a list, or a comma-separated string)."""
+    paths = path.split(",") if isinstance(path, str) else list(path)
+    return load(paths[0]) if len(paths) == 1 else seed_mean(paths)
+
+
+def compare(path_a, path_b=None, notes: list | None = None) -> list[dict]:
     """Rows of paired comparisons (see the module docstring) -> list of dict(metric, **`paired`).
-    `notes` (a list), if given, gets one line per test split judged the same by its pushes, not its path."""
-    A = load(path_a)
-    B = load(path_b) if path_b else None
+    path_a, path_b: an errors.npz path, or several (a list or a comma-separated string: one model's
+    seeds, averaged per example by `seed_mean`). `notes` (a list), if given, gets one line per test
+    split judged the same by its pushes, not its path."""
+    A = _load_any(path_a)
+    B = _load_any(path_b) if path_b else None
     if B is not None:
         for k in A:
             if k.startswith("path|") and k in B and str(A[k]) != str(B[k]):
@@ -162,8 +172,7 @@ def seed_mean(paths: list[str]) -> dict:
 def compare_groups(paths_a: list[str], paths_b: list[str]) -> list[dict]:
     """`compare` for two models with several training seeds each: each model's per-example errors are
     averaged over its seeds (`seed_mean`), then compared paired, trajectories resampled."""
-    A, B = seed_mean(paths_a), seed_mean(paths_b)
-    return [dict(metric=m, **paired(a, b, t)) for m, a, b, t in _rows(A, B)]
+    return compare(list(paths_a), list(paths_b))
 
 
 def _table(rows, name_a: str, name_b: str) -> str:
@@ -178,8 +187,9 @@ def _table(rows, name_a: str, name_b: str) -> str:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("a", help="errors.npz of run A (the reference)")
-    ap.add_argument("b", nargs="?", default=None, help="errors.npz of run B (omit: no skip vs skip of A)")
+    ap.add_argument("a", help="errors.npz of run A (the reference); comma-separated: A's seeds, averaged")
+    ap.add_argument("b", nargs="?", default=None,
+                    help="errors.npz of run B (omit: no skip vs skip of A); comma-separated: B's seeds")
     ap.add_argument("--out", default="", help="also write the Markdown table here")
     args = ap.parse_args(argv)
     notes = []

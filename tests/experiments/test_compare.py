@@ -100,3 +100,18 @@ def test_other_paths_with_the_same_pushes_are_one_test_set(tmp_path, capsys):
     _npz(tmp_path / "nodp.npz", np.ones(10), ms, ms, traj, data="/data/x_128")      # no dp_true: path decides
     with pytest.raises(ConfigError, match="evaluated on"):
         compare.compare(str(tmp_path / "a.npz"), str(tmp_path / "nodp.npz"))
+
+
+def test_comma_separated_files_are_seed_means(tmp_path):
+    """`compare A0,A1 B0,B1`: each model's per-example errors averaged over its seeds, then paired."""
+    traj = np.repeat(np.arange(5), 2)
+    ms = np.ones((5, 3))
+    for name, single in (("a0", 20.0), ("a1", 24.0), ("b0", 19.0), ("b1", 17.0)):
+        _npz(tmp_path / f"{name}.npz", np.full(10, single), ms, ms, traj)
+    a, b = f"{tmp_path}/a0.npz,{tmp_path}/a1.npz", f"{tmp_path}/b0.npz,{tmp_path}/b1.npz"
+    rows = {r["metric"]: r for r in compare.compare(a, b)}
+    r = rows["test 2v single step trans_mm"]
+    assert (r["mean_a"], r["mean_b"], r["diff"]) == pytest.approx((22.0, 18.0, -4.0))
+    assert {r["metric"]: r for r in compare.compare_groups(a.split(","), b.split(","))} == rows
+    compare.main([a, b, "--out", str(tmp_path / "c.md")])
+    assert "| test 2v single step trans_mm | 22.00 | 18.00 | -4.00 |" in (tmp_path / "c.md").read_text()

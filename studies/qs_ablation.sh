@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# A paired ablation at quickstart scale, on a CPU: does an option help the quickstart model?
+#
+#   bash studies/qs_ablation.sh OUT "SEEDS" NAME=ARGS NAME=ARGS ...
+#   bash studies/qs_ablation.sh runs/aug "0 1 2" base= aug=--config.train.augment=quarter_turns
+#
+# The quickstart data set (envs/configs/quickstart.py, generator seed 0) and a held-out set of 48 trajectories
+# (generator seed 1, every trajectory a test one: 240 single-step examples) under OUT; then, for every arm and
+# training seed, `experiments/configs/quickstart.py` trained for all its steps (no `max_seconds` cap, so a loaded
+# machine cannot shorten one arm) with the arm's ARGS (space-separated config overrides, given to training and
+# evaluation alike; empty for the reference), and evaluated on the held-out set (evaluation seed 0 for every run,
+# so all runs share their examples and views). Last, each arm against the first: `experiments.compare` of the
+# seed means (each example's error averaged over the seeds), trajectories resampled, into OUT/cmp_NAME.md.
+# Resumable: a finished run (final_metrics.json), evaluation (errors.npz) or data set is not redone. PY picks
+# the interpreter (default: .venv/bin/python if present, else python).
+set -euo pipefail
+[ $# -ge 3 ] || { echo "usage: bash studies/qs_ablation.sh OUT \"SEEDS\" NAME=ARGS NAME=ARGS ..." >&2; exit 2; }
+out=$1 seeds=$2; shift 2
+PY=${PY:-$( [ -x .venv/bin/python ] && echo .venv/bin/python || echo python )}
+cfg=experiments/configs/quickstart.py gen=envs/configs/quickstart.py
+mkdir -p "$out/logs"
+for a in "$@"; do [[ $a == *=* && ${a%%=*} =~ ^[A-Za-z0-9_]+$ ]] || { echo "error: arm '$a' is not NAME=ARGS" >&2; exit 2; }; done
+
+"$PY" -m envs.generate --config $gen --out "$out/data_qs" --workers 2 > "$out/logs/gen_train.log" 2>&1
+"$PY" -m envs.generate --config $gen --out "$out/data_test" --workers 2 --config.seed=1 \
+  --config.n_trajectories=48 --config.test_fraction=1.0 > "$out/logs/gen_test.log" 2>&1
+data=(--config.data.path="$out/data_qs" --config.data.auto_generate=False)
+
+for seed in $seeds; do for a in "$@"; do
+  name=${a%%=*} args=(${a#*=}) run=$out/${a%%=*}_s$seed
+  if [ ! -f "$run/final_metrics.json" ]; then
+    echo "train $name seed $seed"
+    "$PY" -m experiments.train --config $cfg --workdir "$run" "${data[@]}" --config.train.max_seconds=0 \
+      --config.seed=$seed "${args[@]}" > "$out/logs/train_${name}_s$seed.log" 2>&1
+  fi
+  if [ ! -f "$run/eval_test/errors.npz" ]; then
+    echo "evaluate $name seed $seed"
+    "$PY" -m experiments.evaluate --config $cfg "${data[@]}" --config.seed=0 "${args[@]}" --figures 0 \
+      --checkpoint "$run" --data "$out/data_test" --out "$run/eval_test" > "$out/logs/eval_${name}_s$seed.log" 2>&1
+  fi
+done; done
+
+ref=${1%%=*}; shift
+for a in "$@"; do
+  A="" B=""
+  for seed in $seeds; do A+=${A:+,}$out/${ref}_s$seed/eval_test/errors.npz; B+=${B:+,}$out/${a%%=*}_s$seed/eval_test/errors.npz; done
+  "$PY" -m experiments.compare "$A" "$B" --out "$out/cmp_${a%%=*}.md"
+done
