@@ -31,7 +31,8 @@ Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n
 eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations (0: Table 4
 without its 3-view and true-state rows of ours); --sizes may be
 given more than once (later values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls), l2=1 (squared translation loss, every model), mask_input=1,
-head_s2=1 (stride-2 first head conv), bf16=1; augment=1 (quarter-turn augmentation, every model). --scale smoke runs the stages at toy sizes on a CPU.
+head_s2=1 (stride-2 first head conv), bf16=1; augment=1 (quarter-turn augmentation, every model), rot_sin=1 (eq. 1's
+rotation term's square root, every model). --scale smoke runs the stages at toy sizes on a CPU.
 Results and what they mean: docs/RESULTS.md; device calls: scripts/device/.
 """
 from __future__ import annotations
@@ -63,14 +64,14 @@ SCALES = {
     "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
                   batch=8, steps=40000,
                   eval_every=1000, patience=5, seeds=2, frames=2, precisions=1, episodes=50, control_shards=6, ablations=1,
-                  eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
+                  eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, leave_at=0,
                   batch=2, steps=60,
                   eval_every=20, patience=2, seeds=1, frames=1, precisions=1, episodes=3, control_shards=2, ablations=1,
-                  eval_parallel=2, control_parallel=2, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0,
+                  eval_parallel=2, control_parallel=2, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=1, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
@@ -275,6 +276,8 @@ def _model_overrides(out: str, sc: dict, n_obj: int, kind: str, world: bool = Fa
         extra.append("--config.model.compute_dtype=bfloat16")
     if sc.get("augment"):      # augment=1: every batch turned by a random quarter turn (gphys_jax.augment)
         extra.append("--config.train.augment=quarter_turns")
+    if sc.get("rot_sin"):      # rot_sin=1: every model's rotation term |sin(theta/2)| (losses.motion_terms)
+        extra.append("--config.train.rotation_loss=sin")
     name = kind + ("_world" if world else "") + ("_bf16" if bf16 else "")
     return [f"--config.model.kind={kind}", f"--config.data.path={os.path.join(out, 'data', f'paper_{n_obj}obj')}",
             f"--config.name=paper_{n_obj}obj_{name}", *extra, *sc["extra_train"]]

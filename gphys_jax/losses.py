@@ -17,7 +17,7 @@ from . import geometry as geo
 Array = jax.Array
 
 __all__ = [
-    "motion_loss", "translation_error_mm", "rotation_error_deg", "heatmap_focal_loss",
+    "motion_terms", "motion_loss", "translation_error_mm", "rotation_error_deg", "heatmap_focal_loss",
     "heatmap_bce_loss", "masked_l1_loss", "mask_bce_loss", "mask_dice_loss", "detection_targets",
     "detection_loss", "view_loss",
 ]
@@ -48,28 +48,51 @@ def _safe_norm(x: Array, axis: int = -1) -> Array:
 
 TRANSLATION_LOSSES = ("l1", "l2")   # motion_loss's `translation`: eq. 1's L1, or squared (not in the paper)
 L2_TRANSLATION_SCALE = 50.0   # 1/m: 50 |d|^2 has gradient 1 per coordinate at d = 1 cm, like the L1 term
+ROTATION_LOSSES = ("paper", "sin")  # motion_loss's `rotation`: eq. 1's 1 - <dq, dq*>^2, or its square root
+SIN_EPS = 1e-6                # sqrt(1 - c^2 + eps) - sqrt(eps): finite gradient at zero error (0.06 degrees)
 
 
-def motion_loss(dp_pred: Array, dq_pred: Array, dp_true: Array, dq_true: Array,
-                valid: Optional[Array] = None, reduce: bool = True, translation: str = "l1") -> Array:
-    """Eq. 1 per object, mean over valid objects.
+def motion_terms(dp_pred: Array, dq_pred: Array, dp_true: Array, dq_true: Array,
+                 translation: str = "l1", rotation: str = "paper") -> tuple[Array, Array]:
+    """Eq. 1's two terms per object, unreduced -> (translation f32[...], rotation f32[...]).
 
-    dp_* f32[..., 3] (metres), dq_* f32[..., 4] (unit quaternions), valid bool[...] or None.
-    Returns f32[] (or f32[...] with reduce=False). translation: 'l1' = eq. 1's ||dp - dp*||_1;
-    'l2' (not in the paper) = L2_TRANSLATION_SCALE * ||dp - dp*||_2^2, whose minimiser is the mean
-    motion rather than the per-coordinate median (docs/RESULTS.md: L1-trained models under-predict
-    pushes at quickstart scale).
+    dp_* f32[..., 3] (metres), dq_* f32[..., 4] (unit quaternions). translation: 'l1' = eq. 1's
+    ||dp - dp*||_1; 'l2' (not in the paper) = L2_TRANSLATION_SCALE * ||dp - dp*||_2^2, whose
+    minimiser is the mean motion rather than the per-coordinate median (docs/RESULTS.md: L1-trained
+    models under-predict pushes at quickstart scale). rotation: 'paper' = eq. 1's 1 - <dq, dq*>^2 =
+    sin^2(theta / 2) for an error of angle theta, whose slope sin(theta) / 2 per radian vanishes as
+    theta -> 0; 'sin' (not in the paper) = its square root |sin(theta / 2)| (made smooth at 0 by
+    SIN_EPS), slope cos(theta / 2) / 2 per radian at every angle, as the L1 translation term's is 1
+    per metre whatever the error.
     """
     d = dp_pred - dp_true
     if translation == "l1":
-        # eq. 1: L = ||dp - dp*||_1 + (1 - <dq, dq*>^2)
         trans = jnp.sum(jnp.abs(d), axis=-1)
     elif translation == "l2":
         trans = L2_TRANSLATION_SCALE * jnp.sum(d * d, axis=-1)
     else:
-        raise ValueError(f"motion_loss translation must be 'l1' (eq. 1) or 'l2', got {translation!r}")
-    per = trans + (1.0 - jnp.sum(dq_pred * dq_true, axis=-1) ** 2)
-    return _reduce(per, valid, reduce)
+        raise ValueError(f"motion_loss translation must be one of {TRANSLATION_LOSSES}, got {translation!r}")
+    s2 = 1.0 - jnp.sum(dq_pred * dq_true, axis=-1) ** 2       # sin^2(theta / 2), sign-invariant
+    if rotation == "paper":
+        rot = s2
+    elif rotation == "sin":
+        rot = jnp.sqrt(jnp.maximum(s2, 0.0) + SIN_EPS) - jnp.sqrt(SIN_EPS)
+    else:
+        raise ValueError(f"motion_loss rotation must be one of {ROTATION_LOSSES}, got {rotation!r}")
+    return trans, rot
+
+
+def motion_loss(dp_pred: Array, dq_pred: Array, dp_true: Array, dq_true: Array,
+                valid: Optional[Array] = None, reduce: bool = True, translation: str = "l1",
+                rotation: str = "paper") -> Array:
+    """Eq. 1 per object, mean over valid objects: L = ||dp - dp*||_1 + (1 - <dq, dq*>^2).
+
+    dp_* f32[..., 3] (metres), dq_* f32[..., 4] (unit quaternions), valid bool[...] or None.
+    Returns f32[] (or f32[...] with reduce=False). translation, rotation: each term's form
+    (`motion_terms`; the defaults are eq. 1's).
+    """
+    trans, rot = motion_terms(dp_pred, dq_pred, dp_true, dq_true, translation, rotation)
+    return _reduce(trans + rot, valid, reduce)
 
 
 def translation_error_mm(dp_pred: Array, dp_true: Array, valid: Optional[Array] = None,

@@ -175,9 +175,11 @@ def predict(params: Params, state: SceneState, action: Array):
     return dp[0], dq[0]
 
 
-def model_losses(params: Params, batch: Mapping[str, Any], train: bool = True, translation: str = "l1"):
+def model_losses(params: Params, batch: Mapping[str, Any], train: bool = True, translation: str = "l1",
+                 rotation: str = "paper"):
     """Loss parts on a loader batch (ARCHITECTURE.md layout). Crops at gt centres (teacher forcing).
-    `translation` picks eq. 1's translation term (`losses.motion_loss`: 'l1' as in the paper, or 'l2').
+    `translation`, `rotation` pick eq. 1's terms (`losses.motion_terms`: 'l1' and 'paper' as in the
+    paper; 'l2', 'sin' not).
 
     Returns (parts dict name -> f32[], outputs dict(dp, dq, batch_stats, aux, state)). 'motion' is
     eq. 1 over valid objects; 'detection' and 'view' where the kind has them. With the loader's
@@ -190,14 +192,16 @@ def model_losses(params: Params, batch: Mapping[str, Any], train: bool = True, t
     state, aux, upd = kind.perceive(params.variables, cfg, batch, train, "gt")
     dp, dq = kind.predict(params.variables, cfg, state, jnp.asarray(batch["action"], jnp.float32))
     valid = jnp.asarray(batch["obj_valid"], bool)
-    parts = {"motion": L.motion_loss(dp, dq, batch["dp"], batch["dq"], valid, translation=translation)}  # eq. 1
+    parts = {"motion": L.motion_loss(dp, dq, batch["dp"], batch["dq"], valid, translation=translation,
+                                      rotation=rotation)}  # eq. 1
     if "unroll_action" in batch:   # eq. 1 over the perceived push and the K after it: [B, 1 + K, O]
         dpk, dqk = _unroll.teacher_forced(params, state, batch["unroll_action"], batch["unroll_pos"], batch["unroll_quat"])
         cat = lambda first, rest: jnp.concatenate([jnp.asarray(first)[:, None], jnp.asarray(rest)], axis=1)
         vk = valid[:, None, :] & jnp.asarray(batch["unroll_valid"], bool)[:, :, None]
         parts["motion_first"] = parts["motion"]
         parts["motion"] = L.motion_loss(cat(dp, dpk), cat(dq, dqk), cat(batch["dp"], batch["unroll_dp"]),
-                                        cat(batch["dq"], batch["unroll_dq"]), cat(valid, vk), translation=translation)
+                                        cat(batch["dq"], batch["unroll_dq"]), cat(valid, vk), translation=translation,
+                                        rotation=rotation)
     parts.update(kind.aux_losses(cfg, aux, batch))
     return parts, {"dp": dp, "dq": dq, "batch_stats": upd, "aux": aux, "state": state}
 

@@ -8,8 +8,8 @@
 Data parallel (docs/PARALLEL.md): pass one `mesh = parallel.make_mesh()` to `create_train_state`,
 `make_train_step` and `device_prefetch`; the state is replicated, each batch split over 'data'.
 
-Loss = w_motion * eq. 1 (its translation term L1 as in the paper, or L2 with `translation_loss`)
-+ w_detection * detector losses + w_view * view prediction. The update is
+Loss = w_motion * eq. 1 (its translation term L1 as in the paper, or L2 with `translation_loss`; its
+rotation term the paper's, or that term's square root with `rotation_loss`) + w_detection * detector losses + w_view * view prediction. The update is
 skipped (parameters and optimiser state kept) when any loss part or the gradient is non-finite;
 `metrics['isfinite']` says so and the caller decides (`nan_policy` 'stop' or 'skip').
 """
@@ -49,7 +49,9 @@ class TrainConfig:
     w_motion: float = 1.0
     w_detection: float = 0.1
     w_view: float = 0.1
-    translation_loss: str = "l1"      # eq. 1's translation term: 'l1' (the paper) or 'l2' (losses.motion_loss)
+    translation_loss: str = "l1"      # eq. 1's translation term: 'l1' (the paper) or 'l2' (losses.motion_terms)
+    rotation_loss: str = "paper"      # eq. 1's rotation term: 'paper' (1 - <dq, dq*>^2) or 'sin' (its square
+                                      # root, a slope that does not vanish at small errors; losses.motion_terms)
     augment: str = "none"             # 'quarter_turns': each batch turned by a random multiple of 90 degrees
                                       # about the grid's vertical centre line (`augment.quarter_turn`; exact;
                                       # not in the paper)
@@ -59,6 +61,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.augment must be one of {AUGMENTS}, got {self.augment!r}")
         if self.translation_loss not in L.TRANSLATION_LOSSES:
             raise ValueError(f"TrainConfig.translation_loss must be 'l1' or 'l2', got {self.translation_loss!r}")
+        if self.rotation_loss not in L.ROTATION_LOSSES:
+            raise ValueError(f"TrainConfig.rotation_loss must be 'paper' or 'sin', got {self.rotation_loss!r}")
         if not 0.0 <= self.learning_rate <= 1.0:   # also false for NaN
             raise ValueError(f"TrainConfig.learning_rate = {self.learning_rate!r} is out of range [0, 1]")
         if not self.grad_clip >= 0.0:
@@ -157,7 +161,8 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
 
     def loss_fn(p, variables, cfg, batch, rng):
         params = Params({**variables, "params": p}, cfg)
-        parts, out = model_lib.model_losses(params, batch, train=True, translation=tcfg.translation_loss)
+        parts, out = model_lib.model_losses(params, batch, train=True, translation=tcfg.translation_loss,
+                                                rotation=tcfg.rotation_loss)
         return _total(parts, tcfg), (parts, out["batch_stats"])
 
     def step(state: TrainState, batch):
@@ -216,7 +221,8 @@ def make_eval_step(tcfg: TrainConfig | None = None, detection: bool = False):
             "zero_rot_deg": L.rotation_error_deg(ident, batch["dq"], reduce=False),
             "valid": valid,
             "loss_motion": L.motion_loss(dp, dq, batch["dp"], batch["dq"], valid,
-                                         translation=tcfg.translation_loss if tcfg is not None else "l1"),
+                                         translation=tcfg.translation_loss if tcfg is not None else "l1",
+                                         rotation=tcfg.rotation_loss if tcfg is not None else "paper"),
         }
         if tcfg is not None:
             for k, v in kind.aux_losses(cfg, aux, batch).items():

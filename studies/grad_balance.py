@@ -13,7 +13,8 @@ gradient over the sum of all terms' norms there), and, on the shared scene encod
 motion and an auxiliary term both reach), the cosine between the motion gradient and each auxiliary
 term's gradient (near 0: they pull in unrelated directions; below 0: against each other).
 
-It also reports the rotation term's slope at the run's own rotation errors: 1 - <dq, dq*>^2 =
+It also reports the rotation term's slope at the run's own rotation errors (for eq. 1's own form; a
+run trained with `train.rotation_loss=sin` is reported in that form): 1 - <dq, dq*>^2 =
 sin^2(theta / 2) for an error of angle theta, whose derivative sin(theta) / 2 per radian vanishes as
 theta -> 0 (about 0.05 per radian at 6 degrees), while the L1 translation term's slope is 1 per metre
 and coordinate whatever the error. Read the two shares together: a small rotation share at small
@@ -44,16 +45,16 @@ def term_losses(params, batch, tcfg):
     """The training loss split into its terms, each weighted as in training -> {term: f32[]}.
 
     params: gphys_jax Params; batch: a loader batch (gphys_jax.train.model_batch); tcfg: its
-    TrainConfig. translation + rotation = w_motion * eq. 1 (L1 translation), as `losses.motion_loss`
-    computes it over the valid objects; detection, view: where the kind and weights have them.
+    TrainConfig. translation + rotation = w_motion * eq. 1 in the run's own forms of its two terms
+    (`losses.motion_terms`), over the valid objects; detection, view: where the kind and weights have them.
     -> (terms, aux): aux = dict(dq (the predicted rotation f32[B, O, 4]), parts (model_losses' own, unweighted))."""
     from gphys_jax import losses as L
     from gphys_jax import model as M
-    parts, out = M.model_losses(params, batch, train=True, translation="l1")
+    parts, out = M.model_losses(params, batch, train=True, translation=tcfg.translation_loss,
+                                rotation=tcfg.rotation_loss)
     valid = jnp.asarray(batch["obj_valid"], bool)
-    d = out["dp"] - batch["dp"]
-    trans = jnp.sum(jnp.abs(d), axis=-1)
-    rot = 1.0 - jnp.sum(out["dq"] * batch["dq"], axis=-1) ** 2
+    trans, rot = L.motion_terms(out["dp"], out["dq"], batch["dp"], batch["dq"], tcfg.translation_loss,
+                                tcfg.rotation_loss)
     terms = {"translation": tcfg.w_motion * L._reduce(trans, valid, True),
              "rotation": tcfg.w_motion * L._reduce(rot, valid, True)}
     for k, w in (("detection", tcfg.w_detection), ("view", tcfg.w_view)):
@@ -85,8 +86,8 @@ def grad_balance(params, batches, tcfg) -> dict:
     -> dict(terms (the names present), modules: {module: {term: gradient L2 norm / batches}}, cosine:
     {aux term: cosine with the motion gradient on the shared encoder}, encoder (its module names),
     losses: {term: mean value}, model_parts: {gphys_jax.model.model_losses' parts, unweighted: mean},
-    rot_deg (the training forward's mean rotation error over the valid
-    objects), batches). The motion gradient is translation + rotation."""
+    rot_deg (the training forward's mean rotation error over the valid objects), rotation_loss (the
+    rotation term's form, tcfg's), batches). The motion gradient is translation + rotation."""
     from gphys_jax import losses as L
     total, sums, psums, rots, n = None, {}, {}, [], 0
     for b in batches:
@@ -115,12 +116,15 @@ def grad_balance(params, batches, tcfg) -> dict:
         den = float(jnp.linalg.norm(a) * jnp.linalg.norm(c))
         cosine[t] = float(a @ c) / den if den > 0 else float("nan")
     return dict(terms=names, modules=norms, cosine=cosine, encoder=encoder,
-                losses={t: v / n for t, v in sums.items()}, model_parts={k: v / n for k, v in psums.items()}, rot_deg=float(np.mean(np.concatenate(rots))), batches=n)
+                losses={t: v / n for t, v in sums.items()}, model_parts={k: v / n for k, v in psums.items()},
+                rot_deg=float(np.mean(np.concatenate(rots))), rotation_loss=tcfg.rotation_loss, batches=n)
 
 
-def rotation_slope(theta_deg: float) -> float:
-    """d/dtheta of 1 - <dq, dq*>^2 = sin^2(theta/2) at an error of theta degrees: sin(theta) / 2 per radian."""
-    return math.sin(math.radians(theta_deg)) / 2.0
+def rotation_slope(theta_deg: float, rotation: str = "paper") -> float:
+    """d/dtheta of the rotation term at an error of theta degrees, per radian: 'paper' (1 - <dq, dq*>^2 =
+    sin^2(theta/2)) sin(theta) / 2; 'sin' (|sin(theta/2)|) cos(theta/2) / 2 (`losses.motion_terms`)."""
+    t = math.radians(theta_deg)
+    return math.sin(t) / 2.0 if rotation == "paper" else math.cos(t / 2.0) / 2.0
 
 
 def format_table(res: dict) -> str:
@@ -135,7 +139,8 @@ def format_table(res: dict) -> str:
               + (", ".join(f"{t} {c:+.3f}" for t, c in res["cosine"].items()) or "no auxiliary term")]
     if "rot_deg" in res:
         lines.append(f"rotation error {res['rot_deg']:.2f} deg: the rotation term's slope there is "
-                     f"{rotation_slope(res['rot_deg']):.3f} per radian (the L1 translation term's: 1 per metre)")
+                     f"{rotation_slope(res['rot_deg'], res.get('rotation_loss', 'paper')):.3f} per radian "
+                     f"({res.get('rotation_loss', 'paper')} form; the L1 translation term's: 1 per metre)")
     return "\n".join(lines)
 
 

@@ -304,6 +304,14 @@ def test_reproduce_push_frame_overrides_build_the_models():
             config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
                                         *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
             assert train.build_train_config(config).translation_loss == want, kind
+    # --sizes rot_sin=1 and augment=1: every model's rotation term and augmentation
+    for sc, rot, aug in ((dict(reproduce.SCALES["paper"], rot_sin=1, augment=1), "sin", "quarter_turns"),
+                         (reproduce.SCALES["paper"], "paper", "none")):
+        for kind in reproduce.MODELS:
+            config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
+                                        *reproduce._model_overrides("/tmp/r", sc, 1, kind)])
+            tc = train.build_train_config(config)
+            assert (tc.rotation_loss, tc.augment) == (rot, aug), kind
 
 
 def test_reproduce_shards_cover_all_episodes():

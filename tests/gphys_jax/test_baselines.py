@@ -140,21 +140,24 @@ def test_all_kinds_reachable_from_the_training_config():
         cli.parse_args(["--config", "experiments/configs/tiny.py", "--config.model.kind=2d-multivew"])
 
 
-def test_train_step_translation_loss_option():
-    """TrainConfig.translation_loss reaches the step's loss: recomputed in numpy from the model's own
-    predictions at the initial parameters (xyz kind: no detector or view loss)."""
+def test_train_step_translation_and_rotation_loss_options():
+    """TrainConfig.translation_loss and rotation_loss reach the step's loss: recomputed in numpy from
+    the model's own predictions at the initial parameters (xyz kind: no detector or view loss)."""
     from gphys_jax import train as T
     cfg = M.ModelConfig(kind="xyz", grid=GRID, image_hw=(H, W), num_objects=1)
     batch = _batch()
-    for tl in ("l1", "l2"):
-        tcfg = T.TrainConfig(translation_loss=tl)
+    for tl, rl in (("l1", "paper"), ("l2", "paper"), ("l1", "sin")):
+        tcfg = T.TrainConfig(translation_loss=tl, rotation_loss=rl)
         state = T.create_train_state(cfg, tcfg, 0)
         st, _, _ = M.perceive_batch(state.params, batch, False, "gt")
         dp, dq = (np.asarray(x, np.float64) for x in M.predict_batch(state.params, st, batch["action"]))
         d = dp - batch["dp"]
         trans = np.abs(d).sum(-1) if tl == "l1" else 50.0 * (d * d).sum(-1)
-        want = np.mean(trans + 1.0 - np.sum(dq * batch["dq"], -1) ** 2)
+        s2 = 1.0 - np.sum(dq * batch["dq"], -1) ** 2
+        rot = s2 if rl == "paper" else np.sqrt(s2 + 1e-6) - 1e-3
         _, m = T.make_train_step(tcfg)(state, batch)
-        np.testing.assert_allclose(float(m["loss_motion"]), want, rtol=1e-4)
+        np.testing.assert_allclose(float(m["loss_motion"]), np.mean(trans + rot), rtol=1e-4)
     with pytest.raises(ValueError, match="translation_loss"):
         T.TrainConfig(translation_loss="huber")
+    with pytest.raises(ValueError, match="rotation_loss"):
+        T.TrainConfig(rotation_loss="geodesic")

@@ -44,6 +44,30 @@ def test_motion_loss_sign_invariant_and_rotation_term():
     np.testing.assert_allclose(float(L.motion_loss(zero, q90, zero, ID[None])), 0.5, atol=1e-6)
 
 
+def test_motion_loss_sin_rotation_option_vs_scipy():
+    """rotation='sin' is |sin(theta / 2)| of the angle scipy gives between the two rotations, sign-
+    invariant, and its slope stays near 1/2 per radian at small errors where eq. 1's vanishes; its
+    gradient is finite at zero error."""
+    rng = np.random.default_rng(3)
+    r_t, r_p = Rotation.random(6, random_state=rng), Rotation.random(6, random_state=rng)
+    theta = (r_p * r_t.inv()).magnitude()
+    qt, qp = jnp.asarray(np.stack([wxyz(r) for r in r_t])), jnp.asarray(np.stack([wxyz(r) for r in r_p]))
+    z = jnp.zeros((6, 3))
+    got = L.motion_loss(z, qp, z, qt, rotation="sin", reduce=False)
+    np.testing.assert_allclose(np.asarray(got), np.abs(np.sin(theta / 2)), atol=2e-3)   # SIN_EPS offset
+    np.testing.assert_allclose(np.asarray(L.motion_loss(z, -qp, z, qt, rotation="sin", reduce=False)), got, atol=1e-6)
+
+    def term(t_rad, rotation):      # the loss at an error of t_rad about z
+        q = jnp.array([jnp.cos(t_rad / 2), 0.0, 0.0, jnp.sin(t_rad / 2)])
+        return L.motion_loss(jnp.zeros((1, 3)), q[None], jnp.zeros((1, 3)), ID[None], rotation=rotation)
+    t = np.radians(2.0)
+    assert abs(float(jax.grad(term)(t, "sin")) - np.cos(t / 2) / 2) < 0.01
+    assert abs(float(jax.grad(term)(t, "paper")) - np.sin(t) / 2) < 1e-4            # 0.017: vanishing
+    assert np.isfinite(float(jax.grad(term)(0.0, "sin"))) and float(term(0.0, "sin")) == 0.0
+    with pytest.raises(ValueError, match="rotation"):
+        L.motion_loss(z, qp, z, qt, rotation="geodesic")
+
+
 def test_rotation_error_deg_vs_scipy():
     r0 = Rotation.from_euler("xyz", [5, 40, -70], degrees=True)
     r1 = Rotation.from_euler("z", 5, degrees=True) * r0  # 5 degree yaw difference

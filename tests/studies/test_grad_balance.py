@@ -13,6 +13,8 @@ def test_rotation_slope_is_the_derivative_of_eq1s_rotation_term():
     for deg in (1.0, 6.0, 30.0):
         t, h = math.radians(deg), 1e-6
         assert abs(G.rotation_slope(deg) - (f(t + h) - f(t - h)) / (2 * h)) < 1e-6
+        g = lambda t: abs(math.sin(t / 2))          # rotation_loss='sin'  # noqa: E731
+        assert abs(G.rotation_slope(deg, "sin") - (g(t + h) - g(t - h)) / (2 * h)) < 1e-6
 
 
 def test_terms_add_up_to_the_training_loss_and_reach_only_their_modules(tiny_model_data, tmp_path):
