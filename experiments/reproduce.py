@@ -27,12 +27,13 @@ every run, resumable, at that time (scripts/device/run.sh sets it to its call's 
 every run after that many seconds with its best checkpoint (final_metrics.json records how each run ended).
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
-(trajectories), seeds, frames, precisions, steps, eval_every, patience, chunk_s, leave_at, train_s, batch, episodes,
-eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations (0: Table 4
-without its 3-view and true-state rows of ours); --sizes may be
-given more than once (later values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls), l2=1 (squared translation loss, every model), mask_input=1,
-head_s2=1 (stride-2 first head conv), bf16=1; augment=1 (quarter-turn augmentation, every model), rot_sin=1 (eq. 1's
-rotation term's square root, every model). --scale smoke runs the stages at toy sizes on a CPU.
+(trajectories), seeds, frames, precisions, steps, eval_every, patience, chunk_s, leave_at, train_s, batch,
+episodes, eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations
+(0: Table 4 without its 3-view and true-state rows of ours); --sizes may be given more than once (later
+values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls),
+mask_input=1, head_s2=1 (stride-2 first head conv), bf16=1; for every model: l2=1 (squared translation
+loss), rot_sin=1 (the square root of eq. 1's rotation term), augment=1 (quarter-turn augmentation; 2: the
+grid's 8 symmetries, mirror images included). --scale smoke runs the stages at toy sizes on a CPU.
 Results and what they mean: docs/RESULTS.md; device calls: scripts/device/.
 """
 from __future__ import annotations
@@ -274,8 +275,9 @@ def _model_overrides(out: str, sc: dict, n_obj: int, kind: str, world: bool = Fa
         extra.append("--config.model.dyn_strides=(2,2,2,1)")
     if (sc.get("bf16") or bf16) and features:   # bf16=1 or "<kind>_bf16": bf16 compute (params, losses, Adam f32)
         extra.append("--config.model.compute_dtype=bfloat16")
-    if sc.get("augment"):      # augment=1: every batch turned by a random quarter turn (gphys_jax.augment)
-        extra.append("--config.train.augment=quarter_turns")
+    if sc.get("augment"):      # augment=1: every batch turned by a random quarter turn; 2: by one of the
+        # grid's 8 symmetries, mirror images included (gphys_jax.augment)
+        extra.append("--config.train.augment=" + ("dihedral" if int(sc["augment"]) == 2 else "quarter_turns"))
     if sc.get("rot_sin"):      # rot_sin=1: every model's rotation term |sin(theta/2)| (losses.motion_terms)
         extra.append("--config.train.rotation_loss=sin")
     name = kind + ("_world" if world else "") + ("_bf16" if bf16 else "")

@@ -1,4 +1,4 @@
-"""Exact data augmentation by the world grid's quarter turns (not in the paper).
+"""Exact data augmentation by the symmetries of the world grid (not in the paper).
 
 The scene memory is world-aligned, so an example turned about the vertical axis through the grid's
 centre is another valid example: turn every camera pose (`T_wc`; the pixels stay as they are, the
@@ -16,6 +16,24 @@ What is turned (every other key passes unchanged):
   action f32[B, 4], unroll_action f32[B, K, 4]      start and end points turned
   obj_box f32[B, O, 2, 3]                           corners turned, re-sorted into (lo, hi)
   obj_occ u8[B, O, X, Y, Z]                         rot90 on (X, Y)
+
+The other four symmetries of the square grid are reflections, `mirror` (about the vertical plane
+y = the grid's centre line, then the quarter turns: `symmetry`). A mirrored world is a world of
+mirrored objects, whose rigid-body and contact physics (isotropic friction) is the mirror image of
+the original's, so it is a valid example too; but a mirrored camera is not a camera (its frame is
+left-handed), so here the pixels must move: each image is flipped left to right and its camera's
+x axis flipped with it (T_wc -> M T_wc diag(-1, 1, 1, 1), cx -> W - cx), which is exact (pixel
+centres map onto pixel centres; the camera sees the mirrored world at u -> W - u). What mirrors:
+
+  rgb u8[B, V, H, W, 3], depth f32[B, V, H, W],     flipped along W
+  view_rgb u8[B, H, W, 3]
+  K f32[B, V, 3, 3], view_K f32[B, 3, 3]            cx -> W - cx
+  T_wc, view_T_wc                                   M @ T @ diag(-1, 1, 1, 1)
+  obj_pos, unroll_pos, action, unroll_action        y -> 2 c_y - y
+  dp, unroll_dp                                     dy -> -dy
+  obj_quat, unroll_quat, dq, unroll_dq              (w, x, y, z) -> (w, -x, y, -z) (R -> S R S)
+  obj_box                                           y mirrored, re-sorted
+  obj_occ                                           flipped along Y
 """
 from __future__ import annotations
 
@@ -29,9 +47,10 @@ from . import geometry as geo
 
 Array = jax.Array
 
-__all__ = ["AUGMENTS", "check_square_grid", "quarter_turn", "random_quarter_turn"]
+__all__ = ["AUGMENTS", "check_square_grid", "quarter_turn", "mirror", "symmetry", "random_quarter_turn",
+           "random_symmetry"]
 
-AUGMENTS = ("none", "quarter_turns")   # `TrainConfig.augment`'s values
+AUGMENTS = ("none", "quarter_turns", "dihedral")   # `TrainConfig.augment`'s values: 1, 4 or 8 symmetries
 
 _COS = np.array([1.0, 0.0, -1.0, 0.0], np.float32)     # exact cos / sin of k * 90 degrees
 _SIN = np.array([0.0, 1.0, 0.0, -1.0], np.float32)
@@ -109,3 +128,72 @@ def quarter_turn(batch: Mapping[str, Array], k: Array, grid: geo.GridSpec) -> di
 def random_quarter_turn(batch: Mapping[str, Array], key: Array, grid: geo.GridSpec) -> dict:
     """`quarter_turn` by a turn drawn uniformly from {0, 90, 180, 270} degrees with `key`."""
     return quarter_turn(batch, jax.random.randint(key, (), 0, 4), grid)
+
+
+_PIXEL_AXIS = {"rgb": -2, "view_rgb": -2, "depth": -1}          # each key's image-width axis
+
+
+def mirror(batch: Mapping[str, Array], grid: geo.GridSpec) -> dict:
+    """The batch mirrored in the vertical plane y = c_y through the grid's centre (module docstring).
+
+    batch: loader keys (any subset; the images' widths come from `rgb` / `view_rgb`), grid: the scene
+    grid -> dict of the same keys, shapes and dtypes. Needs no square grid; mirroring twice is the identity.
+    """
+    lo, hi = grid.lo, grid.hi
+    cy = 0.5 * (lo[1] + hi[1])
+    M = np.diag([1.0, -1.0, 1.0, 1.0]).astype(np.float32)
+    M[1, 3] = 2.0 * cy
+    C = np.diag([-1.0, 1.0, 1.0, 1.0]).astype(np.float32)        # the camera's own x axis
+    SQ = np.array([1.0, -1.0, 1.0, -1.0], np.float32)            # (w, x, y, z) of S R S
+
+    def ys(p, i):                                                # y -> 2 c_y - y at index i of the last axis
+        return p.at[..., i].set(2.0 * cy - p[..., i])
+
+    def box(b):
+        t = ys(b, 1)
+        return jnp.stack([jnp.minimum(t[..., 0, :], t[..., 1, :]), jnp.maximum(t[..., 0, :], t[..., 1, :])], -2)
+
+    def intr(key):
+        width = batch["view_rgb" if key == "view_K" else "rgb"].shape[-2]
+        return lambda k: k.at[..., 0, 2].set(width - k[..., 0, 2])
+
+    fns = {"T_wc": lambda T: jnp.einsum("ij,...jk,kl->...il", M, T, C), "obj_pos": lambda p: ys(p, 1),
+           "action": lambda a: ys(ys(a, 1), 3), "dp": lambda v: v.at[..., 1].multiply(-1.0),
+           "obj_quat": lambda q: q * SQ, "obj_box": box}
+    fns.update(view_T_wc=fns["T_wc"], unroll_pos=fns["obj_pos"], unroll_action=fns["action"],
+               unroll_dp=fns["dp"], unroll_quat=fns["obj_quat"], dq=fns["obj_quat"], unroll_dq=fns["obj_quat"])
+    out = {}
+    for key, v in batch.items():
+        x = jnp.asarray(v)
+        if key in _PIXEL_AXIS:
+            out[key] = jnp.flip(x, _PIXEL_AXIS[key])
+        elif key == "obj_occ":
+            out[key] = jnp.flip(x, -2)
+        elif key in ("K", "view_K"):
+            out[key] = intr(key)(x.astype(jnp.float32)).astype(x.dtype)
+        elif key in fns:
+            out[key] = fns[key](x.astype(jnp.float32)).astype(x.dtype)
+        else:
+            out[key] = v
+    return out
+
+
+def symmetry(batch: Mapping[str, Array], s: Array, grid: geo.GridSpec) -> dict:
+    """The batch under symmetry s i32[] of the square grid's 8: s = 4 m + k is `mirror` if m, then
+    `quarter_turn` by k (s in 0..3: the turns alone). -> dict of the same keys, shapes and dtypes."""
+    s = jnp.mod(jnp.asarray(s, jnp.int32), 8)
+    b = {k: jnp.asarray(v) for k, v in batch.items()}
+    b = jax.lax.cond(s >= 4, lambda x: mirror(x, grid), lambda x: dict(x), b)
+    return quarter_turn(b, s % 4, grid)
+
+
+def random_symmetry(batch: Mapping[str, Array], key: Array, grid: geo.GridSpec, augment: str) -> dict:
+    """The batch under a symmetry drawn uniformly with `key` from the group `augment` names
+    (AUGMENTS: 'none' the identity, 'quarter_turns' the 4 turns, 'dihedral' all 8)."""
+    if augment not in AUGMENTS:
+        raise ValueError(f"augment must be one of {AUGMENTS}, got {augment!r}")
+    if augment == "none":
+        return dict(batch)
+    if augment == "quarter_turns":
+        return random_quarter_turn(batch, key, grid)
+    return symmetry(batch, jax.random.randint(key, (), 0, 8), grid)

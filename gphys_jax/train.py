@@ -27,7 +27,7 @@ import numpy as np
 import optax
 
 from . import losses as L
-from .augment import AUGMENTS, random_quarter_turn
+from .augment import AUGMENTS, random_symmetry
 from . import model as model_lib
 from . import parallel
 from .model import ModelConfig, Params
@@ -53,8 +53,9 @@ class TrainConfig:
     rotation_loss: str = "paper"      # eq. 1's rotation term: 'paper' (1 - <dq, dq*>^2) or 'sin' (its square
                                       # root, a slope that does not vanish at small errors; losses.motion_terms)
     augment: str = "none"             # 'quarter_turns': each batch turned by a random multiple of 90 degrees
-                                      # about the grid's vertical centre line (`augment.quarter_turn`; exact;
-                                      # not in the paper)
+                                      # about the grid's vertical centre line; 'dihedral': by one of the
+                                      # square grid's 8 symmetries (the turns, and the turns of its mirror
+                                      # image, images flipped); `augment.symmetry`; exact; not in the paper
 
     def __post_init__(self):
         if self.augment not in AUGMENTS:
@@ -168,8 +169,8 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
     def step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
         variables, cfg = state.params.variables, state.params.config
-        if tcfg.augment == "quarter_turns":
-            batch = random_quarter_turn(batch, jax.random.fold_in(rng, 1), cfg.grid)
+        if tcfg.augment != "none":
+            batch = random_symmetry(batch, jax.random.fold_in(rng, 1), cfg.grid, tcfg.augment)
         (loss, (parts, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
             variables["params"], variables, cfg, batch, rng)
         updates, opt_state = opt.update(grads, state.opt_state, variables["params"])

@@ -306,6 +306,7 @@ def test_reproduce_push_frame_overrides_build_the_models():
             assert train.build_train_config(config).translation_loss == want, kind
     # --sizes rot_sin=1 and augment=1: every model's rotation term and augmentation
     for sc, rot, aug in ((dict(reproduce.SCALES["paper"], rot_sin=1, augment=1), "sin", "quarter_turns"),
+                         (dict(reproduce.SCALES["paper"], augment=2), "paper", "dihedral"),
                          (reproduce.SCALES["paper"], "paper", "none")):
         for kind in reproduce.MODELS:
             config, _ = cli.parse_args(["--config", "experiments/configs/paper_1obj.py",
