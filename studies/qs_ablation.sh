@@ -14,6 +14,8 @@
 # reference), and evaluated on the held-out set (evaluation seed 0 for every run, so all runs share their
 # examples and views). Last, each arm against the first: `experiments.compare` of the seed means (each example's
 # error averaged over the seeds), trajectories resampled, into OUT/cmp_NAME.md.
+# TEST_SEED=N (default 1) evaluates on another held-out set, of generator seed N (OUT/data_test_sN, each run's
+# eval_test_sN, OUT/cmp_NAME_sN.md): to confirm, on a set no choice was made on, what was found on the first.
 # Resumable: a finished run (final_metrics.json), evaluation (errors.npz) or data set is not redone. Runs the
 # code of the repository the script is in (to measure one commit while editing another: run it from a
 # `git archive` of that commit). PY picks the interpreter (default: that repository's .venv/bin/python if
@@ -29,8 +31,11 @@ for a in "$@"; do [[ $a == *=* && ${a%%=*} =~ ^[A-Za-z0-9_]+$ ]] || { echo "erro
 mkdir -p "$out/logs"
 
 "$PY" -m envs.generate --config $gen --out "$out/data_qs" --workers 2 > "$out/logs/gen_train.log" 2>&1
-"$PY" -m envs.generate --config $gen --out "$out/data_test" --workers 2 --config.seed=1 \
-  --config.n_trajectories=48 --config.test_fraction=1.0 > "$out/logs/gen_test.log" 2>&1
+ts=${TEST_SEED:-1}
+sfx=$( [ "$ts" = 1 ] || echo "_s$ts" )          # names of the held-out set's data, evaluations and comparisons
+test=$out/data_test$sfx
+"$PY" -m envs.generate --config $gen --out "$test" --workers 2 --config.seed=$ts \
+  --config.n_trajectories=48 --config.test_fraction=1.0 > "$out/logs/gen_test$sfx.log" 2>&1
 data=(--config.data.path="$out/data_qs" --config.data.auto_generate=False)
 
 for seed in $seeds; do for a in "$@"; do
@@ -40,16 +45,18 @@ for seed in $seeds; do for a in "$@"; do
     "$PY" -m experiments.train --config $cfg --workdir "$run" "${data[@]}" --config.train.max_seconds=0 \
       --config.seed=$seed "${args[@]}" > "$out/logs/train_${name}_s$seed.log" 2>&1
   fi
-  if [ ! -f "$run/eval_test/errors.npz" ]; then
-    echo "evaluate $name seed $seed"
+  if [ ! -f "$run/eval_test$sfx/errors.npz" ]; then
+    echo "evaluate $name seed $seed${sfx:+ on held-out set $ts}"
     "$PY" -m experiments.evaluate --config $cfg "${data[@]}" --config.seed=0 "${args[@]}" --figures 0 \
-      --checkpoint "$run" --data "$out/data_test" --out "$run/eval_test" > "$out/logs/eval_${name}_s$seed.log" 2>&1
+      --checkpoint "$run" --data "$test" --out "$run/eval_test$sfx" > "$out/logs/eval_${name}_s$seed$sfx.log" 2>&1
   fi
 done; done
 
 ref=${1%%=*}; shift
 for a in "$@"; do
   A="" B=""
-  for seed in $seeds; do A+=${A:+,}$out/${ref}_s$seed/eval_test/errors.npz; B+=${B:+,}$out/${a%%=*}_s$seed/eval_test/errors.npz; done
-  "$PY" -m experiments.compare "$A" "$B" --out "$out/cmp_${a%%=*}.md"
+  for seed in $seeds; do
+    A+=${A:+,}$out/${ref}_s$seed/eval_test$sfx/errors.npz; B+=${B:+,}$out/${a%%=*}_s$seed/eval_test$sfx/errors.npz
+  done
+  "$PY" -m experiments.compare "$A" "$B" --out "$out/cmp_${a%%=*}$sfx.md"
 done
