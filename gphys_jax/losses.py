@@ -49,7 +49,8 @@ def _safe_norm(x: Array, axis: int = -1) -> Array:
 TRANSLATION_LOSSES = ("l1", "l2")   # motion_loss's `translation`: eq. 1's L1, or squared (not in the paper)
 L2_TRANSLATION_SCALE = 50.0   # 1/m: 50 |d|^2 has gradient 1 per coordinate at d = 1 cm, like the L1 term
 ROTATION_LOSSES = ("paper", "sin")  # motion_loss's `rotation`: eq. 1's 1 - <dq, dq*>^2, or its square root
-SIN_EPS = 1e-6                # sqrt(1 - c^2 + eps) - sqrt(eps): finite gradient at zero error (0.06 degrees)
+SIN_EPS = 1e-6                # sqrt(1 - c^2 + eps) - sqrt(eps): finite gradient at zero error; smooth below
+                              # sin(theta / 2) = sqrt(eps), i.e. theta of about 0.1 degrees
 
 
 def motion_terms(dp_pred: Array, dq_pred: Array, dp_true: Array, dq_true: Array,

@@ -9,8 +9,8 @@ Data parallel (docs/PARALLEL.md): pass one `mesh = parallel.make_mesh()` to `cre
 `make_train_step` and `device_prefetch`; the state is replicated, each batch split over 'data'.
 
 Loss = w_motion * eq. 1 (its translation term L1 as in the paper, or L2 with `translation_loss`; its
-rotation term the paper's, or that term's square root with `rotation_loss`) + w_detection * detector losses + w_view * view prediction. The update is
-skipped (parameters and optimiser state kept) when any loss part or the gradient is non-finite;
+rotation term the paper's, or that term's square root with `rotation_loss`) + w_detection * detector
+losses + w_view * view prediction. The update is skipped (parameters and optimiser state kept) when any loss part or the gradient is non-finite;
 `metrics['isfinite']` says so and the caller decides (`nan_policy` 'stop' or 'skip').
 """
 from __future__ import annotations
@@ -163,7 +163,7 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
     def loss_fn(p, variables, cfg, batch, rng):
         params = Params({**variables, "params": p}, cfg)
         parts, out = model_lib.model_losses(params, batch, train=True, translation=tcfg.translation_loss,
-                                                rotation=tcfg.rotation_loss)
+                                            rotation=tcfg.rotation_loss)
         return _total(parts, tcfg), (parts, out["batch_stats"])
 
     def step(state: TrainState, batch):
