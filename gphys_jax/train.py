@@ -10,8 +10,9 @@ Data parallel (docs/PARALLEL.md): pass one `mesh = parallel.make_mesh()` to `cre
 
 Loss = w_motion * eq. 1 (its translation term L1 as in the paper, or L2 with `translation_loss`; its
 rotation term the paper's, or that term's square root with `rotation_loss`) + w_detection * detector
-losses + w_view * view prediction. The update is skipped (parameters and optimiser state kept) when any loss part or the gradient is non-finite;
-`metrics['isfinite']` says so and the caller decides (`nan_policy` 'stop' or 'skip').
+losses + w_view * view prediction. The update is skipped (parameters and optimiser state kept) when
+any loss part or the gradient is non-finite; `metrics['isfinite']` says so and the caller decides
+(`nan_policy` 'stop' or 'skip').
 """
 from __future__ import annotations
 
