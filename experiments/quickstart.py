@@ -1,4 +1,4 @@
-"""The README's main command: the whole pipeline at a small CPU size (about 10 minutes on 2 cores).
+"""The README's main command: the whole pipeline at a small CPU size (a few minutes on 2 cores).
 
     python -m experiments.quickstart [--workdir runs/quickstart] [--config.key=value ...]
 
