@@ -68,6 +68,26 @@ def check_square_grid(grid: geo.GridSpec) -> tuple[float, float]:
     return 0.5 * (x0 + x1), 0.5 * (y0 + y1)
 
 
+def _sorted_box(t: Array) -> Array:
+    """Two moved corners f32[..., 2, 3] -> the box (lo, hi) they span."""
+    return jnp.stack([jnp.minimum(t[..., 0, :], t[..., 1, :]), jnp.maximum(t[..., 0, :], t[..., 1, :])], -2)
+
+
+def _apply(batch: Mapping[str, Array], fns: Mapping, raw: tuple = ()) -> dict:
+    """Each key of `fns` in the batch through its function, in f32 and cast back to its dtype (the keys
+    in `raw`, e.g. images and occupancy, in their own dtype); every other key passes unchanged."""
+    out = {}
+    for key, v in batch.items():
+        if key not in fns:
+            out[key] = v
+        elif key in raw:
+            out[key] = fns[key](jnp.asarray(v))
+        else:
+            x = jnp.asarray(v)
+            out[key] = fns[key](x.astype(jnp.float32)).astype(x.dtype)
+    return out
+
+
 def quarter_turn(batch: Mapping[str, Array], k: Array, grid: geo.GridSpec) -> dict:
     """The batch turned by k * 90 degrees about the vertical axis through the grid's centre.
 
@@ -105,8 +125,7 @@ def quarter_turn(batch: Mapping[str, Array], k: Array, grid: geo.GridSpec) -> di
         return jnp.concatenate([xy(a[..., :2]), xy(a[..., 2:])], -1)
 
     def box(b):
-        t = pts(b)                                                               # both corners turned
-        return jnp.stack([jnp.minimum(t[..., 0, :], t[..., 1, :]), jnp.maximum(t[..., 0, :], t[..., 1, :])], -2)
+        return _sorted_box(pts(b))                                               # both corners turned
 
     def occ(o):                                                                  # [..., X, Y, Z]
         return jax.lax.switch(k, [lambda v, j=j: jnp.rot90(v, j, axes=(-3, -2)) for j in range(4)], o)
@@ -114,23 +133,12 @@ def quarter_turn(batch: Mapping[str, Array], k: Array, grid: geo.GridSpec) -> di
     fns = {"T_wc": pose, "view_T_wc": pose, "obj_pos": pts, "unroll_pos": pts, "obj_quat": quat,
            "unroll_quat": quat, "dq": rel_quat, "unroll_dq": rel_quat, "dp": vec, "unroll_dp": vec,
            "action": action, "unroll_action": action, "obj_box": box, "obj_occ": occ}
-    out = {}
-    for key, v in batch.items():
-        if key in fns:
-            x = jnp.asarray(v)
-            y = fns[key](x.astype(jnp.float32) if key != "obj_occ" else x)
-            out[key] = y.astype(x.dtype) if key != "obj_occ" else y
-        else:
-            out[key] = v
-    return out
+    return _apply(batch, fns, raw=("obj_occ",))
 
 
 def random_quarter_turn(batch: Mapping[str, Array], key: Array, grid: geo.GridSpec) -> dict:
     """`quarter_turn` by a turn drawn uniformly from {0, 90, 180, 270} degrees with `key`."""
     return quarter_turn(batch, jax.random.randint(key, (), 0, 4), grid)
-
-
-_PIXEL_AXIS = {"rgb": -2, "view_rgb": -2, "depth": -1}          # each key's image-width axis
 
 
 def mirror(batch: Mapping[str, Array], grid: geo.GridSpec) -> dict:
@@ -149,33 +157,35 @@ def mirror(batch: Mapping[str, Array], grid: geo.GridSpec) -> dict:
     def ys(p, i):                                                # y -> 2 c_y - y at index i of the last axis
         return p.at[..., i].set(2.0 * cy - p[..., i])
 
-    def box(b):
-        t = ys(b, 1)
-        return jnp.stack([jnp.minimum(t[..., 0, :], t[..., 1, :]), jnp.maximum(t[..., 0, :], t[..., 1, :])], -2)
-
-    def intr(key):
-        width = batch["view_rgb" if key == "view_K" else "rgb"].shape[-2]
+    def cx(images):                                              # cx -> W - cx, W of those images
+        width = batch[images].shape[-2]
         return lambda k: k.at[..., 0, 2].set(width - k[..., 0, 2])
 
-    fns = {"T_wc": lambda T: jnp.einsum("ij,...jk,kl->...il", M, T, C), "obj_pos": lambda p: ys(p, 1),
-           "action": lambda a: ys(ys(a, 1), 3), "dp": lambda v: v.at[..., 1].multiply(-1.0),
-           "obj_quat": lambda q: q * SQ, "obj_box": box}
-    fns.update(view_T_wc=fns["T_wc"], unroll_pos=fns["obj_pos"], unroll_action=fns["action"],
-               unroll_dp=fns["dp"], unroll_quat=fns["obj_quat"], dq=fns["obj_quat"], unroll_dq=fns["obj_quat"])
-    out = {}
-    for key, v in batch.items():
-        x = jnp.asarray(v)
-        if key in _PIXEL_AXIS:
-            out[key] = jnp.flip(x, _PIXEL_AXIS[key])
-        elif key == "obj_occ":
-            out[key] = jnp.flip(x, -2)
-        elif key in ("K", "view_K"):
-            out[key] = intr(key)(x.astype(jnp.float32)).astype(x.dtype)
-        elif key in fns:
-            out[key] = fns[key](x.astype(jnp.float32)).astype(x.dtype)
-        else:
-            out[key] = v
-    return out
+    def pose(T):
+        return jnp.einsum("ij,...jk,kl->...il", M, T, C)
+
+    def pts(p):
+        return ys(p, 1)
+
+    def quat(q):
+        return q * SQ
+
+    def action(a):                                               # (x0, y0, x1, y1)
+        return ys(ys(a, 1), 3)
+
+    def vec(v):
+        return v.at[..., 1].multiply(-1.0)
+
+    fns = {"rgb": lambda x: jnp.flip(x, -2), "view_rgb": lambda x: jnp.flip(x, -2),   # along W
+           "depth": lambda x: jnp.flip(x, -1), "obj_occ": lambda o: jnp.flip(o, -2),  # along W; along Y
+           "T_wc": pose, "view_T_wc": pose, "obj_pos": pts, "unroll_pos": pts, "obj_quat": quat,
+           "unroll_quat": quat, "dq": quat, "unroll_dq": quat, "dp": vec, "unroll_dp": vec,
+           "action": action, "unroll_action": action, "obj_box": lambda b: _sorted_box(ys(b, 1))}
+    if "K" in batch:
+        fns["K"] = cx("rgb")
+    if "view_K" in batch:
+        fns["view_K"] = cx("view_rgb")
+    return _apply(batch, fns, raw=("rgb", "view_rgb", "depth", "obj_occ"))
 
 
 def symmetry(batch: Mapping[str, Array], s: Array, grid: geo.GridSpec) -> dict:

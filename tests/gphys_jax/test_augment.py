@@ -6,6 +6,8 @@ object and its push, has the same loss on the turned batch and predicts the turn
 detector's targets (built by `losses.detection_targets` from boxes and occupancy) are the rot90 of the
 original ones; four quarter turns are the identity.
 """
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -70,11 +72,15 @@ def test_push_frame_xyz_loss_and_motion_are_invariant(ds, batch):
     assert abs(float(w1["motion"]) - float(w0["motion"])) > 1e-4 * abs(float(w0["motion"]))
 
 
+def _targets(b, g):
+    """The detector's training targets of batch b on grid g (`losses.detection_targets`)."""
+    return L.detection_targets(jnp.asarray(b["obj_box"], jnp.float32), jnp.asarray(b["obj_valid"]), g.lo,
+                               g.voxel_size, g.shape, jnp.asarray(b["obj_occ"]) >= 128)
+
+
 def test_detection_targets_turn_with_the_grid(ds, batch):
     g = tiny_cfg(ds).grid
-    def targets(b):
-        return L.detection_targets(jnp.asarray(b["obj_box"], jnp.float32), jnp.asarray(b["obj_valid"]), g.lo,
-                                   g.voxel_size, g.shape, jnp.asarray(b["obj_occ"]) >= 128)
+    targets = functools.partial(_targets, g=g)
     t0 = targets(batch)
     assert float(t0["center"].sum()) > 0 and float(t0["mask"].sum()) > 0
     for k in (1, 2, 3):
@@ -161,10 +167,7 @@ def test_mirror_of_rotations_and_motions_vs_scipy(ds, batch):
 
 def test_detection_targets_mirror_with_the_grid(ds, batch):
     g = tiny_cfg(ds).grid
-    def targets(b):
-        return L.detection_targets(jnp.asarray(b["obj_box"], jnp.float32), jnp.asarray(b["obj_valid"]), g.lo,
-                                   g.voxel_size, g.shape, jnp.asarray(b["obj_occ"]) >= 128)
-    t0, t1 = targets(batch), targets(A.mirror(batch, g))
+    t0, t1 = _targets(batch, g), _targets(A.mirror(batch, g), g)
     for key in ("heatmap", "center", "mask"):
         np.testing.assert_allclose(t1[key], np.flip(np.asarray(t0[key]), 2), atol=1e-5)
 
