@@ -1,6 +1,7 @@
 """Is MuJoCo's push physics invariant under the grid symmetries that `gphys_jax.augment` applies?
 
-    python -m studies.symmetry_parity --pushes 24 --out runs/parity.json [--objects rect1,ellip2] [--workers 2]
+    python -m studies.symmetry_parity --pushes 24 --out runs/parity.json [--plot runs/parity.png]
+        [--objects rect1,ellip2] [--jitter-mm 0.1] [--workers 2]
 
 `TrainConfig.augment` turns (and, with 'dihedral', mirrors) whole examples about the grid's centre on the
 premise that the turned push moves the turned object as the original push moved the original. The arm
@@ -19,7 +20,8 @@ in mm and rotation difference in degrees. Mirrors use objects that are symmetric
 (the rectangles and ellipses), so the mirrored object is the same object.
 
 Prints per transform the median and 90th percentile of the differences next to the jitter floor and the
-median motion itself, and writes every trial as JSON. CPU only (MuJoCo); about 1 s per push on one core.
+median motion itself, writes every trial as JSON, and with `--plot` draws each transform's distribution
+of position differences (cumulative, log scale) beside the jitter's. CPU only (MuJoCo); about 1 s per push on one core.
 """
 from __future__ import annotations
 
@@ -204,6 +206,32 @@ def summarize(trials: list[dict]) -> dict:
                 motion_deg_median=float(np.median(rot)) if rot else None)
 
 
+def plot(trials: list[dict], path: str, jitter_mm: float) -> str:
+    """Cumulative distribution of the position difference per transform (log x), the jitter floor
+    drawn as a dashed line; writes PNG `path` and returns it."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    labels = {"jitter": f"object moved {jitter_mm:g} mm (floor)", "turn90": "turned 90 deg",
+              "turn180": "turned 180 deg", "turn270": "turned 270 deg", "mirror": "mirrored in y = 0"}
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for t, lab in labels.items():
+        v = np.sort([tr[t]["dp_mm"] for tr in trials if "dp_mm" in tr.get(t, {})])
+        if len(v):
+            ax.step(np.maximum(v, 1e-3), np.arange(1, len(v) + 1) / len(v), where="post",
+                    label=f"{lab} (n={len(v)})", ls="--" if t == "jitter" else "-", lw=2 if t == "jitter" else 1.4)
+    ax.set_xscale("log")
+    ax.set_xlabel("position difference from the original push's outcome, mm (log)")
+    ax.set_ylabel("fraction of pushes at or below")
+    ax.set_title("Same push, transformed scene: MuJoCo outcome mapped back")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--objects", default=",".join(MIRROR_SAFE + ("mug0", "bowl0", "tri1", "camera0")),
@@ -212,6 +240,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--jitter-mm", type=float, default=0.1, help="the floor's perturbation of the object, mm")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--plot", default=None, help="PNG of the distributions")
     a = ap.parse_args(argv)
     from envs import objects as O
     names = [n for n in a.objects.split(",") if n]
@@ -245,6 +274,8 @@ def main(argv=None) -> dict:
     out = dict(config=CONFIG, effector="rod", jitter_mm=a.jitter_mm, summary=s, trials=trials)
     if a.out:
         write_json_atomic(a.out, out, sort_keys=False)
+    if a.plot:
+        print("wrote", plot(trials, a.plot, a.jitter_mm))
     return out
 
 

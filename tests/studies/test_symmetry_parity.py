@@ -38,7 +38,9 @@ def test_points_and_orientations_move_as_the_rigid_symmetry_says(t):
 
 
 def test_one_trial_replays_exactly_and_reports_every_transform(tmp_path):
-    out = SP.main(["--objects", "rect1", "--pushes", "2", "--workers", "1", "--out", str(tmp_path / "p.json")])
+    out = SP.main(["--objects", "rect1", "--pushes", "2", "--workers", "1", "--out", str(tmp_path / "p.json"),
+                   "--plot", str(tmp_path / "p.png")])
+    assert (tmp_path / "p.png").stat().st_size > 10_000
     assert json.load(open(tmp_path / "p.json"))["summary"] == json.loads(json.dumps(out["summary"]))
     ran = [tr for tr in out["trials"] if "motion_mm" in tr]
     assert ran, out["trials"]
