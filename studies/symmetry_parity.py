@@ -21,7 +21,7 @@ in mm and rotation difference in degrees. Mirrors use objects that are symmetric
 
 Prints per transform the median and 90th percentile of the differences next to the jitter floor and the
 median motion itself, writes every trial as JSON, and with `--plot` draws each transform's distribution
-of position differences (cumulative, log scale) beside the jitter's. CPU only (MuJoCo); about 1 s per push on one core.
+of position differences (cumulative, log scale) beside the jitter's. CPU only (MuJoCo).
 """
 from __future__ import annotations
 
@@ -134,7 +134,7 @@ def one_trial(args) -> dict:
     dp0, dq0 = ref
     out["motion_mm"] = 1e3 * float(np.linalg.norm(dp0[:2]))
     out["motion_deg"] = _angle_deg(dq0, np.array([1.0, 0, 0, 0]))
-    keep = float(getattr(A, "PEDESTAL_RADIUS", 0.1)) + sc.arm_clearance
+    keep = A.PEDESTAL_RADIUS + sc.arm_clearance
     base_xy = np.asarray(A.ARM_BASE_POS, float)[:2]
     for t in TRANSFORMS:
         if t == "mirror" and name not in MIRROR_SAFE:
