@@ -39,6 +39,8 @@ from envs import push as P
 from envs import scene as S
 from envs.cli import load_config_file
 from envs.fileio import write_json_atomic
+from experiments.compare import paired
+from gphys_jax.metrics import rotation_error_deg
 
 CONFIG = "envs/configs/paper_1obj.py"
 MIRROR_SAFE = ("rect1", "rect2", "rect3", "ellip1", "ellip2", "ellip3")   # symmetric about their own y axis
@@ -59,7 +61,11 @@ def _qz(k: int) -> np.ndarray:
 
 
 def transform_point(p: np.ndarray, t: str) -> np.ndarray:
-    """A point f[..., 2 or 3] under transform `t` of TRANSFORMS (grid centre at the origin)."""
+    """A point f[..., 2 or 3] under transform `t` of TRANSFORMS (grid centre at the origin).
+
+    The maps of `gphys_jax.augment.quarter_turn` / `mirror` (tests/studies check that they agree), here in
+    float64 on NumPy: augment computes in float32, and rounding a pose to float32 is itself a perturbation
+    that a push's chaotic outcome would show."""
     p = np.array(p, float)
     if t.startswith("turn"):
         k = int(t[4:]) // 90
@@ -86,9 +92,8 @@ def transform_quat(q: np.ndarray, t: str, conjugate: bool = False) -> np.ndarray
 
 
 def _angle_deg(qa: np.ndarray, qb: np.ndarray) -> float:
-    """Angle (degrees) of the rotation between two unit quaternions."""
-    d = abs(float(np.dot(qa / np.linalg.norm(qa), qb / np.linalg.norm(qb))))
-    return math.degrees(2 * math.acos(min(1.0, d)))
+    """Angle (degrees) between two rotations (w, x, y, z), by the project's one rotation error, in float64."""
+    return float(rotation_error_deg(qa, qb))
 
 
 _STATE = mujoco.mjtState.mjSTATE_INTEGRATION   # everything mj_step reads: qpos, qvel, act, warm start, ctrl, ...
@@ -168,14 +173,6 @@ def one_trial(args) -> dict:
     return out
 
 
-def _paired_ci(a: np.ndarray, b: np.ndarray, n_boot: int = 2000, seed: int = 0) -> list[float]:
-    """Mean of a - b over paired trials with a bootstrap 95% interval (trials resampled, seeded)."""
-    d = np.asarray(a, float) - np.asarray(b, float)
-    idx = np.random.default_rng(seed).integers(0, len(d), (n_boot, len(d)))
-    lo, hi = np.percentile(d[idx].mean(1), [2.5, 97.5])
-    return [float(d.mean()), float(lo), float(hi)]
-
-
 def summarize(trials: list[dict]) -> dict:
     """Per transform: n, skipped counts, median, 90th percentile and maximum of the position / rotation
     differences, the fraction above 5 mm, and the mean position difference minus the jitter run's on the
@@ -197,8 +194,9 @@ def summarize(trials: list[dict]) -> dict:
                        dq_deg_p90=float(np.percentile(dq, 90)), frac_over_5mm=float(np.mean(dp > 5.0)))
             if t not in ("same", "jitter"):
                 both = [tr for tr in trials if "dp_mm" in tr.get(t, {}) and "dp_mm" in tr.get("jitter", {})]
-                row["vs_jitter_mm"] = _paired_ci([tr[t]["dp_mm"] for tr in both],
-                                                 [tr["jitter"]["dp_mm"] for tr in both])
+                r = paired([tr["jitter"]["dp_mm"] for tr in both], [tr[t]["dp_mm"] for tr in both],
+                           traj=np.arange(len(both)))                 # each push its own resampling unit
+                row["vs_jitter_mm"] = [r["diff"], r["lo"], r["hi"]]
         rows[t] = row
     mot = [tr["motion_mm"] for tr in trials if "motion_mm" in tr]
     rot = [tr["motion_deg"] for tr in trials if "motion_deg" in tr]

@@ -6,8 +6,6 @@ object and its push, has the same loss on the turned batch and predicts the turn
 detector's targets (built by `losses.detection_targets` from boxes and occupancy) are the rot90 of the
 original ones; four quarter turns are the identity.
 """
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -80,11 +78,10 @@ def _targets(b, g):
 
 def test_detection_targets_turn_with_the_grid(ds, batch):
     g = tiny_cfg(ds).grid
-    targets = functools.partial(_targets, g=g)
-    t0 = targets(batch)
+    t0 = _targets(batch, g)
     assert float(t0["center"].sum()) > 0 and float(t0["mask"].sum()) > 0
     for k in (1, 2, 3):
-        t1 = targets(A.quarter_turn(batch, k, g))
+        t1 = _targets(A.quarter_turn(batch, k, g), g)
         for key in ("heatmap", "center", "mask"):
             np.testing.assert_allclose(t1[key], np.rot90(np.asarray(t0[key]), k, axes=(1, 2)), atol=1e-5)
 

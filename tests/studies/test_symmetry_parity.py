@@ -37,6 +37,25 @@ def test_points_and_orientations_move_as_the_rigid_symmetry_says(t):
     np.testing.assert_allclose(_mat(SP.transform_quat(dq, t, conjugate=True)), G @ _mat(dq) @ G.T, atol=1e-9)
 
 
+@pytest.mark.parametrize("t", ["turn90", "turn180", "turn270", "mirror"])
+def test_the_study_applies_the_maps_that_augmentation_trains_with(t):
+    from gphys_jax import augment as AUG
+    from gphys_jax import geometry as geo
+    rng = np.random.default_rng(3)
+    q = [_wxyz(Rotation.random(random_state=i)) for i in (4, 5)]
+    b = dict(obj_pos=rng.uniform(-0.3, 0.3, (1, 1, 3)), obj_quat=q[0][None, None], dq=q[1][None, None],
+             dp=rng.normal(0, 0.05, (1, 1, 3)), action=rng.uniform(-0.3, 0.3, (1, 4)))
+    g = geo.DEFAULT_GRID
+    aug = AUG.mirror(b, g) if t == "mirror" else AUG.quarter_turn(b, int(t[4:]) // 90, g)
+    np.testing.assert_allclose(aug["obj_pos"], SP.transform_point(b["obj_pos"], t), atol=1e-6)
+    np.testing.assert_allclose(aug["dp"], SP.transform_point(b["dp"], t), atol=1e-6)
+    np.testing.assert_allclose(aug["action"], SP.transform_point(b["action"].reshape(2, 2), t).reshape(1, 4), atol=1e-6)
+    for key, conj in (("obj_quat", False), ("dq", True)):
+        want = SP.transform_quat(b[key][0, 0], t, conjugate=conj)
+        got = np.asarray(aug[key][0, 0], float)
+        np.testing.assert_allclose(got * np.sign(got @ want), want, atol=1e-6)
+
+
 def test_one_trial_replays_exactly_and_reports_every_transform(tmp_path):
     out = SP.main(["--objects", "rect1", "--pushes", "2", "--workers", "1", "--out", str(tmp_path / "p.json"),
                    "--plot", str(tmp_path / "p.png")])
