@@ -108,7 +108,8 @@ class ModelConfig:
                                                # crop at a translation: 'gather' (trilinear, `unroll._shifted`) |
                                                # 'window' (one window and three lerps, `unroll._shifted_window`)
     turn_impl: str = "gather"                  # how the push-frame head's crops are turned (`frames.turn_crops`):
-                                               # 'gather' (trilinear) | 'matmul' (tent-weight matrices)
+                                               # 'gather' (trilinear) | 'matmul' (tent-weight matrices) |
+                                               # 'columns' (4 gathers of whole z columns)
 
     def __post_init__(self):
         for k in ("image_hw", "unet2d_features", "unet3d_channels", "dyn_channels", "dyn_strides",

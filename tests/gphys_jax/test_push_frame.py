@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation as Rot
 
 from gphys_jax import geometry as geo
 from gphys_jax import model as M
+from gphys_jax.kinds.frames import TURN_IMPLS
 
 from test_model import _predict, observation, tiny_cfg  # noqa: E402 (tests/gphys_jax is on sys.path under pytest)
 
@@ -51,10 +52,10 @@ def test_push_along_x_is_its_own_push_frame(ds):
     assert d > 0.05 * float(jnp.abs(_predict(world, st, along_y)[0]).max())
 
 
-def test_turned_crops_match_scipy_for_both_impls():
+def test_turned_crops_match_scipy_for_every_impl():
     """`turn_crops` against scipy: every z slice of the crop rotated by -yaw about its centre, bilinear
-    with zero outside (`map_coordinates(order=1, mode='grid-constant')`), for 'gather' and 'matmul',
-    with anisotropic voxels."""
+    with zero outside (`map_coordinates(order=1, mode='grid-constant')`), for every impl, with
+    anisotropic voxels; the turns move content out of the crop and in from outside (zero)."""
     from scipy import ndimage
     rng = np.random.default_rng(0)
     N, S0, S1, S2, C = 3, 8, 6, 4, 2
@@ -63,7 +64,8 @@ def test_turned_crops_match_scipy_for_both_impls():
     voxel = np.float32([0.01, 0.015, 0.02])
     c0, c1 = (S0 - 1) / 2, (S1 - 1) / 2
     i, j = np.meshgrid(np.arange(S0), np.arange(S1), indexing="ij")
-    for impl in ("gather", "matmul"):
+    assert TURN_IMPLS == ("gather", "matmul", "columns")
+    for impl in TURN_IMPLS:
         out = np.asarray(M.turn_crops(jnp.asarray(crops), jnp.asarray(yaw), jnp.asarray(voxel), impl))
         for n in range(N):
             ct, st = np.cos(-yaw[n]), np.sin(-yaw[n])               # R(-yaw); source = c + R^T (x - c), metric
@@ -77,17 +79,32 @@ def test_turned_crops_match_scipy_for_both_impls():
         M.turn_crops(jnp.asarray(crops), jnp.asarray(yaw), jnp.asarray(voxel), "fft")
 
 
-def test_push_frame_head_predicts_the_same_with_either_turn(ds):
+def test_push_frame_head_predicts_the_same_with_every_turn(ds):
     pf = _loud(M.init_params(tiny_cfg(ds, dyn_push_frame=True), 0))
     obs, _ = observation(ds, [0, 1])
     st = M.perceive(pf, obs)
     c = np.asarray(st.pos[0, :2])
     push = np.array([c[0] + 0.02, c[1] - 0.06, c[0] - 0.01, c[1] + 0.03], np.float32)   # not along an axis
     dp_g, dq_g = _predict(pf, st, push)
-    dp_m, dq_m = _predict(pf.with_config(turn_impl="matmul"), st, push)
     assert float(jnp.abs(dp_g).max()) > 1e-3
-    np.testing.assert_allclose(dp_m, dp_g, atol=1e-4 * float(jnp.abs(dp_g).max()))
-    np.testing.assert_allclose(dq_m, dq_g, atol=1e-5)
+    for impl in ("matmul", "columns"):
+        dp_m, dq_m = _predict(pf.with_config(turn_impl=impl), st, push)
+        np.testing.assert_allclose(dp_m, dp_g, atol=1e-4 * float(jnp.abs(dp_g).max()), err_msg=impl)
+        np.testing.assert_allclose(dq_m, dq_g, atol=1e-5, err_msg=impl)
+
+
+def test_every_turn_has_the_same_gradient():
+    """Training differentiates through the turn: d(sum(g * turned))/d crops is the same for every impl
+    (the adjoint of the same bilinear sampling), and nonzero."""
+    rng = np.random.default_rng(1)
+    crops = jnp.asarray(rng.normal(size=(2, 6, 6, 3, 2)).astype(np.float32))
+    g = jnp.asarray(rng.normal(size=crops.shape).astype(np.float32))
+    yaw, voxel = jnp.float32([0.7, -2.4]), jnp.float32([0.01, 0.01, 0.02])
+    grad = {impl: np.asarray(jax.grad(lambda c: jnp.sum(g * M.turn_crops(c, yaw, voxel, impl)))(crops))
+            for impl in TURN_IMPLS}
+    assert np.abs(grad["gather"]).max() > 0.1
+    for impl in ("matmul", "columns"):
+        np.testing.assert_allclose(grad[impl], grad["gather"], atol=2e-5, err_msg=impl)
 
 
 def _turn_obs(obs, th, c):
