@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import math
 import multiprocessing as mp
 
@@ -37,21 +36,13 @@ import numpy as np
 from envs import arm as A
 from envs import push as P
 from envs import scene as S
-from envs.cli import load_config_file
 from envs.fileio import write_json_atomic
 from experiments.compare import paired
 from gphys_jax.metrics import rotation_error_deg
+from studies.tipping import CONFIG, rod_setup   # the same generator config and rod scenes
 
-CONFIG = "envs/configs/paper_1obj.py"
 MIRROR_SAFE = ("rect1", "rect2", "rect3", "ellip1", "ellip2", "ellip3")   # symmetric about their own y axis
 TRANSFORMS = ("same", "jitter", "turn90", "turn180", "turn270", "mirror")
-
-
-@functools.lru_cache(maxsize=1)
-def _setup():
-    """(generator config, its rod scene config, push config): read once per worker process."""
-    cfg = load_config_file(CONFIG)[0]
-    return cfg, P.scene_config_from(cfg, "rod"), P.push_config_from(cfg)
 
 
 def _qz(k: int) -> np.ndarray:
@@ -118,7 +109,7 @@ def _run(scene, state: np.ndarray, qpos0: np.ndarray, action: np.ndarray, pcfg) 
 def one_trial(args) -> dict:
     """Every transform of one random push of `name`: its motion mapped back and compared with the original's."""
     name, i_obj, k, jitter_mm = args
-    cfg, base, pcfg = _setup()
+    cfg, base, pcfg = rod_setup()
     rng = np.random.default_rng((11, i_obj, k))
     sc = dataclasses.replace(base, n_objects=1, object_names=(name,))
     scene = S.build_scene(sc, rng)

@@ -31,8 +31,9 @@ CONFIG = "envs/configs/paper_1obj.py"
 
 
 @functools.lru_cache(maxsize=1)
-def _setup():
-    """(generator config, its rod scene config, push config): read once per worker process."""
+def rod_setup():
+    """(generator config of CONFIG, its rod scene config, its push config): read once per worker process
+    (studies.symmetry_parity uses it too)."""
     cfg = load_config_file(CONFIG)[0]
     return cfg, P.scene_config_from(cfg, "rod"), P.push_config_from(cfg)
 
@@ -40,7 +41,7 @@ def _setup():
 def one_push(args) -> str:
     """The outcome ('ok' or a Rejected reason) of one random push on a scene holding only `name`."""
     name, i_obj, k = args
-    cfg, base, pcfg = _setup()
+    cfg, base, pcfg = rod_setup()
     rng = np.random.default_rng((7, i_obj, k))
     scene = S.build_scene(dataclasses.replace(base, n_objects=1, object_names=(name,)), rng)
     scene.settle(float(cfg.settle_s))
