@@ -9,9 +9,10 @@ Cases (vmapped over the batch, jitted, median of --n runs after warm-up, block_u
   turn      : `frames.turn_crops` of N crops about +z, each `ModelConfig.turn_impl` (paper: 2048 x 16^3 x 32,
               one plan step's crops: 1,024 candidates x 2 objects)
 Bytes moved = output bytes + gathered input bytes (4 corners per sample for bilinear, 8 for
-trilinear; the turn's 'matmul' reads its weight matrices instead, no cache reuse assumed), so GB/s is comparable with HBM bandwidth (~3.35 TB/s on an H100);
-a figure above HBM bandwidth means the corner gathers hit in cache. `min MB` / `min GB/s` count only
-compulsory traffic (output + each input byte once), a lower bound on what HBM must move.
+trilinear; the turn's 'matmul' reads its weight matrices instead; no cache reuse assumed), so GB/s is
+comparable with HBM bandwidth (~3.35 TB/s on an H100); a figure above HBM bandwidth means the corner
+gathers hit in cache. `min MB` / `min GB/s` count only compulsory traffic (output + each input byte
+once), a lower bound on what HBM must move.
 """
 from __future__ import annotations
 

@@ -217,6 +217,32 @@ def test_fused_eq4_equals_literal_draw_then_crop():
 
 
 
+def test_background_fills_where_neither_object_is_literal_draw_then_crop():
+    """With the rollout background, object i's crop is eq. 4's plus the background weighted by what
+    neither object covers there: clip(1 - w_i - CROP(DRAW(w_j, p_j), p_i)); soft masks, so the
+    neighbour's mask term shows (with 0/1 masks the background's own hole hides it)."""
+    grid = geo.GridSpec((-0.32, -0.32, -0.32), (0.32, 0.32, 0.32), (16, 16, 16))
+    rng = np.random.default_rng(7)
+    vs = np.asarray(grid.voxel_size)
+    vox = jnp.asarray(vs, jnp.float32)
+    base = jnp.asarray(rng.random((2, S, S, S, F), np.float32))
+    masks = jnp.asarray(rng.random((2, S, S, S), np.float32))
+    bg = jnp.asarray(rng.random((2, S, S, S, F), np.float32))
+    rot = geo.quat_from_yaw(jnp.asarray([0.7, -0.4]))
+    c0 = np.asarray(grid.lo) + np.array([7, 7, 8]) * vs
+    pos = jnp.asarray(np.stack([c0, c0 + np.array([2, 1, 0]) * vs]), jnp.float32)
+    crops, w = _next_crops(base, masks, rot, pos, jnp.ones((2,), bool), vox, background=bg)
+    W = jax.vmap(lambda v, q: R.rotate_crop(v, q, vox))(base, rot)
+    for i in range(2):
+        j = 1 - i
+        ctx = geo.crop(geo.draw(jnp.zeros(grid.shape + (F,)), w[j][..., None] * W[j], grid, pos[j]), grid, pos[i], (S, S, S))
+        ctx_w = geo.crop(geo.draw(jnp.zeros(grid.shape + (1,)), w[j][..., None], grid, pos[j]), grid, pos[i], (S, S, S))
+        free = np.clip(1 - w[i] - ctx_w[..., 0], 0, 1)
+        assert 0.05 < float(np.mean((ctx_w[..., 0] > 0.05) & (free < 1 - w[i] - 0.05)))   # the term matters here
+        want = w[i][..., None] * W[i] + (1 - w[i][..., None]) * ctx + free[..., None] * bg[i]
+        np.testing.assert_allclose(crops[i], want, atol=1e-5)
+
+
 def test_fused_eq4_three_objects_one_invalid_and_one_alone():
     """With 3 objects (the neighbours of each are the other two, an invalid one drawn nowhere) and with 1
     (no neighbour: the crop is the object alone), next_crops equals the literal DRAW-then-CROP sum."""
