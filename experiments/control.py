@@ -1026,6 +1026,18 @@ def write_table4(path: str, results: list[dict]) -> str:
                 sa = " / ".join(f"{at[k]['rate']:.2f}" if k in at else "-" for k in ("2 cm", "3 cm", "5 cm"))
                 lines.append(f"| {row} | {m} | {a['mean_final_dist'] * 100:.1f} | {a['mean_steps']:.1f} | {sa} | "
                              f"{a['plan_s_median']:.3f} | {a['perceive_s_median']:.4f} | {fd} | {_failure_reasons(a)} |")
+    cks = []   # which trained run planned each model's episodes (the shards may take a model's seeds in turn)
+    for row in rows:
+        for m in models:
+            n = {}
+            for e in eps_of.get((row, m), []):
+                if e.get("checkpoint"):
+                    k = os.path.basename(os.path.normpath(e["checkpoint"]))
+                    n[k] = n.get(k, 0) + 1
+            if n:
+                cks.append(f"- {row}, {m}: " + ", ".join(f"{k} ({v} episodes)" for k, v in sorted(n.items())))
+    if cks:
+        lines += ["", "Checkpoints:", ""] + cks
     pairs = []
     for row in rows:
         ms = [m for m in models if (row, m) in eps_of]
@@ -1120,7 +1132,9 @@ def run(cfg, out: str, checkpoint=None, progress: bool = True) -> dict:
 def merge_results(parts: list[dict], out: str) -> dict:
     """Merge results.json dicts of disjoint episode ranges (shards of one setting, run as separate
     processes with `first_episode`) into one, episodes sorted, aggregates recomputed over all of them;
-    video paths are rewritten relative to `out`. Raises ValueError on mixed settings or repeated episodes."""
+    video paths are rewritten relative to `out`; each episode keeps its shard's `checkpoint` (shards may
+    run different seeds of a model), listed once in `checkpoints`. Raises ValueError on mixed settings or
+    repeated episodes."""
     if not parts:
         raise ValueError("merge_results: nothing to merge")
     n_obj = {(p["n_objects"], p.get("setting", "")) for p in parts}
@@ -1131,11 +1145,14 @@ def merge_results(parts: list[dict], out: str) -> dict:
         raise ValueError(f"merge_results: shards of different settings (models {' vs '.join(sorted(labels))})")
     res = dict(parts[0], out=os.path.abspath(out), episodes={}, aggregate={},
                labels=json.loads(labels.pop()) if labels else {},
-               shards=[p.get("out") for p in parts], complete=all(p.get("complete", True) for p in parts))
+               shards=[p.get("out") for p in parts], complete=all(p.get("complete", True) for p in parts),
+               checkpoints=sorted({p["checkpoint"] for p in parts if p.get("checkpoint")}))
     for p in parts:
         for name, eps in p["episodes"].items():
             for e in eps:
                 e = dict(e)
+                if p.get("checkpoint"):
+                    e.setdefault("checkpoint", p["checkpoint"])
                 for k in ("video", "paths_png"):
                     if k in e:
                         e[k] = os.path.relpath(os.path.join(p.get("out", "."), e[k]), res["out"])

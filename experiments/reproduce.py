@@ -11,7 +11,8 @@ Stages (each skips what an earlier run left complete on disk, so a stage cut at 
   control1/2      Table 4 in MuJoCo: ours from perception (control_views and 3 views), ours with the
                   true state (ablation), xyz (control, with control_mjx: the MJX bound); success
                   within 2, 3 and 5 cm; control1_far: ours and xyz with goals 20-35 cm away;
-                  control2_keep: two objects, the second to stay in place (each within 5 cm)
+                  control2_keep: two objects, the second to stay in place (each within 5 cm); the
+                  episodes are split between the trained seeds (control_shards processes take them in turn)
   tables          OUT/report/tables_<n>obj.md: steps each model needed, errors per seed, paired intervals
   report          OUT/report: eval tables and figures, Table 4, and the tables stage
   bench (bench_enc, bench_train, bench_sim)  GPU benchmarks; run them alone on the GPU
@@ -398,7 +399,9 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
     """Table 4: closed-loop episodes, each model's episodes split over `control_shards` processes
     (disjoint `first_episode` ranges: the same episodes as one process would run), merged per model
     into control/<n>obj[_<setting>]_<kind>/results.json; then the table of every model run so far
-    (control_table). `setting`: a SETTINGS name (a harder task)."""
+    (control_table). `setting`: a SETTINGS name (a harder task). The shards of a learned model take the
+    trained seeds in turn (shard i: the (i mod n)-th of n trained seeds), so Table 4 covers every seed at
+    the cost of one, and a scene's episode meets the same seed index in every model."""
     from experiments.control import merge_results
     jobs, parts = [], []
     if not int(sc.get("ablations", 1)):   # ablations=0: only the models' own rows (ours from perception, xyz)
@@ -414,11 +417,11 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                     continue
                 ck = []
             else:
-                wd = _workdir(out, n_obj, CONTROL_ROWS[kind][0])
-                if not os.path.isfile(os.path.join(wd, "final_metrics.json")):
+                variant = CONTROL_ROWS[kind][0]
+                seeds = [s for s in range(int(sc.get("seeds", 1))) if _trained(out, n_obj, variant, s)]
+                if not seeds:
                     print(f"control {n_obj}obj {kind}: model not trained, skipped")
                     continue
-                ck = ["--checkpoint", wd]
             # MJX compiles a model per episode's object set (~1 min each): fewer episodes for it
             eps = sc["mjx_episodes"] if kind == "mjx" else sc["episodes"]
             shard_dirs = []
@@ -427,6 +430,8 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                 shard_dirs.append(sd)
                 if _complete_json(os.path.join(sd, "results.json")):
                     continue
+                if kind != "mjx":
+                    ck = ["--checkpoint", _workdir(out, n_obj, variant, seeds[i % len(seeds)])]
                 jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
                               f"--config.model={CONTROL_ROWS[kind][0]}", *ck, "--out", sd, "--no_progress",
                               f"--config.episodes={count}", f"--config.first_episode={first}",

@@ -199,6 +199,15 @@ def test_sharded_episodes_merge_to_the_unsharded_run(tmp_path):
     with pytest.raises(ValueError, match="different settings"):          # e.g. another state or view count
         control.merge_results([parts[0], dict(parts[1], labels={"analytic": "analytic, 3 views"})], str(tmp_path / "bad"))
     assert whole["complete"] and merged["complete"]
+    # shards of two seeds' checkpoints (reproduce's control stages take the seeds in turn): each episode
+    # keeps its own, and Table 4 says which run planned how many episodes
+    seeded = [dict(p, checkpoint=f"runs/2obj_ours_s{1 - i}") for i, p in enumerate(parts)]   # parts: shard 1, 0
+    m2 = control.merge_results(seeded, str(tmp_path / "merged"))
+    assert m2["checkpoints"] == ["runs/2obj_ours_s0", "runs/2obj_ours_s1"]
+    assert [e["checkpoint"] for e in m2["episodes"]["analytic"]] == ["runs/2obj_ours_s0", "runs/2obj_ours_s1"]
+    t4 = control.write_table4(str(tmp_path / "merged" / "t4.md"), [m2])
+    assert "analytic (gt state): 2obj_ours_s0 (1 episodes), 2obj_ours_s1 (1 episodes)" in t4
+    assert "Checkpoints:" not in control.write_table4(str(tmp_path / "merged" / "t4b.md"), [whole])
     # a shard cut off part-way (results.json written after each episode, complete=False): the
     # reproduction's Table 4 still shows the episodes it finished, and the stage would rerun it
     from experiments import reproduce

@@ -151,3 +151,38 @@ def test_control_without_ablations_runs_only_the_models_own_rows(tmp_path, monke
     assert rows("control2") == ["control_2obj_ours", "control_2obj_ours_3v", "control_2obj_ours_gt", "control_2obj_xyz"]
     assert rows("control2", ablations=0) == ["control_2obj_ours", "control_2obj_xyz"]
     assert rows("control2_keep", ablations=0) == ["control_2obj_keep_ours", "control_2obj_keep_xyz"]
+
+
+def test_control_shards_take_the_trained_seeds_in_turn(tmp_path, monkeypatch):
+    """Table 4 covers every trained seed at the cost of one: shard i plans with the (i mod n)-th of the n
+    trained seeds, the same seed for every model on a shard's episodes; with one seed trained, every shard
+    uses it."""
+    out = tmp_path / "repro"
+    jobs = []
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
+    monkeypatch.setattr(reproduce, "control_table", lambda *a: None)
+
+    def checkpoints(seeds_trained):
+        for v in ("ours", "xyz"):
+            for s in seeds_trained:
+                (out / "runs" / f"2obj_{v}_s{s}").mkdir(parents=True, exist_ok=True)
+                (out / "runs" / f"2obj_{v}_s{s}" / "final_metrics.json").write_text("{}")
+        jobs.clear()
+        try:
+            reproduce.STAGES["control2"](str(out), dict(reproduce.SCALES["paper"], ablations=0))
+        except FileNotFoundError:   # merging the shards no job wrote
+            pass
+        got = {}
+        for cmd, log in jobs:
+            row, shard = os.path.basename(log)[:-4].rsplit("_", 1)
+            first = int(next(a for a in cmd if a.startswith("--config.first_episode=")).split("=")[1])
+            got.setdefault(row, []).append((first, os.path.basename(cmd[cmd.index("--checkpoint") + 1])))
+        return {r: sorted(v) for r, v in got.items()}
+
+    one = checkpoints([0])
+    assert {c for v in one.values() for _, c in v} == {"2obj_ours_s0", "2obj_xyz_s0"}
+    assert len(one["control_2obj_ours"]) == reproduce.SCALES["paper"]["control_shards"]
+    two = checkpoints([0, 1])
+    ours = [c for _, c in two["control_2obj_ours"]]
+    assert ours == ["2obj_ours_s0", "2obj_ours_s1"] * (len(ours) // 2)
+    assert [c.replace("xyz", "ours") for _, c in two["control_2obj_xyz"]] == ours   # same seed on the same episodes
