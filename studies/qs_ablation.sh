@@ -14,6 +14,7 @@
 # reference), and evaluated on the held-out set (evaluation seed 0 for every run, so all runs share their
 # examples and views). Last, each arm against the first: `experiments.compare` of the seed means (each example's
 # error averaged over the seeds), trajectories resampled, into OUT/cmp_NAME.md.
+# GEN_ARGS: overrides for both data sets' generator (e.g. "--config.n_objects=2": two-object scenes).
 # TEST_SEED=N (default 1) evaluates on another held-out set, of generator seed N (OUT/data_test_sN, each run's
 # eval_test_sN, OUT/cmp_NAME_sN.md): to confirm, on a set no choice was made on, what was found on the first.
 # Resumable: a finished run (final_metrics.json), evaluation (errors.npz) or data set is not redone. Runs the
@@ -30,12 +31,13 @@ cfg=experiments/configs/quickstart.py gen=envs/configs/quickstart.py
 for a in "$@"; do [[ $a == *=* && ${a%%=*} =~ ^[A-Za-z0-9_]+$ ]] || { echo "error: arm '$a' is not NAME=ARGS" >&2; exit 2; }; done
 mkdir -p "$out/logs"
 
-"$PY" -m envs.generate --config $gen --out "$out/data_qs" --workers 2 > "$out/logs/gen_train.log" 2>&1
+gen_args=(${GEN_ARGS:-})
+"$PY" -m envs.generate --config $gen --out "$out/data_qs" --workers 2 "${gen_args[@]}" > "$out/logs/gen_train.log" 2>&1
 ts=${TEST_SEED:-1}
 sfx=$( [ "$ts" = 1 ] || echo "_s$ts" )          # names of the held-out set's data, evaluations and comparisons
 test=$out/data_test$sfx
 "$PY" -m envs.generate --config $gen --out "$test" --workers 2 --config.seed=$ts \
-  --config.n_trajectories=48 --config.test_fraction=1.0 > "$out/logs/gen_test$sfx.log" 2>&1
+  --config.n_trajectories=48 --config.test_fraction=1.0 "${gen_args[@]}" > "$out/logs/gen_test$sfx.log" 2>&1
 data=(--config.data.path="$out/data_qs" --config.data.auto_generate=False)
 
 for seed in $seeds; do for a in "$@"; do
