@@ -1035,7 +1035,7 @@ def write_table4(path: str, results: list[dict]) -> str:
                     k = os.path.basename(os.path.normpath(e["checkpoint"]))
                     n[k] = n.get(k, 0) + 1
             if n:
-                cks.append(f"- {row}, {m}: " + ", ".join(f"{k} ({v} episodes)" for k, v in sorted(n.items())))
+                cks.append(f"- {row}, {m}: " + ", ".join(f"{k} ({v} episode{'s' * (v != 1)})" for k, v in sorted(n.items())))
     if cks:
         lines += ["", "Checkpoints:", ""] + cks
     pairs = []

@@ -206,7 +206,7 @@ def test_sharded_episodes_merge_to_the_unsharded_run(tmp_path):
     assert m2["checkpoints"] == ["runs/2obj_ours_s0", "runs/2obj_ours_s1"]
     assert [e["checkpoint"] for e in m2["episodes"]["analytic"]] == ["runs/2obj_ours_s0", "runs/2obj_ours_s1"]
     t4 = control.write_table4(str(tmp_path / "merged" / "t4.md"), [m2])
-    assert "analytic (gt state): 2obj_ours_s0 (1 episodes), 2obj_ours_s1 (1 episodes)" in t4
+    assert "analytic (gt state): 2obj_ours_s0 (1 episode), 2obj_ours_s1 (1 episode)" in t4
     assert "Checkpoints:" not in control.write_table4(str(tmp_path / "merged" / "t4b.md"), [whole])
     # a shard cut off part-way (results.json written after each episode, complete=False): the
     # reproduction's Table 4 still shows the episodes it finished, and the stage would rerun it
