@@ -174,7 +174,7 @@ def test_control_shards_take_the_trained_seeds_in_turn(tmp_path, monkeypatch):
             pass
         got = {}
         for cmd, log in jobs:
-            row, shard = os.path.basename(log)[:-4].rsplit("_", 1)
+            row = os.path.basename(log)[:-4].rsplit("_", 1)[0]   # control_2obj_ours_<shard>.log
             first = int(next(a for a in cmd if a.startswith("--config.first_episode=")).split("=")[1])
             got.setdefault(row, []).append((first, os.path.basename(cmd[cmd.index("--checkpoint") + 1])))
         return {r: sorted(v) for r, v in got.items()}
