@@ -415,7 +415,6 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
             if kind == "mjx":
                 if not sc["mjx"]:
                     continue
-                ck = []
             else:
                 variant = CONTROL_ROWS[kind][0]
                 seeds = [s for s in range(int(sc.get("seeds", 1))) if _trained(out, n_obj, variant, s)]
@@ -430,8 +429,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                 shard_dirs.append(sd)
                 if _complete_json(os.path.join(sd, "results.json")):
                     continue
-                if kind != "mjx":
-                    ck = ["--checkpoint", _workdir(out, n_obj, variant, seeds[i % len(seeds)])]
+                ck = [] if kind == "mjx" else ["--checkpoint", _workdir(out, n_obj, variant, seeds[i % len(seeds)])]
                 jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
                               f"--config.model={CONTROL_ROWS[kind][0]}", *ck, "--out", sd, "--no_progress",
                               f"--config.episodes={count}", f"--config.first_episode={first}",

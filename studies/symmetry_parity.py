@@ -43,6 +43,7 @@ from studies.tipping import CONFIG, rod_setup   # the same generator config and 
 
 MIRROR_SAFE = ("rect1", "rect2", "rect3", "ellip1", "ellip2", "ellip3")   # symmetric about their own y axis
 TRANSFORMS = ("same", "jitter", "turn90", "turn180", "turn270", "mirror")
+INVERSE = {"turn90": "turn270", "turn180": "turn180", "turn270": "turn90", "mirror": "mirror"}   # of each symmetry
 
 
 def _qz(k: int) -> np.ndarray:
@@ -80,11 +81,6 @@ def transform_quat(q: np.ndarray, t: str, conjugate: bool = False) -> np.ndarray
     if t == "mirror":
         return q * np.array([1.0, -1.0, 1.0, -1.0])
     return q.copy()
-
-
-def _angle_deg(qa: np.ndarray, qb: np.ndarray) -> float:
-    """Angle (degrees) between two rotations (w, x, y, z), by the project's one rotation error, in float64."""
-    return float(rotation_error_deg(qa, qb))
 
 
 _STATE = mujoco.mjtState.mjSTATE_INTEGRATION   # everything mj_step reads: qpos, qvel, act, warm start, ctrl, ...
@@ -129,7 +125,7 @@ def one_trial(args) -> dict:
         return out
     dp0, dq0 = ref
     out["motion_mm"] = 1e3 * float(np.linalg.norm(dp0[:2]))
-    out["motion_deg"] = _angle_deg(dq0, np.array([1.0, 0, 0, 0]))
+    out["motion_deg"] = float(rotation_error_deg(dq0, np.array([1.0, 0, 0, 0])))
     keep = A.PEDESTAL_RADIUS + sc.arm_clearance
     base_xy = np.asarray(A.ARM_BASE_POS, float)[:2]
     for t in TRANSFORMS:
@@ -156,11 +152,10 @@ def one_trial(args) -> dict:
             out[t] = dict(skipped=r)
             continue
         dp, dq = r
-        if t not in ("same", "jitter"):   # map back by the inverse symmetry
-            inv = {"turn90": "turn270", "turn180": "turn180", "turn270": "turn90", "mirror": "mirror"}[t]
-            dp = transform_point(dp, inv)
-            dq = transform_quat(dq, inv, conjugate=True)
-        out[t] = dict(dp_mm=1e3 * float(np.linalg.norm(dp[:2] - dp0[:2])), dq_deg=_angle_deg(dq, dq0))
+        if t in INVERSE:   # map back by the inverse symmetry
+            dp = transform_point(dp, INVERSE[t])
+            dq = transform_quat(dq, INVERSE[t], conjugate=True)
+        out[t] = dict(dp_mm=1e3 * float(np.linalg.norm(dp[:2] - dp0[:2])), dq_deg=float(rotation_error_deg(dq, dq0)))
     return out
 
 
@@ -239,11 +234,7 @@ def main(argv=None) -> dict:
     if a.pushes < 1 or a.jitter_mm <= 0:
         ap.error("--pushes must be >= 1 and --jitter-mm > 0")
     jobs = [(n, i, k, a.jitter_mm) for i, n in enumerate(names) for k in range(a.pushes)]
-    try:
-        from tqdm import tqdm
-    except ImportError:   # progress is optional
-        def tqdm(x, **_):
-            return x
+    from tqdm import tqdm
     with mp.get_context("spawn").Pool(a.workers) as pool:
         trials = list(tqdm(pool.imap(one_trial, jobs, chunksize=1), total=len(jobs), desc="pushes"))
     s = summarize(trials)
