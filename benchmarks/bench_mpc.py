@@ -20,16 +20,20 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import os
 import statistics
+import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks import impl_flags
-from envs.fileio import write_json_atomic  # atomic: a killed run never leaves a truncated file
-from gphys_jax import mpc
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))   # `python benchmarks/bench_mpc.py`
+
+from benchmarks import impl_flags  # noqa: E402
+from envs.fileio import write_json_atomic  # noqa: E402  (atomic: a killed run never leaves a truncated file)
+from gphys_jax import mpc  # noqa: E402
 
 
 PAPER_CONFIG = "experiments/configs/paper_2obj.py"
