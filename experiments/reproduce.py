@@ -28,7 +28,8 @@ every run, resumable, at that time (scripts/device/run.sh sets it to its call's 
 every run after that many seconds with its best checkpoint (final_metrics.json records how each run ended).
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
-(trajectories), seeds, frames, precisions, steps, eval_every, patience, chunk_s, leave_at, train_s, batch,
+(trajectories), seeds, frames, precisions, steps, eval_every, patience, batch (at the paper scale the training
+config's own unless given), chunk_s, leave_at, train_s,
 episodes, eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations
 (0: Table 4 without its 3-view and true-state rows of ours); --sizes may be given more than once (later
 values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls),
@@ -61,11 +62,16 @@ WORLD_KINDS = ("ours", "xyz", "2d-multiview")
 # training is the default only once its accuracy equals f32's within a paired interval.
 BF16_KINDS = ("ours",)
 
+# The training settings a scale may override; None (the paper scale's) leaves the training config's own
+# (experiments/configs/paper_<n>obj.py and experiments.train.default_config: the one source of those defaults).
+TRAIN_SIZES = {"steps": "train.steps", "batch": "train.batch_size", "eval_every": "eval.every",
+               "patience": "train.patience"}
+
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
     "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
-                  batch=8, steps=40000,
-                  eval_every=1000, patience=5, seeds=2, frames=2, precisions=1, episodes=50, control_shards=6, ablations=1,
+                  batch=None, steps=None,
+                  eval_every=None, patience=None, seeds=2, frames=2, precisions=1, episodes=50, control_shards=6, ablations=1,
                   eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
@@ -294,6 +300,15 @@ def _trained(out: str, n_obj: int, variant: str, seed: int = 0) -> bool:
     return os.path.isfile(os.path.join(_workdir(out, n_obj, variant, seed), "final_metrics.json"))
 
 
+def train_overrides(sc: dict) -> list[str]:
+    """The training config overrides (`--config.KEY=V`) of a scale's TRAIN_SIZES that are set (not None); with
+    `eval_every`, a resumable checkpoint as often as validation runs."""
+    out = [f"--config.{key}={sc[k]}" for k, key in TRAIN_SIZES.items() if sc.get(k) is not None]
+    if sc.get("eval_every") is not None:
+        out.append(f"--config.checkpoint.every={sc['eval_every']}")
+    return out
+
+
 def stage_train(out: str, sc: dict, n_objs=(1,)) -> None:
     """All pending models (of the given settings) train at once on the GPU, each until its validation
     error has not fallen for `patience` evaluations (`eval_every` steps apart) or `steps`, keeping its
@@ -311,10 +326,9 @@ def stage_train(out: str, sc: dict, n_objs=(1,)) -> None:
                           *_model_overrides(out, sc, n_obj, *_variant_parts(variant)), f"--config.seed={seed}",
                           f"--config.train.max_seconds={sc['train_s']}", f"--config.train.chunk_seconds={sc['chunk_s']}",
                           f"--config.train.leave_at={sc['leave_at']}",
-                          f"--config.train.steps={sc['steps']}", f"--config.train.batch_size={sc['batch']}",
-                          f"--config.eval.every={sc['eval_every']}", f"--config.train.patience={sc['patience']}",
+                          *train_overrides(sc),
                           "--config.eval.num_views=(3,)" if sc.get("name") != "smoke" else "--config.eval.num_views=(2,)",
-                          f"--config.checkpoint.every={sc['eval_every']}", "--config.checkpoint.keep=2",
+                          "--config.checkpoint.keep=2",
                           "--config.train.loader_workers=2"],
                          os.path.join(out, "logs", f"train_{n_obj}obj_{variant}_s{seed}.log")))
     from experiments.train import FIRST_STEP
@@ -681,7 +695,7 @@ def main(argv) -> None:
         if s not in STAGES:
             raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(STAGES)}")
     sc = dict(SCALES[args["scale"]], name=args["scale"], only=args["models"])
-    int_sizes = [n for n, x in sc.items() if isinstance(x, int) and not isinstance(x, bool)]
+    int_sizes = [n for n, x in sc.items() if (isinstance(x, int) and not isinstance(x, bool)) or n in TRAIN_SIZES]
     for kv in [x for x in args["sizes"].split(",") if x]:   # e.g. --sizes train_s=90,episodes=24
         k, _, v = kv.partition("=")
         if k not in int_sizes:

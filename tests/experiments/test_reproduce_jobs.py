@@ -186,3 +186,34 @@ def test_control_shards_take_the_trained_seeds_in_turn(tmp_path, monkeypatch):
     ours = [c for _, c in two["control_2obj_ours"]]
     assert ours == ["2obj_ours_s0", "2obj_ours_s1"] * (len(ours) // 2)
     assert [c.replace("xyz", "ours") for _, c in two["control_2obj_xyz"]] == ours   # same seed on the same episodes
+
+
+def test_train_jobs_take_the_training_settings_from_the_config(tmp_path, monkeypatch):
+    """One source per default: at the paper scale a training job overrides none of the training config's step
+    cap, batch, validation interval or patience (experiments/configs/paper_<n>obj.py and train's defaults
+    hold them); a --sizes value for one is passed on, with checkpoints as often as validation."""
+    from envs import cli
+    from envs.cli import ConfigError
+    jobs = []
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
+    sc = dict(reproduce.SCALES["paper"], name="paper", only="ours,xyz")
+    keys = {"train.steps", "train.batch_size", "eval.every", "train.patience", "checkpoint.every"}
+
+    def set_keys(cmd):
+        return {a[len("--config."):].split("=")[0]: a.split("=", 1)[1] for a in cmd if a.startswith("--config.")}
+
+    reproduce.STAGES["train2"](str(tmp_path), sc)
+    assert len(jobs) == 4 and all(not keys & set(set_keys(cmd)) for cmd, _ in jobs)
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    cfg, _ = cli.load_config_file(os.path.join(root, jobs[0][0][jobs[0][0].index("--config") + 1]))
+    assert (cfg.train.steps, cfg.train.batch_size, cfg.eval.every, cfg.train.patience) == (40000, 8, 1000, 5)
+    jobs.clear()
+    reproduce.STAGES["train2"](str(tmp_path), dict(sc, steps=123, eval_every=50))
+    got = set_keys(jobs[0][0])
+    assert (got["train.steps"], got["eval.every"], got["checkpoint.every"]) == ("123", "50", "50")
+    assert "train.batch_size" not in got and "train.patience" not in got
+    jobs.clear()
+    reproduce.STAGES["train1"](str(tmp_path), dict(reproduce.SCALES["smoke"], name="smoke", only="ours"))
+    assert set_keys(jobs[0][0])["train.steps"] == str(reproduce.SCALES["smoke"]["steps"])
+    with pytest.raises(ConfigError, match="steps='many' is not an integer"):   # a size, though None by default
+        reproduce.main(["--out", str(tmp_path / "x"), "--stages", "tables", "--sizes", "steps=many"])
