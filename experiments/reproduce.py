@@ -28,8 +28,8 @@ every run, resumable, at that time (scripts/device/run.sh sets it to its call's 
 every run after that many seconds with its best checkpoint (final_metrics.json records how each run ended).
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
-(trajectories), seeds, frames, precisions, steps, eval_every, patience, batch (at the paper scale the training
-config's own unless given), chunk_s, leave_at, train_s,
+(trajectories), seeds, frames, precisions, steps, eval_every, patience, batch (n1, n2 and these four: at the
+paper scale the configs' own unless given), chunk_s, leave_at, train_s,
 episodes, eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations
 (0: Table 4 without its 3-view and true-state rows of ours); --sizes may be given more than once (later
 values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls),
@@ -62,14 +62,16 @@ WORLD_KINDS = ("ours", "xyz", "2d-multiview")
 # training is the default only once its accuracy equals f32's within a paired interval.
 BF16_KINDS = ("ours",)
 
-# The training settings a scale may override; None (the paper scale's) leaves the training config's own
-# (experiments/configs/paper_<n>obj.py and experiments.train.default_config: the one source of those defaults).
+# Sizes whose None (the paper scale's) leaves the config's own, the one source of those defaults: the
+# training sets' sizes (envs/configs/paper_<n>obj.py) and the training settings of TRAIN_SIZES
+# (experiments/configs/paper_<n>obj.py and experiments.train.default_config).
 TRAIN_SIZES = {"steps": "train.steps", "batch": "train.batch_size", "eval_every": "eval.every",
                "patience": "train.patience"}
+CONFIG_SIZES = ("n1", "n2", *TRAIN_SIZES)
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
-    "paper": dict(n1=1000, n2=600, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
+    "paper": dict(n1=None, n2=None, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
                   batch=None, steps=None,
                   eval_every=None, patience=None, seeds=2, frames=2, precisions=1, episodes=50, control_shards=6, ablations=1,
                   eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
@@ -225,14 +227,15 @@ def stage_data(out: str, sc: dict, names, workers: int | None = None) -> None:
     for name in names:
         gen_cfg, key, extra = DATASETS[name]
         path = os.path.join(out, "data", name)
-        if not int(sc.get(key, 0)):
+        n = sc.get(key, 0)
+        if n is not None and not int(n):
             print(f"data {name}: {key}=0, not made")
             continue
         if _complete_dataset(path):
             print(f"data {name}: complete, skipped")
             continue
         _run([PY, "-m", "envs.generate", "--config", gen_cfg, "--out", path, "--workers", str(workers or sc["workers"]),
-              f"--config.n_trajectories={sc[key]}", *extra, *sc["extra_gen"]],
+              *([] if n is None else [f"--config.n_trajectories={n}"]), *extra, *sc["extra_gen"]],
              os.path.join(out, "logs", f"gen_{name}.log"))
 
 
@@ -695,7 +698,7 @@ def main(argv) -> None:
         if s not in STAGES:
             raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(STAGES)}")
     sc = dict(SCALES[args["scale"]], name=args["scale"], only=args["models"])
-    int_sizes = [n for n, x in sc.items() if (isinstance(x, int) and not isinstance(x, bool)) or n in TRAIN_SIZES]
+    int_sizes = [n for n, x in sc.items() if (isinstance(x, int) and not isinstance(x, bool)) or n in CONFIG_SIZES]
     for kv in [x for x in args["sizes"].split(",") if x]:   # e.g. --sizes train_s=90,episodes=24
         k, _, v = kv.partition("=")
         if k not in int_sizes:

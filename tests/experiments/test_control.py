@@ -383,7 +383,8 @@ def test_reproduce_evaluates_on_the_heldout_sets_where_made(tmp_path, monkeypatc
     ran = []
     monkeypatch.setattr(reproduce, "_run", lambda cmd, log, env=None, timeout=None: ran.append(cmd))
     reproduce.stage_data(str(tmp_path / "fresh"), sc, ["paper_1obj", "test_1obj"])
-    assert "--config.test_fraction=1.0" not in ran[0] and f"--config.n_trajectories={sc['n1']}" in ran[0]
+    assert "--config.test_fraction=1.0" not in ran[0]
+    assert not [a for a in ran[0] if a.startswith("--config.n_trajectories")]   # the generator config's own size
     assert {"--config.test_fraction=1.0", "--config.seed=1", "--config.n_trajectories=96"} <= set(ran[1])
     ran.clear()
     reproduce.stage_data(str(tmp_path / "fresh"), dict(sc, t1=0), ["test_1obj"])

@@ -217,3 +217,20 @@ def test_train_jobs_take_the_training_settings_from_the_config(tmp_path, monkeyp
     assert set_keys(jobs[0][0])["train.steps"] == str(reproduce.SCALES["smoke"]["steps"])
     with pytest.raises(ConfigError, match="steps='many' is not an integer"):   # a size, though None by default
         reproduce.main(["--out", str(tmp_path / "x"), "--stages", "tables", "--sizes", "steps=many"])
+
+
+def test_paper_training_sets_take_their_size_from_the_generator_configs(tmp_path, monkeypatch):
+    """The paper scale's training sets are the generator configs' own size (1,000 one-object and 600
+    two-object trajectories, the sizes of the reported tables); --sizes n1=N still sets one."""
+    from envs import cli
+    ran = []
+    monkeypatch.setattr(reproduce, "_run", lambda cmd, log, env=None, timeout=None: ran.append(cmd))
+    sc = dict(reproduce.SCALES["paper"])
+    reproduce.stage_data(str(tmp_path), sc, ["paper_1obj", "paper_2obj"])
+    assert len(ran) == 2 and not [a for cmd in ran for a in cmd if a.startswith("--config.n_trajectories")]
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    sizes = [cli.load_config_file(os.path.join(root, cmd[cmd.index("--config") + 1]))[0].n_trajectories for cmd in ran]
+    assert sizes == [1000, 600]
+    ran.clear()
+    reproduce.stage_data(str(tmp_path), dict(sc, n1=256), ["paper_1obj"])
+    assert "--config.n_trajectories=256" in ran[0]
