@@ -28,8 +28,8 @@ every run, resumable, at that time (scripts/device/run.sh sets it to its call's 
 every run after that many seconds with its best checkpoint (final_metrics.json records how each run ended).
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
-(trajectories), seeds, frames, precisions, steps, eval_every, patience, batch (n1, n2 and these four: at the
-paper scale the configs' own unless given), chunk_s, leave_at, train_s,
+(trajectories), seeds, frames, precisions, steps, eval_every, patience, batch, control_views (n1, n2 and
+these five: the configs' own unless given), chunk_s, leave_at, train_s,
 episodes, eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations
 (0: Table 4 without its 3-view and true-state rows of ours); --sizes may be given more than once (later
 values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls),
@@ -63,11 +63,12 @@ WORLD_KINDS = ("ours", "xyz", "2d-multiview")
 BF16_KINDS = ("ours",)
 
 # Sizes whose None (the paper scale's) leaves the config's own, the one source of those defaults: the
-# training sets' sizes (envs/configs/paper_<n>obj.py) and the training settings of TRAIN_SIZES
-# (experiments/configs/paper_<n>obj.py and experiments.train.default_config).
+# training sets' sizes (envs/configs/paper_<n>obj.py), the training settings of TRAIN_SIZES
+# (experiments/configs/paper_<n>obj.py and experiments.train.default_config) and control's views
+# (control_views: experiments.control.default_config's num_views).
 TRAIN_SIZES = {"steps": "train.steps", "batch": "train.batch_size", "eval_every": "eval.every",
                "patience": "train.patience"}
-CONFIG_SIZES = ("n1", "n2", *TRAIN_SIZES)
+CONFIG_SIZES = ("n1", "n2", *TRAIN_SIZES, "control_views")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
@@ -76,14 +77,14 @@ SCALES = {
                   eval_every=None, patience=None, seeds=2, frames=2, precisions=1, episodes=50, control_shards=6, ablations=1,
                   eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
                   mjx_episodes=3, bench_timeout=300,
-                  workers=16, eval_batch=32, control_views=1, mjx=True, extra_gen=(), extra_train=(),
+                  workers=16, eval_batch=32, control_views=None, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, leave_at=0,
                   batch=2, steps=60,
                   eval_every=20, patience=2, seeds=1, frames=1, precisions=1, episodes=3, control_shards=2, ablations=1,
                   eval_parallel=2, control_parallel=2, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
                   mjx_episodes=1, bench_timeout=300,
-                  workers=2, eval_batch=4, control_views=1, mjx=False,
+                  workers=2, eval_batch=4, control_views=None, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
                   extra_gen=("--config.camera_ids=(2,6,13,22)", "--config.image_size=(64,64)",
                              "--config.grid_shape=(32,32,16)", "--config.voxel_size=0.02", "--config.n_steps=3"),
@@ -450,7 +451,8 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                 jobs.append(([PY, "-m", "experiments.control", "--config", f"experiments/configs/control_{n_obj}obj.py",
                               f"--config.model={CONTROL_ROWS[kind][0]}", *ck, "--out", sd, "--no_progress",
                               f"--config.episodes={count}", f"--config.first_episode={first}",
-                              f"--config.num_views={sc['control_views']}", *sc["extra_control"], *CONTROL_ROWS[kind][1],
+                              *([] if sc.get("control_views") is None else [f"--config.num_views={sc['control_views']}"]),
+                              *sc["extra_control"], *CONTROL_ROWS[kind][1],
                               *SETTINGS[setting]],
                              os.path.join(out, "logs", f"control_{n_obj}obj_{setting + '_' if setting else ''}{kind}_{i}.log")))
             parts.append((d, shard_dirs))

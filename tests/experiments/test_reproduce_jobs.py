@@ -234,3 +234,32 @@ def test_paper_training_sets_take_their_size_from_the_generator_configs(tmp_path
     ran.clear()
     reproduce.stage_data(str(tmp_path), dict(sc, n1=256), ["paper_1obj"])
     assert "--config.n_trajectories=256" in ran[0]
+
+
+def test_control_views_are_the_control_configs_unless_given(tmp_path, monkeypatch):
+    """Table 4's perceiving agent uses experiments.control's own number of views (its default config, the
+    one source); --sizes control_views=N sets it; the 3-view row asks for 3 either way."""
+    out = tmp_path / "repro"
+    for v in ("ours", "xyz"):
+        (out / "runs" / f"1obj_{v}_s0").mkdir(parents=True)
+        (out / "runs" / f"1obj_{v}_s0" / "final_metrics.json").write_text("{}")
+    jobs = []
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
+    monkeypatch.setattr(reproduce, "control_table", lambda *a: None)
+
+    def views(sc):
+        jobs.clear()
+        try:
+            reproduce.STAGES["control1"](str(out), sc)
+        except FileNotFoundError:   # merging the shards no job wrote
+            pass
+        got = {}
+        for cmd, log in jobs:
+            row = os.path.basename(log)[:-4].rsplit("_", 1)[0]
+            got.setdefault(row, set()).update(a.split("=")[1] for a in cmd if a.startswith("--config.num_views="))
+        return got
+
+    paper = dict(reproduce.SCALES["paper"])
+    assert views(paper) == {"control_1obj_ours": set(), "control_1obj_ours_3v": {"3"}, "control_1obj_ours_gt": set(),
+                            "control_1obj_xyz": set()}
+    assert views(dict(paper, control_views=2))["control_1obj_ours"] == {"2"}
