@@ -28,9 +28,9 @@ every run, resumable, at that time (scripts/device/run.sh sets it to its call's 
 every run after that many seconds with its best checkpoint (final_metrics.json records how each run ended).
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
-(trajectories), seeds, frames, precisions, steps, eval_every, patience, batch, control_views (n1, n2 and
-these five: the configs' own unless given), chunk_s, leave_at, train_s,
-episodes, eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations
+(trajectories), seeds, frames, precisions, steps, eval_every, patience, batch, episodes, control_views (n1,
+n2 and these six: the configs' own unless given), chunk_s, leave_at, train_s,
+eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations
 (0: Table 4 without its 3-view and true-state rows of ours); --sizes may be given more than once (later
 values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls),
 mask_input=1, head_s2=1 (stride-2 first head conv), bf16=1; for every model: l2=1 (squared translation
@@ -64,17 +64,17 @@ BF16_KINDS = ("ours",)
 
 # Sizes whose None (the paper scale's) leaves the config's own, the one source of those defaults: the
 # training sets' sizes (envs/configs/paper_<n>obj.py), the training settings of TRAIN_SIZES
-# (experiments/configs/paper_<n>obj.py and experiments.train.default_config) and control's views
-# (control_views: experiments.control.default_config's num_views).
+# (experiments/configs/paper_<n>obj.py and experiments.train.default_config) and Table 4's episodes and views
+# (episodes, control_views: experiments.control.default_config's episodes and num_views).
 TRAIN_SIZES = {"steps": "train.steps", "batch": "train.batch_size", "eval_every": "eval.every",
                "patience": "train.patience"}
-CONFIG_SIZES = ("n1", "n2", *TRAIN_SIZES, "control_views")
+CONFIG_SIZES = ("n1", "n2", *TRAIN_SIZES, "episodes", "control_views")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
     "paper": dict(n1=None, n2=None, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
                   batch=None, steps=None,
-                  eval_every=None, patience=None, seeds=2, frames=2, precisions=1, episodes=50, control_shards=6, ablations=1,
+                  eval_every=None, patience=None, seeds=2, frames=2, precisions=1, episodes=None, control_shards=6, ablations=1,
                   eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=None, mjx=True, extra_gen=(), extra_train=(),
@@ -412,6 +412,14 @@ SETTINGS = {"": [], "far": ["--config.goal_dist=(0.20,0.35)", "--config.setting=
                      "--config.setting=one kept in place, each object within the distance"]}
 
 
+def _episodes(sc: dict) -> int:
+    """Table 4's episodes per learned row: the scale's `episodes`, or experiments.control's own default."""
+    if sc.get("episodes") is not None:
+        return int(sc["episodes"])
+    from experiments.control import default_config   # imported here: it loads JAX, which the data stages need not
+    return int(default_config().episodes)
+
+
 def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "ours_gt", "xyz", "mjx"),
                   setting: str = "") -> None:
     """Table 4: closed-loop episodes, each model's episodes split over `control_shards` processes
@@ -440,7 +448,7 @@ def stage_control(out: str, sc: dict, n_objs=(1, 2), kinds=("ours", "ours_3v", "
                     print(f"control {n_obj}obj {kind}: model not trained, skipped")
                     continue
             # MJX compiles a model per episode's object set (~1 min each): fewer episodes for it
-            eps = sc["mjx_episodes"] if kind == "mjx" else sc["episodes"]
+            eps = sc["mjx_episodes"] if kind == "mjx" else _episodes(sc)
             shard_dirs = []
             for i, (first, count) in enumerate(_shards(eps, sc["control_shards"])):
                 sd = os.path.join(d, f"shard{i}")

@@ -236,9 +236,9 @@ def test_paper_training_sets_take_their_size_from_the_generator_configs(tmp_path
     assert "--config.n_trajectories=256" in ran[0]
 
 
-def test_control_views_are_the_control_configs_unless_given(tmp_path, monkeypatch):
-    """Table 4's perceiving agent uses experiments.control's own number of views (its default config, the
-    one source); --sizes control_views=N sets it; the 3-view row asks for 3 either way."""
+def test_control_views_and_episodes_are_the_control_configs_unless_given(tmp_path, monkeypatch):
+    """Table 4's perceiving agent uses experiments.control's own number of views and of episodes (its default
+    config, the one source); --sizes control_views=N sets the views; the 3-view row asks for 3 either way."""
     out = tmp_path / "repro"
     for v in ("ours", "xyz"):
         (out / "runs" / f"1obj_{v}_s0").mkdir(parents=True)
@@ -263,3 +263,7 @@ def test_control_views_are_the_control_configs_unless_given(tmp_path, monkeypatc
     assert views(paper) == {"control_1obj_ours": set(), "control_1obj_ours_3v": {"3"}, "control_1obj_ours_gt": set(),
                             "control_1obj_xyz": set()}
     assert views(dict(paper, control_views=2))["control_1obj_ours"] == {"2"}
+    from experiments.control import default_config
+    counts = [int(next(a for a in cmd if a.startswith("--config.episodes=")).split("=")[1])
+              for cmd, log in jobs if os.path.basename(log).startswith("control_1obj_xyz_")]
+    assert sum(counts) == default_config().episodes == 50     # Table 4's 50 episodes, from control's config
