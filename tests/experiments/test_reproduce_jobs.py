@@ -128,24 +128,34 @@ def test_control_run_resumes_a_killed_shard(tmp_path, monkeypatch):
     assert calls == [0, 1, 2, 3]
 
 
+def _trained(out, n_obj, seeds=(0,), variants=("ours", "xyz")):
+    """Mark runs as trained (their final_metrics.json), which is all the control stages look for."""
+    for v in variants:
+        for s in seeds:
+            (out / "runs" / f"{n_obj}obj_{v}_s{s}").mkdir(parents=True, exist_ok=True)
+            (out / "runs" / f"{n_obj}obj_{v}_s{s}" / "final_metrics.json").write_text("{}")
+
+
+def _control_jobs(monkeypatch, out, stage, sc) -> list:
+    """The (command, log) jobs a control stage would run at scale `sc`, none of them run."""
+    jobs = []
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
+    monkeypatch.setattr(reproduce, "control_table", lambda *a: None)
+    try:
+        reproduce.STAGES[stage](str(out), sc)
+    except FileNotFoundError:   # merging the shards no job wrote
+        pass
+    return jobs
+
+
 def test_control_without_ablations_runs_only_the_models_own_rows(tmp_path, monkeypatch):
     """`--sizes ablations=0`: Table 4's stages leave out ours' 3-view and true-state rows, in every setting;
     by default they run."""
     out = tmp_path / "repro"
-    for v in ("ours", "xyz"):
-        (out / "runs" / f"2obj_{v}_s0").mkdir(parents=True)
-        (out / "runs" / f"2obj_{v}_s0" / "final_metrics.json").write_text("{}")
-    jobs = []
-    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
-    monkeypatch.setattr(reproduce, "control_table", lambda *a: None)
+    _trained(out, 2)
 
     def rows(stage, **sizes):
-        jobs.clear()
-        sc = dict(reproduce.SCALES["paper"], **sizes)
-        try:
-            reproduce.STAGES[stage](str(out), sc)
-        except FileNotFoundError:   # merging the shards no job wrote
-            pass
+        jobs = _control_jobs(monkeypatch, out, stage, dict(reproduce.SCALES["paper"], **sizes))
         return sorted({os.path.basename(log).rsplit("_", 1)[0] for _, log in jobs})
 
     assert rows("control2") == ["control_2obj_ours", "control_2obj_ours_3v", "control_2obj_ours_gt", "control_2obj_xyz"]
@@ -158,22 +168,11 @@ def test_control_shards_take_the_trained_seeds_in_turn(tmp_path, monkeypatch):
     trained seeds, the same seed for every model on a shard's episodes; with one seed trained, every shard
     uses it."""
     out = tmp_path / "repro"
-    jobs = []
-    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
-    monkeypatch.setattr(reproduce, "control_table", lambda *a: None)
 
     def checkpoints(seeds_trained):
-        for v in ("ours", "xyz"):
-            for s in seeds_trained:
-                (out / "runs" / f"2obj_{v}_s{s}").mkdir(parents=True, exist_ok=True)
-                (out / "runs" / f"2obj_{v}_s{s}" / "final_metrics.json").write_text("{}")
-        jobs.clear()
-        try:
-            reproduce.STAGES["control2"](str(out), dict(reproduce.SCALES["paper"], ablations=0))
-        except FileNotFoundError:   # merging the shards no job wrote
-            pass
+        _trained(out, 2, seeds_trained)
         got = {}
-        for cmd, log in jobs:
+        for cmd, log in _control_jobs(monkeypatch, out, "control2", dict(reproduce.SCALES["paper"], ablations=0)):
             row = os.path.basename(log)[:-4].rsplit("_", 1)[0]   # control_2obj_ours_<shard>.log
             first = int(next(a for a in cmd if a.startswith("--config.first_episode=")).split("=")[1])
             got.setdefault(row, []).append((first, os.path.basename(cmd[cmd.index("--checkpoint") + 1])))
@@ -240,19 +239,11 @@ def test_control_views_and_episodes_are_the_control_configs_unless_given(tmp_pat
     """Table 4's perceiving agent uses experiments.control's own number of views and of episodes (its default
     config, the one source); --sizes control_views=N sets the views; the 3-view row asks for 3 either way."""
     out = tmp_path / "repro"
-    for v in ("ours", "xyz"):
-        (out / "runs" / f"1obj_{v}_s0").mkdir(parents=True)
-        (out / "runs" / f"1obj_{v}_s0" / "final_metrics.json").write_text("{}")
+    _trained(out, 1)
     jobs = []
-    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
-    monkeypatch.setattr(reproduce, "control_table", lambda *a: None)
 
     def views(sc):
-        jobs.clear()
-        try:
-            reproduce.STAGES["control1"](str(out), sc)
-        except FileNotFoundError:   # merging the shards no job wrote
-            pass
+        jobs[:] = _control_jobs(monkeypatch, out, "control1", sc)
         got = {}
         for cmd, log in jobs:
             row = os.path.basename(log)[:-4].rsplit("_", 1)[0]
