@@ -67,6 +67,7 @@ from envs import gl as _gl
 
 _gl.configure_gl()
 
+import collections  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
@@ -922,10 +923,7 @@ def _aggregate(eps: list[dict]) -> dict:
     plan = [t for e in eps for t in e["plan_s"]]
     perc = [t for e in eps for t in e["perceive_s"]]
     med = lambda x: float(np.median(x)) if x else float("nan")
-    fails = {}
-    for e in eps:
-        if e["failure"]:
-            fails[e["failure"]] = fails.get(e["failure"], 0) + 1
+    fails = dict(collections.Counter(e["failure"] for e in eps if e["failure"]))
     det = {}
     if any("detection" in e for e in eps):   # perceived state: failures with wrong detections
         failed = [e for e in eps if not e["success"]]
@@ -1029,11 +1027,8 @@ def write_table4(path: str, results: list[dict]) -> str:
     cks = []   # which trained run planned each model's episodes (the shards may take a model's seeds in turn)
     for row in rows:
         for m in models:
-            n = {}
-            for e in eps_of.get((row, m), []):
-                if e.get("checkpoint"):
-                    k = os.path.basename(os.path.normpath(e["checkpoint"]))
-                    n[k] = n.get(k, 0) + 1
+            n = collections.Counter(os.path.basename(os.path.normpath(e["checkpoint"]))
+                                    for e in eps_of.get((row, m), []) if e.get("checkpoint"))
             if n:
                 cks.append(f"- {row}, {m}: " + ", ".join(f"{k} ({v} episode{'s' * (v != 1)})" for k, v in sorted(n.items())))
     if cks:
