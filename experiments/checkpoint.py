@@ -9,13 +9,19 @@ the parameters whose shapes differ.
 A run moves between machines as parts of bounded size (the GPU machines return files of at most
 16 MiB), `export_parts` / `import_parts`:
 
-    python -m experiments.checkpoint export RUN_WORKDIR DEST [--part-mib 16]
+    python -m experiments.checkpoint export RUN_WORKDIR DEST [--part-mib 16] [--eval-only]
     python -m experiments.checkpoint import DEST RUN_WORKDIR
 
-The export holds the run's small files (config.json, selection.json, metrics.jsonl) and its latest and
-validation-selected Orbax steps, as one tar split into `NAME.partNNN` files and `NAME.parts.json`
-(sizes and sha256 of every part); import checks every part before it writes anything, so a missing or
-damaged part is an error and the run folder is left as it was. Training resumes from the imported run.
+The export holds the run's small files (config.json, selection.json, metrics.jsonl, final_metrics.json)
+and its latest and validation-selected Orbax steps, as one gzipped tar split into `NAME.partNNN` files
+and `NAME.parts.json` (sizes and sha256 of every part); import checks every part before it writes
+anything, so a missing or damaged part is an error and the run folder is left as it was. Training
+resumes from the imported run.
+
+`--eval-only` exports the validation-selected step alone (the latest where none was kept) with its
+optimizer state zeroed, which compresses to nothing: about a third of one step with Adam and a sixth of
+a full export. The imported run evaluates and plans like the original (the same parameters); it holds
+`EVAL_ONLY` and training refuses to resume it, as its Adam moments are gone.
 """
 from __future__ import annotations
 
@@ -30,10 +36,11 @@ import orbax.checkpoint as ocp
 
 from gphys_jax.train import TrainState
 
-_RUN_FILES = ("config.json", "selection.json", "metrics.jsonl")
+_RUN_FILES = ("config.json", "selection.json", "metrics.jsonl", "final_metrics.json")
+EVAL_ONLY = "eval_only.json"   # in an imported run: exported without its optimizer state
 
 __all__ = ["Checkpointer", "CheckpointMismatch", "restore_latest", "run_dirs", "run_config", "has_checkpoint",
-           "BEST", "export_parts", "import_parts", "main"]
+           "BEST", "EVAL_ONLY", "export_parts", "import_parts", "main"]
 
 
 class CheckpointMismatch(ValueError):
@@ -193,28 +200,66 @@ def _latest_step_dir(directory: str) -> Optional[str]:
     return os.path.join(directory, str(steps[-1])) if steps else None
 
 
-def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | None = None) -> list[str]:
+def _zero_opt_copy(workdir: str, step_dir: str, dest: str) -> str:
+    """The checkpoint `step_dir` of run `workdir` saved again under `dest` (same step) with every optimizer
+    state leaf zeroed; returns the new step folder. The template comes from the run's config.json."""
+    from experiments.train import build_model_config, build_train_config
+    from gphys_jax.train import create_train_state
+    cfg = run_config(workdir)
+    mcfg, tcfg = build_model_config(cfg), build_train_config(cfg)
+    template = jax.eval_shape(lambda: create_train_state(mcfg, tcfg, int(cfg.seed)))
+    src = Checkpointer(os.path.dirname(step_dir), 0, 1)
+    try:
+        state = src.restore(template, step=int(os.path.basename(step_dir)))
+    finally:
+        src.close()
+    state = state.replace(opt_state=jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), state.opt_state))
+    out = Checkpointer(dest, 0, 1)
+    try:
+        out.maybe_save(state, force=True)
+    finally:
+        out.close()
+    return os.path.join(dest, os.path.basename(step_dir))
+
+
+def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | None = None,
+                 eval_only: bool = False) -> list[str]:
     """Write run `workdir` (its small files, latest checkpoint and validation-selected one) to `dest` as
-    tar parts of at most `part_mib` MiB plus a NAME.parts.json manifest; returns the paths written."""
+    gzipped tar parts of at most `part_mib` MiB plus a NAME.parts.json manifest; returns the paths written.
+    `eval_only`: the validation-selected step alone (else the latest), optimizer state zeroed, and an
+    EVAL_ONLY marker (see the module docstring)."""
     import hashlib
     import io
+    import json
     import tarfile
+    import tempfile
     from envs.cli import ConfigError
     from envs.fileio import atomic_open, write_json_atomic
     workdir = os.path.abspath(workdir)
     latest = _latest_step_dir(os.path.join(workdir, "checkpoints"))
-    if latest is None:
+    best = _latest_step_dir(os.path.join(workdir, BEST))
+    if latest is None and best is None:
         raise ConfigError(f"{workdir}: no checkpoint to export (expected {workdir}/checkpoints/<step>)")
     name = name or os.path.basename(workdir.rstrip("/"))
     buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w") as tar:
+    with tempfile.TemporaryDirectory() as tmp, tarfile.open(fileobj=buf, mode="w:gz") as tar:
         for f in _RUN_FILES:
             if os.path.isfile(os.path.join(workdir, f)):
                 tar.add(os.path.join(workdir, f), f)
-        tar.add(latest, os.path.relpath(latest, workdir))
-        best = _latest_step_dir(os.path.join(workdir, BEST))
-        if best is not None:
-            tar.add(best, os.path.relpath(best, workdir))
+        if eval_only:
+            keep = best if best is not None else latest
+            folder = os.path.basename(os.path.dirname(keep))
+            tar.add(_zero_opt_copy(workdir, keep, os.path.join(tmp, folder)),
+                    os.path.join(folder, os.path.basename(keep)))
+            marker = os.path.join(tmp, EVAL_ONLY)
+            with open(marker, "w") as f:
+                json.dump({"run": name, "checkpoint": os.path.relpath(keep, workdir),
+                           "why": "exported with --eval-only: parameters kept, optimizer state zeroed"}, f)
+            tar.add(marker, EVAL_ONLY)
+        else:
+            for d in (latest, best):
+                if d is not None:
+                    tar.add(d, os.path.relpath(d, workdir))
     data = buf.getvalue()
     size = max(1, int(part_mib * 2 ** 20))
     os.makedirs(dest, exist_ok=True)
@@ -227,7 +272,8 @@ def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | No
         parts.append({"file": os.path.basename(p), "bytes": len(chunk), "sha256": hashlib.sha256(chunk).hexdigest()})
         paths.append(p)
     man = os.path.join(dest, f"{name}.parts.json")
-    write_json_atomic(man, {"name": name, "bytes": len(data), "parts": parts}, sort_keys=False)
+    write_json_atomic(man, {"name": name, "bytes": len(data), "eval_only": bool(eval_only), "parts": parts},
+                      sort_keys=False)
     return paths + [man]
 
 
@@ -258,7 +304,7 @@ def import_parts(src: str, workdir: str, name: str | None = None) -> str:
         if len(b) != part["bytes"] or hashlib.sha256(b).hexdigest() != part["sha256"]:
             raise ConfigError(f"{p}: damaged part of {man['name']} (size or sha256 differs from the manifest)")
         chunks.append(b)
-    with tarfile.open(fileobj=io.BytesIO(b"".join(chunks)), mode="r") as tar:
+    with tarfile.open(fileobj=io.BytesIO(b"".join(chunks)), mode="r:*") as tar:   # gzipped, or plain
         members = tar.getmembers()
         for m in members:
             if m.name.startswith(("/", "..")) or ".." in m.name.split("/"):
@@ -267,6 +313,11 @@ def import_parts(src: str, workdir: str, name: str | None = None) -> str:
         for top in {m.name.split("/")[0] + "/" + m.name.split("/")[1] for m in members if m.name.count("/") >= 1}:
             shutil.rmtree(os.path.join(workdir, top), ignore_errors=True)   # a step folder is replaced whole
         tar.extractall(workdir, filter="data")
+    if EVAL_ONLY not in {m.name for m in members}:   # a full export replaces an eval-only one: resumable again
+        try:
+            os.remove(os.path.join(workdir, EVAL_ONLY))
+        except FileNotFoundError:
+            pass
     return workdir
 
 
@@ -281,6 +332,8 @@ def main(argv=None) -> None:
     e.add_argument("workdir")
     e.add_argument("dest")
     e.add_argument("--part-mib", type=float, default=16.0)
+    e.add_argument("--eval-only", action="store_true",
+                   help="the validation-selected step without its optimizer state (evaluation and control only)")
     i = sub.add_parser("import", help="SRC RUN_WORKDIR: rebuild the run from its parts")
     i.add_argument("src")
     i.add_argument("workdir")
@@ -288,7 +341,7 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     try:
         if a.cmd == "export":
-            for p in export_parts(a.workdir, a.dest, a.part_mib):
+            for p in export_parts(a.workdir, a.dest, a.part_mib, eval_only=a.eval_only):
                 print(p)
         else:
             print(f"imported into {import_parts(a.src, a.workdir, a.name)}")

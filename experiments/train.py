@@ -325,11 +325,14 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     from tensorboardX import SummaryWriter
     from tqdm import tqdm
 
-    from experiments.checkpoint import BEST, Checkpointer
+    from experiments.checkpoint import BEST, EVAL_ONLY, Checkpointer
     from gphys_jax import model as model_lib
     from gphys_jax import parallel
     from gphys_jax import train as train_lib
 
+    if os.path.isfile(os.path.join(workdir, EVAL_ONLY)):
+        raise ConfigError(f"{workdir} was imported for evaluation only (exported with --eval-only: no optimizer "
+                          f"state); evaluate it, or import a full export to train it further")
     t_launch = time.time()
     model_cfg = build_model_config(config)
     tcfg = build_train_config(config)

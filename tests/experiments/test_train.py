@@ -222,6 +222,25 @@ def test_validation_selection_and_patience(data, tmp_path):
     with pytest.raises(ConfigError, match="damaged part"):
         import_parts(str(tmp_path / "parts"), str(tmp_path / "moved2"))
     assert not os.path.exists(tmp_path / "moved2")
+    assert os.path.isfile(os.path.join(moved, "final_metrics.json"))   # reproduce counts it as trained
+
+    # --eval-only: the selected step's parameters, optimizer state zeroed, smaller; training refuses it
+    from experiments.checkpoint import EVAL_ONLY
+    ev = [p for p in export_parts(wd, str(tmp_path / "ev"), eval_only=True) if not p.endswith(".json")]
+    assert sum(map(os.path.getsize, ev)) < 0.6 * sum(map(os.path.getsize, parts))
+    slim = import_parts(str(tmp_path / "ev"), str(tmp_path / "slim"))
+    assert os.path.isfile(os.path.join(slim, EVAL_ONLY)) and not os.path.exists(os.path.join(slim, "checkpoints"))
+    got = restore_latest(run_dirs(slim)[1], template)
+    assert int(got.step) == 5
+    for x, y in zip(jax.tree.leaves(best.params.variables), jax.tree.leaves(got.params.variables)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert all(not np.any(np.asarray(x)) for x in jax.tree.leaves(got.opt_state))
+    assert any(np.any(np.asarray(x)) for x in jax.tree.leaves(best.opt_state))
+    with pytest.raises(ConfigError, match="evaluation only"):
+        T.train(cfg, slim, progress=False, log=lambda *a: None)
+    export_parts(wd, str(tmp_path / "full"))
+    import_parts(str(tmp_path / "full"), slim)         # a full export over it: resumable again
+    assert not os.path.exists(os.path.join(slim, EVAL_ONLY))
 
 
 def test_selection_keeps_the_lowest_validation_error(data, tmp_path):
