@@ -1,6 +1,7 @@
 """scripts/device/run.sh on this CPU machine, with the device's tools stubbed (dpkg, ldconfig, nvidia-smi, pip):
 its syntax, the scripts it names, stage-name checks before anything runs, and one benchmark stage end to end
-(result JSON, context, merged bench.json, the packed tarball, the mark that skips it on a later call)."""
+(result JSON, context, merged bench.json, the packed tarball, the mark that skips it on a later call);
+scripts/device/ship.sh moving a trained run out of one call and into another."""
 import json
 import os
 import re
@@ -11,7 +12,8 @@ import tarfile
 import pytest
 
 RUNNER = "scripts/device/run.sh"
-SHELL = [RUNNER, "scripts/device/common.sh", "scripts/device/extra-wheels.sh", "studies/head_stride.sh"]
+SHELL = [RUNNER, "scripts/device/common.sh", "scripts/device/extra-wheels.sh", "scripts/device/ship.sh",
+         "studies/head_stride.sh"]
 
 
 @pytest.mark.parametrize("path", SHELL)
@@ -86,3 +88,41 @@ def test_eval_beside_control_runs_every_stage_then_report(device):
     assert sorted(stages[:3]) == ["control2", "control2_keep", "eval2"] and stages[3:] == ["report"]
     assert stages.index("control2") < stages.index("control2_keep")
     assert all("--models ours,xyz" in line for line in calls.read_text().splitlines())
+
+
+@pytest.mark.slow
+def test_ship_moves_a_trained_run_out_and_back_in(device, tiny_model_data):
+    """ship.sh out -> unpack -> in with a real tiny run: the pieces fit the returned-file limit, the carry plan
+    names the run, the imported run is the selected step (eval-only marker, final metrics), a damaged piece
+    and an $OUT already full are refused."""
+    env, tmp = device
+    run = tmp / "work" / "runs" / "1obj_xyz_s0"
+    p = subprocess.run([sys.executable, "-m", "experiments.train", "--config", "experiments/configs/tiny.py",
+                        f"--config.data.path={tiny_model_data}", "--config.model.kind=xyz", "--config.train.steps=4",
+                        "--config.eval.every=2", "--config.checkpoint.every=2", "--config.eval.num_views=(2,)",
+                        "--workdir", str(run)], capture_output=True, text=True, timeout=300, env=env)
+    assert p.returncode == 0, p.stderr[-2000:]
+    ship = ["bash", "scripts/device/ship.sh"]
+    p = subprocess.run([*ship, "out", "--eval-only", "1obj_xyz_s0"], capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    pieces = sorted((tmp / "out").glob("ship.tar.*"))
+    assert pieces and all(f.stat().st_size <= 15 * 2 ** 20 for f in pieces)
+    dest = tmp / "carried"
+    p = subprocess.run([*ship, "unpack", str(tmp / "out"), str(dest)], capture_output=True, text=True, env=env, timeout=60)
+    assert p.returncode == 0 and f'"{dest}/1obj_xyz_s0"' in p.stdout, p.stdout + p.stderr
+    env2 = dict(env, WORK=str(tmp / "work2"))
+    p = subprocess.run([*ship, "in", str(dest)], capture_output=True, text=True, env=env2, timeout=300)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    moved = tmp / "work2" / "runs" / "1obj_xyz_s0"
+    assert (moved / "eval_only.json").exists() and (moved / "final_metrics.json").exists()
+    step = json.loads((run / "final_metrics.json").read_text())["step"]
+    assert [d.name for d in (moved / "best").iterdir() if d.name.isdigit()] == [str(step)]
+    part = next(dest.glob("*/*.part000"))
+    part.write_bytes(bytes([part.read_bytes()[0] ^ 1]) + part.read_bytes()[1:])
+    p = subprocess.run([*ship, "in", str(dest)], capture_output=True, text=True, env=dict(env, WORK=str(tmp / "w3")),
+                       timeout=300)
+    assert p.returncode != 0 and "damaged part" in p.stderr
+    for i in range(8):                          # $OUT already holds 8 files: nothing more would come back
+        (tmp / "out" / f"f{i}").write_text("x")
+    p = subprocess.run([*ship, "out", "1obj_xyz_s0"], capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 1 and "do not come back" in p.stderr

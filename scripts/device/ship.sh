@@ -9,7 +9,9 @@
 #       optimizer state (ours: about 12 MB instead of 37 per step), which evaluates and plans but cannot be
 #       trained further.
 #   bash scripts/device/ship.sh unpack FILES_AT [DIR]                  here, with the returned files
-#       each run's parts into DIR/RUN/ (default .ship, git-ignored); prints the carry lists that fit a call.
+#       each run's parts into DIR/RUN/ (default .ship, git-ignored); then what `plan` prints.
+#   bash scripts/device/ship.sh plan [DIR]                             here
+#       the calls that carry DIR's runs (default .ship), each within what travels, largest runs first.
 #   bash scripts/device/ship.sh in DIR [DIR ...]                       on a GPU machine, carrying them
 #       every run exported under DIR (DIR/RUN/ or DIR itself) imported into $WORK/runs/RUN, parts checked
 #       first; then reproduce's stages (eval1, control1, train1 to resume, ...) find them.
@@ -30,6 +32,36 @@ setup() {   # the device call's setup (wheels, PYTHONPATH) unless this python al
 MIB=$((1024 * 1024))
 PIECE=$((15 * MIB))     # a returned file, under the 16-MiB limit
 LIMIT=$((64 * MIB))     # what travels to the machine, and what comes back in one call
+
+plan() {   # plan DIR: the runs under DIR and the calls that carry them within what travels
+  local dest=$1
+  ls -d "$dest"/*/ > /dev/null 2>&1 || { echo "ship.sh plan: no runs in '$dest'" >&2; exit 2; }
+  # what already travels: the tracked and untracked-not-ignored files; then first-fit of the runs, largest first
+  tree=$(git ls-files -z -c -o --exclude-standard | xargs -0 -r stat -c %s 2>/dev/null | awk '{ s += $1 } END { print s + 0 }')
+  kit=$(du -sbc .whl .gl 2>/dev/null | tail -1 | cut -f1)
+  du -sb "$dest"/*/ | python3 -c '
+import sys
+limit, tree, kit, mib = (int(x) for x in sys.argv[1:])
+runs = sorted(((int(n), d.rstrip("/")) for n, d in (line.split("\t") for line in sys.stdin.read().splitlines())),
+              reverse=True)
+print(f"ship.sh plan: {len(runs)} runs; {tree / mib:.1f} MiB of tree travel with every call, .whl and .gl "
+      f"({kit / mib:.1f} MiB) with the first")
+room = limit - tree - 2 * mib
+calls = [[kit, [".whl", ".gl"]]]
+for n, d in runs:
+    print(f"  {d}  {n / mib:.1f} MiB")
+    c = next((c for c in calls if c[0] + n <= room and len(c[1]) < 8), None)
+    if c is None:
+        if n > room:
+            sys.exit(f"ship.sh plan: {d} alone is over what one call carries")
+        calls.append(c := [0, []])
+    c[0] += n
+    c[1].append(d)
+for i, (n, paths) in enumerate(calls, 1):
+    print(f"call {i} ({(n + tree) / mib:.1f} MiB) carries " + ", ".join(chr(34) + p + chr(34) for p in paths))
+' $LIMIT "$tree" "${kit:-0}" $MIB || exit 1
+  echo "each call's command: bash scripts/device/ship.sh in DIR... (its carried run folders), then its stages"
+}
 
 case "$1" in
   -h|--help) usage; exit 0;;
@@ -60,21 +92,9 @@ case "$1" in
     ls "$src"/ship.tar.* > /dev/null 2>&1 || { echo "ship.sh unpack: no ship.tar.* in '$src'" >&2; exit 2; }
     mkdir -p "$dest"
     cat "$src"/ship.tar.* | tar xf - -C "$dest" || exit 1
-    # what already travels: the tracked and untracked-not-ignored files
-    tree=$(git ls-files -z -c -o --exclude-standard | xargs -0 -r stat -c %s 2>/dev/null | awk '{ s += $1 } END { print s + 0 }')
-    kit=$(du -sbc .whl .gl 2>/dev/null | tail -1 | cut -f1)
-    echo "ship.sh unpack: runs in $dest (tree $((tree / MIB)) MiB, .whl + .gl $((kit / MIB)) MiB travel too):"
-    room=$((LIMIT - tree - kit - 2 * MIB)); group='".whl", ".gl"'; n=2; call=1; sum=0
-    for d in "$dest"/*/; do
-      d=${d%/}; s=$(du -sb "$d" | cut -f1); echo "  $d  $((s / MIB)) MiB"
-      if [ $((sum + s)) -gt $room ] || [ $n -ge 8 ]; then
-        echo "  call $call carries [$group]"; call=$((call + 1)); room=$((LIMIT - tree - 2 * MIB)); group=""; n=0; sum=0
-      fi
-      [ $s -gt $room ] && { echo "ship.sh unpack: $d alone is over what one call carries" >&2; exit 1; }
-      group="${group:+$group, }\"$d\""; n=$((n + 1)); sum=$((sum + s))
-    done
-    echo "  call $call carries [$group]"
-    echo "each call's command: bash scripts/device/ship.sh in DIR... (its carried run folders), then its stages";;
+    plan "$dest";;
+  plan)
+    plan "${2:-.ship}";;
   in)
     shift; [ $# -gt 0 ] || { echo "ship.sh in: name the carried folders" >&2; exit 2; }
     setup
