@@ -243,7 +243,7 @@ def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | No
     name = name or os.path.basename(workdir.rstrip("/"))
     buf = io.BytesIO()
     with tempfile.TemporaryDirectory() as tmp, tarfile.open(fileobj=buf, mode="w:gz") as tar:
-        for f in _RUN_FILES:
+        for f in _RUN_FILES if eval_only else _RUN_FILES + (EVAL_ONLY,):   # an eval-only run stays one
             if os.path.isfile(os.path.join(workdir, f)):
                 tar.add(os.path.join(workdir, f), f)
         if eval_only:

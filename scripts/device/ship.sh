@@ -4,9 +4,9 @@
 #
 #   bash scripts/device/ship.sh out [--eval-only] RUN [RUN ...]      on the GPU machine, after training
 #       $WORK/runs/RUN (reproduce's run names, e.g. 1obj_ours_s0) exported by `experiments.checkpoint export`
-#       into one tar, returned as $OUT/ship.tar.000, .001, ... (15 MiB each); refused, before anything is
-#       written, when it would not come back. --eval-only: each run's validation-selected step without its
-#       optimizer state (ours: about 12 MB instead of 37 per step), which evaluates and plans but cannot be
+#       into one tar, returned as $OUT/ship.tar.000, .001, ... (15 MiB each); refused, before anything goes
+#       into $OUT, when it would not come back. --eval-only: each run's validation-selected step without its
+#       optimizer state (a third of a step with Adam), which evaluates and plans but cannot be
 #       trained further.
 #   bash scripts/device/ship.sh unpack FILES_AT [DIR]                  here, with the returned files
 #       each run's parts into DIR/RUN/ (default .ship, git-ignored); then what `plan` prints.

@@ -238,6 +238,8 @@ def test_validation_selection_and_patience(data, tmp_path):
     assert any(np.any(np.asarray(x)) for x in jax.tree.leaves(best.opt_state))
     with pytest.raises(ConfigError, match="evaluation only"):
         T.train(cfg, slim, progress=False, log=lambda *a: None)
+    export_parts(slim, str(tmp_path / "again"))         # moved on whole, it stays eval-only
+    assert os.path.isfile(os.path.join(import_parts(str(tmp_path / "again"), str(tmp_path / "slim2")), EVAL_ONLY))
     export_parts(wd, str(tmp_path / "full"))
     import_parts(str(tmp_path / "full"), slim)         # a full export over it: resumable again
     assert not os.path.exists(os.path.join(slim, EVAL_ONLY))
