@@ -12,16 +12,16 @@ A run moves between machines as parts of bounded size (the GPU machines return f
     python -m experiments.checkpoint export RUN_WORKDIR DEST [--part-mib 16] [--eval-only]
     python -m experiments.checkpoint import DEST RUN_WORKDIR
 
-The export holds the run's small files (config.json, selection.json, metrics.jsonl, final_metrics.json)
-and its latest and validation-selected Orbax steps, as one gzipped tar split into `NAME.partNNN` files
-and `NAME.parts.json` (sizes and sha256 of every part); import checks every part before it writes
+The export holds the run's small files (config.json, selection.json, metrics.jsonl, final_metrics.json),
+its latest Orbax step and its validation-selected one, as one gzipped tar split into `NAME.partNNN`
+files and `NAME.parts.json` (sizes and sha256 of every part); import checks every part before it writes
 anything, so a missing or damaged part is an error and the run folder is left as it was. Training
-resumes from the imported run.
+resumes from the imported run's latest step. The selected step is only ever read for its parameters, so
+it travels with its optimizer state zeroed, which compresses to nothing (with Adam, a third of a step).
 
-`--eval-only` exports the validation-selected step alone (the latest where none was kept) with its
-optimizer state zeroed, which compresses to nothing: about a third of one step with Adam and a sixth of
-a full export. The imported run evaluates and plans like the original (the same parameters); it holds
-`EVAL_ONLY` and training refuses to resume it, as its Adam moments are gone.
+`--eval-only` exports the selected step alone (the latest where none was kept), in the same form: the
+imported run evaluates and plans like the original (the same parameters); it holds `EVAL_ONLY` and
+training refuses to resume it, as its Adam moments are gone.
 """
 from __future__ import annotations
 
@@ -224,10 +224,10 @@ def _zero_opt_copy(workdir: str, step_dir: str, dest: str) -> str:
 
 def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | None = None,
                  eval_only: bool = False) -> list[str]:
-    """Write run `workdir` (its small files, latest checkpoint and validation-selected one) to `dest` as
-    gzipped tar parts of at most `part_mib` MiB plus a NAME.parts.json manifest; returns the paths written.
-    `eval_only`: the validation-selected step alone (else the latest), optimizer state zeroed, and an
-    EVAL_ONLY marker (see the module docstring)."""
+    """Write run `workdir` (its small files, latest checkpoint and validation-selected one, the latter with its
+    optimizer state zeroed) to `dest` as gzipped tar parts of at most `part_mib` MiB plus a NAME.parts.json
+    manifest; returns the paths written. `eval_only`: the validation-selected step alone (else the latest)
+    and an EVAL_ONLY marker (see the module docstring)."""
     import hashlib
     import io
     import json
@@ -256,10 +256,11 @@ def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | No
                 json.dump({"run": name, "checkpoint": os.path.relpath(keep, workdir),
                            "why": "exported with --eval-only: parameters kept, optimizer state zeroed"}, f)
             tar.add(marker, EVAL_ONLY)
-        else:
-            for d in (latest, best):
-                if d is not None:
-                    tar.add(d, os.path.relpath(d, workdir))
+        else:   # training resumes from the latest step; the selected one only gives parameters
+            if latest is not None:
+                tar.add(latest, os.path.relpath(latest, workdir))
+            if best is not None:
+                tar.add(_zero_opt_copy(workdir, best, os.path.join(tmp, BEST)), os.path.relpath(best, workdir))
     data = buf.getvalue()
     size = max(1, int(part_mib * 2 ** 20))
     os.makedirs(dest, exist_ok=True)

@@ -5,9 +5,10 @@
 #   bash scripts/device/ship.sh out [--eval-only] RUN [RUN ...]      on the GPU machine, after training
 #       $WORK/runs/RUN (reproduce's run names, e.g. 1obj_ours_s0) exported by `experiments.checkpoint export`
 #       into one tar, returned as $OUT/ship.tar.000, .001, ... (15 MiB each); refused, before anything goes
-#       into $OUT, when it would not come back. --eval-only: each run's validation-selected step without its
-#       optimizer state (a third of a step with Adam), which evaluates and plans but cannot be
-#       trained further.
+#       into $OUT, when it would not come back. Without --eval-only a run resumes training where it stood
+#       (its latest step whole, the selected one as parameters: with Adam, four thirds of a step); with it,
+#       the selected step alone as parameters (a third), which evaluates and plans but cannot be trained
+#       further. Run it after run.sh in the same command: run.sh's files count against the limits too.
 #   bash scripts/device/ship.sh unpack FILES_AT [DIR]                  here, with the returned files
 #       each run's parts into DIR/RUN/ (default .ship, git-ignored); then what `plan` prints.
 #   bash scripts/device/ship.sh plan [DIR]                             here

@@ -214,7 +214,9 @@ def test_validation_selection_and_patience(data, tmp_path):
     back = restore_latest(run_dirs(moved)[1], template)
     for x, y in zip(jax.tree.leaves(best.params.variables), jax.tree.leaves(back.params.variables)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert int(restore_latest(os.path.join(moved, "checkpoints"), template).step) == 10
+    resumed = restore_latest(os.path.join(moved, "checkpoints"), template)   # what training resumes from: whole
+    assert int(resumed.step) == 10 and any(np.any(np.asarray(x)) for x in jax.tree.leaves(resumed.opt_state))
+    assert all(not np.any(np.asarray(x)) for x in jax.tree.leaves(back.opt_state))   # the selected step: parameters
     with open(parts[1], "r+b") as f:                   # one flipped byte: refused before anything is written
         b = f.read(1)
         f.seek(0)
