@@ -9,8 +9,11 @@
 : "${OUT:?OUT must name the folder whose files the device call returns}"
 ROOT=$PWD                       # the carried tree (SNAP runs a copy of it, below)
 SITE=${SITE:-/tmp/site}
-for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" .whl/*.whl || exit 1
+for f in .gl/*.deb; do [ -e "$f" ] && dpkg -x "$f" /; done; ldconfig   # none in a later warm call: unpacked before
+# a warm machine's later call may come without .whl (ship.sh's calls): what an earlier call installed is still there
+if ls .whl/*.whl > /dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" .whl/*.whl || exit 1
+fi
 # fail in seconds, not after a machine start's worth of stages, when a wheel is missing
 PYTHONPATH=$SITE python3 -c "import mujoco, mujoco.mjx, manifold3d, shapely, trimesh, ml_collections, tensorboardX" \
   || { echo "missing wheels: run scripts/device/extra-wheels.sh (and the shared device prep) here first"; exit 1; }
