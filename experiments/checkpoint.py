@@ -248,9 +248,8 @@ def export_parts(workdir: str, dest: str, part_mib: float = 16.0, name: str | No
                 tar.add(os.path.join(workdir, f), f)
         if eval_only:
             keep = best if best is not None else latest
-            folder = os.path.basename(os.path.dirname(keep))
-            tar.add(_zero_opt_copy(workdir, keep, os.path.join(tmp, folder)),
-                    os.path.join(folder, os.path.basename(keep)))
+            rel = os.path.relpath(keep, workdir)
+            tar.add(_zero_opt_copy(workdir, keep, os.path.join(tmp, os.path.dirname(rel))), rel)
             marker = os.path.join(tmp, EVAL_ONLY)
             with open(marker, "w") as f:
                 json.dump({"run": name, "checkpoint": os.path.relpath(keep, workdir),

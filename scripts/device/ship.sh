@@ -25,9 +25,11 @@ set -o pipefail
 usage() { awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; }
 [ $# -eq 0 ] && { usage >&2; exit 2; }
 WORK=${WORK:-/tmp/repro}
-setup() {   # the device call's setup (wheels, PYTHONPATH) unless this python already has what export needs
-  PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} python3 -c "import experiments.train, orbax.checkpoint" 2> /dev/null \
-    && { export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}; ROOT=$PWD; return; }
+setup() {   # the device call's setup (wheels, PYTHONPATH) unless this python, with what an earlier run.sh or call
+            # installed in SITE, already has what export and import need
+  local path=${SITE:-/tmp/site}:$PWD${PYTHONPATH:+:$PYTHONPATH}
+  PYTHONPATH=$path python3 -c "import experiments.train, orbax.checkpoint" 2> /dev/null \
+    && { export PYTHONPATH=$path; ROOT=$PWD; return; }
   source scripts/device/common.sh
 }
 MIB=$((1024 * 1024))
@@ -67,16 +69,24 @@ for i, (n, paths) in enumerate(calls, 1):
 case "$1" in
   -h|--help) usage; exit 0;;
   out)
-    shift; flags=()
-    [ "$1" = "--eval-only" ] && { flags=(--eval-only); shift; }
+    shift; eval_only=0
+    [ "$1" = "--eval-only" ] && { eval_only=1; shift; }
     [ $# -gt 0 ] || { echo "ship.sh out: name the runs (e.g. 1obj_ours_s0)" >&2; exit 2; }
     : "${OUT:?OUT must name the folder whose files the device call returns}"
     setup; mkdir -p "$OUT"
     for r in "$@"; do [ -d "$WORK/runs/$r" ] || { echo "ship.sh out: no run $WORK/runs/$r" >&2; exit 2; }; done
     rm -rf "$WORK/ship"; mkdir -p "$WORK/ship"
-    for r in "$@"; do
-      python3 -m experiments.checkpoint export "$WORK/runs/$r" "$WORK/ship/$r" "${flags[@]}" > /dev/null || exit 1
-    done
+    python3 - "$WORK" $eval_only "$@" <<'PY' || exit 1   # one process for every run: JAX loads once
+import os, sys
+from envs.cli import ConfigError
+from experiments.checkpoint import export_parts
+work, eval_only, runs = sys.argv[1], sys.argv[2] == "1", sys.argv[3:]
+try:
+    for r in runs:
+        export_parts(os.path.join(work, "runs", r), os.path.join(work, "ship", r), eval_only=eval_only)
+except ConfigError as e:
+    sys.exit(f"ship.sh out: {e}")
+PY
     total=$(du -sb "$WORK/ship" | cut -f1)
     # run.sh's files (repro.tgz up to 15 MiB, gpu.txt, bench.json, bench.log) may come back beside these
     have=$(find "$OUT" -type f | wc -l); used=$(find "$OUT" -type f -printf '%s\n' | awk '{ s += $1 } END { print s + 0 }')
@@ -99,15 +109,24 @@ case "$1" in
   in)
     shift; [ $# -gt 0 ] || { echo "ship.sh in: name the carried folders" >&2; exit 2; }
     setup
-    mkdir -p "$WORK/runs"
+    mans=()
     for d in "$@"; do
-      cd "$ROOT" || exit 1
-      mans=$(find "$d" -maxdepth 2 -name '*.parts.json' 2>/dev/null)
-      [ -n "$mans" ] || { echo "ship.sh in: no exported run in '$d'" >&2; exit 2; }
-      for m in $mans; do
-        r=$(basename "$m" .parts.json)
-        python3 -m experiments.checkpoint import "$(dirname "$m")" "$WORK/runs/$r" --name "$r" || exit 1
-      done
-    done;;
+      found=$(find "$d" -maxdepth 2 -name '*.parts.json' 2>/dev/null)
+      [ -n "$found" ] || { echo "ship.sh in: no exported run in '$d'" >&2; exit 2; }
+      mans+=($found)
+    done
+    python3 - "$WORK" "${mans[@]}" <<'PY' || exit 1   # one process for every run, each checked before written
+import os, sys
+from envs.cli import ConfigError
+from experiments.checkpoint import import_parts
+work, mans = sys.argv[1], sys.argv[2:]
+try:
+    for m in mans:
+        r = os.path.basename(m)[:-len(".parts.json")]
+        print(f"imported into {import_parts(os.path.dirname(m), os.path.join(work, 'runs', r), r)}")
+except ConfigError as e:
+    sys.exit(f"ship.sh in: {e}")
+PY
+    ;;
   *) usage >&2; exit 2;;
 esac
