@@ -20,6 +20,11 @@ checks), before anything is written, and leaves out, with a logged reason, each 
 ``manifest.json`` records the set under ``objects`` (names that ``obj_id`` indexes, what was left out,
 a fingerprint of the files); docs/OBJECTS.md.
 
+Machines: a push is chaotic, so one bit of another CPU's BLAS kernel or SIMD loop would change every
+trajectory. ``envs.numerics.pin`` (at import, before numpy loads) fixes both for x86-64 CPUs with AVX2;
+where this process loaded numpy unpinned, trajectories run in a spawned process that is pinned;
+``manifest.json`` records what they ran with (``last_run.numerics``).
+
 Resume: rerun the same command. Complete shards (present, meta valid, checksums match) are kept,
 ``*.tmp-*`` leftovers removed, the rest generated; the result is identical to an uninterrupted
 run. An out dir made with another config or seed is refused.
@@ -28,8 +33,10 @@ run. An out dir made with another config or seed is refused.
 from __future__ import annotations
 
 from envs import gl as _gl
+from envs import numerics as _numerics
 
 _gl.configure_gl()
+_numerics.pin()     # before numpy loads: the same trajectories on every x86-64 CPU (envs/numerics.py)
 
 import collections  # noqa: E402
 import hashlib  # noqa: E402
@@ -433,10 +440,15 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
             bar = None
     cfg_dict = cfg.to_dict()
     pool = None
+    numerics = _numerics.active()
     try:
-        if workers > 1 and indices:
+        # trajectories run in spawned processes (which inherit `envs.numerics.pin`'s variables) where
+        # there are several workers, or where this process loaded numpy before the pin could apply
+        if indices and (workers > 1 or not _numerics.pinned(numerics)):
+            _numerics.pin()
             ctx = mp.get_context("spawn")
-            pool = ctx.Pool(workers)
+            pool = ctx.Pool(max(int(workers), 1))
+            numerics = pool.apply(_numerics.active)
             it = pool.imap_unordered(_worker, [(cfg_dict, i) for i in indices], chunksize=1)
         else:
             it = (run_trajectory(cfg, i) for i in indices)
@@ -461,7 +473,8 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
     man = _manifest(cfg, metas, complete=True, extra={"objects": objects_entry,
                                                       "last_run": {"wall_s": wall, "workers": int(workers),
                                                                    "generated_shards": len(todo),
-                                                                   "skipped_shards": n_skip}})
+                                                                   "skipped_shards": n_skip,
+                                                                   "numerics": numerics}})
     write_json_atomic(mpath, man)
     return man
 

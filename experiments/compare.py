@@ -9,7 +9,8 @@ tightly than the two means' intervals suggest. For every metric both files hold 
 translation and rotation; multi-step translation after each push, with skip connections and
 without), this prints mean A, mean B, the paired mean difference B - A and its 95% interval from a
 bootstrap over test trajectories (examples of one trajectory are resampled together: they share a
-scene), and the fraction of trajectories where B is better; where the test scenes hold several
+scene), the ratio B / A with its 95% interval from the same resamples, and the fraction of
+trajectories where B is better; where the test scenes hold several
 objects, also for the pushed object and the other objects apart. With one file it compares the run's
 no-skip rollout, and its skip rollout with the rollout background where evaluated (B), against its
 skip rollout (A). A comma-separated list of files is one model trained with several seeds: each
@@ -50,19 +51,27 @@ def paired(a, b, traj, n_boot: int = 2000, seed: int = 0) -> dict:
     """Paired difference of per-example errors a, b f[N] grouped by trajectory ids traj int[N].
 
     Returns dict(mean_a, mean_b, diff (mean of b - a), lo, hi (95% bootstrap interval of diff,
-    trajectories resampled with replacement), b_better (fraction of trajectories whose mean b < a),
-    n (examples), n_traj)."""
+    trajectories resampled with replacement), ratio (mean b / mean a), ratio_lo, ratio_hi (its 95%
+    interval from the same resamples; NaN where a resample's mean a is 0), b_better (fraction of
+    trajectories whose mean b < a), n (examples), n_traj)."""
     a, b, traj = np.asarray(a, np.float64), np.asarray(b, np.float64), np.asarray(traj)
     ids, inv = np.unique(traj, return_inverse=True)
     T = len(ids)
     d_sum = np.bincount(inv, b - a, T)
+    a_sum, b_sum = np.bincount(inv, a, T), np.bincount(inv, b, T)
     cnt = np.bincount(inv, None, T)
     rng = np.random.default_rng(seed)
     pick = rng.integers(0, T, (n_boot, T))
     boot = d_sum[pick].sum(1) / cnt[pick].sum(1)
     lo, hi = np.percentile(boot, [2.5, 97.5])
+    sa = a_sum[pick].sum(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratios = b_sum[pick].sum(1) / sa
+        ratio = float(b.sum() / a.sum()) if a.sum() else float("nan")
+    r_lo, r_hi = np.percentile(ratios, [2.5, 97.5]) if np.all(sa != 0) else (np.nan, np.nan)
     return dict(mean_a=float(a.mean()), mean_b=float(b.mean()), diff=float((b - a).mean()), lo=float(lo),
-                hi=float(hi), b_better=float(np.mean(d_sum / cnt < 0)), n=int(len(a)), n_traj=int(T))
+                hi=float(hi), ratio=ratio, ratio_lo=float(r_lo), ratio_hi=float(r_hi),
+                b_better=float(np.mean(d_sum / cnt < 0)), n=int(len(a)), n_traj=int(T))
 
 
 # The multi-step rollout variants `experiments.evaluate` writes ("<set>|<views>|multi|<variant>_<metric>"),
@@ -177,11 +186,12 @@ def compare_groups(paths_a: list[str], paths_b: list[str]) -> list[dict]:
 
 def _table(rows, name_a: str, name_b: str) -> str:
     out = [f"A = {name_a}", f"B = {name_b}", "",
-           "| metric | A | B | B - A | 95% interval | B better (trajectories) | n (trajectories) |",
-           "|---|---|---|---|---|---|---|"]
+           "| metric | A | B | B - A | 95% interval | B / A [95%] | B better (trajectories) | n (trajectories) |",
+           "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['metric']} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | {r['diff']:+.2f} | "
-                   f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {r['b_better']:.2f} | {r['n']} ({r['n_traj']}) |")
+                   f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {r['ratio']:.2f} [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}] | "
+                   f"{r['b_better']:.2f} | {r['n']} ({r['n_traj']}) |")
     return "\n".join(out)
 
 

@@ -562,6 +562,7 @@ def stage_bench(out: str, sc: dict, names=("geometry", "encoder", "train", "trai
 
 # (reference A, model B) pairs of the tables: B - A < 0 means B is better
 PAIRS = (("xyz", "ours"), ("2d-multiview", "ours"), ("ours-depth", "ours"), ("xyz", "ours-depth"),
+         ("2d-multiview", "ours-depth"),
          ("ours_world", "ours"), ("xyz_world", "xyz"), ("2d-multiview_world", "2d-multiview"),
          ("xyz_world", "ours_world"), ("xyz", "2d-multiview"), ("2d-multiview_world", "ours"),
          ("2d-multiview_world", "ours_world"), ("ours", "ours_bf16"))
@@ -615,14 +616,14 @@ def tables(out: str, n_obj: int) -> str:
                 if k.count("|") == 3 and k.split("|")[2] == "single" and k.split("|")[3] in ("trans_mm", "rot_deg"):
                     ms = [float(np.mean(r[k])) for r in per if k in r]
                     lines.append(f"| {v} | {k} | {', '.join(f'{m:.2f}' for m in ms)} | {np.mean(ms):.2f} |")
-        lines += ["", "| A | B | metric | A | B | B / A | B - A | 95% interval | seeds |", "|---|---|---|---|---|---|---|---|---|"]
+        lines += ["", "| A | B | metric | A | B | B / A [95%] | B - A | 95% interval | seeds |", "|---|---|---|---|---|---|---|---|---|"]
         for a, b in PAIRS:
             if a in have and b in have:
                 for r in compare_groups(have[a], have[b]):
                     if _keep_metric(r["metric"]):
                         rows_json.setdefault(tag, []).append(dict(a=a, b=b, **r))
                         lines.append(f"| {a} | {b} | {r['metric']} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | "
-                                     f"{r['mean_b'] / r['mean_a']:.2f} | {r['diff']:+.2f} | "
+                                     f"{r['ratio']:.2f} [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}] | {r['diff']:+.2f} | "
                                      f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {len(have[a])}, {len(have[b])} |")
         if tag == "gt":   # eqs. 2-4's temporal skip connections against feeding the crops back (every push),
             # and the other rollout variants (the paper's eq.-4 crops, gt masks) after the last push
@@ -635,7 +636,7 @@ def tables(out: str, n_obj: int) -> str:
                             r = paired(x, y, t)
                             rows_json.setdefault("skip", []).append(dict(model=v, metric=m, **r))
                             lines.append(f"| {v} skip | {v} {m.split('-> ')[1]} | {m} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | "
-                                         f"{r['mean_b'] / r['mean_a']:.2f} | {r['diff']:+.2f} | "
+                                         f"{r['ratio']:.2f} [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}] | {r['diff']:+.2f} | "
                                          f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {len(have[v])} |")
     text = "\n".join(lines) + "\n"
     dest = os.path.join(out, "report")

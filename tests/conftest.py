@@ -1,7 +1,8 @@
 """Session-wide test setup.
 
 Picks MuJoCo's headless GL backend (``envs.gl.configure_gl``: MUJOCO_GL / PYOPENGL_PLATFORM, only if
-unset) before any test module imports mujoco, which reads MUJOCO_GL once at import.
+unset) before any test module imports mujoco, which reads MUJOCO_GL once at import, and pins the CPU
+numerics (``envs.numerics.pin``) before anything imports numpy.
 Provides ``tiny_model_data``: the `tiny` dataset, generated once per session with the CLI (and once
 for all workers when the suite runs under pytest-xdist, `-n 2`), and one persistent JAX compilation
 cache for the session, inherited by every test process and child process: several tests compile the
@@ -17,8 +18,10 @@ import tempfile
 import pytest
 
 from envs import gl as _gl
+from envs import numerics as _numerics
 
 _gl.configure_gl()
+_numerics.pin()   # before numpy loads: in-process generation then runs as the CLI does (envs/numerics.py)
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -37,6 +37,28 @@ def test_paired_interval_matches_a_t_interval_over_trajectories():
     assert abs(r["lo"] - lo) < 0.1 and abs(r["hi"] - hi) < 0.1
 
 
+
+def test_paired_ratio_interval():
+    """B / A: exact for b = c * a; otherwise the trajectory bootstrap's percentile interval of
+    sum(b) / sum(a) agrees with scipy.stats.bootstrap's (paired over trajectories) within Monte Carlo
+    noise, and covers the true ratio."""
+    traj = np.repeat(np.arange(4), 3)
+    r = compare.paired(np.arange(1.0, 13.0), 0.5 * np.arange(1.0, 13.0), traj)
+    assert r["ratio"] == pytest.approx(0.5) and r["ratio_lo"] == pytest.approx(0.5) and r["ratio_hi"] == pytest.approx(0.5)
+    rng = np.random.default_rng(1)
+    n_traj, per = 150, 5
+    traj = np.repeat(np.arange(n_traj), per)
+    a = 20 + rng.gamma(2.0, 5.0, traj.size)
+    b = 0.5 * a + np.repeat(rng.normal(0, 2, n_traj), per) + rng.normal(0, 3, traj.size)
+    r = compare.paired(a, b, traj, n_boot=4000)
+    sa, sb = a.reshape(n_traj, per).sum(1), b.reshape(n_traj, per).sum(1)
+    ref = scipy.stats.bootstrap((sa, sb), lambda x, y, axis=-1: y.sum(axis) / x.sum(axis), paired=True,
+                                vectorized=True, n_resamples=4000, method="percentile", random_state=0)
+    lo, hi = ref.confidence_interval
+    assert r["ratio"] == pytest.approx(b.sum() / a.sum())
+    assert r["ratio_lo"] < 0.5 < r["ratio_hi"]
+    assert abs(r["ratio_lo"] - lo) < 0.01 and abs(r["ratio_hi"] - hi) < 0.01
+
 def test_compare_two_files_and_one(tmp_path):
     traj = np.repeat(np.arange(5), 2)
     ms = np.tile(np.arange(1.0, 4.0), (5, 1)) * 10                          # [5 objects, 3 pushes]

@@ -1,0 +1,89 @@
+"""envs.numerics: generated trajectories do not depend on the BLAS kernels or SIMD the CPU offers.
+
+The reference is the tiny dataset the CLI generates (tests/conftest.py). Another OpenBLAS kernel set
+(Prescott: no FMA, other summation orders) changes the physics of a chaotic push, so a process that
+loaded numpy with it first must still produce the reference, bit for bit; one that asks for it
+explicitly (the user's override) gets other trajectories, which shows the check can fail.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from envs import numerics
+from tests.envs.test_generate import _arrays   # every .npy of a dataset, by (split, shard, file)
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+TINY = os.path.join(REPO, "envs", "configs", "tiny.py")
+
+needs_pin = pytest.mark.skipif(not numerics._applies(), reason="the pin applies to x86-64 CPUs with AVX2 and FMA")
+
+# loads numpy with Prescott's kernels and numpy's widest SIMD, then unsets the variable and generates
+_LATE = """
+import os, sys
+os.environ["OPENBLAS_CORETYPE"] = "Prescott"
+import numpy
+del os.environ["OPENBLAS_CORETYPE"]
+from envs import generate, numerics
+assert not numerics.pinned(), numerics.active()
+generate.main(["--config", sys.argv[1], "--out", sys.argv[2], "--quiet"])
+"""
+
+
+def _clean_env(**extra):
+    env = {k: v for k, v in os.environ.items() if k not in numerics.PINS}
+    env.update(extra)
+    return env
+
+
+def _diff(a, b):
+    assert a.keys() == b.keys()
+    return [k for k in a if not np.array_equal(a[k], b[k])]
+
+
+@needs_pin
+def test_generation_is_pinned_whatever_numpy_loaded_first(tiny_model_data, tmp_path):
+    ref = json.loads((tiny_model_data / "manifest.json").read_text())["last_run"]["numerics"]
+    assert numerics.pinned(ref) and ref["blas_core"] in ("Haswell", "unknown")
+    subprocess.run([sys.executable, "-c", _LATE, TINY, str(tmp_path / "late")], cwd=REPO, env=_clean_env(),
+                   check=True, capture_output=True, text=True)
+    assert _diff(_arrays(tiny_model_data), _arrays(tmp_path / "late")) == []
+    got = json.loads((tmp_path / "late" / "manifest.json").read_text())["last_run"]["numerics"]
+    assert got["blas_core"] == ref["blas_core"] and got["numpy_simd"] == ref["numpy_simd"]
+
+
+@needs_pin
+def test_other_blas_kernels_change_the_trajectories(tiny_model_data, tmp_path):
+    """The user's explicit OPENBLAS_CORETYPE is kept; Prescott's kernels move the pushed objects."""
+    subprocess.run([sys.executable, "-m", "envs.generate", "--config", TINY, "--out", str(tmp_path / "p"), "--quiet"],
+                   cwd=REPO, env=_clean_env(OPENBLAS_CORETYPE="Prescott"), check=True, capture_output=True)
+    changed = {k[2] for k in _diff(_arrays(tiny_model_data), _arrays(tmp_path / "p"))}
+    assert {"obj_pos.npy", "dp.npy"} <= changed
+    got = json.loads((tmp_path / "p" / "manifest.json").read_text())["last_run"]["numerics"]
+    assert got["blas_core"] != "Haswell" and not numerics.pinned(got)
+
+
+def test_pin_keeps_what_the_user_set(monkeypatch):
+    monkeypatch.setattr(numerics, "_applies", lambda: True)
+    monkeypatch.setenv("OPENBLAS_CORETYPE", "SkylakeX")
+    monkeypatch.setenv("NPY_DISABLE_CPU_FEATURES", "")
+    done = numerics.pin()
+    assert os.environ["OPENBLAS_CORETYPE"] == "SkylakeX"
+    assert done == {"NPY_DISABLE_CPU_FEATURES": numerics.PINS["NPY_DISABLE_CPU_FEATURES"]}
+    monkeypatch.setattr(numerics, "_applies", lambda: False)
+    monkeypatch.delenv("OPENBLAS_CORETYPE")
+    assert numerics.pin() == {} and "OPENBLAS_CORETYPE" not in os.environ
+    assert numerics.pinned({"blas_core": "Zen", "numpy_simd": ["AVX512_SKX"]})   # nothing to pin there
+
+
+def test_pinned_reads_the_state():
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(numerics, "_applies", lambda: True)
+        assert numerics.pinned({"blas_core": "Haswell", "numpy_simd": ["X86_V3"]})
+        assert not numerics.pinned({"blas_core": "SkylakeX", "numpy_simd": ["X86_V3"]})
+        assert not numerics.pinned({"blas_core": "Haswell", "numpy_simd": ["X86_V3", "X86_V4"]})
+    s = numerics.active()
+    assert set(s) == {"machine", "blas_core", "numpy_simd", "numpy"} and s["numpy"] == np.__version__
