@@ -23,7 +23,9 @@ a fingerprint of the files); docs/OBJECTS.md.
 Machines: a push is chaotic, so one bit of another CPU's BLAS kernel or SIMD loop would change every
 trajectory. ``envs.numerics.pin`` (at import, before numpy loads) fixes both for x86-64 CPUs with AVX2;
 where this process loaded numpy unpinned, trajectories run in a spawned process that is pinned;
-``manifest.json`` records what they ran with (``last_run.numerics``).
+``manifest.json`` records what they ran with (``last_run.numerics``) and a fingerprint of the
+trajectories (``trajectories_sha256``: every array but the images; `trajectories_fingerprint`), so two
+machines' datasets can be checked for the same physics.
 
 Resume: rerun the same command. Complete shards (present, meta valid, checksums match) are kept,
 ``*.tmp-*`` leftovers removed, the rest generated; the result is identical to an uninterrupted
@@ -475,8 +477,27 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
                                                                    "generated_shards": len(todo),
                                                                    "skipped_shards": n_skip,
                                                                    "numerics": numerics}})
+    man["trajectories_sha256"] = trajectories_fingerprint(man)
     write_json_atomic(mpath, man)
     return man
+
+
+IMAGE_FILES = ("rgb.npy", "depth.npy", "seg.npy", "K.npy", "T_wc.npy")   # what the renderer and the cameras make
+
+
+def trajectories_fingerprint(man: dict) -> str:
+    """sha256 (hex) over the checksums, in split, shard and file order, of every array of a manifest's
+    shards but the images and the cameras (`IMAGE_FILES`): objects, pushes, poses and motions. Two
+    datasets with the same fingerprint hold the same trajectories, whatever they were rendered with
+    (image size, OpenGL driver); one from another machine with another fingerprint simulated them
+    differently (envs/numerics.py). man: a manifest dict ('splits' with per-shard 'files' checksums)."""
+    h = hashlib.sha256()
+    for split in sorted(man["splits"]):
+        for shard in man["splits"][split]["shards"]:
+            for name in sorted(shard["files"]):
+                if name not in IMAGE_FILES:
+                    h.update(f"{split}/{shard['name']}/{name}:{shard['files'][name]}\n".encode())
+    return h.hexdigest()
 
 
 def summary_text(man: dict) -> str:
@@ -498,6 +519,9 @@ def summary_text(man: dict) -> str:
     lines.append(f"wall {wall:.1f} s; views rendered {c['views']} ({c['views'] / max(wall, 1e-9):.0f} views/s"
                  f"{'' if not man.get('last_run', {}).get('skipped_shards') else ', incl. resumed shards'})"
                  f"; generated {gen} shards this run")
+    if man.get("trajectories_sha256"):
+        lines.append(f"trajectories fingerprint {man['trajectories_sha256'][:16]} (all but images and cameras; "
+                     f"BLAS {man.get('last_run', {}).get('numerics', {}).get('blas_core', '?')})")
     return "\n".join(lines)
 
 

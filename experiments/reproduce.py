@@ -234,10 +234,13 @@ def stage_data(out: str, sc: dict, names, workers: int | None = None) -> None:
             continue
         if _complete_dataset(path):
             print(f"data {name}: complete, skipped")
-            continue
-        _run([PY, "-m", "envs.generate", "--config", gen_cfg, "--out", path, "--workers", str(workers or sc["workers"]),
-              *([] if n is None else [f"--config.n_trajectories={n}"]), *extra, *sc["extra_gen"]],
-             os.path.join(out, "logs", f"gen_{name}.log"))
+        else:
+            _run([PY, "-m", "envs.generate", "--config", gen_cfg, "--out", path, "--workers", str(workers or sc["workers"]),
+                  *([] if n is None else [f"--config.n_trajectories={n}"]), *extra, *sc["extra_gen"]],
+                 os.path.join(out, "logs", f"gen_{name}.log"))
+        if os.path.isfile(os.path.join(path, "manifest.json")):   # which physics: comparable across machines
+            with open(os.path.join(path, "manifest.json")) as f:
+                print(f"data {name}: trajectories {json.load(f).get('trajectories_sha256', 'not fingerprinted')[:16]}")
 
 
 def _train_cfg(n_obj: int) -> str:
@@ -718,7 +721,12 @@ def main(argv) -> None:
             sc[k] = int(v)
         except ValueError:
             raise ConfigError(f"--sizes: {k}={v!r} is not an integer") from None
-    variants(sc, sc["only"])   # an unknown --models name fails here, before any stage runs
+    chosen = {v for v, _, _ in variants(sc, sc["only"])}   # an unknown --models name fails here, before any stage runs
+    given = {kv.partition("=")[0] for kv in args["sizes"].split(",") if kv}
+    for size, suffix in (("frames", "_world"), ("precisions", "_bf16")):   # asked for, then left out by --models
+        if size in given and int(sc[size]) > 1 and sc["only"] and not any(v.endswith(suffix) for v in chosen):
+            raise ConfigError(f"--sizes {size}={sc[size]} adds the '*{suffix}' variants, but --models keeps none of "
+                              f"them; name them (e.g. ours{suffix})")
     out = args["out"]
     os.makedirs(out, exist_ok=True)
     # every child shares one persistent XLA cache: a stage rerun after a cut, or a later call on the same

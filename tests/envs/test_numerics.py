@@ -51,8 +51,10 @@ def test_generation_is_pinned_whatever_numpy_loaded_first(tiny_model_data, tmp_p
     subprocess.run([sys.executable, "-c", _LATE, TINY, str(tmp_path / "late")], cwd=REPO, env=_clean_env(),
                    check=True, capture_output=True, text=True)
     assert _diff(_arrays(tiny_model_data), _arrays(tmp_path / "late")) == []
-    got = json.loads((tmp_path / "late" / "manifest.json").read_text())["last_run"]["numerics"]
+    late = json.loads((tmp_path / "late" / "manifest.json").read_text())
+    got = late["last_run"]["numerics"]
     assert got["blas_core"] == ref["blas_core"] and got["numpy_simd"] == ref["numpy_simd"]
+    assert late["trajectories_sha256"] == json.loads((tiny_model_data / "manifest.json").read_text())["trajectories_sha256"]
 
 
 @needs_pin
@@ -62,8 +64,31 @@ def test_other_blas_kernels_change_the_trajectories(tiny_model_data, tmp_path):
                    cwd=REPO, env=_clean_env(OPENBLAS_CORETYPE="Prescott"), check=True, capture_output=True)
     changed = {k[2] for k in _diff(_arrays(tiny_model_data), _arrays(tmp_path / "p"))}
     assert {"obj_pos.npy", "dp.npy"} <= changed
-    got = json.loads((tmp_path / "p" / "manifest.json").read_text())["last_run"]["numerics"]
+    man = json.loads((tmp_path / "p" / "manifest.json").read_text())
+    got = man["last_run"]["numerics"]
     assert got["blas_core"] != "Haswell" and not numerics.pinned(got)
+    assert man["trajectories_sha256"] != json.loads((tiny_model_data / "manifest.json").read_text())["trajectories_sha256"]
+
+
+def test_the_fingerprint_ignores_the_rendering(tiny_model_data, tmp_path):
+    """The same trajectories rendered at 32x32 instead of 64x64: every array but the images and cameras
+    equal, the fingerprint equal, and it is the hash of those arrays' checksums (recomputed here)."""
+    import hashlib
+    from envs import generate
+    subprocess.run([sys.executable, "-m", "envs.generate", "--config", TINY, "--out", str(tmp_path / "s"), "--quiet",
+                    "--config.image_size=(32,32)"], cwd=REPO, check=True, capture_output=True)
+    a, b = _arrays(tiny_model_data), _arrays(tmp_path / "s")
+    assert set(_diff(a, b)) and {k[2] for k in _diff(a, b)} <= set(generate.IMAGE_FILES)
+    ref = json.loads((tiny_model_data / "manifest.json").read_text())
+    assert json.loads((tmp_path / "s" / "manifest.json").read_text())["trajectories_sha256"] == ref["trajectories_sha256"]
+    h = hashlib.sha256()
+    for split in ("test", "train"):
+        d = tiny_model_data / split
+        for shard in sorted(os.listdir(d)):
+            for f in sorted(os.listdir(d / shard)):
+                if f.endswith(".npy") and f not in generate.IMAGE_FILES:
+                    h.update(f"{split}/{shard}/{f}:{hashlib.sha256((d / shard / f).read_bytes()).hexdigest()}\n".encode())
+    assert h.hexdigest() == ref["trajectories_sha256"]
 
 
 def test_pin_keeps_what_the_user_set(monkeypatch):

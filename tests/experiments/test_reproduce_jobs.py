@@ -216,6 +216,12 @@ def test_train_jobs_take_the_training_settings_from_the_config(tmp_path, monkeyp
     assert set_keys(jobs[0][0])["train.steps"] == str(reproduce.SCALES["smoke"]["steps"])
     with pytest.raises(ConfigError, match="steps='many' is not an integer"):   # a size, though None by default
         reproduce.main(["--out", str(tmp_path / "x"), "--stages", "tables", "--sizes", "steps=many"])
+    # frames=2 asked for while --models keeps no world-frame variant: refused before any stage runs
+    with pytest.raises(ConfigError, match="--models keeps none of them; name them \\(e.g. ours_world\\)"):
+        reproduce.main(["--out", str(tmp_path / "x"), "--stages", "tables", "--models", "ours,xyz", "--sizes", "frames=2"])
+    with pytest.raises(ConfigError, match="precisions=2 adds the '\\*_bf16' variants"):
+        reproduce.main(["--out", str(tmp_path / "x"), "--stages", "tables", "--models", "ours", "--sizes", "precisions=2"])
+    reproduce.main(["--out", str(tmp_path / "x"), "--stages", "tables", "--models", "ours,xyz_world", "--sizes", "frames=2"])
 
 
 def test_paper_training_sets_take_their_size_from_the_generator_configs(tmp_path, monkeypatch):
