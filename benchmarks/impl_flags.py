@@ -39,7 +39,7 @@ SWITCHES = {
                         "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'"),
     "fold_s2": Switch("--fold-s2", "conv_fold_s2", "auto", ("auto", "stack", "pair"),
                       "model.conv_fold_s2: how a folded conv lays out a stride-2 x axis"),
-    "turn_impl": Switch("--turn-impl", "turn_impl", "gather", ("gather", "matmul", "columns"),
+    "turn_impl": Switch("--turn-impl", "turn_impl", "columns", ("gather", "matmul", "columns"),
                         "model.turn_impl: how the push-frame head's crops are turned ('gather': trilinear; "
                         "'matmul': tent-weight matrices; 'columns': 4 gathers of whole z columns)"),
     "shift_impl": Switch("--shift-impl", "rollout_shift_impl", "gather", ("gather", "window"),

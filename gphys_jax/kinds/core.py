@@ -107,9 +107,10 @@ class ModelConfig:
     rollout_shift_impl: str = "gather"         # how eq. 4's neighbour term (and the rollout background) samples a
                                                # crop at a translation: 'gather' (trilinear, `unroll._shifted`) |
                                                # 'window' (one window and three lerps, `unroll._shifted_window`)
-    turn_impl: str = "gather"                  # how the push-frame head's crops are turned (`frames.turn_crops`):
-                                               # 'gather' (trilinear) | 'matmul' (tent-weight matrices) |
-                                               # 'columns' (4 gathers of whole z columns)
+    turn_impl: str = "columns"                 # how the push-frame head's crops are turned (`frames.turn_crops`):
+                                               # 'columns' (4 gathers of whole z columns; the fastest in a GPU
+                                               # plan and on the CPU) | 'gather' (trilinear) | 'matmul' (tent-
+                                               # weight matrices)
 
     def __post_init__(self):
         for k in ("image_hw", "unet2d_features", "unet3d_channels", "dyn_channels", "dyn_strides",

@@ -51,15 +51,16 @@ def push_frame(pos: Array, action: Array):
 TURN_IMPLS = ("gather", "matmul", "columns")   # `ModelConfig.turn_impl`'s values: how `turn_crops` samples
 
 
-def turn_crops(crops: Array, yaw: Array, voxel: Array, impl: str = "gather") -> Array:
+def turn_crops(crops: Array, yaw: Array, voxel: Array, impl: str = "columns") -> Array:
     """Object crops into the push frame: each turned by minus its push's yaw about its centre
     (`geometry.rotate_crop`: trilinear, zero outside). crops f32[N, S, S, S, C], yaw f32[N], voxel f32[3]
     -> f32[N, S, S, S, C].
 
-    impl 'gather': `geometry.rotate_crop` per crop (8 gathers per output voxel). 'matmul': the same
-    sampling as one batched matrix product per crop (`_turn_matmul`), no gathers; on an accelerator the
-    product runs at the matmul precision the model's convs use. 'columns': the same sampling as 4
-    gathers of whole (z, C) columns per output column (`_turn_columns`)."""
+    impl 'columns' (`ModelConfig.turn_impl`'s default): the sampling as 4 gathers of whole (z, C)
+    columns per output column (`_turn_columns`). 'gather': `geometry.rotate_crop` per crop (8 gathers
+    per output voxel), the reference. 'matmul': the same sampling as one batched matrix product per crop
+    (`_turn_matmul`), no gathers; on an accelerator the product runs at the matmul precision the model's
+    convs use."""
     if impl == "matmul":
         return _turn_matmul(crops, yaw, voxel)
     if impl == "columns":

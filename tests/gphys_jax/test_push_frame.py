@@ -85,7 +85,7 @@ def test_push_frame_head_predicts_the_same_with_every_turn(ds):
     st = M.perceive(pf, obs)
     c = np.asarray(st.pos[0, :2])
     push = np.array([c[0] + 0.02, c[1] - 0.06, c[0] - 0.01, c[1] + 0.03], np.float32)   # not along an axis
-    dp_g, dq_g = _predict(pf, st, push)
+    dp_g, dq_g = _predict(pf.with_config(turn_impl="gather"), st, push)   # the reference: geometry.rotate_crop
     assert float(jnp.abs(dp_g).max()) > 1e-3
     for impl in ("matmul", "columns"):
         dp_m, dq_m = _predict(pf.with_config(turn_impl=impl), st, push)
