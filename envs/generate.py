@@ -21,8 +21,9 @@ checks), before anything is written, and leaves out, with a logged reason, each 
 a fingerprint of the files); docs/OBJECTS.md.
 
 Machines: a push is chaotic, so one bit of another CPU's BLAS kernel or SIMD loop would change every
-trajectory. ``envs.numerics.pin`` (at import, before numpy loads) fixes both for x86-64 CPUs with AVX2;
-where this process loaded numpy unpinned, trajectories run in a spawned process that is pinned;
+trajectory. ``envs.numerics.pin`` (first thing in the CLI, before numpy loads) fixes both for x86-64
+CPUs with AVX2; where this process loaded numpy unpinned, trajectories run in a spawned process that
+is pinned;
 ``manifest.json`` records what they ran with (``last_run.numerics``) and a fingerprint of the
 trajectories (``trajectories_sha256``: every array but the images; `trajectories_fingerprint`), so two
 machines' datasets can be checked for the same physics.
@@ -38,7 +39,8 @@ from envs import gl as _gl
 from envs import numerics as _numerics
 
 _gl.configure_gl()
-_numerics.pin()     # before numpy loads: the same trajectories on every x86-64 CPU (envs/numerics.py)
+if __name__ == "__main__":   # the CLI: before numpy loads, the same trajectories on every x86-64 CPU
+    _numerics.pin()
 
 import collections  # noqa: E402
 import hashlib  # noqa: E402
@@ -447,9 +449,9 @@ def generate(cfg, out: str, workers: int = 1, progress: bool = True, log=print) 
         # trajectories run in spawned processes (which inherit `envs.numerics.pin`'s variables) where
         # there are several workers, or where this process loaded numpy before the pin could apply
         if indices and (workers > 1 or not _numerics.pinned(numerics)):
-            _numerics.pin()
             ctx = mp.get_context("spawn")
-            pool = ctx.Pool(max(int(workers), 1))
+            with _numerics.pinned_env():                     # the workers start here, with the variables
+                pool = ctx.Pool(max(int(workers), 1))
             numerics = pool.apply(_numerics.active)
             it = pool.imap_unordered(_worker, [(cfg_dict, i) for i in indices], chunksize=1)
         else:

@@ -11,11 +11,13 @@ Two per-CPU choices change such bits with the same packages installed:
 Both are read once, when the library loads, from ``OPENBLAS_CORETYPE`` and
 ``NPY_DISABLE_CPU_FEATURES``. :func:`pin` sets them, where unset, to what every x86-64 CPU with AVX2
 and FMA runs the same way: OpenBLAS's Haswell kernels, numpy without its AVX-512 loops. It must run
-before numpy is first imported in the process; ``envs/generate.py`` calls it at import time (as it
-calls ``envs.gl.configure_gl``), and the processes it spawns inherit the variables. A process that
-loaded numpy first keeps its numerics: :func:`active` says what a process runs with, :func:`pinned`
-whether that is the pinned set, and ``envs.generate`` runs its trajectories in a spawned process
-where the current one is not pinned, and records :func:`active` in ``manifest.json`` (``numerics``).
+before numpy is first imported in the process: ``python -m envs.generate`` calls it first thing, and
+the processes it spawns inherit the variables. A process that loaded numpy first keeps its numerics:
+:func:`active` says what a process runs with, :func:`pinned` whether that is the pinned set, and
+``envs.generate.generate`` called in such a process runs its trajectories in a spawned process
+started under :func:`pinned_env` (the variables set for the spawn only, so that the caller's other
+children, e.g. a training loader, keep the CPU's full SIMD); it records :func:`active` in
+``manifest.json`` (``last_run.numerics``).
 
 What this does not pin: the package versions themselves (another numpy or MuJoCo build may round
 differently; ``pyproject.toml`` pins them for this project's environment), non-x86 CPUs and x86 CPUs
@@ -25,13 +27,14 @@ physics, and so every label, does not depend on them).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import glob
 import os
 import platform
 import sys
 
-__all__ = ["PINS", "pin", "active", "pinned"]
+__all__ = ["PINS", "pin", "pinned_env", "active", "pinned"]
 
 # numpy's AVX-512 dispatch targets across numpy 1.2x-2.x (names a version does not know are ignored
 # with an ImportWarning, hidden by default)
@@ -67,6 +70,18 @@ def pin() -> dict:
             os.environ[k] = v
             done[k] = v
     return done
+
+
+@contextlib.contextmanager
+def pinned_env():
+    """`pin` for the duration of the block (processes started in it inherit the variables), then the
+    variables it set removed again."""
+    done = pin()
+    try:
+        yield done
+    finally:
+        for k in done:
+            os.environ.pop(k, None)
 
 
 def _blas_core() -> str:

@@ -98,6 +98,11 @@ def test_pin_keeps_what_the_user_set(monkeypatch):
     done = numerics.pin()
     assert os.environ["OPENBLAS_CORETYPE"] == "SkylakeX"
     assert done == {"NPY_DISABLE_CPU_FEATURES": numerics.PINS["NPY_DISABLE_CPU_FEATURES"]}
+    monkeypatch.delenv("NPY_DISABLE_CPU_FEATURES")
+    with numerics.pinned_env() as done:                  # set for the block only, the user's value kept
+        assert done == {"NPY_DISABLE_CPU_FEATURES": numerics.PINS["NPY_DISABLE_CPU_FEATURES"]}
+        assert os.environ["NPY_DISABLE_CPU_FEATURES"] == numerics.PINS["NPY_DISABLE_CPU_FEATURES"]
+    assert "NPY_DISABLE_CPU_FEATURES" not in os.environ and os.environ["OPENBLAS_CORETYPE"] == "SkylakeX"
     monkeypatch.setattr(numerics, "_applies", lambda: False)
     monkeypatch.delenv("OPENBLAS_CORETYPE")
     assert numerics.pin() == {} and "OPENBLAS_CORETYPE" not in os.environ
