@@ -10,7 +10,8 @@ Two per-CPU choices change such bits with the same packages installed:
 
 Both are read once, when the library loads, from ``OPENBLAS_CORETYPE`` and
 ``NPY_DISABLE_CPU_FEATURES``. :func:`pin` sets them, where unset, to what every x86-64 CPU with AVX2
-and FMA runs the same way: OpenBLAS's Haswell kernels, numpy without its AVX-512 loops. It must run
+and FMA runs the same way: OpenBLAS's Haswell kernels, numpy without its AVX-512 loops (where this
+Python's numpy can run without them: one with AVX-512 in its baseline keeps them). It must run
 before numpy is first imported in the process: ``python -m envs.generate`` calls it first thing, and
 the processes it spawns inherit the variables. A process that loaded numpy first keeps its numerics:
 :func:`active` says what a process runs with, :func:`pinned` whether that is the pinned set, and
@@ -66,10 +67,22 @@ def pin() -> dict:
         return {}
     done = {}
     for k, v in PINS.items():
-        if not os.environ.get(k):
+        if not os.environ.get(k) and (k != "NPY_DISABLE_CPU_FEATURES" or _numpy_takes(v)):
             os.environ[k] = v
             done[k] = v
     return done
+
+
+def _numpy_takes(features: str) -> bool:
+    """Whether this Python's numpy imports with NPY_DISABLE_CPU_FEATURES=features (a numpy built with
+    AVX-512 in its baseline refuses to disable it, and would not import at all)."""
+    import subprocess
+    env = dict(os.environ, NPY_DISABLE_CPU_FEATURES=features)
+    try:
+        return subprocess.run([sys.executable, "-c", "import numpy"], env=env, capture_output=True,
+                              timeout=120).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
 
 
 @contextlib.contextmanager

@@ -117,3 +117,21 @@ def test_pinned_reads_the_state():
         assert not numerics.pinned({"blas_core": "Haswell", "numpy_simd": ["X86_V3", "X86_V4"]})
     s = numerics.active()
     assert set(s) == {"machine", "blas_core", "numpy_simd", "numpy"} and s["numpy"] == np.__version__
+
+
+def test_pin_leaves_numpy_alone_where_it_cannot_drop_the_loops(monkeypatch):
+    """A numpy whose baseline holds a feature refuses to disable it and would not import; the pin
+    probes first (here with this numpy's own baseline) and then sets only OpenBLAS's variable."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_baseline__
+    except ImportError:                                        # numpy 1.x
+        from numpy.core._multiarray_umath import __cpu_baseline__
+    if not __cpu_baseline__:
+        pytest.skip("this numpy has no baseline SIMD to refuse")
+    assert not numerics._numpy_takes(__cpu_baseline__[-1])
+    assert numerics._numpy_takes(numerics.PINS["NPY_DISABLE_CPU_FEATURES"])
+    monkeypatch.setattr(numerics, "_applies", lambda: True)
+    monkeypatch.setitem(numerics.PINS, "NPY_DISABLE_CPU_FEATURES", __cpu_baseline__[-1])
+    for k in numerics.PINS:
+        monkeypatch.delenv(k, raising=False)
+    assert numerics.pin() == {"OPENBLAS_CORETYPE": "Haswell"} and "NPY_DISABLE_CPU_FEATURES" not in os.environ
