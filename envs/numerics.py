@@ -134,12 +134,13 @@ def active() -> dict:
 
 def pinned(state: dict | None = None) -> bool:
     """Whether `state` (default: `active()`) is the pinned set: OpenBLAS's Haswell kernels and no numpy
-    AVX-512 loop. True where the pin does not apply (non-x86 or no AVX2): nothing to pin there."""
+    AVX-512 loop (False for a BLAS that cannot be asked: it may pick kernels per CPU too). True where
+    the pin does not apply (non-x86 or no AVX2): nothing to pin there."""
     if not _applies():
         return True
     s = active() if state is None else state
     avx512 = set(_NPY_AVX512.split())
-    return s["blas_core"] in (PINS["OPENBLAS_CORETYPE"], "unknown") and not (set(s["numpy_simd"]) & avx512)
+    return s["blas_core"] == PINS["OPENBLAS_CORETYPE"] and not (set(s["numpy_simd"]) & avx512)
 
 
 if __name__ == "__main__":                                 # python -m envs.numerics: what this process runs

@@ -47,7 +47,7 @@ def _diff(a, b):
 @needs_pin
 def test_generation_is_pinned_whatever_numpy_loaded_first(tiny_model_data, tmp_path):
     ref = json.loads((tiny_model_data / "manifest.json").read_text())["last_run"]["numerics"]
-    assert numerics.pinned(ref) and ref["blas_core"] in ("Haswell", "unknown")
+    assert numerics.pinned(ref) and ref["blas_core"] == "Haswell"
     subprocess.run([sys.executable, "-c", _LATE, TINY, str(tmp_path / "late")], cwd=REPO, env=_clean_env(),
                    check=True, capture_output=True, text=True)
     assert _diff(_arrays(tiny_model_data), _arrays(tmp_path / "late")) == []
@@ -115,6 +115,7 @@ def test_pinned_reads_the_state():
         assert numerics.pinned({"blas_core": "Haswell", "numpy_simd": ["X86_V3"]})
         assert not numerics.pinned({"blas_core": "SkylakeX", "numpy_simd": ["X86_V3"]})
         assert not numerics.pinned({"blas_core": "Haswell", "numpy_simd": ["X86_V3", "X86_V4"]})
+        assert not numerics.pinned({"blas_core": "unknown", "numpy_simd": ["X86_V3"]})
     s = numerics.active()
     assert set(s) == {"machine", "blas_core", "numpy_simd", "numpy"} and s["numpy"] == np.__version__
 
