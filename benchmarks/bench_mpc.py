@@ -96,7 +96,7 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dty
                obj_pos=np.array([[0.05, 0.0, 0.025], [-0.1, 0.1, 0.025]], np.float32),
                obj_quat=np.tile(np.array([1, 0, 0, 0], np.float32), (2, 1)), obj_valid=np.ones(2, bool))
     perc = lambda i: M.perceive(params, obs)
-    t_perc, _ = _time(perc, 3)
+    t_perc, _ = _time(perc, 20)   # a few ms each: 20 runs, so one slow launch does not make the median
     state = M.perceive(params, obs)
     from gphys_jax.unroll import rollout
     return params, state, rollout, t_perc
