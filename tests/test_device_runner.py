@@ -74,6 +74,20 @@ def test_a_benchmark_stage_end_to_end(device):
     assert "stub" in (out / "gpu.txt").read_text() and (work / "bench" / "bench_geometry_small.done").exists()
 
 
+def test_the_numerics_stage_prints_the_fingerprint_the_manifest_holds(device, tiny_model_data):
+    """run.sh numerics: the machine's BLAS kernels and numpy SIMD, then the tiny config generated afresh,
+    whose fingerprint is the reference tiny dataset's (the same physics) and is printed in the call's log."""
+    env, tmp = device
+    env = {k: v for k, v in env.items() if k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES")}
+    p = _run(env, "numerics")
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    man = json.loads((tmp / "work" / "numerics_tiny" / "manifest.json").read_text())
+    ref = json.loads((tiny_model_data / "manifest.json").read_text())
+    assert man["trajectories_sha256"] == ref["trajectories_sha256"]
+    assert f"trajectories fingerprint {man['trajectories_sha256'][:16]}" in p.stdout
+    assert "blas_core" in p.stdout and (tmp / "work" / "bench" / "numerics.done").exists()
+
+
 def test_eval_beside_control_runs_every_stage_then_report(device):
     """eval2_control2: control2 then control2_keep (in that order) beside eval2, report last, each given ARGS."""
     env, tmp = device

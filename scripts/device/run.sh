@@ -34,6 +34,8 @@
 #   ceiling, head_stride   the studies of studies/README.md (ARGS: more flags for the study).
 #   grad_balance       studies.grad_balance on a trained run ($WORK/runs/${GB_RUN:-1obj_ours_s0}, after train1) and
 #       its data: each loss term's gradient per module, -> $WORK/bench/grad_balance.json (ARGS: more flags).
+#   numerics           what this machine generates with (`python -m envs.numerics`: BLAS kernels, numpy SIMD) and
+#       the tiny config's trajectories fingerprint (envs/numerics.py): equal fingerprints, equal physics.
 #   repro:NAME         reproduce's stage NAME where a benchmark has taken the name (repro:bench_train).
 # ARGS go to every stage named, so name the stages of one program per call when giving ARGS.
 #
@@ -65,13 +67,13 @@ D=$WORK/data/small_1obj
 REPRO_STAGES=" $(python3 -c 'from experiments.reproduce import STAGES; print(*STAGES)') " || exit 1
 prog() {   # the program a stage runs, to refuse ARGS meant for two programs
   case " $BENCHES " in *" $1 "*) echo "$1"; return;; esac
-  case "$1" in tables1|tables2|eval1_control1|eval2_control2|repro:*) echo reproduce;; data_small) echo -;; ceiling|head_stride|grad_balance) echo "$1";;
+  case "$1" in tables1|tables2|eval1_control1|eval2_control2|repro:*) echo reproduce;; data_small|numerics) echo -;; ceiling|head_stride|grad_balance) echo "$1";;
     *) case "$REPRO_STAGES" in *" $1 "*) echo reproduce;; *) echo "?";; esac;; esac
 }
 progs=""
 for s in "${STAGES_IN[@]}"; do
   p=$(prog "$s")
-  [ "$p" = "?" ] && { echo "run.sh: unknown stage '$s'; stages:$REPRO_STAGES tables1 tables2 eval1_control1 eval2_control2 data_small $BENCHES ceiling head_stride grad_balance" >&2; exit 2; }
+  [ "$p" = "?" ] && { echo "run.sh: unknown stage '$s'; stages:$REPRO_STAGES tables1 tables2 eval1_control1 eval2_control2 data_small numerics $BENCHES ceiling head_stride grad_balance" >&2; exit 2; }
   [ "$p" = "-" ] || case " $progs " in *" $p "*) ;; *) progs="$progs $p";; esac
 done
 if [ ${#ARGS[@]} -gt 0 ] && [ $(wc -w <<< "$progs") -gt 1 ]; then
@@ -177,6 +179,8 @@ for s in "${STAGES_IN[@]}"; do
     eval2_control2) beside 2 control2 control2_keep;;
     data_small) bench_run data_small 60 python3 -m envs.generate --config envs/configs/paper_1obj.py --out "$D" \
                   --workers 16 --config.n_trajectories="${SMALL_N:-48}" --quiet;;
+    numerics) rm -rf "$WORK/numerics_tiny"; bench_run numerics 60 bash -c 'python3 -m envs.numerics && \
+                python3 -m envs.generate --config envs/configs/tiny.py --out "$0" --quiet' "$WORK/numerics_tiny";;
     ceiling) ceiling;;
     head_stride) head_stride;;
     grad_balance) grad_balance;;
