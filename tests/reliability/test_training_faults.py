@@ -52,8 +52,8 @@ if os.environ.get("REL_KILL_ON_CKPT_TMP"):
     def watch():
         while True:
             new = names()
-            if new:
-                print("KILLING mid-save of", sorted(new), flush=True)
+            if new:   # one write syscall, then the kill: no time for the save to finish in between
+                os.write(1, f"KILLING mid-save of {sorted(new)}\n".encode())
                 os.kill(os.getpid(), signal.SIGKILL)
             time.sleep(0.0002)
     threading.Thread(target=watch, daemon=True).start()
