@@ -184,13 +184,18 @@ def compare_groups(paths_a: list[str], paths_b: list[str]) -> list[dict]:
     return compare(list(paths_a), list(paths_b))
 
 
+def ratio_text(r: dict) -> str:
+    """A `paired` row's B / A with its 95% interval, as the tables print it: '0.52 [0.47, 0.56]'."""
+    return f"{r['ratio']:.2f} [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}]"
+
+
 def _table(rows, name_a: str, name_b: str) -> str:
     out = [f"A = {name_a}", f"B = {name_b}", "",
            "| metric | A | B | B - A | 95% interval | B / A [95%] | B better (trajectories) | n (trajectories) |",
            "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         out.append(f"| {r['metric']} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | {r['diff']:+.2f} | "
-                   f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {r['ratio']:.2f} [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}] | "
+                   f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {ratio_text(r)} | "
                    f"{r['b_better']:.2f} | {r['n']} ({r['n_traj']}) |")
     return "\n".join(out)
 

@@ -238,8 +238,9 @@ def stage_data(out: str, sc: dict, names, workers: int | None = None) -> None:
             _run([PY, "-m", "envs.generate", "--config", gen_cfg, "--out", path, "--workers", str(workers or sc["workers"]),
                   *([] if n is None else [f"--config.n_trajectories={n}"]), *extra, *sc["extra_gen"]],
                  os.path.join(out, "logs", f"gen_{name}.log"))
-        if os.path.isfile(os.path.join(path, "manifest.json")):   # which physics: comparable across machines
-            with open(os.path.join(path, "manifest.json")) as f:
+        manifest = os.path.join(path, "manifest.json")
+        if os.path.isfile(manifest):   # which physics: comparable across machines
+            with open(manifest) as f:
                 print(f"data {name}: trajectories {json.load(f).get('trajectories_sha256', 'not fingerprinted')[:16]}")
 
 
@@ -590,7 +591,7 @@ def tables(out: str, n_obj: int) -> str:
     """Markdown of the trained models at one object count: steps each needed, each variant's mean error
     per seed, and the paired 95% intervals of PAIRS (errors averaged over seeds, `compare.compare_groups`);
     written to OUT/report/tables_<n>obj.md (and .json)."""
-    from experiments.compare import compare_groups, load, paired, seed_mean, _rows
+    from experiments.compare import compare_groups, load, paired, ratio_text, seed_mean, _rows
     lines, rows_json = [f"# {n_obj} object(s): held-out test sets", ""], {}
     runs = os.path.join(out, "runs")
     pre = f"{n_obj}obj_"
@@ -626,7 +627,7 @@ def tables(out: str, n_obj: int) -> str:
                     if _keep_metric(r["metric"]):
                         rows_json.setdefault(tag, []).append(dict(a=a, b=b, **r))
                         lines.append(f"| {a} | {b} | {r['metric']} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | "
-                                     f"{r['ratio']:.2f} [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}] | {r['diff']:+.2f} | "
+                                     f"{ratio_text(r)} | {r['diff']:+.2f} | "
                                      f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {len(have[a])}, {len(have[b])} |")
         if tag == "gt":   # eqs. 2-4's temporal skip connections against feeding the crops back (every push),
             # and the other rollout variants (the paper's eq.-4 crops, gt masks) after the last push
@@ -639,7 +640,7 @@ def tables(out: str, n_obj: int) -> str:
                             r = paired(x, y, t)
                             rows_json.setdefault("skip", []).append(dict(model=v, metric=m, **r))
                             lines.append(f"| {v} skip | {v} {m.split('-> ')[1]} | {m} | {r['mean_a']:.2f} | {r['mean_b']:.2f} | "
-                                         f"{r['ratio']:.2f} [{r['ratio_lo']:.2f}, {r['ratio_hi']:.2f}] | {r['diff']:+.2f} | "
+                                         f"{ratio_text(r)} | {r['diff']:+.2f} | "
                                          f"[{r['lo']:+.2f}, {r['hi']:+.2f}] | {len(have[v])} |")
     text = "\n".join(lines) + "\n"
     dest = os.path.join(out, "report")
