@@ -18,9 +18,14 @@ example's error is averaged over them (`seed_mean`) before the comparison.
 
 The examples must match: same test set, number of views, and example order (the evaluation seed
 picks the views; `experiments.evaluate` uses the config's seed), else an error says which key
-differs. Two test-set paths count as the same test set when their pushes are: the same trajectory of
-every example and, to the bit, the same true motion dp* (e.g. one set rendered at 64x64 and again at
-128x128: rendering does not touch the physics); the table then says so.
+differs. A test set is known by what it holds, not by its path (every GPU session regenerates its
+sets at the same path): where both evaluations record the set's trajectories fingerprint
+(`manifest.json`'s `trajectories_sha256`, which excludes the images), equal fingerprints are the same
+set and different ones are refused. Otherwise two evaluations are of one set when their pushes are:
+the same trajectory of every example and, to the bit, the same true motion dp* (e.g. one set rendered
+at 64x64 and again at 128x128: rendering does not touch the physics). Only evaluations that hold
+neither (older files) fall back to the path. Where the paths differ, the table says why the sets
+count as one.
 """
 from __future__ import annotations
 
@@ -131,6 +136,29 @@ def _same_pushes(A: dict, B: dict, label: str) -> bool:
         and np.array_equal(A[k.replace("|dp_true", "|traj")], B[k.replace("|dp_true", "|traj")]) for k in keys)
 
 
+def _same_set(A: dict, B: dict, label: str, name_a: str, name_b: str) -> str | None:
+    """Check that split `label` of evaluations A and B (errors dicts) is one test set (module docstring's
+    rule); ConfigError if not. Returns a note when their paths differ (why they count as one), else None."""
+    pa, pb = str(A[f"path|{label}"]), str(B[f"path|{label}"])
+    fa, fb = str(A.get(f"sha|{label}", "")), str(B.get(f"sha|{label}", ""))
+    if fa and fb:
+        if fa != fb:
+            raise ConfigError(f"{label}: {name_a} was evaluated on {pa} (trajectories fingerprint {fa[:16]}), "
+                              f"{name_b} on {pb} ({fb[:16]}): different test sets, so nothing pairs")
+        how = f"the same trajectories fingerprint {fa[:16]}"
+    elif any(k.startswith(f"{label}|") and k.endswith("|single|dp_true") for k in A):
+        if not _same_pushes(A, B, label):
+            raise ConfigError(f"{label}: {name_a} was evaluated on {pa}, {name_b} on {pb}, "
+                              f"and their pushes differ (trajectories or true motions)")
+        how = "the same pushes (trajectories and true motions identical)"
+    elif pa != pb:
+        raise ConfigError(f"{label}: {name_a} was evaluated on {pa}, {name_b} on {pb}, and neither records "
+                          f"what the set holds (re-evaluate with the current experiments.evaluate)")
+    else:
+        return None
+    return None if pa == pb else f"{label}: A on {pa}, B on {pb}: other paths, {how}"
+
+
 def _load_any(path) -> dict:
     """One errors.npz (a path), or the seed mean of several (a list, or a comma-separated string)."""
     paths = path.split(",") if isinstance(path, str) else list(path)
@@ -146,13 +174,10 @@ def compare(path_a, path_b=None, notes: list | None = None) -> list[dict]:
     B = _load_any(path_b) if path_b else None
     if B is not None:
         for k in A:
-            if k.startswith("path|") and k in B and str(A[k]) != str(B[k]):
-                if not _same_pushes(A, B, k[5:]):
-                    raise ConfigError(f"{k[5:]}: {path_a} was evaluated on {A[k]}, {path_b} on {B[k]}, "
-                                      f"and their pushes differ (trajectories or true motions)")
-                if notes is not None:
-                    notes.append(f"{k[5:]}: A on {A[k]}, B on {B[k]}: other paths, the same pushes "
-                                 f"(trajectories and true motions identical)")
+            if k.startswith("path|") and k in B:
+                note = _same_set(A, B, k[5:], str(path_a), str(path_b))
+                if note and notes is not None:
+                    notes.append(note)
         if "meta|seed" in A and "meta|seed" in B and str(A["meta|seed"]) != str(B["meta|seed"]):
             raise ConfigError(f"{path_a} was evaluated with seed {A['meta|seed']}, {path_b} with seed {B['meta|seed']}: "
                               f"the seed picks each example's views, so the examples differ (evaluate both with "
@@ -169,6 +194,9 @@ def seed_mean(paths: list[str]) -> dict:
     if not runs:
         raise ConfigError("seed_mean: no evaluations given")
     out = dict(runs[0])
+    for p, r in zip(paths[1:], runs[1:]):                       # every seed on the first one's test sets
+        for k in (k for k in runs[0] if k.startswith("path|") and k in r):
+            _same_set(runs[0], r, k[5:], paths[0], p)
     for k, v in runs[0].items():
         if k.count("|") != 3 or k.endswith(("|traj", "|pushed")) or k.split("|")[3].startswith(("zero_", "dp_")):
             continue

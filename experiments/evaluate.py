@@ -490,7 +490,9 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
     seed = int(config.seed) + 1
     per_example = {}                           # errors.npz: "{set}|{views}|{single|multi}|{metric}" -> array
     for label, ds in sets.items():
-        d = res["datasets"][label] = {"path": os.path.abspath(ds.path), "n_trajectories": ds.n_trajectories,
+        d = res["datasets"][label] = {"path": os.path.abspath(ds.path),
+                                      "trajectories_sha256": ds.manifest.get("trajectories_sha256", ""),
+                                      "n_trajectories": ds.n_trajectories,
                                       "n_examples": len(ds), "n_objects": int(ds.n_objects),
                                       "single_step": {}, "multistep": {}, "detection": {}}
         p_ds, det_ds = pad_objects(params, ds.n_objects), pad_objects(det_params, ds.n_objects)
@@ -519,7 +521,9 @@ def evaluate_checkpoint(config, checkpoint: str, out: str, data: str | None = No
     write_json_atomic(os.path.join(out, "eval.json"), res, sort_keys=False)
     write_npz_atomic(os.path.join(out, "errors.npz"),
                      {**per_example, **{"meta|" + k: np.asarray(str(v)) for k, v in res["meta"].items()},
-                      **{f"path|{k}": np.asarray(d["path"]) for k, d in res["datasets"].items()}})
+                      **{f"path|{k}": np.asarray(d["path"]) for k, d in res["datasets"].items()},
+                      **{f"sha|{k}": np.asarray(d["trajectories_sha256"]) for k, d in res["datasets"].items()
+                         if d["trajectories_sha256"]}})
     rep = report.build_report([res], out, figures=True, stem="eval")
     res["figures"] = rep["figures"]
     write_json_atomic(os.path.join(out, "eval.json"), res, sort_keys=False)

@@ -137,3 +137,35 @@ def test_comma_separated_files_are_seed_means(tmp_path):
     assert {r["metric"]: r for r in compare.compare_groups(a.split(","), b.split(","))} == rows
     compare.main([a, b, "--out", str(tmp_path / "c.md")])
     assert "| test 2v single step trans_mm | 22.00 | 18.00 | -4.00 |" in (tmp_path / "c.md").read_text()
+
+
+def test_a_test_set_is_known_by_its_fingerprint_not_its_path(tmp_path):
+    """Every GPU session regenerates its sets at one path: equal fingerprints pair across paths, different
+    ones are refused at the same path (even with equal pushes), for two models and for one model's seeds;
+    without fingerprints, the same path with other pushes is refused too."""
+    traj = np.repeat(np.arange(5), 2)
+    ms = np.ones((5, 3))
+    dp = np.random.default_rng(1).normal(size=(10, 3))
+
+    def save(name, data, sha, d=dp, err=20.0):
+        _npz(tmp_path / f"{name}.npz", np.full(10, err), ms, ms, traj, data=data)
+        z = dict(np.load(tmp_path / f"{name}.npz"))
+        extra = {"test|2|single|dp_true": d} | ({"sha|test": np.asarray(sha)} if sha else {})
+        np.savez(tmp_path / f"{name}.npz", **z, **extra)
+        return str(tmp_path / f"{name}.npz")
+
+    a = save("a", "/tmp/repro/data/test_1obj", "704ca02a556695ce" + "0" * 48)
+    here = save("here", "/home/u/data/test_1obj", "704ca02a556695ce" + "0" * 48, dp + 1.0, 18.0)
+    notes = []
+    rows = {r["metric"]: r for r in compare.compare(a, here, notes)}
+    assert rows["test 2v single step trans_mm"]["diff"] == pytest.approx(-2.0)
+    assert len(notes) == 1 and "the same trajectories fingerprint 704ca02a556695ce" in notes[0]
+    other = save("other", "/tmp/repro/data/test_1obj", "1" * 64)        # another session's draw, same path
+    with pytest.raises(ConfigError, match="different test sets"):
+        compare.compare(a, other)
+    with pytest.raises(ConfigError, match="different test sets"):
+        compare.seed_mean([a, other])                                   # one model's seeds on two sets
+    old = save("old", "/tmp/repro/data/test_1obj", "", dp + 1e-6)       # no fingerprint: the pushes decide
+    with pytest.raises(ConfigError, match="pushes differ"):
+        compare.compare(a, old)
+    assert compare.compare(a, save("old_same", "/tmp/repro/data/test_1obj", "", dp))

@@ -130,6 +130,8 @@ def test_evaluate_cli_end_to_end(tiny_run, tmp_path):
     assert "Table 2" in md and "position (mm)" in md and "n examples" in md
     # errors.npz: every example's errors, the same numbers the summaries were made of
     z = np.load(out / "errors.npz")
+    sha = ds.manifest["trajectories_sha256"]           # the set is named by what it holds (compare pairs by it)
+    assert len(sha) == 64 and str(z["sha|test"]) == sha == res["datasets"]["test"]["trajectories_sha256"]
     e1 = z["test|1|single|trans_mm"]
     assert e1.shape == (n_obj,) and z["test|1|single|traj"].shape == (n_obj,)
     np.testing.assert_allclose(e1.mean(), s["trans_mm"]["mean"], rtol=1e-9)
