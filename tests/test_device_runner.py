@@ -140,3 +140,24 @@ def test_ship_moves_a_trained_run_out_and_back_in(device, tiny_model_data):
         (tmp / "out" / f"f{i}").write_text("x")
     p = subprocess.run([*ship, "out", "1obj_xyz_s0"], capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode == 1 and "do not come back" in p.stderr
+
+
+def test_setups_at_once_install_the_wheels_once_and_a_later_one_skips_them(device):
+    """Two setups at once (an evaluation started beside training) take turns at SITE, and a setup whose
+    wheels SITE already holds installs nothing; other wheels are installed again."""
+    env, tmp = device
+    tree, log = tmp / "tree", tmp / "pip.log"
+    (tree / ".whl").mkdir(parents=True)
+    (tree / ".whl" / "fake-1.0-py3-none-any.whl").write_bytes(b"x")
+    (tmp / "bin" / "python3").write_text(
+        f'#!/bin/sh\nif [ "$1" = -m ] && [ "$2" = pip ]; then echo start >> {log}; sleep 1; echo end >> {log}; '
+        f'exit 0; fi\nexec {sys.executable} "$@"\n')
+    setup = ["bash", "-c", f"source {os.path.abspath('scripts/device/common.sh')} > /dev/null"]
+    procs = [subprocess.Popen(setup, cwd=tree, env=env, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    assert [p.wait(timeout=120) for p in procs] == [0, 0], [p.stderr.read()[-2000:] for p in procs]
+    assert log.read_text().split() == ["start", "end"]           # once, and never two at a time
+    subprocess.run(setup, cwd=tree, env=env, check=True, timeout=120)
+    assert log.read_text().split() == ["start", "end"]
+    (tree / ".whl" / "fake-1.0-py3-none-any.whl").write_bytes(b"xy")   # another build of the wheel
+    subprocess.run(setup, cwd=tree, env=env, check=True, timeout=120)
+    assert log.read_text().split() == ["start", "end"] * 2

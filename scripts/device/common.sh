@@ -9,10 +9,23 @@
 : "${OUT:?OUT must name the folder whose files the device call returns}"
 ROOT=$PWD                       # the carried tree (SNAP runs a copy of it, below)
 SITE=${SITE:-/tmp/site}
-for f in .gl/*.deb; do [ -e "$f" ] && dpkg -x "$f" /; done; ldconfig   # none in a later warm call: unpacked before
-# a warm machine's later call may come without .whl (ship.sh's calls): what an earlier call installed is still there
-if ls .whl/*.whl > /dev/null 2>&1; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" .whl/*.whl || exit 1
+# The kit (.gl's loaders, .whl's wheels into SITE) is installed under a lock, so two setups at once (a stage
+# started beside another, e.g. an evaluation beside training) do not both rewrite SITE, and only when the
+# wheels differ from what SITE holds (.kit: their names and sizes), so a warm machine's later call skips it.
+# A warm machine's later call may come without .whl (ship.sh's calls): what an earlier call installed is there.
+install_kit() {
+  for f in .gl/*.deb; do [ -e "$f" ] && dpkg -x "$f" /; done; ldconfig   # none in a later warm call: unpacked before
+  ls .whl/*.whl > /dev/null 2>&1 || return 0
+  local stamp; stamp=$(stat -c '%n %s' .whl/*.whl | md5sum | cut -d' ' -f1)
+  [ "$(cat "$SITE/.kit" 2> /dev/null)" = "$stamp" ] && return 0
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" .whl/*.whl \
+    && echo "$stamp" > "$SITE/.kit"
+}
+mkdir -p "$SITE"
+if command -v flock > /dev/null; then
+  ( flock 9 && install_kit ) 9> "$SITE.lock" || exit 1
+else
+  install_kit || exit 1
 fi
 # fail in seconds, not after a machine start's worth of stages, when a wheel is missing
 PYTHONPATH=$SITE python3 -c "import mujoco, mujoco.mjx, manifold3d, shapely, trimesh, ml_collections, tensorboardX" \
