@@ -41,8 +41,9 @@ Writes `eval.json` and `eval.md` (tables in the paper's layout beside the paper'
 (default <checkpoint workdir>/eval_<boxes>). `python -m experiments.report` combines several.
 `errors.npz` beside them holds every example's errors (single step, with the predicted and true
 dp in metres as `...|single|dp_pred` / `dp_true`; each object's error after each push, for every
-multi-step variant) with its trajectory, for paired comparisons of two runs on the same test
-set: `python -m experiments.compare A/errors.npz B/errors.npz`.
+multi-step variant) with its trajectory, and each test set's path and trajectories fingerprint
+(`path|<set>`, `sha|<set>`: compare pairs by the fingerprint), for paired comparisons of two runs on
+the same test set: `python -m experiments.compare A/errors.npz B/errors.npz`.
 """
 from __future__ import annotations
 
