@@ -28,8 +28,9 @@ every run, resumable, at that time (scripts/device/run.sh sets it to its call's 
 every run after that many seconds with its best checkpoint (final_metrics.json records how each run ended).
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
-(trajectories), seeds, frames, precisions, steps, eval_every, patience, batch, episodes, control_views (n1,
-n2 and these six: the configs' own unless given), chunk_s, leave_at, train_s,
+(trajectories), seeds, frames, precisions, steps, eval_every, patience, lr_decays (learning-rate decays on
+a plateau before patience stops a run), batch, episodes, control_views (n1, n2 and these seven: the configs'
+own unless given), chunk_s, leave_at, train_s,
 eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations
 (0: Table 4 without its 3-view and true-state rows of ours); --sizes may be given more than once (later
 values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls),
@@ -67,21 +68,21 @@ BF16_KINDS = ("ours",)
 # (experiments/configs/paper_<n>obj.py and experiments.train.default_config) and Table 4's episodes and views
 # (episodes, control_views: experiments.control.default_config's episodes and num_views).
 TRAIN_SIZES = {"steps": "train.steps", "batch": "train.batch_size", "eval_every": "eval.every",
-               "patience": "train.patience"}
+               "patience": "train.patience", "lr_decays": "train.lr_decays"}
 CONFIG_SIZES = ("n1", "n2", *TRAIN_SIZES, "episodes", "control_views")
 
 # Sizes: trajectories per dataset, training seconds per model, batch, control episodes.
 SCALES = {
     "paper": dict(n1=None, n2=None, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
                   batch=None, steps=None,
-                  eval_every=None, patience=None, seeds=2, frames=2, precisions=1, episodes=None, control_shards=6, ablations=1,
+                  eval_every=None, patience=None, lr_decays=None, seeds=2, frames=2, precisions=1, episodes=None, control_shards=6, ablations=1,
                   eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=None, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, leave_at=0,
                   batch=2, steps=60,
-                  eval_every=20, patience=2, seeds=1, frames=1, precisions=1, episodes=3, control_shards=2, ablations=1,
+                  eval_every=20, patience=2, lr_decays=None, seeds=1, frames=1, precisions=1, episodes=3, control_shards=2, ablations=1,
                   eval_parallel=2, control_parallel=2, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=None, mjx=False,

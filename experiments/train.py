@@ -9,7 +9,8 @@ over all devices, every host's once `jax.distributed.initialize()` ran: docs/PAR
 held-out split (the validation split: no test set of a table is ever used here) every `eval.every`
 steps (translation mm / rotation deg, and the zero-motion baseline on the same examples), keeps the
 checkpoint of lowest validation error in WORKDIR/best (`eval.select`; `selection.json` holds the
-record) and stops once it has not improved for `train.patience` evaluations, checkpoints with Orbax
+record) and stops once it has not improved for `train.patience` evaluations (with `train.lr_decays`,
+first lowers the learning rate that many times, each time the patience runs out), checkpoints with Orbax
 (resumes from the latest on restart; `train.chunk_seconds` leaves a run part-done on purpose, for
 machines lent by the call), stops on a non-finite loss
 (`nan_policy='stop'`, naming the step and loss part; the last good checkpoint stays) or skips such
@@ -90,6 +91,9 @@ TRAIN_KEYS = dict(
                           # a device call, whatever the start-up and compile took
     patience=0,           # >0: stop once this many validation evaluations in a row (eval.every apart) found
                           # no new lowest error; the selected checkpoint is kept
+    lr_decays=0,          # >0 (with patience): the first lr_decays times the patience runs out, multiply the
+                          # learning rate by lr_decay_factor and go on (patience counts again); not in the paper
+    lr_decay_factor=0.1,
     batch_size=8,
     num_views=3,
     unroll=1,             # >1: also train on the next unroll-1 pushes, teacher-forced from the perceived
@@ -113,6 +117,12 @@ def validate_config(c) -> None:
     cli.check_range("train.patience", c.train.patience, 0)
     if c.train.patience and not c.eval.every:
         raise ConfigError("config.train.patience needs validation evaluations: set --config.eval.every=N (N > 0)")
+    cli.check_range("train.lr_decays", c.train.lr_decays, 0)
+    if c.train.lr_decays and not c.train.patience:
+        raise ConfigError("config.train.lr_decays lowers the learning rate when the patience runs out: "
+                          "set --config.train.patience=N (N > 0)")
+    if not 0.0 < c.train.lr_decay_factor < 1.0:
+        raise ConfigError(f"config.train.lr_decay_factor = {c.train.lr_decay_factor!r}: choose a factor in (0, 1)")
     cli.check_range("train.batch_size", c.train.batch_size, 1)
     cli.check_range("train.num_views", c.train.num_views, 1, 27)
     cli.check_range("train.unroll", c.train.unroll, 1, 20)
@@ -267,18 +277,36 @@ def _eval_all(params, test_ds, eval_step, config, detection, mesh=None):
     return out
 
 
-def _load_selection(workdir: str, start: int) -> dict:
+def _load_selection(workdir: str, start: int, patience: int = 0, lr_decays: int = 0,
+                    factor: float = 0.1) -> dict:
     """The validation record of a run (WORKDIR/selection.json) as of step `start` (evaluations after the
-    checkpoint a run resumes from are dropped: that part of the run is done again)."""
+    checkpoint a run resumes from are dropped: that part of the run is done again), with the learning-rate
+    decays those evaluations made (`_plateau`: a function of the record, so a resumed run goes on at the
+    rate it left with)."""
     sel = {"best_step": None, "best_trans_mm": float("inf"), "best_rot_deg": float("nan"), "since_best": 0,
-           "history": []}
+           "lr_scale": 1.0, "lr_decays": [], "history": []}
     path = os.path.join(workdir, "selection.json")
     if os.path.isfile(path):
         with open(path) as f:
             hist = [h for h in json.load(f).get("history", []) if h[0] <= start]
         for h in hist:
             _select(sel, *h)
+            _plateau(sel, patience, lr_decays, factor)
     return sel
+
+
+def _plateau(sel: dict, patience: int, lr_decays: int, factor: float) -> str:
+    """After an evaluation recorded in `sel` (`_select`): '' while the patience lasts (or without one);
+    'decay' when it ran out and a learning-rate decay is left (sel's lr_scale times `factor`, the step in
+    its lr_decays, since_best back to 0); 'stop' when it ran out and none is."""
+    if not patience or sel["since_best"] < patience:
+        return ""
+    if len(sel["lr_decays"]) < lr_decays:
+        sel["lr_decays"].append(int(sel["history"][-1][0]))
+        sel["lr_scale"] *= factor
+        sel["since_best"] = 0
+        return "decay"
+    return "stop"
 
 
 # A run whose selected checkpoint's translation error is not below this fraction of zero motion's did not
@@ -354,8 +382,13 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
             f"({jax.process_count()} process(es))")
     select = bool(config.eval.get("select", True)) and int(config.eval.every) > 0
     best_ckpt = Checkpointer(os.path.join(workdir, BEST), 0, 1) if select else None
-    sel = _load_selection(workdir, int(state.step))
     patience = int(config.train.get("patience", 0))
+    lr_decays, lr_factor = int(config.train.get("lr_decays", 0)), float(config.train.get("lr_decay_factor", 0.1))
+    sel = _load_selection(workdir, int(state.step), patience, lr_decays, lr_factor)
+    # the step's lr_scale: None (the step without one) unless decays are asked for; a traced scalar after
+    lr_scale = (lambda: None) if not lr_decays else (lambda: np.float32(sel["lr_scale"]))
+    if sel["lr_decays"]:
+        log(f"learning rate x{sel['lr_scale']:g} (lowered at steps {sel['lr_decays']})")
     step_fn = train_lib.make_train_step(tcfg, mesh)
     detection = model_lib.kind_of(model_cfg).has_detector
     eval_step = train_lib.make_eval_step(tcfg, detection=detection)
@@ -440,7 +473,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
                 stopped = "chunk"
                 break
             batch = next(it)
-            state, m = step_fn(state, batch)
+            state, m = step_fn(state, batch, lr_scale())
             step += 1
             if t_start is None:
                 jax.block_until_ready(state.step)
@@ -466,12 +499,18 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
                     first = ev[str(config.eval.num_views[0])]
                     if _select(sel, step, first["trans_mm"], first["rot_deg"]):
                         best_ckpt.maybe_save(state, force=True)
+                    since = sel["since_best"]
+                    plateau = _plateau(sel, patience, lr_decays, lr_factor)
                     ckpt.maybe_save(state, force=True)   # resuming never re-runs an evaluation already counted
                     _save_selection(workdir, sel)
                     log(f"validation step {step}: {first['trans_mm']:.2f} mm, {first['rot_deg']:.2f} deg "
                         f"(best {sel['best_trans_mm']:.2f} mm at step {sel['best_step']}, "
-                        f"{sel['since_best']} evaluation(s) since)")
-                    if patience and sel["since_best"] >= patience:
+                        f"{since} evaluation(s) since)")
+                    if plateau == "decay":
+                        log(f"train.lr_decays={lr_decays}: no new lowest validation error for {patience} "
+                            f"evaluations; learning rate x{sel['lr_scale']:g} from step {step} "
+                            f"(decay {len(sel['lr_decays'])} of {lr_decays})")
+                    if plateau == "stop":
                         log(f"train.patience={patience}: no new lowest validation error for {patience} "
                             f"evaluations; stopping at step {step}, keeping step {sel['best_step']}")
                         total = stop_at = step
@@ -502,6 +541,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     final = {"step": best_step, "steps_run": int(state.step), "planned_steps": planned_steps, "stopped": stopped,
              "selected_on": "validation" if select else "last",
              "validation_history": sel["history"] if select else [],
+             "lr_decays": sel["lr_decays"] if select else [],
              "kind": model_cfg.kind, "boxes": model_cfg.boxes,
              "trans_mm": first["trans_mm"], "rot_deg": first["rot_deg"],
              "zero_motion_trans_mm": first["zero_trans_mm"], "zero_motion_rot_deg": first["zero_rot_deg"],

@@ -150,7 +150,11 @@ def tree_norm(tree) -> jax.Array:
 
 
 def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
-    """-> jitted `step(state, batch) -> (state, metrics)`, the state donated.
+    """-> jitted `step(state, batch, lr_scale=None) -> (state, metrics)`, the state donated.
+
+    `lr_scale` (f32[], optional): the optimiser's update is multiplied by it, which for Adam is the
+    learning rate times `lr_scale` (`experiments.train`'s `train.lr_decays` lowers it on a plateau). A
+    traced scalar, so changing it compiles nothing; None (the default) is the step without it.
 
     With `mesh`: state and metrics replicated, batch split along its leading axis over 'data'
     (`device_prefetch(..., mesh=mesh)` puts it so); XLA all-reduces the gradients. The math is the
@@ -167,7 +171,7 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
                                             rotation=tcfg.rotation_loss)
         return _total(parts, tcfg), (parts, out["batch_stats"])
 
-    def step(state: TrainState, batch):
+    def step(state: TrainState, batch, lr_scale=None):
         rng = jax.random.fold_in(state.rng, state.step)
         variables, cfg = state.params.variables, state.params.config
         if tcfg.augment != "none":
@@ -175,6 +179,8 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
         (loss, (parts, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
             variables["params"], variables, cfg, batch, rng)
         updates, opt_state = opt.update(grads, state.opt_state, variables["params"])
+        if lr_scale is not None:
+            updates = jax.tree.map(lambda u: u * jnp.asarray(lr_scale, u.dtype), updates)
         new_p = optax.apply_updates(variables["params"], updates)
         gnorm = tree_norm(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(gnorm)
@@ -193,8 +199,14 @@ def make_train_step(tcfg: TrainConfig, mesh: jax.sharding.Mesh | None = None):
     if mesh is None:
         return jax.jit(step, donate_argnums=0)
     rep = parallel.replicated(mesh)
-    return jax.jit(step, donate_argnums=0, in_shardings=(rep, parallel.data_sharding(mesh)),
-                   out_shardings=(rep, rep))
+    sharded = jax.jit(step, donate_argnums=0, in_shardings=(rep, parallel.data_sharding(mesh), rep),
+                      out_shardings=(rep, rep))
+
+    def step_on_mesh(state: TrainState, batch, lr_scale=None):   # jit's shardings name every argument
+        return sharded(state, batch, lr_scale)
+
+    step_on_mesh.lower = lambda state, batch, lr_scale=None: sharded.lower(state, batch, lr_scale)
+    return step_on_mesh
 
 
 def make_eval_step(tcfg: TrainConfig | None = None, detection: bool = False):

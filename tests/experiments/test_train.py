@@ -310,3 +310,58 @@ def test_validation_reads_the_batches_it_always_read(data):
     assert any(not np.array_equal(o, g["views"]) for o, g in zip(other, got))
     b, out, e = next(single_step_batches(ds, 2, bs, zero, (7, 1, 0)))
     np.testing.assert_allclose(e["trans_mm"], e["zero_trans_mm"])         # zero motion predicted: its error
+
+
+def test_lr_decays_on_a_plateau_then_patience_stops_and_a_resumed_run_keeps_the_rate(data, tmp_path):
+    """With a zero learning rate every validation error equals the first, so each evaluation after it is a
+    plateau: patience 1 with 2 decays lowers the rate at the second and third evaluations and stops at the
+    fourth. A run left at step 12 and resumed goes on at the lowered rate (replayed from its record) and
+    ends the same way."""
+    over = {"model.kind": "xyz", "train.learning_rate": 0.0, "train.steps": 40, "eval.every": 5,
+            "train.patience": 1, "train.lr_decays": 2, "train.lr_decay_factor": 0.5, "checkpoint.every": 5}
+    logs = []
+    final = T.train(tiny_config(data, **over), str(tmp_path / "run"), progress=False, log=logs.append)
+    assert final["stopped"] == "patience" and final["steps_run"] == 20 and final["lr_decays"] == [10, 15]
+    assert sum("learning rate x0.25 from step 15" in m for m in logs) == 1
+    wd = str(tmp_path / "cut")
+    assert T.train(tiny_config(data, **over), wd, progress=False, log=lambda *a: None, max_steps=12) == {"step": 12}
+    logs = []
+    again = T.train(tiny_config(data, **over), wd, progress=False, log=logs.append)
+    assert any("learning rate x0.5 (lowered at steps [10])" in m for m in logs)
+    assert (again["steps_run"], again["lr_decays"], again["stopped"]) == (20, [10, 15], "patience")
+    with pytest.raises(ConfigError, match="train.patience"):
+        tiny_config(data, **{"train.lr_decays": 1, "eval.every": 5})
+    with pytest.raises(ConfigError, match="lr_decay_factor"):
+        tiny_config(data, **{"train.lr_decays": 1, "eval.every": 5, "train.patience": 2, "train.lr_decay_factor": 1.5})
+
+
+def test_plateau_rule_on_a_record():
+    """`_plateau` after each `_select`: decays while some are left, each resetting the patience, then stops."""
+    sel = {"best_step": None, "best_trans_mm": float("inf"), "best_rot_deg": float("nan"), "since_best": 0,
+           "lr_scale": 1.0, "lr_decays": [], "history": []}
+    got = []
+    for step, err in [(1, 5.0), (2, 6.0), (3, 6.0), (4, 4.0), (5, 4.5), (6, 4.5), (7, 4.5), (8, 4.5)]:
+        T._select(sel, step, err, 0.0)
+        got.append(T._plateau(sel, 2, 1, 0.1))
+    assert got == ["", "", "decay", "", "", "stop", "stop", "stop"]
+    assert sel["lr_decays"] == [3] and sel["lr_scale"] == pytest.approx(0.1) and sel["best_step"] == 4
+    assert T._plateau(dict(sel, since_best=9), 0, 1, 0.1) == ""         # no patience: never
+
+
+def test_lr_scale_multiplies_the_update(data):
+    """The step's lr_scale is the learning rate's factor: from one state and batch, 1.0 moves every parameter
+    exactly as no scale does, 0.25 a quarter as far (Adam's update is linear in the rate)."""
+    cfg = tiny_config(data, **{"model.kind": "xyz"})
+    mcfg, tcfg = T.build_model_config(cfg), T.build_train_config(cfg)
+    step = TL.make_train_step(tcfg)
+    batch = next(TL.device_prefetch(Dataset(data, "train").batches(2, 2, rng_seed=0), 1))
+    p0 = jax.device_get(TL.create_train_state(mcfg, tcfg, 0).params.variables["params"])
+    moved = {}
+    for name, scale in (("none", None), ("one", np.float32(1.0)), ("quarter", np.float32(0.25))):
+        state, _ = step(TL.create_train_state(mcfg, tcfg, 0), batch, scale)
+        moved[name] = jax.tree.map(lambda a, b: np.asarray(a, np.float64) - b, jax.device_get(
+            state.params.variables["params"]), p0)
+    for a, b, c in zip(*(jax.tree.leaves(moved[k]) for k in ("none", "one", "quarter"))):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(c, 0.25 * a, rtol=1e-4, atol=1e-6)   # f32 parameters: ulps of p + delta
+    assert max(np.abs(a).max() for a in jax.tree.leaves(moved["none"])) > 1e-4     # the step moved them
