@@ -385,8 +385,9 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     patience = int(config.train.get("patience", 0))
     lr_decays, lr_factor = int(config.train.get("lr_decays", 0)), float(config.train.get("lr_decay_factor", 0.1))
     sel = _load_selection(workdir, int(state.step), patience, lr_decays, lr_factor)
-    # the step's lr_scale: None (the step without one) unless decays are asked for; a traced scalar after
-    lr_scale = (lambda: None) if not lr_decays else (lambda: np.float32(sel["lr_scale"]))
+    # the step's lr_scale: None (the step without one, so a run is bit for bit the run without decays until
+    # its first) until a decay lowered it, then a traced scalar (one more compile; later decays none)
+    lr_scale = lambda: None if sel["lr_scale"] == 1.0 else np.float32(sel["lr_scale"])
     if sel["lr_decays"]:
         log(f"learning rate x{sel['lr_scale']:g} (lowered at steps {sel['lr_decays']})")
     step_fn = train_lib.make_train_step(tcfg, mesh)

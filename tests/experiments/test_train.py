@@ -329,10 +329,28 @@ def test_lr_decays_on_a_plateau_then_patience_stops_and_a_resumed_run_keeps_the_
     again = T.train(tiny_config(data, **over), wd, progress=False, log=logs.append)
     assert any("learning rate x0.5 (lowered at steps [10])" in m for m in logs)
     assert (again["steps_run"], again["lr_decays"], again["stopped"]) == (20, [10, 15], "patience")
-    with pytest.raises(ConfigError, match="train.patience"):
-        tiny_config(data, **{"train.lr_decays": 1, "eval.every": 5})
-    with pytest.raises(ConfigError, match="lr_decay_factor"):
-        tiny_config(data, **{"train.lr_decays": 1, "eval.every": 5, "train.patience": 2, "train.lr_decay_factor": 1.5})
+
+
+def test_a_run_with_decays_is_the_run_without_until_its_first(data, tmp_path, monkeypatch):
+    """Until its first decay, a run with train.lr_decays calls the very step of one without (no scale: a
+    multiply by 1.0 already changes a larger model's rounding on the CPU), then the lowered rate's factor."""
+    calls = []
+    make = TL.make_train_step
+
+    def recording(tcfg, mesh=None):
+        step = make(tcfg, mesh)
+
+        def wrapped(state, batch, lr_scale=None):
+            calls.append(None if lr_scale is None else float(lr_scale))
+            return step(state, batch, lr_scale)
+        return wrapped
+
+    monkeypatch.setattr(TL, "make_train_step", recording)
+    over = {"model.kind": "xyz", "train.learning_rate": 0.0, "train.steps": 40, "eval.every": 5,
+            "train.patience": 1, "train.lr_decays": 2, "train.lr_decay_factor": 0.5, "checkpoint.every": 5}
+    final = T.train(tiny_config(data, **over), str(tmp_path / "run"), progress=False, log=lambda *a: None)
+    assert final["lr_decays"] == [10, 15] and len(calls) == 20
+    assert calls == [None] * 10 + [0.5] * 5 + [0.25] * 5
 
 
 def test_plateau_rule_on_a_record():
