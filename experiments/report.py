@@ -214,6 +214,35 @@ def plot_multistep(curves: Sequence[dict], path: str, title: str = "") -> str:
     return path
 
 
+def plot_models(bars: Sequence[dict], path: str, title: str = "", ylabel: str = "position error (mm)") -> str:
+    """One bar per model, lowest error first: bars = [dict(label, mean, lo, hi (its 95% interval), seeds (the
+    per-seed means), world bool (the paper's world-frame head: hatched))]; the interval as an error bar, each
+    seed's mean as a dot, the mean written over the bar."""
+    plt = _plt()
+    bars = sorted(bars, key=lambda b: b["mean"])
+    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(bars), 3.6))
+    x = np.arange(len(bars))
+    means = np.array([b["mean"] for b in bars])
+    err = np.array([[b["mean"] - b["lo"] for b in bars], [b["hi"] - b["mean"] for b in bars]])
+    for i, b in enumerate(bars):
+        ax.bar(i, b["mean"], 0.7, color=f"C{i % 10}", alpha=0.55 if b.get("world") else 0.85,
+               hatch="//" if b.get("world") else None, edgecolor="0.2", linewidth=0.6)
+        ax.plot(np.full(len(b["seeds"]), i), b["seeds"], "o", color="0.15", ms=3.5, zorder=3)
+        ax.text(i, b["hi"] + 0.01 * means.max(), f"{b['mean']:.2f}", ha="center", va="bottom", fontsize=8)
+    ax.errorbar(x, means, yerr=err, fmt="none", ecolor="0.1", capsize=4, linewidth=1)
+    ax.set_xticks(x)
+    ax.set_xticklabels([b["label"] for b in bars], rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(0, 1.15 * max(b["hi"] for b in bars))
+    ax.grid(axis="y", alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 # ----------------------------------------------------------------------------------------------
 # tables
 

@@ -584,6 +584,27 @@ def _errors(out: str, n_obj: int, variant: str, tag: str) -> list[str]:
                   and os.path.isfile(os.path.join(d, x, "errors.npz")))
 
 
+def _single_step_bars(out: str, n_obj: int, names) -> list[dict]:
+    """Each variant's single-step position error on the held-out test set with the most views, ground-truth
+    boxes: its seed mean, that mean's 95% bootstrap interval over trajectories (`compare.paired` against
+    zero: the same resampling as every paired row) and the per-seed means; [] where none is evaluated."""
+    from experiments.compare import load, paired, seed_mean
+    bars = []
+    for v in names:
+        paths = _errors(out, n_obj, v, "gt")
+        if not paths:
+            continue
+        A = seed_mean(paths)
+        keys = [k for k in A if k.startswith("test|") and k.endswith("|single|trans_mm")]
+        if not keys:
+            continue
+        k = max(keys, key=lambda k: int(k.split("|")[1]))
+        r = paired(np.zeros_like(A[k]), A[k], A[k.replace("|trans_mm", "|traj")])
+        bars.append(dict(label=v, mean=r["mean_b"], lo=r["lo"], hi=r["hi"], views=int(k.split("|")[1]),
+                         seeds=[float(np.mean(load(p)[k])) for p in paths], world=v.endswith("_world")))
+    return bars
+
+
 def _keep_metric(m: str) -> bool:
     return ("single step" in m and ("trans_mm" in m or "rot_deg" in m)) or ("push 5" in m and "trans_mm" in m)
 
@@ -646,6 +667,13 @@ def tables(out: str, n_obj: int) -> str:
     text = "\n".join(lines) + "\n"
     dest = os.path.join(out, "report")
     os.makedirs(dest, exist_ok=True)
+    bars = _single_step_bars(out, n_obj, names)
+    if bars:
+        from experiments.report import plot_models
+        plot_models(bars, os.path.join(dest, f"single_step_{n_obj}obj.png"),
+                    f"{n_obj} object(s), held-out test set, {bars[0]['views']} views, ground-truth boxes: mean of "
+                    f"the seeds (dots) and its 95% interval (the paired intervals above are tighter)")
+        text += f"\n![every model's single-step error](single_step_{n_obj}obj.png)\n"
     write_text_atomic(os.path.join(dest, f"tables_{n_obj}obj.md"), text)
     write_json_atomic(os.path.join(dest, f"tables_{n_obj}obj.json"), rows_json, sort_keys=False)
     return text

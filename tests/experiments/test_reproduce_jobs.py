@@ -4,6 +4,7 @@ import json
 import os
 import sys
 
+import numpy as np
 import pytest
 
 from experiments import reproduce
@@ -264,3 +265,30 @@ def test_control_views_and_episodes_are_the_control_configs_unless_given(tmp_pat
     counts = [int(next(a for a in cmd if a.startswith("--config.episodes=")).split("=")[1])
               for cmd, log in jobs if os.path.basename(log).startswith("control_1obj_xyz_")]
     assert sum(counts) == default_config().episodes == 50     # Table 4's 50 episodes, from control's config
+
+
+def test_tables_draw_every_models_single_step_error(tmp_path):
+    """`tables` draws one bar per evaluated variant: the seed mean of its per-example errors on the test set
+    with the most views, an interval around it, the per-seed means; a variant without an evaluation has none."""
+    traj = np.repeat(np.arange(6), 4)
+    rng = np.random.default_rng(0)
+    for v, base in (("ours", 10.0), ("xyz_world", 20.0)):
+        for seed in (0, 1):
+            d = tmp_path / "eval" / f"1obj_{v}_s{seed}_gt"
+            d.mkdir(parents=True)
+            err = base + seed + rng.random(24)
+            np.savez(d / "errors.npz", **{"test|3|single|trans_mm": err, "test|1|single|trans_mm": err + 5,
+                                          "test|3|single|traj": traj, "test|1|single|traj": traj,
+                                          "path|test": np.asarray("/data/t")})
+    for run in ("ours_s0", "ours_s1", "xyz_world_s0", "xyz_world_s1", "xyz_s0"):   # xyz: trained, not evaluated
+        (tmp_path / "runs" / f"1obj_{run}").mkdir(parents=True)
+    bars = {b["label"]: b for b in reproduce._single_step_bars(str(tmp_path), 1, ["ours", "xyz", "xyz_world"])}
+    assert sorted(bars) == ["ours", "xyz_world"] and bars["xyz_world"]["world"] and not bars["ours"]["world"]
+    for v, b in bars.items():
+        per = [np.load(tmp_path / "eval" / f"1obj_{v}_s{s}_gt" / "errors.npz")["test|3|single|trans_mm"].mean()
+               for s in (0, 1)]
+        assert b["views"] == 3 and b["seeds"] == pytest.approx(per) and b["mean"] == pytest.approx(np.mean(per))
+        assert b["lo"] < b["mean"] < b["hi"]
+    reproduce.tables(str(tmp_path), 1)
+    assert (tmp_path / "report" / "single_step_1obj.png").stat().st_size > 5000
+    assert "](single_step_1obj.png)" in (tmp_path / "report" / "tables_1obj.md").read_text()
