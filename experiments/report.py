@@ -66,6 +66,14 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path: str, **layout) -> str:
+    """Lay out, write `path` (PNG, the report's resolution), close the figure; returns path. layout: tight_layout's."""
+    fig.tight_layout(**layout)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _rot(q):
     """wxyz -> rotation matrices (numpy): f[..., 4] -> f[..., 3, 3]."""
     q = np.asarray(q, np.float64)
@@ -169,10 +177,7 @@ def figure2(rows: Sequence[tuple], path: str, title: str = "") -> str:
     fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, rect=(0, 0.04, 1, 1))
 
 
 def plot_multistep(curves: Sequence[dict], path: str, title: str = "") -> str:
@@ -208,10 +213,7 @@ def plot_multistep(curves: Sequence[dict], path: str, title: str = "") -> str:
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_models(bars: Sequence[dict], path: str, title: str = "", ylabel: str = "position error (mm)") -> str:
@@ -237,10 +239,7 @@ def plot_models(bars: Sequence[dict], path: str, title: str = "", ylabel: str = 
     ax.grid(axis="y", alpha=0.3)
     if title:
         ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 # ----------------------------------------------------------------------------------------------
