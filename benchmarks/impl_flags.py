@@ -3,7 +3,7 @@ no number beyond summation order (how 3D convs, the push frame's crop turn and e
 bench_mpc.py and profile_step.py add, apply and record alike, and check_speed.py passes back to re-run a
 recorded result.
 
-    add_flags(parser, CONV)            # --pad-channels --conv-impl --fold-s2 --turn-impl (ALL adds --shift-impl)
+    add_flags(parser, CONV)            # --pad-channels --conv-impl --fold-s2 --conv-stride2 --turn-impl (ALL: + --shift-impl)
     model_fields(args, CONV)           # -> {'conv_pad_channels': 0, 'conv_impl_gpu': 'fold', ...}
     record(args, CONV)                 # -> {'pad_channels': 0, 'conv_impl': 'fold', ...}: a result's keys
     FLAGS                              # result key -> flag, for re-running a result
@@ -39,13 +39,16 @@ SWITCHES = {
                         "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'"),
     "fold_s2": Switch("--fold-s2", "conv_fold_s2", "auto", ("auto", "stack", "pair"),
                       "model.conv_fold_s2: how a folded conv lays out a stride-2 x axis"),
+    "conv_stride2": Switch("--conv-stride2", "conv_stride2", "default", ("default", "s2d-small", "s2d"),
+                      "model.conv_stride2: 3^3 stride-2 convs as space-to-depth + one matmul ('s2d': all; "
+                      "'s2d-small': those with F < nets.FOLD_MIN_FEATURES)"),
     "turn_impl": Switch("--turn-impl", "turn_impl", "columns", ("gather", "matmul", "columns"),
                         "model.turn_impl: how the push-frame head's crops are turned ('gather': trilinear; "
                         "'matmul': tent-weight matrices; 'columns': 4 gathers of whole z columns)"),
     "shift_impl": Switch("--shift-impl", "rollout_shift_impl", "gather", ("gather", "window"),
                          "model.rollout_shift_impl: how eq. 4's neighbour term samples a translated crop"),
 }
-CONV = ("pad_channels", "conv_impl", "fold_s2", "turn_impl")   # every benchmark of a model: 3D convs, crop turn
+CONV = ("pad_channels", "conv_impl", "fold_s2", "conv_stride2", "turn_impl")   # every benchmark of a model: 3D convs, crop turn
 ALL = CONV + ("shift_impl",)                       # + the rollout's (benchmarks that roll out)
 FLAGS = {k: s.flag for k, s in SWITCHES.items()}
 

@@ -22,12 +22,13 @@ from typing import Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
+import numpy as np
 
 Array = jax.Array
 
 __all__ = [
     "conv3d", "Conv3D", "ConvImpl", "DEFAULT_CONV", "CPU_CONV_IMPLS", "GPU_CONV_IMPLS", "FOLD_S2_MODES",
-    "FOLD_MIN_FEATURES",
+    "STRIDE2_IMPLS", "FOLD_MIN_FEATURES",
     "depth_to_space_2d", "depth_to_space_3d", "SubpixelUp2D", "SubpixelUp3D", "Norm", "group_count",
     "UNet2D", "UNet3D", "DynamicsHead", "Detector3D", "ViewDecoder2D", "XYZMLP",
     "MultiView2DNet", "motion_from_raw", "MotionOutput",
@@ -37,10 +38,11 @@ __all__ = [
 # ----------------------------------------------------------------------------------------------
 # 3D convolution (as 2D convolutions where that is faster)
 
-_IMPLS = ("auto", "xla", "im2col", "fold")
+_IMPLS = ("auto", "xla", "im2col", "fold", "s2d")
 CPU_CONV_IMPLS = ("fold", "xla")             # `ConvImpl.cpu`'s values
 GPU_CONV_IMPLS = ("fold", "fold-all", "xla")  # `ConvImpl.gpu`'s values
 FOLD_S2_MODES = ("auto", "stack", "pair")    # `ConvImpl.fold_s2`'s values
+STRIDE2_IMPLS = ("default", "s2d-small", "s2d")   # `ConvImpl.stride2`'s values
 FOLD_MIN_FEATURES = 16    # off the CPU, ConvImpl.gpu 'fold' folds convs with at least this many output channels
 
 
@@ -60,14 +62,20 @@ class ConvImpl:
         'auto' ('stack' on the CPU backend, 'pair' off it).
     pad_channels: k > 0: impl 'xla' zero-pads the input's channels and the kernel's input axis to a
         multiple of k first (a shape that tensor-core kernels take); 0: no padding.
+    stride2: 3^3 convs of stride 2 on every axis of even length, on every backend: 'default' (the rules
+        above), 's2d' (every such conv as `_conv3d_s2d`: space-to-depth, one matmul, eight shifted adds) or
+        's2d-small' (only those with fewer than FOLD_MIN_FEATURES output channels, which 'fold' leaves to
+        cuDNN off the CPU).
     """
     cpu: str = "fold"
     gpu: str = "fold"
     fold_s2: str = "auto"
     pad_channels: int = 0
+    stride2: str = "default"
 
     def __post_init__(self):
-        for name, allowed in (("cpu", CPU_CONV_IMPLS), ("gpu", GPU_CONV_IMPLS), ("fold_s2", FOLD_S2_MODES)):
+        for name, allowed in (("cpu", CPU_CONV_IMPLS), ("gpu", GPU_CONV_IMPLS), ("fold_s2", FOLD_S2_MODES),
+                              ("stride2", STRIDE2_IMPLS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ConvImpl.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if not isinstance(self.pad_channels, int) or self.pad_channels < 0:
@@ -85,6 +93,8 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
 
     impl 'xla': that lax call (cuDNN on a GPU). 'im2col': the kx*ky*kz shifted, strided views of the
     padded input concatenated on the channel axis, then one matmul with the flattened kernel.
+    impl 's2d' (3^3 kernel, stride 2 on every axis, even sizes only): `_conv3d_s2d`, each 2^3 block of the
+    input as 8C channels of one voxel, one matmul to the 8 block offsets' partial sums, eight shifted adds.
     impl 'fold': the x axis folded into the batch: the kx strided x-slices of the x-padded input stacked on the
     channel axis (f32[B * X', Y, Z, kx * C], kx / sx times the input), then one 2D convolution over (y, z)
     with the kernel as f32[ky, kz, kx * C, F]: the backend's 2D convolution instead of its 3D one. The same
@@ -102,6 +112,9 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
       shape with F >= 16 (`studies/bench_conv.py --impls`), while at the towers' first conv (33 -> 8,
       stride 2) it tied alone and lost inside the model, where building its stacked input from the
       unprojection cost more than the conv (`benchmarks/profile_step.py`).
+    - With `rules.stride2` 's2d' ('s2d-small': only F < FOLD_MIN_FEATURES), a 3^3 conv of stride 2 on even
+      sizes is impl 's2d' on every backend. Why an option: cuDNN ran the towers' first conv (33 -> 8, stride 2)
+      at a tenth of the bandwidth it needs (`benchmarks/profile_step.py`); a matmul reads the input once.
     - A folded stride-2 x axis is laid out as `rules.fold_s2` says. Why 'auto' picks 'pair' off the CPU: it
       made the MPC plan of the stride-2 bf16 head faster on the GPU and left the train step as it was; on
       the CPU its backward pass is slower, so training there keeps 'stack'.
@@ -126,6 +139,15 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
     pointwise = ks == (1, 1, 1) and strides == (1, 1, 1)
     if impl == "auto" and pointwise:   # a 1^3 conv is a matmul over channels, on every backend
         return x @ kernel.reshape(C, -1)
+    s2d_fits = ks == (3, 3, 3) and strides == (2, 2, 2) and all(n % 2 == 0 for n in x.shape[1:4])
+    if impl == "auto" and s2d_fits and (rules.stride2 == "s2d" or (
+            rules.stride2 == "s2d-small" and kernel.shape[-1] < FOLD_MIN_FEATURES)):
+        impl = "s2d"
+    if impl == "s2d":
+        if not s2d_fits:
+            raise ValueError(f"conv3d impl 's2d' wants a 3^3 kernel of stride 2 on even sizes, got kernel "
+                             f"{ks}, strides {strides}, x {x.shape}")
+        return _conv3d_s2d(x, kernel)
     if impl == "auto":
         if jax.default_backend() == "cpu":
             impl = rules.cpu
@@ -190,6 +212,37 @@ def _conv3d_fold_pair(x: Array, kernel: Array, strides: Tuple[int, ...], pads, o
     y = y.reshape(B, xo, outs[1], outs[2], 2 * F)
     nxt = jnp.pad(y[:, 1:, :, :, F:], ((0, 0), (0, 1), (0, 0), (0, 0), (0, 0)))
     return y[..., :F] + nxt
+
+
+# which tap a of a 3-tap, stride-2 axis ('SAME' on an even size: output o reads 2o, 2o + 1, 2o + 2) block
+# offset d (0: block o, 1: block o + 1) and position p in the block read: _S2D_TAP[p, d, a] = 1 where a = p + 2d
+_S2D_TAP = np.zeros((2, 2, 3), np.float32)
+_S2D_TAP[0, 0, 0] = _S2D_TAP[1, 0, 1] = _S2D_TAP[0, 1, 2] = 1.0
+
+
+def _conv3d_s2d(x: Array, kernel: Array) -> Array:
+    """conv3d impl 's2d': a 3^3, stride-2 'SAME' conv of even sizes as space-to-depth and one matmul.
+    x f32[B, X, Y, Z, C] (X, Y, Z even), kernel f32[3, 3, 3, C, F] -> f32[B, X / 2, Y / 2, Z / 2, F].
+
+    Each 2^3 block of x becomes one voxel of 8C channels (a transpose); one matmul with the kernel laid out
+    as f32[8C, 8F] gives, per block, the partial sums it contributes to the outputs at block offsets
+    d in {0, 1}^3 (output o reads block o at positions 0 and 1 and block o + 1 at position 0, per axis); the
+    output is the sum of those eight partials, each shifted by its d (zero past the end). The same numbers as
+    the 3D conv up to summation order; the matmul accumulates in f32 at least.
+    """
+    B, X, Y, Z, C = x.shape
+    F = kernel.shape[-1]
+    x2, y2, z2 = X // 2, Y // 2, Z // 2
+    xs = (x.reshape(B, x2, 2, y2, 2, z2, 2, C).transpose(0, 1, 3, 5, 2, 4, 6, 7)
+          .reshape(B, x2, y2, z2, 8 * C))                                   # channel ((px * 2 + py) * 2 + pz) * C + c
+    t = jnp.asarray(_S2D_TAP, kernel.dtype)
+    k8 = jnp.einsum("pda,qeb,rfg,abgcn->pqrcdefn", t, t, t, kernel).reshape(8 * C, 8 * F)
+    acc = jnp.promote_types(x.dtype, jnp.float32)
+    part = jnp.matmul(xs, k8, preferred_element_type=acc).reshape(B, x2, y2, z2, 2, 2, 2, F)
+    part = jnp.pad(part, ((0, 0), (0, 1), (0, 1), (0, 1), (0, 0), (0, 0), (0, 0), (0, 0)))
+    y = sum(part[:, dx:dx + x2, dy:dy + y2, dz:dz + z2, dx, dy, dz]
+            for dx in (0, 1) for dy in (0, 1) for dz in (0, 1))
+    return y.astype(x.dtype)
 
 
 class Conv3D(nn.Module):

@@ -14,7 +14,7 @@ from gphys_jax.model import ModelConfig
 
 def test_switches_are_model_config_fields_with_its_defaults_and_values():
     defaults = {f.name: f.default for f in dataclasses.fields(ModelConfig)}
-    values = {"conv_impl_gpu": nets.GPU_CONV_IMPLS, "conv_fold_s2": nets.FOLD_S2_MODES,
+    values = {"conv_impl_gpu": nets.GPU_CONV_IMPLS, "conv_fold_s2": nets.FOLD_S2_MODES, "conv_stride2": nets.STRIDE2_IMPLS,
               "rollout_shift_impl": ROLLOUT_SHIFT_IMPLS, "conv_pad_channels": None, "turn_impl": TURN_IMPLS}
     for s in impl_flags.SWITCHES.values():
         assert s.default == defaults[s.field], s
@@ -22,8 +22,8 @@ def test_switches_are_model_config_fields_with_its_defaults_and_values():
     assert set(impl_flags.ALL) == set(impl_flags.SWITCHES)
 
 
-SET = ["--pad-channels", "8", "--conv-impl", "xla", "--fold-s2", "pair", "--turn-impl", "matmul"]
-WANT = dict(conv_pad_channels=8, conv_impl_gpu="xla", conv_fold_s2="pair", turn_impl="matmul")
+SET = ["--pad-channels", "8", "--conv-impl", "xla", "--fold-s2", "pair", "--conv-stride2", "s2d", "--turn-impl", "matmul"]
+WANT = dict(conv_pad_channels=8, conv_impl_gpu="xla", conv_fold_s2="pair", conv_stride2="s2d", turn_impl="matmul")
 
 
 @pytest.mark.parametrize("parse, names, extra", [

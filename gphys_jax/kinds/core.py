@@ -104,6 +104,9 @@ class ModelConfig:
     conv_fold_s2: str = "auto"                 # a folded stride-2 x axis: 'auto' ('stack' on the CPU, 'pair'
                                                # off it) | 'stack' | 'pair'
     conv_pad_channels: int = 0                 # > 0: 'xla' convs pad input channels to a multiple of it
+    conv_stride2: str = "default"              # 3^3 stride-2 convs of even sizes: 'default' (the rules above) |
+                                               # 's2d' (all as space-to-depth + one matmul, `nets._conv3d_s2d`) |
+                                               # 's2d-small' (only those with F < nets.FOLD_MIN_FEATURES)
     rollout_shift_impl: str = "gather"         # how eq. 4's neighbour term (and the rollout background) samples a
                                                # crop at a translation: 'gather' (trilinear, `unroll._shifted`) |
                                                # 'window' (one window and three lerps, `unroll._shifted_window`)
@@ -132,7 +135,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.rollout_compose_dtype must be one of {ROLLOUT_COMPOSE_DTYPES}, "
                              f"got {self.rollout_compose_dtype!r}")
         for k, allowed in (("conv_impl_cpu", nets.CPU_CONV_IMPLS), ("conv_impl_gpu", nets.GPU_CONV_IMPLS),
-                           ("conv_fold_s2", nets.FOLD_S2_MODES), ("rollout_shift_impl", ROLLOUT_SHIFT_IMPLS),
+                           ("conv_fold_s2", nets.FOLD_S2_MODES), ("conv_stride2", nets.STRIDE2_IMPLS),
+                           ("rollout_shift_impl", ROLLOUT_SHIFT_IMPLS),
                            ("turn_impl", TURN_IMPLS)):
             if getattr(self, k) not in allowed:
                 raise ValueError(f"ModelConfig.{k} must be one of {allowed}, got {getattr(self, k)!r}")
@@ -150,7 +154,8 @@ class ModelConfig:
     @property
     def conv(self) -> nets.ConvImpl:
         """How the networks compute their 3D convolutions (the conv_* fields)."""
-        return nets.ConvImpl(self.conv_impl_cpu, self.conv_impl_gpu, self.conv_fold_s2, self.conv_pad_channels)
+        return nets.ConvImpl(self.conv_impl_cpu, self.conv_impl_gpu, self.conv_fold_s2, self.conv_pad_channels,
+                             self.conv_stride2)
 
 
 @struct.dataclass

@@ -492,6 +492,32 @@ def test_kinds_declare_what_they_have():
         M.ModelKind(*[None] * 4, (), rollout_mode="pixels")
 
 
+def test_stride2_as_space_to_depth_gives_the_same_losses(ds, params, monkeypatch):
+    """`conv_stride2` 's2d' / 's2d-small' (the towers' and the head's stride-2 convs as space-to-depth and one
+    matmul) change no training loss beyond summation order (their gradients: tests/gphys_jax/test_nets.py);
+    's2d-small' takes fewer of the model's convs than 's2d'."""
+    from gphys_jax import nets
+    from gphys_jax.train import model_batch
+    batch = model_batch(ds.make_batch(np.arange(2), 2, np.random.default_rng(0), with_view=True))
+    used = []
+    orig = nets._conv3d_s2d
+    monkeypatch.setattr(nets, "_conv3d_s2d", lambda x, k: (used.append(k.shape), orig(x, k))[1])
+
+    def losses(p, run=True):
+        fn = lambda: M.model_losses(p, batch, train=True)[0]    # noqa: E731
+        return jax.jit(fn)() if run else jax.eval_shape(fn)      # eval_shape: trace only, which convs it takes
+
+    parts0 = losses(params)
+    assert not used
+    parts = losses(params.with_config(conv_stride2="s2d"))
+    n_all = len(used)
+    for k in parts0:
+        np.testing.assert_allclose(parts[k], parts0[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    used.clear()
+    losses(params.with_config(conv_stride2="s2d-small"), run=False)
+    assert 0 < len(used) < n_all
+
+
 def test_implementation_switches_are_config_fields(ds, params):
     """The conv implementation is a ModelConfig field: it reaches the networks (XLA's 3D convolutions in the
     perceive program with conv_impl_cpu='xla', only folded 2D ones with the default), it is part of the jit

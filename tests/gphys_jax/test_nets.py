@@ -420,6 +420,56 @@ def test_conv3d_fold_pair_is_lax_conv(monkeypatch, shape, strides):
         N.ConvImpl(fold_s2="pairs")
 
 
+@pytest.mark.parametrize("shape,features", [((2, 8, 6, 4, 5), 7), ((1, 4, 4, 2, 3), 16), ((3, 2, 6, 8, 1), 2)])
+def test_conv3d_s2d_is_lax_conv(shape, features):
+    """impl 's2d' (space-to-depth, one matmul, shifted adds) gives lax's 3^3 stride-2 conv and its gradients,
+    in f32, and in bf16 within bf16's rounding of the f32 conv."""
+    x = jax.random.normal(rkey(11), shape)
+    k = jax.random.normal(rkey(12), (3, 3, 3, shape[-1], features))
+    ref = lambda x, k: jax.lax.conv_general_dilated(x, k, (2, 2, 2), "SAME", precision="highest",  # noqa: E731
+                                                    dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+    s2d = lambda x, k: N.conv3d(x, k, (2, 2, 2), impl="s2d")  # noqa: E731
+    want = ref(x, k)
+    assert want.shape == tuple([shape[0]] + [n // 2 for n in shape[1:4]] + [features])
+    np.testing.assert_allclose(s2d(x, k), want, atol=1e-4, rtol=1e-5)
+    loss = lambda f: lambda x, k: jnp.sum(jnp.sin(f(x, k)))  # noqa: E731
+    for a, b in zip(jax.grad(loss(s2d), argnums=(0, 1))(x, k), jax.grad(loss(ref), argnums=(0, 1))(x, k)):
+        np.testing.assert_allclose(a, b, atol=1e-3, rtol=1e-4)
+    got = s2d(x.astype(jnp.bfloat16), k.astype(jnp.bfloat16))
+    assert got.dtype == jnp.bfloat16
+    scale = float(jnp.sqrt(27 * shape[-1]))                      # the output's typical size
+    assert float(jnp.max(jnp.abs(got.astype(jnp.float32) - want))) < 0.05 * scale
+
+
+def test_conv3d_stride2_rule_picks_s2d_where_it_fits(monkeypatch):
+    """`ConvImpl(stride2=...)`: 's2d' takes every 3^3 stride-2 conv of even sizes, 's2d-small' only those with
+    F < FOLD_MIN_FEATURES, 'default' none; other strides and odd sizes keep their rule; impl 's2d' where it does
+    not fit, and a bad value, are errors."""
+    seen = []
+    orig = N._conv3d_s2d
+    monkeypatch.setattr(N, "_conv3d_s2d", lambda x, k: (seen.append(k.shape[-1]), orig(x, k))[1])
+    x = jax.random.normal(rkey(13), (1, 4, 4, 4, 3))
+    small, big = N.FOLD_MIN_FEATURES - 1, N.FOLD_MIN_FEATURES
+    for rule, want in (("default", []), ("s2d-small", [small]), ("s2d", [small, big])):
+        seen.clear()
+        for f in (small, big):
+            k = jax.random.normal(rkey(14), (3, 3, 3, 3, f))
+            ref = jax.lax.conv_general_dilated(x, k, (2, 2, 2), "SAME", dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+            np.testing.assert_allclose(N.conv3d(x, k, (2, 2, 2), rules=N.ConvImpl(stride2=rule)), ref, atol=1e-4)
+        assert seen == want, rule
+    seen.clear()
+    s2d = N.ConvImpl(stride2="s2d")
+    k = jax.random.normal(rkey(15), (3, 3, 3, 3, 4))
+    N.conv3d(x, k, (2, 2, 1), rules=s2d)                         # not stride 2 on every axis
+    N.conv3d(jnp.zeros((1, 5, 4, 4, 3)), k, (2, 2, 2), rules=s2d)  # an odd size
+    N.conv3d(x, k[:1], (2, 2, 2), rules=s2d)                     # not a 3^3 kernel
+    assert not seen
+    with pytest.raises(ValueError, match="s2d"):
+        N.conv3d(jnp.zeros((1, 5, 4, 4, 3)), k, (2, 2, 2), impl="s2d")
+    with pytest.raises(ValueError, match="stride2"):
+        N.ConvImpl(stride2="space")
+
+
 def test_conv3d_auto_folds_on_the_cpu():
     """On the CPU backend 'auto' runs a 3^3 kernel as `ConvImpl.cpu` says: 'fold' (default) one 2D convolution
     with kx * C input channels, 'xla' one 3D convolution; a bad value is an error."""
