@@ -117,6 +117,9 @@ def validate_config(c) -> None:
     cli.check_range("train.patience", c.train.patience, 0)
     if c.train.patience and not c.eval.every:
         raise ConfigError("config.train.patience needs validation evaluations: set --config.eval.every=N (N > 0)")
+    if c.train.patience and not c.eval.get("select", True):
+        raise ConfigError("config.train.patience counts evaluations since the lowest validation error, which "
+                          "--config.eval.select=False does not track: set eval.select=True or train.patience=0")
     cli.check_range("train.lr_decays", c.train.lr_decays, 0)
     if c.train.lr_decays and not c.train.patience:
         raise ConfigError("config.train.lr_decays lowers the learning rate when the patience runs out: "

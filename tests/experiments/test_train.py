@@ -143,6 +143,9 @@ def test_bad_config_values():
     with pytest.raises(ConfigError, match="divisible"):
         cli.parse_args(["--config", os.path.join(REPO, "experiments/configs/tiny.py"),
                         "--config.model.unet3d_channels=(8,16,32)"])
+    with pytest.raises(ConfigError, match="eval.select"):      # patience (and lr_decays) would be silently unused
+        cli.parse_args(["--config", os.path.join(REPO, "experiments/configs/tiny.py"), "--config.eval.every=5",
+                        "--config.train.patience=2", "--config.eval.select=False"])
 
 
 def test_unroll_trains_on_teacher_forced_pushes(trained):
