@@ -713,9 +713,8 @@ def _video_frame(rend, scene, cam: int, goals, push=None, caption: str = "", pus
 def _overhead_png(path, paths, goals, thresh, colors, title, names=None, perceived=None):
     """Overhead plot of the objects' paths f[T, O, 2] (one point per push) towards goals f[O, 2]; with
     `perceived` (per perceived step, per object: the assigned detection's xy or None) those too."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from experiments.report import pyplot, save_png
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.6, 3.6))
     W = _scene.WORKSPACE
     ax.plot([-W, W, W, -W, -W], [-W, -W, W, W, -W], "k-", lw=0.8, label="object workspace")
@@ -738,9 +737,7 @@ def _overhead_png(path, paths, goals, thresh, colors, title, names=None, perceiv
     ax.set_ylabel("y (m)")
     ax.set_title(title, fontsize=8)
     ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(plt, fig, path)
 
 
 def run_episode(cfg, ep: int, model: Model, video_dir: str | None = None) -> dict:

@@ -26,7 +26,7 @@ from envs.cli import ConfigError
 from envs.fileio import write_json_atomic, write_text_atomic
 from experiments.compare import VARIANT_LABELS
 
-__all__ = ["PAPER", "KIND_LABEL", "MODEL_ORDER", "footprint_image", "figure2", "plot_multistep",
+__all__ = ["PAPER", "KIND_LABEL", "MODEL_ORDER", "footprint_image", "figure2", "plot_multistep", "pyplot", "save_png",
            "load_results", "build_report", "main"]
 
 MODEL_ORDER = ("xyz", "2d-multiview", "ours-depth", "ours")
@@ -59,14 +59,15 @@ TABLE_TITLE = {
 # figures
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (files only, no display): the figures of `report` and `control`."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
 
 
-def _save(plt, fig, path: str, **layout) -> str:
+def save_png(plt, fig, path: str, **layout) -> str:
     """Lay out, write `path` (PNG, the report's resolution), close the figure; returns path. layout: tight_layout's."""
     fig.tight_layout(**layout)
     fig.savefig(path, dpi=110)
@@ -139,7 +140,7 @@ def figure2(rows: Sequence[tuple], path: str, title: str = "") -> str:
     optionally action f[T, 4]: each step's push, drawn as an arrow); prediction: dict(pos f[T, O, 3],
     quat f[T, O, 4]). Top view, x to the right, y up; every panel has a 5 cm scale bar; a legend names
     the colours. Writes a PNG at `path` and returns it."""
-    plt = _plt()
+    plt = pyplot()
     from matplotlib.patches import Patch
     from matplotlib.lines import Line2D
     T = max(len(np.asarray(pr["pos"])) for _, _, pr in rows)
@@ -177,14 +178,14 @@ def figure2(rows: Sequence[tuple], path: str, title: str = "") -> str:
     fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
     if title:
         fig.suptitle(title, fontsize=9)
-    return _save(plt, fig, path, rect=(0, 0.04, 1, 1))
+    return save_png(plt, fig, path, rect=(0, 0.04, 1, 1))
 
 
 def plot_multistep(curves: Sequence[dict], path: str, title: str = "") -> str:
     """Error vs unroll step: curves = [dict(label, trans (list of summaries), rot (list), dashed bool,
     variant str (optional: the rollout variant, which picks the line style and marker; one colour per
     model label before its parenthesis), zero bool (optional: the zero-motion baseline, grey dotted))]."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     styles = {"skip": ("-", "o"), "noskip": ("--", "s"), "skip_bg": ("-.", "^"), "skip_nobg": ("-.", "^"),
               "skip_gtmask": (":", "v")}
@@ -213,14 +214,14 @@ def plot_multistep(curves: Sequence[dict], path: str, title: str = "") -> str:
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
     if title:
         fig.suptitle(title, fontsize=9)
-    return _save(plt, fig, path)
+    return save_png(plt, fig, path)
 
 
 def plot_models(bars: Sequence[dict], path: str, title: str = "", ylabel: str = "position error (mm)") -> str:
     """One bar per model, lowest error first: bars = [dict(label, mean, lo, hi (its 95% interval), seeds (the
     per-seed means), world bool (the paper's world-frame head: hatched))]; the interval as an error bar, each
     seed's mean as a dot, the mean written over the bar."""
-    plt = _plt()
+    plt = pyplot()
     bars = sorted(bars, key=lambda b: b["mean"])
     fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(bars), 3.6))
     x = np.arange(len(bars))
@@ -239,7 +240,7 @@ def plot_models(bars: Sequence[dict], path: str, title: str = "", ylabel: str = 
     ax.grid(axis="y", alpha=0.3)
     if title:
         ax.set_title(title, fontsize=9)
-    return _save(plt, fig, path)
+    return save_png(plt, fig, path)
 
 
 # ----------------------------------------------------------------------------------------------
