@@ -604,7 +604,7 @@ class Detector3D(nn.Module):
         x = _ConvNormRelu(self.features, (3, 3, 3), 1, self.norm, self.conv, name="trunk1")(x, train)
         # The four 1^3 heads (Conv3D's params, names and init draws) as ONE matmul to 8 channels, its bias
         # gradient summed over wide rows (`_bias_add`). Why: a bias gradient is a sum over every voxel of the
-        # batch (millions), which XLA ran as a slow narrow reduction per head (a profile: benchmarks/RESULTS.md).
+        # batch (millions), which XLA ran as a slow narrow reduction per head (a profile: docs/archive/BENCHMARKS-history.md).
         c = x.shape[-1]
         heads = (("heatmap", 1, nn.initializers.constant(-2.19)), ("size", 3, nn.initializers.zeros_init()),
                  ("offset", 3, nn.initializers.zeros_init()), ("mask", 1, nn.initializers.zeros_init()))

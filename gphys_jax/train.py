@@ -141,7 +141,7 @@ def tree_norm(tree) -> jax.Array:
     leaves (cast to f32) so the compiled step has one reduction kernel for it, not one per leaf. Why: ours'
     paper_1obj step has one parameter array per layer and three such norms in its metrics, and per-leaf
     norms are hundreds of tiny kernels in a launch-bound step (`benchmarks/profile_step.py`; the figures are
-    in benchmarks/RESULTS.md)."""
+    in docs/archive/BENCHMARKS-history.md)."""
     leaves = jax.tree.leaves(tree)
     if not leaves:
         return jnp.zeros((), jnp.float32)

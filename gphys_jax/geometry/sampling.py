@@ -7,7 +7,7 @@ The corners are gathered from the table at that compute dtype too (a bf16 table 
 the gathers' transposes in a backward pass are float32 scatter-adds: a bf16 scatter-add is a 16-bit
 atomic read-modify-write per update on a GPU, with tens of voxels landing on each feature pixel.
 Why: a bf16 train step whose backward had bf16 scatter-adds here ran far slower than f32's
-(benchmarks/RESULTS.md).
+(docs/archive/BENCHMARKS-history.md).
 """
 from __future__ import annotations
 
