@@ -114,7 +114,7 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
       unprojection cost more than the conv (`benchmarks/profile_step.py`).
     - With `rules.stride2` 's2d' ('s2d-small': only F < FOLD_MIN_FEATURES), a 3^3 conv of stride 2 on even
       sizes is impl 's2d' on every backend. Why an option: cuDNN ran the towers' first conv (33 -> 8, stride 2)
-      at a tenth of the bandwidth it needs (`benchmarks/profile_step.py`); a matmul reads the input once.
+      far below the card's memory bandwidth (`benchmarks/profile_step.py`); a matmul reads the input once.
     - A folded stride-2 x axis is laid out as `rules.fold_s2` says. Why 'auto' picks 'pair' off the CPU: it
       made the MPC plan of the stride-2 bf16 head faster on the GPU and left the train step as it was; on
       the CPU its backward pass is slower, so training there keeps 'stack'.
@@ -214,8 +214,8 @@ def _conv3d_fold_pair(x: Array, kernel: Array, strides: Tuple[int, ...], pads, o
     return y[..., :F] + nxt
 
 
-# which tap a of a 3-tap, stride-2 axis ('SAME' on an even size: output o reads 2o, 2o + 1, 2o + 2) block
-# offset d (0: block o, 1: block o + 1) and position p in the block read: _S2D_TAP[p, d, a] = 1 where a = p + 2d
+# A 3-tap, stride-2 'SAME' axis of even length: output o reads 2o, 2o + 1 and 2o + 2, i.e. tap a reads position
+# p of block o + d with a = p + 2d. _S2D_TAP[p, d, a] = 1 for those (p, d, a), 0 otherwise.
 _S2D_TAP = np.zeros((2, 2, 3), np.float32)
 _S2D_TAP[0, 0, 0] = _S2D_TAP[1, 0, 1] = _S2D_TAP[0, 1, 2] = 1.0
 
