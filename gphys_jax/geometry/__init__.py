@@ -9,8 +9,8 @@ from .quaternions import (check_quat, checked_quats, compose_motion, inverse_mot
                           quat_angle_deg, quat_canonical, quat_conj, quat_from_axis_angle, quat_from_yaw,
                           quat_identity, quat_mul, quat_normalize, quat_relative, quat_rotate, quat_to_mat)
 from .sampling import bilinear_image, nearest_image, trilinear
-from .transforms import (OBJECT_CROP, crop, crop_and_transform, depth_occupancy, draw, draw_objects, paste,
-                         project_to_view, rotate_crop, transform_grid, unproject)
+from .transforms import (OBJECT_CROP, crop, crop_and_transform, depth_occupancy, draw, draw_objects,
+                         frustum_mask, paste, project_to_view, rotate_crop, transform_grid, unproject)
 
 __all__ = [n for n in dir() if not n.startswith("_") and n not in ("boxes", "cameras", "grids",
                                                                       "quaternions", "sampling", "transforms")]

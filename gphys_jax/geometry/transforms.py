@@ -1,6 +1,7 @@
 """2D <-> 3D feature transforms of the GRNN (paper section 3) and the object-centric warps of eqs. 2-4.
 
-- `unproject`: multi-view feature maps -> world-aligned voxel features (ray shooting).
+- `unproject`: multi-view feature maps -> world-aligned voxel features (ray shooting); `frustum_mask`:
+  where it samples each view.
 - `depth_occupancy`: depth maps -> per-voxel occupied / free encoding.
 - `project_to_view`: voxel features -> features along a target camera's rays at D depth planes.
 - `transform_grid`: 3D spatial transformer (rigid resampling in voxel coordinates), `R` of eqs. 2-4.
@@ -20,7 +21,7 @@ from .grids import GridSpec, world_to_voxel
 from .quaternions import _maybe_check, quat_to_mat
 from .sampling import bilinear_image, nearest_image, trilinear
 
-__all__ = ["unproject", "depth_occupancy", "project_to_view", "transform_grid", "crop", "paste",
+__all__ = ["unproject", "frustum_mask", "depth_occupancy", "project_to_view", "transform_grid", "crop", "paste",
            "draw", "draw_objects", "crop_and_transform", "rotate_crop", "OBJECT_CROP"]
 
 OBJECT_CROP = (16, 16, 16)
@@ -40,6 +41,28 @@ def _feature_K(K, feat_hw, image_hw):
     return cameras.scale_intrinsics(K, tuple(image_hw), tuple(feat_hw))
 
 
+def _view_samples(K, T_wc, grid: GridSpec, feat_hw, image_hw):
+    """Where each voxel centre falls in each view's feature map: K f32[V, 3, 3], T_wc f32[V, 4, 4], feat_hw
+    (h, w) -> (uv f32[V, N, 2] in feature-map pixels, inside bool[V, N]: in front of the camera and inside the
+    image rectangle), N = X * Y * Z in grid order; `unproject`'s rule, shared with `frustum_mask`."""
+    h, w = feat_hw
+    sy, sx = (1, 1) if image_hw is None else cameras.tower_stride(image_hw, (h, w))
+    pts = grid.centres(jnp.promote_types(K.dtype, jnp.float32))
+    # The image rectangle [0, W] x [0, H] in feature-map coordinates: shifted by (s - 1) / 2s against the
+    # feature map's own [0, w] x [0, h] (its last pixel is centred on the image's last pixel).
+    lo = jnp.array([-(sx - 1) / (2.0 * sx), -(sy - 1) / (2.0 * sy)], pts.dtype)
+    hi = jnp.array([w, h], pts.dtype) + lo
+
+    def one(k, t):
+        if image_hw is not None:
+            k = cameras.strided_intrinsics(k, tuple(image_hw), (h, w))
+        uv, z = cameras.project(k, t, pts)
+        inside = (z > cameras.MIN_DEPTH) & jnp.all((uv >= lo) & (uv <= hi), axis=-1)
+        return uv.reshape(-1, 2), inside.reshape(-1)
+
+    return jax.vmap(one)(K, T_wc)
+
+
 @functools.partial(jax.jit, static_argnames=("grid", "image_hw"))
 def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None = None):
     """Unproject (ray-shoot) per-view 2D features into the world grid.
@@ -47,7 +70,8 @@ def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None =
     feats f32[V, h, w, C], K f32[V, 3, 3], T_wc f32[V, 4, 4] -> f32[V, X, Y, Z, C].
     Every voxel centre is projected into each view and that view's feature map is bilinearly sampled
     there (`bilinear_image`: edge-clamped); voxels that project outside the image rectangle or lie
-    behind the camera (z <= 1e-6 m) get zero. `K` is for an image of size `image_hw` (H, W), and
+    behind the camera (z <= 1e-6 m) get zero (`frustum_mask` is where they do not). `K` is for an image
+    of size `image_hw` (H, W), and
     feats is what a tower of stride-2 'SAME' convs (`nets.UNet2D` at output stride s = H / h, a power
     of 2) made of that image: K is rescaled to the convs' sampling grid with `strided_intrinsics`
     (feature pixel i centred on image pixel s*i + s - 1). `image_hw=None` means K is already for (h, w).
@@ -58,22 +82,25 @@ def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None =
     V, h, w, _ = feats.shape
     _expect("unproject K", K, (V, 3, 3))
     _expect("unproject T_wc", T_wc, (V, 4, 4))
-    sy, sx = (1, 1) if image_hw is None else cameras.tower_stride(image_hw, (h, w))
-    pts = grid.centres(jnp.promote_types(K.dtype, jnp.float32))
-    # The image rectangle [0, W] x [0, H] in feature-map coordinates: shifted by (s - 1) / 2s against the
-    # feature map's own [0, w] x [0, h] (its last pixel is centred on the image's last pixel).
-    lo = jnp.array([-(sx - 1) / (2.0 * sx), -(sy - 1) / (2.0 * sy)], pts.dtype)
-    hi = jnp.array([w, h], pts.dtype) + lo
+    uv, inside = _view_samples(K, T_wc, grid, (h, w), image_hw)
 
-    def one(f, k, t):
-        if image_hw is not None:
-            k = cameras.strided_intrinsics(k, tuple(image_hw), (h, w))
-        uv, z = cameras.project(k, t, pts)
-        inside = (z > cameras.MIN_DEPTH) & jnp.all((uv >= lo) & (uv <= hi), axis=-1)
+    def one(f, uv, inside):
         out = bilinear_image(f, jnp.clip(uv, 0.0, jnp.array([w, h], uv.dtype)))
         return jnp.where(inside[..., None], out, jnp.zeros((), out.dtype))
 
-    return jax.vmap(one)(feats, K, T_wc)
+    return jax.vmap(one)(feats, uv, inside).reshape((V,) + tuple(grid.shape) + feats.shape[-1:])
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "feat_hw", "image_hw"))
+def frustum_mask(K, T_wc, grid: GridSpec, feat_hw: tuple[int, int], image_hw: tuple[int, int] | None = None):
+    """Where `unproject` samples each view: K f32[V, 3, 3], T_wc f32[V, 4, 4] -> bool[V, X, Y, Z], true for a
+    voxel centre in front of the camera whose projection is inside the image rectangle (feat_hw (h, w): the
+    feature map's size; K and image_hw as `unproject`'s). It is `unproject` of a map of ones, whose
+    bilinear weights sum to one there, without the sampling."""
+    _expect("frustum_mask K", K, (None, 3, 3))
+    _expect("frustum_mask T_wc", T_wc, (K.shape[0], 4, 4))
+    _, inside = _view_samples(K, T_wc, grid, tuple(feat_hw), image_hw)
+    return inside.reshape((K.shape[0],) + tuple(grid.shape))
 
 
 @functools.partial(jax.jit, static_argnames=("grid",))

@@ -55,7 +55,8 @@ class GeometryAwareNet(nn.Module):
         f2 = f2.reshape(B, V, h, w, -1)
         unp = jax.vmap(lambda f, k, t: geo.unproject(f, k, t, grid, image_hw=(H, W)))
         vox = unp(f2, K, T_wc)                                                      # [B, V, X, Y, Z, C2]
-        vis = unp(jnp.ones((B, V, h, w, 1), dt), K, T_wc)                           # in the view frustum
+        vis = jax.vmap(lambda k, t: geo.frustum_mask(k, t, grid, (h, w), image_hw=(H, W)))(K, T_wc)
+        vis = vis[..., None].astype(dt)                                             # in the view frustum
         occ = jax.vmap(lambda d, k, t: geo.depth_occupancy(d, k, t, grid))(depth, K, T_wc)
         X, Y, Z = grid.shape
         x3 = jnp.concatenate([vox, occ.astype(dt)], -1).reshape(B * V, X, Y, Z, -1)

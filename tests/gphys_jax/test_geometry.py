@@ -227,6 +227,29 @@ def test_unproject_matches_numpy_loop():
     assert np.all(np.asarray(g.unproject(feats, K, away, TINY)) == 0)
 
 
+def test_frustum_mask_is_where_unproject_samples():
+    """`frustum_mask`: in front of the camera and inside the image rectangle (a numpy loop over the voxel
+    centres, full and half-resolution feature maps); it is unproject of a map of ones, which is 1 there up to
+    rounding and 0 elsewhere."""
+    K, T = tiny_views()
+    Kf = K.copy()
+    Kf[:, :2] *= 2.0
+    Kf[:, 0, 2] += 1.0
+    Kf[:, 1, 2] -= 0.5
+    centres = np.asarray(TINY.centres())
+    for k, image_hw, (H, W) in ((K, None, (6, 5)), (Kf, (12, 10), (12, 10))):
+        mask = np.asarray(g.frustum_mask(k, T, TINY, (6, 5), image_hw=image_hw))
+        ref = np.zeros((2, 4, 3, 2), bool)
+        for v in range(2):
+            for idx in np.ndindex(4, 3, 2):
+                u, vv, z = np_project(k[v], T[v], centres[idx])
+                ref[(v,) + idx] = z > 0 and 0 <= u <= W and 0 <= vv <= H
+        assert mask.dtype == bool and ref.any() and not ref.all()
+        np.testing.assert_array_equal(mask, ref)
+        ones = np.asarray(g.unproject(np.ones((2, 6, 5, 1), np.float32), k, T, TINY, image_hw=image_hw))[..., 0]
+        np.testing.assert_allclose(ones, mask.astype(np.float32), atol=1e-6)
+
+
 def test_bad_shapes_raise_clear_errors():
     K, T = tiny_views()
     with pytest.raises(ValueError, match="unproject K"):
