@@ -71,9 +71,8 @@ def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None =
     Every voxel centre is projected into each view and that view's feature map is bilinearly sampled
     there (`bilinear_image`: edge-clamped); voxels that project outside the image rectangle or lie
     behind the camera (z <= 1e-6 m) get zero (`frustum_mask` is where they do not). `K` is for an image
-    of size `image_hw` (H, W), and
-    feats is what a tower of stride-2 'SAME' convs (`nets.UNet2D` at output stride s = H / h, a power
-    of 2) made of that image: K is rescaled to the convs' sampling grid with `strided_intrinsics`
+    of size `image_hw` (H, W), and feats is what a tower of stride-2 'SAME' convs (`nets.UNet2D` at output
+    stride s = H / h, a power of 2) made of that image: K is rescaled to the convs' sampling grid with `strided_intrinsics`
     (feature pixel i centred on image pixel s*i + s - 1). `image_hw=None` means K is already for (h, w).
     Differentiable in feats (and in K, T_wc almost everywhere).
     """
