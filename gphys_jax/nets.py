@@ -109,19 +109,20 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
       `perceive` and MPC plans several times faster.
     - Off the CPU, `rules.gpu`: 'fold' (default) for F >= `FOLD_MIN_FEATURES` output channels and 'xla'
       below it, 'fold-all', or 'xla' for all. Why: on the GPU, 'fold' beat cuDNN's 3D conv at every paper-model 3^3
-      shape with F >= 16 (`studies/bench_conv.py --impls`), while at the towers' first conv (33 -> 8,
+      shape with F >= 16 (`studies/bench_conv.py --impls`), while at the towers' first conv (34 and 33 -> 8,
       stride 2) it tied alone and lost inside the model, where building its stacked input from the
       unprojection cost more than the conv (`benchmarks/profile_step.py`).
     - With `rules.stride2` 's2d' ('s2d-small': only F < FOLD_MIN_FEATURES), a 3^3 conv of stride 2 on even
-      sizes is impl 's2d' on every backend. Why an option: cuDNN ran the towers' first conv (33 -> 8, stride 2)
-      far below the card's memory bandwidth (`benchmarks/profile_step.py`); a matmul reads the input once.
+      sizes is impl 's2d' on every backend. Why an option: cuDNN ran the per-view tower's first conv (34 -> 8,
+      stride 2) far below the card's memory bandwidth (`benchmarks/profile_step.py`); a matmul reads the input
+      once.
     - A folded stride-2 x axis is laid out as `rules.fold_s2` says. Why 'auto' picks 'pair' off the CPU: it
       made the MPC plan of the stride-2 bf16 head faster on the GPU and left the train step as it was; on
       the CPU its backward pass is slower, so training there keeps 'stack'.
     The measured figures: benchmarks/RESULTS.md and docs/archive/BENCHMARKS-history.md.
     With `rules.pad_channels` = k > 0, impl 'xla' zero-pads the input's channels and the kernel's input axis
     to a multiple of k first: the same numbers, a shape that tensor-core kernels take (the model's odd
-    counts: 33 = features + occupancy, 36 = F + action).
+    counts: 33 = features + seen, the aggregate tower's input; 36 = F + action).
     """
     if impl not in _IMPLS:
         raise ValueError(f"conv3d impl must be one of {_IMPLS}, got {impl!r}")
