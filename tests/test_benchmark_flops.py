@@ -169,7 +169,7 @@ def test_plan_count_is_the_heads_work_times_candidates_and_pushes():
 def test_bf16_train_step_has_no_bf16_scatter_add():
     """Every scatter-add in ours' bf16 train step (the transposes of the unprojection, crop and view
     projection gathers) accumulates in float32, while its convolutions stay bf16: bf16 scatter-adds
-    made the bf16 backward 2x slower than f32's on an H200 (docs/archive/BENCHMARKS-history.md, 2026-12-19).
+    made the bf16 backward far slower than f32's on a GPU (docs/archive/BENCHMARKS-history.md).
     Tiny config, traced only."""
     config, _ = load_config_file(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                               "experiments", "configs", "tiny.py"))
