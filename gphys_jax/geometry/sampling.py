@@ -3,14 +3,16 @@
 Each is an explicit corner gather over a flattened `[N, C]` table, so one gather fetches all
 channels of a corner (DESIGN.md: never `jax.scipy.ndimage.map_coordinates`, one channel at a time).
 Weights are computed and accumulated in float32 (at least); the result has the input's dtype.
-The corners are gathered from the table at that compute dtype too (a bf16 table is cast once), so
-the gathers' transposes in a backward pass are float32 scatter-adds: a bf16 scatter-add is a 16-bit
-atomic read-modify-write per update on a GPU, with tens of voxels landing on each feature pixel.
-Why: a bf16 train step whose backward had bf16 scatter-adds here ran far slower than f32's
-(docs/archive/BENCHMARKS-history.md).
+The corners are gathered from the table at its own dtype and widened after the gather (`_rows`), so a
+bf16 table moves half the bytes of an f32 one; the gathers' transposes in a backward pass are float32
+scatter-adds all the same: a bf16 scatter-add is a 16-bit atomic read-modify-write per update on a GPU,
+with tens of voxels landing on each feature pixel. Why: a bf16 train step whose backward had bf16
+scatter-adds here ran far slower than f32's (docs/archive/BENCHMARKS-history.md). Widening a gathered
+row equals gathering from the widened table, so values and gradients do not depend on where the cast is.
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 __all__ = ["trilinear", "bilinear_image", "nearest_image"]
@@ -18,6 +20,24 @@ __all__ = ["trilinear", "bilinear_image", "nearest_image"]
 
 def _compute_dtype(*dts):
     return jnp.promote_types(jnp.result_type(*dts), jnp.float32)
+
+
+@jax.custom_jvp
+def _rows(table, idxs):
+    """The rows of a table at each index array, widened: table [N, C] (any float dtype), idxs a tuple of
+    int32[M] in [0, N) -> a tuple of [M, C] at the table's dtype promoted to at least float32. Each gather
+    reads the table at its own dtype. The tangent rule gathers from the tangent table widened once, so in
+    a backward pass every index array's rows are scatter-added in the wide dtype into one accumulator and
+    cast to the table's dtype once: the same values and gradients as widening the table first."""
+    wide = _compute_dtype(table.dtype)
+    return tuple(jnp.take(table, i, axis=0, mode="clip").astype(wide) for i in idxs)
+
+
+@_rows.defjvp
+def _rows_jvp(primals, tangents):
+    table, idxs = primals
+    dtable = tangents[0].astype(_compute_dtype(table.dtype))
+    return _rows(table, idxs), tuple(jnp.take(dtable, i, axis=0, mode="clip") for i in idxs)
 
 
 def trilinear(vol, coords):
@@ -45,8 +65,8 @@ def trilinear(vol, coords):
     w1 = c - f
     w0 = 1.0 - w1
     i0 = f.astype(jnp.int32)
-    flat = vol.reshape(X * Y * Z, C).astype(cdt)          # gather (and scatter-add its gradient) in cdt
-    out = jnp.zeros((c.shape[0], C), cdt)
+    flat = vol.reshape(X * Y * Z, C)                      # gathered at its dtype, its gradient scatter-added in cdt
+    lins, wgts = [], []
     for dx in (0, 1):
         ix = i0[:, 0] + dx
         wx = w1[:, 0] if dx else w0[:, 0]
@@ -59,9 +79,11 @@ def trilinear(vol, coords):
                 iz = i0[:, 2] + dz
                 wz = w1[:, 2] if dz else w0[:, 2]
                 valid = vy & (iz >= 0) & (iz < Z) & finite
-                lin = (jnp.clip(ix, 0, X - 1) * Y + jnp.clip(iy, 0, Y - 1)) * Z + jnp.clip(iz, 0, Z - 1)
-                wgt = jnp.where(valid, wx * wy * wz, 0.0)
-                out = out + jnp.take(flat, lin, axis=0, mode="clip") * wgt[:, None]
+                lins.append((jnp.clip(ix, 0, X - 1) * Y + jnp.clip(iy, 0, Y - 1)) * Z + jnp.clip(iz, 0, Z - 1))
+                wgts.append(jnp.where(valid, wx * wy * wz, 0.0))
+    out = jnp.zeros((c.shape[0], C), cdt)
+    for rows, wgt in zip(_rows(flat, tuple(lins)), wgts):
+        out = out + rows.astype(cdt) * wgt[:, None]
     return out.astype(vol.dtype).reshape(batch + (C,))
 
 
@@ -84,16 +106,19 @@ def bilinear_image(img, uv):
     x0f, y0f = jnp.floor(x), jnp.floor(y)
     wx1, wy1 = x - x0f, y - y0f
     x0, y0 = x0f.astype(jnp.int32), y0f.astype(jnp.int32)
-    flat = img.reshape(H * W, C).astype(cdt)              # gather (and scatter-add its gradient) in cdt
-    out = jnp.zeros((p.shape[0], C), cdt)
+    flat = img.reshape(H * W, C)                          # gathered at its dtype, its gradient scatter-added in cdt
+    lins, wgts = [], []
     for dy in (0, 1):
         iy = jnp.clip(y0 + dy, 0, H - 1)
         wy = wy1 if dy else 1.0 - wy1
         for dx in (0, 1):
             ix = jnp.clip(x0 + dx, 0, W - 1)
             wx = wx1 if dx else 1.0 - wx1
-            wgt = jnp.where(inside, wx * wy, 0.0)
-            out = out + jnp.take(flat, iy * W + ix, axis=0, mode="clip") * wgt[:, None]
+            lins.append(iy * W + ix)
+            wgts.append(jnp.where(inside, wx * wy, 0.0))
+    out = jnp.zeros((p.shape[0], C), cdt)
+    for rows, wgt in zip(_rows(flat, tuple(lins)), wgts):
+        out = out + rows.astype(cdt) * wgt[:, None]
     return out.astype(img.dtype).reshape(batch + (C,))
 
 

@@ -145,6 +145,34 @@ def test_bf16_sampling_gradient_accumulates_in_f32(which):
     np.testing.assert_allclose(np.asarray(gb, np.float32), ref, rtol=2 ** -8, atol=1e-6 * np.abs(ref).max())
 
 
+@pytest.mark.parametrize("which", ["trilinear", "bilinear_image"])
+def test_bf16_sampling_gathers_bf16_rows(which):
+    """A bf16 table is gathered at bf16 (half the bytes of widening the table first) and the rows are
+    widened after the gather: the gathers' operands are bf16, and the f32 result of the sampling's sums
+    equals that of sampling the widened table exactly (widening commutes with gathering)."""
+    rng = np.random.default_rng(5)
+    if which == "trilinear":
+        table = rng.normal(size=(5, 5, 5, 3)).astype(np.float32)
+        pts = rng.uniform(-0.5, 4.5, size=(300, 3)).astype(np.float32)
+    else:
+        table = rng.normal(size=(6, 8, 3)).astype(np.float32)
+        pts = rng.uniform(0, 1, size=(300, 2)).astype(np.float32) * np.array([8, 6], np.float32)
+    fn = getattr(g, which)
+    tb = jnp.asarray(table, jnp.bfloat16)
+    eqs = [e for e, _ in flops.equations(jax.make_jaxpr(lambda t: fn(t, pts))(tb))]
+    gathers = [e.invars[0].aval.dtype for e in eqs if e.primitive.name == "gather"]
+    assert gathers and all(d == jnp.bfloat16 for d in gathers), gathers
+    # no float32 copy of the table: nothing converts a table-shaped array to float32
+    n = int(np.prod(table.shape))
+    widened = [e for e in eqs if e.primitive.name == "convert_element_type"
+               and e.outvars[0].aval.dtype == jnp.float32 and e.outvars[0].aval.size == n]
+    assert not widened
+    # the sums in float32 are the same: compare the widened-table path through the f32 function
+    wide = jnp.asarray(tb, jnp.float32)
+    ref = np.asarray(jnp.asarray(fn(wide, pts), jnp.bfloat16), np.float32)
+    np.testing.assert_array_equal(np.asarray(fn(tb, pts), np.float32), ref)
+
+
 # ----------------------------------------------------------------------------- cameras
 def test_project_closed_form_and_round_trip():
     K = intrinsics(48, 64, 45.0)
