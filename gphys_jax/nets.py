@@ -259,6 +259,8 @@ class Conv3D(nn.Module):
     channels (the same params as the concatenated call). The same numbers; under `vmap`, a part whose
     input is not batched (the object crop shared by all MPC candidates at a rollout's first push) is
     computed once instead of once per candidate. `impl` and `conv` (`ConvImpl`) pick how `conv3d` computes it.
+    The bias is added by `_bias_add`, whose gradient sums over rows of up to 1,024 values, not down one
+    narrow column per channel (the same sum in another order).
     """
     features: int
     kernel_size: Sequence[int] = (3, 3, 3)
@@ -287,7 +289,7 @@ class Conv3D(nn.Module):
             x, extra, kernel, bias = nn.dtypes.promote_dtype(x, extra, kernel, bias)
             y = (conv3d(x, kernel[..., :c, :], self.strides, self.impl, self.conv)
                  + conv3d(extra, kernel[..., c:, :], self.strides, self.impl, self.conv))
-        return y if bias is None else y + bias
+        return y if bias is None else _bias_add(y, bias)
 
 
 # ----------------------------------------------------------------------------------------------
