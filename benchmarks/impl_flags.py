@@ -39,9 +39,10 @@ SWITCHES = {
                         "nets.FOLD_MIN_FEATURES), 'fold-all' (every conv) or 'xla'"),
     "fold_s2": Switch("--fold-s2", "conv_fold_s2", "auto", ("auto", "stack", "pair"),
                       "model.conv_fold_s2: how a folded conv lays out a stride-2 x axis"),
-    "conv_stride2": Switch("--conv-stride2", "conv_stride2", "default", ("default", "s2d-small", "s2d"),
+    "conv_stride2": Switch("--conv-stride2", "conv_stride2", "auto", ("auto", "default", "s2d-small", "s2d"),
                            "model.conv_stride2: 3^3 stride-2 convs as space-to-depth + one matmul ('s2d': all; "
-                           "'s2d-small': those with F < nets.FOLD_MIN_FEATURES)"),
+                           "'s2d-small': those with F < nets.FOLD_MIN_FEATURES; 'auto': 's2d-small' off the CPU; "
+                           "'default': none)"),
     "turn_impl": Switch("--turn-impl", "turn_impl", "columns", ("gather", "matmul", "columns"),
                         "model.turn_impl: how the push-frame head's crops are turned ('gather': trilinear; "
                         "'matmul': tent-weight matrices; 'columns': 4 gathers of whole z columns)"),

@@ -229,7 +229,9 @@ class Dataset:
                 raise DatasetError(f"{fp}: {size} bytes, expected {need} (truncated or corrupted)")
             if shape[:1] != (s.n,):
                 raise DatasetError(f"{fp}: leading axis {shape[:1]} != {s.n} trajectories")
-            s.arrays[fname[:-4]] = np.load(fp, mmap_mode="r")
+            # a plain ndarray over the mapping: indexing an np.memmap runs Python code per index (its __getitem__
+            # and __array_finalize__), which holds the GIL the loader threads and the training loop share
+            s.arrays[fname[:-4]] = np.load(fp, mmap_mode="r").view(np.ndarray)
 
     def _verify(self, s: _Shard) -> None:
         if s.verified:

@@ -42,7 +42,7 @@ _IMPLS = ("auto", "xla", "im2col", "fold", "s2d")
 CPU_CONV_IMPLS = ("fold", "xla")             # `ConvImpl.cpu`'s values
 GPU_CONV_IMPLS = ("fold", "fold-all", "xla")  # `ConvImpl.gpu`'s values
 FOLD_S2_MODES = ("auto", "stack", "pair")    # `ConvImpl.fold_s2`'s values
-STRIDE2_IMPLS = ("default", "s2d-small", "s2d")   # `ConvImpl.stride2`'s values
+STRIDE2_IMPLS = ("auto", "default", "s2d-small", "s2d")   # `ConvImpl.stride2`'s values
 FOLD_MIN_FEATURES = 16    # off the CPU, ConvImpl.gpu 'fold' folds convs with at least this many output channels
 
 
@@ -62,16 +62,16 @@ class ConvImpl:
         'auto' ('stack' on the CPU backend, 'pair' off it).
     pad_channels: k > 0: impl 'xla' zero-pads the input's channels and the kernel's input axis to a
         multiple of k first (a shape that tensor-core kernels take); 0: no padding.
-    stride2: 3^3 convs of stride 2 on every axis of even length, on every backend: 'default' (the rules
-        above), 's2d' (every such conv as `_conv3d_s2d`: space-to-depth, one matmul, eight shifted adds) or
-        's2d-small' (only those with fewer than FOLD_MIN_FEATURES output channels, which 'fold' leaves to
-        cuDNN off the CPU).
+    stride2: 3^3 convs of stride 2 on every axis of even length: 'default' (the rules above), 's2d' (every
+        such conv as `_conv3d_s2d`: space-to-depth, one matmul, eight shifted adds), 's2d-small' (only those
+        with fewer than FOLD_MIN_FEATURES output channels, which 'fold' leaves to cuDNN off the CPU) or
+        'auto' ('s2d-small' off the CPU backend, 'default' on it).
     """
     cpu: str = "fold"
     gpu: str = "fold"
     fold_s2: str = "auto"
     pad_channels: int = 0
-    stride2: str = "default"
+    stride2: str = "auto"
 
     def __post_init__(self):
         for name, allowed in (("cpu", CPU_CONV_IMPLS), ("gpu", GPU_CONV_IMPLS), ("fold_s2", FOLD_S2_MODES),
@@ -113,9 +113,11 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
       stride 2) it tied alone and lost inside the model, where building its stacked input from the
       unprojection cost more than the conv (`benchmarks/profile_step.py`).
     - With `rules.stride2` 's2d' ('s2d-small': only F < FOLD_MIN_FEATURES), a 3^3 conv of stride 2 on even
-      sizes is impl 's2d' on every backend. Why an option: cuDNN ran the per-view tower's first conv (34 -> 8,
-      stride 2) far below the card's memory bandwidth (`benchmarks/profile_step.py`); a matmul reads the input
-      once.
+      sizes is impl 's2d'; 'auto' (default) is 's2d-small' off the CPU backend and 'default' on it. Why:
+      cuDNN ran the towers' first convs (34 and 33 -> 8, stride 2) far below the card's memory bandwidth
+      (`benchmarks/profile_step.py`), and as one matmul that reads the input once they made ours' train step
+      faster in bf16 and in f32; 's2d' for every such conv made the MPC plan slower, and on the CPU neither
+      changed the quickstart's step.
     - A folded stride-2 x axis is laid out as `rules.fold_s2` says. Why 'auto' picks 'pair' off the CPU: it
       made the MPC plan of the stride-2 bf16 head faster on the GPU and left the train step as it was; on
       the CPU its backward pass is slower, so training there keeps 'stack'.
@@ -141,8 +143,11 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
     if impl == "auto" and pointwise:   # a 1^3 conv is a matmul over channels, on every backend
         return x @ kernel.reshape(C, -1)
     s2d_fits = ks == (3, 3, 3) and strides == (2, 2, 2) and all(n % 2 == 0 for n in x.shape[1:4])
-    if impl == "auto" and s2d_fits and (rules.stride2 == "s2d" or (
-            rules.stride2 == "s2d-small" and kernel.shape[-1] < FOLD_MIN_FEATURES)):
+    stride2 = rules.stride2
+    if stride2 == "auto":
+        stride2 = "default" if jax.default_backend() == "cpu" else "s2d-small"
+    if impl == "auto" and s2d_fits and (stride2 == "s2d" or (
+            stride2 == "s2d-small" and kernel.shape[-1] < FOLD_MIN_FEATURES)):
         impl = "s2d"
     if impl == "s2d":
         if not s2d_fits:

@@ -104,7 +104,8 @@ class ModelConfig:
     conv_fold_s2: str = "auto"                 # a folded stride-2 x axis: 'auto' ('stack' on the CPU, 'pair'
                                                # off it) | 'stack' | 'pair'
     conv_pad_channels: int = 0                 # > 0: 'xla' convs pad input channels to a multiple of it
-    conv_stride2: str = "default"              # 3^3 stride-2 convs of even sizes: 'default' (the rules above) |
+    conv_stride2: str = "auto"                 # 3^3 stride-2 convs of even sizes: 'auto' ('s2d-small' off the
+                                               # CPU, 'default' on it) | 'default' (the rules above) |
                                                # 's2d' (all as space-to-depth + one matmul, `nets._conv3d_s2d`) |
                                                # 's2d-small' (only those with F < nets.FOLD_MIN_FEATURES)
     rollout_shift_impl: str = "gather"         # how eq. 4's neighbour term (and the rollout background) samples a

@@ -443,8 +443,9 @@ def test_conv3d_s2d_is_lax_conv(shape, features):
 
 def test_conv3d_stride2_rule_picks_s2d_where_it_fits(monkeypatch):
     """`ConvImpl(stride2=...)`: 's2d' takes every 3^3 stride-2 conv of even sizes, 's2d-small' only those with
-    F < FOLD_MIN_FEATURES, 'default' none; other strides and odd sizes keep their rule; impl 's2d' where it does
-    not fit, and a bad value, are errors."""
+    F < FOLD_MIN_FEATURES, 'default' none, 'auto' (the default) as 'default' on the CPU backend and as
+    's2d-small' off it; other strides and odd sizes keep their rule; impl 's2d' where it does not fit, and a
+    bad value, are errors."""
     seen = []
     orig = N._conv3d_s2d
     monkeypatch.setattr(N, "_conv3d_s2d", lambda x, k: (seen.append(k.shape[-1]), orig(x, k))[1])
@@ -457,6 +458,17 @@ def test_conv3d_stride2_rule_picks_s2d_where_it_fits(monkeypatch):
             ref = jax.lax.conv_general_dilated(x, k, (2, 2, 2), "SAME", dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
             np.testing.assert_allclose(N.conv3d(x, k, (2, 2, 2), rules=N.ConvImpl(stride2=rule)), ref, atol=1e-4)
         assert seen == want, rule
+    assert N.ConvImpl().stride2 == "auto"
+    for backend, want in (("cpu", []), ("gpu", [small])):
+        seen.clear()
+        monkeypatch.setattr(N.jax, "default_backend", lambda b=backend: b)
+        for f in (small, big):
+            k = jax.random.normal(rkey(14), (3, 3, 3, 3, f))
+            ref = jax.lax.conv_general_dilated(x, k, (2, 2, 2), "SAME", dimension_numbers=("NDHWC", "DHWIO", "NDHWC"))
+            np.testing.assert_allclose(N.conv3d(x, k, (2, 2, 2)), ref, atol=1e-4)
+        assert seen == want, backend
+    monkeypatch.undo()
+    monkeypatch.setattr(N, "_conv3d_s2d", lambda x, k: (seen.append(k.shape[-1]), orig(x, k))[1])
     seen.clear()
     s2d = N.ConvImpl(stride2="s2d")
     k = jax.random.normal(rkey(15), (3, 3, 3, 3, 4))
