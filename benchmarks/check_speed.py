@@ -10,7 +10,8 @@
 References are the raw JSON the benchmarks write (benchmarks/results/*.json, or a run's --out file): any
 layout, a benchmark's own output or a device call's merge of several (`{name: run, name.context: ...}`,
 `calls[].steps`); a run is a dict whose 'rows' are bench_train rows (kind, precision, batch) or bench_mpc
-rows (model, N, H, plan_ms). A run applies to one card: its `card` (jax.devices()[0].device_kind, which
+rows (model, N, H, plan_ms), unless it says `"rerun": false` (a run of code that is not the commit's, e.g. an
+A/B test with a file swapped in, whose configuration a re-run cannot reproduce). A run applies to one card: its `card` (jax.devices()[0].device_kind, which
 the benchmarks record; the nearest enclosing 'card' string in older files), or the NAME of
 `--card-of FILE=NAME`, which sets or replaces the card of every run in FILE. For each benchmark, the
 reference is the newest FILE (its runs' '*.context' 'started' or 'date', else the file's mtime) with a
@@ -113,6 +114,8 @@ def find_runs(doc, path: str = "") -> list[dict]:
         date = node["date"] if isinstance(node.get("date"), str) else date
         commit = node["commit"] if isinstance(node.get("commit"), str) else commit
         if isinstance(node.get("rows"), list):
+            if node.get("rerun") is False:           # recorded, not a reference: its code is not the commit's
+                return
             for bench in BENCHES:
                 rows = [r for r in node["rows"] if bench_of(r) == bench]
                 if rows:

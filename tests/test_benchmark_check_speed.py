@@ -99,6 +99,15 @@ def test_pick_reference_by_card_then_date(tmp_path):
     assert [(r["name"], r["commit"], len(r["rows"])) for r in got] == [("train", "abc1234", 2)]
 
 
+def test_runs_marked_rerun_false_are_not_references():
+    """A run recorded with `"rerun": false` (its code was not the commit's) is no reference; its siblings are."""
+    doc = {"card": "NVIDIA H200", "bench_train": _train_run(),
+           "bench_train_ab": _train_run(rows=TRAIN_ROWS[:1], rerun=False)}
+    assert [r["name"] for r in cs.find_runs(doc)] == ["bench_train"]
+    doc["bench_train_ab"]["rerun"] = True
+    assert [r["name"] for r in cs.find_runs(doc)] == ["bench_train", "bench_train_ab"]
+
+
 def test_rerun_plan_uses_the_recorded_configuration(tmp_path):
     ref = dict(bench="bench_train", run=_train_run(data=str(tmp_path)), rows=TRAIN_ROWS)
     (bf16, rows0), (f32, rows1) = cs.rerun_plan(ref)
