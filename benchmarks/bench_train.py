@@ -22,7 +22,10 @@ views, dispatched back to back: eval_pipelined_ms, eval_examples_per_s (and eval
 With --data DIR (an envs.generate dataset of the config's shape), also the loop experiments.train runs:
 Dataset.batches (--loader-workers threads) -> train.device_prefetch(2) -> step -> device_get(previous metrics),
   loader_wall_ms wall time per step, and busy_frac = pipelined_ms / loader_wall_ms (1 = the loader
-  keeps up; below 1 the GPU waits for data or for the host).
+  keeps up; below 1 the GPU waits for data or for the host); loop_next_ms / loop_dispatch_ms / loop_get_ms
+  split it on the host: taking the next batch (the loader's queue and device_put), calling the step (its
+  dispatch) and reading the previous step's metrics (the wait for the GPU, where a GPU-bound loop spends
+  its time).
 Prints a table; writes JSON to --out (with `card`, jax.devices()[0].device_kind, which
 benchmarks/check_speed.py matches its references on).
 """
@@ -195,15 +198,25 @@ def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed, unroll
             jax.device_get(m)
         t0 = time.perf_counter()
         prev = None
+        split = dict(next=0.0, dispatch=0.0, get=0.0)   # where the loop's wall time goes, on the host
         for _ in range(steps):
-            state, m = step(state, next(it))
+            a = time.perf_counter()
+            b = next(it)
+            c = time.perf_counter()
+            state, m = step(state, b)
+            d = time.perf_counter()
             if prev is not None:
                 jax.device_get(prev)             # as experiments.train does: the previous step's metrics,
             prev = m                             # read while this step runs
+            split["next"] += c - a
+            split["dispatch"] += d - c
+            split["get"] += time.perf_counter() - d
+        d = time.perf_counter()
         jax.device_get(prev)
+        split["get"] += time.perf_counter() - d             # the three add up to the wall time
         wall = (time.perf_counter() - t0) * 1e3 / steps
         row.update(loader_wall_ms=wall, busy_frac=pipe_ms / wall, loader_examples_per_s=B / wall * 1e3,
-                   loader_workers=workers)
+                   loader_workers=workers, **{f"loop_{k}_ms": v * 1e3 / steps for k, v in split.items()})
     del state, staged
     return row
 
@@ -250,7 +263,9 @@ def main(argv=None):
             else:
                 print(f"  {tag}: step {r['step_ms']:.1f} ms, pipelined {r['pipelined_ms']:.1f} ms, "
                       f"{r['examples_per_s']:.1f} ex/s (compile {r['compile_s']:.1f} s)"
-                      + (f", loader {r['loader_wall_ms']:.1f} ms/step, busy {r['busy_frac']:.2f}" if args.data else "")
+                      + (f", loader {r['loader_wall_ms']:.1f} ms/step, busy {r['busy_frac']:.2f} (host: next batch "
+                         f"{r['loop_next_ms']:.1f}, dispatch {r['loop_dispatch_ms']:.1f}, wait for the GPU "
+                         f"{r['loop_get_ms']:.1f} ms)" if args.data else "")
                       + (f", eval {r['eval_examples_per_s']:.1f} ex/s" if "eval_examples_per_s" in r else ""))
             res["rows"].append(r)
             if args.out:   # after every row, `complete` false: a run cut by a time limit keeps these; reproduce reruns it
@@ -258,7 +273,7 @@ def main(argv=None):
     print()
     hdr = f"{'kind':<14} {'prec':<5} {'batch':>5} {'unroll':>6} {'params':>10} {'step ms':>9} {'pipe ms':>9} {'ex/s':>9}"
     if args.data:
-        hdr += f" {'loader ms':>10} {'busy':>6}"
+        hdr += f" {'loader ms':>10} {'busy':>6} {'next':>6} {'disp':>6} {'wait':>6}"
     if args.eval:
         hdr += f" {'eval ex/s':>10}"
     print(hdr)
@@ -269,7 +284,8 @@ def main(argv=None):
         line = (f"{r['kind']:<14} {r['precision']:<5} {r['batch']:>5} {r['unroll']:>6} {r['params']:>10,} {r['step_ms']:>9.2f} "
                 f"{r['pipelined_ms']:>9.2f} {r['examples_per_s']:>9.1f}")
         if args.data:
-            line += f" {r['loader_wall_ms']:>10.2f} {r['busy_frac']:>6.2f}"
+            line += (f" {r['loader_wall_ms']:>10.2f} {r['busy_frac']:>6.2f} {r['loop_next_ms']:>6.2f} "
+                     f"{r['loop_dispatch_ms']:>6.2f} {r['loop_get_ms']:>6.2f}")
         if args.eval:
             line += f" {r['eval_examples_per_s']:>10.1f}" if "eval_examples_per_s" in r else f" {'-':>10}"
         print(line)
