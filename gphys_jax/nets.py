@@ -243,12 +243,38 @@ def _conv3d_s2d(x: Array, kernel: Array) -> Array:
           .reshape(B, x2, y2, z2, 8 * C))                                   # channel ((px * 2 + py) * 2 + pz) * C + c
     t = jnp.asarray(_S2D_TAP, kernel.dtype)
     k8 = jnp.einsum("pda,qeb,rfg,abgcn->pqrcdefn", t, t, t, kernel).reshape(8 * C, 8 * F)
-    acc = jnp.promote_types(x.dtype, jnp.float32)
-    part = jnp.matmul(xs, k8, preferred_element_type=acc).reshape(B, x2, y2, z2, 2, 2, 2, F)
+    part = _matmul_wide(xs, k8).reshape(B, x2, y2, z2, 2, 2, 2, F)
     part = jnp.pad(part, ((0, 0), (0, 1), (0, 1), (0, 1), (0, 0), (0, 0), (0, 0), (0, 0)))
     y = sum(part[:, dx:dx + x2, dy:dy + y2, dz:dz + z2, dx, dy, dz]
             for dx in (0, 1) for dy in (0, 1) for dz in (0, 1))
     return y.astype(x.dtype)
+
+
+@jax.custom_vjp
+def _matmul_wide(a: Array, b: Array) -> Array:
+    """a [..., K] @ b [K, N] accumulated and returned at a's dtype promoted to at least f32 (`_conv3d_s2d`'s
+    partial sums). Its gradient in a is computed at a's dtype (a bf16 matmul, f32 accumulation inside), not as
+    an f32 matmul cast down afterwards: the cotangent reaching it is a shifted copy of the conv output's, so
+    exact at that dtype, and the space-to-depth transpose after it then moves half the bytes. Why: in ours'
+    bf16 train step that transpose read the f32 gradient at a fraction of the card's bandwidth
+    (`benchmarks/profile_step.py`). The gradient in b accumulates in f32 at least, returned at b's dtype."""
+    return jnp.matmul(a, b, preferred_element_type=jnp.promote_types(a.dtype, jnp.float32))
+
+
+def _matmul_wide_fwd(a, b):
+    return _matmul_wide(a, b), (a, b)
+
+
+def _matmul_wide_bwd(res, g):
+    a, b = res
+    gl = g.astype(a.dtype)
+    da = jnp.matmul(gl, b.astype(a.dtype).T)
+    a2, g2 = a.reshape(-1, a.shape[-1]), gl.reshape(-1, g.shape[-1])
+    db = jnp.matmul(a2.T, g2, preferred_element_type=jnp.promote_types(a.dtype, jnp.float32))
+    return da, db.astype(b.dtype)
+
+
+_matmul_wide.defvjp(_matmul_wide_fwd, _matmul_wide_bwd)
 
 
 class Conv3D(nn.Module):

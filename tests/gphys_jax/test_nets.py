@@ -7,6 +7,7 @@ import numpy as np
 import optax
 import pytest
 
+from benchmarks import flops
 from gphys_jax import nets as N
 from gphys_jax import losses as L
 
@@ -439,6 +440,26 @@ def test_conv3d_s2d_is_lax_conv(shape, features):
     assert got.dtype == jnp.bfloat16
     scale = float(jnp.sqrt(27 * shape[-1]))                      # the output's typical size
     assert float(jnp.max(jnp.abs(got.astype(jnp.float32) - want))) < 0.05 * scale
+
+
+def test_conv3d_s2d_bf16_input_gradient_is_a_bf16_matmul():
+    """In bf16, impl 's2d''s matmul gives its input gradient at bf16 (no f32 copy of the space-to-depth input's
+    size), equal to the f32-accumulated gradient rounded once to bf16, and its kernel gradient accumulated in f32."""
+    x = jax.random.normal(rkey(16), (2, 8, 6, 4, 5)).astype(jnp.bfloat16)
+    k = jax.random.normal(rkey(17), (3, 3, 3, 5, 7)).astype(jnp.bfloat16)
+    cot = jax.random.normal(rkey(18), (2, 4, 3, 2, 7)).astype(jnp.bfloat16)
+    loss = lambda x, k: jnp.sum(N.conv3d(x, k, (2, 2, 2), impl="s2d").astype(jnp.float32) * cot)  # noqa: E731
+    outs = [(e.outvars[0].aval.dtype, e.outvars[0].aval.shape[-1])
+            for e, _ in flops.equations(jax.make_jaxpr(jax.grad(loss, argnums=(0, 1)))(x, k))
+            if e.primitive.name == "dot_general"]
+    assert (jnp.bfloat16, 8 * 5) in outs and (jnp.float32, 8 * 5) not in outs, outs   # 8C = 40 input columns
+    dx, dk = jax.grad(loss, argnums=(0, 1))(x, k)
+    assert dx.dtype == dk.dtype == jnp.bfloat16
+    # reference: the same conv at f32 from the bf16 values, its gradients rounded to bf16 once
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    ref = jax.grad(lambda x, k: jnp.sum(N.conv3d(x, k, (2, 2, 2), impl="s2d") * f32(cot)), argnums=(0, 1))(f32(x), f32(k))
+    for got, want in ((dx, ref[0]), (dk, ref[1])):
+        np.testing.assert_allclose(f32(got), want, rtol=2 ** -7, atol=1e-2 * float(jnp.max(jnp.abs(want))))
 
 
 def test_conv3d_stride2_rule_picks_s2d_where_it_fits(monkeypatch):
