@@ -123,8 +123,9 @@ def conv3d(x: Array, kernel: Array, strides: Sequence[int] = (1, 1, 1), impl: st
       the CPU its backward pass is slower, so training there keeps 'stack'.
     The measured figures: benchmarks/RESULTS.md and docs/archive/BENCHMARKS-history.md.
     With `rules.pad_channels` = k > 0, impl 'xla' zero-pads the input's channels and the kernel's input axis
-    to a multiple of k first: the same numbers, a shape that tensor-core kernels take (the model's odd
-    counts: 33 = features + seen, the aggregate tower's input; 36 = F + action).
+    to a multiple of k first: the same numbers, a shape that tensor-core kernels take (the model's counts
+    that are not multiples of 8: 34 = features + 2 occupancy channels, the per-view tower's input; 33 =
+    features + seen, the aggregate tower's; 36 = F + the action's 4 fields, the head's).
     """
     if impl not in _IMPLS:
         raise ValueError(f"conv3d impl must be one of {_IMPLS}, got {impl!r}")
