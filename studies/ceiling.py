@@ -576,9 +576,8 @@ def write_outputs(out: str, res: dict) -> None:
         lines.append(f"| {m} | {t} ({cell['train_trajectories']}) | {cell.get('steps', c['steps'])} | {f('test_gpu_trans_mm')} | {f('test_gpu_rot_deg')} "
                      f"| {f('test_large_trans_mm')} | {f('test_large_rot_deg')} |")
     write_text_atomic(os.path.join(out, "ceiling.md"), "\n".join(lines) + "\n")
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from experiments.report import pyplot, save_png
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     models = list(dict.fromkeys(k.split(" | ")[0] for k in res["cells"]))
     for ax, test in zip(axes, ("test_gpu", "test_large")):
@@ -600,9 +599,7 @@ def write_outputs(out: str, res: dict) -> None:
     axes[0].set_ylabel("translation error, mm")
     axes[1].legend(fontsize=7, loc="upper right")
     fig.suptitle("What knowing the object's shape is worth over xyz (same MLP, same pushes)")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "ceiling.png"), dpi=110)
-    plt.close(fig)
+    save_png(plt, fig, os.path.join(out, "ceiling.png"))
 
 
 def main(argv) -> None:

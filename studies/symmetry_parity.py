@@ -193,9 +193,8 @@ def summarize(trials: list[dict]) -> dict:
 def plot(trials: list[dict], path: str, jitter_mm: float) -> str:
     """Cumulative distribution of the position difference per transform (log x), the jitter floor
     drawn as a dashed line; writes PNG `path` and returns it."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from experiments.report import pyplot
+    plt = pyplot()
     labels = {"jitter": f"object moved {jitter_mm:g} mm (floor)", "turn90": "turned 90 deg",
               "turn180": "turned 180 deg", "turn270": "turned 270 deg", "mirror": "mirrored in y = 0"}
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
