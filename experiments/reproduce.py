@@ -1,6 +1,7 @@
 """The paper's tables at the scale that shows them, on one GPU machine, in resumable stages.
 
     python -m experiments.reproduce --out runs/repro [--stages a,b] [--models v1,v2] [--sizes k=v,...] [--scale paper|smoke]
+        [--init-from SRC]
 
 Stages (each skips what an earlier run left complete on disk, so a stage cut at a time limit resumes):
   data1 / data1n  paper_1obj, test_1obj (held out: another seed, all test) [, novel: novel objects and views]
@@ -26,6 +27,9 @@ training set's own test split) has not fallen for `patience` evaluations `eval_e
 chunk_s > 0 stops every run after that many seconds, resumable; leave_at > 0 (Unix seconds) stops
 every run, resumable, at that time (scripts/device/run.sh sets it to its call's end); train_s > 0 ends
 every run after that many seconds with its best checkpoint (final_metrics.json records how each run ended).
+--init-from SRC (an earlier --out): each run starts from the run of its name in SRC (its selected parameters,
+a fresh optimizer) at the training config's learning rate times lr_decay_factor: a second phase at the
+decayed rate, validation-selected like any run (its start included); not in the paper.
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
 (trajectories), seeds, frames, precisions, steps, eval_every, patience, lr_decays (learning-rate decays on
@@ -318,6 +322,23 @@ def train_overrides(sc: dict) -> list[str]:
     return out
 
 
+def _init_overrides(sc: dict, n_obj: int, variant: str, seed: int) -> list[str]:
+    """With --init-from SRC: the run of the same name in SRC/runs starts this one (`train.init_from`, its
+    selected parameters, a fresh optimizer) at the training config's learning rate times its
+    lr_decay_factor: the plateau's decay, from the selected checkpoint. A ConfigError naming the run when
+    SRC lacks it."""
+    src = sc.get("init_from", "")
+    if not src:
+        return []
+    run = _workdir(src, n_obj, variant, seed)
+    if not os.path.isdir(run):
+        raise ConfigError(f"--init-from {src}: no run {os.path.basename(run)} in {os.path.join(src, 'runs')} to "
+                          f"start {n_obj}obj {variant} seed {seed} from")
+    cfg, _ = cli.load_config_file(_train_cfg(n_obj))
+    lr = float(cfg.train.learning_rate) * float(cfg.train.lr_decay_factor)
+    return [f"--config.train.init_from={os.path.abspath(run)}", f"--config.train.learning_rate={lr:g}"]
+
+
 def stage_train(out: str, sc: dict, n_objs=(1,)) -> None:
     """All pending models (of the given settings) train at once on the GPU, each until its validation
     error has not fallen for `patience` evaluations (`eval_every` steps apart) or `steps`, keeping its
@@ -331,11 +352,12 @@ def stage_train(out: str, sc: dict, n_objs=(1,)) -> None:
             if _trained(out, n_obj, variant, seed):
                 print(f"train {n_obj}obj {variant} seed {seed}: done, skipped")
                 continue
+            init = _init_overrides(sc, n_obj, variant, seed)
             jobs.append(([PY, "-m", "experiments.train", "--config", _train_cfg(n_obj), "--workdir", wd,
                           *_model_overrides(out, sc, n_obj, *_variant_parts(variant)), f"--config.seed={seed}",
                           f"--config.train.max_seconds={sc['train_s']}", f"--config.train.chunk_seconds={sc['chunk_s']}",
                           f"--config.train.leave_at={sc['leave_at']}",
-                          *train_overrides(sc),
+                          *train_overrides(sc), *init,
                           "--config.eval.num_views=(3,)" if sc.get("name") != "smoke" else "--config.eval.num_views=(2,)",
                           "--config.checkpoint.keep=2",
                           "--config.train.loader_workers=2"],
@@ -726,12 +748,13 @@ STAGES = {
 
 
 def main(argv) -> None:
-    args = {"out": "runs/repro", "stages": ",".join(STAGES), "scale": "paper", "sizes": "", "models": ""}
+    args = {"out": "runs/repro", "stages": ",".join(STAGES), "scale": "paper", "sizes": "", "models": "",
+            "init-from": ""}
     it = iter(argv)
     for a in it:
         if not a.startswith("--") or a[2:].split("=")[0] not in args:
             raise ConfigError(f"unknown argument {a!r}; use --out DIR --stages a,b --scale paper|smoke --sizes k=v,... "
-                              f"--models v1,v2")
+                              f"--models v1,v2 --init-from SRC")
         k, _, v = a[2:].partition("=")
         v = v or next(it, "")
         args[k] = f"{args[k]},{v}" if k == "sizes" and args[k] else v   # --sizes twice: both, later wins
@@ -741,7 +764,9 @@ def main(argv) -> None:
     for s in stages:
         if s not in STAGES:
             raise ConfigError(f"unknown stage {s!r}; stages: {', '.join(STAGES)}")
-    sc = dict(SCALES[args["scale"]], name=args["scale"], only=args["models"])
+    sc = dict(SCALES[args["scale"]], name=args["scale"], only=args["models"], init_from=args["init-from"])
+    if sc["init_from"] and not os.path.isdir(os.path.join(sc["init_from"], "runs")):
+        raise ConfigError(f"--init-from {sc['init_from']}: no runs/ folder there (give an earlier --out)")
     int_sizes = [n for n, x in sc.items() if (isinstance(x, int) and not isinstance(x, bool)) or n in CONFIG_SIZES]
     for kv in [x for x in args["sizes"].split(",") if x]:   # e.g. --sizes train_s=90,episodes=24
         k, _, v = kv.partition("=")

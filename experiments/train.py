@@ -10,7 +10,8 @@ held-out split (the validation split: no test set of a table is ever used here) 
 steps (translation mm / rotation deg, and the zero-motion baseline on the same examples), keeps the
 checkpoint of lowest validation error in WORKDIR/best (`eval.select`; `selection.json` holds the
 record) and stops once it has not improved for `train.patience` evaluations (with `train.lr_decays`,
-first lowers the learning rate that many times, each time the patience runs out), checkpoints with Orbax
+first lowers the learning rate that many times, each time the patience runs out; `train.init_from` starts a
+new run from another run's selected parameters), checkpoints with Orbax
 (resumes from the latest on restart; `train.chunk_seconds` leaves a run part-done on purpose, for
 machines lent by the call), stops on a non-finite loss
 (`nan_policy='stop'`, naming the step and loss part; the last good checkpoint stays) or skips such
@@ -94,6 +95,10 @@ TRAIN_KEYS = dict(
     lr_decays=0,          # >0 (with patience): the first lr_decays times the patience runs out, multiply the
                           # learning rate by lr_decay_factor and go on (patience counts again); not in the paper
     lr_decay_factor=0.1,
+    init_from="",         # a run (a WORKDIR of this command, or one `experiments.checkpoint import` made, eval-only
+                          # included) whose selected checkpoint's parameters start a new run at step 0 with a
+                          # fresh optimizer (a second phase, e.g. at a lower train.learning_rate); validation runs
+                          # at step 0 too, so the start is one of the checkpoints selection chooses from
     batch_size=8,
     num_views=3,
     unroll=1,             # >1: also train on the next unroll-1 pushes, teacher-forced from the perceived
@@ -126,6 +131,9 @@ def validate_config(c) -> None:
                           "set --config.train.patience=N (N > 0)")
     if not 0.0 < c.train.lr_decay_factor < 1.0:
         raise ConfigError(f"config.train.lr_decay_factor = {c.train.lr_decay_factor!r}: choose a factor in (0, 1)")
+    if c.train.init_from and not os.path.isdir(c.train.init_from):
+        raise ConfigError(f"config.train.init_from = {c.train.init_from!r}: no run folder there (give a WORKDIR of "
+                          f"experiments.train, or '' to start from a fresh initialisation)")
     cli.check_range("train.batch_size", c.train.batch_size, 1)
     cli.check_range("train.num_views", c.train.num_views, 1, 27)
     cli.check_range("train.unroll", c.train.unroll, 1, 20)
@@ -280,6 +288,22 @@ def _eval_all(params, test_ds, eval_step, config, detection, mesh=None):
     return out
 
 
+def init_params(path: str, template):
+    """(Params, step) of the checkpoint that run `path` selected (`checkpoint.run_dirs`: WORKDIR/best, else
+    its latest; a checkpoint folder as it is), restored into `template`'s structure (a TrainState of this
+    run's config). A one-line ConfigError when there is no checkpoint or it is another model's."""
+    from experiments.checkpoint import CheckpointMismatch, restore_latest, run_dirs
+    _, d = run_dirs(path)
+    try:
+        got = restore_latest(d, template)
+    except CheckpointMismatch as e:
+        raise ConfigError(f"train.init_from={path}: its checkpoint does not fit this run's model config: "
+                          f"{str(e).splitlines()[0][:300]}") from None
+    if got is None:
+        raise ConfigError(f"train.init_from={path}: no checkpoint in {d}")
+    return got.params, int(got.step)
+
+
 def _load_selection(workdir: str, start: int, patience: int = 0, lr_decays: int = 0,
                     factor: float = 0.1) -> dict:
     """The validation record of a run (WORKDIR/selection.json) as of step `start` (evaluations after the
@@ -375,11 +399,16 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
     state = train_lib.create_train_state(model_cfg, tcfg, int(config.seed), mesh=mesh)
     ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), int(config.checkpoint.every), int(config.checkpoint.keep))
     restored = ckpt.restore(state)   # raises CheckpointMismatch for another config
+    init_from = str(config.train.get("init_from", "") or "")
     if restored is not None:
         state = restored
         log(f"resumed from {ckpt.directory} at step {int(state.step)}")
     else:
         log(f"model {model_cfg.kind}: {model_lib.param_count(state.params.variables):,} parameters")
+        if init_from:
+            params, init_step = init_params(init_from, state)
+            state = state.replace(params=params)
+            log(f"parameters from {init_from} (its step {init_step}); step and optimizer state start afresh")
     if mesh.size > 1:
         log(f"data parallel: batch {int(config.train.batch_size)} split over {mesh.size} devices "
             f"({jax.process_count()} process(es))")
@@ -456,7 +485,36 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
             bar.set_postfix(loss=f"{m['loss']:.4f}", ex_s=f"{rec['examples_per_s']:.1f}")
             t_last, n_last = time.time(), 0
 
+    def validate(step: int) -> str:
+        """Evaluate the state at `step` on the validation split and record it; with selection (and `step`
+        a good one), keep it if it is the best so far and return `_plateau`'s verdict ('', 'decay', 'stop')."""
+        ev = _eval_all(state.params, test_ds, eval_step, config, detection, mesh)
+        for v, r in ev.items():
+            write({"step": step, **{f"eval_{v}v/{k}": x for k, x in _scalars(r).items()}})
+        if not (select and step == last_good):
+            return ""
+        first = ev[str(config.eval.num_views[0])]
+        if _select(sel, step, first["trans_mm"], first["rot_deg"]):
+            best_ckpt.maybe_save(state, force=True)
+        since = sel["since_best"]
+        plateau = _plateau(sel, patience, lr_decays, lr_factor)
+        ckpt.maybe_save(state, force=True)   # resuming never re-runs an evaluation already counted
+        _save_selection(workdir, sel)
+        log(f"validation step {step}: {first['trans_mm']:.2f} mm, {first['rot_deg']:.2f} deg "
+            f"(best {sel['best_trans_mm']:.2f} mm at step {sel['best_step']}, "
+            f"{since} evaluation(s) since)")
+        if plateau == "decay":
+            log(f"train.lr_decays={lr_decays}: no new lowest validation error for {patience} "
+                f"evaluations; learning rate x{sel['lr_scale']:g} from step {step} "
+                f"(decay {len(sel['lr_decays'])} of {lr_decays})")
+        if plateau == "stop":
+            log(f"train.patience={patience}: no new lowest validation error for {patience} "
+                f"evaluations; stopping at step {step}, keeping step {sel['best_step']}")
+        return plateau
+
     try:
+        if init_from and start == 0 and select and not sel["history"]:
+            validate(0)   # the start is a candidate: a second phase never selects worse than where it began
         it = train_lib.device_prefetch(batches, 2, mesh=mesh)
         step = start   # host-side step count: reading state.step would wait for the device every step
         pending = None  # (step, metrics) of the step before: its metrics are read after the next is queued
@@ -495,30 +553,9 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
             if evaluate_now or save_now or step == stop_at:
                 handle(*pending)
                 pending = None
-            if evaluate_now:
-                ev = _eval_all(state.params, test_ds, eval_step, config, detection, mesh)
-                for v, r in ev.items():
-                    write({"step": step, **{f"eval_{v}v/{k}": x for k, x in _scalars(r).items()}})
-                if select and step == last_good:
-                    first = ev[str(config.eval.num_views[0])]
-                    if _select(sel, step, first["trans_mm"], first["rot_deg"]):
-                        best_ckpt.maybe_save(state, force=True)
-                    since = sel["since_best"]
-                    plateau = _plateau(sel, patience, lr_decays, lr_factor)
-                    ckpt.maybe_save(state, force=True)   # resuming never re-runs an evaluation already counted
-                    _save_selection(workdir, sel)
-                    log(f"validation step {step}: {first['trans_mm']:.2f} mm, {first['rot_deg']:.2f} deg "
-                        f"(best {sel['best_trans_mm']:.2f} mm at step {sel['best_step']}, "
-                        f"{since} evaluation(s) since)")
-                    if plateau == "decay":
-                        log(f"train.lr_decays={lr_decays}: no new lowest validation error for {patience} "
-                            f"evaluations; learning rate x{sel['lr_scale']:g} from step {step} "
-                            f"(decay {len(sel['lr_decays'])} of {lr_decays})")
-                    if plateau == "stop":
-                        log(f"train.patience={patience}: no new lowest validation error for {patience} "
-                            f"evaluations; stopping at step {step}, keeping step {sel['best_step']}")
-                        total = stop_at = step
-                        stopped = "patience"
+            if evaluate_now and validate(step) == "stop":
+                total = stop_at = step
+                stopped = "patience"
             if save_now and step == last_good:
                 ckpt.maybe_save(state)
         if pending is not None:
@@ -546,6 +583,7 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
              "selected_on": "validation" if select else "last",
              "validation_history": sel["history"] if select else [],
              "lr_decays": sel["lr_decays"] if select else [],
+             "init_from": init_from,
              "kind": model_cfg.kind, "boxes": model_cfg.boxes,
              "trans_mm": first["trans_mm"], "rot_deg": first["rot_deg"],
              "zero_motion_trans_mm": first["zero_trans_mm"], "zero_motion_rot_deg": first["zero_rot_deg"],

@@ -225,6 +225,26 @@ def test_train_jobs_take_the_training_settings_from_the_config(tmp_path, monkeyp
     reproduce.main(["--out", str(tmp_path / "x"), "--stages", "tables", "--models", "ours,xyz_world", "--sizes", "frames=2"])
 
 
+def test_init_from_starts_each_run_from_its_namesake_at_the_decayed_rate(tmp_path, monkeypatch):
+    """--init-from SRC: every training job starts from SRC's run of its own name at a tenth of the paper
+    configs' learning rate (1e-3, lr_decay_factor 0.1); a run SRC lacks is named before any job starts."""
+    from envs.cli import ConfigError
+    jobs = []
+    monkeypatch.setattr(reproduce, "_run_many", lambda js, **kw: jobs.extend(js))
+    src = tmp_path / "src"
+    for name in ("1obj_ours_s0", "1obj_ours_s1", "1obj_xyz_s0"):
+        (src / "runs" / name).mkdir(parents=True)
+    sc = dict(reproduce.SCALES["paper"], name="paper", only="ours", init_from=str(src))
+    reproduce.STAGES["train1"](str(tmp_path / "out"), sc)
+    got = [{a.split("=")[0]: a.split("=", 1)[1] for a in cmd if a.startswith("--config.train.")} for cmd, _ in jobs]
+    assert [g["--config.train.init_from"] for g in got] == [str(src / "runs" / f"1obj_ours_s{s}") for s in (0, 1)]
+    assert all(float(g["--config.train.learning_rate"]) == pytest.approx(1e-4) for g in got)
+    with pytest.raises(ConfigError, match="no run 1obj_xyz_s1 in .* to start 1obj xyz seed 1 from"):
+        reproduce.STAGES["train1"](str(tmp_path / "out"), dict(sc, only="xyz"))
+    with pytest.raises(ConfigError, match="no runs/ folder there"):
+        reproduce.main(["--out", str(tmp_path / "x"), "--stages", "tables", "--init-from", str(tmp_path / "none")])
+
+
 def test_paper_training_sets_take_their_size_from_the_generator_configs(tmp_path, monkeypatch):
     """The paper scale's training sets are the generator configs' own size (1,000 one-object and 600
     two-object trajectories, the sizes of the reported tables); --sizes n1=N still sets one."""

@@ -386,3 +386,37 @@ def test_lr_scale_multiplies_the_update(data):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_allclose(c, 0.25 * a, rtol=1e-4, atol=1e-6)   # f32 parameters: ulps of p + delta
     assert max(np.abs(a).max() for a in jax.tree.leaves(moved["none"])) > 1e-4     # the step moved them
+
+
+def test_init_from_starts_a_new_run_from_the_selected_parameters(data, tmp_path):
+    """train.init_from: a second run starts at step 0 from the first run's selected parameters (its
+    validation at step 0 is the first run's best, recorded by that run), with a fresh optimizer; at a zero
+    learning rate it keeps them exactly and selects step 0. A run cut right after its step-0 validation and
+    resumed does not count that validation twice. A wrong folder or another model's run: one-line errors."""
+    from experiments.checkpoint import BEST, restore_latest
+    src = str(tmp_path / "src")
+    first = T.train(tiny_config(data, **{"model.kind": "xyz", "train.steps": 15, "eval.every": 5,
+                                         "checkpoint.every": 5}), src, progress=False, log=lambda *a: None)
+    over = {"model.kind": "xyz", "train.init_from": src, "train.learning_rate": 0.0, "train.steps": 10,
+            "eval.every": 5, "checkpoint.every": 5}
+    wd = str(tmp_path / "second")
+    logs = []
+    out = T.train(tiny_config(data, **over, **{"train.leave_at": time.time() - 1}), wd, progress=False,
+                  log=logs.append)
+    assert out == {"step": 0} and any(f"(its step {first['step']})" in m for m in logs)
+    final = T.train(tiny_config(data, **over), wd, progress=False, log=lambda *a: None)
+    hist = final["validation_history"]
+    assert [h[0] for h in hist] == [0, 5, 10] and final["steps_run"] == 10 and final["step"] == 0
+    assert hist[0][1] == pytest.approx(first["trans_mm"], rel=1e-5) and final["init_from"] == src
+    cfg = tiny_config(data, **{"model.kind": "xyz"})
+    template = TL.create_train_state(T.build_model_config(cfg), T.build_train_config(cfg), 0)
+    a = restore_latest(os.path.join(src, BEST), template)
+    b = restore_latest(os.path.join(wd, "checkpoints"), template)
+    assert int(a.step) == first["step"] and int(b.step) == 10
+    for x, y in zip(jax.tree.leaves(a.params.variables), jax.tree.leaves(b.params.variables)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ConfigError, match="no run folder there"):
+        tiny_config(data, **{"train.init_from": str(tmp_path / "nowhere")})
+    with pytest.raises(ConfigError, match=r"^train.init_from=.*does not fit this run's model config: [^\n]*$"):
+        T.train(tiny_config(data, **{**over, "model.xyz_hidden": "(16,16)"}), str(tmp_path / "third"),
+                progress=False, log=lambda *a: None)
