@@ -27,8 +27,9 @@ if command -v flock > /dev/null; then
 else
   install_kit || exit 1
 fi
-# fail in seconds, not after a machine start's worth of stages, when a wheel is missing
-PYTHONPATH=$SITE python3 -c "import mujoco, mujoco.mjx, manifold3d, shapely, trimesh, ml_collections, tensorboardX" \
+# fail in seconds, not after a machine start's worth of stages, when a wheel is missing (mujoco.mjx is left out:
+# only control_mjx imports it, so a call that must carry run folders may leave its 7-MiB wheel behind)
+PYTHONPATH=$SITE python3 -c "import mujoco, manifold3d, shapely, trimesh, ml_collections, tensorboardX" \
   || { echo "missing wheels: run scripts/device/extra-wheels.sh (and the shared device prep) here first"; exit 1; }
 cd "${SNAP:-.}" || exit 1       # SNAP=.snap: run a `git archive HEAD` copy instead of the working tree
 export PYTHONPATH=$SITE:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1
