@@ -51,10 +51,11 @@ def _time(fn, repeats):
 
 
 def model_config(kind, small, dyn_strides=None, compute_dtype="float32", compose_dtype="float32", impl=None,
-                 world=False):
+                 world=False, background=None):
     """The ModelConfig of a timed learned model: paper_2obj's for 'ours' (its push-frame head), the small
     test config with `small`; `impl`: ModelConfig's implementation switches ({field: value},
-    `impl_flags.model_fields`); `world`: the paper's world-frame head (`dyn_push_frame=False`)."""
+    `impl_flags.model_fields`); `world`: the paper's world-frame head (`dyn_push_frame=False`);
+    `background` (None: the config's) sets `rollout_background`."""
     from gphys_jax import geometry as geo
     from gphys_jax import model as M
     kw = dict(kind=kind, num_objects=2, view_prediction=False, compute_dtype=compute_dtype,
@@ -72,14 +73,17 @@ def model_config(kind, small, dyn_strides=None, compute_dtype="float32", compose
         kw = {**{f.name: getattr(pc, f.name) for f in dataclasses.fields(pc)}, **kw}
     if world:
         kw.update(dyn_push_frame=False)
+    if background is not None:
+        kw.update(rollout_background=bool(background))
     return M.ModelConfig(**kw)
 
 
 def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dtype="float32", impl=None,
-             world=False):
-    """(params, state, rollout, perceive seconds) of a fresh learned model of `model_config`'s arguments."""
+             world=False, background=None):
+    """(params, state, rollout, perceive seconds, config) of a fresh learned model of `model_config`'s
+    arguments."""
     from gphys_jax import model as M
-    cfg = model_config(kind, small, dyn_strides, compute_dtype, compose_dtype, impl, world)
+    cfg = model_config(kind, small, dyn_strides, compute_dtype, compose_dtype, impl, world, background)
     params = M.init_params(cfg, 0)   # an int seed: the RBG PRNG (XLA CPU compiles threefry inits slowly)
     H, W = cfg.image_hw
     rng = np.random.default_rng(0)
@@ -99,7 +103,7 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dty
     t_perc, _ = _time(perc, 20)   # a few ms each: 20 runs, so one slow launch does not make the median
     state = M.perceive(params, obs)
     from gphys_jax.unroll import rollout
-    return params, state, rollout, t_perc
+    return params, state, rollout, t_perc, cfg
 
 
 def parser() -> argparse.ArgumentParser:
@@ -114,6 +118,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--compose-dtype", default="float32", choices=("float32", "compute"),
                     help="model.rollout_compose_dtype: the dtype the rollout warps and composes crops in "
                          "('compute': the model's compute dtype, bf16 for the *_bf16 models)")
+    ap.add_argument("--rollout-background", default="config", choices=("config", "on", "off"),
+                    help="model.rollout_background of the learned models: 'config' (paper_2obj's, on: what a "
+                         "trained model plans with), 'on' or 'off' (eq. 3's crops alone: the plans before the "
+                         "paper configs turned it on)")
     ap.add_argument("--models", default="ours,ours_s2,ours_bf16,ours_s2_bf16,xyz,analytic",
                     help="comma list of ours, ours_s2 (ours with a stride-2 first head conv: "
                          "model.dyn_strides=(2,2,2,1), N=1024 only), ours_bf16 and ours_s2_bf16 (the same in "
@@ -143,20 +151,22 @@ def main():
     known = {*learned, "analytic"}
     if want - known:
         ap.error(f"--models: unknown {sorted(want - known)}; choose from {', '.join(sorted(known))}")
-    models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs)
-              ] if "analytic" in want else []
+    models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs,
+               None)] if "analytic" in want else []
     if not args.no_learned:
         for name, (kind, strides, dtype, world) in learned.items():
             if name not in want:
                 continue
-            p, st, ro, tp = _learned(kind, args.small, strides, dtype, args.compose_dtype, impl, world=world)
+            bg = {"config": None, "on": True, "off": False}[args.rollout_background]
+            p, st, ro, tp, cfg = _learned(kind, args.small, strides, dtype, args.compose_dtype, impl, world=world,
+                                          background=bg)
             hs = (1,) if (args.small and kind == "ours") else Hs
-            models.append((name, p, st, ro, tp, hs))
+            models.append((name, p, st, ro, tp, hs, cfg.rollout_background))
     models = models[::-1]   # learned models first: under a time limit their rows matter most
     rows = []
     dev = str(jax.devices()[0])
     head = dict(device=dev, card=jax.devices()[0].device_kind, small=args.small)   # card: check_speed matches on it
-    for name, params, state, rollout, t_perc, hs in models:
+    for name, params, state, rollout, t_perc, hs, background in models:
         # the headline cell (N=1024, H=5) first, then H=1: under a time limit these rows matter most
         ns = (min(Ns, key=lambda n: abs(n - 1024)),) if name.startswith("ours_") else Ns   # variants: N = 1024 only
         order = sorted(((H, N) for H in hs for N in ns), key=lambda hn: (hn != (5, 1024), -(hn[0] == 1), hn[1]))
@@ -172,6 +182,7 @@ def main():
                 med, ts = _time(fn, args.repeats)
                 rows.append(dict(model=name, method=method, N=N, H=H, rollout_chunk=chunk, plan_ms=med * 1e3,
                                  **impl_flags.record(args, impl_flags.ALL), compose_dtype=args.compose_dtype,
+                                 rollout_background=None if background is None else ("on" if background else "off"),
                                  perceive_ms=None if t_perc is None else t_perc * 1e3, device=dev))
                 print(f"{name:9s} {method:6s} N={N:5d} H={H} chunk={chunk:3d}  plan {med * 1e3:9.2f} ms"
                       + ("" if t_perc is None else f"   (perceive {t_perc * 1e3:.1f} ms, separate)"), flush=True)

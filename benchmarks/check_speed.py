@@ -79,7 +79,8 @@ BENCHES = {
 # run-level fields of a bench_train JSON -> its flags; row-level fields of a bench_mpc row -> its flags
 # (the implementation switches' flags: impl_flags, as the two scripts add them)
 _TRAIN_FLAGS = {"steps": "--steps", "warmup": "--warmup", **{k: impl_flags.FLAGS[k] for k in impl_flags.CONV}}
-_MPC_FLAGS = {**{k: impl_flags.FLAGS[k] for k in impl_flags.ALL}, "compose_dtype": "--compose-dtype"}
+_MPC_FLAGS = {**{k: impl_flags.FLAGS[k] for k in impl_flags.ALL}, "compose_dtype": "--compose-dtype",
+              "rollout_background": "--rollout-background"}
 
 
 def bench_of(row) -> str | None:

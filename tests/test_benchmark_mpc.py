@@ -13,7 +13,7 @@ def test_bench_mpc_rolls_out_with_warped_crops():
     """Its learned model's rollout is gphys_jax.rollout: after the first push the crops are the initial ones
     warped by the cumulative motion, so a 3-push rollout differs from chaining `predict` on the perceived
     crops (what bench_mpc timed until 2026-12-20, when `gphys_jax.model.rollout` no longer existed)."""
-    params, state, fn, _ = bench_mpc._learned("ours", True)
+    params, state, fn, _, _ = bench_mpc._learned("ours", True)
     assert fn is rollout
     # a freshly initialised head predicts almost no motion; make it move (2 cm and a turn) and see its crops
     v = jax.tree.map(lambda x: x, params.variables)
@@ -46,3 +46,16 @@ def test_bench_mpc_times_both_frames_of_the_paper_model():
         from unittest import mock
         with mock.patch.object(sys, "argv", ["bench_mpc", "--models", "ours_world_s2"]):
             bench_mpc.main()
+
+
+def test_bench_mpc_times_the_rollout_background_as_the_config_has_it_unless_told():
+    """--rollout-background: paper_2obj's setting (on: what a trained model plans with) by default; 'off' is
+    eq. 3's crops alone, all else equal; check_speed passes the recorded value back as the flag."""
+    import dataclasses
+    from benchmarks import check_speed
+    pf = bench_mpc.model_config("ours", False, (2, 2, 2, 1), "bfloat16")
+    off = bench_mpc.model_config("ours", False, (2, 2, 2, 1), "bfloat16", background=False)
+    assert pf.rollout_background and not off.rollout_background
+    assert dataclasses.replace(off, rollout_background=True) == pf
+    assert check_speed._MPC_FLAGS["rollout_background"] == "--rollout-background"
+    assert bench_mpc.parser().parse_args(["--rollout-background", "off"]).rollout_background == "off"
