@@ -25,7 +25,8 @@ Dataset.batches (--loader-workers threads) -> train.device_prefetch(2) -> step -
   keeps up; below 1 the GPU waits for data or for the host); loop_next_ms / loop_dispatch_ms / loop_get_ms
   split it on the host: taking the next batch (the loader's queue and device_put), calling the step (its
   dispatch) and reading the previous step's metrics (the wait for the GPU, where a GPU-bound loop spends
-  its time).
+  its time). The set is opened with every shard's sha256 checked first (loader_verify_s, untimed by
+  the loop): training pays that check once per shard, on first touch.
 Prints a table; writes JSON to --out (with `card`, jax.devices()[0].device_kind, which
 benchmarks/check_speed.py matches its references on).
 """
@@ -190,7 +191,11 @@ def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed, unroll
         row.update(bench_eval(config, state.params, B, steps, warmup, seed))
     if data:
         from envs.dataset import Dataset
-        ds = Dataset(data, "train", expect=_expect(config))
+        t0 = time.perf_counter()
+        # every shard's sha256 checked up front (in parallel), not on first touch inside the timed loop: on a
+        # large set just generated, the lazy check would set the loop's pace (a one-time cost, timed apart)
+        ds = Dataset(data, "train", expect=_expect(config), verify="eager")
+        verify_s = time.perf_counter() - t0
         it = train_lib.device_prefetch(ds.batches(B, int(config.train.num_views), rng_seed=seed, shuffle=True,
                                                   with_view=with_view, workers=workers, unroll=unroll), 2)
         for _ in range(max(warmup, 1)):          # fill the loader's and the prefetch queues
@@ -216,7 +221,8 @@ def bench_row(config, kind, dtype, B, steps, warmup, data, workers, seed, unroll
         split["get"] += time.perf_counter() - d             # the three add up to the wall time
         wall = (time.perf_counter() - t0) * 1e3 / steps
         row.update(loader_wall_ms=wall, busy_frac=pipe_ms / wall, loader_examples_per_s=B / wall * 1e3,
-                   loader_workers=workers, **{f"loop_{k}_ms": v * 1e3 / steps for k, v in split.items()})
+                   loader_workers=workers, loader_verify_s=verify_s,
+                   **{f"loop_{k}_ms": v * 1e3 / steps for k, v in split.items()})
     del state, staged
     return row
 

@@ -45,8 +45,9 @@ Loader
 ``Dataset(path, split='train', expect=None, verify='lazy')``: checks the manifest against the shards
 on open (every listed shard present, ``meta.json`` checksums equal to the manifest's, every ``.npy``
 header and file size consistent: a truncated file is caught here), memory-maps the arrays, and
-verifies each file's sha256 the first time a shard is read (``verify='lazy'``), all up front
-(``'eager'``) or never (``'none'``). ``expect={'image_size': (128, 128), 'n_objects': 2, ...}``
+verifies each file's sha256 the first time a shard is read (``verify='lazy'``: the first pass over a large
+set runs at the pace of the check, about 1-2 GB/s), all up front in parallel threads (``'eager'``) or never
+(``'none'``). ``expect={'image_size': (128, 128), 'n_objects': 2, ...}``
 names config keys (dotted for groups, or 'grid_shape' etc.) that must match the manifest's config.
 All problems raise :class:`DatasetError` naming the file.
 
@@ -180,9 +181,9 @@ class Dataset:
                                f"trajectories, manifest says {sp['n_trajectories']}")
         for s in self.shards:
             self._check_shard(s)
-        if verify == "eager":
-            for s in self.shards:
-                self._verify(s)
+        if verify == "eager":   # hashlib releases the GIL on large reads: the shards are checked in parallel
+            with cf.ThreadPoolExecutor(min(8, len(self.shards) or 1)) as pool:
+                list(pool.map(self._verify, self.shards))
         self.n_trajectories = sum(s.n for s in self.shards)
         self.n_steps = int(m["n_steps"])
         self.cameras = list(m["cameras"])
