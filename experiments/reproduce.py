@@ -33,7 +33,7 @@ decayed rate, validation-selected like any run (its start included); not in the 
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
 (trajectories), seeds, frames, precisions, steps, eval_every, patience, lr_decays (learning-rate decays on
-a plateau before patience stops a run), batch, episodes, control_views (n1, n2 and these seven: the configs'
+a plateau before patience stops a run; decay_best=1: each from the selected checkpoint, a fresh Adam), batch, episodes, control_views (n1, n2 and these seven: the configs'
 own unless given), chunk_s, leave_at, train_s,
 eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations
 (0: Table 4 without its 3-view and true-state rows of ours); --sizes may be given more than once (later
@@ -80,14 +80,14 @@ SCALES = {
     "paper": dict(n1=None, n2=None, n_var=48, n_novel=48, t1=96, t2=48, t3=48, t4=48, train_s=0, chunk_s=0, leave_at=0,
                   batch=None, steps=None,
                   eval_every=None, patience=None, lr_decays=None, seeds=2, frames=2, precisions=1, episodes=None, control_shards=6, ablations=1,
-                  eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
+                  eval_parallel=4, control_parallel=8, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0, decay_best=0,
                   mjx_episodes=3, bench_timeout=300,
                   workers=16, eval_batch=32, control_views=None, mjx=True, extra_gen=(), extra_train=(),
                   extra_control=()),
     "smoke": dict(n1=12, n2=12, n_var=4, n_novel=4, t1=0, t2=0, t3=0, t4=0, train_s=25, chunk_s=0, leave_at=0,
                   batch=2, steps=60,
                   eval_every=20, patience=2, lr_decays=None, seeds=1, frames=1, precisions=1, episodes=3, control_shards=2, ablations=1,
-                  eval_parallel=2, control_parallel=2, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0,
+                  eval_parallel=2, control_parallel=2, unroll=1, l2=0, mask_input=0, head_s2=0, bf16=0, augment=0, rot_sin=0, decay_best=0,
                   mjx_episodes=1, bench_timeout=300,
                   workers=2, eval_batch=4, control_views=None, mjx=False,
                   extra_control=("--config.image_size=(64,64)", "--config.max_steps=2"),
@@ -300,6 +300,8 @@ def _model_overrides(out: str, sc: dict, n_obj: int, kind: str, world: bool = Fa
         extra.append("--config.train.augment=" + ("dihedral" if int(sc["augment"]) == 2 else "quarter_turns"))
     if sc.get("rot_sin"):      # rot_sin=1: every model's rotation term |sin(theta/2)| (losses.motion_terms)
         extra.append("--config.train.rotation_loss=sin")
+    if sc.get("decay_best"):   # decay_best=1 (with lr_decays): each decay goes on from the selected checkpoint
+        extra.append("--config.train.lr_decay_from=best")
     name = kind + ("_world" if world else "") + ("_bf16" if bf16 else "")
     return [f"--config.model.kind={kind}", f"--config.data.path={os.path.join(out, 'data', f'paper_{n_obj}obj')}",
             f"--config.name=paper_{n_obj}obj_{name}", *extra, *sc["extra_train"]]

@@ -95,6 +95,8 @@ TRAIN_KEYS = dict(
     lr_decays=0,          # >0 (with patience): the first lr_decays times the patience runs out, multiply the
                           # learning rate by lr_decay_factor and go on (patience counts again); not in the paper
     lr_decay_factor=0.1,
+    lr_decay_from="last",  # where a decay goes on from: 'last' (the run's current state) or 'best' (the selected
+                          # checkpoint's parameters with a fresh Adam: `init_from`'s second phase within one run)
     init_from="",         # a run (a WORKDIR of this command, or one `experiments.checkpoint import` made, eval-only
                           # included) whose selected checkpoint's parameters start a new run at step 0 with a
                           # fresh optimizer (a second phase, e.g. at a lower train.learning_rate); validation runs
@@ -129,6 +131,8 @@ def validate_config(c) -> None:
     if c.train.lr_decays and not c.train.patience:
         raise ConfigError("config.train.lr_decays lowers the learning rate when the patience runs out: "
                           "set --config.train.patience=N (N > 0)")
+    if c.train.lr_decay_from not in ("last", "best"):
+        raise ConfigError(f"config.train.lr_decay_from = {c.train.lr_decay_from!r}: choose 'last' or 'best'")
     if not 0.0 < c.train.lr_decay_factor < 1.0:
         raise ConfigError(f"config.train.lr_decay_factor = {c.train.lr_decay_factor!r}: choose a factor in (0, 1)")
     if c.train.init_from and not os.path.isdir(c.train.init_from):
@@ -485,9 +489,14 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
             bar.set_postfix(loss=f"{m['loss']:.4f}", ex_s=f"{rec['examples_per_s']:.1f}")
             t_last, n_last = time.time(), 0
 
+    decay_from = str(config.train.get("lr_decay_from", "last"))
+
     def validate(step: int) -> str:
         """Evaluate the state at `step` on the validation split and record it; with selection (and `step`
-        a good one), keep it if it is the best so far and return `_plateau`'s verdict ('', 'decay', 'stop')."""
+        a good one), keep it if it is the best so far and return `_plateau`'s verdict ('', 'decay', 'stop').
+        A decay with train.lr_decay_from='best' puts the selected checkpoint's parameters and a fresh
+        optimizer state into the run (its step count goes on) before the checkpoint of `step` is written."""
+        nonlocal state
         ev = _eval_all(state.params, test_ds, eval_step, config, detection, mesh)
         for v, r in ev.items():
             write({"step": step, **{f"eval_{v}v/{k}": x for k, x in _scalars(r).items()}})
@@ -498,6 +507,11 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
             best_ckpt.maybe_save(state, force=True)
         since = sel["since_best"]
         plateau = _plateau(sel, patience, lr_decays, lr_factor)
+        if plateau == "decay" and decay_from == "best":
+            best = best_ckpt.restore(state)
+            state = state.replace(params=best.params,
+                                  opt_state=train_lib.make_optimizer(tcfg).init(best.params.variables["params"]))
+            log(f"train.lr_decay_from=best: parameters of step {sel['best_step']}, a fresh optimizer state")
         ckpt.maybe_save(state, force=True)   # resuming never re-runs an evaluation already counted
         _save_selection(workdir, sel)
         log(f"validation step {step}: {first['trans_mm']:.2f} mm, {first['rot_deg']:.2f} deg "

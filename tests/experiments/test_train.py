@@ -3,6 +3,7 @@ the loss falls, the model learns (translation error well under zero motion), che
 mismatch and missing-data errors are clear. Kill -9 + resume with identical losses is
 tests/reliability/test_training_faults.py's chain; the CLI's outputs (final metrics, TensorBoard,
 keep-last-k) are checked by tests/experiments/test_evaluate.py's `tiny_run`."""
+import json
 import os
 import time
 
@@ -420,3 +421,37 @@ def test_init_from_starts_a_new_run_from_the_selected_parameters(data, tmp_path)
     with pytest.raises(ConfigError, match=r"^train.init_from=.*does not fit this run's model config: [^\n]*$"):
         T.train(tiny_config(data, **{**over, "model.xyz_hidden": "(16,16)"}), str(tmp_path / "third"),
                 progress=False, log=lambda *a: None)
+
+
+def test_lr_decay_from_best_goes_on_from_the_selected_parameters(data, tmp_path):
+    """train.lr_decay_from='best': a decay puts the selected checkpoint's parameters and a fresh Adam into
+    the run. A trained start (init_from, validated at step 0) and a rate of 1.0, which makes step 5 worse,
+    keep step 0 the best, so patience 1 decays at step 5: the checkpoint written there holds step 0's
+    parameters exactly and zero moments, with the step count at 5. With 'last' it holds step 5's own."""
+    from experiments.checkpoint import BEST, restore_latest
+    src = str(tmp_path / "src")
+    T.train(tiny_config(data, **{"model.kind": "xyz", "train.steps": 10, "eval.every": 5, "checkpoint.every": 5}),
+            src, progress=False, log=lambda *a: None)
+    cfg = tiny_config(data, **{"model.kind": "xyz"})
+    template = TL.create_train_state(T.build_model_config(cfg), T.build_train_config(cfg), 0)
+    start = restore_latest(os.path.join(src, BEST), template)
+    got = {}
+    for mode in ("best", "last"):
+        over = {"model.kind": "xyz", "train.init_from": src, "train.learning_rate": 1.0, "train.steps": 40,
+                "eval.every": 5, "checkpoint.every": 5, "train.patience": 1, "train.lr_decays": 1,
+                "train.lr_decay_from": mode}
+        wd = str(tmp_path / mode)
+        logs = []
+        assert T.train(tiny_config(data, **over), wd, progress=False, log=logs.append, max_steps=5) == {"step": 5}
+        assert any("learning rate x0.1 from step 5" in m for m in logs)
+        with open(os.path.join(wd, "selection.json")) as f:
+            assert json.load(f)["best_step"] == 0
+        got[mode] = restore_latest(os.path.join(wd, "checkpoints"), template)
+        assert int(got[mode].step) == 5
+    for x, y in zip(jax.tree.leaves(start.params.variables), jax.tree.leaves(got["best"].params.variables)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert all(not np.any(np.asarray(x)) for x in jax.tree.leaves(got["best"].opt_state))
+    assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+               zip(jax.tree.leaves(start.params.variables), jax.tree.leaves(got["last"].params.variables)))
+    with pytest.raises(ConfigError, match="lr_decay_from = 'first'"):
+        tiny_config(data, **{"train.lr_decay_from": "first"})
