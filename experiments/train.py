@@ -133,6 +133,9 @@ def validate_config(c) -> None:
                           "set --config.train.patience=N (N > 0)")
     if c.train.lr_decay_from not in ("last", "best"):
         raise ConfigError(f"config.train.lr_decay_from = {c.train.lr_decay_from!r}: choose 'last' or 'best'")
+    if c.train.lr_decay_from == "best" and not c.train.lr_decays:
+        raise ConfigError("config.train.lr_decay_from='best' says where a learning-rate decay goes on from: set "
+                          "--config.train.lr_decays=N (N > 0) too")
     if not 0.0 < c.train.lr_decay_factor < 1.0:
         raise ConfigError(f"config.train.lr_decay_factor = {c.train.lr_decay_factor!r}: choose a factor in (0, 1)")
     if c.train.init_from and not os.path.isdir(c.train.init_from):

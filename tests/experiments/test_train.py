@@ -455,3 +455,5 @@ def test_lr_decay_from_best_goes_on_from_the_selected_parameters(data, tmp_path)
                zip(jax.tree.leaves(start.params.variables), jax.tree.leaves(got["last"].params.variables)))
     with pytest.raises(ConfigError, match="lr_decay_from = 'first'"):
         tiny_config(data, **{"train.lr_decay_from": "first"})
+    with pytest.raises(ConfigError, match="set --config.train.lr_decays=N"):
+        tiny_config(data, **{"train.lr_decay_from": "best"})
