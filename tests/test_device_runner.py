@@ -161,3 +161,24 @@ def test_setups_at_once_install_the_wheels_once_and_a_later_one_skips_them(devic
     (tree / ".whl" / "fake-1.0-py3-none-any.whl").write_bytes(b"xy")   # another build of the wheel
     subprocess.run(setup, cwd=tree, env=env, check=True, timeout=120)
     assert log.read_text().split() == ["start", "end"] * 2
+
+
+def test_mjx_wheel_travels_apart_and_the_mjx_stages_say_so(device):
+    """.whl-mjx/ (extra-wheels.sh moves the mujoco-mjx wheel there) is installed with .whl when carried; a stage
+    that runs MJX on a machine without it stops in seconds with what to carry."""
+    env, tmp = device
+    tree, log = tmp / "tree", tmp / "pip.log"
+    for d, name in ((".whl", "fake-1.0-py3-none-any.whl"), (".whl-mjx", "fake_mjx-1.0-py3-none-any.whl")):
+        (tree / d).mkdir(parents=True)
+        (tree / d / name).write_bytes(b"x")
+    (tmp / "bin" / "python3").write_text(
+        f'#!/bin/sh\nif [ "$1" = -m ] && [ "$2" = pip ]; then echo "$@" >> {log}; exit 0; fi\nexec {sys.executable} "$@"\n')
+    setup = ["bash", "-c", f"source {os.path.abspath('scripts/device/common.sh')} > /dev/null"]
+    subprocess.run(setup, cwd=tree, env=env, check=True, timeout=120)
+    assert ".whl/fake-1.0" in log.read_text() and ".whl-mjx/fake_mjx-1.0" in log.read_text()
+    fake = tmp / "site" / "mujoco"            # a mujoco without mjx, first on the path the runner sets
+    (fake / "mjx").mkdir(parents=True)
+    (fake / "__init__.py").write_text("")
+    (fake / "mjx" / "__init__.py").write_text("raise ImportError('no mjx here')")
+    p = _run(env, "control_mjx")
+    assert p.returncode == 2 and "stage control_mjx runs MJX" in p.stderr and "carry .whl-mjx too" in p.stderr

@@ -13,12 +13,15 @@ SITE=${SITE:-/tmp/site}
 # started beside another, e.g. an evaluation beside training) do not both rewrite SITE, and only when the
 # wheels differ from what SITE holds (.kit: their names and sizes), so a warm machine's later call skips it.
 # A warm machine's later call may come without .whl (ship.sh's calls): what an earlier call installed is there.
+# .whl-mjx/ (the mujoco-mjx wheel, which scripts/device/extra-wheels.sh keeps apart: 7 MiB that only the MJX
+# stages need) is installed with .whl when a call carries it.
 install_kit() {
   for f in .gl/*.deb; do [ -e "$f" ] && dpkg -x "$f" /; done; ldconfig   # none in a later warm call: unpacked before
   ls .whl/*.whl > /dev/null 2>&1 || return 0
-  local stamp; stamp=$(stat -c '%n %s' .whl/*.whl | md5sum | cut -d' ' -f1)
+  local whl=(.whl/*.whl); ls .whl-mjx/*.whl > /dev/null 2>&1 && whl+=(.whl-mjx/*.whl)
+  local stamp; stamp=$(stat -c '%n %s' "${whl[@]}" | md5sum | cut -d' ' -f1)
   [ "$(cat "$SITE/.kit" 2> /dev/null)" = "$stamp" ] && return 0
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" .whl/*.whl \
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target "$SITE" "${whl[@]}" \
     && echo "$stamp" > "$SITE/.kit"
 }
 mkdir -p "$SITE"
@@ -27,8 +30,8 @@ if command -v flock > /dev/null; then
 else
   install_kit || exit 1
 fi
-# fail in seconds, not after a machine start's worth of stages, when a wheel is missing (mujoco.mjx is left out:
-# only control_mjx imports it, so a call that must carry run folders may leave its 7-MiB wheel behind)
+# fail in seconds, not after a machine start's worth of stages, when a wheel is missing (mujoco.mjx is run.sh's
+# check, for the stages that need it)
 PYTHONPATH=$SITE python3 -c "import mujoco, manifold3d, shapely, trimesh, ml_collections, tensorboardX" \
   || { echo "missing wheels: run scripts/device/extra-wheels.sh (and the shared device prep) here first"; exit 1; }
 cd "${SNAP:-.}" || exit 1       # SNAP=.snap: run a `git archive HEAD` copy instead of the working tree

@@ -3,8 +3,9 @@
 #
 #   [T=SECONDS] bash scripts/device/run.sh STAGE [STAGE ...] [-- ARGS ...]
 #
-# Run from the repository root on the GPU machine, carrying .whl and .gl (fill .whl here first with the shared
-# device prep and `bash scripts/device/extra-wheels.sh`). Examples:
+# Run from the repository root on the GPU machine, carrying .whl and .gl, and .whl-mjx for the stages that run
+# MJX (control_mjx, tables2, bench_mjx, bench, bench_sim). Fill them here first with the shared device prep and
+# `bash scripts/device/extra-wheels.sh`. Examples:
 #   T=560 bash scripts/device/run.sh tables1 -- --sizes chunk_s=400 --models ours,xyz
 #   T=540 bash scripts/device/run.sh tables1 -- --sizes train_s=100,episodes=24,control_shards=4   # all in one call
 #   bash scripts/device/run.sh bench                        # reproduce's benchmark list, each alone on the GPU
@@ -61,6 +62,11 @@ BENCHES="bench_train bench_mpc bench_mjx bench_geometry bench_loader bench_rende
 
 source scripts/device/common.sh
 source studies/head_stride.sh
+for s in "${STAGES_IN[@]}"; do   # MJX's wheel travels apart (.whl-mjx, scripts/device/extra-wheels.sh)
+  case " control_mjx tables2 bench_mjx bench bench_sim " in *" $s "*)
+    python3 -c "import mujoco.mjx" 2> /dev/null \
+      || { echo "run.sh: stage $s runs MJX, which this machine lacks: carry .whl-mjx too" >&2; exit 2; };; esac
+done
 D=$WORK/data/small_1obj
 
 # reproduce's stage names, checked before anything runs (a typo fails in seconds, not after the first stages)

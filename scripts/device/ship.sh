@@ -19,8 +19,9 @@
 #
 # A warm machine keeps what earlier calls installed and imported (/tmp), so runs that do not fit one call
 # arrive over several calls chained closely (a warm machine goes back after 30 s idle): the first carries
-# .whl, .gl and the run folders that fit, each next one more run folders (without the wheels), each running
-# `ship.sh in` on what it carried. Environment: WORK (default /tmp/repro), OUT (on the GPU machine).
+# .whl, .gl and the run folders that fit (not .whl-mjx, which only the MJX stages need: one ours run fits beside
+# the wheels without it), each next one more run folders (without the wheels), each running `ship.sh in` on what
+# it carried. Environment: WORK (default /tmp/repro), OUT (on the GPU machine).
 set -o pipefail
 usage() { awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; }
 [ $# -eq 0 ] && { usage >&2; exit 2; }
