@@ -33,8 +33,8 @@ decayed rate, validation-selected like any run (its start included); not in the 
 
 Sizes (--sizes k=v; the paper scale's defaults are in SCALES): n1, n2, t1, t2, n_var, n_novel
 (trajectories), seeds, frames, precisions, steps, eval_every, patience, lr_decays (learning-rate decays on
-a plateau before patience stops a run; decay_best=1: each from the selected checkpoint, a fresh Adam), batch, episodes, control_views (n1, n2 and these seven: the configs'
-own unless given), chunk_s, leave_at, train_s,
+a plateau before patience stops a run; decay_best=1: each from the selected checkpoint, a fresh Adam), batch,
+episodes, control_views (n1, n2 and these seven: the configs' own unless given), chunk_s, leave_at, train_s,
 eval_parallel / control_parallel (evaluations / control processes at once on the GPU), ablations
 (0: Table 4 without its 3-view and true-state rows of ours); --sizes may be given more than once (later
 values win). Options beyond the paper for ours and ours-depth: unroll=U (teacher-forced unrolls),

@@ -512,8 +512,9 @@ def train(config, workdir: str, log=print, progress: bool = True, max_steps: Opt
         plateau = _plateau(sel, patience, lr_decays, lr_factor)
         if plateau == "decay" and decay_from == "best":
             best = best_ckpt.restore(state)
-            state = state.replace(params=best.params,
-                                  opt_state=train_lib.make_optimizer(tcfg).init(best.params.variables["params"]))
+            fresh = train_lib.make_optimizer(tcfg).init(best.params.variables["params"])
+            fresh = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), fresh, state.opt_state)
+            state = state.replace(params=best.params, opt_state=fresh)   # placed as the run's own (a mesh's)
             log(f"train.lr_decay_from=best: parameters of step {sel['best_step']}, a fresh optimizer state")
         ckpt.maybe_save(state, force=True)   # resuming never re-runs an evaluation already counted
         _save_selection(workdir, sel)
