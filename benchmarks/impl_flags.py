@@ -3,7 +3,8 @@ no number beyond summation order (how 3D convs, the push frame's crop turn and e
 bench_mpc.py and profile_step.py add, apply and record alike, and check_speed.py passes back to re-run a
 recorded result.
 
-    add_flags(parser, CONV)            # --pad-channels --conv-impl --fold-s2 --conv-stride2 --turn-impl (ALL: + --shift-impl)
+    add_flags(parser, CONV)            # --pad-channels --conv-impl --fold-s2 --conv-stride2 --turn-impl --scene-blocks
+                                       # (ALL: + --shift-impl)
     model_fields(args, CONV)           # -> {'conv_pad_channels': 0, 'conv_impl_gpu': 'fold', ...}
     record(args, CONV)                 # -> {'pad_channels': 0, 'conv_impl': 'fold', ...}: a result's keys
     FLAGS                              # result key -> flag, for re-running a result
@@ -46,10 +47,14 @@ SWITCHES = {
     "turn_impl": Switch("--turn-impl", "turn_impl", "columns", ("gather", "matmul", "columns"),
                         "model.turn_impl: how the push-frame head's crops are turned ('gather': trilinear; "
                         "'matmul': tent-weight matrices; 'columns': 4 gathers of whole z columns)"),
+    "scene_blocks": Switch("--scene-blocks", "scene_blocks", 0, None,
+                           "model.scene_blocks: 1 runs ours' 3D towers and their inputs on 2^3 blocks (no "
+                           "full-resolution transposes), 0 in grid order"),
     "shift_impl": Switch("--shift-impl", "rollout_shift_impl", "gather", ("gather", "window"),
                          "model.rollout_shift_impl: how eq. 4's neighbour term samples a translated crop"),
 }
-CONV = ("pad_channels", "conv_impl", "fold_s2", "conv_stride2", "turn_impl")   # every benchmark of a model: 3D convs, crop turn
+CONV = ("pad_channels", "conv_impl", "fold_s2", "conv_stride2", "turn_impl", "scene_blocks")   # every benchmark of a
+# model: 3D convs, crop turn, the scene's voxel layout
 ALL = CONV + ("shift_impl",)                       # + the rollout's (benchmarks that roll out)
 FLAGS = {k: s.flag for k, s in SWITCHES.items()}
 

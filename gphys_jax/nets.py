@@ -237,18 +237,24 @@ def _conv3d_s2d(x: Array, kernel: Array) -> Array:
     output is the sum of those eight partials, each shifted by its d (zero past the end). The same numbers as
     the 3D conv up to summation order; the matmul accumulates in f32 at least.
     """
-    B, X, Y, Z, C = x.shape
-    F = kernel.shape[-1]
-    x2, y2, z2 = X // 2, Y // 2, Z // 2
-    xs = (x.reshape(B, x2, 2, y2, 2, z2, 2, C).transpose(0, 1, 3, 5, 2, 4, 6, 7)
-          .reshape(B, x2, y2, z2, 8 * C))                                   # channel ((px * 2 + py) * 2 + pz) * C + c
+    return _conv3d_s2d_blocks(space_to_depth_3d(x), kernel)
+
+
+def _conv3d_s2d_blocks(xs: Array, kernel: Array) -> Array:
+    """`_conv3d_s2d` from its input already as 2^3 blocks (`space_to_depth_3d`, the 'blocks' layout of
+    `UNet3D(blocks=True)`): xs f32[B, X / 2, Y / 2, Z / 2, 8C], kernel f32[3, 3, 3, C, F]
+    -> f32[B, X / 2, Y / 2, Z / 2, F]. No transpose: the matmul reads the blocks as they lie."""
+    B, x2, y2, z2, C8 = xs.shape
+    C, F = kernel.shape[3], kernel.shape[-1]
+    if C8 != 8 * C:
+        raise ValueError(f"_conv3d_s2d_blocks: {C8} block channels for a kernel of {C} input channels (want 8C)")
     t = jnp.asarray(_S2D_TAP, kernel.dtype)
     k8 = jnp.einsum("pda,qeb,rfg,abgcn->pqrcdefn", t, t, t, kernel).reshape(8 * C, 8 * F)
     part = _matmul_wide(xs, k8).reshape(B, x2, y2, z2, 2, 2, 2, F)
     part = jnp.pad(part, ((0, 0), (0, 1), (0, 1), (0, 1), (0, 0), (0, 0), (0, 0), (0, 0)))
     y = sum(part[:, dx:dx + x2, dy:dy + y2, dz:dz + z2, dx, dy, dz]
             for dx in (0, 1) for dy in (0, 1) for dz in (0, 1))
-    return y.astype(x.dtype)
+    return y.astype(xs.dtype)
 
 
 @jax.custom_vjp
@@ -291,6 +297,8 @@ class Conv3D(nn.Module):
     channels (the same params as the concatenated call). The same numbers; under `vmap`, a part whose
     input is not batched (the object crop shared by all MPC candidates at a rollout's first push) is
     computed once instead of once per candidate. `impl` and `conv` (`ConvImpl`) pick how `conv3d` computes it.
+    `blocks_in` (a 3^3 stride-2 conv only): x is the input in the 'blocks' layout (`space_to_depth_3d`),
+    f32[B, X / 2, Y / 2, Z / 2, 8C], computed as `_conv3d_s2d_blocks` (the same params).
     The bias is added by `_bias_add`, whose gradient sums over rows of up to 1,024 values, not down one
     narrow column per channel (the same sum in another order).
     """
@@ -302,12 +310,22 @@ class Conv3D(nn.Module):
     bias_init: nn.initializers.Initializer = nn.initializers.zeros_init()
     impl: str = "auto"
     conv: ConvImpl = DEFAULT_CONV
+    blocks_in: bool = False
 
     @nn.compact
     def __call__(self, x: Array, extra: Optional[Array] = None) -> Array:
         ks = tuple(self.kernel_size)
         if x.ndim != 5 or len(ks) != 3:
             raise ValueError(f"Conv3D wants f32[B, X, Y, Z, C] and a 3D kernel, got {x.shape} and {ks}")
+        if self.blocks_in:   # x is f32[B, X / 2, Y / 2, Z / 2, 8C], the 'blocks' layout of a [B, X, Y, Z, C] input
+            if ks != (3, 3, 3) or tuple(self.strides) != (2, 2, 2) or extra is not None or x.shape[-1] % 8:
+                raise ValueError(f"Conv3D(blocks_in=True) is a 3^3 stride-2 conv of 8C block channels, got kernel "
+                                 f"{ks}, strides {tuple(self.strides)}, x {x.shape}")
+            kernel = self.param("kernel", self.kernel_init, ks + (x.shape[-1] // 8, self.features), jnp.float32)
+            bias = self.param("bias", self.bias_init, (self.features,), jnp.float32) if self.use_bias else None
+            x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias)
+            y = _conv3d_s2d_blocks(x, kernel)
+            return y if bias is None else _bias_add(y, bias)
         if extra is not None and (extra.ndim != 5 or extra.shape[:4] != x.shape[:4]):
             raise ValueError(f"Conv3D: extra must be f32[B, X, Y, Z, E] beside x {x.shape}, got {extra.shape}")
         c = x.shape[-1]
@@ -346,6 +364,18 @@ def depth_to_space_3d(x: Array) -> Array:
     return x.reshape(*lead, 2 * X, 2 * Y, 2 * Z, C)
 
 
+def space_to_depth_3d(x: Array) -> Array:
+    """`depth_to_space_3d`'s inverse: f32[..., 2X, 2Y, 2Z, C] -> f32[..., X, Y, Z, 8C], voxel (2i + dx, 2j + dy,
+    2k + dz), channel c to voxel (i, j, k), channel ((dx * 2 + dy) * 2 + dz) * C + c (the 'blocks' layout)."""
+    if x.ndim < 4 or any(n % 2 for n in x.shape[-4:-1]):
+        raise ValueError(f"space_to_depth_3d wants [..., X, Y, Z, C] of even X, Y, Z, got shape {x.shape}")
+    *lead, X, Y, Z, C = x.shape
+    L = len(lead)
+    x = x.reshape(*lead, X // 2, 2, Y // 2, 2, Z // 2, 2, C)
+    x = jnp.transpose(x, tuple(range(L)) + (L, L + 2, L + 4, L + 1, L + 3, L + 5, L + 6))
+    return x.reshape(*lead, X // 2, Y // 2, Z // 2, 8 * C)
+
+
 def depth_to_space_2d(x: Array) -> Array:
     """Rearranges f32[..., H, W, 4C] into f32[..., 2H, 2W, C].
 
@@ -364,15 +394,18 @@ def depth_to_space_2d(x: Array) -> Array:
 
 
 class SubpixelUp3D(nn.Module):
-    """x2 up-sampling: Conv3D(3^3, 8 * features) then depth-to-space. f32[B,X,Y,Z,C] -> f32[B,2X,2Y,2Z,features]."""
+    """x2 up-sampling: Conv3D(3^3, 8 * features) then depth-to-space. f32[B,X,Y,Z,C] -> f32[B,2X,2Y,2Z,features];
+    with `blocks_out`, the conv's output as it is: the up-sampled result in the 'blocks' layout
+    (`space_to_depth_3d`), f32[B, X, Y, Z, 8 * features]."""
     features: int
     kernel: int = 3
     conv: ConvImpl = DEFAULT_CONV
+    blocks_out: bool = False
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
         x = Conv3D(8 * self.features, (self.kernel,) * 3, conv=self.conv, name="conv")(x)
-        return depth_to_space_3d(x)
+        return x if self.blocks_out else depth_to_space_3d(x)
 
 
 class SubpixelUp2D(nn.Module):
@@ -425,12 +458,13 @@ class _ConvNormRelu(nn.Module):
     stride: int = 1
     norm: str = "group"
     conv: ConvImpl = DEFAULT_CONV          # 3D kernels only
+    blocks_in: bool = False                # 3D only: x in the 'blocks' layout (`Conv3D.blocks_in`)
 
     @nn.compact
     def __call__(self, x: Array, train: bool = False) -> Array:
         nd = len(self.kernel)
         kw = dict(strides=(self.stride,) * nd, use_bias=self.norm == "none", name="conv")
-        x = (Conv3D(self.features, self.kernel, conv=self.conv, **kw) if nd == 3
+        x = (Conv3D(self.features, self.kernel, conv=self.conv, blocks_in=self.blocks_in, **kw) if nd == 3
              else nn.Conv(self.features, self.kernel, **kw))(x)
         return nn.relu(Norm(self.norm, name="norm")(x, train))
 
@@ -496,6 +530,23 @@ class UNet2D(nn.Module):
 # 3D tower
 
 
+def _per_voxel(fn, x: Array) -> Array:
+    """`fn` (a shape-preserving op over the channel axis, e.g. `Norm`) on a 'blocks' tensor f32[..., 8C] seen
+    as f32[..., 8, C]: each block's 8 sub-voxels as one more axis, so the op sees C channels as on the
+    spatial tensor (a group norm's statistics are over the same voxels)."""
+    *lead, C8 = x.shape
+    return fn(x.reshape(*lead, 8, C8 // 8)).reshape(*lead, C8)
+
+
+def blocks_concat(a: Array, b: Array) -> Array:
+    """The channel concatenation of two 'blocks' tensors f32[..., 8A], f32[..., 8B] -> f32[..., 8(A + B)],
+    per sub-voxel: the blocks of concat([spatial a, spatial b], -1)."""
+    *lead, A8 = a.shape
+    B8 = b.shape[-1]
+    return jnp.concatenate([a.reshape(*lead, 8, A8 // 8), b.reshape(*lead, 8, B8 // 8)], -1).reshape(
+        *lead, A8 + B8)
+
+
 class UNet3D(nn.Module):
     """3D encoder-decoder tower (appendix): f32[B, X, Y, Z, Cin] -> f32[B, X, Y, Z, out_features].
 
@@ -505,27 +556,46 @@ class UNet3D(nn.Module):
     itself); a final 1^3 conv to `out_features`. X, Y, Z must be divisible by 2^len(channels)
     (16 by default: 64x64x16 -> bottleneck 4x4x1; a 16^3 object crop -> 1x1x1). `conv`: how its 3D convs
     are computed (`ConvImpl`).
+    `blocks`: input and output at full resolution in the 'blocks' layout (`space_to_depth_3d`),
+    f32[B, X / 2, Y / 2, Z / 2, 8C] -> f32[B, X / 2, Y / 2, Z / 2, 8 * out_features]: the first conv reads
+    the blocks as they lie (`_conv3d_s2d_blocks`) and the last up-sampling keeps its conv's output
+    (no depth-to-space), so no full-resolution transpose is made. The same params and, up to summation
+    order, the same numbers as the spatial tower with `conv_stride2='s2d'`'s first conv.
     """
     channels: Sequence[int] = (8, 16, 32, 64)
     out_features: int = 32
     norm: str = "group"
     conv: ConvImpl = DEFAULT_CONV
+    blocks: bool = False
 
     @nn.compact
     def __call__(self, x: Array, train: bool = False) -> Array:
         if x.ndim != 5:
             raise ValueError(f"UNet3D wants f32[B, X, Y, Z, C], got shape {x.shape}")
-        _check_divisible("UNet3D", x.shape[1:4], 2 ** len(self.channels), "grid shape (X, Y, Z)")
+        full = x.shape[1:4] if not self.blocks else tuple(2 * n for n in x.shape[1:4])
+        _check_divisible("UNet3D", full, 2 ** len(self.channels), "grid shape (X, Y, Z)")
+        if self.blocks and x.shape[-1] % 8:
+            raise ValueError(f"UNet3D(blocks=True) wants f32[B, X / 2, Y / 2, Z / 2, 8C], got shape {x.shape}")
         skips = [x]
         for l, c in enumerate(self.channels):
-            x = _ConvNormRelu(c, (3, 3, 3), 2, self.norm, self.conv, name=f"down{l}")(x, train)
+            x = _ConvNormRelu(c, (3, 3, 3), 2, self.norm, self.conv, blocks_in=self.blocks and l == 0,
+                              name=f"down{l}")(x, train)
             skips.append(x)
         skips.pop()  # the bottleneck is x itself
         up_ch = tuple(self.channels[-2::-1]) + (self.channels[0],)
         for l, c in enumerate(up_ch):
-            x = SubpixelUp3D(c, conv=self.conv, name=f"up{l}")(x)
-            x = nn.relu(Norm(self.norm, name=f"up{l}_norm")(x, train))
-            x = jnp.concatenate([x, skips[-1 - l]], axis=-1)
+            last = self.blocks and l == len(up_ch) - 1   # full resolution, kept as blocks
+            x = SubpixelUp3D(c, conv=self.conv, blocks_out=last, name=f"up{l}")(x)
+            if last:
+                x = nn.relu(_per_voxel(lambda t: Norm(self.norm, name=f"up{l}_norm")(t, train), x))
+                x = blocks_concat(x, skips[-1 - l])
+            else:
+                x = nn.relu(Norm(self.norm, name=f"up{l}_norm")(x, train))
+                x = jnp.concatenate([x, skips[-1 - l]], axis=-1)
+        if self.blocks:   # a 1^3 conv is one matmul per voxel: the blocks' sub-voxels as one more axis
+            B, a, b, c, C8 = x.shape
+            y = Conv3D(self.out_features, (1, 1, 1), conv=self.conv, name="out")(x.reshape(B, a, b, c * 8, C8 // 8))
+            return y.reshape(B, a, b, c, 8 * self.out_features)
         return Conv3D(self.out_features, (1, 1, 1), conv=self.conv, name="out")(x)
 
 

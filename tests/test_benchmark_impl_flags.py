@@ -15,15 +15,18 @@ from gphys_jax.model import ModelConfig
 def test_switches_are_model_config_fields_with_its_defaults_and_values():
     defaults = {f.name: f.default for f in dataclasses.fields(ModelConfig)}
     values = {"conv_impl_gpu": nets.GPU_CONV_IMPLS, "conv_fold_s2": nets.FOLD_S2_MODES, "conv_stride2": nets.STRIDE2_IMPLS,
-              "rollout_shift_impl": ROLLOUT_SHIFT_IMPLS, "conv_pad_channels": None, "turn_impl": TURN_IMPLS}
+              "rollout_shift_impl": ROLLOUT_SHIFT_IMPLS, "conv_pad_channels": None, "turn_impl": TURN_IMPLS,
+              "scene_blocks": None}
     for s in impl_flags.SWITCHES.values():
         assert s.default == defaults[s.field], s
         assert s.choices == values[s.field], s
     assert set(impl_flags.ALL) == set(impl_flags.SWITCHES)
 
 
-SET = ["--pad-channels", "8", "--conv-impl", "xla", "--fold-s2", "pair", "--conv-stride2", "s2d", "--turn-impl", "matmul"]
-WANT = dict(conv_pad_channels=8, conv_impl_gpu="xla", conv_fold_s2="pair", conv_stride2="s2d", turn_impl="matmul")
+SET = ["--pad-channels", "8", "--conv-impl", "xla", "--fold-s2", "pair", "--conv-stride2", "s2d", "--turn-impl", "matmul",
+       "--scene-blocks", "1"]
+WANT = dict(conv_pad_channels=8, conv_impl_gpu="xla", conv_fold_s2="pair", conv_stride2="s2d", turn_impl="matmul",
+            scene_blocks=1)
 
 
 @pytest.mark.parametrize("parse, names, extra", [

@@ -41,13 +41,38 @@ def _feature_K(K, feat_hw, image_hw):
     return cameras.scale_intrinsics(K, tuple(image_hw), tuple(feat_hw))
 
 
-def _view_samples(K, T_wc, grid: GridSpec, feat_hw, image_hw):
+ORDERS = ("grid", "blocks")   # the voxel order of `unproject`, `frustum_mask` and `depth_occupancy`'s outputs
+
+
+def voxel_points(grid: GridSpec, order: str = "grid", dtype=jnp.float32):
+    """The voxel centres in world coordinates in `order`: 'grid' f32[X, Y, Z, 3]; 'blocks' f32[X / 2, Y / 2,
+    Z / 2, 8, 3], voxel (2i + dx, 2j + dy, 2k + dz) at [i, j, k, (dx * 2 + dy) * 2 + dz] (X, Y, Z even): the
+    voxel order of `nets.space_to_depth_3d`'s 'blocks' layout, so a sampled [..., 8, C] reshaped to
+    [..., 8C] is that layout without a transpose."""
+    if order not in ORDERS:
+        raise ValueError(f"voxel order must be one of {ORDERS}, got {order!r}")
+    pts = grid.centres(dtype)
+    if order == "grid":
+        return pts
+    X, Y, Z = grid.shape
+    if X % 2 or Y % 2 or Z % 2:
+        raise ValueError(f"voxel order 'blocks' wants an even grid shape, got {tuple(grid.shape)}")
+    pts = pts.reshape(X // 2, 2, Y // 2, 2, Z // 2, 2, 3).transpose(0, 2, 4, 1, 3, 5, 6)
+    return pts.reshape(X // 2, Y // 2, Z // 2, 8, 3)
+
+
+def _out_shape(grid: GridSpec, order: str) -> tuple:
+    """The voxel axes of an output in `order`: (X, Y, Z) or (X / 2, Y / 2, Z / 2, 8)."""
+    return tuple(grid.shape) if order == "grid" else tuple(n // 2 for n in grid.shape) + (8,)
+
+
+def _view_samples(K, T_wc, grid: GridSpec, feat_hw, image_hw, order: str = "grid"):
     """Where each voxel centre falls in each view's feature map: K f32[V, 3, 3], T_wc f32[V, 4, 4], feat_hw
     (h, w) -> (uv f32[V, N, 2] in feature-map pixels, inside bool[V, N]: in front of the camera and inside the
-    image rectangle), N = X * Y * Z in grid order; `unproject`'s rule, shared with `frustum_mask`."""
+    image rectangle), N = X * Y * Z in `order` (`voxel_points`); `unproject`'s rule, shared with `frustum_mask`."""
     h, w = feat_hw
     sy, sx = (1, 1) if image_hw is None else cameras.tower_stride(image_hw, (h, w))
-    pts = grid.centres(jnp.promote_types(K.dtype, jnp.float32))
+    pts = voxel_points(grid, order, jnp.promote_types(K.dtype, jnp.float32))
     # The image rectangle [0, W] x [0, H] in feature-map coordinates: shifted by (s - 1) / 2s against the
     # feature map's own [0, w] x [0, h] (its last pixel is centred on the image's last pixel).
     lo = jnp.array([-(sx - 1) / (2.0 * sx), -(sy - 1) / (2.0 * sy)], pts.dtype)
@@ -63,11 +88,12 @@ def _view_samples(K, T_wc, grid: GridSpec, feat_hw, image_hw):
     return jax.vmap(one)(K, T_wc)
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "image_hw"))
-def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None = None):
+@functools.partial(jax.jit, static_argnames=("grid", "image_hw", "order"))
+def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None = None, order: str = "grid"):
     """Unproject (ray-shoot) per-view 2D features into the world grid.
 
-    feats f32[V, h, w, C], K f32[V, 3, 3], T_wc f32[V, 4, 4] -> f32[V, X, Y, Z, C].
+    feats f32[V, h, w, C], K f32[V, 3, 3], T_wc f32[V, 4, 4] -> f32[V, X, Y, Z, C] (`order` 'blocks':
+    f32[V, X / 2, Y / 2, Z / 2, 8C], the 'blocks' layout of `nets.space_to_depth_3d`; `voxel_points`).
     Every voxel centre is projected into each view and that view's feature map is bilinearly sampled
     there (`bilinear_image`: edge-clamped); voxels that project outside the image rectangle or lie
     behind the camera (z <= 1e-6 m) get zero (`frustum_mask` is where they do not). `K` is for an image
@@ -81,33 +107,39 @@ def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None =
     V, h, w, _ = feats.shape
     _expect("unproject K", K, (V, 3, 3))
     _expect("unproject T_wc", T_wc, (V, 4, 4))
-    uv, inside = _view_samples(K, T_wc, grid, (h, w), image_hw)
+    uv, inside = _view_samples(K, T_wc, grid, (h, w), image_hw, order)
 
     def one(f, uv, inside):
         out = bilinear_image(f, jnp.clip(uv, 0.0, jnp.array([w, h], uv.dtype)))
         return jnp.where(inside[..., None], out, jnp.zeros((), out.dtype))
 
-    return jax.vmap(one)(feats, uv, inside).reshape((V,) + tuple(grid.shape) + feats.shape[-1:])
+    out = jax.vmap(one)(feats, uv, inside)
+    if order == "grid":
+        return out.reshape((V,) + tuple(grid.shape) + feats.shape[-1:])
+    return out.reshape((V,) + _out_shape(grid, order)[:3] + (8 * feats.shape[-1],))
 
 
-@functools.partial(jax.jit, static_argnames=("grid", "feat_hw", "image_hw"))
-def frustum_mask(K, T_wc, grid: GridSpec, feat_hw: tuple[int, int], image_hw: tuple[int, int] | None = None):
-    """Where `unproject` samples each view: K f32[V, 3, 3], T_wc f32[V, 4, 4] -> bool[V, X, Y, Z], true for a
-    voxel centre in front of the camera whose projection is inside the image rectangle (feat_hw (h, w): the
-    feature map's size; K and image_hw as `unproject`'s). It is `unproject` of a map of ones, whose
-    bilinear weights sum to one there, without the sampling."""
+@functools.partial(jax.jit, static_argnames=("grid", "feat_hw", "image_hw", "order"))
+def frustum_mask(K, T_wc, grid: GridSpec, feat_hw: tuple[int, int], image_hw: tuple[int, int] | None = None,
+                 order: str = "grid"):
+    """Where `unproject` samples each view: K f32[V, 3, 3], T_wc f32[V, 4, 4] -> bool[V, X, Y, Z] (`order`
+    'blocks': bool[V, X / 2, Y / 2, Z / 2, 8]), true for a voxel centre in front of the camera whose
+    projection is inside the image rectangle (feat_hw (h, w): the feature map's size; K and image_hw as
+    `unproject`'s). It is `unproject` of a map of ones, whose bilinear weights sum to one there, without
+    the sampling."""
     _expect("frustum_mask K", K, (None, 3, 3))
     _expect("frustum_mask T_wc", T_wc, (K.shape[0], 4, 4))
-    _, inside = _view_samples(K, T_wc, grid, tuple(feat_hw), image_hw)
-    return inside.reshape((K.shape[0],) + tuple(grid.shape))
+    _, inside = _view_samples(K, T_wc, grid, tuple(feat_hw), image_hw, order)
+    return inside.reshape((K.shape[0],) + _out_shape(grid, order))
 
 
-@functools.partial(jax.jit, static_argnames=("grid",))
-def depth_occupancy(depth, K, T_wc, grid: GridSpec, band=None):
+@functools.partial(jax.jit, static_argnames=("grid", "order"))
+def depth_occupancy(depth, K, T_wc, grid: GridSpec, band=None, order: str = "grid"):
     """Depth-derived occupancy / visibility per view and voxel.
 
     depth f32[V, H, W] (metres, 0 = no return), K f32[V, 3, 3] (for H x W), T_wc f32[V, 4, 4]
-    -> f32[V, X, Y, Z, 2] with values in {0, 1}. For a voxel centre at planar depth z that falls in
+    -> f32[V, X, Y, Z, 2] with values in {0, 1} (`order` 'blocks': f32[V, X / 2, Y / 2, Z / 2, 16], the
+    'blocks' layout; `voxel_points`). For a voxel centre at planar depth z that falls in
     pixel p with depth d = depth[p] (nearest pixel: bilinear interpolation across a depth edge would
     invent surfaces between foreground and background, so depth is never interpolated):
       channel 0, occupied: d > 0 and |z - d| < band        (the voxel holds the visible surface)
@@ -121,7 +153,7 @@ def depth_occupancy(depth, K, T_wc, grid: GridSpec, band=None):
     _expect("depth_occupancy K", K, (depth.shape[0], 3, 3))
     _expect("depth_occupancy T_wc", T_wc, (depth.shape[0], 4, 4))
     band = grid.voxel_diag if band is None else band
-    pts = grid.centres(jnp.promote_types(depth.dtype, jnp.float32))
+    pts = voxel_points(grid, order, jnp.promote_types(depth.dtype, jnp.float32))
 
     def one(d, k, t):
         uv, z = cameras.project(k, t, pts)
@@ -132,7 +164,8 @@ def depth_occupancy(depth, K, T_wc, grid: GridSpec, band=None):
         free = ok & (z <= dv - band)
         return jnp.stack([occ, free], axis=-1).astype(depth.dtype)
 
-    return jax.vmap(one)(depth, K, T_wc)
+    out = jax.vmap(one)(depth, K, T_wc)
+    return out if order == "grid" else out.reshape(out.shape[:4] + (16,))
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "out_hw", "image_hw"))

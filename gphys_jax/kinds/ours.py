@@ -35,8 +35,8 @@ class GeometryAwareNet(nn.Module):
     def setup(self):
         c = self.cfg
         self.unet2d = nets.UNet2D(c.unet2d_features, c.feat2d, c.out_stride, c.norm)
-        self.view3d = nets.UNet3D(c.unet3d_channels, c.feat_view, c.norm, conv=c.conv)
-        self.agg3d = nets.UNet3D(c.unet3d_channels, c.feat, c.norm, conv=c.conv)
+        self.view3d = nets.UNet3D(c.unet3d_channels, c.feat_view, c.norm, conv=c.conv, blocks=c.scene_blocks)
+        self.agg3d = nets.UNet3D(c.unet3d_channels, c.feat, c.norm, conv=c.conv, blocks=c.scene_blocks)
         self.detector = nets.Detector3D(c.det_features, c.norm, conv=c.conv)
         self.dynamics = nets.DynamicsHead(c.dyn_channels, c.dyn_strides, c.dyn_hidden, c.dp_scale,
                                           fc_norm=c.dyn_fc_norm, conv=c.conv)
@@ -53,19 +53,27 @@ class GeometryAwareNet(nn.Module):
         f2 = self.unet2d(x.reshape(B * V, H, W, x.shape[-1]).astype(dt), train)
         h, w = f2.shape[1:3]
         f2 = f2.reshape(B, V, h, w, -1)
-        unp = jax.vmap(lambda f, k, t: geo.unproject(f, k, t, grid, image_hw=(H, W)))
-        vox = unp(f2, K, T_wc)                                                      # [B, V, X, Y, Z, C2]
-        vis = jax.vmap(lambda k, t: geo.frustum_mask(k, t, grid, (h, w), image_hw=(H, W)))(K, T_wc)
+        # voxel axes: (X, Y, Z), or with `scene_blocks` (X / 2, Y / 2, Z / 2, 8): each 2^3 block's sub-voxels
+        # as one axis, so the towers read and write blocks (`nets.UNet3D(blocks=True)`) with no transpose
+        order = "blocks" if c.scene_blocks else "grid"
+        vax = tuple(grid.shape) if order == "grid" else tuple(n // 2 for n in grid.shape) + (8,)
+        unp = jax.vmap(lambda f, k, t: geo.unproject(f, k, t, grid, image_hw=(H, W), order=order))
+        vox = unp(f2, K, T_wc).reshape((B, V) + vax + (-1,))                        # [B, V, *vax, C2]
+        vis = jax.vmap(lambda k, t: geo.frustum_mask(k, t, grid, (h, w), image_hw=(H, W), order=order))(K, T_wc)
         vis = vis[..., None].astype(dt)                                             # in the view frustum
-        occ = jax.vmap(lambda d, k, t: geo.depth_occupancy(d, k, t, grid))(depth, K, T_wc)
-        X, Y, Z = grid.shape
-        x3 = jnp.concatenate([vox, occ.astype(dt)], -1).reshape(B * V, X, Y, Z, -1)
-        f3 = self.view3d(x3, train).reshape(B, V, X, Y, Z, -1)
-        wgt = vis * view_valid[:, :, None, None, None, None].astype(dt)
+        occ = jax.vmap(lambda d, k, t: geo.depth_occupancy(d, k, t, grid, order=order))(depth, K, T_wc)
+        occ = occ.reshape((B, V) + vax + (2,))
+        # a tower's input: [n, X, Y, Z, C], or the blocks [n, X / 2, Y / 2, Z / 2, 8C] (the last two axes as one)
+        net_in = lambda t, n: t.reshape((n,) + vax[:3] + (-1,))
+        x3 = jnp.concatenate([vox, occ.astype(dt)], -1)
+        f3 = self.view3d(net_in(x3, B * V), train).reshape((B, V) + vax + (-1,))
+        wgt = vis * view_valid.reshape((B, V) + (1,) * (len(vax) + 1)).astype(dt)
         cnt = jnp.sum(wgt, axis=1)
         mean = jnp.sum(f3 * wgt, axis=1) / jnp.maximum(cnt, 1.0)                  # masked view average
         seen = jnp.minimum(cnt, 1.0)
-        m = self.agg3d(jnp.concatenate([mean, seen], -1), train)
+        m = self.agg3d(net_in(jnp.concatenate([mean, seen], -1), B), train)
+        if order == "blocks":
+            m = nets.depth_to_space_3d(m)                                           # M in grid order
         det = self.detector(m, train)
         view = None
         if c.view_prediction and view_K is not None:

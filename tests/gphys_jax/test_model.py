@@ -518,6 +518,29 @@ def test_stride2_as_space_to_depth_gives_the_same_losses(ds, params, monkeypatch
     assert 0 < len(used) < n_all
 
 
+def test_scene_blocks_gives_the_same_losses_without_full_resolution_transposes(ds, params):
+    """`scene_blocks` (the towers and their inputs as 2^3 blocks) changes no training loss beyond summation
+    order, and it is what it is for: of the traced losses' full-resolution transposes (as large as the
+    batch's grid at 8 channels or more), the blocks leave out the towers' four (each tower's space-to-depth
+    into its first conv and depth-to-space out of its last up-sampling) and add one (M back to grid order)."""
+    from benchmarks.flops import equations
+    from gphys_jax.train import model_batch
+    batch = model_batch(ds.make_batch(np.arange(2), 2, np.random.default_rng(0), with_view=True))
+    fn = lambda p: M.model_losses(p, batch, train=True)[0]    # noqa: E731
+    ps = params.with_config(conv_stride2="s2d-small")          # the GPU's first convs, on the CPU too
+    pb = ps.with_config(scene_blocks=True)
+    parts0, parts = jax.jit(fn)(params), jax.jit(fn)(pb)        # the CPU's default against the blocks
+    for k in parts0:
+        np.testing.assert_allclose(parts[k], parts0[k], rtol=1e-4, atol=1e-5, err_msg=k)
+    big = 2 * int(np.prod(params.config.grid.shape)) * 8
+
+    def full_res_transposes(p):
+        jaxpr = jax.make_jaxpr(fn)(p)
+        return sum(e.primitive.name == "transpose" and e.invars[0].aval.size >= big for e, _ in equations(jaxpr))
+
+    assert full_res_transposes(ps) - full_res_transposes(pb) == 3
+
+
 def test_implementation_switches_are_config_fields(ds, params):
     """The conv implementation is a ModelConfig field: it reaches the networks (XLA's 3D convolutions in the
     perceive program with conv_impl_cpu='xla', only folded 2D ones with the default), it is part of the jit
