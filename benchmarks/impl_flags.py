@@ -23,7 +23,7 @@ __all__ = ["Switch", "SWITCHES", "CONV", "ALL", "FLAGS", "add_flags", "model_fie
 @dataclasses.dataclass(frozen=True)
 class Switch:
     """One switch: its flag, the ModelConfig field it sets, that field's default, its values (None: any
-    int >= 0) and the flag's help."""
+    int >= 0, or 0 / 1 for a bool field) and the flag's help."""
     flag: str
     field: str
     default: object
@@ -47,7 +47,7 @@ SWITCHES = {
     "turn_impl": Switch("--turn-impl", "turn_impl", "columns", ("gather", "matmul", "columns"),
                         "model.turn_impl: how the push-frame head's crops are turned ('gather': trilinear; "
                         "'matmul': tent-weight matrices; 'columns': 4 gathers of whole z columns)"),
-    "scene_blocks": Switch("--scene-blocks", "scene_blocks", 0, None,
+    "scene_blocks": Switch("--scene-blocks", "scene_blocks", False, None,
                            "model.scene_blocks: 1 runs ours' 3D towers and their inputs on 2^3 blocks (no "
                            "full-resolution transposes), 0 in grid order"),
     "shift_impl": Switch("--shift-impl", "rollout_shift_impl", "gather", ("gather", "window"),
@@ -65,14 +65,19 @@ def add_flags(parser: argparse.ArgumentParser, names=ALL, help_suffix: dict | No
     for k in names:
         s = SWITCHES[k]
         extra = (help_suffix or {}).get(k)
+        flag_help = s.help + (f" ({extra})" if extra else "")
+        if isinstance(s.default, bool):   # a bool field: 0 or 1 on the command line and in a result
+            parser.add_argument(s.flag, type=int, default=int(s.default), choices=(0, 1), help=flag_help)
+            continue
         parser.add_argument(s.flag, type=int if s.choices is None else str, default=s.default, choices=s.choices,
-                            help=s.help + (f" ({extra})" if extra else ""))
+                            help=flag_help)
 
 
 def model_fields(args: argparse.Namespace, names=ALL) -> dict:
     """{ModelConfig field: value} of switches `names` as parsed into `args`: `ModelConfig(**...)` or
     `config.model.update(...)` keywords."""
-    return {SWITCHES[k].field: getattr(args, k) for k in names}
+    return {SWITCHES[k].field: bool(getattr(args, k)) if isinstance(SWITCHES[k].default, bool) else getattr(args, k)
+            for k in names}
 
 
 def record(args: argparse.Namespace, names=ALL) -> dict:

@@ -10,7 +10,8 @@ from .quaternions import (check_quat, checked_quats, compose_motion, inverse_mot
                           quat_identity, quat_mul, quat_normalize, quat_relative, quat_rotate, quat_to_mat)
 from .sampling import bilinear_image, nearest_image, trilinear
 from .transforms import (OBJECT_CROP, crop, crop_and_transform, depth_occupancy, draw, draw_objects,
-                         frustum_mask, paste, project_to_view, rotate_crop, transform_grid, unproject)
+                         frustum_mask, paste, project_to_view, rotate_crop, transform_grid, unproject,
+                         voxel_points)
 
 __all__ = [n for n in dir() if not n.startswith("_") and n not in ("boxes", "cameras", "grids",
                                                                       "quaternions", "sampling", "transforms")]

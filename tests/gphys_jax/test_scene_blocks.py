@@ -21,11 +21,11 @@ def test_space_to_depth_inverts_depth_to_space_and_orders_voxels_as_voxel_points
     i, j, k, dx, dy, dz = 1, 2, 3, 1, 0, 1
     d = (dx * 2 + dy) * 2 + dz
     np.testing.assert_array_equal(s[1, i, j, k, 3 * d:3 * d + 3], x[1, 2 * i + dx, 2 * j + dy, 2 * k + dz])
-    pts = geo.transforms.voxel_points(GRID, "blocks")
+    pts = geo.voxel_points(GRID, "blocks")
     assert pts.shape == (8, 8, 8, 8, 3)
     np.testing.assert_array_equal(pts.reshape(8, 8, 8, 24), nets.space_to_depth_3d(GRID.centres()))
     with pytest.raises(ValueError, match="voxel order must be one of"):
-        geo.transforms.voxel_points(GRID, "zorder")
+        geo.voxel_points(GRID, "zorder")
 
 
 def test_geometry_in_blocks_order_is_the_grid_outputs_as_blocks():
