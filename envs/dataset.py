@@ -46,7 +46,7 @@ Loader
 on open (every listed shard present, ``meta.json`` checksums equal to the manifest's, every ``.npy``
 header and file size consistent: a truncated file is caught here), memory-maps the arrays, and
 verifies each file's sha256 the first time a shard is read (``verify='lazy'``: the first pass over a large
-set runs at the pace of the check, about 1-2 GB/s), all up front in parallel threads (``'eager'``) or never
+set runs at the pace of the check), all up front in parallel threads (``'eager'``) or never
 (``'none'``). ``expect={'image_size': (128, 128), 'n_objects': 2, ...}``
 names config keys (dotted for groups, or 'grid_shape' etc.) that must match the manifest's config.
 All problems raise :class:`DatasetError` naming the file.
