@@ -177,6 +177,23 @@ def run_dirs(path: str) -> tuple[str, str]:
     return os.path.dirname(path), path
 
 
+def restore_run(path: str, template: TrainState, misfit: str, name: str = "") -> TrainState:
+    """The checkpoint run `path` selected (`run_dirs`: WORKDIR/best, else its latest; a checkpoint folder as
+    it is) restored into `template`'s structure (`restore_latest`). A one-line `envs.cli.ConfigError`,
+    prefixed by `name` (what asked for it) where given, when the folder holds no checkpoint or one that does
+    not fit `misfit` (what the template is, for the message)."""
+    from envs.cli import ConfigError
+    _, d = run_dirs(path)
+    pre = f"{name}: " if name else ""
+    try:
+        got = restore_latest(d, template)
+    except CheckpointMismatch as e:
+        raise ConfigError(f"{pre}checkpoint in {d} does not fit {misfit}: {str(e).splitlines()[0][:300]}") from None
+    if got is None:
+        raise ConfigError(f"{pre}no checkpoint in {d}")
+    return got
+
+
 def run_config(workdir: str):
     """The ConfigDict a training run saved as WORKDIR/config.json (JSON lists back to tuples), or None
     when the workdir has none. `workdir` may also be its checkpoints/ folder (`run_dirs`)."""

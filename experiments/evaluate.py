@@ -118,7 +118,7 @@ def load_checkpoint(config, checkpoint: str, boxes: str | None = None, log=print
     The model keys the run was trained with (its config.json) replace `config`'s (`adopt_trained_model`,
     in place); `boxes` (None: the config's) and the other EVAL_MODEL_KEYS stay as given.
     """
-    from experiments.checkpoint import CheckpointMismatch, restore_latest, run_dirs
+    from experiments.checkpoint import restore_run
     from experiments.train import build_model_config, build_train_config
     from gphys_jax import train as train_lib
     adopt_trained_model(config, checkpoint, log)
@@ -128,14 +128,7 @@ def load_checkpoint(config, checkpoint: str, boxes: str | None = None, log=print
     tcfg = build_train_config(config)
     # shapes only: a real init runs op by op (hundreds of small compiles, ~30 s on the CPU)
     template = jax.eval_shape(lambda: train_lib.create_train_state(mcfg, tcfg, int(config.seed)))
-    _, d = run_dirs(checkpoint)
-    try:
-        got = restore_latest(d, template)
-    except CheckpointMismatch as e:
-        raise ConfigError(f"checkpoint in {d} does not fit config {config.name!r} (model kind {mcfg.kind!r}): "
-                          f"{str(e).splitlines()[0][:300]}") from None
-    if got is None:
-        raise ConfigError(f"no checkpoint in {d}")
+    got = restore_run(checkpoint, template, f"config {config.name!r} (model kind {mcfg.kind!r})")
     return got.params, int(got.step)
 
 

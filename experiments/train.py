@@ -299,15 +299,8 @@ def init_params(path: str, template):
     """(Params, step) of the checkpoint that run `path` selected (`checkpoint.run_dirs`: WORKDIR/best, else
     its latest; a checkpoint folder as it is), restored into `template`'s structure (a TrainState of this
     run's config). A one-line ConfigError when there is no checkpoint or it is another model's."""
-    from experiments.checkpoint import CheckpointMismatch, restore_latest, run_dirs
-    _, d = run_dirs(path)
-    try:
-        got = restore_latest(d, template)
-    except CheckpointMismatch as e:
-        raise ConfigError(f"train.init_from={path}: its checkpoint does not fit this run's model config: "
-                          f"{str(e).splitlines()[0][:300]}") from None
-    if got is None:
-        raise ConfigError(f"train.init_from={path}: no checkpoint in {d}")
+    from experiments.checkpoint import restore_run
+    got = restore_run(path, template, "this run's model config", name=f"train.init_from={path}")
     return got.params, int(got.step)
 
 
