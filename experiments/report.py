@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import textwrap
 from typing import Sequence
 
 import numpy as np
@@ -220,10 +221,11 @@ def plot_multistep(curves: Sequence[dict], path: str, title: str = "") -> str:
 def plot_models(bars: Sequence[dict], path: str, title: str = "", ylabel: str = "position error (mm)") -> str:
     """One bar per model, lowest error first: bars = [dict(label, mean, lo, hi (its 95% interval), seeds (the
     per-seed means), world bool (the paper's world-frame head: hatched))]; the interval as an error bar, each
-    seed's mean as a dot, the mean written over the bar."""
+    seed's mean as a dot, the mean written over the bar; the title wrapped to the figure's width."""
     plt = pyplot()
     bars = sorted(bars, key=lambda b: b["mean"])
-    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(bars), 3.6))
+    width = 1.2 + 1.1 * len(bars)
+    fig, ax = plt.subplots(figsize=(width, 3.6))
     x = np.arange(len(bars))
     means = np.array([b["mean"] for b in bars])
     err = np.array([[b["mean"] - b["lo"] for b in bars], [b["hi"] - b["mean"] for b in bars]])
@@ -238,8 +240,8 @@ def plot_models(bars: Sequence[dict], path: str, title: str = "", ylabel: str = 
     ax.set_ylabel(ylabel)
     ax.set_ylim(0, 1.15 * max(b["hi"] for b in bars))
     ax.grid(axis="y", alpha=0.3)
-    if title:
-        ax.set_title(title, fontsize=9)
+    if title:   # about 12 characters of 9-point text to the inch
+        ax.set_title(textwrap.fill(title, width=max(24, int(12 * width))), fontsize=9)
     return save_png(plt, fig, path)
 
 

@@ -312,3 +312,21 @@ def test_tables_draw_every_models_single_step_error(tmp_path):
     reproduce.tables(str(tmp_path), 1)
     assert (tmp_path / "report" / "single_step_1obj.png").stat().st_size > 5000
     assert "](single_step_1obj.png)" in (tmp_path / "report" / "tables_1obj.md").read_text()
+
+
+@pytest.mark.parametrize("n_bars", [2, 6])
+def test_model_bars_title_fits_the_figure(tmp_path, monkeypatch, n_bars):
+    """The bars' title (as long as the tables' one) is wrapped to lie inside the figure, not cut at its edges."""
+    from experiments import report
+    figs = []
+    real_save = report.save_png
+    monkeypatch.setattr(report, "save_png", lambda plt, fig, path, **kw: (figs.append(fig), real_save(plt, fig, path, **kw))[1])
+    bars = [dict(label=f"model {i}", mean=10.0 + i, lo=9.0 + i, hi=11.0 + i, seeds=[9.5 + i, 10.5 + i]) for i in range(n_bars)]
+    title = ("1 object(s), held-out test set, 3 views, ground-truth boxes: mean of the seeds (dots) and its 95% "
+             "interval (the paired intervals above are tighter)")
+    report.plot_models(bars, str(tmp_path / "bars.png"), title)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    fig = figs[0]
+    box = fig.axes[0].title.get_window_extent(FigureCanvasAgg(fig).get_renderer())
+    assert 0 <= box.x0 and box.x1 <= fig.bbox.width and box.y1 <= fig.bbox.height
+    assert "".join(fig.axes[0].get_title().split()) == "".join(title.split())
