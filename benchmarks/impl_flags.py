@@ -47,7 +47,7 @@ SWITCHES = {
     "turn_impl": Switch("--turn-impl", "turn_impl", "columns", ("gather", "matmul", "columns"),
                         "model.turn_impl: how the push-frame head's crops are turned ('gather': trilinear; "
                         "'matmul': tent-weight matrices; 'columns': 4 gathers of whole z columns)"),
-    "scene_blocks": Switch("--scene-blocks", "scene_blocks", False, None,
+    "scene_blocks": Switch("--scene-blocks", "scene_blocks", True, None,
                            "model.scene_blocks: 1 runs ours' 3D towers and their inputs on 2^3 blocks (no "
                            "full-resolution transposes), 0 in grid order"),
     "shift_impl": Switch("--shift-impl", "rollout_shift_impl", "gather", ("gather", "window"),

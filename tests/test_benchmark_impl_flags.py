@@ -24,9 +24,9 @@ def test_switches_are_model_config_fields_with_its_defaults_and_values():
 
 
 SET = ["--pad-channels", "8", "--conv-impl", "xla", "--fold-s2", "pair", "--conv-stride2", "s2d", "--turn-impl", "matmul",
-       "--scene-blocks", "1"]
+       "--scene-blocks", "0"]
 WANT = dict(conv_pad_channels=8, conv_impl_gpu="xla", conv_fold_s2="pair", conv_stride2="s2d", turn_impl="matmul",
-            scene_blocks=1)
+            scene_blocks=0)
 
 
 @pytest.mark.parametrize("parse, names, extra", [

@@ -108,10 +108,11 @@ class ModelConfig:
                                                # CPU, 'default' on it) | 'default' (the rules above) |
                                                # 's2d' (all as space-to-depth + one matmul, `nets._conv3d_s2d`) |
                                                # 's2d-small' (only those with F < nets.FOLD_MIN_FEATURES)
-    scene_blocks: bool = False                 # 'ours' / 'ours-depth': the per-view and aggregate towers and their
+    scene_blocks: bool = True                  # 'ours' / 'ours-depth': the per-view and aggregate towers and their
                                                # inputs at full resolution in the 'blocks' layout (voxel order
                                                # `geometry.voxel_points(order='blocks')`, `nets.UNet3D(blocks=True)`):
-                                               # no full-resolution transposes; M back to grid order once
+                                               # no full-resolution transposes; M back to grid order once.
+                                               # False: the same towers in grid order
     rollout_shift_impl: str = "gather"         # how eq. 4's neighbour term (and the rollout background) samples a
                                                # crop at a translation: 'gather' (trilinear, `unroll._shifted`) |
                                                # 'window' (one window and three lerps, `unroll._shifted_window`)

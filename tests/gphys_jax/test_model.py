@@ -495,9 +495,11 @@ def test_kinds_declare_what_they_have():
 def test_stride2_as_space_to_depth_gives_the_same_losses(ds, params, monkeypatch):
     """`conv_stride2` 's2d' / 's2d-small' (the towers' and the head's stride-2 convs as space-to-depth and one
     matmul) change no training loss beyond summation order (their gradients: tests/gphys_jax/test_nets.py);
-    's2d-small' takes fewer of the model's convs than 's2d'."""
+    's2d-small' takes fewer of the model's convs than 's2d'. In grid order: the blocks layout's first convs
+    are `_conv3d_s2d_blocks` whatever `conv_stride2` says."""
     from gphys_jax import nets
     from gphys_jax.train import model_batch
+    params = params.with_config(scene_blocks=False)
     batch = model_batch(ds.make_batch(np.arange(2), 2, np.random.default_rng(0), with_view=True))
     used = []
     orig = nets._conv3d_s2d
@@ -527,9 +529,10 @@ def test_scene_blocks_gives_the_same_losses_without_full_resolution_transposes(d
     from gphys_jax.train import model_batch
     batch = model_batch(ds.make_batch(np.arange(2), 2, np.random.default_rng(0), with_view=True))
     fn = lambda p: M.model_losses(p, batch, train=True)[0]    # noqa: E731
-    ps = params.with_config(conv_stride2="s2d-small")          # the GPU's first convs, on the CPU too
+    p0 = params.with_config(scene_blocks=False)                # grid order
+    ps = p0.with_config(conv_stride2="s2d-small")              # the GPU's first convs, on the CPU too
     pb = ps.with_config(scene_blocks=True)
-    parts0, parts = jax.jit(fn)(params), jax.jit(fn)(pb)        # the CPU's default against the blocks
+    parts0, parts = jax.jit(fn)(p0), jax.jit(fn)(pb)            # grid order against the blocks
     for k in parts0:
         np.testing.assert_allclose(parts[k], parts0[k], rtol=1e-4, atol=1e-5, err_msg=k)
     big = 2 * int(np.prod(params.config.grid.shape)) * 8
