@@ -4,6 +4,7 @@ bench_mpc.py and profile_step.py add, apply and record alike, and check_speed.py
 recorded result.
 
     add_flags(parser, CONV)            # --pad-channels --conv-impl --fold-s2 --conv-stride2 --turn-impl --scene-blocks
+                                       # --crop-impl
                                        # (ALL: + --shift-impl)
     model_fields(args, CONV)           # -> {'conv_pad_channels': 0, 'conv_impl_gpu': 'fold', ...}
     record(args, CONV)                 # -> {'pad_channels': 0, 'conv_impl': 'fold', ...}: a result's keys
@@ -50,11 +51,14 @@ SWITCHES = {
     "scene_blocks": Switch("--scene-blocks", "scene_blocks", True, None,
                            "model.scene_blocks: 1 runs ours' 3D towers and their inputs on 2^3 blocks (no "
                            "full-resolution transposes), 0 in grid order"),
+    "crop_impl": Switch("--crop-impl", "crop_impl", "gather", ("gather", "columns"),
+                        "model.crop_impl: how the objects' crops of the scene memory (and the rollout "
+                        "background's) sample it ('gather': trilinear per crop voxel; 'columns': whole z-columns)"),
     "shift_impl": Switch("--shift-impl", "rollout_shift_impl", "gather", ("gather", "window"),
                          "model.rollout_shift_impl: how eq. 4's neighbour term samples a translated crop"),
 }
-CONV = ("pad_channels", "conv_impl", "fold_s2", "conv_stride2", "turn_impl", "scene_blocks")   # every benchmark of a
-# model: 3D convs, crop turn, the scene's voxel layout
+CONV = ("pad_channels", "conv_impl", "fold_s2", "conv_stride2", "turn_impl", "scene_blocks", "crop_impl")   # every
+# benchmark of a model: 3D convs, crop turn, the scene's voxel layout, the objects' crops
 ALL = CONV + ("shift_impl",)                       # + the rollout's (benchmarks that roll out)
 FLAGS = {k: s.flag for k, s in SWITCHES.items()}
 

@@ -156,7 +156,8 @@ def next_crops(base: Array, masks: Array, rot: Array, pos: Array, valid: Array, 
 
 
 def background_crops(memory: Array, masks0: Array, pos0: Array, pos: Array, valid: Array,
-                     grid: geo.GridSpec, crop_scale: float, shift_impl: str = "gather") -> Array:
+                     grid: geo.GridSpec, crop_scale: float, shift_impl: str = "gather",
+                     crop_impl: str = "gather") -> Array:
     """The scene without its objects, cropped at new object positions (one scene).
 
     memory f32[X, Y, Z, F] (M), masks0 f32[O, S, S, S] (m^o at the perceived positions), pos0
@@ -165,11 +166,11 @@ def background_crops(memory: Array, masks0: Array, pos0: Array, pos: Array, vali
     that does not move, with a hole where the objects were. Eq. 3 composes the next scene from the
     objects alone, so without it the crops a rollout feeds the head after the first push are zero
     away from the objects while the perceived ones are not (`ModelConfig.rollout_background`).
-    shift_impl: as `next_crops`'.
+    shift_impl: as `next_crops`'; crop_impl: how CROP(M, p_i) samples M (`ModelConfig.crop_impl`).
     """
     S = masks0.shape[1]
     voxel = jnp.asarray(grid.voxel_size, jnp.float32) * crop_scale
-    raw = jax.vmap(lambda p: M.crop_scaled(memory, grid, p, S, crop_scale))(pos)             # [O, S, S, S, F]
+    raw = jax.vmap(lambda p: M.crop_scaled(memory, grid, p, S, crop_scale, crop_impl))(pos)  # [O, S, S, S, F]
     m0 = _cross_shifted(masks0[..., None], pos, pos0, voxel, None, shift_impl)[..., 0]         # [i, j, S, S, S]
     hole = jnp.einsum("j,ij...->i...", valid.astype(m0.dtype), m0)
     return raw * jnp.clip(1.0 - hole, 0.0, 1.0)[..., None].astype(raw.dtype)
@@ -196,7 +197,7 @@ def _backgrounds(params: M.Params, state: M.SceneState, pos: Array):
     if not params.config.rollout_background:
         return None
     f = functools.partial(background_crops, grid=state.grid, crop_scale=state.crop_scale,
-                          shift_impl=params.config.rollout_shift_impl)
+                          shift_impl=params.config.rollout_shift_impl, crop_impl=params.config.crop_impl)
     return jax.vmap(f)(state.memory, state.masks, state.pos, pos, state.valid).astype(state.crops.dtype)
 
 

@@ -7,7 +7,7 @@ import pytest
 from benchmarks import bench_mpc, bench_train, impl_flags
 from benchmarks import profile_step as ps
 from gphys_jax import nets
-from gphys_jax.kinds.core import ROLLOUT_SHIFT_IMPLS
+from gphys_jax.kinds.core import CROP_IMPLS, ROLLOUT_SHIFT_IMPLS
 from gphys_jax.kinds.frames import TURN_IMPLS
 from gphys_jax.model import ModelConfig
 
@@ -16,7 +16,7 @@ def test_switches_are_model_config_fields_with_its_defaults_and_values():
     defaults = {f.name: f.default for f in dataclasses.fields(ModelConfig)}
     values = {"conv_impl_gpu": nets.GPU_CONV_IMPLS, "conv_fold_s2": nets.FOLD_S2_MODES, "conv_stride2": nets.STRIDE2_IMPLS,
               "rollout_shift_impl": ROLLOUT_SHIFT_IMPLS, "conv_pad_channels": None, "turn_impl": TURN_IMPLS,
-              "scene_blocks": None}
+              "scene_blocks": None, "crop_impl": CROP_IMPLS}
     for s in impl_flags.SWITCHES.values():
         assert s.default == defaults[s.field], s
         assert s.choices == values[s.field], s
@@ -24,9 +24,9 @@ def test_switches_are_model_config_fields_with_its_defaults_and_values():
 
 
 SET = ["--pad-channels", "8", "--conv-impl", "xla", "--fold-s2", "pair", "--conv-stride2", "s2d", "--turn-impl", "matmul",
-       "--scene-blocks", "0"]
+       "--scene-blocks", "0", "--crop-impl", "columns"]
 WANT = dict(conv_pad_channels=8, conv_impl_gpu="xla", conv_fold_s2="pair", conv_stride2="s2d", turn_impl="matmul",
-            scene_blocks=0)
+            scene_blocks=0, crop_impl="columns")
 
 
 @pytest.mark.parametrize("parse, names, extra", [

@@ -8,7 +8,7 @@ from .grids import DEFAULT_GRID, GridSpec, voxel_to_world, world_to_voxel
 from .quaternions import (check_quat, checked_quats, compose_motion, inverse_motion, mat_to_quat,
                           quat_angle_deg, quat_canonical, quat_conj, quat_from_axis_angle, quat_from_yaw,
                           quat_identity, quat_mul, quat_normalize, quat_relative, quat_rotate, quat_to_mat)
-from .sampling import bilinear_image, nearest_image, trilinear
+from .sampling import bilinear_image, nearest_image, trilinear, trilinear_lattice
 from .transforms import (OBJECT_CROP, crop, crop_and_transform, depth_occupancy, draw, draw_objects,
                          frustum_mask, paste, project_to_view, rotate_crop, transform_grid, unproject,
                          voxel_points)

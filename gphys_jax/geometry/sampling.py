@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["trilinear", "bilinear_image", "nearest_image"]
+__all__ = ["trilinear", "trilinear_lattice", "bilinear_image", "nearest_image"]
 
 
 def _compute_dtype(*dts):
@@ -85,6 +85,54 @@ def trilinear(vol, coords):
     for rows, wgt in zip(_rows(flat, tuple(lins)), wgts):
         out = out + rows.astype(cdt) * wgt[:, None]
     return out.astype(vol.dtype).reshape(batch + (C,))
+
+
+def trilinear_lattice(vol, origin, step, shape):
+    """`trilinear` at the points of an axis-aligned lattice, as gathers of whole z-columns.
+
+    vol f32[X, Y, Z, C], origin f32[3] (the continuous voxel coordinates of lattice point (0, 0, 0), centre
+    of voxel i at i), step: a float or f32[3] (the lattice spacing in voxels per axis), shape (S0, S1, S2)
+    -> f32[S0, S1, S2, C], equal (up to summation order) to `trilinear(vol, origin + step * (i, j, k))`
+    over the lattice's (i, j, k): zero outside the volume, zero everywhere for a non-finite origin or step.
+    The lattice is separable, so output column (i, j) is the bilinear blend of the 4 source z-columns
+    around it (rows of Z * C values of vol laid out as [X * Y, Z * C]), and its S2 samples are a 2-tap
+    lerp along z of that blend: 4 gathers of Z * C values per output column against `trilinear`'s 8
+    gathers of C values per output voxel. The rows are gathered at vol's dtype and widened after the
+    gather (`_rows`), weights and sums in float32 at least, as in `trilinear`.
+    """
+    vol = jnp.asarray(vol)
+    if vol.ndim != 4 or len(shape) != 3:
+        raise ValueError(f"trilinear_lattice: expected vol [X, Y, Z, C] and a 3-axis shape, got {vol.shape} and {shape}")
+    X, Y, Z, C = vol.shape
+    cdt = _compute_dtype(jnp.asarray(origin).dtype, vol.dtype)
+    o = jnp.asarray(origin, cdt).reshape(3)
+    st = jnp.broadcast_to(jnp.asarray(step, cdt), (3,))
+    finite = jnp.all(jnp.isfinite(o)) & jnp.all(jnp.isfinite(st))
+    dims = (X, Y, Z)
+
+    def axis(a):   # sample coordinates along axis a -> (first corner index int32[S], its weights, the next's)
+        u = o[a] + st[a] * jnp.arange(shape[a], dtype=cdt)
+        u = jnp.clip(jnp.where(finite, u, -4.0), -4.0, dims[a] + 3.0)   # far away: zero weight, as in `trilinear`
+        f = jnp.floor(u)
+        i0 = f.astype(jnp.int32)
+        w1 = u - f
+        inside = lambda i: (i >= 0) & (i < dims[a])                     # noqa: E731
+        return i0, jnp.where(inside(i0), 1.0 - w1, 0.0), jnp.where(inside(i0 + 1), w1, 0.0)
+
+    (ix0, wx0, wx1), (iy0, wy0, wy1), (iz0, wz0, wz1) = axis(0), axis(1), axis(2)
+    S0, S1, S2 = shape
+    lins, wgts = [], []
+    for ix, wx in ((ix0, wx0), (ix0 + 1, wx1)):
+        for iy, wy in ((iy0, wy0), (iy0 + 1, wy1)):
+            lins.append((jnp.clip(ix, 0, X - 1)[:, None] * Y + jnp.clip(iy, 0, Y - 1)[None, :]).reshape(S0 * S1))
+            wgts.append((wx[:, None] * wy[None, :]).reshape(S0 * S1, 1))
+    col = jnp.zeros((S0 * S1, Z * C), cdt)
+    for rows, w in zip(_rows(vol.reshape(X * Y, Z * C), tuple(lins)), wgts):
+        col = col + rows * w
+    col = col.reshape(S0 * S1, Z, C)
+    out = (jnp.take(col, jnp.clip(iz0, 0, Z - 1), axis=1) * wz0[None, :, None]
+           + jnp.take(col, jnp.clip(iz0 + 1, 0, Z - 1), axis=1) * wz1[None, :, None])
+    return out.astype(vol.dtype).reshape(S0, S1, S2, C)
 
 
 def bilinear_image(img, uv):

@@ -28,7 +28,8 @@ from .frames import TURN_IMPLS
 Array = jax.Array
 
 __all__ = ["ModelConfig", "Params", "SceneState", "ModelKind", "MODEL_KINDS", "ROLLOUT_MODES", "register_kind",
-           "kind_of", "perceive_batch", "predict_batch", "param_count", "ROLLOUT_COMPOSE_DTYPES", "ROLLOUT_SHIFT_IMPLS"]
+           "kind_of", "perceive_batch", "predict_batch", "param_count", "ROLLOUT_COMPOSE_DTYPES", "ROLLOUT_SHIFT_IMPLS",
+           "CROP_IMPLS"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -36,6 +37,7 @@ __all__ = ["ModelConfig", "Params", "SceneState", "ModelKind", "MODEL_KINDS", "R
 
 ROLLOUT_COMPOSE_DTYPES = ("float32", "compute")   # `ModelConfig.rollout_compose_dtype`'s values
 ROLLOUT_SHIFT_IMPLS = ("gather", "window")         # `ModelConfig.rollout_shift_impl`'s values
+CROP_IMPLS = ("gather", "columns")                 # `ModelConfig.crop_impl`'s values
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +122,11 @@ class ModelConfig:
                                                # 'columns' (4 gathers of whole z columns; the fastest in a GPU
                                                # plan and on the CPU) | 'gather' (trilinear) | 'matmul' (tent-
                                                # weight matrices)
+    crop_impl: str = "gather"                  # how an object's axis-aligned crop of the scene memory (and of
+                                               # its occupancy, and the rollout background's) samples the grid
+                                               # at crop_scale != 1 (`crop_scaled`): 'gather' (trilinear, 8
+                                               # gathers of C values per crop voxel) | 'columns' (4 gathers of
+                                               # whole z-columns per crop column, `geometry.trilinear_lattice`)
 
     def __post_init__(self):
         for k in ("image_hw", "unet2d_features", "unet3d_channels", "dyn_channels", "dyn_strides",
@@ -143,7 +150,8 @@ class ModelConfig:
         for k, allowed in (("conv_impl_cpu", nets.CPU_CONV_IMPLS), ("conv_impl_gpu", nets.GPU_CONV_IMPLS),
                            ("conv_fold_s2", nets.FOLD_S2_MODES), ("conv_stride2", nets.STRIDE2_IMPLS),
                            ("rollout_shift_impl", ROLLOUT_SHIFT_IMPLS),
-                           ("turn_impl", TURN_IMPLS)):
+                           ("turn_impl", TURN_IMPLS),
+                           ("crop_impl", CROP_IMPLS)):
             if getattr(self, k) not in allowed:
                 raise ValueError(f"ModelConfig.{k} must be one of {allowed}, got {getattr(self, k)!r}")
         if not isinstance(self.conv_pad_channels, int) or self.conv_pad_channels < 0:
@@ -297,17 +305,26 @@ def apply_module(module, variables, cfg, *args, method=None, train=None, **kw):
     return module.apply(v, *args, method=method, **kw), None
 
 
-def crop_scaled(vol, grid, center, size, scale):
-    """geometry.crop with crop voxels `scale` times the scene voxel: f32[X,Y,Z,C], f32[3] -> f32[S,S,S,C]."""
+def crop_scaled(vol, grid, center, size, scale, impl: str = "gather"):
+    """geometry.crop with crop voxels `scale` times the scene voxel: f32[X,Y,Z,C], f32[3] -> f32[S,S,S,C].
+    impl (`ModelConfig.crop_impl`, used where scale != 1): 'gather' samples the crop's points
+    (`action.crop_points`) with `geometry.trilinear`; 'columns' the same lattice with
+    `geometry.trilinear_lattice` (the same numbers up to summation order)."""
     if scale == 1.0:
         return geo.crop(vol, grid, center, (size,) * 3)
+    if impl == "columns":
+        k0 = -(size - 1) / 2.0 * scale                                   # crop voxel 0's offset, in scene voxels
+        return geo.trilinear_lattice(vol, geo.world_to_voxel(grid, center.astype(jnp.float32)) + k0, scale,
+                                     (size,) * 3)
+    if impl != "gather":
+        raise ValueError(f"crop_scaled: impl must be one of {CROP_IMPLS}, got {impl!r}")
     pts = action_lib.crop_points(center.astype(jnp.float32), size, grid.voxel_size, scale)
     return geo.trilinear(vol, geo.world_to_voxel(grid, pts))
 
 
-def crop_objects(vol, grid, pos, size, scale):
-    """vol f32[B, X, Y, Z, C], pos f32[B, O, 3] -> f32[B, O, S, S, S, C]."""
-    f = lambda v, p: crop_scaled(v, grid, p, size, scale)
+def crop_objects(vol, grid, pos, size, scale, impl: str = "gather"):
+    """vol f32[B, X, Y, Z, C], pos f32[B, O, 3] -> f32[B, O, S, S, S, C]; impl: `crop_scaled`'s."""
+    f = lambda v, p: crop_scaled(v, grid, p, size, scale, impl)
     return jax.vmap(lambda v, ps: jax.vmap(lambda p: f(v, p))(ps))(vol, pos)
 
 

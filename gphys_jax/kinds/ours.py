@@ -200,14 +200,14 @@ def _perceive(variables, cfg, obs, train=False, boxes=None):
     else:
         pos, valid = dctr, dvalid
         quat = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0]), (B, O, 4))
-    S, sc = cfg.crop_size, cfg.crop_scale
-    crops = crop_objects(m, cfg.grid, pos, S, sc)
+    S, sc, ci = cfg.crop_size, cfg.crop_scale, cfg.crop_impl
+    crops = crop_objects(m, cfg.grid, pos, S, sc, ci)
     if "obj_occ" in obs:
         occ = occ_float(obs["obj_occ"])                                # [B, O, X, Y, Z]
-        masks = jax.vmap(jax.vmap(lambda o, p: crop_scaled(o[..., None], cfg.grid, p, S, sc)[..., 0]))(occ, pos)
+        masks = jax.vmap(jax.vmap(lambda o, p: crop_scaled(o[..., None], cfg.grid, p, S, sc, ci)[..., 0]))(occ, pos)
     else:
         prob = jax.nn.sigmoid(det["mask"])[..., None]
-        masks = crop_objects(prob, cfg.grid, pos, S, sc)[..., 0]
+        masks = crop_objects(prob, cfg.grid, pos, S, sc, ci)[..., 0]
     state = SceneState(m, pos, quat, valid, crops, masks, cfg.grid, cfg.crop_scale)
     aux = {"det": det, "view": view, "det_boxes": dboxes, "det_scores": dscores, "det_valid": dvalid}
     return state, aux, upd

@@ -117,6 +117,55 @@ def test_trilinear_bf16_close_to_f32():
 
 
 
+def _lattice(origin, step, shape):
+    o, st = np.asarray(origin, np.float64), np.broadcast_to(np.asarray(step, np.float64), (3,))
+    return np.stack(np.meshgrid(*[o[a] + st[a] * np.arange(shape[a]) for a in range(3)], indexing="ij"), -1)
+
+
+@pytest.mark.parametrize("origin, step, shape", [
+    ((-1.3, 0.2, -0.7), 1.5, (4, 5, 6)),              # a crop's scale, over the lower edges
+    ((2.1, 3.3, 1.4), (0.7, 1.2, 0.5), (3, 3, 3)),     # a different spacing per axis
+    ((3.6, 4.9, 2.8), 0.9, (3, 2, 4)),                 # over the upper edges
+    ((1.0, 2.0, 0.0), 1.0, (2, 3, 2)),                 # exactly on voxel centres
+    ((40.0, -30.0, 0.0), 1.5, (2, 2, 2)),              # far outside: zero
+])
+def test_trilinear_lattice_matches_scipy_and_trilinear(origin, step, shape):
+    """`trilinear_lattice` is trilinear sampling (zero outside) at the lattice's points: scipy's
+    map_coordinates in 'grid-constant' mode per channel, and `trilinear` at the same points."""
+    rng = np.random.default_rng(5)
+    vol = rng.normal(size=(6, 7, 5, 3)).astype(np.float32)
+    pts = _lattice(origin, step, shape)
+    out = np.asarray(g.trilinear_lattice(vol, np.asarray(origin, np.float32), step, shape))
+    assert out.shape == shape + (3,)
+    for c in range(3):
+        ref = map_coordinates(vol[..., c].astype(np.float64), pts.reshape(-1, 3).T, order=1, mode="grid-constant", cval=0.0)
+        np.testing.assert_allclose(out[..., c].reshape(-1), ref, atol=1e-5)
+    np.testing.assert_allclose(out, g.trilinear(vol, pts.astype(np.float32)), atol=1e-5)
+    assert np.all(np.asarray(g.trilinear_lattice(vol, np.array([np.nan, 0, 0], np.float32), step, shape)) == 0)
+
+
+def test_trilinear_lattice_gradients_and_bf16():
+    """Its gradient in the volume equals `trilinear`'s at the same points; a bf16 volume gives a bf16
+    result close to f32's, with the same f32-accumulated gradient rule as `trilinear` (`_rows`)."""
+    rng = np.random.default_rng(6)
+    vol = rng.normal(size=(6, 6, 5, 4)).astype(np.float32)
+    w = rng.normal(size=(4, 5, 3, 4)).astype(np.float32)
+    origin, step, shape = np.array([-0.8, 0.3, -1.1], np.float32), 1.5, (4, 5, 3)
+    pts = jnp.asarray(_lattice(origin, step, shape), jnp.float32)
+    ga = jax.grad(lambda v: jnp.sum(w * g.trilinear_lattice(v, origin, step, shape)))(vol)
+    gb = jax.grad(lambda v: jnp.sum(w * g.trilinear(v, pts)))(vol)
+    np.testing.assert_allclose(ga, gb, atol=1e-5)
+    check_grads(lambda v: g.trilinear_lattice(v, origin, step, shape), (vol,), order=1, modes=("rev",), atol=1e-2)
+    vb = jnp.asarray(vol, jnp.bfloat16)
+    out = g.trilinear_lattice(vb, origin, step, shape)
+    assert out.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(out, np.float32), g.trilinear(vb, pts).astype(jnp.float32), atol=3e-2)
+    gbf = jax.grad(lambda v: jnp.sum(w * g.trilinear_lattice(v, origin, step, shape).astype(jnp.float32)))(vb)
+    gbt = jax.grad(lambda v: jnp.sum(w * g.trilinear(v, pts).astype(jnp.float32)))(vb)
+    assert gbf.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(gbf, np.float32), np.asarray(gbt, np.float32), atol=3e-2)
+
+
 @pytest.mark.parametrize("which", ["trilinear", "bilinear_image"])
 def test_bf16_sampling_gradient_accumulates_in_f32(which):
     """A bf16 table's gradient comes from float32 scatter-adds (16-bit atomics are a GPU slow path)

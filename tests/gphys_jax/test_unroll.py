@@ -11,7 +11,7 @@ import pytest
 from gphys_jax import geometry as geo
 from gphys_jax import model as M
 from gphys_jax import unroll as R
-from gphys_jax.kinds.core import mask_invalid
+from gphys_jax.kinds.core import crop_scaled, mask_invalid
 
 _next_crops = jax.jit(R.next_crops, static_argnames="shift_impl")
 
@@ -380,6 +380,42 @@ def test_rollout_background_flag_changes_only_the_crops(skip):
     b = jax.jit(functools.partial(R.rollout, skip=skip))(on, st, ACTIONS)
     np.testing.assert_array_equal(a["dp"][0], b["dp"][0])                       # the first push: perceived crops
     assert not np.allclose(a["dp"][1:], b["dp"][1:], atol=1e-6)
+
+
+def test_crop_impl_columns_gives_the_same_crops_background_and_rollout(monkeypatch):
+    """`crop_impl='columns'` (`ModelConfig.crop_impl`, `geometry.trilinear_lattice`): at crop_scale 1.5 an
+    object's crop of the memory (`crop_scaled`, inside, over the grid's edge and outside it) and the rollout
+    background equal the default trilinear 'gather', in value and in the gradient in the memory; the config
+    field reaches a rollout, which is unchanged; bad values are errors."""
+    rng = np.random.default_rng(11)
+    memory = jnp.asarray(rng.normal(size=(16, 16, 4, F)), jnp.float32)
+    for c in ([-0.1, 0.05, 0.04], [0.29, -0.31, 0.13], [0.5, 0.5, 0.3], [0.013, -0.021, -0.01]):
+        c = jnp.asarray(c, jnp.float32)
+        np.testing.assert_allclose(crop_scaled(memory, GRID, c, S, 1.5, "columns"), crop_scaled(memory, GRID, c, S, 1.5),
+                                   atol=1e-5)
+    masks0 = jnp.asarray(rng.random((O, S, S, S)), jnp.float32)
+    pos0 = jnp.asarray([[-0.1, 0.05, 0.04], [0.12, -0.08, 0.03]], jnp.float32)
+    pos = pos0 + jnp.asarray([[0.031, -0.017, 0.0], [-0.052, 0.009, 0.004]], jnp.float32)
+    valid = jnp.ones((O,), bool)
+    bg = lambda m, impl: R.background_crops(m, masks0, pos0, pos, valid, GRID, 1.5, crop_impl=impl)   # noqa: E731
+    np.testing.assert_allclose(bg(memory, "columns"), bg(memory, "gather"), atol=1e-5)
+    w = jnp.asarray(rng.normal(size=(O, S, S, S, F)), jnp.float32)
+    grad = lambda impl: jax.grad(lambda m: jnp.sum(w * bg(m, impl)))(memory)   # noqa: E731
+    np.testing.assert_allclose(grad("columns"), grad("gather"), atol=1e-4)
+    st = _state(5).replace(memory=memory, crop_scale=1.5)
+    p = _params("_test_fake", gain=0.5, yaw=0.3).with_config(rollout_background=True, crop_scale=1.5)
+    ref = R.rollout(p, st, ACTIONS[:2])                          # two pushes: one composition, no scan
+    calls = []
+    lattice = geo.trilinear_lattice
+    monkeypatch.setattr(geo, "trilinear_lattice", lambda *a: (calls.append(1), lattice(*a))[1])
+    got = R.rollout(p.with_config(crop_impl="columns"), st, ACTIONS[:2])
+    assert calls                                                    # the field reached the background's crops
+    for k in ("pos", "quat"):
+        np.testing.assert_allclose(got[k], ref[k], atol=1e-6)
+    with pytest.raises(ValueError, match="crop_impl"):
+        p.with_config(crop_impl="window")
+    with pytest.raises(ValueError, match="impl must be one of"):
+        crop_scaled(memory, GRID, pos0[0], S, 1.5, "window")
 
 
 @pytest.mark.parametrize("impl", ["fold", "xla"])
