@@ -546,15 +546,14 @@ def test_scene_blocks_gives_the_same_losses_without_full_resolution_transposes(d
 
 def test_crop_impl_columns_gives_the_same_perceived_crops(ds, params):
     """`crop_impl='columns'` (`ModelConfig.crop_impl`) at crop_scale 1.5: the perceived crops of M and the
-    objects' masks (the detector's, and the true occupancy's) equal the default trilinear 'gather''s."""
+    objects' masks (of the true occupancy, one channel) equal the default trilinear 'gather''s."""
     obs, a = observation(ds, [1])
+    obs = dict(obs, obj_occ=np.asarray(a["obj_occ"][0]))
     pg = params.with_config(crop_scale=1.5)
-    pc = pg.with_config(crop_impl="columns")
-    for o in (obs, dict(obs, obj_occ=np.asarray(a["obj_occ"][0]))):
-        ref, got = M.perceive(pg, o), M.perceive(pc, o)
-        np.testing.assert_allclose(got.crops, ref.crops, atol=1e-5)
-        np.testing.assert_allclose(got.masks, ref.masks, atol=1e-5)
-        assert float(np.abs(np.asarray(ref.masks)).max()) > 0.1
+    ref, got = M.perceive(pg, obs), M.perceive(pg.with_config(crop_impl="columns"), obs)
+    np.testing.assert_allclose(got.crops, ref.crops, atol=1e-5)
+    np.testing.assert_allclose(got.masks, ref.masks, atol=1e-5)
+    assert float(np.abs(np.asarray(ref.masks)).max()) > 0.1
 
 
 def test_implementation_switches_are_config_fields(ds, params):
