@@ -195,7 +195,8 @@ def rerun_plan(ref: dict, data: str | None = None) -> list[tuple[list[str], list
     if ref["bench"] == "bench_train":
         common = []
         cfg = run.get("config")
-        if cfg:   # recorded as an absolute path on the machine that ran it: else the repo's config of that name
+        if cfg:   # relative to the repository (older results: absolute on the machine that ran them); else the
+                  # repository's config of that name
             local = os.path.join(ROOT, "experiments", "configs", os.path.basename(cfg))
             common += ["--config", cfg if os.path.isfile(cfg) else local]
         common += [x for k, flag in _TRAIN_FLAGS.items() if run.get(k) is not None for x in (flag, str(run[k]))]
