@@ -80,8 +80,7 @@ def model_config(kind, small, dyn_strides=None, compute_dtype="float32", compose
 
 def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dtype="float32", impl=None,
              world=False, background=None):
-    """(params, state, rollout, perceive seconds, config) of a fresh learned model of `model_config`'s
-    arguments."""
+    """(params, state, rollout, perceive seconds) of a fresh learned model of `model_config`'s arguments."""
     from gphys_jax import model as M
     cfg = model_config(kind, small, dyn_strides, compute_dtype, compose_dtype, impl, world, background)
     params = M.init_params(cfg, 0)   # an int seed: the RBG PRNG (XLA CPU compiles threefry inits slowly)
@@ -103,7 +102,7 @@ def _learned(kind, small, dyn_strides=None, compute_dtype="float32", compose_dty
     t_perc, _ = _time(perc, 20)   # a few ms each: 20 runs, so one slow launch does not make the median
     state = M.perceive(params, obs)
     from gphys_jax.unroll import rollout
-    return params, state, rollout, t_perc, cfg
+    return params, state, rollout, t_perc
 
 
 def parser() -> argparse.ArgumentParser:
@@ -154,14 +153,14 @@ def main():
     models = [("analytic", mpc.analytic_params(an_state["obj_radius"]), an_state, mpc.analytic_rollout, None, Hs,
                None)] if "analytic" in want else []
     if not args.no_learned:
+        bg = {"config": None, "on": True, "off": False}[args.rollout_background]
         for name, (kind, strides, dtype, world) in learned.items():
             if name not in want:
                 continue
-            bg = {"config": None, "on": True, "off": False}[args.rollout_background]
-            p, st, ro, tp, cfg = _learned(kind, args.small, strides, dtype, args.compose_dtype, impl, world=world,
-                                          background=bg)
+            p, st, ro, tp = _learned(kind, args.small, strides, dtype, args.compose_dtype, impl, world=world,
+                                     background=bg)
             hs = (1,) if (args.small and kind == "ours") else Hs
-            models.append((name, p, st, ro, tp, hs, cfg.rollout_background))
+            models.append((name, p, st, ro, tp, hs, p.config.rollout_background))
     models = models[::-1]   # learned models first: under a time limit their rows matter most
     rows = []
     dev = str(jax.devices()[0])

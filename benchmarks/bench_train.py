@@ -247,8 +247,8 @@ def main(argv=None):
     steps = args.steps or (3 if args.small else 20)
     warmup = args.warmup if args.warmup is not None else (1 if args.small else 3)
     workers = args.loader_workers if args.loader_workers is not None else int(config.train.loader_workers)
-    res = {"config": os.path.relpath(os.path.abspath(cfg_path), here), "jax": jax.__version__, "device": str(jax.devices()[0]),
-           "card": jax.devices()[0].device_kind, "steps": steps,
+    res = {"config": os.path.relpath(os.path.abspath(cfg_path), here), "jax": jax.__version__,
+           "device": str(jax.devices()[0]), "card": jax.devices()[0].device_kind, "steps": steps,
            "warmup": warmup, "data": args.data or None, **impl_flags.record(args, impl_flags.CONV), "rows": [],
            "skipped": {}}
     print(f"config {os.path.basename(cfg_path)}: {config.train.num_views} views of {tuple(config.data.image_size)}, "

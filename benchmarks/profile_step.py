@@ -309,7 +309,7 @@ def _plan_program(args):
 
     dtype = "bfloat16" if args.dtype == "bf16" else "float32"
     impl = impl_flags.model_fields(args, impl_flags.ALL)
-    params, state, rollout, _, _ = _learned(args.kind, args.small, args.dyn_strides, dtype, args.compose_dtype, impl)
+    params, state, rollout, _ = _learned(args.kind, args.small, args.dyn_strides, dtype, args.compose_dtype, impl)
     goal = jnp.asarray(GOAL)
     pcfg = mpc.PlannerConfig(num_candidates=args.plan_n, horizon=args.plan_h, method="random", rollout_chunk=0)
     fn = jax.jit(lambda p, st, k: mpc.plan(rollout, p, st, goal, k, pcfg))

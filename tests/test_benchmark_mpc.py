@@ -13,7 +13,7 @@ def test_bench_mpc_rolls_out_with_warped_crops():
     """Its learned model's rollout is gphys_jax.rollout: after the first push the crops are the initial ones
     warped by the cumulative motion, so a 3-push rollout differs from chaining `predict` on the perceived
     crops (what bench_mpc timed until 2026-12-20, when `gphys_jax.model.rollout` no longer existed)."""
-    params, state, fn, _, _ = bench_mpc._learned("ours", True)
+    params, state, fn, _ = bench_mpc._learned("ours", True)
     assert fn is rollout
     # a freshly initialised head predicts almost no motion; make it move (2 cm and a turn) and see its crops
     v = jax.tree.map(lambda x: x, params.variables)

@@ -11,7 +11,7 @@ from .quaternions import (check_quat, checked_quats, compose_motion, inverse_mot
 from .sampling import bilinear_image, nearest_image, trilinear, trilinear_lattice
 from .transforms import (OBJECT_CROP, crop, crop_and_transform, depth_occupancy, draw, draw_objects,
                          frustum_mask, paste, project_to_view, rotate_crop, transform_grid, unproject,
-                         voxel_points)
+                         voxel_axes, voxel_points)
 
 __all__ = [n for n in dir() if not n.startswith("_") and n not in ("boxes", "cameras", "grids",
                                                                       "quaternions", "sampling", "transforms")]

@@ -61,8 +61,8 @@ def voxel_points(grid: GridSpec, order: str = "grid", dtype=jnp.float32):
     return pts.reshape(X // 2, Y // 2, Z // 2, 8, 3)
 
 
-def _out_shape(grid: GridSpec, order: str) -> tuple:
-    """The voxel axes of an output in `order`: (X, Y, Z) or (X / 2, Y / 2, Z / 2, 8)."""
+def voxel_axes(grid: GridSpec, order: str = "grid") -> tuple:
+    """The voxel axes of a grid tensor in `order` (`voxel_points`): (X, Y, Z) or (X / 2, Y / 2, Z / 2, 8)."""
     return tuple(grid.shape) if order == "grid" else tuple(n // 2 for n in grid.shape) + (8,)
 
 
@@ -116,7 +116,7 @@ def unproject(feats, K, T_wc, grid: GridSpec, image_hw: tuple[int, int] | None =
     out = jax.vmap(one)(feats, uv, inside)
     if order == "grid":
         return out.reshape((V,) + tuple(grid.shape) + feats.shape[-1:])
-    return out.reshape((V,) + _out_shape(grid, order)[:3] + (8 * feats.shape[-1],))
+    return out.reshape((V,) + voxel_axes(grid, order)[:3] + (8 * feats.shape[-1],))
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "feat_hw", "image_hw", "order"))
@@ -130,7 +130,7 @@ def frustum_mask(K, T_wc, grid: GridSpec, feat_hw: tuple[int, int], image_hw: tu
     _expect("frustum_mask K", K, (None, 3, 3))
     _expect("frustum_mask T_wc", T_wc, (K.shape[0], 4, 4))
     _, inside = _view_samples(K, T_wc, grid, tuple(feat_hw), image_hw, order)
-    return inside.reshape((K.shape[0],) + _out_shape(grid, order))
+    return inside.reshape((K.shape[0],) + voxel_axes(grid, order))
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "order"))

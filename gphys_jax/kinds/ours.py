@@ -56,7 +56,7 @@ class GeometryAwareNet(nn.Module):
         # voxel axes: (X, Y, Z), or with `scene_blocks` (X / 2, Y / 2, Z / 2, 8): each 2^3 block's sub-voxels
         # as one axis, so the towers read and write blocks (`nets.UNet3D(blocks=True)`) with no transpose
         order = "blocks" if c.scene_blocks else "grid"
-        vax = tuple(grid.shape) if order == "grid" else tuple(n // 2 for n in grid.shape) + (8,)
+        vax = geo.voxel_axes(grid, order)
         unp = jax.vmap(lambda f, k, t: geo.unproject(f, k, t, grid, image_hw=(H, W), order=order))
         vox = unp(f2, K, T_wc).reshape((B, V) + vax + (-1,))                        # [B, V, *vax, C2]
         vis = jax.vmap(lambda k, t: geo.frustum_mask(k, t, grid, (h, w), image_hw=(H, W), order=order))(K, T_wc)
